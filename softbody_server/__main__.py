@@ -1,0 +1,3 @@
+from softbody_server.cli import main
+
+raise SystemExit(main())

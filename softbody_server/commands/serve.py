@@ -1,0 +1,12 @@
+"""``softbody serve``: placeholder until its issue lands."""
+
+from softbody_server.errors import UserError
+
+
+def register(sub) -> None:
+    p = sub.add_parser("serve", help="(not yet available)")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    raise UserError("'serve' is not available yet")
