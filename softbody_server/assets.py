@@ -24,9 +24,7 @@ def asset_dir() -> Path:
 def bundled_meshes() -> dict[str, Path]:
     """Bundled mesh name (file stem) -> path."""
     folder = asset_dir() / "meshes"
-    return {
-        p.stem: p for p in sorted(folder.iterdir()) if p.suffix.lower() in MESH_SUFFIXES
-    }
+    return {p.stem: p for p in sorted(folder.iterdir()) if p.suffix.lower() in MESH_SUFFIXES}
 
 
 def bundled_textures() -> dict[str, Path]:
