@@ -1,0 +1,267 @@
+"""SimulationLoop without a browser: rate, deadlines, command queue, frames, rest detection.
+
+The loop is tested against a tiny stand-in simulator (only here: it lets a test control how long
+a step takes, which a real simulator cannot); the app tests drive the real Simulator.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+import types
+
+import numpy as np
+import pytest
+
+from softbody_server.errors import UserError
+from softbody_server.server.loop import OUTPUTS, SimulationLoop
+
+
+class StandInSimulator:
+    """Implements the slice of the Simulator contract the loop calls; counts output calls."""
+
+    def __init__(self, step_s: float = 0.0, speed: float = 1.0):
+        self.params = types.SimpleNamespace(dt=0.01)
+        self.paused = False
+        self.time = 0.0
+        self.topology_version = 0
+        self.events: list = []
+        self.step_s = step_s
+        self.speed = speed
+        self.stall_next = 0.0
+        self.steps = 0
+        self.calls = {name: 0 for name in ("mesh", "particle_stress", "spring_stress", "energy")}
+        self.in_step = False
+        p = 8
+        self.model = types.SimpleNamespace(
+            springs=np.array([[0, 1], [1, 2]], np.int32),
+            cells=np.arange(8, dtype=np.int32).reshape(1, 8),
+            cell_size=0.5,
+        )
+        self.alive = np.ones(p, bool)
+        self.positions = np.zeros((p, 3))
+        self.rest_vertices = np.zeros((4, 3))
+
+    def step(self):
+        self.in_step = True
+        if self.stall_next:
+            time.sleep(self.stall_next)
+            self.stall_next = 0.0
+        elif self.step_s:
+            time.sleep(self.step_s)
+        self.steps += 1
+        self.time += self.params.dt
+        self.positions[:, 1] = self.time
+        self.in_step = False
+
+    def visible_faces(self):
+        return np.array([[0, 1, 2]], np.int32)
+
+    def particle_stress(self):
+        self.calls["particle_stress"] += 1
+        return np.zeros(len(self.alive))
+
+    def spring_stress(self):
+        self.calls["spring_stress"] += 1
+        return np.zeros(2)
+
+    def mesh_vertices(self):
+        self.calls["mesh"] += 1
+        v = np.zeros((4, 3), np.float32)
+        return v, v
+
+    def energy(self):
+        self.calls["energy"] += 1
+        return {"kinetic": 0.0, "spring": 0.0, "gravity": 0.0, "total": 0.0}
+
+    def max_speed(self):
+        return self.speed
+
+    def set_params(self, **changes):
+        for k, v in changes.items():
+            if not np.isfinite(v):
+                raise UserError(f"{k}: must be a finite number, got {v}")
+            setattr(self.params, k, v)
+
+    def reset(self):
+        self.time = 0.0
+
+
+def run_for(loop: SimulationLoop, seconds: float) -> None:
+    with loop:
+        time.sleep(seconds)
+
+
+def test_holds_the_rate_and_counts_no_misses_when_steps_are_short():
+    sim = StandInSimulator(step_s=0.001)
+    loop = SimulationLoop(sim, rate=100.0, log_every=0)
+    t0 = time.perf_counter()
+    run_for(loop, 1.5)
+    elapsed = time.perf_counter() - t0
+    # Deadline-driven: steps track wall time (one per 10 ms), not 10 ms + step time.
+    assert sim.steps == pytest.approx(100 * elapsed, rel=0.08)
+    assert loop.stats.physics_hz == pytest.approx(100, rel=0.1)
+    assert loop.stats.missed_fraction < 0.05
+    assert loop.stats.real_time_factor == pytest.approx(1.0, rel=0.1)
+
+
+def test_slow_steps_are_counted_as_missed_deadlines():
+    sim = StandInSimulator(step_s=0.015)  # longer than the 10 ms period
+    loop = SimulationLoop(sim, rate=100.0, log_every=0, max_lag=1000)
+    run_for(loop, 1.0)
+    assert 40 <= sim.steps <= 70  # no faster than the step allows
+    assert loop.stats.missed_deadlines >= sim.steps - 2
+    assert loop.stats.real_time_factor < 0.8
+
+
+def test_far_behind_skips_ahead_instead_of_bursting():
+    sim = StandInSimulator(step_s=0.0)
+    loop = SimulationLoop(sim, rate=100.0, log_every=0, max_lag=5)
+    with loop:
+        time.sleep(0.3)
+        sim.stall_next = 0.3  # one step takes 30 periods
+        time.sleep(0.35)
+        before = sim.steps
+        time.sleep(0.2)
+        after = sim.steps
+    # After the stall the loop resumes at 100 Hz (about 20 steps in 0.2 s), not a burst of ~30.
+    assert after - before <= 25
+    assert loop.stats.skipped_steps >= 20
+
+
+def test_commands_run_in_order_between_steps():
+    sim = StandInSimulator(step_s=0.002)
+    loop = SimulationLoop(sim, log_every=0)
+    seen: list[tuple[int, bool]] = []
+    with loop:
+        futures = [loop.submit(lambda s, i=i: seen.append((i, s.in_step)) or i) for i in range(200)]
+        results = [f.result(timeout=5) for f in futures]
+    assert results == list(range(200))
+    assert [i for i, _ in seen] == list(range(200))
+    assert not any(in_step for _, in_step in seen)
+
+
+def test_command_errors_fail_their_future_but_not_the_loop():
+    sim = StandInSimulator()
+    loop = SimulationLoop(sim, log_every=0)
+    with loop:
+        bad = loop.set_params(dt=float("nan"))
+        with pytest.raises(UserError, match="dt"):
+            bad.result(timeout=5)
+        with pytest.raises(ZeroDivisionError):
+            loop.submit(lambda s: 1 / 0).result(timeout=5)
+        steps = sim.steps
+        assert loop.set_params(dt=0.005).result(timeout=5) is None
+        time.sleep(0.2)
+        assert loop.running
+        assert sim.steps > steps
+    assert sim.params.dt == 0.005
+
+
+def test_frames_carry_only_requested_outputs_and_are_read_only():
+    sim = StandInSimulator()
+    loop = SimulationLoop(sim, stream_hz=50, log_every=0)
+    with loop:
+        sub = loop.subscribe({"positions"})
+        frame = sub.wait(timeout=2)
+        assert frame is not None
+        assert frame.positions.dtype == np.float32 and frame.positions.shape == (8, 3)
+        assert frame.mesh_vertices is None and frame.energy is None
+        assert sim.calls["mesh"] == 0 and sim.calls["spring_stress"] == 0
+        with pytest.raises(ValueError):
+            frame.positions[0, 0] = 1.0
+        assert frame.topology.springs.shape == (2, 2)
+        sub.outputs = {"mesh", "energy"}
+        time.sleep(0.2)
+        frame = sub.wait(timeout=2)
+        assert frame.mesh_vertices is not None and frame.energy["total"] == 0.0
+        with pytest.raises(UserError, match="unknown frame output"):
+            sub.outputs = {"colours"}
+        sub.close()
+        calls = dict(sim.calls)
+        time.sleep(0.2)
+        assert sim.calls == calls  # nobody subscribed: nothing computed
+    assert OUTPUTS >= {"positions", "mesh"}
+
+
+def test_stream_rate_is_a_fraction_of_the_physics_rate():
+    sim = StandInSimulator()
+    loop = SimulationLoop(sim, rate=100, stream_hz=50, log_every=0)
+    frames = []
+    with loop:
+        sub = loop.subscribe({"positions"}, callback=frames.append)
+        time.sleep(1.2)
+        sub.close()
+    assert len(frames) == pytest.approx(60, rel=0.15)
+    assert all(b.index > a.index for a, b in zip(frames, frames[1:], strict=False))
+
+
+def test_rest_stops_frames_and_a_command_resumes_them():
+    sim = StandInSimulator(speed=0.0)
+    loop = SimulationLoop(sim, rest_seconds=0.2, log_every=0)
+    frames = []
+    with loop:
+        loop.subscribe({"positions"}, callback=frames.append)
+        time.sleep(0.6)
+        assert loop.at_rest
+        n = len(frames)
+        time.sleep(0.3)
+        assert len(frames) <= n + 1  # at most the final "at rest" frame
+        sim.speed = 1.0
+        loop.set_params(dt=0.01).result(timeout=2)
+        time.sleep(0.3)
+        assert not loop.at_rest
+        assert len(frames) >= n + 10
+
+
+def test_paused_loop_does_not_step_and_single_step_advances_one():
+    sim = StandInSimulator()
+    loop = SimulationLoop(sim, log_every=0)
+    with loop:
+        loop.set_paused(True).result(timeout=2)
+        time.sleep(0.05)
+        n = sim.steps
+        time.sleep(0.3)
+        assert sim.steps == n
+        loop.step_once().result(timeout=2)
+        assert sim.steps == n + 1
+        loop.set_paused(False).result(timeout=2)
+        time.sleep(0.2)
+        assert sim.steps > n + 5
+
+
+def test_replace_simulator_failure_keeps_the_current_body():
+    sim = StandInSimulator()
+    loop = SimulationLoop(sim, log_every=0)
+
+    def broken():
+        raise UserError("broken.obj: not a mesh")
+
+    with loop:
+        with pytest.raises(UserError, match="broken.obj"):
+            loop.replace_simulator(broken).result(timeout=2)
+        assert loop.simulator is sim
+        other = StandInSimulator()
+        loop.replace_simulator(lambda: other).result(timeout=2)
+        time.sleep(0.1)
+        assert loop.simulator is other and other.steps > 0
+        assert loop.topology.version >= 1_000_000
+
+
+def test_submit_from_many_threads():
+    sim = StandInSimulator()
+    loop = SimulationLoop(sim, log_every=0)
+    counter = []
+    with loop:
+        threads = [
+            threading.Thread(
+                target=lambda: [loop.submit(lambda s: counter.append(1)) for _ in range(50)]
+            )
+            for _ in range(4)
+        ]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        loop.submit(lambda s: None).result(timeout=2)
+    assert len(counter) == 200
