@@ -1,0 +1,240 @@
+"""Where the client's frames come from: a server over the WebSocket protocol, or in-process.
+
+Every source exposes the same small surface to :class:`~softbody_server.client.app.ClientApp`:
+``topology`` (a :class:`~softbody_server.server.protocol.Topology`), ``frame`` (the latest
+:class:`~softbody_server.server.protocol.Frame`), ``poll()`` to take what arrived, the commands
+(``local_force``, ``clear_local_force``, ``global_force``, ``cut``, ``set_params``, ``reload``,
+``toggle_pause``), ``subscribe(outputs=...)``, ``notices`` and ``closed``/``close_reason``.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+
+import numpy as np
+
+from softbody_server.errors import UserError
+from softbody_server.server import protocol as p
+
+
+class Source:
+    """Base: holds the latest topology and frame; commands do nothing."""
+
+    def __init__(self) -> None:
+        self.topology: p.Topology | None = None
+        self.frame: p.Frame | None = None
+        self.notices: deque[str] = deque(maxlen=20)
+        self.closed = False
+        self.close_reason = ""
+        self.outputs: tuple[str, ...] = ("positions", "particle_stress")
+        self.rate = 60.0
+
+    def poll(self) -> None:
+        """Take what arrived since the last call (called once per drawn frame)."""
+
+    def subscribe(self, *, outputs: tuple[str, ...], rate: float | None = None) -> None:
+        self.outputs = tuple(outputs)
+        if rate is not None:
+            self.rate = rate
+
+    def local_force(self, indices: np.ndarray, direction: np.ndarray, strength: float) -> None:
+        pass
+
+    def clear_local_force(self) -> None:
+        pass
+
+    def global_force(self, force: np.ndarray) -> None:
+        pass
+
+    def cut(self, indices: np.ndarray) -> None:
+        pass
+
+    def set_params(self, **changes) -> None:
+        pass
+
+    def reload(self, source: str | None = None, grid_size: int | None = None) -> None:
+        pass
+
+    def toggle_pause(self) -> None:
+        pass
+
+    def close(self) -> None:
+        self.closed = True
+
+
+class StaticSource(Source):
+    """A fixed topology and frame (pictures of synthetic data, renderer tests)."""
+
+    def __init__(self, topology: p.Topology, frame: p.Frame) -> None:
+        super().__init__()
+        self.topology, self.frame = topology, frame
+
+
+class RemoteSource(Source):
+    """A connection to ``softbody serve``'s native endpoint (``ws://HOST:PORT``).
+
+    The handshake (Hello → Welcome) happens in the constructor and raises :class:`UserError`
+    with the server's reason when it refuses; afterwards a background thread receives and
+    decodes topology and frames, and :meth:`poll` hands the newest to the render loop.
+    Commands are sent from the caller's thread.
+    """
+
+    def __init__(
+        self,
+        address: str,
+        *,
+        token: str = "",
+        rate: float = 60.0,
+        outputs: tuple[str, ...] = ("positions", "particle_stress"),
+        timeout: float = 10.0,
+        protocol_version: int = p.PROTOCOL_VERSION,
+    ) -> None:
+        super().__init__()
+        from websockets.exceptions import ConnectionClosed, InvalidURI
+        from websockets.sync.client import connect
+
+        self.address = address
+        self.rate, self.outputs = rate, tuple(outputs)
+        uri = address if "://" in address else f"ws://{address}"
+        try:
+            self._ws = connect(
+                uri,
+                max_size=p.MAX_SERVER_MESSAGE,
+                compression=None,
+                open_timeout=timeout,
+                close_timeout=1.0,
+            )
+        except InvalidURI:
+            raise UserError(f"--connect {address}: not a HOST:PORT address") from None
+        except (OSError, TimeoutError) as exc:
+            raise UserError(f"cannot connect to {address}: {exc}") from None
+        except Exception as exc:  # noqa: BLE001 - handshake refused (HTTP status etc.)
+            raise UserError(f"cannot connect to {address}: {exc}") from None
+        self._ws.send(
+            p.encode(
+                p.Hello(
+                    protocol=protocol_version,
+                    token=token,
+                    rate=rate,
+                    outputs=self.outputs,
+                    client="softbody-client",
+                )
+            )
+        )
+        try:
+            welcome = p.decode(self._ws.recv(timeout=timeout), sender="server")
+        except ConnectionClosed as exc:
+            reason = exc.rcvd.reason if exc.rcvd is not None else "connection lost"
+            raise UserError(f"server at {address} refused the connection: {reason}") from None
+        except TimeoutError:
+            self._ws.close()
+            raise UserError(f"server at {address} did not answer the hello") from None
+        if not isinstance(welcome, p.Welcome):
+            self._ws.close()
+            raise UserError(f"server at {address} answered {welcome.type!r}, not 'welcome'")
+        self.welcome = welcome
+        self._lock = threading.Lock()
+        self._pending_topology: p.Topology | None = None
+        self._pending_frame: p.Frame | None = None
+        self.frames_received = 0
+        self.bytes_received = 0
+        self.pongs: deque[tuple[p.Pong, float]] = deque(maxlen=100)
+        self._closed_cls = ConnectionClosed
+        self._thread = threading.Thread(
+            target=self._receive, name="softbody-client-rx", daemon=True
+        )
+        self._thread.start()
+
+    def _receive(self) -> None:
+        try:
+            for data in self._ws:
+                message = p.decode(data, sender="server")
+                self.bytes_received += len(data)
+                with self._lock:
+                    if isinstance(message, p.Frame):
+                        self._pending_frame = message
+                        self.frames_received += 1
+                    elif isinstance(message, p.Topology):
+                        self._pending_topology = message
+                        self._pending_frame = None
+                    elif isinstance(message, p.Notice):
+                        self.notices.append(message.message)
+                    elif isinstance(message, p.Pong):
+                        self.pongs.append((message, time.perf_counter()))
+        except self._closed_cls:
+            pass
+        except p.ProtocolError as exc:
+            self.close_reason = f"bad message from the server: {exc}"
+            self._ws.close(p.CLOSE_MALFORMED, str(exc)[:120])
+        finally:
+            rcvd = getattr(self._ws, "close_reason", None)
+            if not self.close_reason and rcvd and self._ws.close_code != p.CLOSE_NORMAL:
+                self.close_reason = rcvd
+            self.closed = True
+
+    def poll(self) -> None:
+        with self._lock:
+            if self._pending_topology is not None:
+                self.topology, self._pending_topology = self._pending_topology, None
+                self.frame = None
+            if self._pending_frame is not None:
+                self.frame, self._pending_frame = self._pending_frame, None
+
+    def wait_for(self, predicate, timeout: float = 10.0) -> bool:
+        """Poll until ``predicate(self)`` is true (tests, benchmarks); False on timeout."""
+        end = time.perf_counter() + timeout
+        while time.perf_counter() < end:
+            self.poll()
+            if predicate(self):
+                return True
+            if self.closed:
+                return False
+            time.sleep(0.002)
+        return False
+
+    def send(self, message: p.Message) -> None:
+        if self.closed:
+            return
+        try:
+            self._ws.send(p.encode(message))
+        except self._closed_cls:
+            self.closed = True
+
+    def subscribe(self, *, outputs: tuple[str, ...], rate: float | None = None) -> None:
+        super().subscribe(outputs=outputs, rate=rate)
+        self.send(p.Subscribe(rate=self.rate, outputs=self.outputs))
+
+    def local_force(self, indices, direction, strength) -> None:
+        self.send(
+            p.LocalForce(
+                indices=np.asarray(indices, np.int32),
+                direction=tuple(float(v) for v in direction),
+                strength=float(strength),
+            )
+        )
+
+    def clear_local_force(self) -> None:
+        self.send(p.ClearLocalForce())
+
+    def global_force(self, force) -> None:
+        self.send(p.GlobalForce(force=tuple(float(v) for v in force)))
+
+    def cut(self, indices) -> None:
+        self.send(p.Cut(indices=np.asarray(indices, np.int32)))
+
+    def set_params(self, **changes) -> None:
+        self.send(p.SetParams(changes=changes))
+
+    def reload(self, source: str | None = None, grid_size: int | None = None) -> None:
+        self.send(p.Reload(source=source, grid_size=grid_size))
+
+    def ping(self, id: int = 0) -> None:  # noqa: A002 - the protocol's field name
+        self.send(p.Ping(id=id, client_time=time.perf_counter()))
+
+    def close(self) -> None:
+        if not self.closed:
+            self.closed = True
+            self._ws.close()
+        self._thread.join(timeout=2.0)

@@ -1,0 +1,97 @@
+"""Synthetic bodies for renderer tests, benchmarks and pictures (no physics needed).
+
+:func:`block_body` makes the :class:`~softbody_server.server.protocol.Topology` and a matching
+:class:`~softbody_server.server.protocol.Frame` of an ``n³`` particle block spanning the unit
+cube with 26-neighbour springs, plus a UV sphere mesh of about ``mesh_vertices`` vertices inside
+it (texture coordinates = its undeformed positions).
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+
+from softbody_server.server import protocol as p
+
+
+def block_lattice_arrays(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(positions (n³,3) float32 [m], cells (C,8) int32, springs (S,2) int32)`` of an
+    ``n × n × n`` block over ``[0, 1]³``; particles in lexicographic order, 26 neighbours."""
+    g = np.stack(np.meshgrid(*[np.arange(n)] * 3, indexing="ij"), axis=-1).reshape(-1, 3)
+    index = np.arange(n**3).reshape(n, n, n)
+    positions = (g / max(n - 1, 1)).astype(np.float32)
+    c = index[:-1, :-1, :-1].ravel()
+    step = np.array([1, n, n * n])[::-1]  # index = x*n² + y*n + z
+    cells = np.stack(
+        [
+            c + dx * step[0] + dy * step[1] + dz * step[2]
+            for dz in (0, 1)
+            for dy in (0, 1)
+            for dx in (0, 1)
+        ],
+        axis=1,
+    )
+    pairs = []
+    for d in itertools.product((-1, 0, 1), repeat=3):
+        if d <= (0, 0, 0):
+            continue  # each pair once
+        sl_a = tuple(slice(max(0, -k), n - max(0, k)) for k in d)
+        sl_b = tuple(slice(max(0, k), n - max(0, -k)) for k in d)
+        pairs.append(np.stack([index[sl_a].ravel(), index[sl_b].ravel()], axis=1))
+    springs = np.concatenate(pairs)
+    return positions, cells.astype(np.int32), springs.astype(np.int32)
+
+
+def sphere_mesh(vertex_count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A UV sphere of radius 0.45 about (0.5, 0.5, 0.5): ``(vertices (V,3) float32, normals
+    (V,3) float32, faces (F,3) int32)`` with ``V ≈ vertex_count``."""
+    rings = max(3, int(math.sqrt(vertex_count / 2)))
+    segments = max(3, vertex_count // rings)
+    theta = np.linspace(0, np.pi, rings)[:, None]
+    phi = np.linspace(0, 2 * np.pi, segments, endpoint=False)[None, :]
+    normals = np.stack(
+        [np.sin(theta) * np.cos(phi), np.cos(theta) + 0 * phi, np.sin(theta) * np.sin(phi)],
+        axis=-1,
+    ).reshape(-1, 3)
+    vertices = 0.5 + 0.45 * normals
+    r, s = np.meshgrid(np.arange(rings - 1), np.arange(segments), indexing="ij")
+    a = r * segments + s
+    b = r * segments + (s + 1) % segments
+    c, d = a + segments, b + segments
+    faces = np.concatenate([np.stack([a, c, b], -1), np.stack([b, c, d], -1)]).reshape(-1, 3)
+    # counter-clockwise seen from outside (front faces), whatever the parametrisation's handedness
+    tri = vertices[faces]
+    area_normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    if np.sum(area_normals * (tri.mean(axis=1) - 0.5)) < 0:
+        faces = faces[:, ::-1]
+    return vertices.astype(np.float32), normals.astype(np.float32), faces.astype(np.int32)
+
+
+def block_body(n: int = 8, *, mesh_vertices: int = 2000) -> tuple[p.Topology, p.Frame]:
+    """Topology and an undeformed frame (all outputs, stress rising along x) of a synthetic
+    body."""
+    positions, cells, springs = block_lattice_arrays(n)
+    vertices, normals, faces = sphere_mesh(mesh_vertices)
+    topology = p.Topology(
+        version=1,
+        rest_positions=positions,
+        alive=np.ones(len(positions), np.uint8),
+        cells=cells,
+        springs=springs,
+        mesh_rest=vertices,
+        faces=faces,
+        cell_size=1.0 / max(n - 1, 1),
+    )
+    frame = p.Frame(
+        seq=1,
+        time=0.0,
+        topology_version=1,
+        positions=positions.copy(),
+        particle_stress=positions[:, 0].copy(),
+        spring_stress=positions[springs, 0].mean(axis=1).astype(np.float32),
+        mesh_vertices=vertices.copy(),
+        mesh_normals=normals.copy(),
+    )
+    return topology, frame
