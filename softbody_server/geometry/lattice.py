@@ -1,0 +1,184 @@
+"""The particle lattice carved to a mesh (method.md §3 and §4, step 4).
+
+Particles sit at the corners of the kept cells only; each cell holds its 8 corner particle
+indices; springs join kept particles that are lattice neighbours for a neighbourhood of 6 (axis),
+18 (+ face diagonals) or 26 (+ body diagonals). Everything is a struct of arrays, built with a
+dense index volume over the integer grid coordinates and constant offsets (no per-particle
+objects, no Python loop over particles).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+
+from softbody_server.errors import UserError
+
+NEIGHBOURHOODS = (6, 18, 26)
+
+# Half of each neighbourhood (the other half is the same springs seen from the other end).
+_AXIS = [(1, 0, 0), (0, 1, 0), (0, 0, 1)]
+_FACE = [(1, 1, 0), (1, -1, 0), (1, 0, 1), (1, 0, -1), (0, 1, 1), (0, 1, -1)]
+_BODY = [(1, 1, 1), (1, 1, -1), (1, -1, 1), (1, -1, -1)]
+HALF_OFFSETS = {
+    6: np.array(_AXIS, dtype=np.int64),
+    18: np.array(_AXIS + _FACE, dtype=np.int64),
+    26: np.array(_AXIS + _FACE + _BODY, dtype=np.int64),
+}
+# corner c of a cell sits at cell_grid + CORNER_OFFSETS[c]; c = dx + 2*dy + 4*dz
+CORNER_OFFSETS = np.array([(c & 1, (c >> 1) & 1, (c >> 2) & 1) for c in range(8)], dtype=np.int64)
+
+
+@dataclass
+class Lattice:
+    """Particles, cells and springs of a soft body at rest (normalised frame, SI units)."""
+
+    particle_pos: np.ndarray  # (P, 3) float64 rest positions [m]
+    particle_grid: np.ndarray  # (P, 3) int32 integer lattice coordinates
+    cells: np.ndarray  # (C, 8) int32 corner particle indices, corner c = dx + 2*dy + 4*dz
+    cell_grid: np.ndarray  # (C, 3) int32 lattice coordinates of each cell's corner 0
+    cell_centres: np.ndarray  # (C, 3) float64 [m]
+    springs: np.ndarray  # (S, 2) int32 particle index pairs
+    rest_length: np.ndarray  # (S,) float64 [m]
+    stiffness_scale: np.ndarray  # (S,) float64 multiplier of the global stiffness k
+    neighbours: int
+    origin: np.ndarray  # (3,) float64 position of lattice coordinate (0, 0, 0) [m]
+    cell_size: float  # [m]
+
+    @property
+    def particle_count(self) -> int:
+        return len(self.particle_pos)
+
+    @property
+    def cell_count(self) -> int:
+        return len(self.cells)
+
+    @property
+    def spring_count(self) -> int:
+        return len(self.springs)
+
+
+def check_neighbours(neighbours: int) -> int:
+    if neighbours not in NEIGHBOURHOODS:
+        raise UserError(f"neighbours={neighbours!r}: choose 6, 18 or 26")
+    return int(neighbours)
+
+
+@numba.njit(cache=True, nogil=True)
+def _springs_kernel(grid, index, offsets, out):
+    """Fill ``out`` with (p, q) for every particle p and half-offset o with q at p + o.
+
+    ``grid (P, 3)`` non-negative coordinates, ``index`` dense volume (-1 = no live particle).
+    Returns the spring count; springs come sorted by p (cache locality).
+    """
+    nx, ny, nz = index.shape
+    count = 0
+    for p in range(grid.shape[0]):
+        gx, gy, gz = grid[p, 0], grid[p, 1], grid[p, 2]
+        if index[gx, gy, gz] != p:
+            continue  # not alive
+        for o in range(offsets.shape[0]):
+            x = gx + offsets[o, 0]
+            y = gy + offsets[o, 1]
+            z = gz + offsets[o, 2]
+            if x < 0 or y < 0 or z < 0 or x >= nx or y >= ny or z >= nz:
+                continue
+            q = index[x, y, z]
+            if q >= 0:
+                out[count, 0] = p
+                out[count, 1] = q
+                count += 1
+    return count
+
+
+def build_springs(
+    particle_grid: np.ndarray,
+    particle_pos: np.ndarray,
+    neighbours: int,
+    alive: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Springs between lattice-neighbour particles and their rest lengths.
+
+    ``particle_grid (P, 3) int`` lattice coordinates, ``particle_pos (P, 3) float64`` *rest*
+    positions [m], ``alive (P,) bool`` (default: all). Returns ``springs (S, 2) int32`` and
+    ``rest_length (S,) float64`` [m]. Used at build time, for a live neighbourhood change and
+    after cuts (particle indices stay as given).
+    """
+    neighbours = check_neighbours(neighbours)
+    grid = np.asarray(particle_grid, dtype=np.int64)
+    count = len(grid)
+    if count == 0:
+        return np.zeros((0, 2), np.int32), np.zeros(0, np.float64)
+    grid = grid - grid.min(axis=0)
+    index = np.full(tuple(grid.max(axis=0) + 1), -1, dtype=np.int32)
+    ids = np.arange(count, dtype=np.int32)
+    if alive is not None:
+        alive = np.asarray(alive, dtype=bool)
+        index[tuple(grid[alive].T)] = ids[alive]
+    else:
+        index[tuple(grid.T)] = ids
+    return _springs(grid, index, np.asarray(particle_pos, dtype=np.float64), neighbours)
+
+
+def _springs(grid, index, pos, neighbours) -> tuple[np.ndarray, np.ndarray]:
+    offsets = HALF_OFFSETS[neighbours]
+    out = np.empty((len(grid) * len(offsets), 2), dtype=np.int32)
+    used = _springs_kernel(grid, index, offsets, out)
+    springs = out[:used].copy()
+    rest_length = np.linalg.norm(pos[springs[:, 1]] - pos[springs[:, 0]], axis=1)
+    return springs, rest_length
+
+
+def build_lattice(
+    kept: np.ndarray, origin: np.ndarray, cell_size: float, neighbours: int = 26
+) -> Lattice:
+    """Particles at the corners of the ``kept (nx, ny, nz) bool`` cells, and their springs.
+
+    Cell ``(i, j, k)`` spans ``origin + cell_size * [i, i+1) x ...``; particle lattice
+    coordinate ``g`` sits at ``origin + cell_size * g``. Particles and cells are in
+    lexicographic grid order.
+    """
+    neighbours = check_neighbours(neighbours)
+    kept = np.asarray(kept, dtype=bool)
+    if kept.ndim != 3:
+        raise ValueError("kept must be a 3D boolean volume")
+    if not kept.any():
+        raise UserError("no cell is kept: the mesh is too small to fill one cell")
+    origin = np.asarray(origin, dtype=np.float64)
+    cell_grid = np.argwhere(kept).astype(np.int64)  # C order = lexicographic
+    # a node is a particle when any of the (up to) 8 cells around it is kept
+    nodes = np.zeros(tuple(np.array(kept.shape) + 1), dtype=bool)
+    for dx, dy, dz in CORNER_OFFSETS:
+        nodes[dx : dx + kept.shape[0], dy : dy + kept.shape[1], dz : dz + kept.shape[2]] |= kept
+    particle_grid = np.argwhere(nodes)
+    index = np.full(nodes.shape, -1, dtype=np.int32)
+    index[tuple(particle_grid.T)] = np.arange(len(particle_grid), dtype=np.int32)
+    corners = cell_grid[:, None, :] + CORNER_OFFSETS[None, :, :]  # (C, 8, 3)
+    cells = index[corners[..., 0], corners[..., 1], corners[..., 2]]
+    particle_pos = origin + particle_grid * float(cell_size)
+    springs, rest_length = _springs(particle_grid, index, particle_pos, neighbours)
+    return Lattice(
+        particle_pos=particle_pos,
+        particle_grid=particle_grid.astype(np.int32),
+        cells=np.ascontiguousarray(cells, dtype=np.int32),
+        cell_grid=cell_grid.astype(np.int32),
+        cell_centres=origin + (cell_grid + 0.5) * float(cell_size),
+        springs=springs,
+        rest_length=rest_length,
+        stiffness_scale=np.ones(len(springs), dtype=np.float64),
+        neighbours=neighbours,
+        origin=origin.copy(),
+        cell_size=float(cell_size),
+    )
+
+
+def block_lattice(n: int, *, spacing: float = 1.0, neighbours: int = 26) -> Lattice:
+    """A full block of ``n x n x n`` particles ((n-1)^3 cells) with lattice spacing [m]."""
+    if int(n) < 2:
+        raise UserError(f"block of n={n} particles per side: need n >= 2")
+    if not np.isfinite(spacing) or spacing <= 0:
+        raise UserError(f"spacing {spacing!r} must be a positive number")
+    kept = np.ones((int(n) - 1,) * 3, dtype=bool)
+    return build_lattice(kept, np.zeros(3), float(spacing), neighbours)
