@@ -1,0 +1,173 @@
+"""Integrators, one signature: ``step(sim_arrays, state_in, state_out, h)``.
+
+Each integrator advances ``state_in`` by one (sub)step ``h`` [s] into ``state_out`` (distinct
+buffers; the simulator swaps them). ``arrays`` is a :class:`StepArrays` bundle the simulator
+refreshes whenever the model, parameters or effects change.
+
+- ``semi-implicit-euler``: v+ = v + h a(x, v), x+ = x + h v+ (the thesis's "Euler"); fused kernel.
+- ``verlet``: x+ = (2 - f) x - (1 - f) x- + h² a (the thesis's form, friction fraction f); fused.
+- ``rk4``: classical Runge-Kutta on (x, v), floor and clamp as projections; accuracy reference.
+- ``implicit-euler``: backward Euler, one Newton step solved by matrix-free Jacobi-preconditioned
+  conjugate gradients (Baraff & Witkin 1998); stable at dt = 10 ms with k = 1e5 N/m, m = 1 g.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from softbody_server.physics import kernels as kn
+from softbody_server.physics.model import Model
+from softbody_server.physics.state import State
+
+INTEGRATORS = ("semi-implicit-euler", "verlet", "rk4", "implicit-euler")
+EXPLICIT = ("semi-implicit-euler", "verlet", "rk4")
+
+SERIAL_BELOW = 4096  # particles: below this a serial kernel beats the parallel launch overhead
+
+
+@dataclass
+class StepArrays:
+    """What a kernel launch needs besides the state (rebuilt on model/param/effect changes)."""
+
+    model: Model
+    effects: kn.Effects
+    c: np.ndarray  # (C_COUNT,) coefficients, model dtype
+    scratch: np.ndarray  # (nblocks, 3, BLOCK)
+    parallel: bool
+    floor: tuple[float, float, float] | None  # (height [m], friction, restitution)
+    vmax: float  # [m/s], 0 = off
+    implicit_rtol: float = 1e-3
+    implicit_max_iterations: int = 200
+    last_iterations: int = 0
+    work: dict = field(default_factory=dict)
+
+
+def _explicit_args(a: StepArrays, s: State):
+    m = a.model
+    return (
+        m.slot_neighbour,
+        m.slot_rest,
+        m.slot_rest_table,
+        m.slot_stiffness_table,
+        m.frozen,
+        s.f_ext,
+    )
+
+
+def step_semi_implicit_euler(a: StepArrays, s: State, o: State, h: float) -> None:
+    a.c[kn.C_H] = h
+    ker = kn.explicit_step_kernel("euler", a.effects, a.model.dtype.name, a.parallel)
+    m = a.model
+    ker(s.x, s.v, s.x_prev, m.slot_neighbour, m.slot_rest, m.slot_rest_table,
+        m.slot_stiffness_table, m.frozen, s.f_ext, a.c, a.scratch, o.x, o.v, o.x_prev)  # fmt: skip
+
+
+def step_verlet(a: StepArrays, s: State, o: State, h: float) -> None:
+    a.c[kn.C_H] = h
+    ker = kn.explicit_step_kernel("verlet", a.effects, a.model.dtype.name, a.parallel)
+    m = a.model
+    ker(s.x, s.v, s.x_prev, m.slot_neighbour, m.slot_rest, m.slot_rest_table,
+        m.slot_stiffness_table, m.frozen, s.f_ext, a.c, a.scratch, o.x, o.v, o.x_prev)  # fmt: skip
+
+
+def _accel(a: StepArrays, x, v, f_ext, out) -> None:
+    m = a.model
+    ker = kn.acceleration_kernel(a.effects, m.dtype.name, a.parallel)
+    ker(x, v, m.slot_neighbour, m.slot_rest, m.slot_rest_table, m.slot_stiffness_table,
+        m.frozen, f_ext, a.c, out)  # fmt: skip
+
+
+def _post(a: StepArrays, o: State) -> None:
+    if a.effects.clamp:
+        kn.clamp_speed(o.v, a.model.frozen, o.v.dtype.type(a.vmax))
+    if a.floor is not None:
+        t = o.x.dtype.type
+        kn.project_floor(o.x, o.v, a.model.frozen, t(a.floor[0]), t(a.floor[1]), t(a.floor[2]))
+    np.copyto(o.x_prev, o.x)
+
+
+def step_rk4(a: StepArrays, s: State, o: State, h: float) -> None:
+    w = a.work
+    if "k" not in w or w["k"][0].shape != s.x.shape or w["k"][0].dtype != s.x.dtype:
+        w["k"] = [np.empty_like(s.x) for _ in range(6)]
+    a1, a2, a3, a4, xt, vt = w["k"]
+    x, v = s.x, s.v
+    _accel(a, x, v, s.f_ext, a1)
+    half = h / 2
+    np.multiply(v, half, out=xt)
+    xt += x
+    np.multiply(a1, half, out=vt)
+    vt += v
+    v2 = vt.copy()
+    _accel(a, xt, vt, s.f_ext, a2)
+    np.multiply(v2, half, out=xt)
+    xt += x
+    np.multiply(a2, half, out=vt)
+    vt += v
+    v3 = vt.copy()
+    _accel(a, xt, vt, s.f_ext, a3)
+    np.multiply(v3, h, out=xt)
+    xt += x
+    np.multiply(a3, h, out=vt)
+    vt += v
+    v4 = vt.copy()
+    _accel(a, xt, vt, s.f_ext, a4)
+    # x+ = x + h/6 (v1 + 2 v2 + 2 v3 + v4), v+ = v + h/6 (a1 + 2 a2 + 2 a3 + a4)
+    sixth = h / 6
+    o.x[...] = x + sixth * (v + 2 * v2 + 2 * v3 + v4)
+    o.v[...] = v + sixth * (a1 + 2 * a2 + 2 * a3 + a4)
+    fr = a.model.frozen.astype(bool)
+    if fr.any():
+        o.x[:, fr] = x[:, fr]
+        o.v[:, fr] = 0
+    _post(a, o)
+
+
+def step_implicit_euler(a: StepArrays, s: State, o: State, h: float) -> None:
+    m = a.model
+    w = a.work
+    P = s.x.shape[1]
+    if "be" not in w or w["be"][0].shape[1] != P:
+        w["be"] = [np.zeros((3, P)) for _ in range(8)]
+    x64, v64, f64, dv, D, R, Z, Pd = w["be"]
+    if "be_ap" not in w or w["be_ap"].shape[1] != P:
+        w["be_ap"] = np.zeros((3, P))
+    AP = w["be_ap"]
+    np.copyto(x64, s.x)
+    np.copyto(v64, s.v)
+    # forces at (x, v) [N]: acceleration kernel times m (gravity included as m g)
+    acc = w.setdefault("be_acc", np.empty_like(s.x))
+    if acc.shape != s.x.shape or acc.dtype != s.x.dtype:
+        acc = w["be_acc"] = np.empty_like(s.x)
+    _accel(a, s.x, s.v, s.f_ext, acc)
+    mass = 1.0 / float(a.c[kn.C_INV_M])
+    np.multiply(acc, mass, out=f64)
+    free = w.get("be_free")
+    if free is None or free.shape[0] != P or w.get("be_frozen_src") is not m.frozen:
+        free = w["be_free"] = 1.0 - m.frozen.astype(np.float64)
+        w["be_frozen_src"] = m.frozen
+    dv.fill(0.0)
+    rest_tab = m.slot_rest_table.astype(np.float64)
+    kscale_tab = m.slot_stiffness_table.astype(np.float64)
+    drag = float(a.c[kn.C_DRAG]) if a.effects.drag else 0.0
+    b = float(a.c[kn.C_B]) if a.effects.damping else 0.0
+    a.last_iterations = kn.be_solve(
+        x64, v64, f64, m.slot_neighbour, m.slot_rest.astype(np.float64), rest_tab, kscale_tab,
+        not m.uniform, free, float(a.c[kn.C_K]), b, mass, float(h), drag,
+        float(a.implicit_rtol), int(a.implicit_max_iterations), dv, D, R, Z, Pd, AP,
+    )  # fmt: skip
+    v64 += dv
+    v64 *= free
+    o.v[...] = v64
+    o.x[...] = x64 + h * v64
+    _post(a, o)
+
+
+STEPPERS = {
+    "semi-implicit-euler": step_semi_implicit_euler,
+    "verlet": step_verlet,
+    "rk4": step_rk4,
+    "implicit-euler": step_implicit_euler,
+}

@@ -1,0 +1,606 @@
+"""Compiled kernels of the step: spring forces gathered per particle, fused with the update.
+
+Layout (struct of arrays, chosen for SIMD): positions ``X (3, P)``, velocities ``V (3, P)``,
+the neighbour table ``nbr (K, P) int32`` whose slot ``k`` holds the particle joined to ``p``
+along lattice direction ``k`` (or ``p`` itself when there is no spring: the self-spring has zero
+length and contributes exactly zero force, which keeps the inner loop branch-free).
+
+Race freedom: every parallel loop runs over blocks of particles and writes only the particles
+of its own block; each spring is evaluated from both of its ends (gather), so no two iterations
+write the same element.
+
+Effects are compile-time constants: :func:`explicit_step_kernel` builds one specialised kernel
+per set of enabled effects (a closure whose flags numba folds), so a disabled effect is absent
+from the machine code and leaves results bit-identical to a scene that never had it.
+
+Scalars travel in one coefficient array ``c`` of the state's dtype (see ``C_*`` indices) so that
+float32 kernels never promote to float64.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import numba
+import numpy as np
+from numba import njit, prange
+
+BLOCK = 256  # particles per parallel work item (fits L1 with its 3 force accumulators)
+
+# indices into the coefficient array c
+C_K, C_B, C_INV_M, C_H = 0, 1, 2, 3
+C_GX, C_GY, C_GZ = 4, 5, 6
+C_FX, C_FY, C_FZ = 7, 8, 9
+C_FLOOR_Y, C_FLOOR_MU, C_FLOOR_E = 10, 11, 12
+C_DRAG, C_VMAX, C_VERLET_F = 13, 14, 15
+C_COUNT = 16
+
+
+class Effects(NamedTuple):
+    """Which terms the step contains (each False term is compiled out)."""
+
+    damping: bool = False  # spring damping along the axis
+    gravity: bool = False
+    global_force: bool = False  # one force vector on every particle
+    local_force: bool = False  # per-particle external force array
+    floor: bool = False  # ground plane y = floor_y with friction
+    frozen: bool = False  # pinned or removed particles do not move
+    drag: bool = False  # linear air drag
+    clamp: bool = False  # per-particle speed clamp
+    table: bool = False  # per-slot rest length / stiffness tables (non-uniform springs)
+
+
+def _consts(dtype):
+    t = np.dtype(dtype).type
+    tiny = t(1e-30)
+    return t(0), t(1), t(2), tiny
+
+
+@functools.cache
+def explicit_step_kernel(scheme: str, effects: Effects, dtype_name: str, parallel: bool):
+    """A compiled fused step (forces + update) for ``scheme`` in ``{"euler", "verlet"}``.
+
+    Signature of the returned kernel::
+
+        kernel(X, V, Xp, nbr, slot_rest, rest_tab, kscale_tab, frozen, fext, c, scratch,
+               Xo, Vo, Xpo)
+
+    ``X, V, Xp (3, P)`` [m, m/s, m] in; ``Xo, Vo, Xpo (3, P)`` out (must not alias the inputs);
+    ``slot_rest (K,)`` [m]; ``rest_tab, kscale_tab (K, P)`` used only when ``effects.table``;
+    ``frozen (P,) uint8``; ``fext (3, P)`` [N]; ``c (C_COUNT,)`` coefficients;
+    ``scratch (nblocks, 3, BLOCK)`` force accumulators.
+    """
+    DAMP, GRAV, GF, LF, FLOOR, FROZEN, DRAG, CLAMP, TABLE = effects
+    VERLET = scheme == "verlet"
+    ZERO, ONE, TWO, TINY = _consts(dtype_name)
+    BL = BLOCK
+
+    @njit(parallel=parallel, fastmath=True, cache=True, nogil=True, error_model="numpy")
+    def kernel(
+        X, V, Xp, nbr, slot_rest, rest_tab, kscale_tab, frozen, fext, c, scratch, Xo, Vo, Xpo
+    ):
+        P = X.shape[1]
+        K = nbr.shape[0]
+        k = c[C_K]
+        b = c[C_B]
+        inv_m = c[C_INV_M]
+        h = c[C_H]
+        nblk = (P + BL - 1) // BL
+        for blk in prange(nblk):
+            s = blk * BL
+            n = min(BL, P - s)
+            f = scratch[blk]
+            for i in range(n):
+                f[0, i] = ZERO
+                f[1, i] = ZERO
+                f[2, i] = ZERO
+            for kk in range(K):
+                L0 = slot_rest[kk]
+                for i in range(n):
+                    p = s + i
+                    j = nbr[kk, p]
+                    dx = X[0, j] - X[0, p]
+                    dy = X[1, j] - X[1, p]
+                    dz = X[2, j] - X[2, p]
+                    l2 = dx * dx + dy * dy + dz * dz
+                    inv_l = ONE / np.sqrt(max(l2, TINY))
+                    if TABLE:
+                        fs = k * kscale_tab[kk, p] * (ONE - rest_tab[kk, p] * inv_l)
+                    else:
+                        fs = k * (ONE - L0 * inv_l)
+                    if DAMP:
+                        dvx = V[0, j] - V[0, p]
+                        dvy = V[1, j] - V[1, p]
+                        dvz = V[2, j] - V[2, p]
+                        fs += b * (dvx * dx + dvy * dy + dvz * dz) * inv_l * inv_l
+                    f[0, i] += fs * dx
+                    f[1, i] += fs * dy
+                    f[2, i] += fs * dz
+            for i in range(n):
+                p = s + i
+                if FROZEN:
+                    if frozen[p]:
+                        for a in range(3):
+                            Xo[a, p] = X[a, p]
+                            Vo[a, p] = ZERO
+                            if VERLET:
+                                Xpo[a, p] = X[a, p]
+                        continue
+                fx = f[0, i]
+                fy = f[1, i]
+                fz = f[2, i]
+                if LF:
+                    fx += fext[0, p]
+                    fy += fext[1, p]
+                    fz += fext[2, p]
+                if GF:
+                    fx += c[C_FX]
+                    fy += c[C_FY]
+                    fz += c[C_FZ]
+                ax = fx * inv_m
+                ay = fy * inv_m
+                az = fz * inv_m
+                if GRAV:
+                    ax += c[C_GX]
+                    ay += c[C_GY]
+                    az += c[C_GZ]
+                x0 = X[0, p]
+                y0 = X[1, p]
+                z0 = X[2, p]
+                if VERLET:
+                    # thesis form: x+ = (2 - f) x - (1 - f) x- + a h^2
+                    if DRAG:
+                        dr = c[C_DRAG] * inv_m
+                        ax -= dr * V[0, p]
+                        ay -= dr * V[1, p]
+                        az -= dr * V[2, p]
+                    keep = ONE - c[C_VERLET_F]
+                    h2 = h * h
+                    x = x0 + keep * (x0 - Xp[0, p]) + ax * h2
+                    y = y0 + keep * (y0 - Xp[1, p]) + ay * h2
+                    z = z0 + keep * (z0 - Xp[2, p]) + az * h2
+                    vx = (x - x0) / h
+                    vy = (y - y0) / h
+                    vz = (z - z0) / h
+                else:
+                    vx = V[0, p] + h * ax
+                    vy = V[1, p] + h * ay
+                    vz = V[2, p] + h * az
+                    if DRAG:
+                        # implicit in the drag term: unconditionally stable
+                        dfac = ONE / (ONE + c[C_DRAG] * inv_m * h)
+                        vx *= dfac
+                        vy *= dfac
+                        vz *= dfac
+                if CLAMP:
+                    vmax = c[C_VMAX]
+                    sp2 = vx * vx + vy * vy + vz * vz
+                    if sp2 > vmax * vmax:
+                        sc = vmax / np.sqrt(sp2)
+                        vx *= sc
+                        vy *= sc
+                        vz *= sc
+                        if VERLET:
+                            x = x0 + vx * h
+                            y = y0 + vy * h
+                            z = z0 + vz * h
+                if not VERLET:
+                    x = x0 + h * vx
+                    y = y0 + h * vy
+                    z = z0 + h * vz
+                if VERLET:
+                    xpx = x0
+                    xpy = y0
+                    xpz = z0
+                if FLOOR:
+                    fy0 = c[C_FLOOR_Y]
+                    if y < fy0:
+                        y = fy0
+                        vn = vy
+                        if vn < ZERO:
+                            e = c[C_FLOOR_E]
+                            vy = -e * vn
+                            # Coulomb: the tangential speed drops by mu * normal impulse / m
+                            vt = np.sqrt(vx * vx + vz * vz)
+                            dvt = c[C_FLOOR_MU] * (ONE + e) * (-vn)
+                            if vt > dvt:
+                                sc = (vt - dvt) / vt
+                            else:
+                                sc = ZERO
+                            vx *= sc
+                            vz *= sc
+                            x = x0 + h * vx
+                            z = z0 + h * vz
+                        elif vy < ZERO:
+                            vy = ZERO
+                        if VERLET:
+                            # encode the post-contact velocity in the previous position
+                            xpx = x - vx * h
+                            xpy = y - vy * h
+                            xpz = z - vz * h
+                Xo[0, p] = x
+                Xo[1, p] = y
+                Xo[2, p] = z
+                Vo[0, p] = vx
+                Vo[1, p] = vy
+                Vo[2, p] = vz
+                if VERLET:
+                    Xpo[0, p] = xpx
+                    Xpo[1, p] = xpy
+                    Xpo[2, p] = xpz
+
+    return kernel
+
+
+@functools.cache
+def acceleration_kernel(effects: Effects, dtype_name: str, parallel: bool):
+    """A compiled ``a(x, v)`` [m/s²] (springs, damping, gravity, forces, drag; no floor).
+
+    ``kernel(X, V, nbr, slot_rest, rest_tab, kscale_tab, frozen, fext, c, A)`` writes
+    ``A (3, P)``; frozen particles get zero acceleration.
+    """
+    DAMP, GRAV, GF, LF, _FLOOR, FROZEN, DRAG, _CLAMP, TABLE = effects
+    ZERO, ONE, TWO, TINY = _consts(dtype_name)
+    BL = BLOCK
+
+    @njit(parallel=parallel, fastmath=True, cache=True, nogil=True, error_model="numpy")
+    def kernel(X, V, nbr, slot_rest, rest_tab, kscale_tab, frozen, fext, c, A):
+        P = X.shape[1]
+        K = nbr.shape[0]
+        k = c[C_K]
+        b = c[C_B]
+        inv_m = c[C_INV_M]
+        nblk = (P + BL - 1) // BL
+        for blk in prange(nblk):
+            s = blk * BL
+            n = min(BL, P - s)
+            for i in range(n):
+                A[0, s + i] = ZERO
+                A[1, s + i] = ZERO
+                A[2, s + i] = ZERO
+            for kk in range(K):
+                L0 = slot_rest[kk]
+                for i in range(n):
+                    p = s + i
+                    j = nbr[kk, p]
+                    dx = X[0, j] - X[0, p]
+                    dy = X[1, j] - X[1, p]
+                    dz = X[2, j] - X[2, p]
+                    l2 = dx * dx + dy * dy + dz * dz
+                    inv_l = ONE / np.sqrt(max(l2, TINY))
+                    if TABLE:
+                        fs = k * kscale_tab[kk, p] * (ONE - rest_tab[kk, p] * inv_l)
+                    else:
+                        fs = k * (ONE - L0 * inv_l)
+                    if DAMP:
+                        dvx = V[0, j] - V[0, p]
+                        dvy = V[1, j] - V[1, p]
+                        dvz = V[2, j] - V[2, p]
+                        fs += b * (dvx * dx + dvy * dy + dvz * dz) * inv_l * inv_l
+                    A[0, p] += fs * dx
+                    A[1, p] += fs * dy
+                    A[2, p] += fs * dz
+            for i in range(n):
+                p = s + i
+                if FROZEN:
+                    if frozen[p]:
+                        A[0, p] = ZERO
+                        A[1, p] = ZERO
+                        A[2, p] = ZERO
+                        continue
+                fx = A[0, p]
+                fy = A[1, p]
+                fz = A[2, p]
+                if LF:
+                    fx += fext[0, p]
+                    fy += fext[1, p]
+                    fz += fext[2, p]
+                if GF:
+                    fx += c[C_FX]
+                    fy += c[C_FY]
+                    fz += c[C_FZ]
+                if DRAG:
+                    fx -= c[C_DRAG] * V[0, p]
+                    fy -= c[C_DRAG] * V[1, p]
+                    fz -= c[C_DRAG] * V[2, p]
+                ax = fx * inv_m
+                ay = fy * inv_m
+                az = fz * inv_m
+                if GRAV:
+                    ax += c[C_GX]
+                    ay += c[C_GY]
+                    az += c[C_GZ]
+                A[0, p] = ax
+                A[1, p] = ay
+                A[2, p] = az
+
+    return kernel
+
+
+@njit(cache=True, nogil=True)
+def project_floor(X, V, frozen, floor_y, mu, restitution):
+    """Floor contact as a projection after a step (rk4, implicit): same rule as the fused kernel."""
+    P = X.shape[1]
+    for p in range(P):
+        if frozen[p]:
+            continue
+        if X[1, p] < floor_y:
+            X[1, p] = floor_y
+            vn = V[1, p]
+            if vn < 0:
+                V[1, p] = -restitution * vn
+                vt = np.sqrt(V[0, p] ** 2 + V[2, p] ** 2)
+                dvt = mu * (1 + restitution) * (-vn)
+                sc = (vt - dvt) / vt if vt > dvt else 0.0
+                V[0, p] *= sc
+                V[2, p] *= sc
+
+
+@njit(cache=True, nogil=True)
+def clamp_speed(V, frozen, vmax):
+    """Scale every velocity down to at most ``vmax`` [m/s] (in place)."""
+    P = V.shape[1]
+    for p in range(P):
+        sp2 = V[0, p] ** 2 + V[1, p] ** 2 + V[2, p] ** 2
+        if sp2 > vmax * vmax:
+            sc = vmax / np.sqrt(sp2)
+            V[0, p] *= sc
+            V[1, p] *= sc
+            V[2, p] *= sc
+
+
+@njit(parallel=True, cache=True, nogil=True)
+def all_finite(X, V):
+    """True when every entry of ``X`` and ``V`` is finite (parallel reduction)."""
+    P = X.shape[1]
+    bad = 0
+    for p in prange(P):
+        s = X[0, p] + X[1, p] + X[2, p] + V[0, p] + V[1, p] + V[2, p]
+        if not np.isfinite(s):
+            bad += 1
+    return bad == 0
+
+
+@njit(parallel=True, cache=True, nogil=True)
+def max_speed_kernel(V):
+    """The largest particle speed [m/s]."""
+    P = V.shape[1]
+    m = 0.0
+    for p in prange(P):
+        s = V[0, p] ** 2 + V[1, p] ** 2 + V[2, p] ** 2
+        m = max(m, s)
+    return np.sqrt(m)
+
+
+@njit(cache=True, nogil=True)
+def spring_lengths(X, springs, out):
+    """Current length [m] of every spring ``springs (S, 2)`` into ``out (S,)``."""
+    for s in range(springs.shape[0]):
+        i = springs[s, 0]
+        j = springs[s, 1]
+        d2 = 0.0
+        for a in range(3):
+            d = X[a, j] - X[a, i]
+            d2 += d * d
+        out[s] = np.sqrt(d2)
+
+
+# ---------------------------------------------------------------------------------------------
+# Backward Euler (Baraff & Witkin 1998), matrix-free preconditioned conjugate gradients.
+#   (M + h B + h^2 K) dv = h (f + h (df/dx) v),  v+ = v + dv,  x+ = x + h v+
+# with, per spring along unit u with length l and rest length L,
+#   K_ij = k [u u^T + max(0, 1 - L/l) (I - u u^T)]  (clamped: positive semi-definite),
+#   B_ij = b u u^T, and (A y)_i = m y_i + sum_j (h B_ij + h^2 K_ij)(y_i - y_j) (+ h c_drag y_i).
+# Frozen particles are constrained (dv = 0) by filtering the residual.
+
+
+@njit(parallel=True, fastmath=True, cache=True, nogil=True)
+def _be_apply(X, nbr, slot_rest, rest_tab, kscale_tab, use_table, free, k, b, m, h, drag, Y, out):
+    P = X.shape[1]
+    K = nbr.shape[0]
+    for p in prange(P):
+        if not free[p]:
+            out[0, p] = 0.0
+            out[1, p] = 0.0
+            out[2, p] = 0.0
+            continue
+        ox = (m + h * drag) * Y[0, p]
+        oy = (m + h * drag) * Y[1, p]
+        oz = (m + h * drag) * Y[2, p]
+        for kk in range(K):
+            j = nbr[kk, p]
+            if j == p:
+                continue
+            dx = X[0, j] - X[0, p]
+            dy = X[1, j] - X[1, p]
+            dz = X[2, j] - X[2, p]
+            l = np.sqrt(dx * dx + dy * dy + dz * dz)
+            if l <= 0.0:
+                continue
+            ux = dx / l
+            uy = dy / l
+            uz = dz / l
+            if use_table:
+                ks = k * kscale_tab[kk, p]
+                L = rest_tab[kk, p]
+            else:
+                ks = k
+                L = slot_rest[kk]
+            alpha = max(0.0, 1.0 - L / l)
+            wx = Y[0, p] - Y[0, j] * free[j]
+            wy = Y[1, p] - Y[1, j] * free[j]
+            wz = Y[2, p] - Y[2, j] * free[j]
+            uw = ux * wx + uy * wy + uz * wz
+            c_axis = h * b + h * h * ks * (1.0 - alpha)
+            c_iso = h * h * ks * alpha
+            ox += c_axis * uw * ux + c_iso * wx
+            oy += c_axis * uw * uy + c_iso * wy
+            oz += c_axis * uw * uz + c_iso * wz
+        out[0, p] = ox
+        out[1, p] = oy
+        out[2, p] = oz
+
+
+@njit(parallel=True, fastmath=True, cache=True, nogil=True)
+def _be_diag_rhs(
+    X, V, F, nbr, slot_rest, rest_tab, kscale_tab, use_table, free, k, b, m, h, drag, D, R
+):
+    """Jacobi diagonal ``D`` and right-hand side ``R = h (f + h (df/dx) v)``; ``F`` = forces [N]."""
+    P = X.shape[1]
+    K = nbr.shape[0]
+    for p in prange(P):
+        dxx = m + h * drag
+        dyy = m + h * drag
+        dzz = m + h * drag
+        kvx = 0.0
+        kvy = 0.0
+        kvz = 0.0
+        for kk in range(K):
+            j = nbr[kk, p]
+            if j == p:
+                continue
+            dx = X[0, j] - X[0, p]
+            dy = X[1, j] - X[1, p]
+            dz = X[2, j] - X[2, p]
+            l = np.sqrt(dx * dx + dy * dy + dz * dz)
+            if l <= 0.0:
+                continue
+            ux = dx / l
+            uy = dy / l
+            uz = dz / l
+            if use_table:
+                ks = k * kscale_tab[kk, p]
+                L = rest_tab[kk, p]
+            else:
+                ks = k
+                L = slot_rest[kk]
+            alpha = max(0.0, 1.0 - L / l)
+            c_axis = h * b + h * h * ks * (1.0 - alpha)
+            c_iso = h * h * ks * alpha
+            dxx += c_axis * ux * ux + c_iso
+            dyy += c_axis * uy * uy + c_iso
+            dzz += c_axis * uz * uz + c_iso
+            # stiffness part only (the damping term is in f already): K (v_i - v_j)
+            wx = V[0, p] - V[0, j]
+            wy = V[1, p] - V[1, j]
+            wz = V[2, p] - V[2, j]
+            uw = ux * wx + uy * wy + uz * wz
+            ka = ks * (1.0 - alpha)
+            kvx += ka * uw * ux + ks * alpha * wx
+            kvy += ka * uw * uy + ks * alpha * wy
+            kvz += ka * uw * uz + ks * alpha * wz
+        D[0, p] = dxx
+        D[1, p] = dyy
+        D[2, p] = dzz
+        if free[p]:
+            R[0, p] = h * (F[0, p] - h * kvx)
+            R[1, p] = h * (F[1, p] - h * kvy)
+            R[2, p] = h * (F[2, p] - h * kvz)
+        else:
+            R[0, p] = 0.0
+            R[1, p] = 0.0
+            R[2, p] = 0.0
+
+
+@njit(parallel=True, cache=True, nogil=True)
+def _dot(a, b):
+    P = a.shape[1]
+    s = 0.0
+    for p in prange(P):
+        s += a[0, p] * b[0, p] + a[1, p] * b[1, p] + a[2, p] * b[2, p]
+    return s
+
+
+@njit(parallel=True, cache=True, nogil=True)
+def _axpy_pair(alpha, Pd, AP, Xs, R):
+    """x += alpha p; r -= alpha A p."""
+    n = Pd.shape[1]
+    for p in prange(n):
+        for a in range(3):
+            Xs[a, p] += alpha * Pd[a, p]
+            R[a, p] -= alpha * AP[a, p]
+
+
+@njit(parallel=True, cache=True, nogil=True)
+def _precond(R, D, Z):
+    n = R.shape[1]
+    for p in prange(n):
+        for a in range(3):
+            Z[a, p] = R[a, p] / D[a, p]
+
+
+@njit(parallel=True, cache=True, nogil=True)
+def _update_dir(beta, Z, Pd):
+    n = Z.shape[1]
+    for p in prange(n):
+        for a in range(3):
+            Pd[a, p] = Z[a, p] + beta * Pd[a, p]
+
+
+@njit(cache=True, nogil=True)
+def be_solve(
+    X,
+    V,
+    F,
+    nbr,
+    slot_rest,
+    rest_tab,
+    kscale_tab,
+    use_table,
+    free,
+    k,
+    b,
+    m,
+    h,
+    drag,
+    rtol,
+    max_iter,
+    DV,
+    D,
+    R,
+    Z,
+    Pd,
+    AP,
+):
+    """Solve the backward-Euler system for ``DV (3, P)`` (initial guess in, solution out).
+
+    Returns the number of PCG iterations used. All arrays float64, ``free (P,) float64`` (1 = free,
+    0 = frozen). Converged when ``|r|_M^-1 <= rtol |b|_M^-1``.
+    """
+    _be_diag_rhs(
+        X, V, F, nbr, slot_rest, rest_tab, kscale_tab, use_table, free, k, b, m, h, drag, D, R
+    )
+    _be_apply(X, nbr, slot_rest, rest_tab, kscale_tab, use_table, free, k, b, m, h, drag, DV, AP)
+    # r = b - A x0 (filtered)
+    n = R.shape[1]
+    for p in range(n):
+        for a in range(3):
+            R[a, p] = (R[a, p] - AP[a, p]) * free[p]
+    _precond(R, D, Z)
+    for p in range(n):
+        for a in range(3):
+            Pd[a, p] = Z[a, p]
+    rz = _dot(R, Z)
+    rz0 = rz
+    it = 0
+    while it < max_iter and rz > rtol * rtol * rz0 and rz > 1e-300:
+        _be_apply(
+            X, nbr, slot_rest, rest_tab, kscale_tab, use_table, free, k, b, m, h, drag, Pd, AP
+        )
+        pap = _dot(Pd, AP)
+        if pap <= 0.0:
+            break
+        alpha = rz / pap
+        _axpy_pair(alpha, Pd, AP, DV, R)
+        _precond(R, D, Z)
+        rz_new = _dot(R, Z)
+        _update_dir(rz_new / rz, Z, Pd)
+        rz = rz_new
+        it += 1
+    return it
+
+
+def numba_threads() -> int:
+    """How many threads the parallel kernels use."""
+    return numba.get_num_threads()
