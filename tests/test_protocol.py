@@ -40,7 +40,7 @@ def test_every_message_round_trips():
         p.GlobalForce(force=(0.0, -1.0, 0.0)),
         p.Cut(indices=np.array([], np.int32)),
         p.SetParams(changes={"stiffness": 800.0, "integrator": "verlet"}),
-        p.Reload(source="bunny", grid_size=12),
+        p.Reload(source="bunny", resolution=12),
         p.Ping(id=7, client_time=12.5),
         p.Welcome(protocol=1, server="0.1.0", params={"dt": 0.01}, textures={"marble": 64}),
         topo,

@@ -285,8 +285,9 @@ class ClientApp:
         if forward or right:
             self.camera.move(forward=forward * speed, right=right * speed)
 
-    def step(self, dt: float = 1 / 60) -> None:
-        """One iteration: events, new data from the source, draw, swap."""
+    def step(self, dt: float = 1 / 60) -> bool:
+        """One iteration: events, new data from the source, draw (no swap: :meth:`present`).
+        Returns whether a body was drawn (False until topology and a frame have arrived)."""
         glfw = _glfw()
         glfw.poll_events()
         self._move_camera(dt)
@@ -316,6 +317,7 @@ class ClientApp:
         if self.source.notices:
             self.last_notice = self.source.notices[-1]
         self._update_title()
+        return frame is not None and topology is not None
 
     def present(self) -> None:
         _glfw().swap_buffers(self.window)
@@ -346,18 +348,33 @@ class ClientApp:
     def should_close(self) -> bool:
         return bool(_glfw().window_should_close(self.window)) or self.source.closed
 
-    def run(self, frames: int | None = None, *, screenshot: str | Path | None = None) -> None:
-        """Draw until the window closes, or ``frames`` frames; then save ``screenshot``."""
-        last = time.perf_counter()
+    def run(
+        self,
+        frames: int | None = None,
+        *,
+        screenshot: str | Path | None = None,
+        fps: float = 60.0,
+        wait: float = 60.0,
+    ) -> None:
+        """Draw until the window closes, or until ``frames`` frames showing the body have been
+        drawn (frames before the first data do not count; after ``wait`` seconds without any
+        data this raises :class:`UserError`); then save ``screenshot``. ``fps`` caps the frame
+        rate (0: uncapped)."""
+        start = last = time.perf_counter()
         drawn = 0
         while not self.should_close():
             now = time.perf_counter()
-            self.step(now - last)
+            drawn += bool(self.step(now - last))
             last = now
-            drawn += 1
             if frames is not None and drawn >= frames:
                 break
+            if not drawn and now - start > wait:
+                raise UserError(f"no frame from the simulation within {wait:g} s")
             self.present()
+            if fps > 0:
+                pause = 1.0 / fps - (time.perf_counter() - now)
+                if pause > 0:
+                    time.sleep(pause)
         if screenshot is not None:
             self.save_screenshot(screenshot)
         if self.source.closed and self.source.close_reason:

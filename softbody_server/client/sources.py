@@ -54,7 +54,7 @@ class Source:
     def set_params(self, **changes) -> None:
         pass
 
-    def reload(self, source: str | None = None, grid_size: int | None = None) -> None:
+    def reload(self, source: str | None = None, resolution: int | None = None) -> None:
         pass
 
     def toggle_pause(self) -> None:
@@ -227,8 +227,8 @@ class RemoteSource(Source):
     def set_params(self, **changes) -> None:
         self.send(p.SetParams(changes=changes))
 
-    def reload(self, source: str | None = None, grid_size: int | None = None) -> None:
-        self.send(p.Reload(source=source, grid_size=grid_size))
+    def reload(self, source: str | None = None, resolution: int | None = None) -> None:
+        self.send(p.Reload(source=source, resolution=resolution))
 
     def ping(self, id: int = 0) -> None:  # noqa: A002 - the protocol's field name
         self.send(p.Ping(id=id, client_time=time.perf_counter()))
@@ -238,3 +238,102 @@ class RemoteSource(Source):
             self.closed = True
             self._ws.close()
         self._thread.join(timeout=2.0)
+
+
+class LocalSource(Source):
+    """The simulation in this process: a :class:`~softbody_server.server.loop.SimulationLoop`
+    on its own thread (fixed 100 Hz, as the server runs it), read through a subscription like
+    the native endpoint does; no sockets.
+
+    ``source``: a bundled mesh name, a mesh path or a ``.toml`` scene; ``builder`` as the
+    server's (``softbody_server.server.app.default_builder``); ``options`` go to it (e.g.
+    ``resolution=12``).
+    """
+
+    def __init__(self, source: str = "bunny", *, builder=None, rate: float = 100.0, **options):
+        super().__init__()
+        from softbody_server.server.loop import SimulationLoop
+        from softbody_server.server.native import frame_message
+
+        if builder is None:
+            from softbody_server.server.app import default_builder as builder
+        self.source = str(source)
+        self._builder = builder
+        self._options = {k: v for k, v in options.items() if v is not None}
+        self._frame_message = frame_message
+        simulator = builder(self.source, **self._options)
+        self.loop = SimulationLoop(simulator, rate=rate, stream_hz=rate, log_every=0).start()
+        self._sub = self.loop.subscribe(self._loop_outputs())
+        self._rest: tuple[int, np.ndarray] | None = None
+        self._loop_frame = None
+
+    def _loop_outputs(self) -> set[str]:
+        return set(self.outputs) | {"positions"}
+
+    def poll(self) -> None:
+        from softbody_server.server.native import _rest_positions, topology_message
+
+        frame = self._sub.latest()
+        if frame is None or frame is self._loop_frame:
+            return
+        self._loop_frame = frame
+        version = int(frame.topology.version)
+        if self.topology is None or self.topology.version != version:
+            rest = self.loop.submit(_rest_positions).result(timeout=30)
+            if len(rest) != len(frame.topology.alive):
+                rest = np.asarray(frame.positions, np.float32)
+            self.topology = topology_message(frame.topology, rest)
+        self.frame = self._frame_message(frame, self.outputs)
+
+    def subscribe(self, *, outputs: tuple[str, ...], rate: float | None = None) -> None:
+        super().subscribe(outputs=outputs, rate=rate)
+        self._sub.outputs = self._loop_outputs()
+        self._loop_frame = None
+
+    def _report(self, future) -> None:
+        def done(f) -> None:
+            exc = f.exception()
+            if exc is not None:
+                self.notices.append(str(exc))
+
+        future.add_done_callback(done)
+
+    def local_force(self, indices, direction, strength) -> None:
+        d = np.asarray(direction, float)
+        n = float(np.linalg.norm(d))
+        if n > 0 and len(indices):
+            self._report(self.loop.set_local_force(indices, d / n * float(strength)))
+
+    def clear_local_force(self) -> None:
+        self._report(self.loop.clear_local_force())
+
+    def global_force(self, force) -> None:
+        self._report(self.loop.set_global_force(np.asarray(force, float)))
+
+    def cut(self, indices) -> None:
+        self._report(self.loop.cut(indices))
+
+    def set_params(self, **changes) -> None:
+        self._report(self.loop.set_params(**changes))
+
+    def reload(self, source: str | None = None, resolution: int | None = None) -> None:
+        options = dict(self._options)
+        if resolution is not None:
+            options["resolution"] = int(resolution)
+        chosen = source or self.source
+
+        def build():
+            return self._builder(chosen, **options)
+
+        self._report(self.loop.replace_simulator(build))
+
+    def toggle_pause(self) -> None:
+        def flip(sim) -> None:
+            sim.paused = not sim.paused
+
+        self._report(self.loop.submit(flip))
+
+    def close(self) -> None:
+        self.closed = True
+        self._sub.close()
+        self.loop.stop()

@@ -237,13 +237,13 @@ class SetParams(Message):
 @dataclass
 class Reload(Message):
     """Rebuild the body: ``source`` a bundled mesh name / mesh path / scene known to the server
-    (``None`` = the current one), ``grid_size`` the lattice cells along the longest side
-    (``None`` = unchanged)."""
+    (``None`` = the current one), ``resolution`` the lattice cells along the longest side
+    (``None`` = the builder's default)."""
 
     type: ClassVar[str] = "reload"
     sender: ClassVar[str] = "client"
     source: str | None = _scalar("opt_str", None)
-    grid_size: int | None = _scalar("opt_int", None)
+    resolution: int | None = _scalar("opt_int", None)
 
 
 @dataclass
