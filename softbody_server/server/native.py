@@ -132,6 +132,8 @@ class NativeEndpoint:
             simulation thread); default: ``softbody_server.server.app.default_builder``.
         source: what the current body was built from (``Reload`` with ``source=None``).
         textures: texture name -> volume side, announced in ``Welcome``.
+        max_clients: connections beyond this are closed with a reason.
+        hello_timeout: seconds a new connection has to send its ``Hello``.
     """
 
     def __init__(
@@ -145,6 +147,7 @@ class NativeEndpoint:
         source: str = "",
         textures: dict | None = None,
         max_clients: int = MAX_CLIENTS,
+        hello_timeout: float = p.HELLO_TIMEOUT,
     ) -> None:
         check_bind(host, token)
         self.loop = loop
@@ -155,6 +158,7 @@ class NativeEndpoint:
         self.source = str(source)
         self.textures = dict(textures or {"checker": 64, "marble": 64, "wood": 64})
         self.max_clients = int(max_clients)
+        self.hello_timeout = float(hello_timeout)
         self.stats = EndpointStats()
         self.port: int | None = None
         self._aloop: asyncio.AbstractEventLoop | None = None
@@ -267,11 +271,10 @@ class NativeEndpoint:
 
     async def _hello(self, ws) -> p.Hello:
         try:
-            data = await asyncio.wait_for(ws.recv(), p.HELLO_TIMEOUT)
+            data = await asyncio.wait_for(ws.recv(), self.hello_timeout)
         except TimeoutError:
-            raise _Closing(
-                p.CLOSE_HELLO_TIMEOUT, f"no hello within {p.HELLO_TIMEOUT:g} s"
-            ) from None
+            reason = f"no hello within {self.hello_timeout:g} s"
+            raise _Closing(p.CLOSE_HELLO_TIMEOUT, reason) from None
         try:
             hello = p.decode(data, sender="client")
         except p.ProtocolError as exc:
