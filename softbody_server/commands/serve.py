@@ -1,12 +1,184 @@
-"""``softbody serve``: placeholder until its issue lands."""
+"""``softbody serve [MESH | SCENE.toml]``: simulate at 100 Hz and show it in browsers (viser)."""
+
+from __future__ import annotations
+
+import ipaddress
+import logging
+import socket
+import sys
+import time
 
 from softbody_server.errors import UserError
 
+LOOPBACK_NAMES = {"localhost", "127.0.0.1", "::1"}
+
 
 def register(sub) -> None:
-    p = sub.add_parser("serve", help="(not yet available)")
+    p = sub.add_parser(
+        "serve",
+        help="run the simulation server and its browser viewer",
+        description="Simulate a soft body at a fixed 100 Hz and stream it to every browser that "
+        "opens the printed address. Without SOURCE a bundled body (bunny) is used.",
+    )
+    p.add_argument(
+        "source",
+        nargs="?",
+        default="bunny",
+        metavar="MESH | SCENE.toml",
+        help="a mesh file, the name of a bundled mesh, or a scene file (default: bunny)",
+    )
+    p.add_argument(
+        "--host",
+        default="127.0.0.1",
+        help="address to listen on (default 127.0.0.1: this machine only; 0.0.0.0: every "
+        "interface, reachable from other machines)",
+    )
+    p.add_argument("--port", type=int, default=8080, help="port (default 8080; 0 = any free)")
+    size = p.add_mutually_exclusive_group()
+    size.add_argument(
+        "--grid-size", type=float, metavar="G", help="cell edge in unit-cube units (e.g. 0.1)"
+    )
+    size.add_argument(
+        "--resolution", type=int, metavar="N", help="cells along the longest side (default 10)"
+    )
+    p.add_argument("--neighbours", type=int, choices=(6, 18, 26), default=None,
+                   help="spring neighbourhood (default: the builder's)")  # fmt: skip
+    p.add_argument("--texture", default="marble", help="bundled volume texture for the mesh")
+    p.add_argument("--render-mode", default="mesh",
+                   choices=("mesh", "particles", "springs", "cubes"))  # fmt: skip
+    p.add_argument("--rate", type=float, default=100.0, help="physics steps per second [Hz]")
+    p.add_argument("--stream-hz", type=float, default=50.0,
+                   help="frames sent to browsers per second [Hz]")  # fmt: skip
+    p.add_argument("--log-every", type=float, default=10.0, metavar="SECONDS",
+                   help="seconds between stats log lines (0: off)")  # fmt: skip
+    p.add_argument("--duration", type=float, default=None, metavar="SECONDS",
+                   help="stop after this many seconds (default: run until Ctrl-C)")  # fmt: skip
+    p.add_argument("--quiet", action="store_true", help="log warnings only")
     p.set_defaults(func=run)
 
 
+def is_loopback(host: str) -> bool:
+    """True when ``host`` only accepts connections from this machine."""
+    if host in LOOPBACK_NAMES:
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def reachability(host: str, port: int) -> list[str]:
+    """Lines telling the user where the viewer can be opened from."""
+    if is_loopback(host):
+        return [
+            f"open http://127.0.0.1:{port} in a browser on this machine",
+            "listening on the loopback interface only: other machines cannot connect "
+            "(use --host 0.0.0.0, or an SSH tunnel: ssh -L "
+            f"{port}:127.0.0.1:{port} THIS_HOST)",
+        ]
+    names = []
+    if host in ("0.0.0.0", "::", ""):
+        names.append(socket.gethostname())
+        try:
+            names += sorted(
+                {a[4][0] for a in socket.getaddrinfo(socket.gethostname(), None, socket.AF_INET)}
+                - {"127.0.0.1"}
+            )
+        except OSError:
+            pass
+    else:
+        names.append(host)
+    lines = [f"open http://{n}:{port}" for n in names] or [f"open http://{host}:{port}"]
+    lines.append(
+        f"REACHABLE FROM OTHER MACHINES on {host}:{port}: anyone who can connect can view and "
+        "control the simulation (there is no authentication)"
+    )
+    return lines
+
+
+def warm_up(simulator) -> None:
+    """Compile every kernel the loop will call (numba caches them on disk), then rewind."""
+    simulator.step()
+    simulator.mesh_vertices()
+    simulator.particle_stress()
+    simulator.energy()
+    simulator.reset()
+
+
+def _resolution(args) -> int:
+    if args.resolution is not None:
+        return args.resolution
+    if args.grid_size is not None and args.grid_size > 0:
+        return max(1, round(1.0 / args.grid_size))
+    return 10
+
+
 def run(args) -> int:
-    raise UserError("'serve' is not available yet")
+    if not 0 <= args.port <= 65535:
+        raise UserError(f"--port {args.port}: must be between 0 and 65535")
+    logging.basicConfig(
+        level=logging.WARNING if args.quiet else logging.INFO,
+        format="%(asctime)s %(name)s: %(message)s",
+        datefmt="%H:%M:%S",
+    )
+    from softbody_server.server.app import RENDER_MODES, ViewerApp, default_builder
+    from softbody_server.server.loop import SimulationLoop
+
+    assert args.render_mode in RENDER_MODES
+    say = print if not args.quiet else (lambda *a, **k: None)
+    say(f"softbody: building {args.source} ...", flush=True)
+    t0 = time.perf_counter()
+    simulator = default_builder(
+        args.source,
+        grid_size=args.grid_size,
+        resolution=args.resolution,
+        neighbours=args.neighbours,
+    )
+    warm_up(simulator)
+    loop = SimulationLoop(
+        simulator, rate=args.rate, stream_hz=args.stream_hz, log_every=args.log_every
+    )
+    try:
+        app = ViewerApp(
+            loop,
+            host=args.host,
+            port=args.port,
+            source=args.source,
+            resolution=_resolution(args),
+            texture=args.texture,
+            render_mode=args.render_mode,
+        )
+    except OSError as exc:
+        reason = exc.strerror or exc
+        raise UserError(f"cannot listen on {args.host}:{args.port}: {reason}") from None
+    loop.start()
+    if app.port != args.port and args.port != 0:
+        say(f"softbody: port {args.port} is busy; using {app.port}")
+    topo_wait = time.perf_counter() + 5.0
+    while loop.topology is None and time.perf_counter() < topo_wait:
+        time.sleep(0.01)
+    topo = loop.topology
+    sizes = (
+        f"{topo.particle_count} particles, {topo.spring_count} springs, "
+        f"{topo.vertex_count} vertices"
+        if topo
+        else "building"
+    )
+    say(f"softbody: {args.source} ready in {time.perf_counter() - t0:.1f} s ({sizes})")
+    for line in reachability(args.host, app.port):
+        say(f"softbody: {line}")
+    say("softbody: press Ctrl-C to stop", flush=True)
+    sys.stdout.flush()
+    try:
+        if args.duration is not None:
+            time.sleep(max(0.0, args.duration))
+        else:
+            while loop.running:
+                time.sleep(0.5)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        app.stop()
+        loop.stop()
+    say(f"softbody: stopped; {loop.stats.summary()}")
+    return 0

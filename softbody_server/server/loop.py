@@ -30,6 +30,7 @@ import collections
 import dataclasses
 import logging
 import queue
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterable
@@ -281,6 +282,10 @@ class SimulationLoop:
         max_lag: periods behind schedule after which the loop skips ahead instead of catching up.
         spin_s: the last part of each wait is a busy spin of this length [s] (sleep is coarse).
         log_every: seconds between stats log lines (0: never).
+        gil_switch_s: lower Python's thread switch interval to this on :meth:`start` [s]
+            (``None``: leave it). The default 5 ms lets a busy viewer thread hold the GIL for
+            5 ms each time the physics thread comes back from a ``nogil`` kernel, which can eat
+            half of a 10 ms period; 0.5 ms keeps that wait short.
     """
 
     def __init__(
@@ -294,6 +299,7 @@ class SimulationLoop:
         max_lag: int = 10,
         spin_s: float = 0.0005,
         log_every: float = 10.0,
+        gil_switch_s: float | None = 0.0005,
     ):
         if not (rate > 0 and np.isfinite(rate)):
             raise UserError(f"physics rate must be a positive number of Hz, got {rate}")
@@ -308,6 +314,7 @@ class SimulationLoop:
         self.max_lag = int(max_lag)
         self.spin_s = float(spin_s)
         self.log_every = float(log_every)
+        self.gil_switch_s = gil_switch_s
 
         self._commands: queue.SimpleQueue = queue.SimpleQueue()
         self._wake_event = threading.Event()
@@ -423,6 +430,8 @@ class SimulationLoop:
     def start(self) -> SimulationLoop:
         if self._thread is not None:
             raise RuntimeError("SimulationLoop already started")
+        if self.gil_switch_s is not None and sys.getswitchinterval() > self.gil_switch_s:
+            sys.setswitchinterval(self.gil_switch_s)
         self._thread = threading.Thread(target=self._run, name="softbody-sim", daemon=True)
         self._thread.start()
         return self

@@ -1,0 +1,254 @@
+"""Server benchmark: N browsers' worth of viser protocol clients watching a 30k-vertex body.
+
+Checks the issue's targets: physics holds 100 Hz with < 1 % missed deadlines while every client
+receives >= 30 frames/s; reports the server's CPU time per frame and the bytes per frame.
+
+The clients are raw websocket clients speaking viser's wire protocol (the same bytes a browser
+gets: zstd-compressed msgpack + raw array buffers); they run in a separate process so their CPU
+time is not counted as the server's. A frame = one websocket window that updates the body.
+
+    python scripts/bench_server.py                       # 4 clients, 20 s, torus of 30k vertices
+    python scripts/bench_server.py --clients 4 --seconds 30 --grid-size 16 --json out.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+# --------------------------------------------------------------------------- client process
+CAMERA_MESSAGE = {
+    "type": "ViewerCameraMessage",
+    "wxyz": (1.0, 0.0, 0.0, 0.0),
+    "position": (0.5, 0.9, 2.4),
+    "fov": 1.0,
+    "near": 0.01,
+    "far": 100.0,
+    "image_height": 720,
+    "image_width": 1280,
+    "look_at": (0.5, 0.4, 0.5),
+    "up_direction": (0.0, 1.0, 0.0),
+}
+
+
+async def _client(url: str, seconds: float, prefix: str, out: dict) -> None:
+    import msgspec
+    import viser
+    import websockets
+    import zstandard
+
+    dctx = zstandard.ZstdDecompressor()
+    frames = 0
+    body_bytes = 0
+    wire_bytes = 0
+    first = None
+    async with websockets.connect(
+        url,
+        subprotocols=[f"viser-v{viser.__version__}"],
+        max_size=None,
+        compression=None,
+        open_timeout=30,
+    ) as ws:
+        # viser counts a connection as a client once it reports its camera, as browsers do.
+        await ws.send(msgspec.msgpack.encode(CAMERA_MESSAGE))
+        deadline = time.perf_counter() + seconds + 3.0
+        while time.perf_counter() < deadline:
+            try:
+                raw = await asyncio.wait_for(ws.recv(), timeout=1.0)
+            except TimeoutError:
+                continue
+            n_inner = int.from_bytes(raw[0:8], "little")
+            n_comp = int.from_bytes(raw[8:16], "little")
+            inner = dctx.decompress(raw[16 : 16 + n_comp], max_output_size=n_inner)
+            batch = msgspec.msgpack.decode(inner)
+            is_frame = any(
+                m.get("type") == "SceneNodeUpdateMessage"
+                and str(m.get("name", "")).startswith(prefix)
+                for m in batch["messages"]
+            )
+            now = time.perf_counter()
+            if not is_frame:
+                continue
+            if first is None:
+                first = now + 3.0  # skip the first 3 s (scene backlog, warm-up)
+                continue
+            if now < first:
+                continue
+            if now > first + seconds:
+                break
+            frames += 1
+            wire_bytes += len(raw)
+            body_bytes += sum(batch["binaryBufferLengths"])
+    span = seconds
+    out.update(
+        fps=frames / span,
+        frames=frames,
+        wire_bytes_per_frame=wire_bytes / max(frames, 1),
+        array_bytes_per_frame=body_bytes / max(frames, 1),
+    )
+
+
+def run_clients(url: str, count: int, seconds: float, prefix: str) -> list[dict]:
+    results = [dict() for _ in range(count)]
+
+    async def main():
+        await asyncio.gather(*(_client(url, seconds, prefix, r) for r in results))
+
+    asyncio.run(main())
+    return results
+
+
+# --------------------------------------------------------------------------- server process
+def make_torus(path: Path, vertices: int) -> Path:
+    import trimesh
+
+    minor = 150
+    major = max(8, vertices // minor)
+    mesh = trimesh.creation.torus(
+        major_radius=1.0, minor_radius=0.45, major_sections=major, minor_sections=minor
+    )
+    mesh.export(path)
+    return path
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--clients", type=int, default=4)
+    ap.add_argument("--seconds", type=float, default=20.0)
+    ap.add_argument("--vertices", type=int, default=30000)
+    ap.add_argument("--mesh", default=None, help="use this mesh instead of the generated torus")
+    ap.add_argument("--resolution", type=int, default=16, help="cells along the longest side")
+    ap.add_argument("--render-mode", default="mesh")
+    ap.add_argument("--stream-hz", type=float, default=50.0)
+    ap.add_argument("--json", default=None, help="write the results here")
+    ap.add_argument(
+        "--client-only", nargs=3, metavar=("URL", "N", "SECONDS"), help=argparse.SUPPRESS
+    )
+    args = ap.parse_args()
+
+    if args.client_only:
+        url, n, seconds = args.client_only
+        print(json.dumps(run_clients(url, int(n), float(seconds), "/body/")))
+        return 0
+
+    from softbody_server.physics.simulator import Simulator
+    from softbody_server.server.app import ViewerApp
+    from softbody_server.server.loop import SimulationLoop
+
+    tmp = Path(tempfile.mkdtemp(prefix="softbody-bench-"))
+    mesh = Path(args.mesh) if args.mesh else make_torus(tmp / "torus.ply", args.vertices)
+    t0 = time.perf_counter()
+    sim = Simulator.from_mesh(str(mesh), resolution=args.resolution)
+    # compile everything once, then start from rest
+    sim.step()
+    sim.mesh_vertices()
+    sim.particle_stress()
+    sim.spring_stress()
+    sim.energy()
+    sim.reset()
+    build_s = time.perf_counter() - t0
+    loop = SimulationLoop(sim, stream_hz=args.stream_hz, log_every=0)
+    app = ViewerApp(
+        loop, port=0, source=str(mesh), render_mode=args.render_mode, resolution=args.resolution
+    )
+    loop.start()
+    url = f"ws://127.0.0.1:{app.port}"
+    topo = None
+    while topo is None:
+        time.sleep(0.05)
+        topo = loop.topology
+
+    proc = subprocess.Popen(
+        [sys.executable, __file__, "--client-only", url, str(args.clients), str(args.seconds)],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    # Keep the body moving (a resting body streams nothing): swing a global force around.
+    strength = 0.3 * float(sim.params.force_strength)
+    start = time.perf_counter()
+    sampled = False
+    samples = {}
+    while proc.poll() is None:
+        t = time.perf_counter() - start
+        angle = 2.0 * np.pi * t / 1.5
+        loop.set_global_force(strength * np.array([np.cos(angle), 0.6, np.sin(angle)]))
+        if not sampled and t > 3.0:  # clients start counting ~3 s after their first frame
+            sampled = True
+            samples["t0"] = time.perf_counter()
+            samples["cpu0"] = time.process_time()
+            samples["steps0"] = loop._steps
+            samples["missed0"] = loop._missed
+            samples["frames0"] = app.stream.frames
+            samples["published0"] = loop._published
+        time.sleep(0.1)
+        if sampled and "t1" not in samples and t > 3.0 + args.seconds:
+            samples["t1"] = time.perf_counter()
+            samples["cpu1"] = time.process_time()
+            samples["steps1"] = loop._steps
+            samples["missed1"] = loop._missed
+            samples["frames1"] = app.stream.frames
+            samples["published1"] = loop._published
+            step_ms = loop.stats.step_ms
+            stream_cpu_ms = app.stream.cpu_ms
+    clients = json.loads(proc.stdout.read())
+    app.stop()
+    loop.stop()
+    if "t1" not in samples:
+        raise SystemExit("clients finished before the measurement window closed")
+
+    wall = samples["t1"] - samples["t0"]
+    steps = samples["steps1"] - samples["steps0"]
+    missed = samples["missed1"] - samples["missed0"]
+    published = samples["published1"] - samples["published0"]
+    cpu = samples["cpu1"] - samples["cpu0"]
+    result = {
+        "mesh": mesh.name,
+        "vertices": topo.vertex_count,
+        "faces": len(topo.faces),
+        "particles": topo.particle_count,
+        "springs": topo.spring_count,
+        "render_mode": args.render_mode,
+        "clients": args.clients,
+        "seconds": wall,
+        "build_s": build_s,
+        "physics_hz": steps / wall,
+        "missed_fraction": missed / max(steps, 1),
+        "step_ms_median": step_ms,
+        "frames_published_per_s": published / wall,
+        "server_cpu_ms_per_frame": 1e3 * cpu / max(published, 1),
+        "server_cpu_fraction_of_one_core": cpu / wall,
+        "streamer_cpu_ms_per_frame": stream_cpu_ms,
+        "client_fps": [c["fps"] for c in clients],
+        "wire_bytes_per_frame": float(np.mean([c["wire_bytes_per_frame"] for c in clients])),
+        "array_bytes_per_frame": float(np.mean([c["array_bytes_per_frame"] for c in clients])),
+        "raw_vertex_bytes": 12 * topo.vertex_count,
+        "cpu_count": os.cpu_count(),
+    }
+    ok = (
+        result["missed_fraction"] < 0.01
+        and abs(result["physics_hz"] - 100) < 2
+        and min(result["client_fps"]) >= 30
+    )
+    result["targets_met"] = bool(ok)
+    for k, v in result.items():
+        if isinstance(v, float):
+            v = round(v, 4)
+        elif isinstance(v, list):
+            v = [round(x, 1) for x in v]
+        print(f"{k:32s} {v}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=2))
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
