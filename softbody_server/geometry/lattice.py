@@ -67,8 +67,9 @@ def check_neighbours(neighbours: int) -> int:
 
 
 @numba.njit(cache=True, nogil=True)
-def _springs_kernel(grid, index, offsets, out):
-    """Fill ``out`` with (p, q) for every particle p and half-offset o with q at p + o.
+def _springs_kernel(grid, index, offsets, pos, out, out_length):
+    """Fill ``out`` with (p, q) for every particle p and half-offset o with q at p + o,
+    and ``out_length`` with |pos[q] - pos[p]|.
 
     ``grid (P, 3)`` non-negative coordinates, ``index`` dense volume (-1 = no live particle).
     Returns the spring count; springs come sorted by p (cache locality).
@@ -89,6 +90,10 @@ def _springs_kernel(grid, index, offsets, out):
             if q >= 0:
                 out[count, 0] = p
                 out[count, 1] = q
+                dx = pos[q, 0] - pos[p, 0]
+                dy = pos[q, 1] - pos[p, 1]
+                dz = pos[q, 2] - pos[p, 2]
+                out_length[count] = np.sqrt(dx * dx + dy * dy + dz * dz)
                 count += 1
     return count
 
@@ -125,10 +130,9 @@ def build_springs(
 def _springs(grid, index, pos, neighbours) -> tuple[np.ndarray, np.ndarray]:
     offsets = HALF_OFFSETS[neighbours]
     out = np.empty((len(grid) * len(offsets), 2), dtype=np.int32)
-    used = _springs_kernel(grid, index, offsets, out)
-    springs = out[:used].copy()
-    rest_length = np.linalg.norm(pos[springs[:, 1]] - pos[springs[:, 0]], axis=1)
-    return springs, rest_length
+    out_length = np.empty(len(out), dtype=np.float64)
+    used = _springs_kernel(grid, index, offsets, pos, out, out_length)
+    return out[:used].copy(), out_length[:used].copy()
 
 
 def build_lattice(
