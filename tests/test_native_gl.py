@@ -1,0 +1,152 @@
+"""The native client end to end: a real server (Simulator + SimulationLoop + native endpoint)
+started here, the glfw + PyOpenGL client connected to it under Xvfb + Mesa llvmpipe."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+from conftest import require_xvfb
+
+from softbody_server.errors import UserError
+
+pytestmark = pytest.mark.gl
+
+TOKEN = "gl-test-token"
+
+
+@pytest.fixture(scope="module")
+def display():
+    require_xvfb()
+    from softbody_server.client.xvfb import virtual_display
+
+    with virtual_display() as name:
+        yield name
+
+
+@pytest.fixture(scope="module")
+def server():
+    from softbody_server.physics.simulator import Simulator
+    from softbody_server.server.loop import SimulationLoop
+    from softbody_server.server.native import NativeEndpoint
+
+    sim = Simulator.from_mesh("cube", resolution=6)
+    sim.set_params(gravity=(0.0, 0.0, 0.0))  # only the client's forces move it
+    loop = SimulationLoop(sim, log_every=0).start()
+    endpoint = NativeEndpoint(loop, port=0, token=TOKEN, source="cube").start()
+    yield loop, endpoint
+    endpoint.stop()
+    loop.stop()
+
+
+@pytest.fixture
+def client(display, server):  # noqa: ARG001 - needs the display
+    from softbody_server.client.app import ClientApp
+    from softbody_server.client.sources import RemoteSource
+
+    _, endpoint = server
+    source = RemoteSource(f"127.0.0.1:{endpoint.port}", token=TOKEN)
+    app = ClientApp(source, mode="mesh", texture="checker", width=320, height=240)
+    yield app
+    app.close()
+
+
+def _draw_until(app, predicate, timeout=20.0):
+    end = time.perf_counter() + timeout
+    while time.perf_counter() < end:
+        if app.step() and predicate(app):
+            return True
+        app.present()
+        time.sleep(0.01)
+    return False
+
+
+def _server_positions(loop) -> np.ndarray:
+    return loop.submit(lambda sim: np.array(sim.positions)).result(5)
+
+
+def test_client_renders_the_servers_body_with_texture_colours(client):
+    assert _draw_until(client, lambda a: a.source.frame.mesh_vertices is not None)
+    img = client.screenshot().astype(int)
+    r, g, b = img[..., 0], img[..., 1], img[..., 2]
+    yellow = np.count_nonzero((r > 150) & (g > 120) & (b < 100))  # checker (230,200,60)
+    blue = np.count_nonzero((b > 130) & (r < 90))  # checker (40,90,200)
+    assert yellow > 200 and blue > 200, (yellow, blue)
+
+
+def _pick_target(app):
+    """A particle near the middle of the visible front, its window position."""
+    frame = app.source.frame
+    alive = np.flatnonzero(app.source.topology.alive)
+    xy = app.camera.project(frame.positions, *app.size)
+    centre = np.array(app.size, float) / 2
+    depth = (frame.positions - app.camera.eye) @ app.camera.view_direction
+    near = alive[np.argsort(depth[alive])[: max(1, len(alive) // 4)]]  # front quarter
+    i = int(near[np.argmin(np.linalg.norm(xy[near] - centre, axis=1))])
+    return i, xy[i]
+
+
+def test_picking_at_a_particles_screen_position_returns_it(client):
+    client.set_mode("particles")
+    assert _draw_until(client, lambda a: a.source.frame.particle_stress is not None)
+    i, xy = _pick_target(client)
+    client.on_cursor(client.window, *xy)
+    client.controls.pick_size = 4.0
+    assert i in client.pick()
+
+
+def test_f_pushes_along_the_view_direction_and_h_cuts_on_the_server(client, server):
+    import glfw
+
+    loop, _ = server
+    client.set_mode("particles")
+    assert _draw_until(client, lambda a: a.source.frame.particle_stress is not None)
+    i, xy = _pick_target(client)
+    client.controls.pick_size = 12.0
+    client.controls.strength = 3.0
+    client.on_cursor(client.window, *xy)
+    before = _server_positions(loop)
+    client.on_key(client.window, glfw.KEY_F, 0, glfw.PRESS, 0)
+    picked = client.picked.copy()
+    assert i in picked
+    _draw_until(client, lambda a: False, timeout=0.3)
+    client.on_key(client.window, glfw.KEY_F, 0, glfw.RELEASE, 0)
+    moved = _server_positions(loop) - before  # the body was at rest (no gravity)
+    view = client.camera.view_direction
+    along = moved[picked] @ view
+    assert np.all(along > 1e-4), along
+    mean = moved[picked].mean(axis=0)
+    assert mean @ view > 0.8 * np.linalg.norm(mean)  # within ~37° of the view direction
+
+    # H cuts what is under the cursor out of the body on the server
+    version = client.source.topology.version
+    client.on_key(client.window, glfw.KEY_H, 0, glfw.PRESS, 0)
+    client.on_key(client.window, glfw.KEY_H, 0, glfw.RELEASE, 0)
+    cut = client.picked.copy()
+    assert len(cut)
+    end = time.perf_counter() + 5
+    while loop.submit(lambda sim: np.array(sim.alive)[cut].any()).result(5):
+        assert time.perf_counter() < end, "the cut never reached the server"
+        time.sleep(0.02)
+    assert _draw_until(client, lambda a: a.source.topology.version != version, 5)
+    assert not client.source.topology.alive[cut].any()
+    assert not np.isin(client.renderer._alive_indices, cut).any()
+
+
+@pytest.mark.parametrize(
+    ("token", "version", "reason"),
+    [("wrong", None, "wrong or missing token"), (TOKEN, 99, "protocol version 99")],
+)
+def test_client_refused_with_the_servers_reason_while_the_server_steps(
+    server, token, version, reason
+):
+    from softbody_server.client.sources import RemoteSource
+
+    loop, endpoint = server
+    steps = loop._steps
+    kw = {} if version is None else {"protocol_version": version}
+    with pytest.raises(UserError, match=reason):
+        RemoteSource(f"127.0.0.1:{endpoint.port}", token=token, **kw)
+    time.sleep(0.1)
+    assert loop._steps > steps
