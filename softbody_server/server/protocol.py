@@ -32,8 +32,8 @@ A connection that sends anything but a valid ``Hello`` first, a wrong protocol v
 token, a malformed or an oversized message is closed with one of the ``CLOSE_*`` codes below and
 a one-line reason; the server and the other connections carry on.
 
-Bump :data:`PROTOCOL_VERSION` on every incompatible change (a field renamed, removed, or changing
-meaning); adding an optional field keeps the version.
+Decoding is strict (an unknown field is an error), so bump :data:`PROTOCOL_VERSION` on **any**
+change to a message; mismatched ends then refuse each other at ``Hello`` with a clear reason.
 """
 
 from __future__ import annotations
