@@ -158,58 +158,52 @@ def _cell_of(x: float, n: int) -> int:
     return i
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _axis_setup(p, q, n):
+    """Start cell, step, steps left, first boundary parameter and its increment for one axis."""
+    c0 = _cell_of(p, n)
+    c1 = _cell_of(q, n)
+    d = q - p
+    step = 1 if c1 > c0 else (-1 if c1 < c0 else 0)
+    left = abs(c1 - c0)
+    if step != 0 and d != 0.0:
+        boundary = c0 + 1.0 if step > 0 else float(c0)
+        return c0, step, left, (boundary - p) / d, 1.0 / abs(d)
+    return c0, step, left, np.inf, 0.0
+
+
 @numba.njit(cache=True, nogil=True)
-def _walk(state, p, q):
+def _walk(state, p0, p1, p2, q0, q1, q2):
     """Mark every cell the segment p→q (cell units) passes through: supercover 3D Bresenham.
 
     Each step changes one index by one (Amanatides–Woo order: the axis whose next cell boundary
     the segment reaches first), exactly |Δi|+|Δj|+|Δk| steps, so it always ends in q's cell.
     """
-    cell = np.empty(3, np.int64)
-    step = np.empty(3, np.int64)
-    left = np.empty(3, np.int64)
-    t_max = np.empty(3, np.float64)
-    t_delta = np.empty(3, np.float64)
-    for a in range(3):
-        n = state.shape[a]
-        c0 = _cell_of(p[a], n)
-        c1 = _cell_of(q[a], n)
-        cell[a] = c0
-        d = q[a] - p[a]
-        if c1 > c0:
-            step[a] = 1
-            left[a] = c1 - c0
-        elif c1 < c0:
-            step[a] = -1
-            left[a] = c0 - c1
+    nx, ny, nz = state.shape
+    i, si, li, ti, di = _axis_setup(p0, q0, nx)
+    j, sj, lj, tj, dj = _axis_setup(p1, q1, ny)
+    k, sk, lk, tk, dk = _axis_setup(p2, q2, nz)
+    state[i, j, k] = BORDER
+    for _ in range(li + lj + lk):
+        if li > 0 and (lj == 0 or ti <= tj) and (lk == 0 or ti <= tk):
+            i += si
+            ti += di
+            li -= 1
+        elif lj > 0 and (lk == 0 or tj <= tk):
+            j += sj
+            tj += dj
+            lj -= 1
         else:
-            step[a] = 0
-            left[a] = 0
-        if step[a] != 0 and d != 0.0:
-            boundary = c0 + 1.0 if step[a] > 0 else float(c0)
-            t_max[a] = (boundary - p[a]) / d
-            t_delta[a] = 1.0 / abs(d)
-        else:
-            t_max[a] = np.inf
-            t_delta[a] = 0.0
-    state[cell[0], cell[1], cell[2]] = BORDER
-    steps = left[0] + left[1] + left[2]
-    for _ in range(steps):
-        best = -1
-        for a in range(3):
-            if left[a] > 0 and (best < 0 or t_max[a] < t_max[best]):
-                best = a
-        cell[best] += step[best]
-        t_max[best] += t_delta[best]
-        left[best] -= 1
-        state[cell[0], cell[1], cell[2]] = BORDER
+            k += sk
+            tk += dk
+            lk -= 1
+        state[i, j, k] = BORDER
 
 
 @numba.njit(cache=True, nogil=True)
 def _raster_border(u, faces, state):
     """Mark the Border cells of every triangle (``u``: vertex positions in cell units)."""
     nx, ny, nz = state.shape
-    p = np.empty(3, np.float64)
     for f in range(faces.shape[0]):
         ia, ib, ic = faces[f, 0], faces[f, 1], faces[f, 2]
         # fast path: the whole triangle inside one cell (most faces of a detailed mesh)
@@ -231,16 +225,14 @@ def _raster_border(u, faces, state):
             base = lca
         else:
             base = lab
-        a = u[ia]
-        b = u[ib]
-        c = u[ic]
-        _walk(state, a, b)
+        a0, a1, a2 = u[ia, 0], u[ia, 1], u[ia, 2]
+        b0, b1, b2 = u[ib, 0], u[ib, 1], u[ib, 2]
+        c0, c1, c2 = u[ic, 0], u[ic, 1], u[ic, 2]
+        _walk(state, a0, a1, a2, b0, b1, b2)
         m = max(1, int(np.ceil(np.sqrt(base) / FAN_SPACING)))
         for k in range(m + 1):
             s = k / m
-            for d in range(3):
-                p[d] = a[d] + s * (b[d] - a[d])
-            _walk(state, p, c)
+            _walk(state, a0 + s * (b0 - a0), a1 + s * (b1 - a1), a2 + s * (b2 - a2), c0, c1, c2)
 
 
 @numba.njit(cache=True, nogil=True)
