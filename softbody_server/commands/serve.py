@@ -121,6 +121,7 @@ def run(args) -> int:
         format="%(asctime)s %(name)s: %(message)s",
         datefmt="%H:%M:%S",
     )
+    logging.getLogger("websockets").setLevel(logging.WARNING)
     from softbody_server.server.app import RENDER_MODES, ViewerApp, default_builder
     from softbody_server.server.loop import SimulationLoop
 

@@ -71,8 +71,9 @@ def pick_particles(
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """Particles near the first hit of a ray, like the thesis's rectangle around the cursor.
 
-    The first hit is the alive particle closest to the camera among those within ``hit_radius``
-    [m] of the ray; the selection is every alive particle within ``radius`` [m] of it.
+    The first hit is, among the alive particles within ``hit_radius`` [m] of the ray, the one
+    closest to the ray in the layer nearest the camera (half a ``hit_radius`` deep); the
+    selection is every alive particle within ``radius`` [m] of it.
 
     Args:
         positions: ``(P, 3)`` particle positions [m].
@@ -93,7 +94,9 @@ def pick_particles(
     if not ok.any():
         return np.zeros(0, np.int64), None
     candidates = np.flatnonzero(ok)
-    first = candidates[np.argmin(t[candidates])]
+    # The nearest layer along the ray, then the particle in it closest to the ray.
+    front = candidates[t[candidates] <= t[candidates].min() + 0.5 * hit_radius]
+    first = front[np.argmin(dist2[front])]
     hit = np.asarray(positions[first], np.float64)
     near = alive & (np.sum((positions - hit) ** 2, axis=1) <= radius * radius)
     return np.flatnonzero(near), hit

@@ -508,6 +508,7 @@ class SimulationLoop:
             self._update_stats(now)
             self._sleep_until(deadline)
             deadline += self.period
+        self._update_stats(time.perf_counter(), force=True)
 
     def _version(self) -> int:
         return self._version_base + int(self.simulator.topology_version)
@@ -604,8 +605,8 @@ class SimulationLoop:
         self._history.append(
             (float(sim.time), step_ms, energy["total"] if energy else float("nan"))
         )
-        if not subs:
-            return
+        if not wanted and not any(s._callback for s in subs):
+            return  # nobody needs anything: no frame (and no stream rate)
         self._frame_index += 1
         frame = Frame(
             index=self._frame_index,
@@ -620,9 +621,19 @@ class SimulationLoop:
         for s in subs:
             s._deliver(frame)
 
-    def _update_stats(self, now: float) -> None:
+    def _update_stats(self, now: float, *, force: bool = False) -> None:
         span = now - self._win_start
-        if span < 0.5:
+        if span < 0.5 and not force:
+            return
+        if span < 0.2:  # too short for rates: refresh only the totals
+            self.stats = dataclasses.replace(
+                self.stats,
+                missed_deadlines=self._missed,
+                missed_fraction=self._missed / max(1, self._steps),
+                skipped_steps=self._skipped,
+                stalls=self._stalls,
+                steps=self._steps,
+            )
             return
         sim = self.simulator
         topo = self._topology

@@ -1,0 +1,289 @@
+"""The viser viewer without a browser: picking, palette split, uploads, render modes, serve CLI.
+
+These drive the real Simulator and a real viser server; the "client" is a raw websocket speaking
+viser's protocol (what a browser sends first is its camera; that makes it a client).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+import time
+import types
+
+import numpy as np
+import pytest
+
+from softbody_server.assets import bundled_meshes
+from softbody_server.errors import UserError
+from softbody_server.server.app import (
+    ViewerApp,
+    cube_instances,
+    direction_from_angles,
+    make_palette,
+    pick_particles,
+    split_by_palette,
+    stress_colours,
+)
+from softbody_server.server.loop import SimulationLoop
+
+
+# ------------------------------------------------------------------------------ pure parts
+def test_pick_selects_around_the_first_hit_along_the_ray():
+    g = np.stack(np.meshgrid(*[np.arange(5) * 0.1] * 3, indexing="ij"), -1).reshape(-1, 3)
+    alive = np.ones(len(g), bool)
+    # A ray down -z through the column x = y = 0.2: the first hit is the particle at z = 0.4.
+    idx, hit = pick_particles(
+        g, alive, (0.2, 0.2, 2.0), (0, 0, -3.0), hit_radius=0.05, radius=0.101
+    )
+    np.testing.assert_allclose(hit, [0.2, 0.2, 0.4])
+    expected = np.flatnonzero(np.linalg.norm(g - hit, axis=1) <= 0.101)
+    assert sorted(idx) == sorted(expected) and len(idx) == 6  # itself + 5 face neighbours
+    # Removed particles are neither hit nor selected: the hit moves one layer down.
+    alive[np.flatnonzero(np.all(np.isclose(g, [0.2, 0.2, 0.4]), axis=1))] = False
+    idx, hit = pick_particles(g, alive, (0.2, 0.2, 2.0), (0, 0, -1), hit_radius=0.05, radius=0.01)
+    np.testing.assert_allclose(hit, [0.2, 0.2, 0.3])
+    # A ray that passes beside the block, or points away from it, selects nothing.
+    assert pick_particles(g, alive, (2, 2, 2), (0, 0, -1), hit_radius=0.05, radius=0.1)[1] is None
+    assert (
+        pick_particles(g, alive, (0.2, 0.2, 2), (0, 0, 1), hit_radius=0.05, radius=0.1)[1] is None
+    )
+
+
+def test_stress_colours_go_from_black_to_red():
+    c = stress_colours(np.array([0.0, 0.5, 1.0, 7.0, np.nan], np.float32))
+    assert c.dtype == np.uint8
+    np.testing.assert_array_equal(c[:, 1:], 0)
+    np.testing.assert_array_equal(c[:, 0], [0, 127, 255, 255, 0])
+
+
+def test_force_direction_angles():
+    np.testing.assert_allclose(direction_from_angles(0, 0), [1, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(direction_from_angles(90, 0), [0, 0, 1], atol=1e-12)
+    np.testing.assert_allclose(direction_from_angles(0, -90), [0, -1, 0], atol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(direction_from_angles(37, 21)), 1.0)
+
+
+def test_palette_split_keeps_every_face_once_and_colours_them_by_texture():
+    from softbody_server.geometry.mesh import load_mesh
+    from softbody_server.textures import load_texture, sample_trilinear
+
+    mesh = load_mesh(bundled_meshes()["sphere"])
+    colours = sample_trilinear(load_texture("marble"), mesh.vertices)
+    palette = make_palette(colours, mesh.faces, 12)
+    parts = split_by_palette(colours, mesh.faces, palette)
+    rebuilt = np.concatenate([ids[f] for ids, f in zip(parts.vertex_ids, parts.faces, strict=True)])
+    key = lambda f: np.sort(np.sort(f, axis=1).view("i8,i8,i8").ravel())  # noqa: E731
+    np.testing.assert_array_equal(key(rebuilt.astype(np.int64)), key(mesh.faces.astype(np.int64)))
+    # Each part's colour is close to the sampled colours of its vertices (palette quantisation).
+    for colour, ids in zip(parts.palette, parts.vertex_ids, strict=True):
+        err = np.abs(colours[ids].astype(float).mean(axis=0) - colour).max()
+        assert err < 60
+    assert len(mesh.vertices) <= parts.sent_vertices < 3 * len(mesh.vertices)
+
+
+def test_cube_instances_of_a_unit_cell():
+    corners = np.array([[x, y, z] for z in (0, 2) for y in (0, 1) for x in (0, 0.5)], float)
+    centres, sizes = cube_instances(corners, np.arange(8).reshape(1, 8))
+    np.testing.assert_allclose(centres, [[0.25, 0.5, 1.0]])
+    np.testing.assert_allclose(sizes, [[0.5, 1.0, 2.0]])
+
+
+# ------------------------------------------------------------------ app with a real server
+class RawClient:
+    """A websocket client speaking viser's protocol, in its own thread; counts body frames."""
+
+    def __init__(self, port: int):
+        self.port = port
+        self.frames = 0
+        self.ready = threading.Event()
+        self._stop = False
+        self._thread = threading.Thread(target=lambda: asyncio.run(self._main()), daemon=True)
+        self._thread.start()
+        assert self.ready.wait(20), "raw client did not connect"
+
+    async def _main(self):
+        import msgspec
+        import viser
+        import websockets
+        import zstandard
+
+        camera = {
+            "type": "ViewerCameraMessage",
+            "wxyz": (1.0, 0.0, 0.0, 0.0),
+            "position": (0.5, 0.9, 2.4),
+            "fov": 1.0,
+            "near": 0.01,
+            "far": 100.0,
+            "image_height": 480,
+            "image_width": 640,
+            "look_at": (0.5, 0.4, 0.5),
+            "up_direction": (0.0, 1.0, 0.0),
+        }
+        dctx = zstandard.ZstdDecompressor()
+        async with websockets.connect(
+            f"ws://127.0.0.1:{self.port}",
+            subprotocols=[f"viser-v{viser.__version__}"],
+            max_size=None,
+        ) as ws:
+            await ws.send(msgspec.msgpack.encode(camera))
+            self.ready.set()
+            while not self._stop:
+                try:
+                    raw = await asyncio.wait_for(ws.recv(), 0.2)
+                except TimeoutError:
+                    continue
+                n, c = int.from_bytes(raw[:8], "little"), int.from_bytes(raw[8:16], "little")
+                batch = msgspec.msgpack.decode(dctx.decompress(raw[16 : 16 + c], max_output_size=n))
+                if any(str(m.get("name", "")).startswith("/body/") for m in batch["messages"]):
+                    self.frames += 1
+
+    def close(self):
+        self._stop = True
+        self._thread.join(5)
+
+
+def wait_for(predicate, timeout=20.0, what="condition"):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if predicate():
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+@pytest.fixture(scope="module")
+def served():
+    from softbody_server.server.app import default_builder
+
+    sim = default_builder("cube", resolution=4)
+    loop = SimulationLoop(sim, log_every=0)
+    app = ViewerApp(loop, port=0, source="cube", resolution=4, texture="checker")
+    loop.start()
+    client = RawClient(app.port)
+    wait_for(lambda: app.node_names(), what="body nodes")
+    yield app, loop, client
+    client.close()
+    app.stop()
+    loop.stop()
+
+
+def upload_event(name: str, content: bytes):
+    from viser._gui_handles import UploadedFile
+
+    return types.SimpleNamespace(
+        target=types.SimpleNamespace(value=UploadedFile(name=name, content=content)), client=None
+    )
+
+
+@pytest.mark.parametrize(
+    "name, content, message",
+    [
+        ("broken.ply", b"ply\nformat ascii 1.0\nelement vertex 3\nend_header\n1 2\n", "broken.ply"),
+        ("noise.stl", bytes(range(256)) * 8, "noise.stl"),
+        ("empty.obj", b"# nothing here\n", "empty.obj"),
+        ("mesh.docx", b"PK\x03\x04", "unsupported mesh type"),
+    ],
+)
+def test_bad_upload_notifies_and_keeps_the_body(served, name, content, message):
+    app, loop, _ = served
+    before = (loop.simulator, loop.topology.version, len(app.events))
+    app._on_mesh_upload(upload_event(name, content))
+    time.sleep(0.2)
+    assert (loop.simulator, loop.topology.version) == before[:2]
+    new = app.events[before[2] :]
+    assert len(new) == 1 and "rejected" in new[0] and message in new[0], new
+
+
+def test_too_large_upload_is_rejected_before_parsing(served, monkeypatch):
+    import softbody_server.server.app as app_module
+
+    app, loop, _ = served
+    monkeypatch.setattr(app_module, "MAX_UPLOAD_BYTES", 1000)
+    n = len(app.events)
+    app._on_mesh_upload(upload_event("big.obj", b"v 0 0 0\n" * 500))
+    assert "upload limit" in app.events[n]
+
+
+def test_bad_texture_upload_keeps_the_texture(served):
+    app, _, _ = served
+    volume = app._volume
+    n = len(app.events)
+    app._on_texture_upload(upload_event("bad.npy", b"\x93NUMPY garbage"))
+    app._on_texture_upload(upload_event("pic.png", b"\x89PNG"))
+    assert app._volume is volume
+    assert len(app.events) == n + 2 and all("Texture rejected" in e for e in app.events[n:])
+
+
+def test_render_modes_switch_nodes_and_requested_outputs(served):
+    app, loop, client = served
+    for mode, node, output in [
+        ("particles", "/body/particles", "particle_stress"),
+        ("springs", "/body/springs", "spring_stress"),
+        ("cubes", "/body/cubes", "particle_stress"),
+        ("mesh", "/body/mesh/0", "mesh"),
+    ]:
+        app.set_render_mode(mode)
+        assert output in app.subscription.outputs
+        wait_for(lambda node=node: node in app.node_names(), what=f"{node} node")
+    assert "spring_stress" not in app.subscription.outputs  # mesh mode: no spring stress
+    with pytest.raises(UserError):
+        app.set_render_mode("wireframe")
+    frames = client.frames
+    loop.set_global_force(np.array([0.0, 1.0, 0.0]))  # keep it moving
+    wait_for(lambda: client.frames > frames + 5, what="frames reaching the client")
+    loop.set_global_force(np.zeros(3)).result(5)
+
+
+def test_push_moves_the_picked_particles_along_the_ray_and_cut_removes_them(served):
+    app, loop, _ = served
+    loop.reset().result(5)
+    app.gui_strength.value = 5.0
+    app.gui_radius.value = 0.3
+    wait_for(lambda: loop.simulator.params.force_strength == 5.0, what="force strength")
+    wait_for(lambda: loop.at_rest, timeout=30, what="the body to settle")
+    before = np.array(app._frame.positions, np.float64)
+    origin, direction = np.array([0.5, 0.5, 3.0]), np.array([0.0, 0.0, -1.0])
+    idx = app.apply_ray(origin, direction, tool="push", hold=0.3)
+    assert 1 < len(idx) < len(before) / 2
+    time.sleep(0.15)
+    after = np.array(app._frame.positions, np.float64)
+    # The pushed particles move along the ray (-z), and further than the body as a whole.
+    moved = (after - before)[idx].mean(axis=0)
+    dent = moved - (after - before).mean(axis=0)
+    assert moved[2] < -0.01 and abs(moved[2]) > 3 * max(abs(moved[0]), abs(moved[1]))
+    assert dent[2] < -1e-3 and abs(dent[2]) > 3 * abs(dent[0])
+    wait_for(lambda: loop.at_rest, timeout=30, what="the body to settle again")
+    alive_before = loop.topology.particle_count
+    idx = app.apply_ray(origin, direction, tool="cut")
+    wait_for(lambda: loop.topology.particle_count == alive_before - len(idx), what="the cut")
+    assert not loop.topology.alive[idx].any()
+
+
+def test_good_upload_replaces_the_body(served):
+    app, loop, _ = served
+    path = bundled_meshes()["sphere"]
+    old = loop.simulator
+    app._on_mesh_upload(upload_event("ball.ply", path.read_bytes()))
+    wait_for(lambda: loop.simulator is not old, what="the new body")
+    wait_for(lambda: loop.topology is not None and loop.topology.vertex_count == 2562, what="topo")
+    assert app.source.endswith("ball.ply")
+
+
+def test_serve_reachability_messages():
+    from softbody_server.commands.serve import is_loopback, reachability
+
+    assert is_loopback("127.0.0.1") and is_loopback("localhost") and is_loopback("::1")
+    assert not is_loopback("0.0.0.0")
+    local = " ".join(reachability("127.0.0.1", 8080))
+    assert "other machines cannot connect" in local and "ssh -L 8080:127.0.0.1:8080" in local
+    public = " ".join(reachability("0.0.0.0", 8080))
+    assert "REACHABLE FROM OTHER MACHINES" in public
+
+
+def test_serve_cli_bad_mesh_exits_2(capsys):
+    from softbody_server.cli import main
+
+    assert main(["serve", "no-such-mesh.obj", "--port", "0", "--duration", "0"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("softbody: error: no-such-mesh.obj") and "Traceback" not in err
