@@ -1,0 +1,83 @@
+"""A fast reference stepper: classic RK4 at a tiny step, the whole substep loop compiled.
+
+:func:`~softbody_server.physics.integrators.step_rk4` launches four acceleration kernels and a
+dozen numpy operations per step from Python (≈ 0.2 ms per step on a 100-particle body, almost all
+of it interpreter overhead). The study's references take hundreds of thousands of steps, so this
+module runs the *same* method — the physics' own compiled acceleration kernel, the same stage
+formulas, frozen particles held, the same floor projection after each step — with the loop over
+substeps inside one compiled function.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+from numba import njit
+
+from softbody_server.physics import kernels as kn
+
+
+@functools.cache
+def _rk4_loop(effects: kn.Effects, dtype_name: str):
+    acc = kn.acceleration_kernel(effects, dtype_name, False)
+    project_floor = kn.project_floor
+
+    @njit(cache=True, nogil=True)
+    def loop(X, V, nbr, slot_rest, rest_tab, kscale_tab, frozen, fext, c, h, n,
+             floor_on, floor_y, mu, restitution, A1, A2, A3, A4, XT, VT, V2, V3):  # fmt: skip
+        P = X.shape[1]
+        half = h / 2.0
+        sixth = h / 6.0
+        for _ in range(n):
+            acc(X, V, nbr, slot_rest, rest_tab, kscale_tab, frozen, fext, c, A1)
+            for a in range(3):
+                for p in range(P):
+                    XT[a, p] = X[a, p] + half * V[a, p]
+                    VT[a, p] = V[a, p] + half * A1[a, p]
+                    V2[a, p] = VT[a, p]
+            acc(XT, VT, nbr, slot_rest, rest_tab, kscale_tab, frozen, fext, c, A2)
+            for a in range(3):
+                for p in range(P):
+                    XT[a, p] = X[a, p] + half * V2[a, p]
+                    VT[a, p] = V[a, p] + half * A2[a, p]
+                    V3[a, p] = VT[a, p]
+            acc(XT, VT, nbr, slot_rest, rest_tab, kscale_tab, frozen, fext, c, A3)
+            for a in range(3):
+                for p in range(P):
+                    XT[a, p] = X[a, p] + h * V3[a, p]
+                    VT[a, p] = V[a, p] + h * A3[a, p]
+            acc(XT, VT, nbr, slot_rest, rest_tab, kscale_tab, frozen, fext, c, A4)
+            for a in range(3):
+                for p in range(P):
+                    if frozen[p]:
+                        V[a, p] = 0.0
+                        continue
+                    X[a, p] += sixth * (V[a, p] + 2.0 * V2[a, p] + 2.0 * V3[a, p] + VT[a, p])
+                    V[a, p] += sixth * (A1[a, p] + 2.0 * A2[a, p] + 2.0 * A3[a, p] + A4[a, p])
+            if floor_on:
+                project_floor(X, V, frozen, floor_y, mu, restitution)
+
+    return loop
+
+
+def rk4_frame(sim, substeps: int) -> None:
+    """Advance ``sim`` by one frame ``sim.params.dt`` in ``substeps`` RK4 steps (compiled loop).
+
+    Float64 simulators only. Scripted forces switch at the frame start, as in ``Simulator.step``.
+    """
+    a = sim._arrays
+    m = a.model
+    s = sim.state
+    if s.x.dtype != np.float64:
+        raise ValueError("rk4_frame: the reference runs in float64")
+    sim._update_scripted()  # scripted forces switch on/off at frame boundaries
+    work = a.work.setdefault("study_rk4", [np.empty_like(s.x) for _ in range(8)])
+    fl = a.floor
+    loop = _rk4_loop(a.effects, m.dtype.name)
+    h = sim.params.dt / substeps
+    loop(s.x, s.v, m.slot_neighbour, m.slot_rest, m.slot_rest_table, m.slot_stiffness_table,
+         m.frozen, s.f_ext, a.c, h, int(substeps), fl is not None,
+         fl[0] if fl else 0.0, fl[1] if fl else 0.0, fl[2] if fl else 0.0, *work)  # fmt: skip
+    np.copyto(s.x_prev, s.x)
+    sim.time += sim.params.dt
