@@ -1,12 +1,89 @@
-"""``softbody bench``: placeholder until its issue lands."""
+"""``softbody bench step|effects``: time the physics step on a full block of particles."""
+
+from __future__ import annotations
+
+import argparse
+import json
 
 from softbody_server.errors import UserError
 
 
 def register(sub) -> None:
-    p = sub.add_parser("bench", help="(not yet available)")
-    p.set_defaults(func=run)
+    p = sub.add_parser(
+        "bench",
+        help="time the physics step (step: one configuration; effects: effects on/off)",
+        description="Step a full N x N x N block of particles and report the time per step.",
+    )
+    bsub = p.add_subparsers(dest="bench", metavar="WHAT")
+    for name, text in (
+        ("step", "a block with gravity and spring damping: particles, springs, ms_per_step"),
+        ("effects", "springs only against each effect and all effects (ms per step)"),
+    ):
+        q = bsub.add_parser(name, help=text, description=text)
+        q.add_argument("--resolution", type=int, default=13, metavar="N", help="particles/side")
+        q.add_argument("--neighbours", type=int, default=26, metavar="6|18|26")
+        q.add_argument("--integrator", default="semi-implicit-euler", metavar="NAME")
+        q.add_argument("--steps", type=int, default=100, metavar="K", help="timed steps")
+        q.add_argument("--precision", default="float32", metavar="float32|float64")
+        q.add_argument("--json", action="store_true", help="print JSON")
+        q.set_defaults(func=run)
+    p.set_defaults(func=lambda args: _missing(p))
 
 
-def run(args) -> int:
-    raise UserError("'bench' is not available yet")
+def _missing(p) -> int:
+    p.print_help()
+    return 2
+
+
+def _validate(args) -> None:
+    from softbody_server.physics import INTEGRATORS
+
+    if args.resolution < 2 or args.resolution > 200:
+        raise UserError(f"--resolution: must be in 2..200 (got {args.resolution})")
+    if args.neighbours not in (6, 18, 26):
+        raise UserError(f"--neighbours: must be 6, 18 or 26 (got {args.neighbours})")
+    if args.integrator not in INTEGRATORS:
+        raise UserError(
+            f"--integrator: unknown {args.integrator!r} (choose from {', '.join(INTEGRATORS)})"
+        )
+    if args.steps < 1:
+        raise UserError(f"--steps: must be >= 1 (got {args.steps})")
+    if args.precision not in ("float32", "float64"):
+        raise UserError(f"--precision: must be float32 or float64 (got {args.precision!r})")
+
+
+def run(args: argparse.Namespace) -> int:
+    _validate(args)
+    from softbody_server.physics.benchmark import bench_effects, bench_step
+
+    opts = dict(
+        neighbours=args.neighbours,
+        integrator=args.integrator,
+        steps=args.steps,
+        precision=args.precision,
+    )
+    if args.bench == "step":
+        r = bench_step(args.resolution, **opts)
+        if args.json:
+            print(json.dumps(r))
+        else:
+            print(
+                f"particles    {r['particles']}\nsprings      {r['springs']}\n"
+                f"neighbours   {r['neighbours']}\nintegrator   {r['integrator']}\n"
+                f"precision    {r['precision']} ({r['threads']} threads, "
+                f"{'parallel' if r['parallel'] else 'serial'} kernel)\n"
+                f"ms_per_step  {r['ms_per_step']:.4f} (median of {args.steps}; min "
+                f"{r['min_ms']:.4f}, p90 {r['p90_ms']:.4f})\ncompile_ms   {r['compile_ms']:.1f}"
+            )
+        return 0
+    rows = bench_effects(args.resolution, **opts)
+    if args.json:
+        print(json.dumps(rows))
+    else:
+        base = rows[0]["ms_per_step"]
+        print(f"{rows[0]['particles']} particles, {rows[0]['springs']} springs")
+        for r in rows:
+            ms = r["ms_per_step"]
+            on = ", ".join(r["effects"]) or "-"
+            print(f"{r['configuration']:<20} {ms:9.4f} ms  x{ms / base:5.2f}  [{on}]")
+    return 0

@@ -1,12 +1,118 @@
-"""``softbody run``: placeholder until its issue lands."""
+"""``softbody run SCENE``: step a scene headless as fast as possible and print its figures."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
 
 from softbody_server.errors import UserError
 
 
 def register(sub) -> None:
-    p = sub.add_parser("run", help="(not yet available)")
+    p = sub.add_parser(
+        "run",
+        help="step a scene headless and print steps, wall time, real-time factor, energy",
+        description=(
+            "Load SCENE (a .toml file or a bundled scene name: drop, hanging, stiff_block, "
+            "poke_bunny), step it as fast as possible for --seconds of simulated time and print "
+            "the step count, wall time, real-time factor, final energy and watchdog events."
+        ),
+    )
+    p.add_argument("scene", metavar="SCENE", help="scene file or bundled scene name")
+    p.add_argument("--seconds", type=float, metavar="T", help="simulated time (default: scene)")
+    p.add_argument("--out", metavar="FRAMES.npz", help="write every frame's positions")
+    p.add_argument("--integrator", metavar="NAME", help="override the scene's integrator")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=run)
 
 
-def run(args) -> int:
-    raise UserError("'run' is not available yet")
+def run(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from softbody_server.physics import Simulator
+    from softbody_server.scene import load_scene
+
+    scene = load_scene(args.scene)
+    seconds = scene.duration if args.seconds is None else args.seconds
+    if not math.isfinite(seconds) or seconds <= 0:
+        raise UserError(f"--seconds: must be a positive number (got {args.seconds})")
+    t_build = time.perf_counter()
+    sim = Simulator(scene)
+    if args.integrator:
+        sim.set_params(integrator=args.integrator)
+    build_ms = 1e3 * (time.perf_counter() - t_build)
+    frames = max(1, round(seconds / sim.params.dt))
+    out = Path(args.out) if args.out else None
+    if out is not None and not out.parent.is_dir():
+        raise UserError(f"--out: folder {out.parent} does not exist")
+    record = [] if out is not None else None
+    times = []
+    steps = 0
+    first_ms = 0.0
+    t0 = time.perf_counter()
+    for i in range(frames):
+        stats = sim.step()
+        if i == 0:
+            first_ms = stats.wall_ms  # includes JIT compilation (or cache load)
+        steps += stats.steps
+        if sim.paused:
+            break
+        if record is not None:
+            record.append(np.asarray(sim.positions, dtype=np.float32).copy())
+            times.append(sim.time)
+    wall = time.perf_counter() - t0
+    energy = sim.energy()
+    steady = max(wall - first_ms * 1e-3, 1e-9)
+    figures = {
+        "scene": scene.name,
+        "integrator": sim.params.integrator,
+        "particles": int(sim.model.alive.sum()),
+        "springs": sim.model.spring_count,
+        "dt": sim.params.dt,
+        "substeps": sim.substep_count(),
+        "frames": len(times) if record is not None else int(round(sim.time / sim.params.dt)),
+        "steps": steps,
+        "simulated_s": sim.time,
+        "wall_s": wall,
+        "first_frame_ms": first_ms,
+        "build_ms": build_ms,
+        "real_time_factor": sim.time / max(wall, 1e-9),
+        "real_time_factor_warm": max(sim.time - sim.params.dt, 0.0) / steady,
+        "energy": energy,
+        "events": [str(e) for e in sim.events],
+    }
+    if out is not None:
+        np.savez_compressed(
+            out,
+            positions=np.stack(record) if record else np.zeros((0, sim.model.particle_count, 3)),
+            time=np.asarray(times),
+            alive=np.asarray(sim.alive),
+            springs=np.asarray(sim.model.springs),
+        )
+    if args.json:
+        print(json.dumps(figures))
+    else:
+        print(format_figures(figures, out))
+    return 0
+
+
+def format_figures(f: dict, out: Path | None) -> str:
+    e = f["energy"]
+    lines = [
+        f"scene {f['scene']}: {f['particles']} particles, {f['springs']} springs, "
+        f"{f['integrator']}, dt {f['dt'] * 1e3:g} ms x {f['substeps']} substeps",
+        f"steps            {f['steps']} ({f['frames']} frames, {f['simulated_s']:.3f} s simulated)",
+        f"wall time        {f['wall_s']:.3f} s (first frame, incl. JIT: "
+        f"{f['first_frame_ms']:.1f} ms; build {f['build_ms']:.0f} ms)",
+        f"real-time factor {f['real_time_factor']:.2f} (warm: {f['real_time_factor_warm']:.2f})",
+        f"final energy     {e['total']:.6g} J (kinetic {e['kinetic']:.4g}, spring "
+        f"{e['spring']:.4g}, gravity {e['gravity']:.4g})",
+        f"watchdog events  {len(f['events'])}",
+    ]
+    lines += [f"  {ev}" for ev in f["events"]]
+    if out is not None:
+        lines.append(f"frames written to {out}")
+    return "\n".join(lines)

@@ -130,36 +130,35 @@ def step_implicit_euler(a: StepArrays, s: State, o: State, h: float) -> None:
     w = a.work
     P = s.x.shape[1]
     if "be" not in w or w["be"][0].shape[1] != P:
-        w["be"] = [np.zeros((3, P)) for _ in range(8)]
-    x64, v64, f64, dv, D, R, Z, Pd = w["be"]
-    if "be_ap" not in w or w["be_ap"].shape[1] != P:
-        w["be_ap"] = np.zeros((3, P))
-    AP = w["be_ap"]
+        w["be"] = [np.zeros((3, P)) for _ in range(10)]
+        w["be_vn"] = np.zeros(P)
+        w["be_acc"] = np.empty_like(s.x)
+    x64, v64, f64, dv, D, R, Z, Pd, AP, free = w["be"]
+    acc = w["be_acc"]
+    if acc.dtype != s.x.dtype:
+        acc = w["be_acc"] = np.empty_like(s.x)
     np.copyto(x64, s.x)
     np.copyto(v64, s.v)
-    # forces at (x, v) [N]: acceleration kernel times m (gravity included as m g)
-    acc = w.setdefault("be_acc", np.empty_like(s.x))
-    if acc.shape != s.x.shape or acc.dtype != s.x.dtype:
-        acc = w["be_acc"] = np.empty_like(s.x)
+    # forces at (x, v) [N]: the acceleration kernel times m (gravity enters as m g)
     _accel(a, s.x, s.v, s.f_ext, acc)
     mass = 1.0 / float(a.c[kn.C_INV_M])
     np.multiply(acc, mass, out=f64)
-    free = w.get("be_free")
-    if free is None or free.shape[0] != P or w.get("be_frozen_src") is not m.frozen:
-        free = w["be_free"] = 1.0 - m.frozen.astype(np.float64)
-        w["be_frozen_src"] = m.frozen
-    dv.fill(0.0)
-    rest_tab = m.slot_rest_table.astype(np.float64)
-    kscale_tab = m.slot_stiffness_table.astype(np.float64)
+    fl = a.floor
+    kn.be_constraints(
+        x64, v64, acc, m.frozen, float(h), fl is not None, fl[0] if fl else 0.0, free, dv,
+        w["be_vn"],
+    )  # fmt: skip
     drag = float(a.c[kn.C_DRAG]) if a.effects.drag else 0.0
     b = float(a.c[kn.C_B]) if a.effects.damping else 0.0
     a.last_iterations = kn.be_solve(
-        x64, v64, f64, m.slot_neighbour, m.slot_rest.astype(np.float64), rest_tab, kscale_tab,
+        x64, v64, f64, m.slot_neighbour, m.slot_rest.astype(np.float64),
+        m.slot_rest_table.astype(np.float64), m.slot_stiffness_table.astype(np.float64),
         not m.uniform, free, float(a.c[kn.C_K]), b, mass, float(h), drag,
         float(a.implicit_rtol), int(a.implicit_max_iterations), dv, D, R, Z, Pd, AP,
     )  # fmt: skip
     v64 += dv
-    v64 *= free
+    if fl is not None:
+        kn.be_friction(v64, w["be_vn"], float(fl[1]))
     o.v[...] = v64
     o.x[...] = x64 + h * v64
     _post(a, o)

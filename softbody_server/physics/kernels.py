@@ -397,14 +397,10 @@ def spring_lengths(X, springs, out):
 
 @njit(parallel=True, fastmath=True, cache=True, nogil=True)
 def _be_apply(X, nbr, slot_rest, rest_tab, kscale_tab, use_table, free, k, b, m, h, drag, Y, out):
+    """``out = S A Y`` with ``S`` the constraint filter ``free (3, P)`` (1 free, 0 constrained)."""
     P = X.shape[1]
     K = nbr.shape[0]
     for p in prange(P):
-        if not free[p]:
-            out[0, p] = 0.0
-            out[1, p] = 0.0
-            out[2, p] = 0.0
-            continue
         ox = (m + h * drag) * Y[0, p]
         oy = (m + h * drag) * Y[1, p]
         oz = (m + h * drag) * Y[2, p]
@@ -428,18 +424,18 @@ def _be_apply(X, nbr, slot_rest, rest_tab, kscale_tab, use_table, free, k, b, m,
                 ks = k
                 L = slot_rest[kk]
             alpha = max(0.0, 1.0 - L / l)
-            wx = Y[0, p] - Y[0, j] * free[j]
-            wy = Y[1, p] - Y[1, j] * free[j]
-            wz = Y[2, p] - Y[2, j] * free[j]
+            wx = Y[0, p] - Y[0, j]
+            wy = Y[1, p] - Y[1, j]
+            wz = Y[2, p] - Y[2, j]
             uw = ux * wx + uy * wy + uz * wz
             c_axis = h * b + h * h * ks * (1.0 - alpha)
             c_iso = h * h * ks * alpha
             ox += c_axis * uw * ux + c_iso * wx
             oy += c_axis * uw * uy + c_iso * wy
             oz += c_axis * uw * uz + c_iso * wz
-        out[0, p] = ox
-        out[1, p] = oy
-        out[2, p] = oz
+        out[0, p] = ox * free[0, p]
+        out[1, p] = oy * free[1, p]
+        out[2, p] = oz * free[2, p]
 
 
 @njit(parallel=True, fastmath=True, cache=True, nogil=True)
@@ -493,14 +489,50 @@ def _be_diag_rhs(
         D[0, p] = dxx
         D[1, p] = dyy
         D[2, p] = dzz
-        if free[p]:
-            R[0, p] = h * (F[0, p] - h * kvx)
-            R[1, p] = h * (F[1, p] - h * kvy)
-            R[2, p] = h * (F[2, p] - h * kvz)
-        else:
-            R[0, p] = 0.0
-            R[1, p] = 0.0
-            R[2, p] = 0.0
+        R[0, p] = h * (F[0, p] - h * kvx)
+        R[1, p] = h * (F[1, p] - h * kvy)
+        R[2, p] = h * (F[2, p] - h * kvz)
+
+
+@njit(cache=True, nogil=True)
+def be_constraints(X, V, A, frozen, h, floor_on, floor_y, free, DV, contact_vn):
+    """Constraint filter and prescribed ``DV`` for the implicit step.
+
+    Frozen particles: all three axes fixed (``DV = -v``). Floor contact (``y <= floor_y`` and the
+    free motion ``v_y + h a_y`` heading down): the y axis is fixed so that ``v+_y = 0``;
+    ``contact_vn (P,)`` records the removed normal velocity [m/s] (for friction), else 0.
+    """
+    P = X.shape[1]
+    for p in range(P):
+        contact_vn[p] = 0.0
+        for a in range(3):
+            free[a, p] = 1.0
+            DV[a, p] = 0.0
+        if frozen[p]:
+            for a in range(3):
+                free[a, p] = 0.0
+                DV[a, p] = -V[a, p]
+            continue
+        if floor_on and X[1, p] <= floor_y + 1e-9:
+            vn = V[1, p] + h * A[1, p]
+            if vn <= 0.0:
+                free[1, p] = 0.0
+                DV[1, p] = -V[1, p]
+                contact_vn[p] = vn
+
+
+@njit(cache=True, nogil=True)
+def be_friction(V, contact_vn, mu):
+    """Coulomb friction on floor contacts: tangential speed drops by ``mu |vn|`` (to zero)."""
+    P = V.shape[1]
+    for p in range(P):
+        vn = contact_vn[p]
+        if vn < 0.0:
+            vt = np.sqrt(V[0, p] ** 2 + V[2, p] ** 2)
+            dvt = -mu * vn
+            sc = (vt - dvt) / vt if vt > dvt else 0.0
+            V[0, p] *= sc
+            V[2, p] *= sc
 
 
 @njit(parallel=True, cache=True, nogil=True)
@@ -565,8 +597,9 @@ def be_solve(
 ):
     """Solve the backward-Euler system for ``DV (3, P)`` (initial guess in, solution out).
 
-    Returns the number of PCG iterations used. All arrays float64, ``free (P,) float64`` (1 = free,
-    0 = frozen). Converged when ``|r|_M^-1 <= rtol |b|_M^-1``.
+    Baraff-Witkin filtered PCG: ``free (3, P) float64`` is 1 for a free degree of freedom and 0
+    for a constrained one, whose value stays at its initial ``DV`` (pins: 0; floor contact:
+    -v_y). Returns the number of iterations. Converged when ``|r|_M^-1 <= rtol |r0|_M^-1``.
     """
     _be_diag_rhs(
         X, V, F, nbr, slot_rest, rest_tab, kscale_tab, use_table, free, k, b, m, h, drag, D, R
@@ -576,7 +609,7 @@ def be_solve(
     n = R.shape[1]
     for p in range(n):
         for a in range(3):
-            R[a, p] = (R[a, p] - AP[a, p]) * free[p]
+            R[a, p] = (R[a, p] - AP[a, p]) * free[a, p]
     _precond(R, D, Z)
     for p in range(n):
         for a in range(3):

@@ -496,6 +496,14 @@ class Simulator:
         stats.cg_iterations = a.last_iterations
         return stats
 
+    def substep(self, h: float | None = None) -> None:
+        """One raw integrator step of ``h`` [s] (default: the current substep), without the
+        watchdog or the clock; for benchmarks. ``step`` is the safe entry point."""
+        if h is None:
+            h = self.params.dt / self.substep_count()
+        STEPPERS[self.params.integrator](self._arrays, self.state, self._spare, float(h))
+        self.state, self._spare = self._spare, self.state
+
     def _check(self) -> str | None:
         s = self.state
         if not kn.all_finite(s.x, s.v):
@@ -503,6 +511,22 @@ class Simulator:
         if np.abs(s.x).max(initial=0.0) > DIVERGED_POSITION:
             return f"diverged (a coordinate beyond {DIVERGED_POSITION:g} m)"
         return None
+
+    def set_state(self, positions=None, velocities=None) -> None:
+        """Overwrite positions and/or velocities, each ``(P, 3)`` [m], [m/s] (tests, studies)."""
+        P = self.model.particle_count
+        for name, value, dst in (("positions", positions, "x"), ("velocities", velocities, "v")):
+            if value is None:
+                continue
+            arr = np.asarray(value, dtype=np.float64)
+            if arr.shape != (P, 3) or not np.isfinite(arr).all():
+                raise UserError(f"{name}: must be a finite ({P}, 3) array")
+            for s in (self.state, self._good):
+                getattr(s, dst)[...] = arr.T
+        h = self.params.dt / max(self.substep_count(), 1)
+        for s in (self.state, self._good):
+            s.x_prev[...] = s.x - h * s.v
+        self._stats_substeps = self.substep_count()
 
     def reset(self) -> None:
         """Back to the scene's rest state (undoes cuts and neighbourhood changes)."""

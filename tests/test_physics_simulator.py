@@ -1,0 +1,264 @@
+"""Simulator behaviour: effects assembly, watchdog, cuts, live parameters, implicit stability."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from softbody_server.errors import UserError
+from softbody_server.physics import Simulator
+from softbody_server.scene import BodySpec, Effects, Floor, Material, Scene, Selector
+
+
+def block_scene(n=4, *, neighbours=26, precision="float32", **kw) -> Scene:
+    effects = kw.pop("effects", Effects(gravity=(0.0, -9.81, 0.0)))
+    return Scene(
+        bodies=[BodySpec(block=(n, n, n), size=0.3, neighbours=neighbours, offset=(0, 0.5, 0))],
+        material=kw.pop("material", Material(stiffness=300.0, damping=0.2, particle_mass=0.01)),
+        effects=effects,
+        precision=precision,
+        **kw,
+    )
+
+
+def run(sim, frames=30):
+    for _ in range(frames):
+        sim.step()
+    return np.array(sim.positions), np.array(sim.velocities)
+
+
+def perturbed(sim, seed=0):
+    rng = np.random.default_rng(seed)
+    sim.set_state(velocities=rng.normal(0, 0.2, (sim.model.particle_count, 3)))
+    return sim
+
+
+def test_disabled_effects_are_bit_identical():
+    base = Scene(**{**block_scene().__dict__})
+    plain = perturbed(Simulator(base))
+    off = block_scene(
+        effects=Effects(
+            gravity=(0.0, -9.81, 0.0),
+            drag=0.0,
+            velocity_clamp=0.0,
+            global_force=(0.0, 0.0, 0.0),
+            pins=[],
+            forces=[],
+        )  # fmt: skip
+    )
+    explicit_off = perturbed(Simulator(off))
+    toggled = perturbed(Simulator(base))
+    toggled.set_params(drag=0.3, velocity_clamp=5.0)
+    toggled.set_local_force([0, 1], [1.0, 0, 0])
+    toggled.set_global_force([0, 0.1, 0])
+    toggled.set_params(drag=0.0, velocity_clamp=0.0)
+    toggled.clear_local_force()
+    toggled.set_global_force([0, 0, 0])
+    assert toggled._arrays.effects == plain._arrays.effects
+    x0, v0 = run(plain)
+    for other in (explicit_off, toggled):
+        x1, v1 = run(other)
+        assert np.array_equal(x0, x1) and np.array_equal(v0, v1)
+    # and an enabled effect does change the result
+    dragged = perturbed(Simulator(block_scene(effects=Effects(gravity=(0, -9.81, 0), drag=0.2))))
+    assert not np.array_equal(run(dragged)[0], x0)
+
+
+def test_spring_damping_off_equals_zero_damping():
+    a = Simulator(block_scene(effects=Effects(gravity=(0, -9.81, 0), spring_damping=False)))
+    b = Simulator(block_scene(material=Material(stiffness=300.0, damping=0.0, particle_mass=0.01)))
+    assert a.params.damping == 0.0
+    assert np.array_equal(run(perturbed(a))[0], run(perturbed(b))[0])
+
+
+def test_watchdog_catches_injected_nan():
+    sim = Simulator(block_scene())
+    run(sim, 5)
+    good = np.array(sim.positions)
+    sim.state.x[1, 7] = np.nan
+    stats = sim.step()
+    assert sim.paused and stats.paused and len(stats.events) == 1
+    ev = sim.events[0]
+    assert "non-finite" in ev.cause and ev.dt == sim.params.dt and "stiffness" in ev.params
+    assert np.array_equal(np.array(sim.positions), good)
+    assert np.isfinite(np.array(sim.positions)).all()
+    assert sim.step().frames == 0  # paused: no-op
+    sim.paused = False
+    assert sim.step().frames == 1
+
+
+def test_watchdog_catches_an_explosion():
+    # far beyond the explicit stability limit: substeps fixed at 1
+    sim = Simulator(block_scene(material=Material(stiffness=1e6, damping=0.0, particle_mass=1e-3),
+                                substeps=1))  # fmt: skip
+    perturbed(sim)
+    for _ in range(200):
+        sim.step()
+        if sim.paused:
+            break
+    assert sim.paused and sim.events
+    assert np.isfinite(np.array(sim.positions)).all()
+    assert np.isfinite(np.array(sim.velocities)).all()
+
+
+def test_cut_mid_run_stays_finite():
+    sim = Simulator(block_scene(n=5, effects=Effects(gravity=(0, -9.81, 0), floor=Floor())))
+    run(sim, 20)
+    v0 = sim.topology_version
+    rest = sim.model.rest_positions
+    idx = np.nonzero(rest[:, 0] > rest[:, 0].mean())[0]
+    springs_before = sim.model.spring_count
+    removed = sim.cut(idx)
+    assert removed == len(idx) and sim.topology_version == v0 + 1
+    assert not sim.alive[idx].any() and sim.alive.sum() == sim.model.particle_count - removed
+    assert sim.model.spring_count < springs_before
+    assert sim.alive[sim.model.springs].all()
+    assert sim.model.alive[sim.model.cells[sim.model.cell_alive]].all()
+    frozen_pos = np.array(sim.positions)[idx]
+    run(sim, 50)
+    assert not sim.events
+    for arr in (sim.positions, sim.velocities, sim.spring_stress(), sim.particle_stress()):
+        assert np.isfinite(np.asarray(arr)).all()
+    assert np.isfinite(list(sim.energy().values())).all()
+    assert np.array_equal(np.array(sim.positions)[idx], frozen_pos)
+    assert sim.cut(idx) == 0  # already gone
+    with pytest.raises(UserError, match="out of range"):
+        sim.cut([10**6])
+
+
+def test_cut_hides_mesh_faces():
+    sim = Simulator.from_mesh("cube", resolution=4)
+    faces = sim.visible_faces()
+    run(sim, 3)
+    rest = sim.model.rest_positions
+    sim.cut(np.nonzero(rest[:, 0] > 0.6)[0])
+    after = sim.visible_faces()
+    assert 0 < len(after) < len(faces)
+    run(sim, 10)
+    verts, normals = sim.mesh_vertices()
+    assert verts.dtype == np.float32 and np.isfinite(verts).all() and np.isfinite(normals).all()
+
+
+def test_set_params_validation_and_live_changes():
+    sim = Simulator(block_scene())
+    for bad in (
+        {"stiffness": float("nan")},
+        {"stiffness": -1},
+        {"particle_mass": 0},
+        {"dt": 0.02},
+        {"integrator": "leapfrog"},
+        {"neighbours": 7},
+        {"gravity": [0, 1]},
+        {"substeps": 0},
+        {"bogus": 1},
+    ):
+        with pytest.raises(UserError):
+            sim.set_params(**bad)
+    run(sim, 10)
+    pos = np.array(sim.positions)
+    v0 = sim.topology_version
+    sim.set_params(neighbours=6)
+    assert sim.model.neighbours == 6 and sim.topology_version == v0 + 1
+    assert np.array_equal(np.array(sim.positions), pos)  # the state is kept
+    n = 4
+    assert sim.model.spring_count == 3 * n * n * (n - 1)
+    sim.set_params(stiffness=800.0, damping=0.4, particle_mass=0.02, gravity=[0, -1, 0],
+                   integrator="verlet")  # fmt: skip
+    run(sim, 10)
+    for name in ("rk4", "implicit-euler", "semi-implicit-euler"):
+        sim.set_params(integrator=name)
+        run(sim, 5)
+    assert not sim.events and np.isfinite(np.array(sim.positions)).all()
+
+
+def test_auto_substeps_follow_the_stability_estimate():
+    sim = Simulator(block_scene(material=Material(stiffness=1000.0, damping=0.0,
+                                                  particle_mass=0.01)))  # fmt: skip
+    h = sim.params.dt / sim.substep_count()
+    omega_max = math.sqrt(2 * 1000.0 * 26 / 0.01)
+    assert h <= 2 / omega_max and h > 0.5 * 2 / omega_max
+    stiffer = sim.substep_count()
+    sim.set_params(stiffness=4000.0)
+    assert sim.substep_count() >= 2 * stiffer - 1
+    sim.set_params(integrator="implicit-euler")
+    assert sim.substep_count() == 1
+
+
+def test_implicit_stable_at_10ms_with_stiff_springs():
+    scene = block_scene(
+        n=5,
+        material=Material(stiffness=1e5, damping=0.0, particle_mass=1e-3),
+        effects=Effects(gravity=(0.0, -9.81, 0.0), floor=Floor()),
+        integrator="implicit-euler",
+        dt=0.01,
+        substeps=1,
+    )
+    sim = perturbed(Simulator(scene))
+    e0 = sim.energy()["total"]
+    for _ in range(100):
+        stats = sim.step()
+    assert not sim.events and stats.substeps == 1
+    assert sim.energy()["total"] <= e0 + 1e-9
+    assert sim.max_speed() < 5.0
+    assert np.array(sim.positions)[:, 1].min() >= 0.0 - 1e-6
+    # the explicit scheme at the same step blows up (and the watchdog catches it)
+    sim.set_params(integrator="semi-implicit-euler")
+    sim.set_state(velocities=np.full((sim.model.particle_count, 3), 0.1))
+    for _ in range(50):
+        sim.step()
+    assert sim.paused and sim.events
+
+
+def test_floor_contact_and_pins():
+    scene = block_scene(n=3, effects=Effects(gravity=(0, -9.81, 0), floor=Floor(height=0.2)))
+    sim = Simulator(scene)
+    run(sim, 150)
+    y = np.array(sim.positions)[:, 1]
+    assert y.min() >= 0.2 - 1e-6 and y.min() < 0.21
+    scene = block_scene(n=3, effects=Effects(gravity=(0, -9.81, 0), pins=[Selector(above=0.79)]))
+    sim = Simulator(scene)
+    top = sim.model.pinned
+    assert top.sum() == 9
+    before = np.array(sim.positions)[top]
+    run(sim, 50)
+    assert np.array_equal(np.array(sim.positions)[top], before)
+    assert np.array(sim.positions)[~top, 1].min() < 0.5  # the rest hangs
+
+
+def test_drag_terminal_velocity():
+    c, m, g = 0.05, 0.01, 9.81
+    scene = Scene(
+        bodies=[BodySpec(block=(1, 1, 1))],
+        material=Material(particle_mass=m),
+        effects=Effects(gravity=(0, -g, 0), drag=c),
+        precision="float64",
+        substeps=1,
+    )
+    sim = Simulator(scene)
+    run(sim, 300)
+    # linear drag: v_terminal = m g / c (the implicit drag update has the same fixed point);
+    # the start-up transient decays by 1 / (1 + c h / m) per step
+    rel = 2 * (1 + c * sim.params.dt / m) ** -300
+    assert sim.velocities[0, 1] == pytest.approx(-m * g / c, rel=rel)
+
+
+def test_velocity_clamp_and_local_force():
+    scene = block_scene(n=3, effects=Effects(velocity_clamp=0.5))
+    sim = Simulator(scene)
+    sim.set_local_force(np.arange(27), [0, 0, 50.0])
+    run(sim, 30)
+    assert sim.max_speed() <= 0.5 * (1 + 1e-5)
+    assert np.array(sim.positions)[:, 2].mean() > 0.05
+    with pytest.raises(UserError):
+        sim.set_local_force([0], [1, 2])
+
+
+def test_float32_tracks_float64():
+    a = perturbed(Simulator(block_scene(precision="float64")))
+    b = perturbed(Simulator(block_scene(precision="float32")))
+    xa, _ = run(a, 50)
+    xb, _ = run(b, 50)
+    assert b.positions.dtype == np.float32
+    assert np.abs(xa - xb).max() < 1e-4  # [m]; float32 rounding ~1e-7 relative per step
