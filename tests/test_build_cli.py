@@ -142,6 +142,15 @@ def test_bad_options_exit_2_with_one_line(sphere_file, capsys, args, problem):
     assert err.startswith("softbody: error:") and problem in err and "\n" not in err
 
 
+def test_mesh_too_small_to_fill_one_cell(tmp_path, capsys):
+    path = tmp_path / "ring.stl"
+    trimesh.creation.torus(major_radius=1.0, minor_radius=0.2).export(path)
+    # one cell whose centre lies in the ring's hole: the ray caster keeps nothing
+    assert main(["build", str(path), "--grid-size", "1", "--voxelizer", "raycast"]) == 2
+    err = capsys.readouterr().err
+    assert str(path) in err and "too small to fill one cell" in err
+
+
 def test_grid_size_and_resolution_exclude_each_other(sphere_file):
     with pytest.raises(SystemExit) as info:
         main(["build", str(sphere_file), "--grid-size", "0.1", "--resolution", "5"])

@@ -49,15 +49,21 @@ class Embedding:
 
 
 @numba.njit(cache=True, nogil=True)
-def _locate(u, cell_index, out_cell):
-    """Cell for each vertex (``u``: positions in cell units relative to the index volume).
+def _locate(vertices, origin, cell_size, cell_index, out_u, out_cell):
+    """Cell for each vertex, and its position ``out_u`` in cell units of the index volume.
 
-    The containing kept cell, else the kept cell among the 27 around it closest to the vertex
-    (point-to-box distance), else -1 (the caller searches further).
+    ``origin``: position of the index volume's corner. The containing kept cell, else the kept
+    cell among the 27 around it closest to the vertex (point-to-box distance), else -1 (the
+    caller searches further).
     """
     nx, ny, nz = cell_index.shape
-    for v in range(u.shape[0]):
-        x, y, z = u[v, 0], u[v, 1], u[v, 2]
+    for v in range(vertices.shape[0]):
+        x = (vertices[v, 0] - origin[0]) / cell_size
+        y = (vertices[v, 1] - origin[1]) / cell_size
+        z = (vertices[v, 2] - origin[2]) / cell_size
+        out_u[v, 0] = x
+        out_u[v, 1] = y
+        out_u[v, 2] = z
         i = min(max(int(np.floor(x)), 0), nx - 1)
         j = min(max(int(np.floor(y)), 0), ny - 1)
         k = min(max(int(np.floor(z)), 0), nz - 1)
@@ -100,20 +106,21 @@ def attach(
     local = cell_grid - lo
     cell_index = np.full(tuple(local.max(axis=0) + 1), -1, dtype=np.int32)
     cell_index[tuple(local.T)] = np.arange(len(local), dtype=np.int32)
-    u = (vertices - lattice.origin) / lattice.cell_size - lo  # cell units, index volume frame
+    volume_origin = lattice.origin + lo * lattice.cell_size
+    u = np.empty_like(vertices)  # vertex positions in cell units of the index volume
     vertex_cell = np.empty(len(vertices), dtype=np.int32)
-    _locate(u, cell_index, vertex_cell)
+    _locate(vertices, volume_origin, lattice.cell_size, cell_index, u, vertex_cell)
     far = vertex_cell < 0
     if far.any():  # rare: farther than one cell from every kept cell
         from scipy.spatial import cKDTree
 
         _, nearest = cKDTree(local + 0.5).query(u[far])
         vertex_cell[far] = nearest
-    coords = u - local[vertex_cell]
+    u -= local[vertex_cell]  # now local coordinates from each cell's corner 0
     return Embedding(
         mode=mode,
         vertex_cell=vertex_cell,
-        coords=np.ascontiguousarray(coords),
+        coords=u,
         normals=normals.copy(),
         cells=lattice.cells,
     )

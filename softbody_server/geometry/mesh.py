@@ -181,10 +181,13 @@ def load_mesh(path: str | Path) -> Mesh:
     normalised = (vertices - offset) * scale
     np.clip(normalised, 0.0, 1.0, out=normalised)  # rounding only; keeps the contract exact
     faces32 = np.ascontiguousarray(faces, dtype=np.int32)
-    if normals is not None:
-        unit = normalise_rows(normals)
-    else:
-        unit = area_weighted_normals(normalised, faces32)
+    unit = (
+        area_weighted_normals(normalised, faces32) if normals is None else normalise_rows(normals)
+    )
+    if normals is not None:  # zero-length normals in the file: use the computed ones there
+        zero = np.linalg.norm(normals, axis=1) <= 1e-12
+        if zero.any():
+            unit[zero] = area_weighted_normals(normalised, faces32)[zero]
     return Mesh(
         vertices=np.ascontiguousarray(normalised),
         faces=faces32,

@@ -77,8 +77,10 @@ class VoxelGrid:
         return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
 
 
-def grid_for(vertices: np.ndarray, cell_size: float) -> tuple[np.ndarray, tuple[int, int, int]]:
-    """Origin and shape of the padded grid of cubic cells ``cell_size`` covering ``vertices``.
+def grid_for(
+    lo: np.ndarray, hi: np.ndarray, cell_size: float
+) -> tuple[np.ndarray, tuple[int, int, int]]:
+    """Origin and shape of the padded grid of cubic cells ``cell_size`` covering ``[lo, hi]``.
 
     The unpadded grid is centred on the bounding box (ceil(extent / cell_size) cells per axis);
     one empty cell is added on every side. Raises :class:`UserError` for a cell size that is not
@@ -86,7 +88,6 @@ def grid_for(vertices: np.ndarray, cell_size: float) -> tuple[np.ndarray, tuple[
     """
     if not np.isfinite(cell_size) or cell_size <= 0:
         raise UserError(f"grid size {cell_size!r} must be a positive number")
-    lo, hi = vertices.min(axis=0), vertices.max(axis=0)
     ratio = (hi - lo) / cell_size
     if not np.all(ratio < 1e6):
         raise UserError(f"grid size {cell_size:g} is absurdly fine (cell count over {MAX_CELLS})")
@@ -125,11 +126,12 @@ def voxelize(
         raise UserError("mesh has no vertices")
     if faces.ndim != 2 or faces.shape[1] != 3 or len(faces) == 0:
         raise UserError("mesh has no triangle faces")
-    if not np.isfinite(vertices).all():
+    finite, lo, hi = _bounds(vertices)
+    if not finite:
         raise UserError("vertex coordinates contain NaN or Inf")
-    if faces.min() < 0 or faces.max() >= len(vertices):
+    if not _indices_valid(faces, len(vertices)):
         raise UserError("face indices out of range")
-    origin, shape = grid_for(vertices, float(cell_size))
+    origin, shape = grid_for(lo, hi, float(cell_size))
     grid_coords = (vertices - origin) / cell_size  # vertex positions in cell units
     state = np.zeros(shape, dtype=np.int8)
     if method == "raster":
@@ -142,6 +144,30 @@ def voxelize(
     return VoxelGrid(
         origin=origin, cell_size=float(cell_size), shape=shape, state=state, method=method
     )
+
+
+@numba.njit(cache=True, nogil=True)
+def _bounds(vertices):
+    """(all finite, min corner, max corner) in one pass."""
+    lo = np.full(3, np.inf)
+    hi = np.full(3, -np.inf)
+    for v in range(vertices.shape[0]):
+        for a in range(3):
+            x = vertices[v, a]
+            if not np.isfinite(x):
+                return False, lo, hi
+            lo[a] = min(lo[a], x)
+            hi[a] = max(hi[a], x)
+    return True, lo, hi
+
+
+@numba.njit(cache=True, nogil=True)
+def _indices_valid(faces, vertex_count):
+    for f in range(faces.shape[0]):
+        for c in range(3):
+            if faces[f, c] < 0 or faces[f, c] >= vertex_count:
+                return False
+    return True
 
 
 # --- raster: Bresenham border + flood fill -------------------------------------------------
