@@ -93,6 +93,10 @@ def test_selection_picking_returns_the_particle_under_the_cursor(app):
         assert i in picked
         # everything picked projects inside the pick rectangle (a few pixels of slack)
         assert np.all(np.abs(xy[picked] - xy[i]) <= 3.0)
+        # the numpy pre-cull changes nothing: GL selection over every particle agrees
+        w, h = app.size
+        full = app.renderer.pick(*app.cursor, positions, app.camera, w, h, size=(3, 3), cull=False)
+        assert set(full) == set(picked)
     app.cursor = (2.0, 2.0)  # the corner shows only background
     assert len(app.pick()) == 0
     before = app.screenshot()

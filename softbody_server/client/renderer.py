@@ -5,7 +5,7 @@ The renderer draws what a :class:`~softbody_server.server.protocol.Topology` and
 
 - ``particles``: points coloured by particle stress (black at rest, red at stress ≥ 1);
 - ``cubes``: the lattice cells, each shrunk to 80 % around its centre, corners coloured by
-  particle stress, edges outlined;
+  particle stress, edges outlined (up to ``cube_outline_limit`` cells);
 - ``springs``: lines coloured by spring stress;
 - ``mesh``: the embedded surface mesh, Phong lighting with Gouraud shading from per-vertex
   normals (or per-pixel Phong with a GLSL 1.20 shader), modulated by a 3D volume texture
@@ -121,6 +121,8 @@ class Renderer:
         self.texture_name = "none"
         self.per_pixel = False
         self.point_size = 5.0
+        #: cube outlines cost as much as the faces on llvmpipe: drawn up to this many cells
+        self.cube_outline_limit = 3000
         self._program: int | None = None
         self._program_failed = False
         A, E = GL.GL_ARRAY_BUFFER, GL.GL_ELEMENT_ARRAY_BUFFER
@@ -254,6 +256,9 @@ class Renderer:
             GL.glBindBuffer(GL.GL_ELEMENT_ARRAY_BUFFER, self._cube_quads.id)
             GL.glDrawElements(GL.GL_QUADS, self._cube_quads.count, GL.GL_UNSIGNED_INT, None)
         GL.glDisable(GL.GL_POLYGON_OFFSET_FILL)
+        if len(cells) > self.cube_outline_limit:
+            GL.glBindBuffer(GL.GL_ELEMENT_ARRAY_BUFFER, 0)
+            return
         with _arrays(vertices=self._cube_vertices):
             GL.glColor3f(0.55, 0.55, 0.6)
             GL.glBindBuffer(GL.GL_ELEMENT_ARRAY_BUFFER, self._cube_edges.id)
@@ -333,13 +338,25 @@ class Renderer:
         height: int,
         *,
         size: tuple[float, float] = (16.0, 16.0),
+        cull: bool = True,
     ) -> np.ndarray:
         """Indices of the alive particles inside a ``size`` [pixels] rectangle centred on the
         window point ``(x, y)`` (origin top-left, as glfw reports the cursor), by OpenGL
-        selection: ``(n,) int32`` sorted by depth, nearest first. Draws nothing visible."""
+        selection: ``(n,) int32`` sorted by depth, nearest first. Draws nothing visible.
+
+        ``cull``: name only the particles whose projection (numpy, same matrices) falls within
+        the rectangle plus a 2-pixel margin; GL selection still decides every hit. ``False``
+        names every alive particle, as the thesis did (≈ 3 µs per particle through PyOpenGL).
+        """
         if self.topology is None or len(positions) != len(self.topology.rest_positions):
             return np.zeros(0, np.int32)
         alive = self._alive_indices
+        if cull and len(alive):
+            xy = camera.project(np.asarray(positions)[alive], width, height)
+            inside = np.all(np.abs(xy - (x, y)) <= np.asarray(size) / 2 + 2.0, axis=1)
+            alive = alive[inside & np.isfinite(xy).all(axis=1)]
+            if not len(alive):
+                return np.zeros(0, np.int32)
         GL.glSelectBuffer(4 * len(alive) + 64)
         GL.glRenderMode(GL.GL_SELECT)
         GL.glInitNames()
