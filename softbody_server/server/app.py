@@ -302,6 +302,7 @@ class ViewerApp:
         self._pulse_timer: threading.Timer | None = None
         self.stream = StreamStats()
         self.events: list[str] = []  # notifications shown (tests read it)
+        self.last_pick: tuple | None = None  # (tool, indices, hit, ray direction)
 
         self.server = viser.ViserServer(host=host, port=port, label="softbody", verbose=verbose)
         self.server.scene.set_up_direction("+y")
@@ -719,6 +720,7 @@ class ViewerApp:
         """
         tool = tool or self.gui_tool.value
         indices, hit = self.pick(origin, direction)
+        self.last_pick = (tool, indices, hit, np.asarray(direction, np.float64))
         if hit is None or len(indices) == 0:
             return indices
         if tool == "cut":

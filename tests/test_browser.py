@@ -1,0 +1,106 @@
+"""A real headless browser (Debian's chromium via playwright) against `softbody serve`'s viewer.
+
+Asserts on server state, never on frame rate (software WebGL is slow): the page connects, the
+body's scene nodes exist, a click on the body pushes the particles under it along the click ray,
+a slider changes the simulation's parameter, and the render-mode dropdown switches nodes.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+from conftest import require_chromium
+
+pytestmark = [pytest.mark.browser, pytest.mark.slow]
+
+CHROMIUM_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
+
+
+def wait_for(predicate, timeout=30.0, what="condition"):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if predicate():
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+@pytest.fixture
+def server():
+    from softbody_server.server.app import ViewerApp, default_builder
+    from softbody_server.server.loop import SimulationLoop
+
+    sim = default_builder("cube", resolution=4)
+    loop = SimulationLoop(sim, log_every=0)
+    app = ViewerApp(loop, port=0, source="cube", resolution=4, texture="checker")
+    loop.start()
+    yield app, loop
+    app.stop()
+    loop.stop()
+
+
+def slider_thumb(page, label: str):
+    """The Mantine slider thumb of the viser slider whose label starts with ``label``."""
+    target = page.locator("label", has_text=label).first.get_attribute("for")
+    return page.locator(f'[id="{target}"] [role="slider"]')
+
+
+def test_browser_connects_pushes_changes_params_and_switches_mode(server):
+    executable = require_chromium()
+    from playwright.sync_api import sync_playwright
+
+    app, loop = server
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=executable, args=CHROMIUM_ARGS)
+        try:
+            page = browser.new_page(viewport={"width": 1000, "height": 700})
+            page.goto(f"http://127.0.0.1:{app.port}/", timeout=60_000)
+            wait_for(lambda: app.server.get_clients(), what="the browser to connect")
+            wait_for(lambda: "/body/mesh/0" in app.node_names(), what="the body's mesh node")
+            page.locator("canvas").first.wait_for(timeout=30_000)
+
+            # A slider (keyboard on its thumb: End = maximum) changes the simulation.
+            f_max = app.gui_strength.max
+            slider_thumb(page, "Force strength").press("End")
+            wait_for(
+                lambda: loop.simulator.params.force_strength == pytest.approx(f_max),
+                what="the force strength to change",
+            )
+            assert app.gui_strength.value == pytest.approx(f_max)
+            app.gui_radius.value = 0.3  # a few particles around the hit
+
+            # Click the middle of the view (the camera looks at the body's centre).
+            wait_for(lambda: loop.at_rest, timeout=60, what="the body to settle")
+            before = np.array(app._frame.positions, np.float64)
+            box = page.locator("canvas").first.bounding_box()
+            page.mouse.click(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+            wait_for(lambda: app.last_pick is not None, what="the click to reach the server")
+            tool, idx, hit, direction = app.last_pick
+            assert tool == "push" and hit is not None and len(idx) > 0
+            time.sleep(0.15)
+            after = np.array(app._frame.positions, np.float64)
+            d = direction / np.linalg.norm(direction)
+            moved = (after - before)[idx].mean(axis=0)
+            along = float(moved @ d)
+            across = float(np.linalg.norm(moved - along * d))
+            assert along > 0.005 and along > 2 * across, (moved, d)
+
+            # The render-mode dropdown switches what the scene shows.
+            page.get_by_label("Render mode").first.click()
+            page.get_by_role("option", name="particles").click()
+            wait_for(lambda: app.render_mode == "particles", what="render mode on the server")
+            wait_for(lambda: "/body/particles" in app.node_names(), what="the particle node")
+            assert "particle_stress" in app.subscription.outputs
+        finally:
+            browser.close()
