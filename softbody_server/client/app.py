@@ -296,16 +296,16 @@ class ClientApp:
         if topology is not None and topology.version != self._topology_version:
             self.renderer.set_topology(topology)
             self._topology_version = topology.version
-            if not self._framed and len(topology.rest_positions):
-                alive = np.asarray(topology.alive, bool)
-                pts = np.asarray(topology.rest_positions)[alive] if alive.any() else None
-                if pts is not None:
-                    self.camera.frame_bounds(pts.min(axis=0), pts.max(axis=0))
-                    self._framed = True
         frame = self.source.frame
         if frame is not None and topology is not None:
             if frame.topology_version != topology.version:
                 frame = None
+        if frame is not None and not self._framed and frame.positions is not None:
+            alive = np.asarray(topology.alive, bool)
+            if alive.any():  # look at where the body is when it first shows
+                pts = np.asarray(frame.positions)[alive]
+                self.camera.frame_bounds(pts.min(axis=0), pts.max(axis=0))
+                self._framed = True
         w, h = self.size
         t0 = time.perf_counter()
         self.renderer.draw(self.mode, frame, self.camera, w, h)

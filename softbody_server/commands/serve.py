@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import ipaddress
 import logging
+import os
 import socket
 import sys
 import time
@@ -54,6 +55,11 @@ def register(sub) -> None:
     p.add_argument("--duration", type=float, default=None, metavar="SECONDS",
                    help="stop after this many seconds (default: run until Ctrl-C)")  # fmt: skip
     p.add_argument("--quiet", action="store_true", help="log warnings only")
+    p.add_argument("--native-port", type=int, default=8765, metavar="PORT",
+                   help="WebSocket port for 'softbody client' (default 8765; 0: off)")  # fmt: skip
+    p.add_argument("--token", default=None,
+                   help="secret the native clients must send (default $SOFTBODY_TOKEN; required "
+                   "off loopback)")  # fmt: skip
     p.set_defaults(func=run)
 
 
@@ -113,6 +119,39 @@ def _resolution(args) -> int:
     return 10
 
 
+def _start_native(args, loop, token, default_builder, app, say):
+    """The native-client endpoint (issue 6) next to the viewer; ``None`` with --native-port 0."""
+    if not args.native_port:
+        return None
+    from softbody_server.server.native import NativeEndpoint
+
+    def builder(source, **options):  # Reload from a native client: the server's options
+        merged = {"grid_size": args.grid_size, "resolution": args.resolution,
+                  "neighbours": args.neighbours}  # fmt: skip
+        if "resolution" in options:
+            merged["grid_size"] = None
+        merged.update(options)
+        return default_builder(source, **merged)
+
+    endpoint = None
+    for port in (args.native_port, 0):  # a busy port: move on to a free one, as viser does
+        try:
+            endpoint = NativeEndpoint(
+                loop, host=args.host, port=port, token=token, builder=builder,
+                source=args.source,
+            ).start()  # fmt: skip
+            break
+        except UserError as exc:
+            if port == 0:
+                app.stop()
+                loop.stop()
+                raise
+            say(f"softbody: {exc}; trying a free port")
+    say(f"softbody: native clients: softbody client --connect {args.host}:{endpoint.port}"
+        + (" --token ..." if token else ""))  # fmt: skip
+    return endpoint
+
+
 def run(args) -> int:
     if not 0 <= args.port <= 65535:
         raise UserError(f"--port {args.port}: must be between 0 and 65535")
@@ -124,6 +163,19 @@ def run(args) -> int:
     logging.getLogger("websockets").setLevel(logging.WARNING)
     from softbody_server.server.app import RENDER_MODES, ViewerApp, default_builder
     from softbody_server.server.loop import SimulationLoop
+    from softbody_server.server.native import check_bind
+
+    token = args.token if args.token is not None else os.environ.get("SOFTBODY_TOKEN") or None
+    if not 0 <= args.native_port <= 65535:
+        raise UserError(f"--native-port {args.native_port}: must be between 0 and 65535")
+    if args.native_port:
+        try:
+            check_bind(args.host, token)
+        except UserError:
+            raise UserError(
+                f"--token is required for native clients when --host is {args.host} "
+                "(or turn them off with --native-port 0)"
+            ) from None
 
     assert args.render_mode in RENDER_MODES
     say = print if not args.quiet else (lambda *a, **k: None)
@@ -153,6 +205,7 @@ def run(args) -> int:
         reason = exc.strerror or exc
         raise UserError(f"cannot listen on {args.host}:{args.port}: {reason}") from None
     loop.start()
+    endpoint = _start_native(args, loop, token, default_builder, app, say)
     if app.port != args.port and args.port != 0:
         say(f"softbody: port {args.port} is busy; using {app.port}")
     topo_wait = time.perf_counter() + 5.0
@@ -179,6 +232,8 @@ def run(args) -> int:
     except KeyboardInterrupt:
         pass
     finally:
+        if endpoint is not None:
+            endpoint.stop()
         app.stop()
         loop.stop()
     say(f"softbody: stopped; {loop.stats.summary()}")

@@ -288,7 +288,8 @@ class NativeEndpoint:
                 f"{p.PROTOCOL_VERSION})",
             )
         if not hmac.compare_digest(hello.token.encode(), self.token.encode()):
-            raise _Closing(p.CLOSE_UNAUTHENTICATED, "wrong or missing token")
+            reason = "wrong or missing token" if self.token else "this server expects no token"
+            raise _Closing(p.CLOSE_UNAUTHENTICATED, reason)
         _check_rate(hello.rate)
         return hello
 
