@@ -150,3 +150,24 @@ def test_client_refused_with_the_servers_reason_while_the_server_steps(
         RemoteSource(f"127.0.0.1:{endpoint.port}", token=token, **kw)
     time.sleep(0.1)
     assert loop._steps > steps
+
+
+def test_cli_screenshot_from_a_server_and_in_local_mode(display, server, tmp_path):  # noqa: ARG001
+    from PIL import Image
+
+    from softbody_server.cli import main
+    from softbody_server.client.renderer import BACKGROUND
+
+    _, endpoint = server
+    bg = np.round(np.array(BACKGROUND[:3]) * 255)
+    for name, where in (
+        ("remote", ["--connect", f"127.0.0.1:{endpoint.port}", "--token", TOKEN]),
+        ("local", ["--local", "cube", "--resolution", "4", "--mode", "springs"]),
+    ):
+        path = tmp_path / f"{name}.png"
+        argv = ["client", *where, "--screenshot", str(path), "--frames", "3", "--size", "200x150"]
+        assert main(argv) == 0
+        img = np.asarray(Image.open(path).convert("RGB")).astype(int)
+        assert img.shape == (150, 200, 3)
+        body = np.any(np.abs(img - bg) > 2, axis=-1).mean()
+        assert 0.02 < body < 0.95, (name, body)
