@@ -110,3 +110,96 @@ def test_screenshot_file(app, tmp_path):
     from PIL import Image
 
     assert Image.open(path).size == (320, 240)
+
+
+def test_keys_become_commands(display):  # noqa: ARG001 - needs the display
+    import glfw
+
+    from softbody_server.client.app import ClientApp
+    from softbody_server.client.sources import StaticSource
+    from softbody_server.client.synthetic import block_body
+
+    class Recording(StaticSource):
+        def __init__(self, *a):
+            super().__init__(*a)
+            self.calls = []
+            self.params = {"stiffness": 400.0, "neighbours": 26}
+
+        def subscribe(self, *, outputs, rate=None):
+            self.calls.append(("subscribe", tuple(outputs)))
+
+        def local_force(self, indices, direction, strength):
+            self.calls.append(("local_force", np.array(indices), np.array(direction), strength))
+
+        def clear_local_force(self):
+            self.calls.append(("clear_local_force",))
+
+        def global_force(self, force):
+            self.calls.append(("global_force", np.array(force, float)))
+
+        def cut(self, indices):
+            self.calls.append(("cut", np.array(indices)))
+
+        def set_params(self, **changes):
+            self.params.update(changes)
+            self.calls.append(("set_params", changes))
+
+    source = Recording(*block_body(6, mesh_vertices=500))
+    app = ClientApp(source, mode="particles", texture="none", width=320, height=240)
+    try:
+        app.step()
+
+        def key(k, action=glfw.PRESS):
+            app.on_key(app.window, k, 0, action, 0)
+            return source.calls[-1] if source.calls else None
+
+        assert key(glfw.KEY_3) == ("subscribe", ("positions", "spring_stress"))
+        assert key(glfw.KEY_4) == ("subscribe", ("positions", "mesh"))
+        assert key(glfw.KEY_2) == ("subscribe", ("positions", "particle_stress"))
+        assert app.mode == "cubes"
+
+        app.step()
+        xy = app.camera.project(source.frame.positions, *app.size)
+        app.on_cursor(app.window, *xy[100])
+        name, idx, direction, strength = key(glfw.KEY_F)
+        assert name == "local_force" and 100 in idx and strength == app.controls.strength
+        np.testing.assert_allclose(direction, app.camera.view_direction)
+        assert key(glfw.KEY_F, glfw.RELEASE) == ("clear_local_force",)
+        name, idx, direction, _ = key(glfw.KEY_G)
+        np.testing.assert_allclose(direction, -app.camera.view_direction)
+        key(glfw.KEY_G, glfw.RELEASE)
+        name, idx = key(glfw.KEY_H)
+        assert name == "cut" and 100 in idx
+
+        s = app.controls.strength
+        name, force = key(glfw.KEY_X)
+        np.testing.assert_allclose(force, [0.0, -s, 0.0])
+        name, force = key(glfw.KEY_X, glfw.RELEASE)
+        np.testing.assert_allclose(force, 0.0)
+        name, force = key(glfw.KEY_Y)
+        np.testing.assert_allclose(force, [0.0, s, 0.0])
+        key(glfw.KEY_Y, glfw.RELEASE)
+        key(glfw.KEY_E)  # global force on, direction adjustable with the arrows
+        name, force = key(glfw.KEY_UP)  # tilt in the YZ plane
+        assert force[2] > 0 and force[1] < 0 and force[0] == 0
+        name, force = key(glfw.KEY_LEFT)  # turn in the XZ plane
+        assert force[0] != 0
+        np.testing.assert_allclose(np.linalg.norm(force), s)
+
+        assert key(glfw.KEY_L) == ("set_params", {"stiffness": 500.0})
+        assert key(glfw.KEY_N) == ("set_params", {"neighbours": 6})
+
+        distance, target = app.camera.distance, app.camera.target.copy()
+        key(glfw.KEY_W)
+        app.step(0.1)
+        key(glfw.KEY_W, glfw.RELEASE)
+        assert app.camera.distance < distance
+        key(glfw.KEY_D)
+        app.step(0.1)
+        key(glfw.KEY_D, glfw.RELEASE)
+        assert not np.allclose(app.camera.target, target)
+
+        key(glfw.KEY_T)
+        assert app.renderer.texture_name == "checker"
+    finally:
+        app.close()

@@ -11,6 +11,8 @@ arrows                  turn the global force direction (left/right: in the XZ p
 + / -                   force strength ×1.25 / ÷1.25 [N]
 W / S, A / D            camera forwards / backwards, left / right; mouse drag orbits, scroll zooms
 1 2 3 4                 render mode: particles, cubes, springs, mesh
+K / L                   spring stiffness ÷1.25 / ×1.25 (a live parameter change)
+N                       spring neighbourhood 6 → 18 → 26 → 6
 T                       next volume texture (none, checker, marble, wood)
 P                       per-pixel Phong shader on/off (mesh mode)
 [ / ]                   picking rectangle smaller / larger
@@ -254,6 +256,12 @@ class ClientApp:
             self.set_texture(TEXTURE_CYCLE[(i + 1) % len(TEXTURE_CYCLE)])
         elif name == "p" and first:
             self.renderer.per_pixel = not self.renderer.per_pixel
+        elif name in ("k", "l"):
+            k = float(self.source.params.get("stiffness", 500.0))
+            self.source.set_params(stiffness=k * (1.25 if name == "l" else 1 / 1.25))
+        elif name == "n" and first:
+            n = int(self.source.params.get("neighbours", 26))
+            self.source.set_params(neighbours={6: 18, 18: 26}.get(n, 6))
         elif name == "r" and first:
             self.source.reload()
         elif name == "space" and first:
@@ -340,6 +348,7 @@ class ClientApp:
             f"step {frame.step_ms:.1f} ms" if frame is not None and frame.step_ms else "",
             "paused" if frame is not None and frame.paused else "",
             f"F={self.controls.strength:.2g} N",
+            f"k={self.source.params['stiffness']:.3g}" if "stiffness" in self.source.params else "",
             f"tex {self.renderer.texture_name}" if self.mode == "mesh" else "",
             self.last_notice[:60],
         ]

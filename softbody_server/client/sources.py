@@ -30,6 +30,8 @@ class Source:
         self.close_reason = ""
         self.outputs: tuple[str, ...] = ("positions", "particle_stress")
         self.rate = 60.0
+        #: the live parameters as last known (from Welcome / the local simulator, then as set)
+        self.params: dict = {}
 
     def poll(self) -> None:
         """Take what arrived since the last call (called once per drawn frame)."""
@@ -135,6 +137,7 @@ class RemoteSource(Source):
             self._ws.close()
             raise UserError(f"server at {address} answered {welcome.type!r}, not 'welcome'")
         self.welcome = welcome
+        self.params = dict(welcome.params)
         self._lock = threading.Lock()
         self._pending_topology: p.Topology | None = None
         self._pending_frame: p.Frame | None = None
@@ -225,6 +228,7 @@ class RemoteSource(Source):
         self.send(p.Cut(indices=np.asarray(indices, np.int32)))
 
     def set_params(self, **changes) -> None:
+        self.params.update(changes)
         self.send(p.SetParams(changes=changes))
 
     def reload(self, source: str | None = None, resolution: int | None = None) -> None:
@@ -264,6 +268,9 @@ class LocalSource(Source):
         simulator = builder(self.source, **self._options)
         self.loop = SimulationLoop(simulator, rate=rate, stream_hz=rate, log_every=0).start()
         self._sub = self.loop.subscribe(self._loop_outputs())
+        from softbody_server.server.native import _params
+
+        self.params = self.loop.submit(_params).result(timeout=60)
         self._rest: tuple[int, np.ndarray] | None = None
         self._loop_frame = None
 
@@ -314,6 +321,7 @@ class LocalSource(Source):
         self._report(self.loop.cut(indices))
 
     def set_params(self, **changes) -> None:
+        self.params.update(changes)
         self._report(self.loop.set_params(**changes))
 
     def reload(self, source: str | None = None, resolution: int | None = None) -> None:
