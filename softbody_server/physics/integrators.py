@@ -44,39 +44,24 @@ class StepArrays:
     work: dict = field(default_factory=dict)
 
 
-def _explicit_args(a: StepArrays, s: State):
-    m = a.model
-    return (
-        m.slot_neighbour,
-        m.slot_rest,
-        m.slot_rest_table,
-        m.slot_stiffness_table,
-        m.frozen,
-        s.f_ext,
-    )
-
-
 def step_semi_implicit_euler(a: StepArrays, s: State, o: State, h: float) -> None:
     a.c[kn.C_H] = h
     ker = kn.explicit_step_kernel("euler", a.effects, a.model.dtype.name, a.parallel)
     m = a.model
-    ker(s.x, s.v, s.x_prev, m.slot_neighbour, m.slot_rest, m.slot_rest_table,
-        m.slot_stiffness_table, m.frozen, s.f_ext, a.c, a.scratch, o.x, o.v, o.x_prev)  # fmt: skip
+    ker(s.x, s.v, s.x_prev, *m.topology, m.frozen, s.f_ext, a.c, a.scratch, o.x, o.v, o.x_prev)
 
 
 def step_verlet(a: StepArrays, s: State, o: State, h: float) -> None:
     a.c[kn.C_H] = h
     ker = kn.explicit_step_kernel("verlet", a.effects, a.model.dtype.name, a.parallel)
     m = a.model
-    ker(s.x, s.v, s.x_prev, m.slot_neighbour, m.slot_rest, m.slot_rest_table,
-        m.slot_stiffness_table, m.frozen, s.f_ext, a.c, a.scratch, o.x, o.v, o.x_prev)  # fmt: skip
+    ker(s.x, s.v, s.x_prev, *m.topology, m.frozen, s.f_ext, a.c, a.scratch, o.x, o.v, o.x_prev)
 
 
 def _accel(a: StepArrays, x, v, f_ext, out) -> None:
     m = a.model
     ker = kn.acceleration_kernel(a.effects, m.dtype.name, a.parallel)
-    ker(x, v, m.slot_neighbour, m.slot_rest, m.slot_rest_table, m.slot_stiffness_table,
-        m.frozen, f_ext, a.c, out)  # fmt: skip
+    ker(x, v, *m.topology, m.frozen, f_ext, a.c, a.scratch, out)
 
 
 def _post(a: StepArrays, o: State) -> None:

@@ -58,53 +58,59 @@ def _consts(dtype):
 
 
 @functools.cache
-def explicit_step_kernel(scheme: str, effects: Effects, dtype_name: str, parallel: bool):
-    """A compiled fused step (forces + update) for ``scheme`` in ``{"euler", "verlet"}``.
+def _spring_accumulator(damping: bool, table: bool, dtype_name: str):
+    """An inlined helper: the spring (+ damping) force on every particle of one block.
 
-    Signature of the returned kernel::
-
-        kernel(X, V, Xp, nbr, slot_rest, rest_tab, kscale_tab, frozen, fext, c, scratch,
-               Xo, Vo, Xpo)
-
-    ``X, V, Xp (3, P)`` [m, m/s, m] in; ``Xo, Vo, Xpo (3, P)`` out (must not alias the inputs);
-    ``slot_rest (K,)`` [m]; ``rest_tab, kscale_tab (K, P)`` used only when ``effects.table``;
-    ``frozen (P,) uint8``; ``fext (3, P)`` [N]; ``c (C_COUNT,)`` coefficients;
-    ``scratch (nblocks, 3, BLOCK)`` force accumulators.
+    ``acc(X, V, nbr, off, mode, bits, slot_rest, rest_tab, kscale_tab, k, b, blk, s, n, f)``
+    writes ``f (3, BLOCK)`` [N] for particles ``s .. s + n``. Per slot, a block whose springs
+    all join ``p`` to ``p + off[k]`` (``mode[blk, k] == 1``; typical of lattices in grid order)
+    reads its neighbours with contiguous SIMD loads and masks missing springs with bit ``k`` of
+    ``bits[p]``; other blocks gather through ``nbr`` (self = no spring: zero force).
+    Indices are unsigned so numba emits no negative-index wraparound (which blocks SIMD).
     """
-    DAMP, GRAV, GF, LF, FLOOR, FROZEN, DRAG, CLAMP, TABLE = effects
-    VERLET = scheme == "verlet"
+    DAMP, TABLE = damping, table
     ZERO, ONE, TWO, TINY = _consts(dtype_name)
-    BL = BLOCK
+    FT = np.dtype(dtype_name).type
 
-    @njit(parallel=parallel, fastmath=True, cache=True, nogil=True, error_model="numpy")
-    def kernel(
-        X, V, Xp, nbr, slot_rest, rest_tab, kscale_tab, frozen, fext, c, scratch, Xo, Vo, Xpo
-    ):
-        P = X.shape[1]
+    @njit(inline="always", fastmath=True, nogil=True, error_model="numpy")
+    def acc(X, V, nbr, off, mode, bits, slot_rest, rest_tab, kscale_tab, k, b, blk, s, n, f):
+        for i in range(n):
+            f[0, i] = ZERO
+            f[1, i] = ZERO
+            f[2, i] = ZERO
         K = nbr.shape[0]
-        k = c[C_K]
-        b = c[C_B]
-        inv_m = c[C_INV_M]
-        h = c[C_H]
-        nblk = (P + BL - 1) // BL
-        for blk in prange(nblk):
-            s = blk * BL
-            n = min(BL, P - s)
-            f = scratch[blk]
-            for i in range(n):
-                f[0, i] = ZERO
-                f[1, i] = ZERO
-                f[2, i] = ZERO
-            for kk in range(K):
-                L0 = slot_rest[kk]
+        for kk in range(K):
+            L0 = slot_rest[kk]
+            if mode[blk, kk] != 0:
+                o = off[kk]
                 for i in range(n):
-                    p = s + i
-                    j = nbr[kk, p]
+                    p = np.uintp(s + i)
+                    j = np.uintp(s + i + o)
                     dx = X[0, j] - X[0, p]
                     dy = X[1, j] - X[1, p]
                     dz = X[2, j] - X[2, p]
-                    l2 = dx * dx + dy * dy + dz * dz
-                    inv_l = ONE / np.sqrt(max(l2, TINY))
+                    inv_l = ONE / np.sqrt(max(dx * dx + dy * dy + dz * dz, TINY))
+                    if TABLE:
+                        fs = k * kscale_tab[kk, p] * (ONE - rest_tab[kk, p] * inv_l)
+                    else:
+                        fs = k * (ONE - L0 * inv_l)
+                    if DAMP:
+                        dvx = V[0, j] - V[0, p]
+                        dvy = V[1, j] - V[1, p]
+                        dvz = V[2, j] - V[2, p]
+                        fs += b * (dvx * dx + dvy * dy + dvz * dz) * inv_l * inv_l
+                    fs *= FT((bits[p] >> kk) & 1)
+                    f[0, i] += fs * dx
+                    f[1, i] += fs * dy
+                    f[2, i] += fs * dz
+            else:
+                for i in range(n):
+                    p = np.uintp(s + i)
+                    j = np.uintp(nbr[kk, p])
+                    dx = X[0, j] - X[0, p]
+                    dy = X[1, j] - X[1, p]
+                    dz = X[2, j] - X[2, p]
+                    inv_l = ONE / np.sqrt(max(dx * dx + dy * dy + dz * dz, TINY))
                     if TABLE:
                         fs = k * kscale_tab[kk, p] * (ONE - rest_tab[kk, p] * inv_l)
                     else:
@@ -117,8 +123,50 @@ def explicit_step_kernel(scheme: str, effects: Effects, dtype_name: str, paralle
                     f[0, i] += fs * dx
                     f[1, i] += fs * dy
                     f[2, i] += fs * dz
+
+    return acc
+
+
+@functools.cache
+def explicit_step_kernel(scheme: str, effects: Effects, dtype_name: str, parallel: bool):
+    """A compiled fused step (forces + update) for ``scheme`` in ``{"euler", "verlet"}``.
+
+    Signature of the returned kernel::
+
+        kernel(X, V, Xp, nbr, off, mode, bits, slot_rest, rest_tab, kscale_tab, frozen, fext, c,
+               scratch, Xo, Vo, Xpo)
+
+    ``X, V, Xp (3, P)`` [m, m/s, m] in; ``Xo, Vo, Xpo (3, P)`` out (must not alias the inputs);
+    the topology ``nbr .. kscale_tab`` is :attr:`Model.topology` (see :func:`_spring_accumulator`):
+    ``slot_rest (K,)`` [m]; ``rest_tab, kscale_tab (K, P)`` used only when ``effects.table``;
+    ``frozen (P,) uint8``; ``fext (3, P)`` [N]; ``c (C_COUNT,)`` coefficients;
+    ``scratch (nblocks, 3, BLOCK)`` force accumulators.
+    """
+    DAMP, GRAV, GF, LF, FLOOR, FROZEN, DRAG, CLAMP, TABLE = effects
+    VERLET = scheme == "verlet"
+    ZERO, ONE, TWO, TINY = _consts(dtype_name)
+    BL = BLOCK
+
+    acc = _spring_accumulator(DAMP, TABLE, dtype_name)
+
+    @njit(parallel=parallel, fastmath=True, cache=True, nogil=True, error_model="numpy")
+    def kernel(
+        X, V, Xp, nbr, off, mode, bits, slot_rest, rest_tab, kscale_tab, frozen, fext, c, scratch,
+        Xo, Vo, Xpo,
+    ):  # fmt: skip
+        P = X.shape[1]
+        k = c[C_K]
+        b = c[C_B]
+        inv_m = c[C_INV_M]
+        h = c[C_H]
+        nblk = (P + BL - 1) // BL
+        for blk in prange(nblk):
+            s = blk * BL
+            n = min(BL, P - s)
+            f = scratch[blk]
+            acc(X, V, nbr, off, mode, bits, slot_rest, rest_tab, kscale_tab, k, b, blk, s, n, f)
             for i in range(n):
-                p = s + i
+                p = np.uintp(s + i)
                 if FROZEN:
                     if frozen[p]:
                         for a in range(3):
@@ -237,17 +285,20 @@ def explicit_step_kernel(scheme: str, effects: Effects, dtype_name: str, paralle
 def acceleration_kernel(effects: Effects, dtype_name: str, parallel: bool):
     """A compiled ``a(x, v)`` [m/s²] (springs, damping, gravity, forces, drag; no floor).
 
-    ``kernel(X, V, nbr, slot_rest, rest_tab, kscale_tab, frozen, fext, c, A)`` writes
+    ``kernel(X, V, *topology, frozen, fext, c, scratch, A)`` writes
     ``A (3, P)``; frozen particles get zero acceleration.
     """
     DAMP, GRAV, GF, LF, _FLOOR, FROZEN, DRAG, _CLAMP, TABLE = effects
     ZERO, ONE, TWO, TINY = _consts(dtype_name)
     BL = BLOCK
 
+    acc = _spring_accumulator(DAMP, TABLE, dtype_name)
+
     @njit(parallel=parallel, fastmath=True, cache=True, nogil=True, error_model="numpy")
-    def kernel(X, V, nbr, slot_rest, rest_tab, kscale_tab, frozen, fext, c, A):
+    def kernel(
+        X, V, nbr, off, mode, bits, slot_rest, rest_tab, kscale_tab, frozen, fext, c, scratch, A
+    ):
         P = X.shape[1]
-        K = nbr.shape[0]
         k = c[C_K]
         b = c[C_B]
         inv_m = c[C_INV_M]
@@ -255,32 +306,12 @@ def acceleration_kernel(effects: Effects, dtype_name: str, parallel: bool):
         for blk in prange(nblk):
             s = blk * BL
             n = min(BL, P - s)
+            f = scratch[blk]
+            acc(X, V, nbr, off, mode, bits, slot_rest, rest_tab, kscale_tab, k, b, blk, s, n, f)
             for i in range(n):
-                A[0, s + i] = ZERO
-                A[1, s + i] = ZERO
-                A[2, s + i] = ZERO
-            for kk in range(K):
-                L0 = slot_rest[kk]
-                for i in range(n):
-                    p = s + i
-                    j = nbr[kk, p]
-                    dx = X[0, j] - X[0, p]
-                    dy = X[1, j] - X[1, p]
-                    dz = X[2, j] - X[2, p]
-                    l2 = dx * dx + dy * dy + dz * dz
-                    inv_l = ONE / np.sqrt(max(l2, TINY))
-                    if TABLE:
-                        fs = k * kscale_tab[kk, p] * (ONE - rest_tab[kk, p] * inv_l)
-                    else:
-                        fs = k * (ONE - L0 * inv_l)
-                    if DAMP:
-                        dvx = V[0, j] - V[0, p]
-                        dvy = V[1, j] - V[1, p]
-                        dvz = V[2, j] - V[2, p]
-                        fs += b * (dvx * dx + dvy * dy + dvz * dz) * inv_l * inv_l
-                    A[0, p] += fs * dx
-                    A[1, p] += fs * dy
-                    A[2, p] += fs * dz
+                A[0, s + i] = f[0, i]
+                A[1, s + i] = f[1, i]
+                A[2, s + i] = f[2, i]
             for i in range(n):
                 p = s + i
                 if FROZEN:

@@ -119,6 +119,8 @@ class Model:
         neighbours: 6, 18 or 26.
         slot_directions: ``(K, 3) int32`` lattice direction of each neighbour-table slot.
         slot_neighbour: ``(K, P) int32`` the kernel's neighbour table (self = no spring).
+        slot_offset: ``(K,) int64`` dominant ``j - p`` per slot; block_mode ``(nblocks, K) uint8``
+            1 where a block's springs all follow it; slot_bits ``(P,) uint32`` bit k = has slot k.
         slot_spring: ``(K, P) int32`` spring index of each slot (-1 = none).
         slot_rest: ``(K,)`` [m] rest length of each slot (uniform path), state dtype.
         slot_rest_table, slot_stiffness_table: ``(K, P)`` (non-uniform path) or ``(1, 1)`` dummies.
@@ -147,6 +149,9 @@ class Model:
     uniform: bool = True
     frozen: np.ndarray = None  # (P,) uint8 = pinned | dead
     cell_size: float = 0.0  # [m] lattice spacing of the first body
+    slot_offset: np.ndarray = None
+    block_mode: np.ndarray = None
+    slot_bits: np.ndarray = None
 
     @property
     def particle_count(self) -> int:
@@ -262,6 +267,7 @@ class Model:
             slot_rest[kk] = r.mean()
             if np.ptp(r) > 1e-9 * max(r.mean(), 1e-12) or np.any(scale_tab[kk, has] != 1.0):
                 uniform = False
+        self._contiguity(nbr)
         self.slot_directions = dirs
         self.slot_neighbour = nbr
         self.slot_spring = spr
@@ -274,6 +280,54 @@ class Model:
             self.slot_rest_table = rest_tab.astype(self.dtype)
             self.slot_stiffness_table = scale_tab.astype(self.dtype)
         self.refresh_frozen()
+
+    def _contiguity(self, nbr: np.ndarray) -> None:
+        """Per slot the dominant index offset ``j - p``, per (block, slot) whether every spring
+        of the block follows it (contiguous SIMD loads), and per particle its slot bits."""
+        from softbody_server.physics.kernels import BLOCK
+
+        K, P = nbr.shape
+        ids = np.arange(P, dtype=np.int64)
+        has = nbr != ids
+        off = np.zeros(K, np.int64)
+        for kk in range(K):
+            d = nbr[kk][has[kk]] - ids[has[kk]]
+            if d.size:
+                vals, counts = np.unique(d, return_counts=True)
+                off[kk] = vals[np.argmax(counts)]
+        nblk = (P + BLOCK - 1) // BLOCK
+        pad = nblk * BLOCK - P
+        follows = ~has | (nbr == ids + off[:, None])
+        target = ids[None, :] + off[:, None]
+        inside = (target >= 0) & (target < P)
+        ok = np.pad(follows & inside, ((0, 0), (0, pad)), constant_values=True)
+        mode = ok.reshape(K, nblk, BLOCK).all(axis=2).T.astype(np.uint8)  # (nblk, K)
+        mode[:, off == 0] = 0
+        bits = np.zeros(P, np.uint32)
+        for kk in range(K):
+            bits |= has[kk].astype(np.uint32) << np.uint32(kk)
+        self.slot_offset = off
+        self.block_mode = np.ascontiguousarray(mode)
+        self.slot_bits = bits
+
+    @property
+    def topology(self) -> tuple:
+        """The kernel's topology arguments: ``(slot_neighbour, slot_offset, block_mode,
+        slot_bits, slot_rest, slot_rest_table, slot_stiffness_table)``."""
+        return (
+            self.slot_neighbour,
+            self.slot_offset,
+            self.block_mode,
+            self.slot_bits,
+            self.slot_rest,
+            self.slot_rest_table,
+            self.slot_stiffness_table,
+        )
+
+    @property
+    def contiguous_fraction(self) -> float:
+        """Share of (block, slot) pairs on the contiguous-load path."""
+        return float(self.block_mode.mean()) if self.block_mode.size else 0.0
 
     def refresh_frozen(self) -> None:
         self.frozen = (self.pinned | ~self.alive).astype(np.uint8)
