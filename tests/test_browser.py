@@ -50,6 +50,11 @@ def server():
     loop.stop()
 
 
+def positions(loop) -> np.ndarray:
+    """The simulation's particle positions, read on the simulation thread."""
+    return loop.submit(lambda sim: np.array(sim.positions, np.float64)).result(10)
+
+
 def slider_thumb(page, label: str):
     """The Mantine slider thumb of the viser slider whose label starts with ``label``."""
     target = page.locator("label", has_text=label).first.get_attribute("for")
@@ -82,19 +87,32 @@ def test_browser_connects_pushes_changes_params_and_switches_mode(server):
 
             # Click the middle of the view (the camera looks at the body's centre).
             wait_for(lambda: loop.at_rest, timeout=60, what="the body to settle")
-            before = np.array(app._frame.positions, np.float64)
+            before = positions(loop)
             box = page.locator("canvas").first.bounding_box()
             page.mouse.click(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
             wait_for(lambda: app.last_pick is not None, what="the click to reach the server")
             tool, idx, hit, direction = app.last_pick
             assert tool == "push" and hit is not None and len(idx) > 0
             time.sleep(0.15)
-            after = np.array(app._frame.positions, np.float64)
+            after = positions(loop)
             d = direction / np.linalg.norm(direction)
             moved = (after - before)[idx].mean(axis=0)
             along = float(moved @ d)
             across = float(np.linalg.norm(moved - along * d))
             assert along > 0.005 and along > 2 * across, (moved, d)
+
+            # Dragging on the body holds the push until the button is released.
+            first_pick = app.last_pick
+            cx, cy = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+            page.mouse.move(cx, cy)
+            page.mouse.down()
+            for i in range(8):
+                page.mouse.move(cx, cy + 3 * i)
+                time.sleep(0.03)
+            wait_for(lambda: "start" in app.drag_phases, what="the drag to start")
+            assert app.last_pick is not first_pick and len(app.last_pick[1]) > 0
+            page.mouse.up()
+            wait_for(lambda: app.drag_phases[-1:] == ["end"], what="the drag to end")
 
             # The render-mode dropdown switches what the scene shows.
             page.get_by_label("Render mode").first.click()

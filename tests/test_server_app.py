@@ -143,6 +143,11 @@ class RawClient:
         self._thread.join(5)
 
 
+def positions(loop) -> np.ndarray:
+    """The simulation's particle positions, read on the simulation thread."""
+    return loop.submit(lambda sim: np.array(sim.positions, np.float64)).result(10)
+
+
 def wait_for(predicate, timeout=20.0, what="condition"):
     end = time.monotonic() + timeout
     while time.monotonic() < end:
@@ -242,12 +247,12 @@ def test_push_moves_the_picked_particles_along_the_ray_and_cut_removes_them(serv
     app.gui_radius.value = 0.3
     wait_for(lambda: loop.simulator.params.force_strength == 5.0, what="force strength")
     wait_for(lambda: loop.at_rest, timeout=30, what="the body to settle")
-    before = np.array(app._frame.positions, np.float64)
+    before = positions(loop)
     origin, direction = np.array([0.5, 0.5, 3.0]), np.array([0.0, 0.0, -1.0])
     idx = app.apply_ray(origin, direction, tool="push", hold=0.3)
     assert 1 < len(idx) < len(before) / 2
     time.sleep(0.15)
-    after = np.array(app._frame.positions, np.float64)
+    after = positions(loop)
     # The pushed particles move along the ray (-z), and further than the body as a whole.
     moved = (after - before)[idx].mean(axis=0)
     dent = moved - (after - before).mean(axis=0)

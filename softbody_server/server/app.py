@@ -303,6 +303,7 @@ class ViewerApp:
         self.stream = StreamStats()
         self.events: list[str] = []  # notifications shown (tests read it)
         self.last_pick: tuple | None = None  # (tool, indices, hit, ray direction)
+        self.drag_phases: list[str] = []
 
         self.server = viser.ViserServer(host=host, port=port, label="softbody", verbose=verbose)
         self.server.scene.set_up_direction("+y")
@@ -537,6 +538,8 @@ class ViewerApp:
             raise UserError(f"render mode {mode!r}: choose one of {', '.join(RENDER_MODES)}")
         with self._lock:
             self.render_mode = mode
+        if self.gui_mode.value != mode:
+            self.gui_mode.value = mode  # other browsers (and a server-side call) see it too
         self._update_outputs()
         self.loop.submit(lambda sim: None)  # wake the stream if the body was at rest
 
@@ -757,6 +760,7 @@ class ViewerApp:
 
     def _on_node_drag(self, event) -> None:
         """Drag on the body: push/pull along the view ray through the grab point while it lasts."""
+        self.drag_phases.append(event.phase)
         if event.phase == "end":
             self.release()
             return
@@ -909,7 +913,7 @@ class ViewerApp:
                     "/body/particles",
                     frame.positions[alive],
                     stress_colours(frame.particle_stress[alive]),
-                    point_size=max(topo.cell_size * 0.35, 0.004),
+                    point_size=max(topo.cell_size * 0.25, 0.004),
                     point_shape="circle",
                     precision="float32",
                 )
