@@ -49,7 +49,7 @@ varying vec3 v_position;
 void main() {
     v_normal = gl_NormalMatrix * gl_Normal;
     v_position = (gl_ModelViewMatrix * gl_Vertex).xyz;
-    gl_TexCoord[0] = gl_MultiTexCoord0;
+    gl_TexCoord[0] = gl_TextureMatrix[0] * gl_MultiTexCoord0;
     gl_Position = ftransform();
 }
 """
@@ -121,6 +121,8 @@ class Renderer:
         self.texture_name = "none"
         self.per_pixel = False
         self.point_size = 5.0
+        #: texture coordinates = undeformed positions × this (the server viewer's "Repeat")
+        self.texture_repeat = 1.0
         #: cube outlines cost as much as the faces on llvmpipe: drawn up to this many cells
         self.cube_outline_limit = 3000
         self._program: int | None = None
@@ -292,6 +294,10 @@ class Renderer:
         if textured:
             GL.glEnable(GL.GL_TEXTURE_3D)
             GL.glBindTexture(GL.GL_TEXTURE_3D, self.texture_id)
+            GL.glMatrixMode(GL.GL_TEXTURE)
+            GL.glLoadIdentity()
+            GL.glScaled(self.texture_repeat, self.texture_repeat, self.texture_repeat)
+            GL.glMatrixMode(GL.GL_MODELVIEW)
         program = self._shader() if self.per_pixel else None
         if program:
             GL.glUseProgram(program)

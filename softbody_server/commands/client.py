@@ -53,6 +53,13 @@ def register(sub) -> None:
         default="marble",
         help=f"volume texture: {', '.join(TEXTURES)} or a .npy file (key T cycles)",
     )
+    p.add_argument(
+        "--texture-repeat",
+        type=float,
+        default=1.0,
+        metavar="R",
+        help="texture repeats per metre, as the browser viewer's Repeat (default 1)",
+    )
     p.add_argument("--phong", action="store_true", help="per-pixel Phong shader (key P)")
     p.add_argument("--size", default="1024x768", metavar="WxH", help="window size in pixels")
     p.add_argument("--rate", type=float, default=60.0, help="frames per second wanted [Hz]")
@@ -105,6 +112,8 @@ def run(args) -> int:
         if not args.screenshot.parent.exists():
             raise UserError(f"--screenshot {args.screenshot}: folder does not exist")
         frames = frames or 30
+    if not 0 < args.texture_repeat <= 64:
+        raise UserError(f"--texture-repeat {args.texture_repeat:g}: must be in (0, 64]")
     if not 0 < args.rate <= 240:
         raise UserError(f"--rate {args.rate:g}: must be in (0, 240] Hz")
     if args.texture not in TEXTURES and not Path(args.texture).is_file():
@@ -149,6 +158,7 @@ def _run(args, address, token, width, height, frames) -> int:
         source.close()
         raise
     app.renderer.per_pixel = bool(args.phong)
+    app.renderer.texture_repeat = args.texture_repeat
     try:
         app.run(frames, screenshot=args.screenshot, fps=args.rate)
     finally:
