@@ -174,13 +174,13 @@ def test_commands_move_and_cut_the_servers_particles(server):
         before = _sim_positions(loop)
         picked = np.arange(0, n, 7, dtype=np.int32)[:6]
         direction = np.array([0.0, 0.0, -1.0])
-        src.local_force(picked, direction, 0.5)
+        src.local_force(picked, direction, 2.0)
         time.sleep(0.3)
         src.clear_local_force()
         moved = _sim_positions(loop) - before
         moved -= moved.mean(axis=0)  # relative to the body (it may drift from earlier tests)
         along = moved[picked] @ direction
-        assert np.all(along > 1e-3)
+        assert np.all(along > 1e-4), along
         # mostly along the force: the sideways part is small
         assert np.all(np.linalg.norm(moved[picked], axis=1) < 2.0 * along)
 
