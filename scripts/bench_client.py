@@ -228,6 +228,10 @@ def _press_and_watch(app, glfw) -> tuple[float | None, float | None]:
         if d > metres_per_pixel:
             t_pixel = now - t0
     app.on_key(app.window, glfw.KEY_F, 0, glfw.RELEASE, 0)
+    if not len(picked):
+        print(f"  press: nothing picked at {xy[i]} (particle {i})", file=sys.stderr)
+    elif t_first is None:
+        print(f"  press: {len(picked)} picked, no push seen within 2 s", file=sys.stderr)
     return t_first, t_pixel
 
 
