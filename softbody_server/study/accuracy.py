@@ -182,7 +182,7 @@ def _run_study(out: Path, *, quick: bool, progress: bool, log) -> dict:
                 for opt in _substep_options(case, integ, dt, plan.substeps):
                     jobs.append((case, integ, dt, opt, _work_units(case, integ, dt, opt)))
     ref_jobs = [c for c in plan.cases if c.name != "spring"]
-    ref_units = {c.name: _work_units(c, "rk4", finest, REFERENCE_FACTOR) for c in ref_jobs}
+    ref_units = {c.name: 1.25 * _work_units(c, "rk4", finest, REFERENCE_FACTOR) for c in ref_jobs}
     grid_units = {n: 2000.0 * n**3 for n in plan.grid}
     total = sum(j[4] for j in jobs) + sum(ref_units.values()) + sum(grid_units.values())
 
@@ -211,6 +211,15 @@ def _run_study(out: Path, *, quick: bool, progress: bool, log) -> dict:
             raise RuntimeError(f"the rk4 reference of {case.name} is unstable: {ref.failure}")
         references[case.name] = ref.samples
         case.extra["reference_final"] = ref.final
+        # how far the reference itself is from converged: the same rk4 at a 4x larger step
+        coarse = runner.run_case(
+            case,
+            "rk4",
+            finest,
+            REFERENCE_FACTOR // 4,
+            frame=lambda sim: reference.rk4_frame(sim, REFERENCE_FACTOR // 4),
+        )
+        case.extra["reference_floor"] = runner.position_error(coarse, ref.samples, case.size)
         bar.update(ref_units[case.name])
 
     rows = []
@@ -388,6 +397,12 @@ def plot_accuracy(path: Path, rows, *, plan: Plan) -> Path:
         ax.axvline(REAL_TIME, color="k", ls="--", lw=1)
         ax.text(REAL_TIME * 1.08, bottom * 2, "real time", rotation=90, fontsize=8)
         ax.axhline(ACCURATE, color="0.6", ls=":", lw=1)
+        case = next(c for c in plan.cases if c.name == name)
+        floor = case.extra.get("reference_floor")
+        if floor and floor > bottom:
+            ax.axhspan(bottom, floor, color="0.85", alpha=0.5, lw=0)
+            ax.text(1.02, floor, " reference\n uncertainty", transform=ax.get_yaxis_transform(),
+                    fontsize=7, va="top", color="0.4")  # fmt: skip
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_ylim(bottom, top)
@@ -497,6 +512,15 @@ def markdown(rows, grid_rows, *, plan: Plan, h_ref: float) -> str:
         f"h = {h_ref * 1e6:.3g} us (the finest tested step / {REFERENCE_FACTOR}) for the",
         "cantilever and the bunny. Cost: wall ms inside `Simulator.step` per simulated second",
         "(real time = 1000). Kernels run in float64, numba on one thread.",
+        "",
+        "Reference uncertainty (rk4 at 4× the reference step against the reference; errors",
+        "below it are not resolved): "
+        + ", ".join(
+            f"{c.name} {c.extra['reference_floor']:.2g}"
+            for c in plan.cases
+            if "reference_floor" in c.extra
+        )
+        + ".",
         "",
         "## Cheapest run within 1 % of the body size",
         "",

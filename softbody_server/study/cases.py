@@ -45,6 +45,13 @@ BUNNY_RESOLUTION = 5  # cells along the bunny's longest side (112 particles)
 BAR_LENGTH, BAR_SIDE, BAR_YOUNG, BAR_MASS = 1.0, 0.2, 2.0e5, 1.0
 
 
+def sample_times(start: float, stop: float, count: int) -> tuple[float, ...]:
+    """``count`` times [s] from ``start`` to ``stop`` on the 10 ms grid (every tested frame step
+    divides 10 ms, so every run samples exactly there)."""
+    t = np.unique(np.round(np.linspace(start, stop, count) / 0.01).astype(int)) * 0.01
+    return tuple(float(round(v, 6)) for v in t)
+
+
 @dataclass
 class Case:
     """One scene of the study: how to build it, for how long, and where it is compared."""
@@ -91,7 +98,7 @@ def spring_case(*, seconds: float = 1.0) -> Case:
         scene=scene,
         lattice=lattice,
         seconds=seconds,
-        sample_times=tuple(np.round(np.linspace(0.1, seconds, 10), 6)),
+        sample_times=sample_times(0.1, seconds, 10),
         size=rest,
         stretch=0.1 * rest,
         extra={"mass": mass, "stiffness": stiffness, "rest_length": rest, "period": period},
@@ -162,7 +169,7 @@ def cantilever_case(cells_across: int = 2, *, seconds: float = 2.0) -> Case:
         scene=scene,
         lattice=lattice,
         seconds=seconds,
-        sample_times=tuple(np.round(np.linspace(0.2, seconds, 10), 6)),
+        sample_times=sample_times(0.2, seconds, 10),
         size=BAR_LENGTH,
         extra={
             "cells_across": cells_across,
@@ -220,7 +227,7 @@ def bunny_case(material: str = "medium", *, seconds: float = 1.2) -> Case:
         scene=scene,
         lattice=lattice,
         seconds=seconds,
-        sample_times=tuple(np.round(np.linspace(0.2, seconds, 6), 6)),
+        sample_times=sample_times(0.2, seconds, 6),
         size=float(np.ptp(rest, axis=0).max()),
         material=material,
     )

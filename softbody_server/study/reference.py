@@ -20,34 +20,36 @@ from softbody_server.physics import kernels as kn
 
 @functools.cache
 def _rk4_loop(effects: kn.Effects, dtype_name: str):
+    """The compiled loop; ``args`` are the acceleration kernel's arguments between ``(X, V)``
+    and its output ``A`` (the model's topology tables, frozen mask, forces, coefficients)."""
     acc = kn.acceleration_kernel(effects, dtype_name, False)
     project_floor = kn.project_floor
 
     @njit(cache=True, nogil=True)
-    def loop(X, V, nbr, slot_rest, rest_tab, kscale_tab, frozen, fext, c, h, n,
-             floor_on, floor_y, mu, restitution, A1, A2, A3, A4, XT, VT, V2, V3):  # fmt: skip
+    def loop(X, V, args, frozen, h, n, floor_on, floor_y, mu, restitution,
+             A1, A2, A3, A4, XT, VT, V2, V3):  # fmt: skip
         P = X.shape[1]
         half = h / 2.0
         sixth = h / 6.0
         for _ in range(n):
-            acc(X, V, nbr, slot_rest, rest_tab, kscale_tab, frozen, fext, c, A1)
+            acc(X, V, *args, A1)
             for a in range(3):
                 for p in range(P):
                     XT[a, p] = X[a, p] + half * V[a, p]
                     VT[a, p] = V[a, p] + half * A1[a, p]
                     V2[a, p] = VT[a, p]
-            acc(XT, VT, nbr, slot_rest, rest_tab, kscale_tab, frozen, fext, c, A2)
+            acc(XT, VT, *args, A2)
             for a in range(3):
                 for p in range(P):
                     XT[a, p] = X[a, p] + half * V2[a, p]
                     VT[a, p] = V[a, p] + half * A2[a, p]
                     V3[a, p] = VT[a, p]
-            acc(XT, VT, nbr, slot_rest, rest_tab, kscale_tab, frozen, fext, c, A3)
+            acc(XT, VT, *args, A3)
             for a in range(3):
                 for p in range(P):
                     XT[a, p] = X[a, p] + h * V3[a, p]
                     VT[a, p] = V[a, p] + h * A3[a, p]
-            acc(XT, VT, nbr, slot_rest, rest_tab, kscale_tab, frozen, fext, c, A4)
+            acc(XT, VT, *args, A4)
             for a in range(3):
                 for p in range(P):
                     if frozen[p]:
@@ -59,6 +61,16 @@ def _rk4_loop(effects: kn.Effects, dtype_name: str):
                 project_floor(X, V, frozen, floor_y, mu, restitution)
 
     return loop
+
+
+def _accel_args(a, s) -> tuple:
+    """The acceleration kernel's arguments after ``(X, V)`` and before ``A``, exactly as
+    ``physics.integrators`` passes them (two generations of the kernel's signature)."""
+    m = a.model
+    if hasattr(m, "topology"):
+        return (*m.topology, m.frozen, s.f_ext, a.c, a.scratch)
+    return (m.slot_neighbour, m.slot_rest, m.slot_rest_table, m.slot_stiffness_table, m.frozen,
+            s.f_ext, a.c)  # fmt: skip
 
 
 def rk4_frame(sim, substeps: int) -> None:
@@ -76,8 +88,7 @@ def rk4_frame(sim, substeps: int) -> None:
     fl = a.floor
     loop = _rk4_loop(a.effects, m.dtype.name)
     h = sim.params.dt / substeps
-    loop(s.x, s.v, m.slot_neighbour, m.slot_rest, m.slot_rest_table, m.slot_stiffness_table,
-         m.frozen, s.f_ext, a.c, h, int(substeps), fl is not None,
+    loop(s.x, s.v, _accel_args(a, s), m.frozen, h, int(substeps), fl is not None,
          fl[0] if fl else 0.0, fl[1] if fl else 0.0, fl[2] if fl else 0.0, *work)  # fmt: skip
     np.copyto(s.x_prev, s.x)
     sim.time += sim.params.dt

@@ -308,6 +308,8 @@ def static_equilibrium(
         # does not lower the energy, the clamped, positive semi-definite one always does.
         for clamp in (False, True):
             k = stiffness_matrix(x, springs, rest_length, stiffness, clamp=clamp)[free][:, free]
+            # a tiny diagonal keeps zero-stiffness directions (a chain at rest, sideways) solvable
+            k = k + sp.eye(k.shape[0]) * (1e-12 * float(np.abs(k.diagonal()).max()))
             dx = spla.spsolve(k.tocsc(), r[free])
             step, accepted = 1.0, False
             for _ls in range(30):
