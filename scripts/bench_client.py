@@ -131,7 +131,14 @@ def _serve_child(ports, resolution: int) -> None:
         options.setdefault("resolution", resolution)
         return _zero_gravity_builder(source, **options)
 
-    loop = SimulationLoop(builder("cube"), log_every=0).start()
+    from softbody_server.commands.serve import warm_up
+
+    sim = builder("cube")
+    sim.set_local_force([0], np.array([0.0, 0.0, 1e-6]))  # compile the forced path too
+    sim.step()
+    sim.clear_local_force()
+    warm_up(sim)  # what `softbody serve` compiles before it starts (then rewinds)
+    loop = SimulationLoop(sim, log_every=0).start()
     endpoint = NativeEndpoint(loop, port=0, builder=builder, source="cube").start()
     ports.put(endpoint.port)
     while True:

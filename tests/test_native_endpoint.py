@@ -211,6 +211,8 @@ def test_subscribe_changes_outputs_and_reload_sends_a_new_topology(server):
         assert src.frame.mesh_vertices is None and src.frame.particle_stress is None
         src.subscribe(outputs=("positions", "mesh"), rate=30.0)
         assert src.wait_for(lambda s: s.frame.mesh_vertices is not None, 5)
+        src.reload(source="/etc/passwd")
+        assert src.wait_for(lambda s: any("not a bundled" in m for m in s.notices), 5)
         n = len(src.topology.alive)
         src.reload(resolution=3)
         assert src.wait_for(lambda s: len(s.topology.alive) != n, 30)

@@ -311,6 +311,12 @@ class NativeEndpoint:
         self._frame_cache = (frame.index, outputs, data)
         return data
 
+    def allowed_sources(self) -> set[str]:
+        """What a client's ``Reload`` may name: bundled meshes and scenes, the current body."""
+        from softbody_server.assets import bundled_meshes, bundled_scenes
+
+        return set(bundled_meshes()) | set(bundled_scenes()) | {self.source}
+
     def build(self, source: str | None, resolution: int | None):
         builder = self.builder
         if builder is None:
@@ -454,6 +460,12 @@ class _Session:
                 await self.notice("error", f"reload: resolution {msg.resolution} not in 1..512")
                 return
             endpoint = self.endpoint
+            if msg.source and msg.source not in endpoint.allowed_sources():
+                # a client must not make the server open arbitrary files
+                await self.notice(
+                    "error", f"reload: {msg.source[:60]!r} is not a bundled mesh or scene"
+                )
+                return
 
             def build(source=msg.source, resolution=msg.resolution):
                 return endpoint.build(source, resolution)

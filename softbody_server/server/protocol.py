@@ -236,9 +236,9 @@ class SetParams(Message):
 
 @dataclass
 class Reload(Message):
-    """Rebuild the body: ``source`` a bundled mesh name / mesh path / scene known to the server
-    (``None`` = the current one), ``resolution`` the lattice cells along the longest side
-    (``None`` = the builder's default)."""
+    """Rebuild the body: ``source`` a bundled mesh or scene name (``None`` = the current body;
+    the server refuses other names, so a client cannot make it open files), ``resolution`` the
+    lattice cells along the longest side (``None`` = the builder's default)."""
 
     type: ClassVar[str] = "reload"
     sender: ClassVar[str] = "client"
