@@ -65,6 +65,7 @@ def test_session_receives_welcome_topology_and_frames(server):
     try:
         assert src.welcome.protocol == p.PROTOCOL_VERSION
         assert src.welcome.params["gravity"] == [0.0, 0.0, 0.0]
+        assert {"checker", "marble", "wood"} <= set(src.welcome.textures)
         topo, frame = src.topology, src.frame
         n = loop.submit(lambda sim: sim.model.particle_count).result(5)
         assert topo.rest_positions.shape == (n, 3) and topo.alive.shape == (n,)

@@ -156,7 +156,7 @@ class NativeEndpoint:
         self.token = token or ""
         self.builder = builder
         self.source = str(source)
-        self.textures = dict(textures or {"checker": 64, "marble": 64, "wood": 64})
+        self.textures = dict(textures) if textures is not None else _texture_sides()
         self.max_clients = int(max_clients)
         self.hello_timeout = float(hello_timeout)
         self.stats = EndpointStats()
@@ -370,14 +370,18 @@ class _Session:
                 source=self.endpoint.source,
             )
         )
-        sender = asyncio.create_task(self._send_frames())
+        tasks = {asyncio.create_task(self._receive()), asyncio.create_task(self._send_frames())}
         try:
-            async for data in self.ws:
-                await self._command(data)
-                if sender.done():
-                    sender.result()  # re-raise what stopped it
+            done, _ = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
+            for task in done:
+                task.result()  # re-raise what ended the session (_Closing, closed, a bug)
         finally:
-            sender.cancel()
+            for task in tasks:
+                task.cancel()
+
+    async def _receive(self) -> None:
+        async for data in self.ws:
+            await self._command(data)
 
     async def send(self, message: p.Message) -> None:
         await self.ws.send(p.encode(message))
@@ -512,6 +516,19 @@ class _Session:
 
     def close(self) -> None:
         self.subscription.close()
+
+
+def _texture_sides() -> dict[str, int]:
+    """Bundled volume texture name -> side (texels), as the client can load the same ones."""
+    from softbody_server.assets import bundled_textures
+
+    out = {}
+    for name, path in bundled_textures().items():
+        try:
+            out[name] = int(np.load(path, mmap_mode="r").shape[0])
+        except (OSError, ValueError, IndexError):
+            continue
+    return out
 
 
 def _version() -> str:
