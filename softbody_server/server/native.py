@@ -405,7 +405,6 @@ class _Session:
                 await self.send(topology_message(frame.topology, rest))
                 self.sent_version = version
                 self.particle_count = len(frame.topology.alive)
-                self.spring_count = len(frame.topology.springs)
             data = self.endpoint.encoded_frame(frame, self.outputs)
             await self.ws.send(data)
             self.sent_index = frame.index
