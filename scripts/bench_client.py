@@ -131,13 +131,15 @@ def _serve_child(ports, resolution: int) -> None:
         options.setdefault("resolution", resolution)
         return _zero_gravity_builder(source, **options)
 
-    from softbody_server.commands.serve import warm_up
-
     sim = builder("cube")
-    sim.set_local_force([0], np.array([0.0, 0.0, 1e-6]))  # compile the forced path too
+    # compile what the loop will call, as `softbody serve` does, plus the forced path; rewind
+    sim.set_local_force([0], np.array([0.0, 0.0, 1e-6]))
     sim.step()
     sim.clear_local_force()
-    warm_up(sim)  # what `softbody serve` compiles before it starts (then rewinds)
+    sim.step()
+    sim.mesh_vertices()
+    sim.particle_stress()
+    sim.reset()
     loop = SimulationLoop(sim, log_every=0).start()
     endpoint = NativeEndpoint(loop, port=0, builder=builder, source="cube").start()
     ports.put(endpoint.port)
