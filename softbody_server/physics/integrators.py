@@ -1,8 +1,9 @@
-"""Integrators, one signature: ``step(sim_arrays, state_in, state_out, h)``.
+"""Integrators, one signature: ``step(arrays, state_in, state_out, h, n=1) -> swapped``.
 
-Each integrator advances ``state_in`` by one (sub)step ``h`` [s] into ``state_out`` (distinct
-buffers; the simulator swaps them). ``arrays`` is a :class:`StepArrays` bundle the simulator
-refreshes whenever the model, parameters or effects change.
+Each integrator advances ``state_in`` by ``n`` (sub)steps of ``h`` [s], ping-ponging between the
+two buffers; it returns True when the result is in ``state_out`` (n odd), False when it is back
+in ``state_in``. ``arrays`` is a :class:`StepArrays` bundle the simulator refreshes whenever the
+model, parameters or effects change. The fused kernels run all ``n`` substeps in one call.
 
 - ``semi-implicit-euler``: v+ = v + h a(x, v), x+ = x + h v+ (the thesis's "Euler"); fused kernel.
 - ``verlet``: x+ = (2 - f) x - (1 - f) x- + h² a (the thesis's form, friction fraction f); fused.
@@ -24,7 +25,7 @@ from softbody_server.physics.state import State
 INTEGRATORS = ("semi-implicit-euler", "verlet", "rk4", "implicit-euler")
 EXPLICIT = ("semi-implicit-euler", "verlet", "rk4")
 
-SERIAL_BELOW = 4096  # particles: below this a serial kernel beats the parallel launch overhead
+SERIAL_BELOW = 400  # particles: below this a serial kernel beats the parallel launch (measured)
 
 
 @dataclass
@@ -44,18 +45,20 @@ class StepArrays:
     work: dict = field(default_factory=dict)
 
 
-def step_semi_implicit_euler(a: StepArrays, s: State, o: State, h: float) -> None:
+def _fused(scheme: str, a: StepArrays, s: State, o: State, h: float, n: int) -> bool:
     a.c[kn.C_H] = h
-    ker = kn.explicit_step_kernel("euler", a.effects, a.model.dtype.name, a.parallel)
+    ker = kn.explicit_step_kernel(scheme, a.effects, a.model.dtype.name, a.parallel)
     m = a.model
-    ker(s.x, s.v, s.x_prev, *m.topology, m.frozen, s.f_ext, a.c, a.scratch, o.x, o.v, o.x_prev)
+    ker(s.x, s.v, s.x_prev, *m.topology, m.frozen, s.f_ext, a.c, a.scratch, o.x, o.v, o.x_prev, n)
+    return n % 2 == 1
 
 
-def step_verlet(a: StepArrays, s: State, o: State, h: float) -> None:
-    a.c[kn.C_H] = h
-    ker = kn.explicit_step_kernel("verlet", a.effects, a.model.dtype.name, a.parallel)
-    m = a.model
-    ker(s.x, s.v, s.x_prev, *m.topology, m.frozen, s.f_ext, a.c, a.scratch, o.x, o.v, o.x_prev)
+def step_semi_implicit_euler(a: StepArrays, s: State, o: State, h: float, n: int = 1) -> bool:
+    return _fused("euler", a, s, o, h, n)
+
+
+def step_verlet(a: StepArrays, s: State, o: State, h: float, n: int = 1) -> bool:
+    return _fused("verlet", a, s, o, h, n)
 
 
 def _accel(a: StepArrays, x, v, f_ext, out) -> None:
@@ -73,7 +76,24 @@ def _post(a: StepArrays, o: State) -> None:
     np.copyto(o.x_prev, o.x)
 
 
-def step_rk4(a: StepArrays, s: State, o: State, h: float) -> None:
+def _repeat(one):
+    """``n`` substeps of a one-step integrator, ping-ponging the buffers."""
+
+    def step(a: StepArrays, s: State, o: State, h: float, n: int = 1) -> bool:
+        for i in range(n):
+            if i % 2 == 0:
+                one(a, s, o, h)
+            else:
+                one(a, o, s, h)
+        return n % 2 == 1
+
+    step.__doc__ = one.__doc__
+    step.__name__ = one.__name__
+    return step
+
+
+def _rk4_one(a: StepArrays, s: State, o: State, h: float) -> None:
+    """Classical RK4 on (x, v)."""
     w = a.work
     if "k" not in w or w["k"][0].shape != s.x.shape or w["k"][0].dtype != s.x.dtype:
         w["k"] = [np.empty_like(s.x) for _ in range(6)]
@@ -110,14 +130,17 @@ def step_rk4(a: StepArrays, s: State, o: State, h: float) -> None:
     _post(a, o)
 
 
-def step_implicit_euler(a: StepArrays, s: State, o: State, h: float) -> None:
+def _implicit_one(a: StepArrays, s: State, o: State, h: float) -> None:
+    """Backward Euler, one Newton step by filtered PCG."""
     m = a.model
     w = a.work
     P = s.x.shape[1]
-    if "be" not in w or w["be"][0].shape[1] != P:
+    K = m.slot_neighbour.shape[0]
+    if "be" not in w or w["be"][0].shape[1] != P or w["be_k"] != K:
         w["be"] = [np.zeros((3, P)) for _ in range(10)]
         w["be_vn"] = np.zeros(P)
         w["be_acc"] = np.empty_like(s.x)
+        w["be_k"] = K
     x64, v64, f64, dv, D, R, Z, Pd, AP, free = w["be"]
     acc = w["be_acc"]
     if acc.dtype != s.x.dtype:
@@ -135,7 +158,8 @@ def step_implicit_euler(a: StepArrays, s: State, o: State, h: float) -> None:
     )  # fmt: skip
     drag = float(a.c[kn.C_DRAG]) if a.effects.drag else 0.0
     b = float(a.c[kn.C_B]) if a.effects.damping else 0.0
-    a.last_iterations = kn.be_solve(
+    solve = kn.be_solver(a.parallel)
+    a.last_iterations = solve(
         x64, v64, f64, m.slot_neighbour, m.slot_rest.astype(np.float64),
         m.slot_rest_table.astype(np.float64), m.slot_stiffness_table.astype(np.float64),
         not m.uniform, free, float(a.c[kn.C_K]), b, mass, float(h), drag,
@@ -148,6 +172,9 @@ def step_implicit_euler(a: StepArrays, s: State, o: State, h: float) -> None:
     o.x[...] = x64 + h * v64
     _post(a, o)
 
+
+step_rk4 = _repeat(_rk4_one)
+step_implicit_euler = _repeat(_implicit_one)
 
 STEPPERS = {
     "semi-implicit-euler": step_semi_implicit_euler,

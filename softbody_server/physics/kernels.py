@@ -146,137 +146,145 @@ def explicit_step_kernel(scheme: str, effects: Effects, dtype_name: str, paralle
     VERLET = scheme == "verlet"
     ZERO, ONE, TWO, TINY = _consts(dtype_name)
     BL = BLOCK
+    PAR = parallel
 
     acc = _spring_accumulator(DAMP, TABLE, dtype_name)
 
-    @njit(parallel=parallel, fastmath=True, cache=True, nogil=True, error_model="numpy")
+    @njit(parallel=PAR, fastmath=True, cache=True, nogil=True, error_model="numpy")
     def kernel(
-        X, V, Xp, nbr, off, mode, bits, slot_rest, rest_tab, kscale_tab, frozen, fext, c, scratch,
-        Xo, Vo, Xpo,
+        XA, VA, XpA, nbr, off, mode, bits, slot_rest, rest_tab, kscale_tab, frozen, fext, c,
+        scratch, XB, VB, XpB, nsub,
     ):  # fmt: skip
-        P = X.shape[1]
+        _par = PAR  # referenced so that the closure (numba's cache key) differs per variant
+        P = XA.shape[1]
         k = c[C_K]
         b = c[C_B]
         inv_m = c[C_INV_M]
         h = c[C_H]
         nblk = (P + BL - 1) // BL
-        for blk in prange(nblk):
-            s = blk * BL
-            n = min(BL, P - s)
-            f = scratch[blk]
-            acc(X, V, nbr, off, mode, bits, slot_rest, rest_tab, kscale_tab, k, b, blk, s, n, f)
-            for i in range(n):
-                p = np.uintp(s + i)
-                if FROZEN:
-                    if frozen[p]:
-                        for a in range(3):
-                            Xo[a, p] = X[a, p]
-                            Vo[a, p] = ZERO
-                            if VERLET:
-                                Xpo[a, p] = X[a, p]
-                        continue
-                fx = f[0, i]
-                fy = f[1, i]
-                fz = f[2, i]
-                if LF:
-                    fx += fext[0, p]
-                    fy += fext[1, p]
-                    fz += fext[2, p]
-                if GF:
-                    fx += c[C_FX]
-                    fy += c[C_FY]
-                    fz += c[C_FZ]
-                ax = fx * inv_m
-                ay = fy * inv_m
-                az = fz * inv_m
-                if GRAV:
-                    ax += c[C_GX]
-                    ay += c[C_GY]
-                    az += c[C_GZ]
-                x0 = X[0, p]
-                y0 = X[1, p]
-                z0 = X[2, p]
-                if VERLET:
-                    # thesis form: x+ = (2 - f) x - (1 - f) x- + a h^2
-                    if DRAG:
-                        dr = c[C_DRAG] * inv_m
-                        ax -= dr * V[0, p]
-                        ay -= dr * V[1, p]
-                        az -= dr * V[2, p]
-                    keep = ONE - c[C_VERLET_F]
-                    h2 = h * h
-                    x = x0 + keep * (x0 - Xp[0, p]) + ax * h2
-                    y = y0 + keep * (y0 - Xp[1, p]) + ay * h2
-                    z = z0 + keep * (z0 - Xp[2, p]) + az * h2
-                    vx = (x - x0) / h
-                    vy = (y - y0) / h
-                    vz = (z - z0) / h
-                else:
-                    vx = V[0, p] + h * ax
-                    vy = V[1, p] + h * ay
-                    vz = V[2, p] + h * az
-                    if DRAG:
-                        # implicit in the drag term: unconditionally stable
-                        dfac = ONE / (ONE + c[C_DRAG] * inv_m * h)
-                        vx *= dfac
-                        vy *= dfac
-                        vz *= dfac
-                if CLAMP:
-                    vmax = c[C_VMAX]
-                    sp2 = vx * vx + vy * vy + vz * vz
-                    if sp2 > vmax * vmax:
-                        sc = vmax / np.sqrt(sp2)
-                        vx *= sc
-                        vy *= sc
-                        vz *= sc
-                        if VERLET:
-                            x = x0 + vx * h
-                            y = y0 + vy * h
-                            z = z0 + vz * h
-                if not VERLET:
-                    x = x0 + h * vx
-                    y = y0 + h * vy
-                    z = z0 + h * vz
-                if VERLET:
-                    xpx = x0
-                    xpy = y0
-                    xpz = z0
-                if FLOOR:
-                    fy0 = c[C_FLOOR_Y]
-                    if y < fy0:
-                        y = fy0
-                        vn = vy
-                        if vn < ZERO:
-                            e = c[C_FLOOR_E]
-                            vy = -e * vn
-                            # Coulomb: the tangential speed drops by mu * normal impulse / m
-                            vt = np.sqrt(vx * vx + vz * vz)
-                            dvt = c[C_FLOOR_MU] * (ONE + e) * (-vn)
-                            if vt > dvt:
-                                sc = (vt - dvt) / vt
-                            else:
-                                sc = ZERO
+        for it in range(nsub):
+            # double buffering: even substeps read A and write B, odd ones the reverse
+            if it % 2 == 0:
+                X, V, Xp, Xo, Vo, Xpo = XA, VA, XpA, XB, VB, XpB
+            else:
+                X, V, Xp, Xo, Vo, Xpo = XB, VB, XpB, XA, VA, XpA
+            for blk in prange(nblk):
+                s = blk * BL
+                n = min(BL, P - s)
+                f = scratch[blk]
+                acc(X, V, nbr, off, mode, bits, slot_rest, rest_tab, kscale_tab, k, b, blk, s, n, f)
+                for i in range(n):
+                    p = np.uintp(s + i)
+                    if FROZEN:
+                        if frozen[p]:
+                            for a in range(3):
+                                Xo[a, p] = X[a, p]
+                                Vo[a, p] = ZERO
+                                if VERLET:
+                                    Xpo[a, p] = X[a, p]
+                            continue
+                    fx = f[0, i]
+                    fy = f[1, i]
+                    fz = f[2, i]
+                    if LF:
+                        fx += fext[0, p]
+                        fy += fext[1, p]
+                        fz += fext[2, p]
+                    if GF:
+                        fx += c[C_FX]
+                        fy += c[C_FY]
+                        fz += c[C_FZ]
+                    ax = fx * inv_m
+                    ay = fy * inv_m
+                    az = fz * inv_m
+                    if GRAV:
+                        ax += c[C_GX]
+                        ay += c[C_GY]
+                        az += c[C_GZ]
+                    x0 = X[0, p]
+                    y0 = X[1, p]
+                    z0 = X[2, p]
+                    if VERLET:
+                        # thesis form: x+ = (2 - f) x - (1 - f) x- + a h^2
+                        if DRAG:
+                            dr = c[C_DRAG] * inv_m
+                            ax -= dr * V[0, p]
+                            ay -= dr * V[1, p]
+                            az -= dr * V[2, p]
+                        keep = ONE - c[C_VERLET_F]
+                        h2 = h * h
+                        x = x0 + keep * (x0 - Xp[0, p]) + ax * h2
+                        y = y0 + keep * (y0 - Xp[1, p]) + ay * h2
+                        z = z0 + keep * (z0 - Xp[2, p]) + az * h2
+                        vx = (x - x0) / h
+                        vy = (y - y0) / h
+                        vz = (z - z0) / h
+                    else:
+                        vx = V[0, p] + h * ax
+                        vy = V[1, p] + h * ay
+                        vz = V[2, p] + h * az
+                        if DRAG:
+                            # implicit in the drag term: unconditionally stable
+                            dfac = ONE / (ONE + c[C_DRAG] * inv_m * h)
+                            vx *= dfac
+                            vy *= dfac
+                            vz *= dfac
+                    if CLAMP:
+                        vmax = c[C_VMAX]
+                        sp2 = vx * vx + vy * vy + vz * vz
+                        if sp2 > vmax * vmax:
+                            sc = vmax / np.sqrt(sp2)
                             vx *= sc
+                            vy *= sc
                             vz *= sc
-                            x = x0 + h * vx
-                            z = z0 + h * vz
-                        elif vy < ZERO:
-                            vy = ZERO
-                        if VERLET:
-                            # encode the post-contact velocity in the previous position
-                            xpx = x - vx * h
-                            xpy = y - vy * h
-                            xpz = z - vz * h
-                Xo[0, p] = x
-                Xo[1, p] = y
-                Xo[2, p] = z
-                Vo[0, p] = vx
-                Vo[1, p] = vy
-                Vo[2, p] = vz
-                if VERLET:
-                    Xpo[0, p] = xpx
-                    Xpo[1, p] = xpy
-                    Xpo[2, p] = xpz
+                            if VERLET:
+                                x = x0 + vx * h
+                                y = y0 + vy * h
+                                z = z0 + vz * h
+                    if not VERLET:
+                        x = x0 + h * vx
+                        y = y0 + h * vy
+                        z = z0 + h * vz
+                    if VERLET:
+                        xpx = x0
+                        xpy = y0
+                        xpz = z0
+                    if FLOOR:
+                        fy0 = c[C_FLOOR_Y]
+                        if y < fy0:
+                            y = fy0
+                            vn = vy
+                            if vn < ZERO:
+                                e = c[C_FLOOR_E]
+                                vy = -e * vn
+                                # Coulomb: the tangential speed drops by mu * normal impulse / m
+                                vt = np.sqrt(vx * vx + vz * vz)
+                                dvt = c[C_FLOOR_MU] * (ONE + e) * (-vn)
+                                if vt > dvt:
+                                    sc = (vt - dvt) / vt
+                                else:
+                                    sc = ZERO
+                                vx *= sc
+                                vz *= sc
+                                x = x0 + h * vx
+                                z = z0 + h * vz
+                            elif vy < ZERO:
+                                vy = ZERO
+                            if VERLET:
+                                # encode the post-contact velocity in the previous position
+                                xpx = x - vx * h
+                                xpy = y - vy * h
+                                xpz = z - vz * h
+                    Xo[0, p] = x
+                    Xo[1, p] = y
+                    Xo[2, p] = z
+                    Vo[0, p] = vx
+                    Vo[1, p] = vy
+                    Vo[2, p] = vz
+                    if VERLET:
+                        Xpo[0, p] = xpx
+                        Xpo[1, p] = xpy
+                        Xpo[2, p] = xpz
 
     return kernel
 
@@ -291,13 +299,15 @@ def acceleration_kernel(effects: Effects, dtype_name: str, parallel: bool):
     DAMP, GRAV, GF, LF, _FLOOR, FROZEN, DRAG, _CLAMP, TABLE = effects
     ZERO, ONE, TWO, TINY = _consts(dtype_name)
     BL = BLOCK
+    PAR = parallel
 
     acc = _spring_accumulator(DAMP, TABLE, dtype_name)
 
-    @njit(parallel=parallel, fastmath=True, cache=True, nogil=True, error_model="numpy")
+    @njit(parallel=PAR, fastmath=True, cache=True, nogil=True, error_model="numpy")
     def kernel(
         X, V, nbr, off, mode, bits, slot_rest, rest_tab, kscale_tab, frozen, fext, c, scratch, A
     ):
+        _par = PAR  # referenced so that the closure (numba's cache key) differs per variant
         P = X.shape[1]
         k = c[C_K]
         b = c[C_B]
@@ -426,105 +436,6 @@ def spring_lengths(X, springs, out):
 # Frozen particles are constrained (dv = 0) by filtering the residual.
 
 
-@njit(parallel=True, fastmath=True, cache=True, nogil=True)
-def _be_apply(X, nbr, slot_rest, rest_tab, kscale_tab, use_table, free, k, b, m, h, drag, Y, out):
-    """``out = S A Y`` with ``S`` the constraint filter ``free (3, P)`` (1 free, 0 constrained)."""
-    P = X.shape[1]
-    K = nbr.shape[0]
-    for p in prange(P):
-        ox = (m + h * drag) * Y[0, p]
-        oy = (m + h * drag) * Y[1, p]
-        oz = (m + h * drag) * Y[2, p]
-        for kk in range(K):
-            j = nbr[kk, p]
-            if j == p:
-                continue
-            dx = X[0, j] - X[0, p]
-            dy = X[1, j] - X[1, p]
-            dz = X[2, j] - X[2, p]
-            l = np.sqrt(dx * dx + dy * dy + dz * dz)
-            if l <= 0.0:
-                continue
-            ux = dx / l
-            uy = dy / l
-            uz = dz / l
-            if use_table:
-                ks = k * kscale_tab[kk, p]
-                L = rest_tab[kk, p]
-            else:
-                ks = k
-                L = slot_rest[kk]
-            alpha = max(0.0, 1.0 - L / l)
-            wx = Y[0, p] - Y[0, j]
-            wy = Y[1, p] - Y[1, j]
-            wz = Y[2, p] - Y[2, j]
-            uw = ux * wx + uy * wy + uz * wz
-            c_axis = h * b + h * h * ks * (1.0 - alpha)
-            c_iso = h * h * ks * alpha
-            ox += c_axis * uw * ux + c_iso * wx
-            oy += c_axis * uw * uy + c_iso * wy
-            oz += c_axis * uw * uz + c_iso * wz
-        out[0, p] = ox * free[0, p]
-        out[1, p] = oy * free[1, p]
-        out[2, p] = oz * free[2, p]
-
-
-@njit(parallel=True, fastmath=True, cache=True, nogil=True)
-def _be_diag_rhs(
-    X, V, F, nbr, slot_rest, rest_tab, kscale_tab, use_table, free, k, b, m, h, drag, D, R
-):
-    """Jacobi diagonal ``D`` and right-hand side ``R = h (f + h (df/dx) v)``; ``F`` = forces [N]."""
-    P = X.shape[1]
-    K = nbr.shape[0]
-    for p in prange(P):
-        dxx = m + h * drag
-        dyy = m + h * drag
-        dzz = m + h * drag
-        kvx = 0.0
-        kvy = 0.0
-        kvz = 0.0
-        for kk in range(K):
-            j = nbr[kk, p]
-            if j == p:
-                continue
-            dx = X[0, j] - X[0, p]
-            dy = X[1, j] - X[1, p]
-            dz = X[2, j] - X[2, p]
-            l = np.sqrt(dx * dx + dy * dy + dz * dz)
-            if l <= 0.0:
-                continue
-            ux = dx / l
-            uy = dy / l
-            uz = dz / l
-            if use_table:
-                ks = k * kscale_tab[kk, p]
-                L = rest_tab[kk, p]
-            else:
-                ks = k
-                L = slot_rest[kk]
-            alpha = max(0.0, 1.0 - L / l)
-            c_axis = h * b + h * h * ks * (1.0 - alpha)
-            c_iso = h * h * ks * alpha
-            dxx += c_axis * ux * ux + c_iso
-            dyy += c_axis * uy * uy + c_iso
-            dzz += c_axis * uz * uz + c_iso
-            # stiffness part only (the damping term is in f already): K (v_i - v_j)
-            wx = V[0, p] - V[0, j]
-            wy = V[1, p] - V[1, j]
-            wz = V[2, p] - V[2, j]
-            uw = ux * wx + uy * wy + uz * wz
-            ka = ks * (1.0 - alpha)
-            kvx += ka * uw * ux + ks * alpha * wx
-            kvy += ka * uw * uy + ks * alpha * wy
-            kvz += ka * uw * uz + ks * alpha * wz
-        D[0, p] = dxx
-        D[1, p] = dyy
-        D[2, p] = dzz
-        R[0, p] = h * (F[0, p] - h * kvx)
-        R[1, p] = h * (F[1, p] - h * kvy)
-        R[2, p] = h * (F[2, p] - h * kvz)
-
-
 @njit(cache=True, nogil=True)
 def be_constraints(X, V, A, frozen, h, floor_on, floor_y, free, DV, contact_vn):
     """Constraint filter and prescribed ``DV`` for the implicit step.
@@ -566,103 +477,158 @@ def be_friction(V, contact_vn, mu):
             V[2, p] *= sc
 
 
-@njit(parallel=True, cache=True, nogil=True)
-def _dot(a, b):
-    P = a.shape[1]
-    s = 0.0
-    for p in prange(P):
-        s += a[0, p] * b[0, p] + a[1, p] * b[1, p] + a[2, p] * b[2, p]
-    return s
+@functools.cache
+def be_solver(parallel: bool):
+    """The backward-Euler PCG solve, one compiled function (serial or parallel loops inline).
 
-
-@njit(parallel=True, cache=True, nogil=True)
-def _axpy_pair(alpha, Pd, AP, Xs, R):
-    """x += alpha p; r -= alpha A p."""
-    n = Pd.shape[1]
-    for p in prange(n):
-        for a in range(3):
-            Xs[a, p] += alpha * Pd[a, p]
-            R[a, p] -= alpha * AP[a, p]
-
-
-@njit(parallel=True, cache=True, nogil=True)
-def _precond(R, D, Z):
-    n = R.shape[1]
-    for p in prange(n):
-        for a in range(3):
-            Z[a, p] = R[a, p] / D[a, p]
-
-
-@njit(parallel=True, cache=True, nogil=True)
-def _update_dir(beta, Z, Pd):
-    n = Z.shape[1]
-    for p in prange(n):
-        for a in range(3):
-            Pd[a, p] = Z[a, p] + beta * Pd[a, p]
-
-
-@njit(cache=True, nogil=True)
-def be_solve(
-    X,
-    V,
-    F,
-    nbr,
-    slot_rest,
-    rest_tab,
-    kscale_tab,
-    use_table,
-    free,
-    k,
-    b,
-    m,
-    h,
-    drag,
-    rtol,
-    max_iter,
-    DV,
-    D,
-    R,
-    Z,
-    Pd,
-    AP,
-):
-    """Solve the backward-Euler system for ``DV (3, P)`` (initial guess in, solution out).
-
-    Baraff-Witkin filtered PCG: ``free (3, P) float64`` is 1 for a free degree of freedom and 0
-    for a constrained one, whose value stays at its initial ``DV`` (pins: 0; floor contact:
-    -v_y). Returns the number of iterations. Converged when ``|r|_M^-1 <= rtol |r0|_M^-1``.
+    ``solve(X, V, F, nbr, slot_rest, rest_tab, kscale_tab, use_table, free, k, b, m, h, drag,
+    rtol, max_iter, DV, D, R, Z, Pd, AP) -> iterations``, all float64:
+    ``X, V (3, P)`` [m, m/s]; ``F (3, P)`` forces at (x, v) [N]; ``free (3, P)`` the filter
+    (1 free, 0 constrained: that entry of ``DV`` keeps its initial value); ``DV (3, P)`` initial
+    guess in, velocity change [m/s] out; ``D, R, Z, Pd, AP (3, P)`` work. The matrix is never
+    stored: each product re-evaluates the spring axes from ``X`` (no (K, P) tables).
+    Converged when ``r.z <= rtol^2 r0.z`` (preconditioned residual norm).
     """
-    _be_diag_rhs(
-        X, V, F, nbr, slot_rest, rest_tab, kscale_tab, use_table, free, k, b, m, h, drag, D, R
-    )
-    _be_apply(X, nbr, slot_rest, rest_tab, kscale_tab, use_table, free, k, b, m, h, drag, DV, AP)
-    # r = b - A x0 (filtered)
-    n = R.shape[1]
-    for p in range(n):
-        for a in range(3):
-            R[a, p] = (R[a, p] - AP[a, p]) * free[a, p]
-    _precond(R, D, Z)
-    for p in range(n):
-        for a in range(3):
-            Pd[a, p] = Z[a, p]
-    rz = _dot(R, Z)
-    rz0 = rz
-    it = 0
-    while it < max_iter and rz > rtol * rtol * rz0 and rz > 1e-300:
-        _be_apply(
-            X, nbr, slot_rest, rest_tab, kscale_tab, use_table, free, k, b, m, h, drag, Pd, AP
-        )
-        pap = _dot(Pd, AP)
-        if pap <= 0.0:
-            break
-        alpha = rz / pap
-        _axpy_pair(alpha, Pd, AP, DV, R)
-        _precond(R, D, Z)
-        rz_new = _dot(R, Z)
-        _update_dir(rz_new / rz, Z, Pd)
-        rz = rz_new
-        it += 1
-    return it
+    PAR = parallel
+
+    @njit(parallel=PAR, fastmath=True, cache=True, nogil=True, error_model="numpy")
+    def solve(X, V, F, nbr, slot_rest, rest_tab, kscale_tab, use_table, free, k, b, m, h, drag,
+              rtol, max_iter, DV, D, R, Z, Pd, AP):  # fmt: skip
+        _par = PAR  # referenced so that the closure (numba's cache key) differs per variant
+        P = X.shape[1]
+        K = nbr.shape[0]
+        md = m + h * drag
+        # 1. per spring end, (h B + h^2 K) = ca u u^T + ci I: the Jacobi diagonal D and the
+        #    right-hand side R = h (f - h K v)
+        for p in prange(P):
+            dxx = md
+            dyy = md
+            dzz = md
+            kvx = 0.0
+            kvy = 0.0
+            kvz = 0.0
+            for kk in range(K):
+                j = nbr[kk, p]
+                if j == p:
+                    continue
+                dx = X[0, j] - X[0, p]
+                dy = X[1, j] - X[1, p]
+                dz = X[2, j] - X[2, p]
+                l = np.sqrt(dx * dx + dy * dy + dz * dz)
+                if l <= 0.0:
+                    continue
+                ux = dx / l
+                uy = dy / l
+                uz = dz / l
+                if use_table:
+                    ks = k * kscale_tab[kk, p]
+                    L = rest_tab[kk, p]
+                else:
+                    ks = k
+                    L = slot_rest[kk]
+                alpha = max(0.0, 1.0 - L / l)
+                ca = h * b + h * h * ks * (1.0 - alpha)
+                ci = h * h * ks * alpha
+                dxx += ca * ux * ux + ci
+                dyy += ca * uy * uy + ci
+                dzz += ca * uz * uz + ci
+                wx = V[0, p] - V[0, j]
+                wy = V[1, p] - V[1, j]
+                wz = V[2, p] - V[2, j]
+                uw = ux * wx + uy * wy + uz * wz
+                ka = ks * (1.0 - alpha)
+                kvx += ka * uw * ux + ks * alpha * wx
+                kvy += ka * uw * uy + ks * alpha * wy
+                kvz += ka * uw * uz + ks * alpha * wz
+            D[0, p] = dxx
+            D[1, p] = dyy
+            D[2, p] = dzz
+            R[0, p] = h * (F[0, p] - h * kvx)
+            R[1, p] = h * (F[1, p] - h * kvy)
+            R[2, p] = h * (F[2, p] - h * kvz)
+        it = 0
+        rz0 = 0.0
+        rz = 0.0
+        # 2. filtered PCG; iteration -1 computes r0 = S (b - A dv0)
+        while True:
+            Y = DV if it == 0 and rz0 == 0.0 else Pd
+            for p in prange(P):
+                ox = md * Y[0, p]
+                oy = md * Y[1, p]
+                oz = md * Y[2, p]
+                for kk in range(K):
+                    j = nbr[kk, p]
+                    if j == p:
+                        continue
+                    dx = X[0, j] - X[0, p]
+                    dy = X[1, j] - X[1, p]
+                    dz = X[2, j] - X[2, p]
+                    l2 = dx * dx + dy * dy + dz * dz
+                    if l2 <= 0.0:
+                        continue
+                    inv_l = 1.0 / np.sqrt(l2)
+                    ux = dx * inv_l
+                    uy = dy * inv_l
+                    uz = dz * inv_l
+                    if use_table:
+                        ks = k * kscale_tab[kk, p]
+                        L = rest_tab[kk, p]
+                    else:
+                        ks = k
+                        L = slot_rest[kk]
+                    alpha = max(0.0, 1.0 - L * inv_l)
+                    wx = Y[0, p] - Y[0, j]
+                    wy = Y[1, p] - Y[1, j]
+                    wz = Y[2, p] - Y[2, j]
+                    cu = (h * b + h * h * ks * (1.0 - alpha)) * (ux * wx + uy * wy + uz * wz)
+                    ci = h * h * ks * alpha
+                    ox += cu * ux + ci * wx
+                    oy += cu * uy + ci * wy
+                    oz += cu * uz + ci * wz
+                AP[0, p] = ox * free[0, p]
+                AP[1, p] = oy * free[1, p]
+                AP[2, p] = oz * free[2, p]
+            if it == 0 and rz0 == 0.0:
+                acc = 0.0
+                for p in prange(P):
+                    for a in range(3):
+                        r = (R[a, p] - AP[a, p]) * free[a, p]
+                        R[a, p] = r
+                        z = r / D[a, p]
+                        Z[a, p] = z
+                        Pd[a, p] = z
+                        acc += r * z
+                rz = acc
+                rz0 = max(acc, 1e-300)
+                if rz <= 1e-300:
+                    break
+                continue
+            pap = 0.0
+            for p in prange(P):
+                pap += Pd[0, p] * AP[0, p] + Pd[1, p] * AP[1, p] + Pd[2, p] * AP[2, p]
+            if pap <= 0.0:
+                break
+            alpha = rz / pap
+            acc = 0.0
+            for p in prange(P):
+                for a in range(3):
+                    DV[a, p] += alpha * Pd[a, p]
+                    r = R[a, p] - alpha * AP[a, p]
+                    R[a, p] = r
+                    z = r / D[a, p]
+                    Z[a, p] = z
+                    acc += r * z
+            it += 1
+            if acc <= rtol * rtol * rz0 or it >= max_iter:
+                break
+            beta = acc / rz
+            rz = acc
+            for p in prange(P):
+                for a in range(3):
+                    Pd[a, p] = Z[a, p] + beta * Pd[a, p]
+        return it
+
+    return solve
 
 
 def numba_threads() -> int:

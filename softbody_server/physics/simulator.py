@@ -17,8 +17,9 @@ from typing import Any
 import numpy as np
 
 from softbody_server.errors import UserError
+from softbody_server.physics import integrators as _integrators
 from softbody_server.physics import kernels as kn
-from softbody_server.physics.integrators import INTEGRATORS, SERIAL_BELOW, STEPPERS, StepArrays
+from softbody_server.physics.integrators import INTEGRATORS, STEPPERS, StepArrays
 from softbody_server.physics.model import Model, springs_from_grid
 from softbody_server.physics.state import State
 
@@ -389,7 +390,7 @@ class Simulator:
             effects=self._effects(),
             c=c,
             scratch=scratch,
-            parallel=P >= SERIAL_BELOW,
+            parallel=P >= _integrators.SERIAL_BELOW,
             floor=(fl.height, fl.friction, fl.restitution) if fl is not None else None,
             vmax=p.velocity_clamp,
             implicit_rtol=p.implicit_tolerance,
@@ -466,8 +467,7 @@ class Simulator:
         a = self._arrays
         for _ in range(int(n)):
             self._update_scripted()
-            for _ in range(sub):
-                stepper(a, self.state, self._spare, h)
+            if stepper(a, self.state, self._spare, h, sub):
                 self.state, self._spare = self._spare, self.state
             stats.steps += sub
             cause = self._check()
@@ -501,8 +501,8 @@ class Simulator:
         watchdog or the clock; for benchmarks. ``step`` is the safe entry point."""
         if h is None:
             h = self.params.dt / self.substep_count()
-        STEPPERS[self.params.integrator](self._arrays, self.state, self._spare, float(h))
-        self.state, self._spare = self._spare, self.state
+        if STEPPERS[self.params.integrator](self._arrays, self.state, self._spare, float(h), 1):
+            self.state, self._spare = self._spare, self.state
 
     def _check(self) -> str | None:
         s = self.state
