@@ -33,22 +33,30 @@ def _median_ms(samples: list[float]) -> float:
     return 1e3 * statistics.median(samples)
 
 
-def _frame_times(app, frames: int, *, change=None) -> list[float]:
-    """Wall time of full frames (step + swap); ``change(app)`` runs before each (new data)."""
+CPU_MS: dict[str, float] = {}
+
+
+def _frame_times(app, frames: int, *, change=None, label: str = "") -> list[float]:
+    """Wall time of full frames (step + swap); ``change(app)`` runs before each (new data).
+    The median CPU time of this process per frame (all threads: llvmpipe rasterises on its
+    own threads) goes to ``CPU_MS[label]``: less sensitive to other processes on the machine."""
     from OpenGL import GL
 
-    out = []
+    out, cpu = [], []
     for _ in range(5):  # warm-up: first uploads, shader compile
         app.step()
         app.present()
     for _ in range(frames):
         if change is not None:
             change(app)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         app.step()
         app.present()
         GL.glFinish()
         out.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    if label:
+        CPU_MS[label] = _median_ms(cpu)
     return out
 
 
@@ -73,21 +81,22 @@ def bench_render(size, repeats: int) -> dict:
 
     results["mesh_vertices"] = int(len(topology.mesh_rest))
     results["mesh_faces"] = int(len(topology.faces))
-    samples = _frame_times(app, repeats, change=wobble)
+    samples = _frame_times(app, repeats, change=wobble, label="mesh_gouraud")
     results["mesh_gouraud_frame_ms"] = _median_ms(samples)
     results["mesh_gouraud_draw_ms"] = statistics.median(app.draw_ms[-repeats:])
     app.renderer.per_pixel = True
-    results["mesh_phong_frame_ms"] = _median_ms(_frame_times(app, repeats, change=wobble))
+    samples = _frame_times(app, repeats, change=wobble, label="mesh_phong")
+    results["mesh_phong_frame_ms"] = _median_ms(samples)
     app.renderer.per_pixel = False
 
     app.set_mode("springs")
     results["springs"] = int(len(topology.springs))
-    results["springs_frame_ms"] = _median_ms(_frame_times(app, repeats))
+    results["springs_frame_ms"] = _median_ms(_frame_times(app, repeats, label="springs"))
     results["springs_draw_ms"] = statistics.median(app.draw_ms[-repeats:])
     app.set_mode("particles")
-    results["particles_frame_ms"] = _median_ms(_frame_times(app, repeats))
+    results["particles_frame_ms"] = _median_ms(_frame_times(app, repeats, label="particles"))
     app.set_mode("cubes")
-    results["cubes_frame_ms"] = _median_ms(_frame_times(app, repeats))
+    results["cubes_frame_ms"] = _median_ms(_frame_times(app, repeats, label="cubes"))
 
     # picking over 8000 particles at the centre of the window (16 px rectangle)
     app.set_mode("particles")
@@ -111,6 +120,7 @@ def bench_render(size, repeats: int) -> dict:
     assert n == hits, (n, hits)
     results["pick_all_named_ms"] = _median_ms(full)
     app.close()
+    results.update({f"{k}_cpu_ms": v for k, v in CPU_MS.items()})
     return results
 
 
