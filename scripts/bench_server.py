@@ -141,20 +141,14 @@ def main() -> int:
         return 0
 
     from softbody_server.physics.simulator import Simulator
-    from softbody_server.server.app import ViewerApp
+    from softbody_server.server.app import ViewerApp, warm_up
     from softbody_server.server.loop import SimulationLoop
 
     tmp = Path(tempfile.mkdtemp(prefix="softbody-bench-"))
     mesh = Path(args.mesh) if args.mesh else make_torus(tmp / "torus.ply", args.vertices)
     t0 = time.perf_counter()
     sim = Simulator.from_mesh(str(mesh), resolution=args.resolution)
-    # compile everything once, then start from rest
-    sim.step()
-    sim.mesh_vertices()
-    sim.particle_stress()
-    sim.spring_stress()
-    sim.energy()
-    sim.reset()
+    warm_up(sim)  # compile every kernel variant first, then start from rest
     build_s = time.perf_counter() - t0
     loop = SimulationLoop(sim, stream_hz=args.stream_hz, log_every=0)
     app = ViewerApp(

@@ -38,10 +38,11 @@ def wait_for(predicate, timeout=30.0, what="condition"):
 
 @pytest.fixture
 def server():
-    from softbody_server.server.app import ViewerApp, default_builder
+    from softbody_server.server.app import ViewerApp, default_builder, warm_up
     from softbody_server.server.loop import SimulationLoop
 
     sim = default_builder("cube", resolution=4)
+    warm_up(sim)
     loop = SimulationLoop(sim, log_every=0)
     app = ViewerApp(loop, port=0, source="cube", resolution=4, texture="checker")
     loop.start()
@@ -102,6 +103,8 @@ def test_browser_connects_pushes_changes_params_and_switches_mode(server):
             assert along > 0.005 and along > 2 * across, (moved, d)
 
             # Dragging on the body holds the push until the button is released.
+            loop.reset().result(10)
+            wait_for(lambda: loop.at_rest, timeout=60, what="the body to settle again")
             first_pick = app.last_pick
             cx, cy = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
             page.mouse.move(cx, cy)

@@ -159,9 +159,10 @@ def wait_for(predicate, timeout=20.0, what="condition"):
 
 @pytest.fixture(scope="module")
 def served():
-    from softbody_server.server.app import default_builder
+    from softbody_server.server.app import default_builder, warm_up
 
     sim = default_builder("cube", resolution=4)
+    warm_up(sim)
     loop = SimulationLoop(sim, log_every=0)
     app = ViewerApp(loop, port=0, source="cube", resolution=4, texture="checker")
     loop.start()
@@ -249,20 +250,34 @@ def test_push_moves_the_picked_particles_along_the_ray_and_cut_removes_them(serv
     wait_for(lambda: loop.at_rest, timeout=30, what="the body to settle")
     before = positions(loop)
     origin, direction = np.array([0.5, 0.5, 3.0]), np.array([0.0, 0.0, -1.0])
-    idx = app.apply_ray(origin, direction, tool="push", hold=0.3)
+    idx = app.apply_ray(origin, direction, tool="push", hold=1.0)
     assert 1 < len(idx) < len(before) / 2
-    time.sleep(0.15)
-    after = positions(loop)
     # The pushed particles move along the ray (-z), and further than the body as a whole.
+    wait_for(lambda: (positions(loop) - before)[idx, 2].mean() < -0.01, what="the push")
+    after = positions(loop)
     moved = (after - before)[idx].mean(axis=0)
     dent = moved - (after - before).mean(axis=0)
-    assert moved[2] < -0.01 and abs(moved[2]) > 3 * max(abs(moved[0]), abs(moved[1]))
+    assert abs(moved[2]) > 3 * max(abs(moved[0]), abs(moved[1]))
     assert dent[2] < -1e-3 and abs(dent[2]) > 3 * abs(dent[0])
+    app.release()
     wait_for(lambda: loop.at_rest, timeout=30, what="the body to settle again")
     alive_before = loop.topology.particle_count
     idx = app.apply_ray(origin, direction, tool="cut")
     wait_for(lambda: loop.topology.particle_count == alive_before - len(idx), what="the cut")
     assert not loop.topology.alive[idx].any()
+
+
+def test_drag_grab_point_selects_particles_near_it(served):
+    app, loop, _ = served
+    wait_for(lambda: app._frame is not None and app._frame.positions is not None, what="frame")
+    pos = app._frame.positions
+    alive = app._frame.topology.alive
+    target = pos[np.flatnonzero(alive)[0]] + 0.01
+    idx = app.apply_at(target, (0.0, 0.0, -1.0), tool="pull", hold=0.05)
+    assert len(idx) > 0 and app.last_pick[0] == "pull"
+    assert np.all(np.linalg.norm(pos[idx] - app.last_pick[2], axis=1) <= app.gui_radius.value)
+    # A grab point far from every particle selects nothing.
+    assert len(app.apply_at((9.0, 9.0, 9.0), (0.0, 0.0, -1.0), tool="push")) == 0
 
 
 def test_good_upload_replaces_the_body(served):

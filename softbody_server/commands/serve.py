@@ -102,15 +102,6 @@ def reachability(host: str, port: int) -> list[str]:
     return lines
 
 
-def warm_up(simulator) -> None:
-    """Compile every kernel the loop will call (numba caches them on disk), then rewind."""
-    simulator.step()
-    simulator.mesh_vertices()
-    simulator.particle_stress()
-    simulator.energy()
-    simulator.reset()
-
-
 def _resolution(args) -> int:
     if args.resolution is not None:
         return args.resolution
@@ -161,7 +152,7 @@ def run(args) -> int:
         datefmt="%H:%M:%S",
     )
     logging.getLogger("websockets").setLevel(logging.WARNING)
-    from softbody_server.server.app import RENDER_MODES, ViewerApp, default_builder
+    from softbody_server.server.app import RENDER_MODES, ViewerApp, default_builder, warm_up
     from softbody_server.server.loop import SimulationLoop
     from softbody_server.server.native import check_bind
 

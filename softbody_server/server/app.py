@@ -229,6 +229,35 @@ class StreamStats:
     clients: int = 0
 
 
+def warm_up(simulator) -> float:
+    """Compile the kernel variants a viewer switches to (a local push, a global force) and every
+    output, then :meth:`reset` the simulator; returns the seconds spent.
+
+    The physics compiles one kernel per combination of active force terms on first use; without
+    this the first click would stall the simulation thread for as long as that compile takes.
+    Call it before the loop starts (or on the simulation thread).
+    """
+    t0 = time.perf_counter()
+    sim = simulator
+    if sim.model.particle_count:
+        sim.step()
+        sim.set_local_force([0], [0.0, 0.0, 1e-9])
+        sim.step()
+        sim.set_global_force([1e-9, 0.0, 0.0])
+        sim.step()
+        sim.clear_local_force()
+        sim.step()
+        sim.set_global_force([0.0, 0.0, 0.0])
+        sim.step()
+        sim.mesh_vertices()
+        sim.particle_stress()
+        sim.spring_stress()
+        sim.energy()
+        sim.max_speed()
+        sim.reset()
+    return time.perf_counter() - t0
+
+
 def default_builder(source: str, **options):
     """Build a :class:`~softbody_server.physics.Simulator` from a mesh (path or bundled name)
     or a ``.toml`` scene."""
@@ -721,8 +750,29 @@ class ViewerApp:
         ``hold`` [s]: how long the push lasts (``None``: :data:`CLICK_FORCE_SECONDS`;
         ``math.inf``: until :meth:`release`). Returns the selected particle indices.
         """
-        tool = tool or self.gui_tool.value
         indices, hit = self.pick(origin, direction)
+        return self._apply(indices, hit, direction, tool=tool, client=client, hold=hold)
+
+    def apply_at(self, point, direction, *, tool: str | None = None, client=None, hold=None):
+        """Like :meth:`apply_ray` for a known surface point (a drag's grab point): the particles
+        within the pick radius of the alive particle nearest to ``point`` (if within 2 cells)."""
+        latest = self._latest_positions()
+        indices, hit = np.zeros(0, np.int64), None
+        if latest is not None:
+            positions, alive = latest
+            live = np.flatnonzero(alive)
+            if len(live):
+                d2 = np.sum((positions[live] - np.asarray(point, np.float32)) ** 2, axis=1)
+                nearest = live[np.argmin(d2)]
+                if d2.min() <= (2 * self._hit_radius()) ** 2:
+                    hit = np.asarray(positions[nearest], np.float64)
+                    r = float(self.gui_radius.value)
+                    near = alive & (np.sum((positions - hit) ** 2, axis=1) <= r * r)
+                    indices = np.flatnonzero(near)
+        return self._apply(indices, hit, direction, tool=tool, client=client, hold=hold)
+
+    def _apply(self, indices, hit, direction, *, tool, client, hold):
+        tool = tool or self.gui_tool.value
         self.last_pick = (tool, indices, hit, np.asarray(direction, np.float64))
         if hit is None or len(indices) == 0:
             return indices
@@ -774,8 +824,7 @@ class ViewerApp:
         except Exception:
             return
         hit = np.asarray(event.start_position, np.float64)
-        direction = hit - eye
-        self.apply_ray(eye, direction, tool=tool, client=event.client, hold=math.inf)
+        self.apply_at(hit, hit - eye, tool=tool, client=event.client, hold=math.inf)
 
     # ------------------------------------------------------------------------ streaming
     def _stream(self) -> None:
