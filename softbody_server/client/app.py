@@ -310,9 +310,11 @@ class ClientApp:
                 frame = None
         if frame is not None and not self._framed and frame.positions is not None:
             alive = np.asarray(topology.alive, bool)
-            if alive.any():  # look at where the body is when it first shows
-                pts = np.asarray(frame.positions)[alive]
-                self.camera.frame_bounds(pts.min(axis=0), pts.max(axis=0))
+            if alive.any():  # look at the body where it first shows, and down to the floor
+                pts = np.asarray(frame.positions)[alive]  # (y = 0) that bodies drop onto
+                lo, hi = pts.min(axis=0), pts.max(axis=0)
+                lo[1] = min(lo[1], 0.0) if lo[1] < 1.0 else lo[1]
+                self.camera.frame_bounds(lo, hi)
                 self._framed = True
         w, h = self.size
         t0 = time.perf_counter()
