@@ -19,6 +19,21 @@ from softbody_server.server import protocol as p
 TOKEN = "s3cret-token"
 
 
+def _warm_up(sim) -> None:
+    """Compile every path the tests time (forces, outputs) before the loop's clock starts, then
+    rewind: a cold numba cache must not eat a test's 0.3 s push window."""
+    sim.set_local_force([0], np.array([0.0, 0.0, 1e-6]))
+    sim.set_global_force(np.array([0.0, 0.0, 1e-6]))
+    sim.step()
+    sim.clear_local_force()
+    sim.set_global_force(np.zeros(3))
+    sim.step()
+    sim.particle_stress()
+    sim.spring_stress()
+    sim.mesh_vertices()
+    sim.reset()
+
+
 @pytest.fixture(scope="module")
 def server():
     from softbody_server.physics.simulator import Simulator
@@ -27,6 +42,7 @@ def server():
 
     sim = Simulator.from_mesh("cube", resolution=5)
     sim.set_params(gravity=(0.0, 0.0, 0.0))  # at rest: only our forces move it
+    _warm_up(sim)
     loop = SimulationLoop(sim, log_every=0).start()
     endpoint = NativeEndpoint(loop, port=0, token=TOKEN, source="cube", hello_timeout=0.5)
     endpoint.start()
@@ -203,6 +219,26 @@ def test_commands_move_and_cut_the_servers_particles(server):
         assert not src.closed
     finally:
         src.close()
+
+
+def test_frames_come_at_the_rate_the_client_asks_for(server):
+    loop, endpoint = server
+    slow = _remote(endpoint, rate=5.0)
+    fast = _remote(endpoint, rate=100.0)
+    try:
+        loop.set_global_force(np.array([0.0, 0.0, 0.001]))  # keep the body moving
+        start = fast.frames_received
+        assert fast.wait_for(lambda s: s.frames_received > start + 10, 60)  # (after any JIT)
+        counts = (slow.frames_received, fast.frames_received)
+        time.sleep(1.0)
+        slow_n = slow.frames_received - counts[0]
+        fast_n = fast.frames_received - counts[1]
+        assert 3 <= slow_n <= 6, (slow_n, fast_n, loop.stats.summary())  # 5 Hz
+        assert fast_n > 3 * slow_n, (fast_n, slow_n)  # capped by the loop's stream rate
+    finally:
+        loop.set_global_force(np.zeros(3)).result(5)
+        slow.close()
+        fast.close()
 
 
 def test_subscribe_changes_outputs_and_reload_sends_a_new_topology(server):

@@ -25,6 +25,21 @@ def display():
         yield name
 
 
+def _warm_up(sim) -> None:
+    """Compile every path the tests time (forces, outputs) before the loop's clock starts, then
+    rewind: a cold numba cache must not eat a test's 0.3 s push window."""
+    sim.set_local_force([0], np.array([0.0, 0.0, 1e-6]))
+    sim.set_global_force(np.array([0.0, 0.0, 1e-6]))
+    sim.step()
+    sim.clear_local_force()
+    sim.set_global_force(np.zeros(3))
+    sim.step()
+    sim.particle_stress()
+    sim.spring_stress()
+    sim.mesh_vertices()
+    sim.reset()
+
+
 @pytest.fixture(scope="module")
 def server():
     from softbody_server.physics.simulator import Simulator
@@ -33,6 +48,7 @@ def server():
 
     sim = Simulator.from_mesh("cube", resolution=6)
     sim.set_params(gravity=(0.0, 0.0, 0.0))  # only the client's forces move it
+    _warm_up(sim)
     loop = SimulationLoop(sim, log_every=0).start()
     endpoint = NativeEndpoint(loop, port=0, token=TOKEN, source="cube").start()
     yield loop, endpoint
