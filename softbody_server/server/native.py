@@ -167,6 +167,7 @@ class NativeEndpoint:
         self._ready = threading.Event()
         self._start_error: BaseException | None = None
         self._rest_cache: dict[int, np.ndarray] = {}
+        self._params: dict = {}
         self._frame_cache: tuple | None = None  # (frame index, outputs, bytes)
 
     # --------------------------------------------------------------------------- lifecycle
@@ -302,6 +303,16 @@ class NativeEndpoint:
             self._rest_cache = {version: rest}
         return self._rest_cache[version]
 
+    async def params(self, wait: float = 2.0) -> dict:
+        """The live parameters, read on the simulation thread; if the loop is busy (a reload)
+        for longer than ``wait`` seconds, the last ones read (a Welcome must not wait)."""
+        future = asyncio.wrap_future(self.loop.submit(_params))
+        try:
+            self._params = await asyncio.wait_for(future, wait)
+        except TimeoutError:
+            pass
+        return dict(self._params)
+
     def encoded_frame(self, frame, outputs: tuple) -> bytes:
         """Encode ``frame`` for ``outputs``; shared between sessions that want the same."""
         cache = self._frame_cache
@@ -359,7 +370,7 @@ class _Session:
 
     async def run(self) -> None:
         loop = self.endpoint.loop
-        params = await asyncio.wrap_future(loop.submit(_params))
+        params = await self.endpoint.params()
         await self.send(
             p.Welcome(
                 protocol=p.PROTOCOL_VERSION,
