@@ -27,11 +27,14 @@ USER softbody
 WORKDIR /home/softbody
 ENV NUMBA_CACHE_DIR=/home/softbody/.cache/numba
 # Compile the kernels once at build time so a container starts serving in seconds.
-RUN softbody serve --port 0 --duration 0 --quiet
+RUN softbody serve --port 0 --native-port 0 --duration 0 --quiet
 
-EXPOSE 8080
+# 8080: the browser viewer. 8765: native clients, off by default here because on 0.0.0.0 they
+# need a secret: `docker run -e SOFTBODY_TOKEN=... -p 8080:8080 -p 8765:8765 softbody
+# --native-port 8765` turns them on.
+EXPOSE 8080 8765
 HEALTHCHECK --interval=30s --timeout=5s --start-period=60s --retries=3 \
     CMD python -c "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8080/', timeout=4)" || exit 1
 
-ENTRYPOINT ["softbody", "serve", "--host", "0.0.0.0", "--port", "8080"]
+ENTRYPOINT ["softbody", "serve", "--host", "0.0.0.0", "--port", "8080", "--native-port", "0"]
 CMD []

@@ -211,7 +211,10 @@ def run(args) -> int:
     )
     say(f"softbody: {args.source} ready in {time.perf_counter() - t0:.1f} s ({sizes})")
     for line in reachability(args.host, app.port):
-        say(f"softbody: {line}")
+        if line.startswith("REACHABLE"):  # a security warning: shown even with --quiet
+            print(f"softbody: warning: {line}", file=sys.stderr, flush=True)
+        else:
+            say(f"softbody: {line}")
     say("softbody: press Ctrl-C to stop", flush=True)
     sys.stdout.flush()
     try:

@@ -258,17 +258,38 @@ def warm_up(simulator) -> float:
     return time.perf_counter() - t0
 
 
+def resolve_source(source) -> tuple[str, str]:
+    """``("scene", path)`` for a ``.toml`` file or a bundled scene name, else ``("mesh", source)``
+    (a mesh path or bundled mesh name; the mesh loader reports what is wrong with it)."""
+    from softbody_server.assets import bundled_meshes, bundled_scenes
+
+    text = str(source)
+    scenes = bundled_scenes()
+    if text.lower().endswith(".toml"):
+        if Path(text).is_file():
+            return "scene", text
+        if Path(text).stem in scenes:
+            return "scene", str(scenes[Path(text).stem])
+        raise UserError(
+            f"{text}: no such scene file (bundled scenes: {', '.join(scenes) or 'none'})"
+        )
+    if text not in bundled_meshes() and not Path(text).is_file() and text in scenes:
+        return "scene", str(scenes[text])
+    return "mesh", text
+
+
 def default_builder(source: str, **options):
     """Build a :class:`~softbody_server.physics.Simulator` from a mesh (path or bundled name)
-    or a ``.toml`` scene."""
+    or a scene (``.toml`` path or bundled scene name; ``options`` then do not apply)."""
     from softbody_server.physics.simulator import Simulator
 
-    if str(source).lower().endswith(".toml"):
+    kind, target = resolve_source(source)
+    if kind == "scene":
         from softbody_server.scene import load_scene
 
-        return Simulator(load_scene(source))
+        return Simulator(load_scene(target))
     options = {k: v for k, v in options.items() if v is not None}
-    return Simulator.from_mesh(source, **options)
+    return Simulator.from_mesh(target, **options)
 
 
 # ------------------------------------------------------------------------------------- app
@@ -336,12 +357,20 @@ class ViewerApp:
 
         self.server = viser.ViserServer(host=host, port=port, label="softbody", verbose=verbose)
         self.server.scene.set_up_direction("+y")
-        self.server.initial_camera.position = (0.5, 0.9, 2.4)
-        self.server.initial_camera.look_at = (0.5, 0.4, 0.5)
-        self.server.scene.add_grid(
-            "/floor", width=4.0, height=4.0, plane="xz", position=(0.5, 0.0, 0.5)
-        )
         sim = loop.simulator
+        centre, extent = _bounds(sim)
+        self.server.initial_camera.look_at = tuple(centre - [0.0, 0.1 * extent, 0.0])
+        self.server.initial_camera.position = tuple(centre + [0.0, 0.5 * extent, 1.9 * extent])
+        self.server.scene.add_grid(
+            "/floor",
+            width=4.0 * extent,
+            height=4.0 * extent,
+            plane="xz",
+            cell_size=0.25 * extent,
+            section_size=extent,
+            position=(float(centre[0]), 0.0, float(centre[2])),
+        )
+        self._watchdog_seen = 0
         self._build_gui(sim, resolution)
         self.server.scene.on_click()(self._on_scene_click)
         self.server.on_client_connect(lambda client: self._update_outputs())
@@ -403,6 +432,9 @@ class ViewerApp:
         if not self.server.get_clients():
             return set()
         wanted = set(_OUTPUTS_FOR_MODE[self.render_mode])
+        topo = self.loop.topology
+        if topo is not None and len(topo.faces) == 0:
+            wanted |= _OUTPUTS_FOR_MODE["cubes"]  # no mesh: mesh mode shows the cubes
         if self.render_mode != "mesh" and self.show_mesh_with_lattice:
             wanted.add("mesh")
         wanted.add("energy")
@@ -418,9 +450,12 @@ class ViewerApp:
         gui = self.server.gui
         p = sim.params
         with gui.add_folder("Model"):
-            names = list(self.meshes) or [self.source]
-            initial = self.source if self.source in names else names[0]
-            self.gui_model = gui.add_dropdown("Mesh", names, initial_value=initial)
+            from softbody_server.assets import bundled_scenes
+
+            names = list(self.meshes) + [f"{n}.toml" for n in bundled_scenes()]
+            if self.source not in names:
+                names.insert(0, self.source)
+            self.gui_model = gui.add_dropdown("Mesh / scene", names, initial_value=self.source)
             self.gui_upload = gui.add_upload_button("Upload mesh")
             self.gui_grid = gui.add_slider(
                 "Grid size [cells]",
@@ -603,8 +638,15 @@ class ViewerApp:
         grid = int(self.gui_grid.value)
         neighbours = int(self.gui_neighbours.value)
 
+        live = self._gui_params()
+
         def build():
-            return self.builder(source, resolution=grid, neighbours=neighbours, **options)
+            sim = self.builder(source, resolution=grid, neighbours=neighbours, **options)
+            try:
+                sim.set_params(**live)  # a reload keeps the live parameters
+            except UserError as exc:
+                log.info("reload: kept the new body's parameters (%s)", exc)
+            return sim
 
         def done(f):
             if f.exception() is None:
@@ -613,10 +655,21 @@ class ViewerApp:
                 with self._lock:
                     self._palette = None
                     self._needs_rebuild = True
+                self._update_outputs()
 
         future = self.loop.replace_simulator(build)
         future.add_done_callback(done)
         return self._report(future, client, f"loading {Path(str(source)).name}")
+
+    def _gui_params(self) -> dict:
+        return {
+            "stiffness": float(self.gui_k.value),
+            "damping": float(self.gui_b.value),
+            "particle_mass": float(self.gui_mass.value),
+            "gravity": np.array([0.0, float(self.gui_gravity.value), 0.0]),
+            "force_strength": float(self.gui_strength.value),
+            "integrator": str(self.gui_integrator.value),
+        }
 
     def _push_params_to_gui(self, sim) -> None:
         p = sim.params
@@ -867,6 +920,14 @@ class ViewerApp:
     def _update_stats_gui(self) -> None:
         s = self.loop.stats
         st = self.stream
+        events = list(getattr(self.loop.simulator, "events", ()))
+        if len(events) < self._watchdog_seen:
+            self._watchdog_seen = 0  # a reset or reload cleared them
+        for event in events[self._watchdog_seen :]:
+            self._notify(None, "Watchdog", f"{event} (simulation paused; press Reset)")
+        self._watchdog_seen = len(events)
+        if bool(self.gui_pause.value) != s.paused:
+            self.gui_pause.value = s.paused
         self.gui_stats.content = (
             f"| | |\n|---|---|\n"
             f"| particles / springs / vertices | {s.particles} / {s.springs} / {s.vertices} |\n"
@@ -937,7 +998,7 @@ class ViewerApp:
                 pass
         self._nodes = {}
         self._palette_mesh = None
-        mode = self.render_mode
+        mode = self._effective_mode(topo)
         show_mesh = mode == "mesh" or self.show_mesh_with_lattice
         with self.server.atomic():
             if show_mesh and frame.mesh_vertices is not None and len(topo.faces):
@@ -992,10 +1053,16 @@ class ViewerApp:
         self._node_topology = topo.version
         self._needs_rebuild = False
 
+    def _effective_mode(self, topo: Topology) -> str:
+        """The render mode, except that a body without a mesh shows its cubes in mesh mode."""
+        if self.render_mode == "mesh" and len(topo.faces) == 0:
+            return "cubes"
+        return self.render_mode
+
     def _update_nodes(self, frame: Frame) -> int:
         topo = frame.topology
         nbytes = 0
-        mode = self.render_mode
+        mode = self._effective_mode(topo)
         if self._palette_mesh is not None and frame.mesh_vertices is not None:
             for i, ids in enumerate(self._palette_mesh.vertex_ids):
                 handle = self._nodes.get(f"mesh{i}")
@@ -1032,6 +1099,15 @@ class ViewerApp:
         """Names of the body's scene nodes currently shown."""
         with self._lock:
             return [h.name for h in self._nodes.values()]
+
+
+def _bounds(sim) -> tuple[np.ndarray, float]:
+    """Centre (3,) and largest side [m] of the body's rest shape (for the initial camera)."""
+    rest = np.asarray(sim.model.rest_positions, np.float64)
+    if len(rest) == 0:
+        return np.array([0.5, 0.5, 0.5]), 1.0
+    lo, hi = rest.min(axis=0), rest.max(axis=0)
+    return (lo + hi) / 2, float(max((hi - lo).max(), 0.1))
 
 
 def _top(value: float) -> float:
