@@ -57,74 +57,16 @@ def _consts(dtype):
     return t(0), t(1), t(2), tiny
 
 
-@functools.cache
-def _spring_accumulator(damping: bool, table: bool, dtype_name: str):
-    """An inlined helper: the spring (+ damping) force on every particle of one block.
+_SPRING_LOOP_DOC = """The spring (+ damping) force on every particle of one block ``s .. s + n``.
 
-    ``acc(X, V, nbr, off, mode, bits, slot_rest, rest_tab, kscale_tab, k, b, blk, s, n, f)``
-    writes ``f (3, BLOCK)`` [N] for particles ``s .. s + n``. Per slot, a block whose springs
-    all join ``p`` to ``p + off[k]`` (``mode[blk, k] == 1``; typical of lattices in grid order)
-    reads its neighbours with contiguous SIMD loads and masks missing springs with bit ``k`` of
-    ``bits[p]``; other blocks gather through ``nbr`` (self = no spring: zero force).
-    Indices are unsigned so numba emits no negative-index wraparound (which blocks SIMD).
-    """
-    DAMP, TABLE = damping, table
-    ZERO, ONE, TWO, TINY = _consts(dtype_name)
-    FT = np.dtype(dtype_name).type
-
-    @njit(inline="always", fastmath=True, nogil=True, error_model="numpy")
-    def acc(X, V, nbr, off, mode, bits, slot_rest, rest_tab, kscale_tab, k, b, blk, s, n, f):
-        for i in range(n):
-            f[0, i] = ZERO
-            f[1, i] = ZERO
-            f[2, i] = ZERO
-        K = nbr.shape[0]
-        for kk in range(K):
-            L0 = slot_rest[kk]
-            if mode[blk, kk] != 0:
-                o = off[kk]
-                for i in range(n):
-                    p = np.uintp(s + i)
-                    j = np.uintp(s + i + o)
-                    dx = X[0, j] - X[0, p]
-                    dy = X[1, j] - X[1, p]
-                    dz = X[2, j] - X[2, p]
-                    inv_l = ONE / np.sqrt(max(dx * dx + dy * dy + dz * dz, TINY))
-                    if TABLE:
-                        fs = k * kscale_tab[kk, p] * (ONE - rest_tab[kk, p] * inv_l)
-                    else:
-                        fs = k * (ONE - L0 * inv_l)
-                    if DAMP:
-                        dvx = V[0, j] - V[0, p]
-                        dvy = V[1, j] - V[1, p]
-                        dvz = V[2, j] - V[2, p]
-                        fs += b * (dvx * dx + dvy * dy + dvz * dz) * inv_l * inv_l
-                    fs *= FT((bits[p] >> kk) & 1)
-                    f[0, i] += fs * dx
-                    f[1, i] += fs * dy
-                    f[2, i] += fs * dz
-            else:
-                for i in range(n):
-                    p = np.uintp(s + i)
-                    j = np.uintp(nbr[kk, p])
-                    dx = X[0, j] - X[0, p]
-                    dy = X[1, j] - X[1, p]
-                    dz = X[2, j] - X[2, p]
-                    inv_l = ONE / np.sqrt(max(dx * dx + dy * dy + dz * dz, TINY))
-                    if TABLE:
-                        fs = k * kscale_tab[kk, p] * (ONE - rest_tab[kk, p] * inv_l)
-                    else:
-                        fs = k * (ONE - L0 * inv_l)
-                    if DAMP:
-                        dvx = V[0, j] - V[0, p]
-                        dvy = V[1, j] - V[1, p]
-                        dvz = V[2, j] - V[2, p]
-                        fs += b * (dvx * dx + dvy * dy + dvz * dz) * inv_l * inv_l
-                    f[0, i] += fs * dx
-                    f[1, i] += fs * dy
-                    f[2, i] += fs * dz
-
-    return acc
+Per slot, a block whose springs all join ``p`` to ``p + off[k]`` (``mode[blk, k] == 1``; typical
+of lattices in grid order) reads its neighbours with contiguous SIMD loads and masks missing
+springs with bit ``k`` of ``bits[p]``; other blocks gather through ``nbr`` (self = no spring:
+zero force). Indices are unsigned so numba emits no negative-index wraparound (which blocks
+SIMD). The loop is written out in each kernel (not a helper function) so that a kernel's closure
+holds only constants: numba's cache key includes the closure, and a function object in it would
+make every process recompile.
+"""
 
 
 @functools.cache
@@ -137,7 +79,7 @@ def explicit_step_kernel(scheme: str, effects: Effects, dtype_name: str, paralle
                scratch, Xo, Vo, Xpo)
 
     ``X, V, Xp (3, P)`` [m, m/s, m] in; ``Xo, Vo, Xpo (3, P)`` out (must not alias the inputs);
-    the topology ``nbr .. kscale_tab`` is :attr:`Model.topology` (see :func:`_spring_accumulator`):
+    the topology ``nbr .. kscale_tab`` is :attr:`Model.topology` (see ``_SPRING_LOOP_DOC``):
     ``slot_rest (K,)`` [m]; ``rest_tab, kscale_tab (K, P)`` used only when ``effects.table``;
     ``frozen (P,) uint8``; ``fext (3, P)`` [N]; ``c (C_COUNT,)`` coefficients;
     ``scratch (nblocks, 3, BLOCK)`` force accumulators.
@@ -148,7 +90,7 @@ def explicit_step_kernel(scheme: str, effects: Effects, dtype_name: str, paralle
     BL = BLOCK
     PAR = parallel
 
-    acc = _spring_accumulator(DAMP, TABLE, dtype_name)
+    FT = np.dtype(dtype_name).type
 
     @njit(parallel=PAR, fastmath=True, cache=True, nogil=True, error_model="numpy")
     def kernel(
@@ -172,7 +114,56 @@ def explicit_step_kernel(scheme: str, effects: Effects, dtype_name: str, paralle
                 s = blk * BL
                 n = min(BL, P - s)
                 f = scratch[blk]
-                acc(X, V, nbr, off, mode, bits, slot_rest, rest_tab, kscale_tab, k, b, blk, s, n, f)
+                # spring (+ damping) forces of this block, see _SPRING_LOOP_DOC
+                for i in range(n):
+                    f[0, i] = ZERO
+                    f[1, i] = ZERO
+                    f[2, i] = ZERO
+                K = nbr.shape[0]
+                for kk in range(K):
+                    L0 = slot_rest[kk]
+                    if mode[blk, kk] != 0:
+                        o = off[kk]
+                        for i in range(n):
+                            p = np.uintp(s + i)
+                            j = np.uintp(s + i + o)
+                            dx = X[0, j] - X[0, p]
+                            dy = X[1, j] - X[1, p]
+                            dz = X[2, j] - X[2, p]
+                            inv_l = ONE / np.sqrt(max(dx * dx + dy * dy + dz * dz, TINY))
+                            if TABLE:
+                                fs = k * kscale_tab[kk, p] * (ONE - rest_tab[kk, p] * inv_l)
+                            else:
+                                fs = k * (ONE - L0 * inv_l)
+                            if DAMP:
+                                dvx = V[0, j] - V[0, p]
+                                dvy = V[1, j] - V[1, p]
+                                dvz = V[2, j] - V[2, p]
+                                fs += b * (dvx * dx + dvy * dy + dvz * dz) * inv_l * inv_l
+                            fs *= FT((bits[p] >> kk) & 1)
+                            f[0, i] += fs * dx
+                            f[1, i] += fs * dy
+                            f[2, i] += fs * dz
+                    else:
+                        for i in range(n):
+                            p = np.uintp(s + i)
+                            j = np.uintp(nbr[kk, p])
+                            dx = X[0, j] - X[0, p]
+                            dy = X[1, j] - X[1, p]
+                            dz = X[2, j] - X[2, p]
+                            inv_l = ONE / np.sqrt(max(dx * dx + dy * dy + dz * dz, TINY))
+                            if TABLE:
+                                fs = k * kscale_tab[kk, p] * (ONE - rest_tab[kk, p] * inv_l)
+                            else:
+                                fs = k * (ONE - L0 * inv_l)
+                            if DAMP:
+                                dvx = V[0, j] - V[0, p]
+                                dvy = V[1, j] - V[1, p]
+                                dvz = V[2, j] - V[2, p]
+                                fs += b * (dvx * dx + dvy * dy + dvz * dz) * inv_l * inv_l
+                            f[0, i] += fs * dx
+                            f[1, i] += fs * dy
+                            f[2, i] += fs * dz
                 for i in range(n):
                     p = np.uintp(s + i)
                     if FROZEN:
@@ -301,7 +292,7 @@ def acceleration_kernel(effects: Effects, dtype_name: str, parallel: bool):
     BL = BLOCK
     PAR = parallel
 
-    acc = _spring_accumulator(DAMP, TABLE, dtype_name)
+    FT = np.dtype(dtype_name).type
 
     @njit(parallel=PAR, fastmath=True, cache=True, nogil=True, error_model="numpy")
     def kernel(
@@ -317,7 +308,56 @@ def acceleration_kernel(effects: Effects, dtype_name: str, parallel: bool):
             s = blk * BL
             n = min(BL, P - s)
             f = scratch[blk]
-            acc(X, V, nbr, off, mode, bits, slot_rest, rest_tab, kscale_tab, k, b, blk, s, n, f)
+            # spring (+ damping) forces of this block, see _SPRING_LOOP_DOC
+            for i in range(n):
+                f[0, i] = ZERO
+                f[1, i] = ZERO
+                f[2, i] = ZERO
+            K = nbr.shape[0]
+            for kk in range(K):
+                L0 = slot_rest[kk]
+                if mode[blk, kk] != 0:
+                    o = off[kk]
+                    for i in range(n):
+                        p = np.uintp(s + i)
+                        j = np.uintp(s + i + o)
+                        dx = X[0, j] - X[0, p]
+                        dy = X[1, j] - X[1, p]
+                        dz = X[2, j] - X[2, p]
+                        inv_l = ONE / np.sqrt(max(dx * dx + dy * dy + dz * dz, TINY))
+                        if TABLE:
+                            fs = k * kscale_tab[kk, p] * (ONE - rest_tab[kk, p] * inv_l)
+                        else:
+                            fs = k * (ONE - L0 * inv_l)
+                        if DAMP:
+                            dvx = V[0, j] - V[0, p]
+                            dvy = V[1, j] - V[1, p]
+                            dvz = V[2, j] - V[2, p]
+                            fs += b * (dvx * dx + dvy * dy + dvz * dz) * inv_l * inv_l
+                        fs *= FT((bits[p] >> kk) & 1)
+                        f[0, i] += fs * dx
+                        f[1, i] += fs * dy
+                        f[2, i] += fs * dz
+                else:
+                    for i in range(n):
+                        p = np.uintp(s + i)
+                        j = np.uintp(nbr[kk, p])
+                        dx = X[0, j] - X[0, p]
+                        dy = X[1, j] - X[1, p]
+                        dz = X[2, j] - X[2, p]
+                        inv_l = ONE / np.sqrt(max(dx * dx + dy * dy + dz * dz, TINY))
+                        if TABLE:
+                            fs = k * kscale_tab[kk, p] * (ONE - rest_tab[kk, p] * inv_l)
+                        else:
+                            fs = k * (ONE - L0 * inv_l)
+                        if DAMP:
+                            dvx = V[0, j] - V[0, p]
+                            dvy = V[1, j] - V[1, p]
+                            dvz = V[2, j] - V[2, p]
+                            fs += b * (dvx * dx + dvy * dy + dvz * dz) * inv_l * inv_l
+                        f[0, i] += fs * dx
+                        f[1, i] += fs * dy
+                        f[2, i] += fs * dz
             for i in range(n):
                 A[0, s + i] = f[0, i]
                 A[1, s + i] = f[1, i]
