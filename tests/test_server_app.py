@@ -90,6 +90,20 @@ def test_cube_instances_of_a_unit_cell():
 
 
 # ------------------------------------------------------------------ app with a real server
+CAMERA = {
+    "type": "ViewerCameraMessage",
+    "wxyz": (1.0, 0.0, 0.0, 0.0),
+    "position": (0.5, 0.9, 2.4),
+    "fov": 1.0,
+    "near": 0.01,
+    "far": 100.0,
+    "image_height": 480,
+    "image_width": 640,
+    "look_at": (0.5, 0.4, 0.5),
+    "up_direction": (0.0, 1.0, 0.0),
+}
+
+
 class RawClient:
     """A websocket client speaking viser's protocol, in its own thread; counts body frames."""
 
@@ -108,25 +122,13 @@ class RawClient:
         import websockets
         import zstandard
 
-        camera = {
-            "type": "ViewerCameraMessage",
-            "wxyz": (1.0, 0.0, 0.0, 0.0),
-            "position": (0.5, 0.9, 2.4),
-            "fov": 1.0,
-            "near": 0.01,
-            "far": 100.0,
-            "image_height": 480,
-            "image_width": 640,
-            "look_at": (0.5, 0.4, 0.5),
-            "up_direction": (0.0, 1.0, 0.0),
-        }
         dctx = zstandard.ZstdDecompressor()
         async with websockets.connect(
             f"ws://127.0.0.1:{self.port}",
             subprotocols=[f"viser-v{viser.__version__}"],
             max_size=None,
         ) as ws:
-            await ws.send(msgspec.msgpack.encode(camera))
+            await ws.send(msgspec.msgpack.encode(CAMERA))
             self.ready.set()
             while not self._stop:
                 try:
@@ -146,6 +148,34 @@ class RawClient:
 def positions(loop) -> np.ndarray:
     """The simulation's particle positions, read on the simulation thread."""
     return loop.submit(lambda sim: np.array(sim.positions, np.float64)).result(10)
+
+
+def stalled_client(port: int):
+    """A viser client that reports its camera and then never reads: its TCP window fills up."""
+    import os
+    import socket
+    import struct
+
+    import msgspec
+    import viser
+
+    sock = socket.socket()
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    sock.connect(("127.0.0.1", port))
+    sock.sendall(
+        (
+            f"GET / HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nUpgrade: websocket\r\n"
+            "Connection: Upgrade\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n"
+            f"Sec-WebSocket-Version: 13\r\nSec-WebSocket-Protocol: viser-v{viser.__version__}"
+            "\r\n\r\n"
+        ).encode()
+    )
+    assert b" 101 " in sock.recv(1024)
+    payload = msgspec.msgpack.encode(CAMERA)
+    mask = os.urandom(4)
+    masked = bytes(b ^ mask[i % 4] for i, b in enumerate(payload))
+    sock.sendall(struct.pack("!BBH", 0x82, 0x80 | 126, len(payload)) + mask + masked)
+    return sock
 
 
 def wait_for(predicate, timeout=20.0, what="condition"):
@@ -239,6 +269,29 @@ def test_render_modes_switch_nodes_and_requested_outputs(served):
     loop.set_global_force(np.array([0.0, 1.0, 0.0]))  # keep it moving
     wait_for(lambda: client.frames > frames + 5, what="frames reaching the client")
     loop.set_global_force(np.zeros(3)).result(5)
+
+
+def test_a_client_that_stops_reading_slows_neither_physics_nor_others(served):
+    app, loop, client = served
+    app.set_render_mode("mesh")
+    sock = stalled_client(app.port)
+    try:
+        wait_for(lambda: len(app.server.get_clients()) == 2, what="the stalled client")
+        steps0, missed0, frames0 = loop._steps, loop._missed, client.frames
+        t0 = time.perf_counter()
+        while time.perf_counter() - t0 < 3.0:  # keep the body moving: frames keep coming
+            angle = 4.0 * (time.perf_counter() - t0)
+            loop.set_global_force(0.05 * np.array([np.cos(angle), 0.5, np.sin(angle)]))
+            time.sleep(0.1)
+        span = time.perf_counter() - t0
+        loop.set_global_force(np.zeros(3)).result(5)
+        rate = (loop._steps - steps0) / span
+        fps = (client.frames - frames0) / span
+        missed = (loop._missed - missed0) / max(1, loop._steps - steps0)
+        # Loose bounds (a shared 2-core test machine); the benchmark checks the real targets.
+        assert rate > 90 and missed < 0.2 and fps > 15, (rate, missed, fps)
+    finally:
+        sock.close()
 
 
 def test_push_moves_the_picked_particles_along_the_ray_and_cut_removes_them(served):
