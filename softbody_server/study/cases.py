@@ -40,6 +40,11 @@ GRAVITY = (0.0, -9.81, 0.0)
 BUNNY_MATERIALS = {"soft": 10.0, "medium": 1.0e3, "stiff": 1.0e5}
 BUNNY_PARTICLE_MASS = 1.0e-3  # [kg]
 BUNNY_RESOLUTION = 5  # cells along the bunny's longest side (112 particles)
+#: The floor under the bunny is frictionless: Coulomb friction applied as a velocity projection
+#: converges only slowly with the step on a stiff body (rk4 at 15.6 us and at 3.9 us differ by
+#: 6-9 % of the body size with mu = 0.5 after the poke, 0.3 % with mu = 0), so with friction
+#: no reference would resolve the integrators' own errors.
+BUNNY_FRICTION = 0.0
 
 #: The cantilever bar: length × side × side [m], continuum modulus [Pa], total mass [kg].
 BAR_LENGTH, BAR_SIDE, BAR_YOUNG, BAR_MASS = 1.0, 0.2, 2.0e5, 1.0
@@ -195,8 +200,8 @@ def bunny_lattice():
     return _BUNNY_LATTICE["lat"]
 
 
-def bunny_case(material: str = "medium", *, seconds: float = 1.2) -> Case:
-    """The bunny dropped 0.3 m onto the floor, poked sideways from 0.5 s to 0.8 s."""
+def bunny_case(material: str = "medium", *, seconds: float = 1.0) -> Case:
+    """The bunny dropped 0.3 m onto a frictionless floor, poked sideways from 0.5 s to 0.8 s."""
     k = BUNNY_MATERIALS[material]
     m = BUNNY_PARTICLE_MASS
     lattice = bunny_lattice()
@@ -210,7 +215,7 @@ def bunny_case(material: str = "medium", *, seconds: float = 1.2) -> Case:
         material=Material(stiffness=k, damping=0.2 * math.sqrt(k * m / 2.0), particle_mass=m),
         effects=Effects(
             gravity=GRAVITY,
-            floor=Floor(height=0.0, friction=0.5, restitution=0.0),
+            floor=Floor(height=0.0, friction=BUNNY_FRICTION, restitution=0.0),
             forces=[
                 ScriptedForce(
                     force=force,
