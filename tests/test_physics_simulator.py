@@ -173,14 +173,53 @@ def test_set_params_validation_and_live_changes():
     assert not sim.events and np.isfinite(np.array(sim.positions)).all()
 
 
-def test_auto_substeps_follow_the_stability_estimate():
-    sim = Simulator(block_scene(material=Material(stiffness=1000.0, damping=0.0,
-                                                  particle_mass=0.01)))  # fmt: skip
+def stiffness_lambda_max(lat) -> float:
+    """Largest eigenvalue of the lattice's stiffness matrix per unit k (sparse Lanczos)."""
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as sla
+
+    P = len(lat.particle_pos)
+    i, j = lat.springs.T
+    u = lat.particle_pos[j] - lat.particle_pos[i]
+    u /= np.linalg.norm(u, axis=1)[:, None]
+    rows, cols, vals = [], [], []
+    for a in range(3):
+        for b in range(3):
+            w = u[:, a] * u[:, b]
+            rows += [3 * i + a, 3 * j + a, 3 * i + a, 3 * j + a]
+            cols += [3 * i + b, 3 * j + b, 3 * j + b, 3 * i + b]
+            vals += [w, w, -w, -w]
+    K = sp.coo_matrix(
+        (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(3 * P, 3 * P)
+    ).tocsr()
+    return float(sla.eigsh(K, k=1, which="LA", return_eigenvectors=False)[0])
+
+
+@pytest.mark.parametrize("neighbours", [6, 18, 26])
+def test_auto_substeps_follow_the_stability_estimate(neighbours):
+    from softbody_server.physics.blocks import block_lattice
+    from softbody_server.physics.simulator import lattice_lambda_max
+
+    assert lattice_lambda_max(6) == pytest.approx(4.0)  # the chain's omega^2 = 4 k / m per axis
+    k, b, m = 1000.0, 0.05, 0.01
+    scene = block_scene(n=6, neighbours=neighbours,
+                        material=Material(stiffness=k, damping=b, particle_mass=m))  # fmt: skip
+    sim = Simulator(scene)
+    lam = stiffness_lambda_max(block_lattice(6, spacing=0.06, neighbours=neighbours))
+    assert lam <= lattice_lambda_max(neighbours) + 1e-9  # a finite lattice stays below the bound
+    omega, gamma = math.sqrt(lam * k / m), lam * b / m
+    h_true = 4 / (gamma + math.sqrt(gamma**2 + 4 * omega**2))  # exact for the stiffest mode
     h = sim.params.dt / sim.substep_count()
-    omega_max = math.sqrt(2 * 1000.0 * 26 / 0.01)
-    assert h <= 2 / omega_max and h > 0.5 * 2 / omega_max
+    assert 0.6 * h_true < h <= h_true
+    if neighbours > 6:  # (6 neighbours has no shear stiffness: a perturbed block folds up)
+        # an undamped, perturbed block at the auto step stays bounded
+        sim.set_params(damping=0.0)
+        perturbed(sim)
+        e0 = sim.energy()["total"]
+        run(sim, 100)
+        assert not sim.events and sim.energy()["total"] < 1.5 * e0
     stiffer = sim.substep_count()
-    sim.set_params(stiffness=4000.0)
+    sim.set_params(stiffness=4 * k)
     assert sim.substep_count() >= 2 * stiffer - 1
     sim.set_params(integrator="implicit-euler")
     assert sim.substep_count() == 1

@@ -44,6 +44,7 @@ def run(args: argparse.Namespace) -> int:
     if args.integrator:
         sim.set_params(integrator=args.integrator)
     build_ms = 1e3 * (time.perf_counter() - t_build)
+    warm_ms = sim.warm_up()
     frames = max(1, round(seconds / sim.params.dt))
     out = Path(args.out) if args.out else None
     if out is not None and not out.parent.is_dir():
@@ -79,6 +80,7 @@ def run(args: argparse.Namespace) -> int:
         "wall_s": wall,
         "first_frame_ms": first_ms,
         "build_ms": build_ms,
+        "warm_up_ms": warm_ms,
         "real_time_factor": sim.time / max(wall, 1e-9),
         "real_time_factor_warm": max(sim.time - sim.params.dt, 0.0) / steady,
         "energy": energy,
@@ -106,7 +108,8 @@ def format_figures(f: dict, out: Path | None) -> str:
         f"{f['integrator']}, dt {f['dt'] * 1e3:g} ms x {f['substeps']} substeps",
         f"steps            {f['steps']} ({f['frames']} frames, {f['simulated_s']:.3f} s simulated)",
         f"wall time        {f['wall_s']:.3f} s (first frame, incl. JIT: "
-        f"{f['first_frame_ms']:.1f} ms; build {f['build_ms']:.0f} ms)",
+        f"{f['first_frame_ms']:.1f} ms; build {f['build_ms']:.0f} ms, kernel warm-up "
+        f"{f['warm_up_ms']:.0f} ms)",
         f"real-time factor {f['real_time_factor']:.2f} (warm: {f['real_time_factor_warm']:.2f})",
         f"final energy     {e['total']:.6g} J (kinetic {e['kinetic']:.4g}, spring "
         f"{e['spring']:.4g}, gravity {e['gravity']:.4g})",

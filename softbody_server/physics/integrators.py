@@ -25,7 +25,10 @@ from softbody_server.physics.state import State
 INTEGRATORS = ("semi-implicit-euler", "verlet", "rk4", "implicit-euler")
 EXPLICIT = ("semi-implicit-euler", "verlet", "rk4")
 
-SERIAL_BELOW = 400  # particles: below this a serial kernel beats the parallel launch (measured)
+# particles: below this the serial kernel is used. Parallel wins on an idle machine from ~500
+# particles (13^3: 0.055 vs 0.08 ms), but on a loaded one a two-thread step waits for its slowest
+# thread (frames of 60+ ms seen at 500 particles); serial keeps small bodies steady.
+SERIAL_BELOW = 3000
 
 
 @dataclass

@@ -7,6 +7,7 @@ the state finite (restore the last good frame, pause, record an event with its c
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import asdict, dataclass, field
@@ -20,7 +21,7 @@ from softbody_server.errors import UserError
 from softbody_server.physics import integrators as _integrators
 from softbody_server.physics import kernels as kn
 from softbody_server.physics.integrators import INTEGRATORS, STEPPERS, StepArrays
-from softbody_server.physics.model import Model, springs_from_grid
+from softbody_server.physics.model import Model, directions, springs_from_grid
 from softbody_server.physics.state import State
 
 MAX_DT = 0.01  # [s] the stability guard: a frame step is never longer
@@ -86,6 +87,24 @@ class WatchdogEvent:
             f"substeps={self.substeps}, k={p['stiffness']:g}, b={p['damping']:g}, "
             f"m={p['particle_mass']:g}); restored the last good state and paused"
         )
+
+
+@functools.cache
+def lattice_lambda_max(neighbours: int) -> float:
+    """Largest eigenvalue of the infinite lattice's stiffness operator per unit ``k``.
+
+    The symbol of ``sum_d k u_d u_d^T (y_p - y_{p+d})`` at wave vector ``theta`` is
+    ``S(theta) = sum_d (1 - cos theta.d) u_d u_d^T`` (d over all slot directions); its largest
+    eigenvalue over ``theta`` in ``[0, pi]^3`` (sampled on a grid that contains the maximiser
+    ``(0, 0, pi)``): 4 (6 neighbours), 12 (18), 52/3 (26).
+    """
+    d = directions(neighbours).astype(np.float64)
+    u = d / np.linalg.norm(d, axis=1)[:, None]
+    t = np.linspace(0.0, np.pi, 25)
+    theta = np.stack(np.meshgrid(t, t, t, indexing="ij"), axis=-1).reshape(-1, 3)
+    phase = 1.0 - np.cos(theta @ d.T)
+    sym = np.einsum("nk,ka,kb->nab", phase, u, u)
+    return float(np.linalg.eigvalsh(sym)[:, -1].max())
 
 
 def _finite_number(name, value, *, lo=None, lo_open=False, hi=None) -> float:
@@ -402,25 +421,24 @@ class Simulator:
     # -- time step ------------------------------------------------------------------------
 
     def critical_step(self) -> float:
-        """Estimated stability limit [s] of the explicit step: 2 / (omega_max + gamma_max).
+        """Stability limit [s] of the explicit step, from the stiffest lattice mode.
 
-        Gershgorin on the stiffness matrix: omega_max^2 <= 2 max_i sum_j k_ij / m; damping adds
-        gamma_max = 2 max_i sum_j b_ij / m (exact bound for a chain: omega^2 = 4k/m).
+        A lattice's stiffness matrix is a sum of spring terms ``k u u^T``; a finite (carved) lattice
+        has a subset of the infinite lattice's terms, so its largest eigenvalue is at most the
+        infinite lattice's ``lambda k_max`` (:func:`lattice_lambda_max`: 4, 12, 52/3 for 6/18/26
+        neighbours; a chain gives the familiar omega^2 = 4 k / m). Damping shares the mode:
+        ``gamma = lambda b / m``. Semi-implicit Euler on ``x'' = -omega^2 x - gamma x'`` is stable
+        for ``h^2 omega^2 + 2 h gamma < 4``, i.e. ``h < 4 / (gamma + sqrt(gamma^2 + 4 omega^2))``.
         """
         m = self.model
-        has = m.slot_spring >= 0
-        if m.uniform:
-            per_particle = has.sum(axis=0).astype(np.float64)
-        else:
-            per_particle = np.where(has, m.slot_stiffness_table, 0).sum(axis=0)
-        if per_particle.size == 0 or per_particle.max() == 0:
+        if m.spring_count == 0:
             return math.inf
         p = self.params
-        ksum = p.stiffness * float(per_particle.max())
-        omega = math.sqrt(2.0 * ksum / p.particle_mass)
-        bsum = p.damping * float(has.sum(axis=0).max())
-        gamma = 2.0 * bsum / p.particle_mass
-        return 2.0 / (omega + gamma)
+        lam = lattice_lambda_max(m.neighbours)
+        k_max = p.stiffness * (float(m.stiffness_scale.max()) if m.spring_count else 1.0)
+        omega2 = lam * k_max / p.particle_mass
+        gamma = lam * p.damping / p.particle_mass
+        return 4.0 / (gamma + math.sqrt(gamma * gamma + 4.0 * omega2))
 
     def substep_count(self) -> int:
         """Integrator steps per frame (fixed, or from :meth:`critical_step` for "auto")."""
@@ -495,6 +513,29 @@ class Simulator:
         stats.paused = self.paused
         stats.cg_iterations = a.last_iterations
         return stats
+
+    def warm_up(self) -> float:
+        """Compile (or load from numba's cache) the kernel variants this simulator is likely to
+        need next: the current effects with and without a local force and with and without
+        frozen particles (a cut), for the current integrator. Runs zero substeps, so the state is
+        untouched. Returns the time taken [ms]. Call it at start-up so that the first push or
+        cut does not stall the real-time loop on a compilation."""
+        t0 = time.perf_counter()
+        a = self._arrays
+        base = a.effects
+        scheme = {"semi-implicit-euler": "euler", "verlet": "verlet"}.get(self.params.integrator)
+        m = self.model
+        s, o = self.state, self._spare
+        for lf in (False, True):
+            for fr in (base.frozen, True):
+                eff = base._replace(local_force=lf, frozen=fr)
+                if scheme is not None:
+                    ker = kn.explicit_step_kernel(scheme, eff, m.dtype.name, a.parallel)
+                    ker(s.x, s.v, s.x_prev, *m.topology, m.frozen, s.f_ext, a.c, a.scratch,
+                        o.x, o.v, o.x_prev, 0)  # fmt: skip
+                else:
+                    kn.acceleration_kernel(eff, m.dtype.name, a.parallel)
+        return 1e3 * (time.perf_counter() - t0)
 
     def substep(self, h: float | None = None) -> None:
         """One raw integrator step of ``h`` [s] (default: the current substep), without the
