@@ -99,6 +99,9 @@ async def _client(url: str, seconds: float, prefix: str, out: dict) -> None:
 
 def run_clients(url: str, count: int, seconds: float, prefix: str) -> list[dict]:
     results = [dict() for _ in range(count)]
+    if count == 0:  # baseline: the same run with nobody watching
+        time.sleep(seconds + 3.5)
+        return results
 
     async def main():
         await asyncio.gather(*(_client(url, seconds, prefix, r) for r in results))
@@ -120,6 +123,69 @@ def make_torus(path: Path, vertices: int) -> Path:
     return path
 
 
+def compare_mesh_nodes(sim, *, frames: int = 20) -> dict:
+    """Per-frame cost of three ways to show a textured deforming mesh in viser 1.1 (no client):
+    the palette split used by the app, one plain mesh (one colour: the lower bound), and a
+    vertex-coloured GLB re-sent every frame (``add_mesh_trimesh`` cannot update in place)."""
+    import trimesh
+    import viser
+
+    from softbody_server.server.app import make_palette, split_by_palette
+    from softbody_server.textures import load_texture, sample_trilinear
+
+    server = viser.ViserServer(port=0, verbose=False)
+    faces = np.asarray(sim.visible_faces())
+    colours = sample_trilinear(load_texture("marble"), sim.rest_vertices)
+    vertices = np.asarray(sim.mesh_vertices()[0])
+    out = {}
+    t0 = time.perf_counter()
+    parts = split_by_palette(colours, faces, make_palette(colours, faces))
+    out["palette_build_ms"] = 1e3 * (time.perf_counter() - t0)
+    handles = [
+        server.scene.add_mesh_simple(f"/p/{i}", vertices[ids], f, color=tuple(map(int, c)))
+        for i, (ids, f, c) in enumerate(
+            zip(parts.vertex_ids, parts.faces, parts.palette, strict=True)
+        )
+    ]
+    single = server.scene.add_mesh_simple("/single", vertices, faces)
+
+    def timed(fn) -> float:
+        c0 = time.thread_time()
+        for k in range(frames):
+            fn(vertices + np.float32(1e-4 * (k + 1)))
+        return 1e3 * (time.thread_time() - c0) / frames
+
+    def palette(v):
+        with server.atomic():
+            for h, ids in zip(handles, parts.vertex_ids, strict=True):
+                h.vertices = v[ids]
+
+    def plain(v):
+        single.vertices = v
+
+    glb_bytes = []
+
+    def glb(v):
+        mesh = trimesh.Trimesh(v, faces, vertex_colors=colours, process=False)
+        glb_bytes.append(len(trimesh.exchange.gltf.export_glb(trimesh.Scene(mesh))))
+        server.scene.add_mesh_trimesh("/glb", mesh)
+
+    out["palette_cpu_ms"] = timed(palette)
+    out["palette_bytes"] = 12 * parts.sent_vertices
+    out["palette_parts"] = len(parts.vertex_ids)
+    out["plain_cpu_ms"] = timed(plain)
+    out["plain_bytes"] = 12 * len(vertices)
+    out["glb_cpu_ms"] = timed(glb)
+    out["glb_bytes"] = int(np.mean(glb_bytes))
+    server.stop()
+    return out
+
+
+def _mean(values) -> float:
+    values = list(values)
+    return float(np.mean(values)) if values else 0.0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--clients", type=int, default=4)
@@ -129,7 +195,11 @@ def main() -> int:
     ap.add_argument("--resolution", type=int, default=16, help="cells along the longest side")
     ap.add_argument("--render-mode", default="mesh")
     ap.add_argument("--stream-hz", type=float, default=50.0)
+    ap.add_argument("--gil-switch", type=float, default=0.0005, help="loop's GIL switch [s]")
     ap.add_argument("--json", default=None, help="write the results here")
+    ap.add_argument(
+        "--compare-mesh-nodes", action="store_true", help="also time palette vs plain vs GLB"
+    )
     ap.add_argument(
         "--client-only", nargs=3, metavar=("URL", "N", "SECONDS"), help=argparse.SUPPRESS
     )
@@ -150,7 +220,8 @@ def main() -> int:
     sim = Simulator.from_mesh(str(mesh), resolution=args.resolution)
     warm_up(sim)  # compile every kernel variant first, then start from rest
     build_s = time.perf_counter() - t0
-    loop = SimulationLoop(sim, stream_hz=args.stream_hz, log_every=0)
+    comparison = compare_mesh_nodes(sim) if args.compare_mesh_nodes else {}
+    loop = SimulationLoop(sim, stream_hz=args.stream_hz, log_every=0, gil_switch_s=args.gil_switch)
     app = ViewerApp(
         loop, port=0, source=str(mesh), render_mode=args.render_mode, resolution=args.resolution
     )
@@ -218,19 +289,22 @@ def main() -> int:
         "missed_fraction": missed / max(steps, 1),
         "step_ms_median": step_ms,
         "frames_published_per_s": published / wall,
-        "server_cpu_ms_per_frame": 1e3 * cpu / max(published, 1),
+        "server_cpu_ms_per_frame": 1e3 * cpu / published if published else None,
+        "frame_compute_ms": loop.stats.frame_ms,
         "server_cpu_fraction_of_one_core": cpu / wall,
         "streamer_cpu_ms_per_frame": stream_cpu_ms,
         "client_fps": [c["fps"] for c in clients],
-        "wire_bytes_per_frame": float(np.mean([c["wire_bytes_per_frame"] for c in clients])),
-        "array_bytes_per_frame": float(np.mean([c["array_bytes_per_frame"] for c in clients])),
+        "wire_bytes_per_frame": _mean(c["wire_bytes_per_frame"] for c in clients),
+        "array_bytes_per_frame": _mean(c["array_bytes_per_frame"] for c in clients),
         "raw_vertex_bytes": 12 * topo.vertex_count,
         "cpu_count": os.cpu_count(),
+        "load_average_1min": os.getloadavg()[0],
+        **{f"mesh_node_{k}": v for k, v in comparison.items()},
     }
     ok = (
         result["missed_fraction"] < 0.01
         and abs(result["physics_hz"] - 100) < 2
-        and min(result["client_fps"]) >= 30
+        and min(result["client_fps"], default=30) >= 30
     )
     result["targets_met"] = bool(ok)
     for k, v in result.items():

@@ -241,6 +241,20 @@ class Subscription:
             self._cond.notify_all()
 
 
+def _max_speed(sim) -> float:
+    """The fastest particle's speed [m/s], in plain numpy when the velocities are exposed: a
+    reduction over a few thousand particles is microseconds serially, while a parallel kernel
+    launch can wait milliseconds for busy worker threads."""
+    v = getattr(sim, "velocities", None)
+    if v is None:
+        return float(sim.max_speed())
+    v = np.asarray(v)
+    if v.size == 0:
+        return 0.0
+    axis = 1 if v.shape[-1] == 3 else 0  # (P, 3) or the kernels' (3, P)
+    return float(np.sqrt(np.einsum("ij,ij->" + "ij"[1 - axis], v, v).max()))
+
+
 def topology_of(simulator, version: int) -> Topology:
     """Snapshot the simulator's topology (springs, cells, visible faces, rest mesh)."""
     model = simulator.model
@@ -560,7 +574,7 @@ class SimulationLoop:
 
     def _check_rest(self, sim) -> None:
         now = time.perf_counter()
-        if float(sim.max_speed()) < self.rest_speed:
+        if _max_speed(sim) < self.rest_speed:
             if self._rest_since is None:
                 self._rest_since = now
             elif not self.at_rest and now - self._rest_since >= self.rest_seconds:
