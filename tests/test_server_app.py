@@ -333,6 +333,31 @@ def test_drag_grab_point_selects_particles_near_it(served):
     assert len(app.apply_at((9.0, 9.0, 9.0), (0.0, 0.0, -1.0), tool="push")) == 0
 
 
+def test_gui_controls_reach_the_simulation(served):
+    app, loop, _ = served
+    springs = loop.topology.spring_count
+    app.gui_neighbours.value = "6"
+    wait_for(lambda: loop.topology.spring_count < springs, what="6-neighbour springs")
+    assert loop.simulator.params.neighbours == 6
+    app.gui_integrator.value = "verlet"
+    wait_for(lambda: loop.simulator.params.integrator == "verlet", what="integrator")
+    app.gui_gravity.value = -5.0
+    wait_for(lambda: loop.simulator.params.gravity[1] == -5.0, what="gravity")
+    app.gui_pause.value = True
+    wait_for(lambda: loop.simulator.paused, what="pause")
+    t = loop.simulator.time
+    time.sleep(0.2)
+    assert loop.simulator.time == t
+    loop.step_once().result(5)
+    assert loop.simulator.time == pytest.approx(t + loop.simulator.params.dt)
+    app.gui_pause.value = False
+    wait_for(lambda: not loop.simulator.paused, what="resume")
+    app.gui_neighbours.value = "26"
+    app.gui_integrator.value = "semi-implicit-euler"
+    app.gui_gravity.value = -9.8
+    wait_for(lambda: loop.topology.spring_count == springs, what="26-neighbour springs")
+
+
 def test_good_upload_replaces_the_body(served):
     app, loop, _ = served
     path = bundled_meshes()["sphere"]

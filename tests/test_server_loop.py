@@ -43,6 +43,8 @@ class StandInSimulator:
         self.rest_vertices = np.zeros((4, 3))
 
     def step(self):
+        if self.paused:  # as the real Simulator: a no-op while paused
+            return
         self.in_step = True
         if self.stall_next:
             time.sleep(self.stall_next)

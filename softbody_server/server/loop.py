@@ -402,8 +402,17 @@ class SimulationLoop:
         return self.submit(fn)
 
     def step_once(self) -> Future:
-        """Advance exactly one step (meant for a paused simulation)."""
-        return self.submit(lambda sim: sim.step())
+        """Advance exactly one step, also (and mainly) while paused; stays paused."""
+
+        def fn(sim):
+            was_paused = sim.paused
+            sim.paused = False
+            try:
+                return sim.step()
+            finally:
+                sim.paused = was_paused or sim.paused  # the watchdog may have paused it
+
+        return self.submit(fn)
 
     def reset(self) -> Future:
         return self.submit(lambda sim: sim.reset())
