@@ -358,6 +358,26 @@ def test_gui_controls_reach_the_simulation(served):
     wait_for(lambda: loop.topology.spring_count == springs, what="26-neighbour springs")
 
 
+def test_lazy_mesh_matches_the_simulators_own_embedding(served):
+    from softbody_server.server.loop import LazyMesh, _embedded_parts
+
+    _, loop, _ = served
+    loop.set_global_force(np.array([0.0, 0.5, 0.2]))
+    time.sleep(0.2)
+
+    def both(sim):
+        assert _embedded_parts(sim) is not None  # the off-thread path is the one in use
+        return LazyMesh.of(sim), sim.mesh_vertices()
+
+    lazy, (vertices, normals) = loop.submit(both).result(5)
+    loop.set_global_force(np.zeros(3)).result(5)
+    v, n = lazy.get()  # embedded here, on the test's thread
+    assert not v.flags.writeable and v.dtype == np.float32
+    np.testing.assert_allclose(v, vertices, atol=1e-6)
+    np.testing.assert_allclose(n, normals, atol=1e-5)
+    assert lazy.get()[0] is v  # computed once
+
+
 def test_good_upload_replaces_the_body(served):
     app, loop, _ = served
     path = bundled_meshes()["sphere"]

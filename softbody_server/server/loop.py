@@ -150,7 +150,8 @@ class Frame:
         positions: ``(P, 3) float32`` particle positions [m] (dead particles included).
         particle_stress: ``(P,) float32``.
         spring_stress: ``(S,) float32``.
-        mesh_vertices / mesh_normals: ``(V, 3) float32``.
+        mesh_vertices / mesh_normals: ``(V, 3) float32`` (properties: embedded on first access,
+            see :class:`LazyMesh`).
         energy: ``dict(kinetic, spring, gravity, total)`` [J].
         stats: the loop's latest :class:`LoopStats`.
     """
@@ -163,9 +164,85 @@ class Frame:
     positions: np.ndarray | None = None
     particle_stress: np.ndarray | None = None
     spring_stress: np.ndarray | None = None
-    mesh_vertices: np.ndarray | None = None
-    mesh_normals: np.ndarray | None = None
     energy: dict | None = None
+    mesh: LazyMesh | None = None
+    """Where ``mesh_vertices`` / ``mesh_normals`` come from (computed on first access)."""
+
+    @property
+    def mesh_vertices(self) -> np.ndarray | None:
+        return None if self.mesh is None else self.mesh.get()[0]
+
+    @property
+    def mesh_normals(self) -> np.ndarray | None:
+        return None if self.mesh is None else self.mesh.get()[1]
+
+
+class LazyMesh:
+    """A frame's deformed mesh, embedded on first access by whichever viewer thread asks.
+
+    Embedding 30k vertices takes ~1.5 ms; done here, from a private snapshot of the particle
+    positions and the model's (static) embeddings, it costs the simulation thread only that
+    snapshot. The kernels are serial and GIL-free, so a viewer thread may run them.
+    """
+
+    def __init__(self, vertices=None, normals=None, *, positions=None, parts=(), count=0):
+        self._lock = threading.Lock()
+        self._positions = positions
+        self._parts = parts
+        self._count = count
+        self._result = None
+        if vertices is not None:
+            self._result = (_frozen(vertices, np.float32), _frozen(normals, np.float32))
+
+    @classmethod
+    def of(cls, simulator) -> LazyMesh:
+        """Snapshot ``simulator``'s mesh: lazily when its parts expose their embeddings, else
+        eagerly through ``simulator.mesh_vertices()``."""
+        parts = _embedded_parts(simulator)
+        if parts is None:
+            return cls(*simulator.mesh_vertices())
+        positions = np.array(simulator.positions, dtype=np.float64, order="C")
+        return cls(positions=positions, parts=parts, count=len(simulator.rest_vertices))
+
+    def get(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(vertices (V, 3) float32, normals (V, 3) float32)``, read-only."""
+        with self._lock:
+            if self._result is None:
+                from softbody_server.geometry.embedding import embed
+
+                vertices = np.zeros((self._count, 3), np.float32)
+                normals = np.zeros((self._count, 3), np.float32)
+                for embedding, p0, p1, v0, v1 in self._parts:
+                    embed(embedding, self._positions[p0:p1], vertices[v0:v1], normals[v0:v1])
+                vertices.flags.writeable = False
+                normals.flags.writeable = False
+                self._result = (vertices, normals)
+                self._positions = None
+            return self._result
+
+
+def _embedded_parts(simulator) -> list | None:
+    """``[(embedding, particle_start, particle_end, vertex_start, vertex_end)]`` of the parts
+    with a mesh, when the simulator's model describes them (else ``None``: use its API)."""
+    model = getattr(simulator, "model", None)
+    parts = getattr(model, "parts", None)
+    rest = getattr(simulator, "rest_vertices", None)
+    if parts is None or rest is None:
+        return None
+    out = []
+    try:
+        for part in parts:
+            if part.embedding is None:
+                continue
+            p0, v0 = int(part.particle_start), int(part.vertex_start)
+            out.append(
+                (part.embedding, p0, p0 + int(part.particle_count), v0, v0 + int(part.vertex_count))
+            )
+    except AttributeError:
+        return None
+    if sum(v1 - v0 for *_, v0, v1 in out) != len(rest):
+        return None
+    return out
 
 
 class Subscription:
@@ -616,9 +693,7 @@ class SimulationLoop:
         if "spring_stress" in wanted:
             fields["spring_stress"] = _frozen(sim.spring_stress(), np.float32)
         if "mesh" in wanted:
-            vertices, normals = sim.mesh_vertices()
-            fields["mesh_vertices"] = _frozen(vertices, np.float32)
-            fields["mesh_normals"] = _frozen(normals, np.float32)
+            fields["mesh"] = LazyMesh.of(sim)
         if "energy" in wanted:
             energy = {k: float(v) for k, v in sim.energy().items()}
             fields["energy"] = energy
