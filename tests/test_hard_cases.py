@@ -202,10 +202,14 @@ def test_stiff_springs_at_10ms(integrator):
         bound = theory.stability_bound(integrator, omega_max(sim))
         assert MAX_DT > 50 * bound
         assert sim.params.dt / sim.substep_count() <= bound
+        assert sim.describe()["substeps"] == sim.substep_count()  # and it says so
     sim.state.x[0] *= 1.05
     sim._good.copy_from(sim.state)
     tr = Tracker(sim)
-    tr.step(15)
+    tr.step(14)
+    stats = sim.step()
+    assert stats.substeps == sim.substep_count() and stats.steps == stats.substeps
+    tr.step(1)
     assert shape_error(sim) < SHAPE_TOL
 
 

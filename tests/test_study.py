@@ -85,11 +85,15 @@ def test_cantilever_static_sag_converges_towards_beam_theory():
 
 
 def test_bisection_finds_the_theoretical_explicit_limit():
-    for integ, nb in (("semi-implicit-euler", 26), ("rk4", 6)):
+    from softbody_server.physics.simulator import AUTO_SAFETY
+
+    for integ, nb in (("semi-implicit-euler", 26), ("semi-implicit-euler", 6), ("rk4", 18)):
         r = stability.largest_stable_step(integ, nb, steps=200, iterations=7, n=4)
-        # 7 halvings of [0.5, 1.5] x bound leave a bracket of 1/128 of the bound
-        assert r["measured_over_bound"] == pytest.approx(1.0, abs=0.04), r
-        assert r["auto_estimate_ms"] < r["measured_ms"]  # "auto" substeps stay on the safe side
+        # 7 halvings of [0.5, 1.5] x bound leave a bracket of 1/128 of the bound; the 6-neighbour
+        # block has zero-stiffness shear modes whose slow drift the bisection partly counts
+        assert r["measured_over_bound"] == pytest.approx(1.0, abs=0.06 if nb == 6 else 0.03), r
+        # the step "auto" substeps take stays on the safe side of what was measured
+        assert AUTO_SAFETY * r["auto_estimate_ms"] < r["measured_ms"], r
 
 
 def test_quick_study_via_the_cli(tmp_path):

@@ -559,6 +559,20 @@ def markdown(rows, grid_rows, *, plan: Plan, h_ref: float) -> str:
             f"{1e3 * r['sag_simulated']:.3g} | {1e3 * r['sag_static']:.3g} | "
             f"{1e3 * r['sag_beam']:.3g} | {r['cost_ms_per_s']:.3g} |"
         )
+    grid_ns = sorted({r["cells_across"] for r in grid_rows})
+    if len(grid_ns) >= 2:
+        n1, n2 = grid_ns[-2], grid_ns[-1]
+        s1 = next(r["sag_static"] for r in grid_rows if r["cells_across"] == n1)
+        s2 = next(r["sag_static"] for r in grid_rows if r["cells_across"] == n2)
+        limit = (n2 * s2 - n1 * s1) / (n2 - n1)  # Richardson, error ~ h ~ 1/n
+        lines += [
+            "",
+            f"Richardson extrapolation (error ∝ h) from {n1} and {n2} cells across: "
+            f"{1e3 * limit:.3g} mm, against {1e3 * grid_rows[0]['sag_beam']:.3g} mm from "
+            "Euler–Bernoulli + Timoshenko shear for the lattice's continuum modulus "
+            "(E = 2.7 k/h, ν = 0.35 for 26 neighbours). Coarse lattices are stiffer than the "
+            "continuum: their surface particles miss springs.",
+        ]
     lines += ["", "## Every run", ""]
     lines += [
         "| case | integrator | dt [ms] | substeps | h [ms] | status | position error | period err "
