@@ -121,9 +121,10 @@ def spring_reference(case) -> np.ndarray:
 
 
 def _substep_options(case, integrator, dt, options):
-    """The substep options of one (integrator, dt), without duplicates of the same count."""
+    """The substep options of one (integrator, dt), without duplicates of the same count
+    ("auto" first, so that the guard's choice keeps its name when a fixed count equals it)."""
     seen, out = set(), []
-    for opt in options:
+    for opt in sorted(options, key=lambda o: o != "auto"):
         n = case.simulator(integrator, dt, opt).substep_count()
         if n in seen:
             continue
