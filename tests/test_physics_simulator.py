@@ -301,3 +301,19 @@ def test_float32_tracks_float64():
     xb, _ = run(b, 50)
     assert b.positions.dtype == np.float32
     assert np.abs(xa - xb).max() < 1e-4  # [m]; float32 rounding ~1e-7 relative per step
+
+
+def test_neighbourhood_change_on_a_mesh_matches_the_geometry_springs():
+    from softbody_server.geometry.lattice import build_springs
+
+    sim = Simulator.from_mesh("torus", resolution=6, neighbours=26)
+    run(sim, 5)
+    pos = np.array(sim.positions)
+    for n in (6, 18, 26):
+        sim.set_params(neighbours=n)
+        lat = sim.model
+        springs, rest = build_springs(lat.particle_grid, lat.rest_positions, n)
+        assert {tuple(s) for s in sim.model.springs} == {tuple(s) for s in np.sort(springs, 1)}
+        assert np.array_equal(np.array(sim.positions), pos)
+    run(sim, 5)
+    assert not sim.events

@@ -141,7 +141,6 @@ def _implicit_one(a: StepArrays, s: State, o: State, h: float) -> None:
     K = m.slot_neighbour.shape[0]
     if "be" not in w or w["be"][0].shape[1] != P or w["be_k"] != K:
         w["be"] = [np.zeros((3, P)) for _ in range(10)]
-        w["be_vn"] = np.zeros(P)
         w["be_acc"] = np.empty_like(s.x)
         w["be_k"] = K
     x64, v64, f64, dv, D, R, Z, Pd, AP, free = w["be"]
@@ -155,22 +154,29 @@ def _implicit_one(a: StepArrays, s: State, o: State, h: float) -> None:
     mass = 1.0 / float(a.c[kn.C_INV_M])
     np.multiply(acc, mass, out=f64)
     fl = a.floor
+    mu = float(fl[1]) if fl else 0.0
     kn.be_constraints(
-        x64, v64, acc, m.frozen, float(h), fl is not None, fl[0] if fl else 0.0, free, dv,
-        w["be_vn"],
-    )  # fmt: skip
+        x64, v64, acc, m.frozen, float(h), fl is not None, fl[0] if fl else 0.0, mu, free, dv
+    )
     drag = float(a.c[kn.C_DRAG]) if a.effects.drag else 0.0
     b = float(a.c[kn.C_B]) if a.effects.damping else 0.0
     solve = kn.be_solver(a.parallel)
-    a.last_iterations = solve(
+    args = (
         x64, v64, f64, m.slot_neighbour, m.slot_rest.astype(np.float64),
         m.slot_rest_table.astype(np.float64), m.slot_stiffness_table.astype(np.float64),
         not m.uniform, free, float(a.c[kn.C_K]), b, mass, float(h), drag,
         float(a.implicit_rtol), int(a.implicit_max_iterations), dv, D, R, Z, Pd, AP,
     )  # fmt: skip
-    v64 += dv
+    a.last_iterations = solve(*args)
     if fl is not None:
-        kn.be_friction(v64, w["be_vn"], float(fl[1]))
+        # particles the step would carry through the floor become constraints that land them
+        # exactly on it (v+_y = (floor - y) / h), and the system is solved again (warm start):
+        # the springs respond implicitly instead of a projection injecting energy afterwards
+        for _ in range(3):
+            if kn.be_new_contacts(x64, v64, dv, free, float(h), float(fl[0]), mu) == 0:
+                break
+            a.last_iterations += solve(*args)
+    v64 += dv
     o.v[...] = v64
     o.x[...] = x64 + h * v64
     _post(a, o)

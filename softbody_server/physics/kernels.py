@@ -477,16 +477,29 @@ def spring_lengths(X, springs, out):
 
 
 @njit(cache=True, nogil=True)
-def be_constraints(X, V, A, frozen, h, floor_on, floor_y, free, DV, contact_vn):
+def _fix_contact(V, free, DV, p, vn, mu):
+    """Floor contact as constraints of the implicit solve: the y axis lands/stays on the floor
+    (set by the caller) and Coulomb friction prescribes the tangential velocity: it drops by
+    ``mu |vn|`` (to zero). Inside the solve, so the springs respond implicitly (a post-solve
+    velocity change would strain stiff springs and create energy)."""
+    vt = np.sqrt(V[0, p] ** 2 + V[2, p] ** 2)
+    dvt = -mu * vn
+    sc = (vt - dvt) / vt if vt > dvt else 0.0
+    free[0, p] = 0.0
+    free[2, p] = 0.0
+    DV[0, p] = (sc - 1.0) * V[0, p]
+    DV[2, p] = (sc - 1.0) * V[2, p]
+
+
+@njit(cache=True, nogil=True)
+def be_constraints(X, V, A, frozen, h, floor_on, floor_y, mu, free, DV):
     """Constraint filter and prescribed ``DV`` for the implicit step.
 
     Frozen particles: all three axes fixed (``DV = -v``). Floor contact (``y <= floor_y`` and the
-    free motion ``v_y + h a_y`` heading down): the y axis is fixed so that ``v+_y = 0``;
-    ``contact_vn (P,)`` records the removed normal velocity [m/s] (for friction), else 0.
+    free motion ``v_y + h a_y`` heading down): ``v+_y = 0`` and friction (:func:`_fix_contact`).
     """
     P = X.shape[1]
     for p in range(P):
-        contact_vn[p] = 0.0
         for a in range(3):
             free[a, p] = 1.0
             DV[a, p] = 0.0
@@ -500,21 +513,27 @@ def be_constraints(X, V, A, frozen, h, floor_on, floor_y, free, DV, contact_vn):
             if vn <= 0.0:
                 free[1, p] = 0.0
                 DV[1, p] = -V[1, p]
-                contact_vn[p] = vn
+                _fix_contact(V, free, DV, p, vn, mu)
 
 
 @njit(cache=True, nogil=True)
-def be_friction(V, contact_vn, mu):
-    """Coulomb friction on floor contacts: tangential speed drops by ``mu |vn|`` (to zero)."""
-    P = V.shape[1]
+def be_new_contacts(X, V, DV, free, h, floor_y, mu):
+    """After a solve: fix the y axis of every free particle that would end below the floor so
+    that it lands on it (``DV_y = (floor_y - y) / h - v_y``), with friction from the normal
+    velocity the floor removes; returns how many were added."""
+    P = X.shape[1]
+    added = 0
     for p in range(P):
-        vn = contact_vn[p]
-        if vn < 0.0:
-            vt = np.sqrt(V[0, p] ** 2 + V[2, p] ** 2)
-            dvt = -mu * vn
-            sc = (vt - dvt) / vt if vt > dvt else 0.0
-            V[0, p] *= sc
-            V[2, p] *= sc
+        if free[1, p] == 0.0:
+            continue
+        vy = V[1, p] + DV[1, p]
+        if X[1, p] + h * vy < floor_y:
+            land = (floor_y - X[1, p]) / h
+            free[1, p] = 0.0
+            DV[1, p] = land - V[1, p]
+            _fix_contact(V, free, DV, p, min(vy - land, 0.0), mu)
+            added += 1
+    return added
 
 
 @functools.cache
