@@ -26,7 +26,8 @@ def register(sub) -> None:
         nargs="?",
         default="bunny",
         metavar="MESH | SCENE.toml",
-        help="a mesh file, the name of a bundled mesh, or a scene file (default: bunny)",
+        help="a mesh file or bundled mesh name, or a scene file or bundled scene name "
+        "(default: bunny)",
     )
     p.add_argument(
         "--host",
