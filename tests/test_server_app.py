@@ -378,6 +378,23 @@ def test_lazy_mesh_matches_the_simulators_own_embedding(served):
     assert lazy.get()[0] is v  # computed once
 
 
+def test_external_force_panel_toggle_and_pulses(served):
+    import softbody_server.server.app as app_module
+
+    app, loop, _ = served
+    s = float(app.gui_strength.value)
+    app.gui_xz.value, app.gui_yz.value = 90.0, 0.0
+    app.gui_global.value = True  # toggled on: strength along +z
+    wait_for(lambda: np.allclose(app._total_global_force(), [0, 0, s], atol=1e-9), what="on")
+    app._pulse("press")  # X: press down, for PULSE_SECONDS (key repeat extends it)
+    np.testing.assert_allclose(app._total_global_force(), [0, -s, s], atol=1e-9)
+    time.sleep(app_module.PULSE_SECONDS + 0.1)
+    np.testing.assert_allclose(app._total_global_force(), [0, 0, s], atol=1e-9)
+    app.gui_global.value = False
+    wait_for(lambda: not np.any(app._total_global_force()), what="off")
+    loop.set_global_force(np.zeros(3)).result(5)
+
+
 def test_good_upload_replaces_the_body(served):
     app, loop, _ = served
     path = bundled_meshes()["sphere"]
