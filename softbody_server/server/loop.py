@@ -110,6 +110,8 @@ class LoopStats:
     missed_deadlines: int = 0
     missed_fraction: float = 0.0
     """``missed_deadlines / steps`` since start."""
+    missed_recent: float = 0.0
+    """Fraction of the steps in the last window that missed their deadline."""
     skipped_steps: int = 0
     stalls: int = 0
     steps: int = 0
@@ -430,6 +432,7 @@ class SimulationLoop:
         # window accumulators
         self._win_start = 0.0
         self._win_steps = 0
+        self._win_missed0 = 0
         self._win_published = 0
         self._win_sim_time = 0.0
         self._win_step_ms: list[float] = []
@@ -748,6 +751,7 @@ class SimulationLoop:
             target_hz=self.rate,
             missed_deadlines=self._missed,
             missed_fraction=self._missed / max(1, self._steps),
+            missed_recent=(self._missed - self._win_missed0) / max(1, self._win_steps),
             skipped_steps=self._skipped,
             stalls=self._stalls,
             steps=self._steps,
@@ -761,6 +765,7 @@ class SimulationLoop:
             subscribers=n_subs,
         )
         self._win_start = now
+        self._win_missed0 = self._missed
         self._win_steps = self._win_published = 0
         self._win_sim_time = 0.0
         self._win_step_ms = []
