@@ -8,7 +8,12 @@ gets: zstd-compressed msgpack + raw array buffers); they run in a separate proce
 time is not counted as the server's. A frame = one websocket window that updates the body.
 
     python scripts/bench_server.py                       # 4 clients, 20 s, torus of 30k vertices
-    python scripts/bench_server.py --clients 4 --seconds 30 --grid-size 16 --json out.json
+    python scripts/bench_server.py --clients 0           # the same with nobody watching
+    python scripts/bench_server.py --seconds 30 --resolution 16 --compare-mesh-nodes --json out.json
+
+"server_cpu_ms_per_frame" is the whole server process's CPU time (physics, frame snapshots,
+the viewer's streamer thread, viser's serialisation and sending to every client) divided by the
+frames published. Exit status 0 when the targets are met, 1 when not.
 """
 
 from __future__ import annotations
