@@ -177,9 +177,63 @@ def _implicit_one(a: StepArrays, s: State, o: State, h: float) -> None:
                 break
             a.last_iterations += solve(*args)
     v64 += dv
+    _newton(a, s, x64, v64, free, mass, float(h), b, drag, solve)
     o.v[...] = v64
     o.x[...] = x64 + h * v64
     _post(a, o)
+
+
+NEWTON_MAX = 4  # extra Newton iterations of the implicit step (only when the first is poor)
+NEWTON_TOL = 1e-2  # velocity residual, relative to the step's velocity change
+NEWTON_STRAIN = 0.05  # iterate only when some spring's length changes more than this per step
+
+
+def _newton(a, s, x0, v, free, mass, h, b, drag, solve) -> None:
+    """Further Newton iterations on ``g(v) = M (v - v0) - h f(x0 + h v, v) = 0`` while the
+    velocity residual ``h |g| / (h m)`` exceeds ``NEWTON_TOL`` of the velocity change: the first
+    (Baraff-Witkin) step linearises at x0, which under a huge force (1000 N on one 10 g
+    particle) overshoots and creates energy. Steps whose springs change length by less than
+    ``NEWTON_STRAIN`` of the rest length (almost all) skip this entirely."""
+    m = a.model
+    w = a.work
+    P = x0.shape[1]
+    if "nt" not in w or w["nt"][0].shape != (3, P) or w["nt"][0].dtype != s.x.dtype:
+        w["nt"] = [np.empty((3, P), s.x.dtype) for _ in range(3)]
+        w["nt64"] = [np.zeros((3, P)) for _ in range(8)]
+    xt, vt, acc = w["nt"]
+    xk, fres, delta, D, R, Z, Pd, AP = w["nt64"]
+    v0 = s.v.astype(np.float64)
+    zeros = w.setdefault("nt_zero", np.zeros((3, P)))
+    if zeros.shape != (3, P):
+        zeros = w["nt_zero"] = np.zeros((3, P))
+    sp = m.springs
+    if sp.shape[0] == 0:
+        return
+    # the linearisation is only poor when springs change length a lot within the step
+    dvs = v[:, sp[:, 1]] - v[:, sp[:, 0]]
+    if h * float(np.sqrt((dvs * dvs).sum(axis=0)).max() / m.rest_length.min()) < NEWTON_STRAIN:
+        return
+    for _ in range(NEWTON_MAX):
+        np.multiply(v, h, out=xk)
+        xk += x0
+        xt[...] = xk
+        vt[...] = v
+        _accel(a, xt, vt, s.f_ext, acc)
+        # F' = f(x_k, v_k) - M (v_k - v0) / h on free entries: then A delta = h F'
+        np.multiply(acc, mass, out=fres)
+        fres -= (mass / h) * (v - v0)
+        fres *= free
+        change = float(np.abs(v - v0).max()) + 1e-12
+        if h * float(np.abs(fres).max()) / mass <= NEWTON_TOL * change:
+            return
+        delta.fill(0.0)
+        a.last_iterations += solve(
+            xk, zeros, fres, m.slot_neighbour, m.slot_rest.astype(np.float64),
+            m.slot_rest_table.astype(np.float64), m.slot_stiffness_table.astype(np.float64),
+            not m.uniform, free, float(a.c[kn.C_K]), b, mass, h, drag,
+            float(a.implicit_rtol), int(a.implicit_max_iterations), delta, D, R, Z, Pd, AP,
+        )  # fmt: skip
+        v += delta
 
 
 step_rk4 = _repeat(_rk4_one)
