@@ -56,6 +56,27 @@ def positions(loop) -> np.ndarray:
     return loop.submit(lambda sim: np.array(sim.positions, np.float64)).result(10)
 
 
+def checker_colours_at_centre(page) -> bool:
+    """True when the middle of the view shows both colours of the checker texture (blue
+    (40, 90, 200) and yellow (230, 200, 60), shaded); the background and grid are grey."""
+    import io
+
+    from PIL import Image
+
+    box = page.locator("canvas").first.bounding_box()
+    clip = {
+        "x": box["x"] + box["width"] / 2 - 60,
+        "y": box["y"] + box["height"] / 2 - 60,
+        "width": 120,
+        "height": 120,
+    }
+    rgb = np.asarray(Image.open(io.BytesIO(page.screenshot(clip=clip))).convert("RGB"), int)
+    r, b = rgb[..., 0], rgb[..., 2]
+    blue = np.mean(b > r + 60)
+    yellow = np.mean(r > b + 60)
+    return blue > 0.02 and yellow > 0.02
+
+
 def slider_thumb(page, label: str):
     """The Mantine slider thumb of the viser slider whose label starts with ``label``."""
     target = page.locator("label", has_text=label).first.get_attribute("for")
@@ -75,6 +96,8 @@ def test_browser_connects_pushes_changes_params_and_switches_mode(server):
             wait_for(lambda: app.server.get_clients(), what="the browser to connect")
             wait_for(lambda: "/body/mesh/0" in app.node_names(), what="the body's mesh node")
             page.locator("canvas").first.wait_for(timeout=30_000)
+            # The browser really draws it: the checker texture's blue and yellow at the centre.
+            wait_for(lambda: checker_colours_at_centre(page), timeout=60, what="the drawn body")
 
             # A slider (keyboard on its thumb: End = maximum) changes the simulation.
             f_max = app.gui_strength.max
