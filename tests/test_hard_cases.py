@@ -36,26 +36,6 @@ G_MAX = 20.0  # [m/s^2] the largest gravity the viewers' slider offers
 SHAPE_TOL = 0.01  # rest-shape error allowed after damped recovery, fraction of body size
 
 
-IMPLICIT_CONTACT = (
-    "backward Euler (one Newton step, PCG) creates energy when particles hit the floor: the "
-    "contact constraint and the post-step floor projection are not energy-consistent at 10 ms"
-)
-IMPLICIT_LARGE_FORCE = (
-    "backward Euler takes one Newton step: under a 1000 N pull the linearised springs overshoot "
-    "and the step creates energy (needs a line search / more Newton iterations)"
-)
-
-
-def integrators(implicit_xfail: str | None = None) -> list:
-    """Every integrator; ``implicit_xfail`` marks a known, reported implicit-euler failure."""
-    return [
-        pytest.param(i, marks=pytest.mark.xfail(reason=implicit_xfail, strict=False))
-        if implicit_xfail and i == "implicit-euler"
-        else i
-        for i in INTEGRATORS
-    ]
-
-
 @pytest.fixture(autouse=True, scope="module")
 def _one_thread():
     import numba
@@ -240,7 +220,7 @@ def test_largest_dt_is_the_cap():
         sim.set_params(dt=float("nan"))
 
 
-@pytest.mark.parametrize("integrator", integrators(IMPLICIT_LARGE_FORCE))
+@pytest.mark.parametrize("integrator", INTEGRATORS)
 def test_1000N_on_one_particle(integrator):
     """A 1000 N pull on one corner for 50 ms, then released: finite, no energy made, recovers."""
     sim = make_sim(integrator, (4, 4, 4), k=1.0e4, m=1.0e-2, b=2.0)
@@ -253,7 +233,7 @@ def test_1000N_on_one_particle(integrator):
     assert shape_error(sim) < SHAPE_TOL
 
 
-@pytest.mark.parametrize("integrator", integrators(IMPLICIT_CONTACT))
+@pytest.mark.parametrize("integrator", INTEGRATORS)
 def test_tiny_masses(integrator):
     """Particles of 1e-5 kg dropped on the floor under gravity."""
     sim = make_sim(
@@ -285,7 +265,7 @@ def test_live_stiffness_jump_x100(integrator):
 # -- topology --------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("integrator", integrators(IMPLICIT_CONTACT))
+@pytest.mark.parametrize("integrator", INTEGRATORS)
 def test_cut_half_the_lattice_mid_run(integrator):
     sim = make_sim(integrator, (6, 3, 3), gravity=(0, -9.81, 0), floor=True, offset=(0, 0.2, 0))
     tr = Tracker(sim)
@@ -298,7 +278,7 @@ def test_cut_half_the_lattice_mid_run(integrator):
     assert shape_error(sim) < SHAPE_TOL
 
 
-@pytest.mark.parametrize("integrator", integrators(IMPLICIT_CONTACT))
+@pytest.mark.parametrize("integrator", INTEGRATORS)
 def test_one_cell_thick_sheet(integrator):
     """A 5×1×5-cell sheet (2 particles thick) dropped flat on the floor."""
     sim = make_sim(integrator, (6, 2, 6), gravity=(0, -9.81, 0), floor=True, offset=(0, 0.3, 0))
@@ -307,7 +287,7 @@ def test_one_cell_thick_sheet(integrator):
     assert shape_error(sim) < SHAPE_TOL
 
 
-@pytest.mark.parametrize("integrator", integrators(IMPLICIT_CONTACT))
+@pytest.mark.parametrize("integrator", INTEGRATORS)
 def test_single_isolated_cell(integrator):
     """One cube of 8 particles dropped on the floor."""
     sim = make_sim(integrator, (2, 2, 2), gravity=(0, -9.81, 0), floor=True, offset=(0, 0.3, 0))
@@ -354,7 +334,7 @@ def test_crushed_flat_and_released(integrator):
 # -- contact ---------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("integrator", integrators(IMPLICIT_CONTACT))
+@pytest.mark.parametrize("integrator", INTEGRATORS)
 def test_dropped_from_height_at_maximum_gravity(integrator):
     """2 m drop at g = 20 m/s² (≈ 9 m/s at impact) onto the floor."""
     sim = make_sim(
@@ -388,3 +368,45 @@ def test_pinned_and_stretched_hard(integrator):
     tr.settle(1.0)
     x = np.asarray(sim.positions)
     assert np.sqrt(((x - rest) ** 2).sum(axis=1).mean()) < SHAPE_TOL * 0.5
+
+
+IMPLICIT_SLIDE = (
+    "backward Euler's floor constraint holds resting particles in place tangentially: a block "
+    "pushed along a frictionless floor does not slide (semi-implicit Euler: exactly F/m)"
+)
+
+
+@pytest.mark.parametrize(
+    ("friction", "push", "integrator"),
+    [
+        pytest.param(mu, push, i, id=f"{name}-{i}", marks=(
+            [pytest.mark.xfail(reason=IMPLICIT_SLIDE, strict=False)]
+            if i == "implicit-euler" and name != "sticking" else []
+        ))
+        for name, mu, push in (("frictionless", 0.0, 5.0), ("sliding", 0.3, 5.0),
+                               ("sticking", 0.5, 2.0))
+        for i in INTEGRATORS
+    ],
+)  # fmt: skip
+def test_floor_friction_is_coulomb(friction, push, integrator):
+    """A resting cell pushed along the floor: x = ½ max(0, a − μ g) t² (closed form)."""
+    g = 9.81
+    sim = make_sim(integrator, (2, 2, 2), k=2.0e3, b=1.0, gravity=(0, -g, 0), floor=True)
+    sim.scene.effects.floor.friction = friction
+    sim.set_params(gravity=(0.0, -g, 0.0))  # re-reads the scene's floor
+    if integrator == "verlet":
+        sim.set_params(verlet_friction=0.0)  # no global damping: only the floor's friction
+    tr = Tracker(sim)
+    tr.settle(0.2)  # settle on the floor
+    x0 = float(np.asarray(sim.positions)[:, 0].mean())
+    sim.set_local_force(np.arange(8), (push * sim.params.particle_mass, 0.0, 0.0))
+    t = 0.4
+    tr.settle(t)
+    moved = float(np.asarray(sim.positions)[:, 0].mean()) - x0
+    expected = 0.5 * max(0.0, push - friction * g) * t * t
+    # one frame of lag at the force switch and friction's O(h) start: 2 dt of motion at the end;
+    # sticking: creep below 1 % of the frictionless distance (rk4 creeps ~0.3 %: its contact is a
+    # projection after the whole step, so the cell chatters on the floor)
+    a_eff = max(0.0, push - friction * g)
+    tol = 2 * sim.params.dt * a_eff * t + 0.01 * 0.5 * push * t * t
+    assert moved == pytest.approx(expected, abs=tol), (moved, expected)
