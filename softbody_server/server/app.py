@@ -372,10 +372,10 @@ class ViewerApp:
         )
         self._watchdog_seen = 0
         self._build_gui(sim, resolution)
+        self.subscription = loop.subscribe(set())
         self.server.scene.on_click()(self._on_scene_click)
         self.server.on_client_connect(lambda client: self._update_outputs())
         self.server.on_client_disconnect(lambda client: self._update_outputs())
-        self.subscription = loop.subscribe(set())
         self._update_outputs()
         self._thread = threading.Thread(target=self._stream, name="softbody-viser", daemon=True)
         self._thread.start()
