@@ -25,6 +25,7 @@ def register(sub) -> None:
         q.add_argument("--integrator", default="semi-implicit-euler", metavar="NAME")
         q.add_argument("--steps", type=int, default=100, metavar="K", help="timed steps")
         q.add_argument("--precision", default="float32", metavar="float32|float64")
+        q.add_argument("--threads", type=int, metavar="T", help="numba threads (default: all)")
         q.add_argument("--json", action="store_true", help="print JSON")
         q.set_defaults(func=run)
     p.set_defaults(func=lambda args: _missing(p))
@@ -48,6 +49,14 @@ def _validate(args) -> None:
         )
     if args.steps < 1:
         raise UserError(f"--steps: must be >= 1 (got {args.steps})")
+    if args.threads is not None:
+        import numba
+
+        if not 1 <= args.threads <= numba.config.NUMBA_NUM_THREADS:
+            raise UserError(
+                f"--threads: must be in 1..{numba.config.NUMBA_NUM_THREADS} (got {args.threads})"
+            )
+        numba.set_num_threads(args.threads)
     if args.precision not in ("float32", "float64"):
         raise UserError(f"--precision: must be float32 or float64 (got {args.precision!r})")
 

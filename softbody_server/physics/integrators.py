@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 from softbody_server.physics import kernels as kn
@@ -48,11 +49,23 @@ class StepArrays:
     work: dict = field(default_factory=dict)
 
 
+# Parallel loops hand out blocks dynamically, CHUNK blocks at a time: on a shared machine a
+# statically split step waits for a descheduled thread's whole half (measured at 47^3 with the
+# machine loaded: median 4.1 ms static, 2.5 ms with chunks of 4 blocks; minimum 1.3 ms both).
+CHUNK = 4
+
+
 def _fused(scheme: str, a: StepArrays, s: State, o: State, h: float, n: int) -> bool:
     a.c[kn.C_H] = h
     ker = kn.explicit_step_kernel(scheme, a.effects, a.model.dtype.name, a.parallel)
     m = a.model
-    ker(s.x, s.v, s.x_prev, *m.topology, m.frozen, s.f_ext, a.c, a.scratch, o.x, o.v, o.x_prev, n)
+    args = (s.x, s.v, s.x_prev, *m.topology, m.frozen, s.f_ext, a.c, a.scratch, o.x, o.v,
+            o.x_prev, n)  # fmt: skip
+    if a.parallel:
+        with numba.parallel_chunksize(CHUNK):
+            ker(*args)
+    else:
+        ker(*args)
     return n % 2 == 1
 
 
@@ -67,7 +80,11 @@ def step_verlet(a: StepArrays, s: State, o: State, h: float, n: int = 1) -> bool
 def _accel(a: StepArrays, x, v, f_ext, out) -> None:
     m = a.model
     ker = kn.acceleration_kernel(a.effects, m.dtype.name, a.parallel)
-    ker(x, v, *m.topology, m.frozen, f_ext, a.c, a.scratch, out)
+    if a.parallel:
+        with numba.parallel_chunksize(CHUNK):
+            ker(x, v, *m.topology, m.frozen, f_ext, a.c, a.scratch, out)
+    else:
+        ker(x, v, *m.topology, m.frozen, f_ext, a.c, a.scratch, out)
 
 
 def _post(a: StepArrays, o: State) -> None:
