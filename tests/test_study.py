@@ -63,8 +63,8 @@ def test_static_equilibrium_of_a_hanging_column():
     np.testing.assert_allclose(ext, below * m * g / k, rtol=1e-8)
 
 
-def test_compiled_reference_is_the_simulators_rk4_bit_for_bit():
-    """The study's fast reference loop and Simulator(rk4) take identical steps (floor + poke)."""
+def test_compiled_reference_takes_the_simulators_rk4_steps():
+    """The study's fast reference loop and Simulator(rk4) take the same steps (floor + poke)."""
     case = cases.bunny_case("medium", seconds=0.6)
     a = case.simulator("rk4", 0.01, 32)
     b = case.simulator("rk4", 0.01, 32)
@@ -73,8 +73,10 @@ def test_compiled_reference_is_the_simulators_rk4_bit_for_bit():
         b.step()
     assert not b.paused and np.isfinite(a.state.x).all()
     assert a.time == pytest.approx(b.time)
-    np.testing.assert_array_equal(a.state.x, b.state.x)
-    np.testing.assert_array_equal(a.state.v, b.state.v)
+    # bit-identical today; a tolerance far below any integrator error keeps the contract
+    # (same method, same forces) without tying it to the kernels' floating-point order
+    np.testing.assert_allclose(a.state.x, b.state.x, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(a.state.v, b.state.v, rtol=0, atol=1e-8)
 
 
 def test_cantilever_static_sag_converges_towards_beam_theory():
