@@ -422,3 +422,36 @@ def test_serve_cli_bad_mesh_exits_2(capsys):
     assert main(["serve", "no-such-mesh.obj", "--port", "0", "--duration", "0"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("softbody: error: no-such-mesh.obj") and "Traceback" not in err
+
+
+def test_serve_command_prints_the_address_and_answers_http():
+    import re
+    import subprocess
+    import sys
+    import urllib.request
+
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "softbody_server", "serve", "cube", "--resolution", "4",
+         "--port", "0", "--native-port", "0", "--duration", "20", "--log-every", "0"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )  # fmt: skip
+    try:
+        url = None
+        for line in proc.stdout:
+            match = re.search(r"open (http://127\.0\.0\.1:\d+)", line)
+            if match:
+                url = match.group(1)
+                break
+        assert url is not None, "serve printed no address"
+        # What the Dockerfile's HEALTHCHECK does.
+        with urllib.request.urlopen(url + "/", timeout=10) as reply:
+            assert reply.status == 200 and b"<html" in reply.read(2000).lower()
+        proc.terminate()  # SIGTERM (docker stop): a clean stop, exit status 0
+        rest = proc.communicate(timeout=30)[0]
+        assert proc.returncode == 0 and "softbody: stopped" in rest, rest[-500:]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)

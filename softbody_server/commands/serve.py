@@ -103,6 +103,19 @@ def reachability(host: str, port: int) -> list[str]:
     return lines
 
 
+def _stop_on_sigterm() -> None:
+    """``docker stop`` / ``kill`` stop the server as Ctrl-C does (as PID 1 in a container an
+    unhandled SIGTERM would be ignored until the SIGKILL)."""
+    import signal
+    import threading
+
+    def handler(signum, frame):
+        raise KeyboardInterrupt
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, handler)
+
+
 def _resolution(args) -> int:
     if args.resolution is not None:
         return args.resolution
@@ -218,6 +231,7 @@ def run(args) -> int:
             say(f"softbody: {line}")
     say("softbody: press Ctrl-C to stop", flush=True)
     sys.stdout.flush()
+    _stop_on_sigterm()
     try:
         if args.duration is not None:
             time.sleep(max(0.0, args.duration))
