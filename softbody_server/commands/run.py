@@ -25,6 +25,7 @@ def register(sub) -> None:
     p.add_argument("--seconds", type=float, metavar="T", help="simulated time (default: scene)")
     p.add_argument("--out", metavar="FRAMES.npz", help="write every frame's positions")
     p.add_argument("--integrator", metavar="NAME", help="override the scene's integrator")
+    p.add_argument("--substeps", metavar="N|auto", help="override the scene's substeps")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=run)
 
@@ -43,6 +44,14 @@ def run(args: argparse.Namespace) -> int:
     sim = Simulator(scene)
     if args.integrator:
         sim.set_params(integrator=args.integrator)
+    if args.substeps:
+        sub = args.substeps
+        if sub != "auto":
+            try:
+                sub = int(sub)
+            except ValueError:
+                raise UserError(f"--substeps: must be an integer or 'auto' (got {sub!r})") from None
+        sim.set_params(substeps=sub)
     build_ms = 1e3 * (time.perf_counter() - t_build)
     warm_ms = sim.warm_up()
     frames = max(1, round(seconds / sim.params.dt))

@@ -177,13 +177,8 @@ def _implicit_one(a: StepArrays, s: State, o: State, h: float) -> None:
     )
     drag = float(a.c[kn.C_DRAG]) if a.effects.drag else 0.0
     b = float(a.c[kn.C_B]) if a.effects.damping else 0.0
-    solve = kn.be_solver(a.parallel)
-    args = (
-        x64, v64, f64, m.slot_neighbour, m.slot_rest.astype(np.float64),
-        m.slot_rest_table.astype(np.float64), m.slot_stiffness_table.astype(np.float64),
-        not m.uniform, free, float(a.c[kn.C_K]), b, mass, float(h), drag,
-        float(a.implicit_rtol), int(a.implicit_max_iterations), dv, D, R, Z, Pd, AP,
-    )  # fmt: skip
+    solve = _be_solve_fn(a)
+    args = (x64, v64, f64, free, mass, float(h), b, drag, dv, D, R, Z, Pd, AP)
     a.last_iterations = solve(*args)
     if fl is not None:
         # particles the step would carry through the floor become constraints that land them
@@ -203,6 +198,39 @@ def _implicit_one(a: StepArrays, s: State, o: State, h: float) -> None:
 NEWTON_MAX = 4  # extra Newton iterations of the implicit step (only when the first is poor)
 NEWTON_TOL = 1e-2  # velocity residual, relative to the step's velocity change
 NEWTON_STRAIN = 0.05  # iterate only when some spring's length changes more than this per step
+
+
+def _be_solve_fn(a: StepArrays):
+    """``solve(X, V, F, free, mass, h, b, drag, DV, D, R, Z, Pd, AP) -> iterations``: the
+    parallel slot-table PCG for big bodies, the serial per-spring one below SERIAL_BELOW."""
+    m = a.model
+    k = float(a.c[kn.C_K])
+    rtol = float(a.implicit_rtol)
+    max_iter = int(a.implicit_max_iterations)
+    if a.parallel:
+        par = kn.be_solver(True)
+        topo = (m.slot_neighbour, m.slot_rest.astype(np.float64),
+                m.slot_rest_table.astype(np.float64), m.slot_stiffness_table.astype(np.float64),
+                not m.uniform)  # fmt: skip
+
+        def solve(X, V, F, free, mass, h, b, drag, DV, D, R, Z, Pd, AP):
+            with numba.parallel_chunksize(CHUNK):
+                return par(X, V, F, *topo, free, k, b, mass, h, drag, rtol, max_iter,
+                           DV, D, R, Z, Pd, AP)  # fmt: skip
+
+        return solve
+    S = m.spring_count
+    w = a.work
+    if "sp" not in w or w["sp"][0].shape[0] != S:
+        w["sp"] = (np.zeros((S, 3)), np.zeros(S), np.zeros(S))
+    U, CA, CI = w["sp"]
+
+    def solve(X, V, F, free, mass, h, b, drag, DV, D, R, Z, Pd, AP):
+        return kn.be_solve_springs(X, V, F, m.springs, m.rest_length, m.stiffness_scale, free,
+                                   k, b, mass, h, drag, rtol, max_iter, DV, D, R, Z, Pd, AP,
+                                   U, CA, CI)  # fmt: skip
+
+    return solve
 
 
 def _newton(a, s, x0, v, free, mass, h, b, drag, solve) -> None:
@@ -244,12 +272,7 @@ def _newton(a, s, x0, v, free, mass, h, b, drag, solve) -> None:
         if h * float(np.abs(fres).max()) / mass <= NEWTON_TOL * change:
             return
         delta.fill(0.0)
-        a.last_iterations += solve(
-            xk, zeros, fres, m.slot_neighbour, m.slot_rest.astype(np.float64),
-            m.slot_rest_table.astype(np.float64), m.slot_stiffness_table.astype(np.float64),
-            not m.uniform, free, float(a.c[kn.C_K]), b, mass, h, drag,
-            float(a.implicit_rtol), int(a.implicit_max_iterations), delta, D, R, Z, Pd, AP,
-        )  # fmt: skip
+        a.last_iterations += solve(xk, zeros, fres, free, mass, h, b, drag, delta, D, R, Z, Pd, AP)
         v += delta
 
 

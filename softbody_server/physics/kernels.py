@@ -690,6 +690,150 @@ def be_solver(parallel: bool):
     return solve
 
 
+@njit(fastmath=True, cache=True, nogil=True, error_model="numpy")
+def be_solve_springs(X, V, F, springs, rest, kscale, free, k, b, m, h, drag, rtol, max_iter,
+                     DV, D, R, Z, Pd, AP, U, CA, CI):  # fmt: skip
+    """Serial backward-Euler PCG over the spring list (each spring once, scattered to both ends).
+
+    Same system, filter and convergence rule as :func:`be_solver`, but the spring axes ``U (S, 3)``
+    and coefficients ``CA, CI (S,)`` are evaluated once per solve, so a product costs ~20 flops
+    per spring instead of a square root and a division per spring end (4x faster at 13^3).
+    ``springs (S, 2) int32``, ``rest (S,)`` [m], ``kscale (S,)``; other arguments as there.
+    """
+    P = X.shape[1]
+    S = springs.shape[0]
+    md = m + h * drag
+    for p in range(P):
+        for a in range(3):
+            D[a, p] = md
+            AP[a, p] = 0.0  # K v accumulator for the right-hand side
+    for q in range(S):
+        i = springs[q, 0]
+        j = springs[q, 1]
+        dx = X[0, j] - X[0, i]
+        dy = X[1, j] - X[1, i]
+        dz = X[2, j] - X[2, i]
+        l2 = dx * dx + dy * dy + dz * dz
+        if l2 <= 0.0:
+            U[q, 0] = 0.0
+            U[q, 1] = 0.0
+            U[q, 2] = 0.0
+            CA[q] = 0.0
+            CI[q] = 0.0
+            continue
+        inv_l = 1.0 / np.sqrt(l2)
+        ux = dx * inv_l
+        uy = dy * inv_l
+        uz = dz * inv_l
+        ks = k * kscale[q]
+        alpha = max(0.0, 1.0 - rest[q] * inv_l)
+        ca = h * b + h * h * ks * (1.0 - alpha)
+        ci = h * h * ks * alpha
+        U[q, 0] = ux
+        U[q, 1] = uy
+        U[q, 2] = uz
+        CA[q] = ca
+        CI[q] = ci
+        dd0 = ca * ux * ux + ci
+        dd1 = ca * uy * uy + ci
+        dd2 = ca * uz * uz + ci
+        D[0, i] += dd0
+        D[1, i] += dd1
+        D[2, i] += dd2
+        D[0, j] += dd0
+        D[1, j] += dd1
+        D[2, j] += dd2
+        wx = V[0, i] - V[0, j]
+        wy = V[1, i] - V[1, j]
+        wz = V[2, i] - V[2, j]
+        kuw = ks * (1.0 - alpha) * (ux * wx + uy * wy + uz * wz)
+        ka = ks * alpha
+        tx = kuw * ux + ka * wx
+        ty = kuw * uy + ka * wy
+        tz = kuw * uz + ka * wz
+        AP[0, i] += tx
+        AP[1, i] += ty
+        AP[2, i] += tz
+        AP[0, j] -= tx
+        AP[1, j] -= ty
+        AP[2, j] -= tz
+    for p in range(P):
+        for a in range(3):
+            R[a, p] = h * (F[a, p] - h * AP[a, p])
+    it = 0
+    rz0 = 0.0
+    rz = 0.0
+    first = True
+    while True:
+        Y = DV if first else Pd
+        for p in range(P):
+            for a in range(3):
+                AP[a, p] = md * Y[a, p]
+        for q in range(S):
+            i = springs[q, 0]
+            j = springs[q, 1]
+            wx = Y[0, i] - Y[0, j]
+            wy = Y[1, i] - Y[1, j]
+            wz = Y[2, i] - Y[2, j]
+            ux = U[q, 0]
+            uy = U[q, 1]
+            uz = U[q, 2]
+            cu = CA[q] * (ux * wx + uy * wy + uz * wz)
+            ci = CI[q]
+            tx = cu * ux + ci * wx
+            ty = cu * uy + ci * wy
+            tz = cu * uz + ci * wz
+            AP[0, i] += tx
+            AP[1, i] += ty
+            AP[2, i] += tz
+            AP[0, j] -= tx
+            AP[1, j] -= ty
+            AP[2, j] -= tz
+        if first:
+            first = False
+            acc = 0.0
+            for p in range(P):
+                for a in range(3):
+                    r = (R[a, p] - AP[a, p] * free[a, p]) * free[a, p]
+                    R[a, p] = r
+                    z = r / D[a, p]
+                    Z[a, p] = z
+                    Pd[a, p] = z
+                    acc += r * z
+            rz = acc
+            rz0 = max(acc, 1e-300)
+            if rz <= 1e-300:
+                break
+            continue
+        pap = 0.0
+        for p in range(P):
+            for a in range(3):
+                ap = AP[a, p] * free[a, p]
+                AP[a, p] = ap
+                pap += Pd[a, p] * ap
+        if pap <= 0.0:
+            break
+        alpha = rz / pap
+        acc = 0.0
+        for p in range(P):
+            for a in range(3):
+                DV[a, p] += alpha * Pd[a, p]
+                r = R[a, p] - alpha * AP[a, p]
+                R[a, p] = r
+                z = r / D[a, p]
+                Z[a, p] = z
+                acc += r * z
+        it += 1
+        if acc <= rtol * rtol * rz0 or it >= max_iter:
+            break
+        beta = acc / rz
+        rz = acc
+        for p in range(P):
+            for a in range(3):
+                Pd[a, p] = Z[a, p] + beta * Pd[a, p]
+    return it
+
+
 def numba_threads() -> int:
     """How many threads the parallel kernels use."""
     return numba.get_num_threads()
