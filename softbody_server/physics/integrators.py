@@ -177,6 +177,15 @@ def _implicit_one(a: StepArrays, s: State, o: State, h: float) -> None:
     )
     drag = float(a.c[kn.C_DRAG]) if a.effects.drag else 0.0
     b = float(a.c[kn.C_B]) if a.effects.damping else 0.0
+    # warm start: the previous step's velocity change on free entries (exact in free fall,
+    # close for smooth motion); constrained entries keep their prescribed values
+    prev = w.get("be_prev")
+    if prev is None or prev.shape != dv.shape:
+        prev = w["be_prev"] = np.zeros_like(dv)
+        prev[...] = np.asarray(a.c[kn.C_GX : kn.C_GZ + 1], np.float64)[:, None] * h
+        if not a.effects.gravity:
+            prev.fill(0.0)
+    dv += free * prev
     solve = _be_solve_fn(a)
     args = (x64, v64, f64, free, mass, float(h), b, drag, dv, D, R, Z, Pd, AP)
     a.last_iterations = solve(*args)
@@ -188,6 +197,7 @@ def _implicit_one(a: StepArrays, s: State, o: State, h: float) -> None:
             if kn.be_new_contacts(x64, v64, dv, free, float(h), float(fl[0]), mu) == 0:
                 break
             a.last_iterations += solve(*args)
+    np.copyto(prev, dv)
     v64 += dv
     _newton(a, s, x64, v64, free, mass, float(h), b, drag, solve)
     o.v[...] = v64

@@ -546,7 +546,8 @@ def be_solver(parallel: bool):
     (1 free, 0 constrained: that entry of ``DV`` keeps its initial value); ``DV (3, P)`` initial
     guess in, velocity change [m/s] out; ``D, R, Z, Pd, AP (3, P)`` work. The matrix is never
     stored: each product re-evaluates the spring axes from ``X`` (no (K, P) tables).
-    Converged when ``r.z <= rtol^2 r0.z`` (preconditioned residual norm).
+    Converged when ``r.z <= rtol^2 b.D^-1.b`` (preconditioned residual relative to the
+    right-hand side, so a good initial guess converges in fewer iterations, possibly none).
     """
     PAR = parallel
 
@@ -605,12 +606,17 @@ def be_solver(parallel: bool):
             R[0, p] = h * (F[0, p] - h * kvx)
             R[1, p] = h * (F[1, p] - h * kvy)
             R[2, p] = h * (F[2, p] - h * kvz)
+        rb = 0.0
+        for p in prange(P):
+            for a in range(3):
+                rb += R[a, p] * R[a, p] * free[a, p] / D[a, p]
         it = 0
-        rz0 = 0.0
+        first = True
+        rz0 = max(rb, 1e-300)  # convergence is relative to the right-hand side
         rz = 0.0
         # 2. filtered PCG; iteration -1 computes r0 = S (b - A dv0)
         while True:
-            Y = DV if it == 0 and rz0 == 0.0 else Pd
+            Y = DV if first else Pd
             for p in prange(P):
                 ox = md * Y[0, p]
                 oy = md * Y[1, p]
@@ -647,7 +653,8 @@ def be_solver(parallel: bool):
                 AP[0, p] = ox * free[0, p]
                 AP[1, p] = oy * free[1, p]
                 AP[2, p] = oz * free[2, p]
-            if it == 0 and rz0 == 0.0:
+            if first:
+                first = False
                 acc = 0.0
                 for p in prange(P):
                     for a in range(3):
@@ -658,8 +665,7 @@ def be_solver(parallel: bool):
                         Pd[a, p] = z
                         acc += r * z
                 rz = acc
-                rz0 = max(acc, 1e-300)
-                if rz <= 1e-300:
+                if rz <= rtol * rtol * rz0 or rz <= 1e-300:
                     break
                 continue
             pap = 0.0
@@ -757,11 +763,14 @@ def be_solve_springs(X, V, F, springs, rest, kscale, free, k, b, m, h, drag, rto
         AP[0, j] -= tx
         AP[1, j] -= ty
         AP[2, j] -= tz
+    rb = 0.0
     for p in range(P):
         for a in range(3):
-            R[a, p] = h * (F[a, p] - h * AP[a, p])
+            r = h * (F[a, p] - h * AP[a, p])
+            R[a, p] = r
+            rb += r * r * free[a, p] / D[a, p]
     it = 0
-    rz0 = 0.0
+    rz0 = max(rb, 1e-300)  # convergence is relative to the right-hand side
     rz = 0.0
     first = True
     while True:
@@ -801,8 +810,7 @@ def be_solve_springs(X, V, F, springs, rest, kscale, free, k, b, m, h, drag, rto
                     Pd[a, p] = z
                     acc += r * z
             rz = acc
-            rz0 = max(acc, 1e-300)
-            if rz <= 1e-300:
+            if rz <= rtol * rtol * rz0 or rz <= 1e-300:
                 break
             continue
         pap = 0.0
