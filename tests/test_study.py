@@ -140,3 +140,12 @@ def test_quick_study_via_the_cli(tmp_path):
     for r in grid:
         assert float(r["sag_simulated"]) == pytest.approx(float(r["sag_static"]), rel=0.02)
     assert elapsed < 120, f"the quick study took {elapsed:.0f} s (budget 60 s on a free machine)"
+
+
+def test_study_cli_refuses_bad_options(tmp_path, capsys):
+    assert main(["study", "accuracy", "--threads", "0", "--out", str(tmp_path)]) == 2
+    f = tmp_path / "file"
+    f.write_text("x")
+    assert main(["study", "stability", "--out", str(f)]) == 2
+    err = capsys.readouterr().err
+    assert "--threads" in err and "not a folder" in err and "Traceback" not in err
