@@ -22,7 +22,14 @@ from softbody_server.physics import integrators as _integrators
 from softbody_server.physics import kernels as kn
 from softbody_server.physics.integrators import INTEGRATORS, STEPPERS, StepArrays
 from softbody_server.physics.model import Model, directions, springs_from_grid
-from softbody_server.physics.state import State
+from softbody_server.physics.state import State, aligned_empty
+
+
+def aligned_zeros(shape, dtype) -> np.ndarray:
+    a = aligned_empty(shape, dtype)
+    a.fill(0)
+    return a
+
 
 MAX_DT = 0.01  # [s] the stability guard: a frame step is never longer
 MAX_SUBSTEPS = 10000
@@ -402,7 +409,7 @@ class Simulator:
         scratch = (
             old.scratch
             if old is not None and old.scratch.shape[0] == nblk and old.scratch.dtype == m.dtype
-            else np.zeros((nblk, 3, kn.BLOCK), m.dtype)
+            else aligned_zeros((nblk, 3, kn.BLOCK), m.dtype)
         )
         self._arrays = StepArrays(
             model=m,

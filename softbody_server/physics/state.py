@@ -6,6 +6,22 @@ from dataclasses import dataclass
 
 import numpy as np
 
+ALIGN = 64  # bytes: a cache line, and a whole AVX-512 vector
+
+
+def aligned_empty(shape, dtype) -> np.ndarray:
+    """An uninitialised C-contiguous array whose data starts on a 64-byte boundary (numpy only
+    promises 16: vector loads that straddle cache lines measurably slow the step)."""
+    dtype = np.dtype(dtype)
+    n = int(np.prod(shape)) * dtype.itemsize
+    raw = np.empty(n + ALIGN, dtype=np.uint8)
+    start = (-raw.ctypes.data) % ALIGN
+    return raw[start : start + n].view(dtype).reshape(shape)
+
+
+def aligned_like(a: np.ndarray) -> np.ndarray:
+    return aligned_empty(a.shape, a.dtype)
+
 
 @dataclass
 class State:
@@ -24,15 +40,22 @@ class State:
 
     @classmethod
     def at_rest(cls, rest_positions: np.ndarray, dtype) -> State:
-        x = np.ascontiguousarray(np.asarray(rest_positions).T, dtype=dtype)
-        return cls(x=x, v=np.zeros_like(x), x_prev=x.copy(), f_ext=np.zeros_like(x))
+        x = aligned_empty((3, len(rest_positions)), dtype)
+        x[...] = np.asarray(rest_positions).T
+        v = aligned_like(x)
+        v.fill(0)
+        x_prev = aligned_like(x)
+        x_prev[...] = x
+        f_ext = aligned_like(x)
+        f_ext.fill(0)
+        return cls(x=x, v=v, x_prev=x_prev, f_ext=f_ext)
 
     @classmethod
     def like(cls, other: State) -> State:
         return cls(
-            x=np.empty_like(other.x),
-            v=np.empty_like(other.v),
-            x_prev=np.empty_like(other.x_prev),
+            x=aligned_like(other.x),
+            v=aligned_like(other.v),
+            x_prev=aligned_like(other.x_prev),
             f_ext=other.f_ext,  # shared: external forces are an input, not a result
         )
 
@@ -42,7 +65,11 @@ class State:
         np.copyto(self.x_prev, other.x_prev)
 
     def copy(self) -> State:
-        return State(self.x.copy(), self.v.copy(), self.x_prev.copy(), self.f_ext.copy())
+        out = State.like(self)
+        out.copy_from(self)
+        out.f_ext = aligned_like(self.f_ext)
+        out.f_ext[...] = self.f_ext
+        return out
 
     @property
     def particle_count(self) -> int:
