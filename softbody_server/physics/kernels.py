@@ -431,24 +431,28 @@ def clamp_speed(V, frozen, vmax):
             V[2, p] *= sc
 
 
-@njit(parallel=True, cache=True, nogil=True)
-def all_finite(X, V):
-    """True when every entry of ``X`` and ``V`` is finite (parallel reduction)."""
+@njit(cache=True, nogil=True)
+def check_state(X, V, limit):
+    """0 when every entry of ``X, V (3, P)`` is finite and ``|x| <= limit`` [m]; 1 for a
+    non-finite value, 2 for a diverged coordinate. Serial on purpose: one cheap pass per frame
+    that must not wake a second thread (tail latency on a shared machine)."""
     P = X.shape[1]
-    bad = 0
-    for p in prange(P):
+    worst = 0.0
+    for p in range(P):
         s = X[0, p] + X[1, p] + X[2, p] + V[0, p] + V[1, p] + V[2, p]
         if not np.isfinite(s):
-            bad += 1
-    return bad == 0
+            return 1
+        for a in range(3):
+            worst = max(worst, abs(X[a, p]))
+    return 2 if worst > limit else 0
 
 
-@njit(parallel=True, cache=True, nogil=True)
+@njit(cache=True, nogil=True)
 def max_speed_kernel(V):
     """The largest particle speed [m/s]."""
     P = V.shape[1]
     m = 0.0
-    for p in prange(P):
+    for p in range(P):
         s = V[0, p] ** 2 + V[1, p] ** 2 + V[2, p] ** 2
         m = max(m, s)
     return np.sqrt(m)

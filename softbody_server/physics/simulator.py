@@ -554,9 +554,10 @@ class Simulator:
 
     def _check(self) -> str | None:
         s = self.state
-        if not kn.all_finite(s.x, s.v):
+        code = kn.check_state(s.x, s.v, DIVERGED_POSITION)
+        if code == 1:
             return "non-finite position or velocity (NaN/Inf)"
-        if np.abs(s.x).max(initial=0.0) > DIVERGED_POSITION:
+        if code == 2:
             return f"diverged (a coordinate beyond {DIVERGED_POSITION:g} m)"
         return None
 
