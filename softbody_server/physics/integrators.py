@@ -172,8 +172,11 @@ def _implicit_one(a: StepArrays, s: State, o: State, h: float) -> None:
     np.multiply(acc, mass, out=f64)
     fl = a.floor
     mu = float(fl[1]) if fl else 0.0
+    vn = w.get("be_vn")
+    if vn is None or vn.shape[0] != P:
+        vn = w["be_vn"] = np.zeros(P)
     kn.be_constraints(
-        x64, v64, acc, m.frozen, float(h), fl is not None, fl[0] if fl else 0.0, mu, free, dv
+        x64, v64, acc, m.frozen, float(h), fl is not None, fl[0] if fl else 0.0, free, dv, vn
     )
     drag = float(a.c[kn.C_DRAG]) if a.effects.drag else 0.0
     b = float(a.c[kn.C_B]) if a.effects.damping else 0.0
@@ -194,9 +197,20 @@ def _implicit_one(a: StepArrays, s: State, o: State, h: float) -> None:
         # exactly on it (v+_y = (floor - y) / h), and the system is solved again (warm start):
         # the springs respond implicitly instead of a projection injecting energy afterwards
         for _ in range(3):
-            if kn.be_new_contacts(x64, v64, dv, free, float(h), float(fl[0]), mu) == 0:
+            if kn.be_new_contacts(x64, v64, dv, free, float(h), float(fl[0]), vn) == 0:
                 break
             a.last_iterations += solve(*args)
+    fr = w.get("be_fr")
+    if fr is None or fr.shape != (3, P):
+        fr = w["be_fr"] = np.zeros((3, P))
+    fr.fill(0.0)
+    if fl is not None and mu > 0:
+        # Coulomb: kinetic friction against the frictionless motion, re-solved implicitly;
+        # contacts the friction would reverse stick instead (and are solved once more)
+        if kn.be_friction_forces(v64, dv, free, vn, mu, mass, float(h), f64, fr):
+            a.last_iterations += solve(*args)
+            if kn.be_stick_reversed(v64, dv, free, f64, fr):
+                a.last_iterations += solve(*args)
     np.copyto(prev, dv)
     v64 += dv
     _newton(a, s, x64, v64, free, mass, float(h), b, drag, solve)
@@ -276,6 +290,7 @@ def _newton(a, s, x0, v, free, mass, h, b, drag, solve) -> None:
         _accel(a, xt, vt, s.f_ext, acc)
         # F' = f(x_k, v_k) - M (v_k - v0) / h on free entries: then A delta = h F'
         np.multiply(acc, mass, out=fres)
+        fres += w["be_fr"]  # the floor's friction force stays part of the step
         fres -= (mass / h) * (v - v0)
         fres *= free
         change = float(np.abs(v - v0).max()) + 1e-12
