@@ -370,25 +370,13 @@ def test_pinned_and_stretched_hard(integrator):
     assert np.sqrt(((x - rest) ** 2).sum(axis=1).mean()) < SHAPE_TOL * 0.5
 
 
-IMPLICIT_SLIDE = (
-    "backward Euler's floor constraint holds resting particles in place tangentially: a block "
-    "pushed along a frictionless floor does not slide (semi-implicit Euler: exactly F/m)"
-)
-
-
+@pytest.mark.parametrize("integrator", INTEGRATORS)
 @pytest.mark.parametrize(
-    ("friction", "push", "integrator"),
-    [
-        pytest.param(mu, push, i, id=f"{name}-{i}", marks=(
-            [pytest.mark.xfail(reason=IMPLICIT_SLIDE, strict=False)]
-            if i == "implicit-euler" and name != "sticking" else []
-        ))
-        for name, mu, push in (("frictionless", 0.0, 5.0), ("sliding", 0.3, 5.0),
-                               ("sticking", 0.5, 2.0))
-        for i in INTEGRATORS
-    ],
-)  # fmt: skip
-def test_floor_friction_is_coulomb(friction, push, integrator):
+    ("friction", "push"),
+    [(0.0, 5.0), (0.3, 5.0), (0.5, 2.0)],
+    ids=["frictionless", "sliding", "sticking"],
+)
+def test_floor_friction_is_coulomb(integrator, friction, push):
     """A resting cell pushed along the floor: x = ½ max(0, a − μ g) t² (closed form)."""
     g = 9.81
     sim = make_sim(integrator, (2, 2, 2), k=2.0e3, b=1.0, gravity=(0, -g, 0), floor=True)
