@@ -437,9 +437,16 @@ def default_scene(
     voxelizer: str = "raster",
     embedding: str = "trilinear",
     floor: bool = True,
-    **_ignored,
+    **unknown,
 ) -> Scene:
     """The scene the viewers start with: one body dropped under gravity on a floor."""
+    if unknown:
+        raise UserError(
+            f"unknown body option {sorted(unknown)[0]!r} (allowed: grid_size, resolution, "
+            "neighbours, voxelizer, embedding, floor)"
+        )
+    if grid_size is not None and resolution is not None:
+        raise UserError("give grid_size or resolution, not both")
     if grid_size is None and resolution is None:
         resolution = 10
     body = BodySpec(

@@ -119,3 +119,13 @@ def test_softbody_bench_cli(capsys):
     assert result["particles"] == 216 and result["springs"] == 3 * 6 * 6 * 5 + 3 * 2 * 6 * 5 * 5
     assert result["ms_per_step"] > 0 and "compile_ms" in result
     assert main(["bench", "step", "--resolution", "4", "--neighbours", "7"]) == 2
+
+
+def test_default_scene_rejects_unknown_options():
+    from softbody_server.scene import default_scene
+
+    assert default_scene("cube", resolution=4).bodies[0].resolution == 4
+    with pytest.raises(UserError, match="unknown body option 'resolutoin'"):
+        Simulator.from_mesh("cube", resolutoin=4)
+    with pytest.raises(UserError, match="not both"):
+        default_scene("cube", resolution=4, grid_size=0.25)
