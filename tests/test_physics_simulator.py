@@ -317,3 +317,22 @@ def test_neighbourhood_change_on_a_mesh_matches_the_geometry_springs():
         assert np.array_equal(np.array(sim.positions), pos)
     run(sim, 5)
     assert not sim.events
+
+
+def test_thread_tuner_follows_the_faster_choice():
+    from softbody_server.physics.integrators import ThreadTuner
+
+    tuner = ThreadTuner(2)
+    cost = {2: 8.0, 1: 2.6}  # a loaded machine: two threads wait at the barrier
+    used = []
+    for _ in range(200):
+        t = tuner.choose()
+        used.append(t)
+        tuner.record(t, cost[t])
+    assert tuner.best() == 1 and used[-20:].count(1) >= 17
+    cost = {2: 1.3, 1: 2.6}  # the machine went idle: the periodic re-measurement notices
+    for _ in range(200):
+        t = tuner.choose()
+        tuner.record(t, cost[t])
+    assert tuner.best() == 2
+    assert ThreadTuner(1).choose() == 1

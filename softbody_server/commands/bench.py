@@ -25,7 +25,8 @@ def register(sub) -> None:
         q.add_argument("--integrator", default="semi-implicit-euler", metavar="NAME")
         q.add_argument("--steps", type=int, default=100, metavar="K", help="timed steps")
         q.add_argument("--precision", default="float32", metavar="float32|float64")
-        q.add_argument("--threads", type=int, metavar="T", help="numba threads (default: all)")
+        q.add_argument("--threads", type=int, metavar="T",
+                       help="fixed numba thread count (default: adaptive, 1 or all)")  # fmt: skip
         q.add_argument("--json", action="store_true", help="print JSON")
         q.set_defaults(func=run)
     p.set_defaults(func=lambda args: _missing(p))
@@ -57,6 +58,9 @@ def _validate(args) -> None:
                 f"--threads: must be in 1..{numba.config.NUMBA_NUM_THREADS} (got {args.threads})"
             )
         numba.set_num_threads(args.threads)
+        from softbody_server.physics import integrators
+
+        integrators.ADAPTIVE_THREADS = False  # measure exactly this thread count
     if args.precision not in ("float32", "float64"):
         raise UserError(f"--precision: must be float32 or float64 (got {args.precision!r})")
 
@@ -80,7 +84,8 @@ def run(args: argparse.Namespace) -> int:
                 f"particles    {r['particles']}\nsprings      {r['springs']}\n"
                 f"neighbours   {r['neighbours']}\nintegrator   {r['integrator']}\n"
                 f"precision    {r['precision']} ({r['threads']} threads, "
-                f"{'parallel' if r['parallel'] else 'serial'} kernel)\n"
+                f"{'parallel' if r['parallel'] else 'serial'} kernel, "
+                f"{r['threads_used']} in use)\n"
                 f"ms_per_step  {r['ms_per_step']:.4f} (median of {args.steps}; min "
                 f"{r['min_ms']:.4f}, p90 {r['p90_ms']:.4f})\ncompile_ms   {r['compile_ms']:.1f}"
             )

@@ -94,6 +94,8 @@ def bench_step(
         "parallel": sim._arrays.parallel,
     }
     result.update(time_steps(sim, steps))
+    tuner = sim._arrays.work.get("tuner")
+    result["threads_used"] = tuner.best() if tuner is not None else 1
     if integrator == "implicit-euler":
         result["cg_iterations"] = sim._arrays.last_iterations
     return result

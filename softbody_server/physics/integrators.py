@@ -14,6 +14,7 @@ model, parameters or effects change. The fused kernels run all ``n`` substeps in
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 
 import numba
@@ -55,6 +56,72 @@ class StepArrays:
 CHUNK = 4
 
 
+class ThreadTuner:
+    """Chooses 1 or all threads for the parallel step from measured step times.
+
+    On an idle machine two threads halve the step (47^3: 1.3 vs 2.6 ms); on a shared one a
+    two-thread step waits at its barrier for a descheduled thread and takes a scheduler quantum
+    (47^3 measured at a steady 8.0 ms median, 2.9 ms on one thread). The tuner keeps the median
+    of the last few per-substep times of each choice, uses the faster one, and re-measures the
+    other for ``TRY`` calls every ``EVERY`` calls, so it follows the machine's load.
+    """
+
+    EVERY = 64
+    TRY = 3
+    KEEP = 7
+
+    def __init__(self, max_threads: int):
+        self.options = (max_threads, 1) if max_threads > 1 else (1,)
+        self.samples: dict[int, list[float]] = {t: [] for t in self.options}
+        self.calls = 0
+
+    def best(self) -> int:
+        medians = {t: float(np.median(v)) for t, v in self.samples.items() if v}
+        return min(medians, key=medians.get) if medians else self.options[0]
+
+    def choose(self) -> int:
+        self.calls += 1
+        if len(self.options) == 1:
+            return self.options[0]
+        for t in self.options:
+            if len(self.samples[t]) < self.TRY:
+                return t
+        best = self.best()
+        if self.calls % self.EVERY < self.TRY:
+            return next(t for t in self.options if t != best)
+        return best
+
+    def record(self, threads: int, seconds: float) -> None:
+        v = self.samples[threads]
+        v.append(seconds)
+        if len(v) > self.KEEP:
+            del v[0]
+
+
+ADAPTIVE_THREADS = True  # False: always numba.get_num_threads() (``softbody bench --threads``)
+
+
+def _launch(a: StepArrays, ker, args, n: int) -> None:
+    """Call a parallel kernel with dynamic chunks on the tuned thread count."""
+    tuner = a.work.get("tuner")
+    if tuner is None:
+        tuner = a.work["tuner"] = ThreadTuner(numba.get_num_threads() if ADAPTIVE_THREADS else 1)
+        if not ADAPTIVE_THREADS:
+            tuner.options = (numba.get_num_threads(),)
+            tuner.samples = {tuner.options[0]: []}
+    threads = tuner.choose()
+    before = numba.get_num_threads()
+    numba.set_num_threads(min(threads, before) if before else threads)
+    try:
+        t0 = time.perf_counter()
+        with numba.parallel_chunksize(CHUNK):
+            ker(*args)
+        if n > 0:
+            tuner.record(threads, (time.perf_counter() - t0) / n)
+    finally:
+        numba.set_num_threads(before)
+
+
 def _fused(scheme: str, a: StepArrays, s: State, o: State, h: float, n: int) -> bool:
     a.c[kn.C_H] = h
     ker = kn.explicit_step_kernel(scheme, a.effects, a.model.dtype.name, a.parallel)
@@ -62,8 +129,7 @@ def _fused(scheme: str, a: StepArrays, s: State, o: State, h: float, n: int) -> 
     args = (s.x, s.v, s.x_prev, *m.topology, m.frozen, s.f_ext, a.c, a.scratch, o.x, o.v,
             o.x_prev, n)  # fmt: skip
     if a.parallel:
-        with numba.parallel_chunksize(CHUNK):
-            ker(*args)
+        _launch(a, ker, args, n)
     else:
         ker(*args)
     return n % 2 == 1
