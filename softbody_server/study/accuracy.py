@@ -390,7 +390,7 @@ def plot_accuracy(path: Path, rows, *, plan: Plan) -> Path:
                     )
             front = _pareto(pts)
             if front:
-                ax.plot(*zip(*front, strict=True), color=col, lw=1.6, label=integ)
+                ax.plot(*zip(*front, strict=True), color=col, lw=1.6, marker="o", ms=3.5)
             bad = [r["cost_ms_per_s"] for r in sub if r["integrator"] == integ and not r["stable"]]
             bad = [c for c in bad if math.isfinite(c) and c > 0]
             if bad:
