@@ -31,7 +31,8 @@ Complete reference (every key optional unless marked; SI units, y is up)::
     neighbours = 26                    # 6 | 18 | 26
     voxelizer = "raster"               # | "raycast"
     embedding = "trilinear"            # | "corner"
-    size = 1.0                         # [m] the normalised unit cube (or the block spacing) scaled
+    size = 1.0                         # [m] edge of the unit cube the mesh is normalised into
+                                       # (a block: its longest side, spacing = size / (n - 1))
     offset = [0.0, 0.5, 0.0]           # [m] translation of the body
 
     [effects]

@@ -129,3 +129,17 @@ def test_default_scene_rejects_unknown_options():
         Simulator.from_mesh("cube", resolutoin=4)
     with pytest.raises(UserError, match="not both"):
         default_scene("cube", resolution=4, grid_size=0.25)
+
+
+def test_the_documented_reference_is_a_valid_scene():
+    import textwrap
+    import tomllib
+
+    import softbody_server.scene as scene_module
+
+    doc = scene_module.__doc__
+    block = doc.split("Complete reference", 1)[1].split("::", 1)[1]
+    text = textwrap.dedent(block)
+    scene = parse_scene(tomllib.loads(text), where="reference")
+    assert scene.bodies[0].mesh == "bunny" and scene.effects.floor is not None
+    assert scene.effects.pins and scene.effects.forces
