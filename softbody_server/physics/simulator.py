@@ -388,7 +388,6 @@ class Simulator:
         """Recompute the kernel coefficients after a parameter/topology change."""
         p = self.params
         m = self.model
-        dt = m.dtype.type
         c = np.zeros(kn.C_COUNT, m.dtype)
         c[kn.C_K] = p.stiffness
         c[kn.C_B] = p.damping
@@ -423,7 +422,6 @@ class Simulator:
             implicit_max_iterations=p.implicit_max_iterations,
             work=old.work if old is not None else {},
         )
-        del dt
 
     # -- time step ------------------------------------------------------------------------
 
