@@ -6,6 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
+from softbody_server.commands import add_size_options
 from softbody_server.errors import UserError
 
 
@@ -20,13 +21,7 @@ def register(sub) -> None:
         ),
     )
     p.add_argument("mesh", metavar="MESH", help="mesh file (OBJ, STL, PLY, OFF, GLB/glTF) or name")
-    size = p.add_mutually_exclusive_group()
-    size.add_argument(
-        "--grid-size", type=float, metavar="G", help="cell edge in unit-cube units (e.g. 0.1)"
-    )
-    size.add_argument(
-        "--resolution", type=int, metavar="N", help="cells along the longest side (default 10)"
-    )
+    add_size_options(p)
     p.add_argument("--voxelizer", choices=("raster", "raycast"), default="raster")
     p.add_argument("--neighbours", type=int, choices=(6, 18, 26), default=26)
     p.add_argument("--embedding", choices=("trilinear", "corner"), default="trilinear")

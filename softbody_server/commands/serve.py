@@ -9,6 +9,7 @@ import socket
 import sys
 import time
 
+from softbody_server.commands import add_size_options
 from softbody_server.errors import UserError
 
 LOOPBACK_NAMES = {"localhost", "127.0.0.1", "::1"}
@@ -36,13 +37,7 @@ def register(sub) -> None:
         "interface, reachable from other machines)",
     )
     p.add_argument("--port", type=int, default=8080, help="port (default 8080; 0 = any free)")
-    size = p.add_mutually_exclusive_group()
-    size.add_argument(
-        "--grid-size", type=float, metavar="G", help="cell edge in unit-cube units (e.g. 0.1)"
-    )
-    size.add_argument(
-        "--resolution", type=int, metavar="N", help="cells along the longest side (default 10)"
-    )
+    add_size_options(p)
     p.add_argument("--neighbours", type=int, choices=(6, 18, 26), default=None,
                    help="spring neighbourhood (default: the builder's)")  # fmt: skip
     p.add_argument("--texture", default="marble", help="bundled volume texture for the mesh")
