@@ -10,6 +10,7 @@ import time
 
 import numpy as np
 import pytest
+from live import native_server
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
@@ -19,36 +20,10 @@ from softbody_server.server import protocol as p
 TOKEN = "s3cret-token"
 
 
-def _warm_up(sim) -> None:
-    """Compile every path the tests time (forces, outputs) before the loop's clock starts, then
-    rewind: a cold numba cache must not eat a test's 0.3 s push window."""
-    sim.set_local_force([0], np.array([0.0, 0.0, 1e-6]))
-    sim.set_global_force(np.array([0.0, 0.0, 1e-6]))
-    sim.step()
-    sim.clear_local_force()
-    sim.set_global_force(np.zeros(3))
-    sim.step()
-    sim.particle_stress()
-    sim.spring_stress()
-    sim.mesh_vertices()
-    sim.reset()
-
-
 @pytest.fixture(scope="module")
 def server():
-    from softbody_server.physics.simulator import Simulator
-    from softbody_server.server.loop import SimulationLoop
-    from softbody_server.server.native import NativeEndpoint
-
-    sim = Simulator.from_mesh("cube", resolution=5)
-    sim.set_params(gravity=(0.0, 0.0, 0.0))  # at rest: only our forces move it
-    _warm_up(sim)
-    loop = SimulationLoop(sim, log_every=0).start()
-    endpoint = NativeEndpoint(loop, port=0, token=TOKEN, source="cube", hello_timeout=0.5)
-    endpoint.start()
-    yield loop, endpoint
-    endpoint.stop()
-    loop.stop()
+    with native_server(5, TOKEN, hello_timeout=0.5) as (loop, endpoint):
+        yield loop, endpoint
 
 
 def _remote(endpoint, **kw):

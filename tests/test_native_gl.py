@@ -8,6 +8,7 @@ import time
 import numpy as np
 import pytest
 from conftest import require_xvfb
+from live import native_server
 
 from softbody_server.errors import UserError
 
@@ -25,35 +26,10 @@ def display():
         yield name
 
 
-def _warm_up(sim) -> None:
-    """Compile every path the tests time (forces, outputs) before the loop's clock starts, then
-    rewind: a cold numba cache must not eat a test's 0.3 s push window."""
-    sim.set_local_force([0], np.array([0.0, 0.0, 1e-6]))
-    sim.set_global_force(np.array([0.0, 0.0, 1e-6]))
-    sim.step()
-    sim.clear_local_force()
-    sim.set_global_force(np.zeros(3))
-    sim.step()
-    sim.particle_stress()
-    sim.spring_stress()
-    sim.mesh_vertices()
-    sim.reset()
-
-
 @pytest.fixture(scope="module")
 def server():
-    from softbody_server.physics.simulator import Simulator
-    from softbody_server.server.loop import SimulationLoop
-    from softbody_server.server.native import NativeEndpoint
-
-    sim = Simulator.from_mesh("cube", resolution=6)
-    sim.set_params(gravity=(0.0, 0.0, 0.0))  # only the client's forces move it
-    _warm_up(sim)
-    loop = SimulationLoop(sim, log_every=0).start()
-    endpoint = NativeEndpoint(loop, port=0, token=TOKEN, source="cube").start()
-    yield loop, endpoint
-    endpoint.stop()
-    loop.stop()
+    with native_server(6, TOKEN) as (loop, endpoint):  # only the client's forces move it
+        yield loop, endpoint
 
 
 @pytest.fixture

@@ -1,0 +1,44 @@
+"""Helpers for tests that run a real Simulator + SimulationLoop behind a server.
+
+Imported as ``from live import ...`` (like ``conftest``); softbody_server is imported lazily.
+"""
+
+from __future__ import annotations
+
+from contextlib import contextmanager
+
+import numpy as np
+
+
+def warm_up_forces(sim) -> None:
+    """Compile every path the tests time (forces, outputs) before the loop's clock starts, then
+    rewind: a cold numba cache must not eat a test's 0.3 s push window."""
+    sim.set_local_force([0], np.array([0.0, 0.0, 1e-6]))
+    sim.set_global_force(np.array([0.0, 0.0, 1e-6]))
+    sim.step()
+    sim.clear_local_force()
+    sim.set_global_force(np.zeros(3))
+    sim.step()
+    sim.particle_stress()
+    sim.spring_stress()
+    sim.mesh_vertices()
+    sim.reset()
+
+
+@contextmanager
+def native_server(resolution: int, token: str, **endpoint_options):
+    """``(loop, endpoint)``: a cube of ``resolution`` cells without gravity (at rest: only the
+    test's forces move it), stepped by a loop and served by a started native endpoint."""
+    from softbody_server.physics.simulator import Simulator
+    from softbody_server.server.loop import SimulationLoop
+    from softbody_server.server.native import NativeEndpoint
+
+    sim = Simulator.from_mesh("cube", resolution=resolution)
+    sim.set_params(gravity=(0.0, 0.0, 0.0))
+    warm_up_forces(sim)
+    loop = SimulationLoop(sim, log_every=0).start()
+    endpoint = NativeEndpoint(loop, port=0, token=token, source="cube", **endpoint_options)
+    endpoint.start()
+    yield loop, endpoint
+    endpoint.stop()
+    loop.stop()
