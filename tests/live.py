@@ -1,10 +1,12 @@
 """Helpers for tests that run a real Simulator + SimulationLoop behind a server.
 
-Imported as ``from live import ...`` (like ``conftest``); softbody_server is imported lazily.
+Imported as ``from live import ...`` (like ``conftest``); softbody_server is imported lazily so a
+test that never starts the viewer does not import viser.
 """
 
 from __future__ import annotations
 
+import time
 from contextlib import contextmanager
 
 import numpy as np
@@ -42,3 +44,33 @@ def native_server(resolution: int, token: str, **endpoint_options):
     yield loop, endpoint
     endpoint.stop()
     loop.stop()
+
+
+@contextmanager
+def viewer_server():
+    """``(app, loop)``: the viser viewer of a warmed-up 4-cell cube, its loop started."""
+    from softbody_server.server.app import ViewerApp, default_builder, warm_up
+    from softbody_server.server.loop import SimulationLoop
+
+    sim = default_builder("cube", resolution=4)
+    warm_up(sim)
+    loop = SimulationLoop(sim, log_every=0)
+    app = ViewerApp(loop, port=0, source="cube", resolution=4, texture="checker")
+    loop.start()
+    yield app, loop
+    app.stop()
+    loop.stop()
+
+
+def wait_for(predicate, timeout=20.0, what="condition"):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if predicate():
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def positions(loop) -> np.ndarray:
+    """The simulation's particle positions, read on the simulation thread."""
+    return loop.submit(lambda sim: np.array(sim.positions, np.float64)).result(10)

@@ -7,11 +7,14 @@ a slider changes the simulation's parameter, and the render-mode dropdown switch
 
 from __future__ import annotations
 
+import functools
 import time
 
+import live
 import numpy as np
 import pytest
 from conftest import require_chromium
+from live import positions, viewer_server
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 
@@ -27,33 +30,13 @@ CHROMIUM_ARGS = [
 ]
 
 
-def wait_for(predicate, timeout=30.0, what="condition"):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if predicate():
-            return
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
+wait_for = functools.partial(live.wait_for, timeout=30.0)  # software WebGL is slow
 
 
 @pytest.fixture
 def server():
-    from softbody_server.server.app import ViewerApp, default_builder, warm_up
-    from softbody_server.server.loop import SimulationLoop
-
-    sim = default_builder("cube", resolution=4)
-    warm_up(sim)
-    loop = SimulationLoop(sim, log_every=0)
-    app = ViewerApp(loop, port=0, source="cube", resolution=4, texture="checker")
-    loop.start()
-    yield app, loop
-    app.stop()
-    loop.stop()
-
-
-def positions(loop) -> np.ndarray:
-    """The simulation's particle positions, read on the simulation thread."""
-    return loop.submit(lambda sim: np.array(sim.positions, np.float64)).result(10)
+    with viewer_server() as (app, loop):
+        yield app, loop
 
 
 def checker_colours_at_centre(page) -> bool:

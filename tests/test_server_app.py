@@ -13,11 +13,11 @@ import types
 
 import numpy as np
 import pytest
+from live import positions, viewer_server, wait_for
 
 from softbody_server.assets import bundled_meshes
 from softbody_server.errors import UserError
 from softbody_server.server.app import (
-    ViewerApp,
     cube_instances,
     direction_from_angles,
     make_palette,
@@ -25,7 +25,6 @@ from softbody_server.server.app import (
     split_by_palette,
     stress_colours,
 )
-from softbody_server.server.loop import SimulationLoop
 
 
 # ------------------------------------------------------------------------------ pure parts
@@ -145,11 +144,6 @@ class RawClient:
         self._thread.join(5)
 
 
-def positions(loop) -> np.ndarray:
-    """The simulation's particle positions, read on the simulation thread."""
-    return loop.submit(lambda sim: np.array(sim.positions, np.float64)).result(10)
-
-
 def stalled_client(port: int):
     """A viser client that reports its camera and then never reads: its TCP window fills up."""
     import os
@@ -178,30 +172,13 @@ def stalled_client(port: int):
     return sock
 
 
-def wait_for(predicate, timeout=20.0, what="condition"):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if predicate():
-            return
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
-
-
 @pytest.fixture(scope="module")
 def served():
-    from softbody_server.server.app import default_builder, warm_up
-
-    sim = default_builder("cube", resolution=4)
-    warm_up(sim)
-    loop = SimulationLoop(sim, log_every=0)
-    app = ViewerApp(loop, port=0, source="cube", resolution=4, texture="checker")
-    loop.start()
-    client = RawClient(app.port)
-    wait_for(lambda: app.node_names(), what="body nodes")
-    yield app, loop, client
-    client.close()
-    app.stop()
-    loop.stop()
+    with viewer_server() as (app, loop):
+        client = RawClient(app.port)
+        wait_for(lambda: app.node_names(), what="body nodes")
+        yield app, loop, client
+        client.close()
 
 
 def upload_event(name: str, content: bytes):
