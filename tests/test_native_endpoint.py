@@ -228,7 +228,10 @@ def test_subscribe_changes_outputs_and_reload_sends_a_new_topology(server):
         n = len(src.topology.alive)
         src.reload(resolution=3)
         assert src.wait_for(lambda s: len(s.topology.alive) != n, 30)
-        assert src.wait_for(lambda s: s.frame.topology_version == s.topology.version, 5)
+        # a new topology clears the frame until the first frame of that topology arrives
+        assert src.wait_for(
+            lambda s: s.frame is not None and s.frame.topology_version == s.topology.version, 5
+        )
         assert len(src.frame.positions) == len(src.topology.alive)
     finally:
         src.close()
