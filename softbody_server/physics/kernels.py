@@ -63,10 +63,66 @@ Per slot, a block whose springs all join ``p`` to ``p + off[k]`` (``mode[blk, k]
 of lattices in grid order) reads its neighbours with contiguous SIMD loads and masks missing
 springs with bit ``k`` of ``bits[p]``; other blocks gather through ``nbr`` (self = no spring:
 zero force). Indices are unsigned so numba emits no negative-index wraparound (which blocks
-SIMD). The loop is written out in each kernel (not a helper function) so that a kernel's closure
-holds only constants: numba's cache key includes the closure, and a function object in it would
-make every process recompile.
+SIMD). The loop is :func:`_block_springs`, inlined into each kernel at numba IR level. It is a
+module global, not a closure variable, so that a kernel's closure holds only constants: numba's
+cache key includes the closure, and a function object in it would make every process recompile.
+Its flags are the kernel's compile-time constants, so the disabled branches fold away.
 """
+
+
+@njit(inline="always")
+def _block_springs(X, V, nbr, off, mode, bits, slot_rest, rest_tab, kscale_tab, k, b, blk, s, n,
+                   f, TABLE, DAMP, FT, ZERO, ONE, TINY):  # fmt: skip
+    """The spring (+ damping) forces of block ``blk`` (particles ``s .. s + n``) into ``f``."""
+    for i in range(n):
+        f[0, i] = ZERO
+        f[1, i] = ZERO
+        f[2, i] = ZERO
+    K = nbr.shape[0]
+    for kk in range(K):
+        L0 = slot_rest[kk]
+        o = off[kk]
+        if mode[blk, kk] != 0:
+            for i in range(n):
+                p = np.uintp(s + i)
+                j = np.uintp(s + i + o)
+                dx = X[0, j] - X[0, p]
+                dy = X[1, j] - X[1, p]
+                dz = X[2, j] - X[2, p]
+                inv_l = ONE / np.sqrt(max(dx * dx + dy * dy + dz * dz, TINY))
+                if TABLE:
+                    fs = k * kscale_tab[kk, p] * (ONE - rest_tab[kk, p] * inv_l)
+                else:
+                    fs = k * (ONE - L0 * inv_l)
+                if DAMP:
+                    dvx = V[0, j] - V[0, p]
+                    dvy = V[1, j] - V[1, p]
+                    dvz = V[2, j] - V[2, p]
+                    fs += b * (dvx * dx + dvy * dy + dvz * dz) * inv_l * inv_l
+                fs *= FT((bits[p] >> kk) & 1)
+                f[0, i] += fs * dx
+                f[1, i] += fs * dy
+                f[2, i] += fs * dz
+        else:
+            for i in range(n):
+                p = np.uintp(s + i)
+                j = np.uintp(nbr[kk, p])
+                dx = X[0, j] - X[0, p]
+                dy = X[1, j] - X[1, p]
+                dz = X[2, j] - X[2, p]
+                inv_l = ONE / np.sqrt(max(dx * dx + dy * dy + dz * dz, TINY))
+                if TABLE:
+                    fs = k * kscale_tab[kk, p] * (ONE - rest_tab[kk, p] * inv_l)
+                else:
+                    fs = k * (ONE - L0 * inv_l)
+                if DAMP:
+                    dvx = V[0, j] - V[0, p]
+                    dvy = V[1, j] - V[1, p]
+                    dvz = V[2, j] - V[2, p]
+                    fs += b * (dvx * dx + dvy * dy + dvz * dz) * inv_l * inv_l
+                f[0, i] += fs * dx
+                f[1, i] += fs * dy
+                f[2, i] += fs * dz
 
 
 @functools.cache
@@ -115,55 +171,8 @@ def explicit_step_kernel(scheme: str, effects: Effects, dtype_name: str, paralle
                 n = min(BL, P - s)
                 f = scratch[blk]
                 # spring (+ damping) forces of this block, see _SPRING_LOOP_DOC
-                for i in range(n):
-                    f[0, i] = ZERO
-                    f[1, i] = ZERO
-                    f[2, i] = ZERO
-                K = nbr.shape[0]
-                for kk in range(K):
-                    L0 = slot_rest[kk]
-                    if mode[blk, kk] != 0:
-                        o = off[kk]
-                        for i in range(n):
-                            p = np.uintp(s + i)
-                            j = np.uintp(s + i + o)
-                            dx = X[0, j] - X[0, p]
-                            dy = X[1, j] - X[1, p]
-                            dz = X[2, j] - X[2, p]
-                            inv_l = ONE / np.sqrt(max(dx * dx + dy * dy + dz * dz, TINY))
-                            if TABLE:
-                                fs = k * kscale_tab[kk, p] * (ONE - rest_tab[kk, p] * inv_l)
-                            else:
-                                fs = k * (ONE - L0 * inv_l)
-                            if DAMP:
-                                dvx = V[0, j] - V[0, p]
-                                dvy = V[1, j] - V[1, p]
-                                dvz = V[2, j] - V[2, p]
-                                fs += b * (dvx * dx + dvy * dy + dvz * dz) * inv_l * inv_l
-                            fs *= FT((bits[p] >> kk) & 1)
-                            f[0, i] += fs * dx
-                            f[1, i] += fs * dy
-                            f[2, i] += fs * dz
-                    else:
-                        for i in range(n):
-                            p = np.uintp(s + i)
-                            j = np.uintp(nbr[kk, p])
-                            dx = X[0, j] - X[0, p]
-                            dy = X[1, j] - X[1, p]
-                            dz = X[2, j] - X[2, p]
-                            inv_l = ONE / np.sqrt(max(dx * dx + dy * dy + dz * dz, TINY))
-                            if TABLE:
-                                fs = k * kscale_tab[kk, p] * (ONE - rest_tab[kk, p] * inv_l)
-                            else:
-                                fs = k * (ONE - L0 * inv_l)
-                            if DAMP:
-                                dvx = V[0, j] - V[0, p]
-                                dvy = V[1, j] - V[1, p]
-                                dvz = V[2, j] - V[2, p]
-                                fs += b * (dvx * dx + dvy * dy + dvz * dz) * inv_l * inv_l
-                            f[0, i] += fs * dx
-                            f[1, i] += fs * dy
-                            f[2, i] += fs * dz
+                _block_springs(X, V, nbr, off, mode, bits, slot_rest, rest_tab, kscale_tab, k, b,
+                               blk, s, n, f, TABLE, DAMP, FT, ZERO, ONE, TINY)  # fmt: skip
                 for i in range(n):
                     p = np.uintp(s + i)
                     if FROZEN:
@@ -309,55 +318,8 @@ def acceleration_kernel(effects: Effects, dtype_name: str, parallel: bool):
             n = min(BL, P - s)
             f = scratch[blk]
             # spring (+ damping) forces of this block, see _SPRING_LOOP_DOC
-            for i in range(n):
-                f[0, i] = ZERO
-                f[1, i] = ZERO
-                f[2, i] = ZERO
-            K = nbr.shape[0]
-            for kk in range(K):
-                L0 = slot_rest[kk]
-                if mode[blk, kk] != 0:
-                    o = off[kk]
-                    for i in range(n):
-                        p = np.uintp(s + i)
-                        j = np.uintp(s + i + o)
-                        dx = X[0, j] - X[0, p]
-                        dy = X[1, j] - X[1, p]
-                        dz = X[2, j] - X[2, p]
-                        inv_l = ONE / np.sqrt(max(dx * dx + dy * dy + dz * dz, TINY))
-                        if TABLE:
-                            fs = k * kscale_tab[kk, p] * (ONE - rest_tab[kk, p] * inv_l)
-                        else:
-                            fs = k * (ONE - L0 * inv_l)
-                        if DAMP:
-                            dvx = V[0, j] - V[0, p]
-                            dvy = V[1, j] - V[1, p]
-                            dvz = V[2, j] - V[2, p]
-                            fs += b * (dvx * dx + dvy * dy + dvz * dz) * inv_l * inv_l
-                        fs *= FT((bits[p] >> kk) & 1)
-                        f[0, i] += fs * dx
-                        f[1, i] += fs * dy
-                        f[2, i] += fs * dz
-                else:
-                    for i in range(n):
-                        p = np.uintp(s + i)
-                        j = np.uintp(nbr[kk, p])
-                        dx = X[0, j] - X[0, p]
-                        dy = X[1, j] - X[1, p]
-                        dz = X[2, j] - X[2, p]
-                        inv_l = ONE / np.sqrt(max(dx * dx + dy * dy + dz * dz, TINY))
-                        if TABLE:
-                            fs = k * kscale_tab[kk, p] * (ONE - rest_tab[kk, p] * inv_l)
-                        else:
-                            fs = k * (ONE - L0 * inv_l)
-                        if DAMP:
-                            dvx = V[0, j] - V[0, p]
-                            dvy = V[1, j] - V[1, p]
-                            dvz = V[2, j] - V[2, p]
-                            fs += b * (dvx * dx + dvy * dy + dvz * dz) * inv_l * inv_l
-                        f[0, i] += fs * dx
-                        f[1, i] += fs * dy
-                        f[2, i] += fs * dz
+            _block_springs(X, V, nbr, off, mode, bits, slot_rest, rest_tab, kscale_tab, k, b,
+                           blk, s, n, f, TABLE, DAMP, FT, ZERO, ONE, TINY)  # fmt: skip
             for i in range(n):
                 A[0, s + i] = f[0, i]
                 A[1, s + i] = f[1, i]
