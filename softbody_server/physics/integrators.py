@@ -178,6 +178,14 @@ def _repeat(one):
     return step
 
 
+def _rk4_stage(x, v, vk, ak, c, xt, vt) -> None:
+    """One RK4 stage state, in place: ``xt = x + c vk``, ``vt = v + c ak``."""
+    np.multiply(vk, c, out=xt)
+    xt += x
+    np.multiply(ak, c, out=vt)
+    vt += v
+
+
 def _rk4_one(a: StepArrays, s: State, o: State, h: float) -> None:
     """Classical RK4 on (x, v)."""
     w = a.work
@@ -187,22 +195,13 @@ def _rk4_one(a: StepArrays, s: State, o: State, h: float) -> None:
     x, v = s.x, s.v
     _accel(a, x, v, s.f_ext, a1)
     half = h / 2
-    np.multiply(v, half, out=xt)
-    xt += x
-    np.multiply(a1, half, out=vt)
-    vt += v
+    _rk4_stage(x, v, v, a1, half, xt, vt)
     v2 = vt.copy()
     _accel(a, xt, vt, s.f_ext, a2)
-    np.multiply(v2, half, out=xt)
-    xt += x
-    np.multiply(a2, half, out=vt)
-    vt += v
+    _rk4_stage(x, v, v2, a2, half, xt, vt)
     v3 = vt.copy()
     _accel(a, xt, vt, s.f_ext, a3)
-    np.multiply(v3, h, out=xt)
-    xt += x
-    np.multiply(a3, h, out=vt)
-    vt += v
+    _rk4_stage(x, v, v3, a3, h, xt, vt)
     v4 = vt.copy()
     _accel(a, xt, vt, s.f_ext, a4)
     # x+ = x + h/6 (v1 + 2 v2 + 2 v3 + v4), v+ = v + h/6 (a1 + 2 a2 + 2 a3 + a4)

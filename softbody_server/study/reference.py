@@ -18,6 +18,20 @@ from numba import njit
 from softbody_server.physics import kernels as kn
 
 
+@njit(inline="always")
+def _stage(X, V, VK, AK, c, XT, VT, VS, keep):
+    """One RK4 stage state: ``XT = X + c VK``, ``VT = V + c AK`` (and ``VS = VT`` when ``keep``).
+
+    A module global (inlined), not a closure variable, so the loop's cache key is unchanged."""
+    P = X.shape[1]
+    for a in range(3):
+        for p in range(P):
+            XT[a, p] = X[a, p] + c * VK[a, p]
+            VT[a, p] = V[a, p] + c * AK[a, p]
+            if keep:
+                VS[a, p] = VT[a, p]
+
+
 @functools.cache
 def _rk4_loop(effects: kn.Effects, dtype_name: str):
     """The compiled loop; ``args`` are the acceleration kernel's arguments between ``(X, V)``
@@ -33,22 +47,11 @@ def _rk4_loop(effects: kn.Effects, dtype_name: str):
         sixth = h / 6.0
         for _ in range(n):
             acc(X, V, *args, A1)
-            for a in range(3):
-                for p in range(P):
-                    XT[a, p] = X[a, p] + half * V[a, p]
-                    VT[a, p] = V[a, p] + half * A1[a, p]
-                    V2[a, p] = VT[a, p]
+            _stage(X, V, V, A1, half, XT, VT, V2, True)
             acc(XT, VT, *args, A2)
-            for a in range(3):
-                for p in range(P):
-                    XT[a, p] = X[a, p] + half * V2[a, p]
-                    VT[a, p] = V[a, p] + half * A2[a, p]
-                    V3[a, p] = VT[a, p]
+            _stage(X, V, V2, A2, half, XT, VT, V3, True)
             acc(XT, VT, *args, A3)
-            for a in range(3):
-                for p in range(P):
-                    XT[a, p] = X[a, p] + h * V3[a, p]
-                    VT[a, p] = V[a, p] + h * A3[a, p]
+            _stage(X, V, V3, A3, h, XT, VT, VT, False)
             acc(XT, VT, *args, A4)
             for a in range(3):
                 for p in range(P):
