@@ -69,9 +69,10 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from softbody_server import params
 from softbody_server.errors import UserError
 
-INTEGRATOR_NAMES = ("semi-implicit-euler", "verlet", "rk4", "implicit-euler")
+INTEGRATOR_NAMES = params.INTEGRATORS
 
 
 @dataclass
@@ -151,7 +152,7 @@ class Scene:
         return replace(self, **changes)
 
 
-# -- validation helpers ------------------------------------------------------------------------
+# -- validation (every value through params.SCHEMA) -------------------------------------------
 
 
 class _Ctx:
@@ -160,6 +161,19 @@ class _Ctx:
 
     def fail(self, key: str, problem: str):
         raise UserError(f"{self.where}: {key}: {problem}")
+
+    def check(self, name: str, value: Any, key: str) -> Any:
+        """``value`` checked against the schema entry ``name``; the message names ``key``."""
+        try:
+            return params.check(name, value, key)
+        except UserError as exc:
+            raise UserError(f"{self.where}: {exc}") from None
+
+    def number(self, value: Any, key: str, **limits) -> float:
+        try:
+            return params.number(value, key, **limits)
+        except UserError as exc:
+            raise UserError(f"{self.where}: {exc}") from None
 
 
 def _take(table: dict, allowed: set[str], ctx: _Ctx, section: str) -> None:
@@ -173,54 +187,44 @@ def _take(table: dict, allowed: set[str], ctx: _Ctx, section: str) -> None:
             )
 
 
-def _num(v: Any, key: str, ctx: _Ctx, *, lo=None, hi=None, lo_open=False) -> float:
-    if isinstance(v, bool) or not isinstance(v, int | float):
-        ctx.fail(key, f"must be a number (got {v!r})")
-    x = float(v)
-    if not math.isfinite(x):
-        ctx.fail(key, "must be finite")
-    if lo is not None and (x < lo or (lo_open and x <= lo)):
-        ctx.fail(key, f"must be {'>' if lo_open else '>='} {lo} (got {x:g})")
-    if hi is not None and x > hi:
-        ctx.fail(key, f"must be <= {hi} (got {x:g})")
-    return x
+def _keys(section: str) -> dict[str, str]:
+    """Scene key -> schema name for the schema entries of one section (``material`` ...)."""
+    prefix = f"{section}."
+    return {
+        p.scene[len(prefix) :]: name
+        for name, p in params.SCHEMA.items()
+        if p.scene and p.scene.startswith(prefix) and "." not in p.scene[len(prefix) :]
+    }
 
 
-def _int(v: Any, key: str, ctx: _Ctx, *, lo=None) -> int:
-    if isinstance(v, bool) or not isinstance(v, int):
-        ctx.fail(key, f"must be an integer (got {v!r})")
-    if lo is not None and v < lo:
-        ctx.fail(key, f"must be >= {lo} (got {v})")
-    return int(v)
+def _section(table: dict, section: str, ctx: _Ctx, label: str | None = None, extra=()) -> dict:
+    """The validated values of one section, by schema name (absent keys are left out)."""
+    keys = _keys(section)
+    _take(table, set(keys) | set(extra), ctx, label or section)
+    return {
+        keys[k]: ctx.check(keys[k], v, f"{label or section}.{k}")
+        for k, v in table.items()
+        if k in keys
+    }
+
+
+_COORD = {"lo": -params.MAX_COORDINATE, "hi": params.MAX_COORDINATE}
 
 
 def _vec3(v: Any, key: str, ctx: _Ctx) -> tuple[float, float, float]:
-    if not isinstance(v, list) or len(v) != 3:
-        ctx.fail(key, f"must be a list of 3 numbers (got {v!r})")
-    return tuple(_num(x, key, ctx) for x in v)  # type: ignore[return-value]
+    try:
+        return params.vector3(v, key, **_COORD)
+    except UserError as exc:
+        raise UserError(f"{ctx.where}: {exc}") from None
 
 
-def _bool(v: Any, key: str, ctx: _Ctx) -> bool:
-    if not isinstance(v, bool):
-        ctx.fail(key, f"must be true or false (got {v!r})")
-    return v
-
-
-def _str(v: Any, key: str, ctx: _Ctx, choices=None) -> str:
-    if not isinstance(v, str):
-        ctx.fail(key, f"must be a string (got {v!r})")
-    if choices is not None and v not in choices:
-        ctx.fail(key, f"must be one of {', '.join(choices)} (got {v!r})")
-    return v
-
-
-def _selector(t: dict, section: str, ctx: _Ctx, extra: set[str] = frozenset()) -> Selector:
-    _take(t, {"above", "below", "box", "indices"} | set(extra), ctx, section)
+def _selector(t: dict, section: str, ctx: _Ctx) -> Selector:
+    _take(t, {"above", "below", "box", "indices"}, ctx, section)
     sel = Selector()
     if "above" in t:
-        sel.above = _num(t["above"], f"{section}.above", ctx)
+        sel.above = ctx.number(t["above"], f"{section}.above", **_COORD)
     if "below" in t:
-        sel.below = _num(t["below"], f"{section}.below", ctx)
+        sel.below = ctx.number(t["below"], f"{section}.below", **_COORD)
     if "box" in t:
         b = t["box"]
         if not isinstance(b, list) or len(b) != 2:
@@ -234,148 +238,60 @@ def _selector(t: dict, section: str, ctx: _Ctx, extra: set[str] = frozenset()) -
         idx = t["indices"]
         if not isinstance(idx, list):
             ctx.fail(f"{section}.indices", "must be a list of particle indices")
-        sel.indices = tuple(_int(i, f"{section}.indices", ctx, lo=0) for i in idx)
+        try:
+            sel.indices = tuple(
+                params.integer(i, f"{section}.indices", lo=0, hi=params.MAX_INDEX) for i in idx
+            )
+        except UserError as exc:
+            raise UserError(f"{ctx.where}: {exc}") from None
     if sel.above is None and sel.below is None and sel.box is None and sel.indices is None:
         ctx.fail(section, "needs one of above, below, box, indices")
     return sel
 
 
-def parse_scene(data: dict, *, where: str = "scene", base: Path | None = None) -> Scene:
-    """Validate a scene dictionary (the parsed TOML); errors name the key."""
-    ctx = _Ctx(where)
-    _take(data, {"name", "simulation", "material", "bodies", "effects"}, ctx, "")
-    scene = Scene(source=None)
-    if "name" in data:
-        scene.name = _str(data["name"], "name", ctx)
-    sim = data.get("simulation", {})
-    _take(
-        sim,
-        {"integrator", "dt", "substeps", "duration", "verlet_friction", "precision",
-         "implicit_tolerance", "implicit_max_iterations"},
-        ctx, "simulation",
-    )  # fmt: skip
-    if "integrator" in sim:
-        scene.integrator = _str(sim["integrator"], "simulation.integrator", ctx, INTEGRATOR_NAMES)
-    if "dt" in sim:
-        scene.dt = _num(sim["dt"], "simulation.dt", ctx, lo=0, lo_open=True, hi=0.01)
-    if "substeps" in sim:
-        s = sim["substeps"]
-        if s == "auto":
-            scene.substeps = "auto"
-        else:
-            scene.substeps = _int(s, "simulation.substeps", ctx, lo=1)
-    if "duration" in sim:
-        scene.duration = _num(sim["duration"], "simulation.duration", ctx, lo=0, lo_open=True)
-    if "verlet_friction" in sim:
-        f = _num(sim["verlet_friction"], "simulation.verlet_friction", ctx, lo=0, hi=1)
-        if f >= 1:
-            ctx.fail("simulation.verlet_friction", "must be < 1")
-        scene.verlet_friction = f
-    if "precision" in sim:
-        scene.precision = _str(
-            sim["precision"], "simulation.precision", ctx, ("float32", "float64")
-        )
-    if "implicit_tolerance" in sim:
-        scene.implicit_tolerance = _num(
-            sim["implicit_tolerance"], "simulation.implicit_tolerance", ctx, lo=0, lo_open=True
-        )
-    if "implicit_max_iterations" in sim:
-        scene.implicit_max_iterations = _int(
-            sim["implicit_max_iterations"], "simulation.implicit_max_iterations", ctx, lo=1
+def _body(bt: dict, sec: str, ctx: _Ctx, base: Path | None) -> BodySpec:
+    if not isinstance(bt, dict):
+        ctx.fail(sec, "must be a table")
+    values = _section({k: v for k, v in bt.items() if k != "block"}, "bodies", ctx, sec)
+    if ("mesh" in bt) == ("block" in bt):
+        ctx.fail(sec, "needs exactly one of mesh or block")
+    if "grid_size" in bt and "resolution" in bt:
+        ctx.fail(sec, "give grid_size or resolution, not both")
+    if "block" in bt:
+        blk = bt["block"]
+        if not isinstance(blk, list):
+            blk = [blk, blk, blk]
+        if len(blk) != 3:
+            ctx.fail(f"{sec}.block", "must be an integer or [nx, ny, nz]")
+        values["block"] = tuple(ctx.check("block", v, f"{sec}.block") for v in blk)
+        n = math.prod(values["block"])
+        if n > params.MAX_BLOCK_PARTICLES:
+            ctx.fail(f"{sec}.block", f"{n} particles: at most {params.MAX_BLOCK_PARTICLES}")
+    else:
+        name = values["mesh"]
+        if base is not None and (base / name).is_file():
+            values["mesh"] = str(base / name)
+    return BodySpec(**values)
+
+
+def _simulation(sim: dict, scene: Scene, ctx: _Ctx) -> None:
+    values = _section(sim, "simulation", ctx)
+    for name, value in values.items():
+        setattr(scene, name, value)
+    if scene.duration / scene.dt > params.MAX_RUN_FRAMES:
+        ctx.fail(
+            "simulation.duration",
+            f"{scene.duration:g} s at dt = {scene.dt:g} s is more than "
+            f"{params.MAX_RUN_FRAMES} frames",
         )
 
-    mat = data.get("material", {})
-    _take(mat, {"stiffness", "damping", "particle_mass"}, ctx, "material")
-    m = Material()
-    if "stiffness" in mat:
-        m.stiffness = _num(mat["stiffness"], "material.stiffness", ctx, lo=0, lo_open=True)
-    if "damping" in mat:
-        m.damping = _num(mat["damping"], "material.damping", ctx, lo=0)
-    if "particle_mass" in mat:
-        m.particle_mass = _num(
-            mat["particle_mass"], "material.particle_mass", ctx, lo=0, lo_open=True
-        )
-    scene.material = m
 
-    bodies = data.get("bodies")
-    if bodies is None:
-        ctx.fail("bodies", "a scene needs at least one [[bodies]] entry")
-    if not isinstance(bodies, list) or not bodies:
-        ctx.fail("bodies", "must be a non-empty array of tables ([[bodies]])")
-    scene.bodies = []
-    for i, bt in enumerate(bodies):
-        sec = f"bodies[{i}]"
-        _take(
-            bt,
-            {"mesh", "block", "grid_size", "resolution", "neighbours", "voxelizer", "embedding",
-             "size", "offset"},
-            ctx, sec,
-        )  # fmt: skip
-        b = BodySpec()
-        if ("mesh" in bt) == ("block" in bt):
-            ctx.fail(sec, "needs exactly one of mesh or block")
-        if "mesh" in bt:
-            name = _str(bt["mesh"], f"{sec}.mesh", ctx)
-            if base is not None and (base / name).is_file():
-                name = str(base / name)
-            b.mesh = name
-        else:
-            blk = bt["block"]
-            if isinstance(blk, int) and not isinstance(blk, bool):
-                blk = [blk, blk, blk]
-            if not isinstance(blk, list) or len(blk) != 3:
-                ctx.fail(f"{sec}.block", "must be an integer or [nx, ny, nz]")
-            b.block = tuple(_int(v, f"{sec}.block", ctx, lo=1) for v in blk)  # type: ignore
-        if "grid_size" in bt and "resolution" in bt:
-            ctx.fail(sec, "give grid_size or resolution, not both")
-        if "grid_size" in bt:
-            b.grid_size = _num(bt["grid_size"], f"{sec}.grid_size", ctx, lo=0, lo_open=True, hi=1)
-        if "resolution" in bt:
-            b.resolution = _int(bt["resolution"], f"{sec}.resolution", ctx, lo=1)
-        if "neighbours" in bt:
-            n = _int(bt["neighbours"], f"{sec}.neighbours", ctx)
-            if n not in (6, 18, 26):
-                ctx.fail(f"{sec}.neighbours", f"must be 6, 18 or 26 (got {n})")
-            b.neighbours = n
-        if "voxelizer" in bt:
-            b.voxelizer = _str(bt["voxelizer"], f"{sec}.voxelizer", ctx, ("raster", "raycast"))
-        if "embedding" in bt:
-            b.embedding = _str(bt["embedding"], f"{sec}.embedding", ctx, ("trilinear", "corner"))
-        if "size" in bt:
-            b.size = _num(bt["size"], f"{sec}.size", ctx, lo=0, lo_open=True)
-        if "offset" in bt:
-            b.offset = _vec3(bt["offset"], f"{sec}.offset", ctx)
-        scene.bodies.append(b)
-
-    eff = data.get("effects", {})
-    _take(
-        eff,
-        {"gravity", "spring_damping", "drag", "velocity_clamp", "global_force", "floor", "pins",
-         "forces"},
-        ctx, "effects",
-    )  # fmt: skip
-    e = Effects()
-    if "gravity" in eff:
-        e.gravity = _vec3(eff["gravity"], "effects.gravity", ctx)
-    if "spring_damping" in eff:
-        e.spring_damping = _bool(eff["spring_damping"], "effects.spring_damping", ctx)
-    if "drag" in eff:
-        e.drag = _num(eff["drag"], "effects.drag", ctx, lo=0)
-    if "velocity_clamp" in eff:
-        e.velocity_clamp = _num(eff["velocity_clamp"], "effects.velocity_clamp", ctx, lo=0)
-    if "global_force" in eff:
-        e.global_force = _vec3(eff["global_force"], "effects.global_force", ctx)
+def _effects(eff: dict, ctx: _Ctx) -> Effects:
+    values = _section(eff, "effects", ctx, extra=("floor", "pins", "forces"))
+    e = Effects(**values)
     if "floor" in eff:
-        ft = eff["floor"]
-        _take(ft, {"height", "friction", "restitution"}, ctx, "effects.floor")
-        fl = Floor()
-        if "height" in ft:
-            fl.height = _num(ft["height"], "effects.floor.height", ctx)
-        if "friction" in ft:
-            fl.friction = _num(ft["friction"], "effects.floor.friction", ctx, lo=0)
-        if "restitution" in ft:
-            fl.restitution = _num(ft["restitution"], "effects.floor.restitution", ctx, lo=0, hi=1)
-        e.floor = fl
+        fl = _section(eff["floor"], "effects.floor", ctx)
+        e.floor = Floor(**{name.removeprefix("floor_"): v for name, v in fl.items()})
     pins = eff.get("pins", [])
     if not isinstance(pins, list):
         ctx.fail("effects.pins", "must be an array of tables ([[effects.pins]])")
@@ -384,19 +300,43 @@ def parse_scene(data: dict, *, where: str = "scene", base: Path | None = None) -
     if not isinstance(forces, list):
         ctx.fail("effects.forces", "must be an array of tables ([[effects.forces]])")
     for i, ft in enumerate(forces):
-        sec = f"effects.forces[{i}]"
-        if not isinstance(ft, dict):
-            ctx.fail(sec, "must be a table")
-        if "force" not in ft:
-            ctx.fail(f"{sec}.force", "missing (the force [N] per particle)")
-        sel_keys = {k: v for k, v in ft.items() if k not in ("force", "start", "stop")}
-        sel = _selector(sel_keys, sec, ctx)
-        start = _num(ft.get("start", 0.0), f"{sec}.start", ctx, lo=0)
-        stop = _num(ft.get("stop", math.inf), f"{sec}.stop", ctx) if "stop" in ft else math.inf
-        if stop <= start:
-            ctx.fail(f"{sec}.stop", f"must be after start ({start:g} s)")
-        e.forces.append(ScriptedForce(_vec3(ft["force"], f"{sec}.force", ctx), start, stop, sel))
-    scene.effects = e
+        e.forces.append(_scripted_force(ft, f"effects.forces[{i}]", ctx))
+    return e
+
+
+def _scripted_force(ft: Any, sec: str, ctx: _Ctx) -> ScriptedForce:
+    if not isinstance(ft, dict):
+        ctx.fail(sec, "must be a table")
+    if "force" not in ft:
+        ctx.fail(f"{sec}.force", "missing (the force [N] per particle)")
+    sel_keys = {k: v for k, v in ft.items() if k not in ("force", "start", "stop")}
+    sel = _selector(sel_keys, sec, ctx)
+    start = ctx.number(ft.get("start", 0.0), f"{sec}.start", lo=0)
+    stop = ctx.number(ft["stop"], f"{sec}.stop") if "stop" in ft else math.inf
+    if stop <= start:
+        ctx.fail(f"{sec}.stop", f"must be after start ({start:g} s)")
+    force = ctx.check("global_force", ft["force"], f"{sec}.force")
+    return ScriptedForce(force, start, stop, sel)
+
+
+def parse_scene(data: dict, *, where: str = "scene", base: Path | None = None) -> Scene:
+    """Validate a scene dictionary (the parsed TOML); errors name the key."""
+    ctx = _Ctx(where)
+    _take(data, {"name", "simulation", "material", "bodies", "effects"}, ctx, "")
+    scene = Scene(source=None)
+    if "name" in data:
+        if not isinstance(data["name"], str):
+            ctx.fail("name", f"must be a string (got {data['name']!r:.40})")
+        scene.name = data["name"]
+    _simulation(data.get("simulation", {}), scene, ctx)
+    scene.material = Material(**_section(data.get("material", {}), "material", ctx))
+    bodies = data.get("bodies")
+    if bodies is None:
+        ctx.fail("bodies", "a scene needs at least one [[bodies]] entry")
+    if not isinstance(bodies, list) or not bodies:
+        ctx.fail("bodies", "must be a non-empty array of tables ([[bodies]])")
+    scene.bodies = [_body(bt, f"bodies[{i}]", ctx, base) for i, bt in enumerate(bodies)]
+    scene.effects = _effects(data.get("effects", {}), ctx)
     return scene
 
 
@@ -422,6 +362,8 @@ def load_scene(path: str | Path) -> Scene:
         raise UserError(f"{p}: not a UTF-8 text file") from None
     except tomllib.TOMLDecodeError as exc:
         raise UserError(f"{p}: invalid TOML: {exc}") from None
+    except RecursionError:
+        raise UserError(f"{p}: invalid TOML: nested too deeply") from None
     scene = parse_scene(data, where=str(p), base=p.parent)
     if "name" not in data:
         scene.name = p.stem

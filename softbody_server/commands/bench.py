@@ -38,16 +38,12 @@ def _missing(p) -> int:
 
 
 def _validate(args) -> None:
-    from softbody_server.physics import INTEGRATORS
+    from softbody_server import params
 
     if args.resolution < 2 or args.resolution > 200:
         raise UserError(f"--resolution: must be in 2..200 (got {args.resolution})")
-    if args.neighbours not in (6, 18, 26):
-        raise UserError(f"--neighbours: must be 6, 18 or 26 (got {args.neighbours})")
-    if args.integrator not in INTEGRATORS:
-        raise UserError(
-            f"--integrator: unknown {args.integrator!r} (choose from {', '.join(INTEGRATORS)})"
-        )
+    params.check_neighbours(args.neighbours, "--neighbours")
+    params.check("integrator", args.integrator, "--integrator")
     if args.steps < 1:
         raise UserError(f"--steps: must be >= 1 (got {args.steps})")
     if args.threads is not None:
@@ -61,8 +57,7 @@ def _validate(args) -> None:
         from softbody_server.physics import integrators
 
         integrators.ADAPTIVE_THREADS = False  # measure exactly this thread count
-    if args.precision not in ("float32", "float64"):
-        raise UserError(f"--precision: must be float32 or float64 (got {args.precision!r})")
+    params.check("precision", args.precision, "--precision")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -15,8 +15,7 @@ import numba
 import numpy as np
 
 from softbody_server.errors import UserError
-
-NEIGHBOURHOODS = (6, 18, 26)
+from softbody_server.params import NEIGHBOURHOODS, check_neighbours  # noqa: F401 (re-export)
 
 # Half of each neighbourhood (the other half is the same springs seen from the other end).
 _AXIS = [(1, 0, 0), (0, 1, 0), (0, 0, 1)]
@@ -58,12 +57,6 @@ class Lattice:
     @property
     def spring_count(self) -> int:
         return len(self.springs)
-
-
-def check_neighbours(neighbours: int) -> int:
-    if neighbours not in NEIGHBOURHOODS:
-        raise UserError(f"neighbours={neighbours!r}: choose 6, 18 or 26")
-    return int(neighbours)
 
 
 @numba.njit(cache=True, nogil=True)

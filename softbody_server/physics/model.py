@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from softbody_server.errors import UserError
+from softbody_server.params import NEIGHBOURHOODS, check_neighbours  # noqa: F401 (re-export)
 
 # Lattice directions, in neighbourhood order: 6 axis, 12 face diagonals, 8 body diagonals.
 _AXIS = [(1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1)]
@@ -24,14 +25,11 @@ _FACE = (
 )
 _BODY = [(a, b, c) for a in (1, -1) for b in (1, -1) for c in (1, -1)]
 DIRECTIONS = np.array(_AXIS + _FACE + _BODY, dtype=np.int32)
-NEIGHBOURHOODS = (6, 18, 26)
 
 
 def directions(neighbours: int) -> np.ndarray:
     """The first ``neighbours`` lattice directions ``(K, 3) int32`` (K = 6, 18 or 26)."""
-    if neighbours not in NEIGHBOURHOODS:
-        raise UserError(f"neighbours must be 6, 18 or 26 (got {neighbours!r})")
-    return DIRECTIONS[:neighbours]
+    return DIRECTIONS[: check_neighbours(neighbours)]
 
 
 def _direction_code(d: np.ndarray) -> np.ndarray:

@@ -10,17 +10,19 @@ from __future__ import annotations
 import functools
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
 
+from softbody_server import params
 from softbody_server.errors import UserError
+from softbody_server.params import Params
 from softbody_server.physics import integrators as _integrators
 from softbody_server.physics import kernels as kn
-from softbody_server.physics.integrators import INTEGRATORS, STEPPERS, StepArrays
+from softbody_server.physics.integrators import INTEGRATORS, STEPPERS, StepArrays  # noqa: F401
 from softbody_server.physics.model import Model, directions, springs_from_grid
 from softbody_server.physics.state import State, aligned_empty
 
@@ -31,36 +33,11 @@ def aligned_zeros(shape, dtype) -> np.ndarray:
     return a
 
 
-MAX_DT = 0.01  # [s] the stability guard: a frame step is never longer
-MAX_SUBSTEPS = 10000
+MAX_DT = params.MAX_DT  # [s] the stability guard: a frame step is never longer
+MAX_SUBSTEPS = params.MAX_SUBSTEPS
 AUTO_SAFETY = 0.9  # fraction of the estimated critical step used by "auto" substeps
 STRAIN_RED = 0.1  # |strain| shown as stress 1 ("very red")
 DIVERGED_POSITION = 1e6  # [m] a coordinate beyond this counts as diverged
-
-
-@dataclass
-class Params:
-    """Live parameters (change them with :meth:`Simulator.set_params`)."""
-
-    stiffness: float = 500.0  # k [N/m]
-    damping: float = 0.5  # b [N s/m]
-    particle_mass: float = 0.01  # [kg]
-    gravity: tuple = (0.0, -9.81, 0.0)  # [m/s^2]
-    force_strength: float = 1.0  # [N] the viewers' local push/pull per particle
-    integrator: str = "semi-implicit-euler"
-    dt: float = 0.01  # [s] frame step, <= 0.01
-    substeps: int | str = "auto"
-    drag: float = 0.0  # [N s/m]
-    velocity_clamp: float = 0.0  # [m/s], 0 = off
-    neighbours: int = 26
-    verlet_friction: float = 0.01
-    implicit_tolerance: float = 1e-3
-    implicit_max_iterations: int = 200
-
-    def as_dict(self) -> dict:
-        d = asdict(self)
-        d["gravity"] = [float(g) for g in self.gravity]
-        return d
 
 
 @dataclass
@@ -114,32 +91,8 @@ def lattice_lambda_max(neighbours: int) -> float:
     return float(np.linalg.eigvalsh(sym)[:, -1].max())
 
 
-def _finite_number(name, value, *, lo=None, lo_open=False, hi=None) -> float:
-    if isinstance(value, bool):
-        raise UserError(f"{name}: must be a number (got {value!r})")
-    try:
-        x = float(value)
-    except (TypeError, ValueError):
-        raise UserError(f"{name}: must be a number (got {value!r})") from None
-    if not math.isfinite(x):
-        raise UserError(f"{name}: must be finite (got {value!r})")
-    if lo is not None and (x < lo or (lo_open and x <= lo)):
-        raise UserError(f"{name}: must be {'>' if lo_open else '>='} {lo:g} (got {x:g})")
-    if hi is not None and x > hi:
-        raise UserError(f"{name}: must be <= {hi:g} (got {x:g})")
-    return x
-
-
 def _vector3(name, value) -> np.ndarray:
-    try:
-        v = np.asarray(value, dtype=np.float64).reshape(-1)
-    except (TypeError, ValueError):
-        raise UserError(f"{name}: must be 3 numbers (got {value!r})") from None
-    if v.shape != (3,):
-        raise UserError(f"{name}: must be 3 numbers (got {value!r})")
-    if not np.isfinite(v).all():
-        raise UserError(f"{name}: must be finite (got {value!r})")
-    return v
+    return np.asarray(params.vector3(value, name), np.float64)
 
 
 def _select(sel, rest: np.ndarray) -> np.ndarray:
@@ -297,52 +250,10 @@ class Simulator:
     # -- parameters -----------------------------------------------------------------------
 
     def set_params(self, **changes) -> None:
-        """Validate and apply live parameter changes (raises :class:`UserError`)."""
+        """Validate (``params.SCHEMA``) and apply live parameter changes (raises
+        :class:`UserError`; nothing changes when any value is refused)."""
         p = self.params
-        new = {}
-        for name, value in changes.items():
-            if name == "stiffness":
-                new[name] = _finite_number("stiffness", value, lo=0, lo_open=True)
-            elif name in ("damping", "drag", "velocity_clamp", "force_strength"):
-                new[name] = _finite_number(name, value, lo=0)
-            elif name == "particle_mass":
-                new[name] = _finite_number(name, value, lo=0, lo_open=True)
-            elif name == "gravity":
-                new[name] = tuple(float(g) for g in _vector3("gravity", value))
-            elif name == "dt":
-                new[name] = _finite_number("dt", value, lo=0, lo_open=True, hi=MAX_DT)
-            elif name == "integrator":
-                if value not in INTEGRATORS:
-                    raise UserError(
-                        f"integrator: unknown {value!r} (choose from {', '.join(INTEGRATORS)})"
-                    )
-                new[name] = value
-            elif name == "substeps":
-                if value == "auto":
-                    new[name] = "auto"
-                else:
-                    if isinstance(value, bool) or not isinstance(value, int | np.integer):
-                        raise UserError(
-                            f"substeps: must be an integer >= 1 or 'auto' (got {value!r})"
-                        )
-                    if not 1 <= int(value) <= MAX_SUBSTEPS:
-                        raise UserError(f"substeps: must be in 1..{MAX_SUBSTEPS} (got {value})")
-                    new[name] = int(value)
-            elif name == "neighbours":
-                if value not in (6, 18, 26):
-                    raise UserError(f"neighbours: must be 6, 18 or 26 (got {value!r})")
-                new[name] = int(value)
-            elif name == "verlet_friction":
-                f = _finite_number(name, value, lo=0)
-                if f >= 1:
-                    raise UserError(f"verlet_friction: must be in [0, 1) (got {f:g})")
-                new[name] = f
-            elif name == "implicit_tolerance":
-                new[name] = _finite_number(name, value, lo=0, lo_open=True)
-            elif name == "implicit_max_iterations":
-                new[name] = int(_finite_number(name, value, lo=1))
-            else:
-                raise UserError(f"unknown parameter {name!r}")
+        new = params.check_live(changes)
         old_integrator = p.integrator
         for name, value in new.items():
             setattr(p, name, value)

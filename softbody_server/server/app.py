@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from softbody_server.errors import UserError
+from softbody_server.params import gui_slider
 from softbody_server.server.loop import Frame, SimulationLoop, Topology
 
 log = logging.getLogger("softbody.server")
@@ -459,10 +460,7 @@ class ViewerApp:
             self.gui_upload = gui.add_upload_button("Upload mesh")
             self.gui_grid = gui.add_slider(
                 "Grid size [cells]",
-                min=2,
-                max=48,
-                step=1,
-                initial_value=int(resolution),
+                **gui_slider("resolution", int(resolution)),
                 hint="cells along the longest side; applied by Reload model",
             )
             self.gui_reload = gui.add_button("Reload model")
@@ -486,26 +484,18 @@ class ViewerApp:
             self.gui_neighbours = gui.add_dropdown(
                 "Neighbourhood", ("6", "18", "26"), initial_value=str(int(p.neighbours))
             )
-            self.gui_k = gui.add_slider(
-                "Stiffness k [N/m]", min=0.0, max=_top(p.stiffness), step=_step(p.stiffness),
-                initial_value=float(p.stiffness),
-            )  # fmt: skip
-            self.gui_b = gui.add_slider(
-                "Damping b [N s/m]", min=0.0, max=_top(p.damping), step=_step(p.damping),
-                initial_value=float(p.damping),
-            )  # fmt: skip
+            # ranges from the parameter schema; they always contain the current value
+            self.gui_k = gui.add_slider("Stiffness k [N/m]", **gui_slider("stiffness", p.stiffness))
+            self.gui_b = gui.add_slider("Damping b [N s/m]", **gui_slider("damping", p.damping))
             self.gui_mass = gui.add_slider(
-                "Particle mass [kg]", min=_step(p.particle_mass), max=_top(p.particle_mass),
-                step=_step(p.particle_mass), initial_value=float(p.particle_mass),
-            )  # fmt: skip
+                "Particle mass [kg]", **gui_slider("particle_mass", p.particle_mass)
+            )
             self.gui_gravity = gui.add_slider(
-                "Gravity y [m/s²]", min=-20.0, max=0.0, step=0.1,
-                initial_value=float(np.asarray(p.gravity)[1]),
-            )  # fmt: skip
+                "Gravity y [m/s²]", **gui_slider("gravity", float(np.asarray(p.gravity)[1]))
+            )
             self.gui_strength = gui.add_slider(
-                "Force strength [N]", min=0.0, max=_top(p.force_strength),
-                step=_step(p.force_strength), initial_value=float(p.force_strength),
-            )  # fmt: skip
+                "Force strength [N]", **gui_slider("force_strength", p.force_strength)
+            )
             integrators = tuple(_integrator_names(sim))
             self.gui_integrator = gui.add_dropdown(
                 "Integrator", integrators, initial_value=str(p.integrator)
@@ -1109,18 +1099,6 @@ def _bounds(sim) -> tuple[np.ndarray, float]:
         return np.array([0.5, 0.5, 0.5]), 1.0
     lo, hi = rest.min(axis=0), rest.max(axis=0)
     return (lo + hi) / 2, float(max((hi - lo).max(), 0.1))
-
-
-def _top(value: float) -> float:
-    value = float(value)
-    return 10.0 * value if value > 0 else 1.0
-
-
-def _step(value: float) -> float:
-    value = float(value)
-    if value <= 0:
-        return 0.01
-    return float(10 ** math.floor(math.log10(value / 100.0)))
 
 
 def _integrator_names(sim) -> list[str]:

@@ -549,26 +549,6 @@ def _version() -> str:
 
 def _params(simulator) -> dict:
     """The live parameters as JSON-able values (simulation thread)."""
-    params = getattr(simulator, "params", None)
-    out = {}
-    for name in (
-        "stiffness",
-        "damping",
-        "particle_mass",
-        "gravity",
-        "force_strength",
-        "integrator",
-        "dt",
-        "substeps",
-        "drag",
-        "velocity_clamp",
-        "neighbours",
-    ):
-        value = getattr(params, name, None)
-        if isinstance(value, np.ndarray):
-            value = [float(v) for v in value]
-        elif isinstance(value, (np.integer, np.floating)):
-            value = value.item()
-        if isinstance(value, (int, float, str, list, tuple)) and not isinstance(value, bool):
-            out[name] = list(value) if isinstance(value, tuple) else value
-    return out
+    from softbody_server.params import live_values
+
+    return live_values(getattr(simulator, "params", None))
