@@ -371,6 +371,104 @@ def load_scene(path: str | Path) -> Scene:
     return scene
 
 
+def _select(sel: Selector, rest) -> Any:
+    """Boolean mask of particles a selector picks (by rest position [m] or index)."""
+    import numpy as np
+
+    P = rest.shape[0]
+    m = np.zeros(P, bool)
+    if sel.above is not None:
+        m |= rest[:, 1] >= sel.above
+    if sel.below is not None:
+        m |= rest[:, 1] <= sel.below
+    if sel.box is not None:
+        lo, hi = np.asarray(sel.box[0]), np.asarray(sel.box[1])
+        m |= ((rest >= lo) & (rest <= hi)).all(axis=1)
+    if sel.indices is not None:
+        idx = np.asarray(sel.indices, np.int64)
+        if idx.size and idx.max() >= P:
+            raise UserError(f"scene: particle index {idx.max()} out of range (0..{P - 1})")
+        m[idx] = True
+    return m
+
+
+def build_model(scene: Scene):
+    """The scene's bodies, pins and floor as :class:`~softbody_server.physics.builder.
+    ModelBuilder` calls (meshes voxelised here, once); returns the builder."""
+    import numpy as np
+
+    from softbody_server.geometry.body import build_body
+    from softbody_server.physics.builder import ModelBuilder
+
+    builder = ModelBuilder()
+    for i, spec in enumerate(scene.bodies):
+        offset = np.asarray(spec.offset, float)
+        if spec.block is not None:
+            spacing = spec.size / max(max(spec.block) - 1, 1)
+            builder.add_block(spec.block, spacing=spacing, neighbours=spec.neighbours,
+                              offset=offset, name=f"block{i}")  # fmt: skip
+            continue
+        body = build_body(
+            spec.mesh,
+            grid_size=spec.grid_size,
+            resolution=spec.resolution,
+            voxelizer=spec.voxelizer,
+            neighbours=spec.neighbours,
+            embedding=spec.embedding,
+        )
+        builder.add_lattice(body.lattice, offset=offset, scale=spec.size,
+                            name=Path(spec.mesh).stem, attachment=body.attachment,
+                            mesh=body.mesh, source=body)  # fmt: skip
+    rest = builder.rest_positions
+    for sel in scene.effects.pins:
+        builder.pin(_select(sel, rest))
+    fl = scene.effects.floor
+    if fl is not None:
+        builder.set_floor(fl.height, fl.friction, fl.restitution)
+    return builder
+
+
+def simulation_params(scene: Scene):
+    """The scene's live parameters (:class:`softbody_server.params.Params`)."""
+    e = scene.effects
+    return params.Params(
+        stiffness=scene.material.stiffness,
+        damping=scene.material.damping if e.spring_damping else 0.0,
+        particle_mass=scene.material.particle_mass,
+        gravity=tuple(float(g) for g in e.gravity),
+        integrator=scene.integrator,
+        dt=scene.dt,
+        substeps=scene.substeps,
+        drag=e.drag,
+        velocity_clamp=e.velocity_clamp,
+        neighbours=max(b.neighbours for b in scene.bodies),
+        verlet_friction=scene.verlet_friction,
+        implicit_tolerance=scene.implicit_tolerance,
+        implicit_max_iterations=scene.implicit_max_iterations,
+    )
+
+
+def scene_control(scene: Scene, model):
+    """The scene's forces on ``model``: global force and scripted forces (with their masks)."""
+    from softbody_server.physics.control import Control
+
+    rest = model.rest_positions
+    scripted = [(f, _select(f.where, rest)) for f in scene.effects.forces]
+    return Control(model.particle_count, global_force=scene.effects.global_force,
+                   scripted=scripted)  # fmt: skip
+
+
+def build_simulation(scene: Scene) -> tuple:
+    """What a :class:`~softbody_server.physics.simulator.Simulator` steps, from a scene:
+    ``(model, params, control, skin, body)`` (``body``: the first mesh's geometry Body)."""
+    if not isinstance(scene, Scene):
+        raise UserError("Simulator needs a Scene (see softbody_server.scene.load_scene)")
+    builder = build_model(scene)
+    model = builder.finalize(scene.precision)
+    control = scene_control(scene, model)
+    return model, simulation_params(scene), control, builder.skin(), builder.sources[0]
+
+
 def default_scene(
     mesh: str | Path = "bunny",
     *,

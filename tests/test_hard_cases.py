@@ -56,6 +56,7 @@ def make_sim(
     b=0.5,
     gravity=(0.0, 0.0, 0.0),
     floor=False,
+    friction=0.5,
     pins=(),
     offset=(0.0, 0.0, 0.0),
     dt=0.01,
@@ -79,7 +80,7 @@ def make_sim(
             gravity=tuple(gravity),
             spring_damping=b > 0,
             drag=drag,
-            floor=Floor(height=0.0, friction=0.5, restitution=0.0) if floor else None,
+            floor=Floor(height=0.0, friction=friction, restitution=0.0) if floor else None,
             pins=list(pins),
         ),
         integrator=integrator,
@@ -184,7 +185,7 @@ def test_stiff_springs_at_10ms(integrator):
         assert sim.params.dt / sim.substep_count() <= bound
         assert sim.describe()["substeps"] == sim.substep_count()  # and it says so
     sim.state.x[0] *= 1.05
-    sim._good.copy_from(sim.state)
+    sim.mark_good()
     tr = Tracker(sim)
     tr.step(14)
     stats = sim.step()
@@ -199,7 +200,7 @@ def test_guard_reports_an_unstable_fixed_step(integrator):
     sim = make_sim(integrator, (3, 3, 3), k=1.0e5, m=1.0e-3, b=0.0, dt=MAX_DT, substeps=1)
     assert MAX_DT > theory.stability_bound(integrator, omega_max(sim))
     sim.state.x[0] *= 1.01
-    sim._good.copy_from(sim.state)
+    sim.mark_good()
     for _ in range(200):
         stats = sim.step()
         assert np.isfinite(sim.positions).all() and np.isfinite(sim.velocities).all()
@@ -251,7 +252,7 @@ def test_live_stiffness_jump_x100(integrator):
     """k jumps ×100 in one step while the block is deformed and moving."""
     sim = make_sim(integrator, (3, 3, 3), k=1.0e3, m=1.0e-2, b=0.5)
     sim.state.x[1] *= 1.1
-    sim._good.copy_from(sim.state)
+    sim.mark_good()
     tr = Tracker(sim)
     tr.step(3)
     sub_before = sim.substep_count()
@@ -325,7 +326,7 @@ def test_crushed_flat_and_released(integrator):
     y = sim.state.x[1]
     y[...] = y.min() + 0.05 * (y - y.min())
     sim.state.x_prev[...] = sim.state.x
-    sim._good.copy_from(sim.state)
+    sim.mark_good()
     tr = Tracker(sim)
     tr.settle(1.0)
     assert shape_error(sim) < SHAPE_TOL
@@ -379,9 +380,9 @@ def test_pinned_and_stretched_hard(integrator):
 def test_floor_friction_is_coulomb(integrator, friction, push):
     """A resting cell pushed along the floor: x = ½ max(0, a − μ g) t² (closed form)."""
     g = 9.81
-    sim = make_sim(integrator, (2, 2, 2), k=2.0e3, b=1.0, gravity=(0, -g, 0), floor=True)
-    sim.scene.effects.floor.friction = friction
-    sim.set_params(gravity=(0.0, -g, 0.0))  # re-reads the scene's floor
+    sim = make_sim(
+        integrator, (2, 2, 2), k=2.0e3, b=1.0, gravity=(0, -g, 0), floor=True, friction=friction
+    )
     if integrator == "verlet":
         sim.set_params(verlet_friction=0.0)  # no global damping: only the floor's friction
     tr = Tracker(sim)

@@ -11,6 +11,7 @@ from softbody_server.geometry.lattice import (
     block_lattice,
     build_lattice,
     build_springs,
+    sorted_springs,
 )
 
 
@@ -93,7 +94,8 @@ def test_springs_only_among_kept_particles():
 
 def test_build_springs_matches_and_drops_dead_particles():
     lattice = block_lattice(4, spacing=0.5, neighbours=26)
-    springs, rest = build_springs(lattice.particle_grid, lattice.particle_pos, 26)
+    # a block's springs come sorted by (i, j) (sorted_springs); build_springs in lattice order
+    springs, rest = sorted_springs(*build_springs(lattice.particle_grid, lattice.particle_pos, 26))
     np.testing.assert_array_equal(springs, lattice.springs)
     np.testing.assert_array_equal(rest, lattice.rest_length)
     interior = int(np.flatnonzero((lattice.particle_grid == 1).all(axis=1))[0])

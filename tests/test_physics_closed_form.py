@@ -3,44 +3,46 @@
 from __future__ import annotations
 
 import math
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
+from softbody_server.geometry.lattice import block_lattice
+from softbody_server.params import Params
 from softbody_server.physics import Simulator
-from softbody_server.physics.blocks import block_lattice
-from softbody_server.scene import BodySpec, Effects, Material, Scene
+from softbody_server.physics.builder import ModelBuilder
 
 
 def lattice(pos, grid, springs, rest, neighbours=6):
-    return SimpleNamespace(
-        particle_pos=np.asarray(pos, float),
-        particle_grid=np.asarray(grid, np.int32),
-        cells=np.zeros((0, 8), np.int32),
-        springs=np.asarray(springs, np.int32).reshape(-1, 2),
-        rest_length=np.asarray(rest, float),
-        stiffness_scale=None,
-        neighbours=neighbours,
-        cell_size=1.0,
-    )
+    """A model builder holding these particles and springs (any rest length)."""
+    b = ModelBuilder()
+    b.add_particles(pos, grid, springs, rest, neighbours=neighbours)
+    return b
 
 
 def simulator(lat, *, k=100.0, b=0.0, m=0.01, gravity=(0, 0, 0), integrator="semi-implicit-euler",
               dt=0.01, substeps=1, precision="float64", friction=0.01, **effects):  # fmt: skip
-    scene = Scene(
-        bodies=[BodySpec(block=(1, 1, 1), neighbours=lat.neighbours)],
-        material=Material(stiffness=k, damping=b, particle_mass=m),
-        effects=Effects(gravity=tuple(gravity), **effects),
+    """``lat``: a ModelBuilder or a lattice (added to a new builder)."""
+    if not isinstance(lat, ModelBuilder):
+        builder = ModelBuilder()
+        builder.add_lattice(lat)
+        lat = builder
+    model = lat.finalize(precision)
+    params = Params(
+        stiffness=k,
+        damping=b,
+        particle_mass=m,
+        gravity=tuple(gravity),
         integrator=integrator,
         dt=dt,
         substeps=substeps,
-        precision=precision,
         verlet_friction=friction,
         implicit_tolerance=1e-10,
         implicit_max_iterations=500,
+        neighbours=model.neighbours,
+        **effects,
     )
-    return Simulator(scene, lattices=[lat])
+    return Simulator(model=model, params=params)
 
 
 def two_particles(stretch, L=0.1):
@@ -136,10 +138,9 @@ def test_hanging_column_static_stretch():
     pos = [[0, i * L, 0] for i in range(n)]
     springs = [[i, i + 1] for i in range(n - 1)]
     lat = lattice(pos, grid, springs, [L] * (n - 1))
-    from softbody_server.scene import Selector
-
+    lat.pin([n - 1])
     sim = simulator(lat, k=k, b=0.5, m=m, gravity=(0, -g, 0), dt=0.01, substeps="auto",
-                    drag=0.05, pins=[Selector(indices=(n - 1,))])  # fmt: skip
+                    drag=0.05)  # fmt: skip
     for _ in range(400):
         sim.step()
     assert sim.max_speed() < 1e-9

@@ -197,7 +197,7 @@ def stiffness_lambda_max(lat) -> float:
 
 @pytest.mark.parametrize("neighbours", [6, 18, 26])
 def test_auto_substeps_follow_the_stability_estimate(neighbours):
-    from softbody_server.physics.blocks import block_lattice
+    from softbody_server.geometry.lattice import block_lattice
     from softbody_server.physics.simulator import lattice_lambda_max
 
     assert lattice_lambda_max(6) == pytest.approx(4.0)  # the chain's omega^2 = 4 k / m per axis
@@ -304,16 +304,25 @@ def test_float32_tracks_float64():
 
 
 def test_neighbourhood_change_on_a_mesh_matches_the_geometry_springs():
-    from softbody_server.geometry.lattice import build_springs
+    """After a cut and each neighbourhood change, the springs are exactly the pairs of live
+    particles one lattice direction apart (brute force over the grid), and the state is kept."""
+    from softbody_server.geometry.lattice import directions
 
     sim = Simulator.from_mesh("torus", resolution=6, neighbours=26)
     run(sim, 5)
+    sim.cut(np.arange(10, 20))
     pos = np.array(sim.positions)
     for n in (6, 18, 26):
         sim.set_params(neighbours=n)
-        lat = sim.model
-        springs, rest = build_springs(lat.particle_grid, lat.rest_positions, n)
-        assert {tuple(s) for s in sim.model.springs} == {tuple(s) for s in np.sort(springs, 1)}
+        m = sim.model
+        where = {tuple(g): i for i, g in enumerate(m.particle_grid) if m.alive[i]}
+        expected = set()
+        for g, i in where.items():
+            for d in directions(n):
+                j = where.get((g[0] + d[0], g[1] + d[1], g[2] + d[2]))
+                if j is not None:
+                    expected.add((min(i, j), max(i, j)))
+        assert {tuple(s) for s in sim.model.springs} == expected
         assert np.array_equal(np.array(sim.positions), pos)
     run(sim, 5)
     assert not sim.events

@@ -33,7 +33,7 @@ def test_bundled_scene_runs_finite(name):
 def test_poke_bunny_force_is_scripted():
     scene = load_scene("poke_bunny")
     sim = Simulator(scene)
-    ((force, mask),) = sim._scripted
+    ((force, mask),) = sim.control.scripted
     assert mask.sum() > 0
     sim.step(int(force.start / scene.dt) + 1)
     assert sim._arrays.effects.local_force

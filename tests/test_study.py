@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from softbody_server.cli import main
-from softbody_server.physics.blocks import block_lattice
+from softbody_server.geometry.lattice import block_lattice
 from softbody_server.study import cases, reference, stability, theory
 
 

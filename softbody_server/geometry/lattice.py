@@ -17,15 +17,32 @@ import numpy as np
 from softbody_server.errors import UserError
 from softbody_server.params import NEIGHBOURHOODS, check_neighbours  # noqa: F401 (re-export)
 
-# Half of each neighbourhood (the other half is the same springs seen from the other end).
-_AXIS = [(1, 0, 0), (0, 1, 0), (0, 0, 1)]
-_FACE = [(1, 1, 0), (1, -1, 0), (1, 0, 1), (1, 0, -1), (0, 1, 1), (0, 1, -1)]
-_BODY = [(1, 1, 1), (1, 1, -1), (1, -1, 1), (1, -1, -1)]
-HALF_OFFSETS = {
-    6: np.array(_AXIS, dtype=np.int64),
-    18: np.array(_AXIS + _FACE, dtype=np.int64),
-    26: np.array(_AXIS + _FACE + _BODY, dtype=np.int64),
-}
+# Lattice directions, in neighbourhood order: 6 axis, 12 face diagonals, 8 body diagonals (the
+# first 6, 18 or 26 form a neighbourhood; the physics's neighbour-table slots follow this order).
+_AXIS = [(1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1)]
+_FACE = (
+    [(a, b, 0) for a in (1, -1) for b in (1, -1)]
+    + [(a, 0, b) for a in (1, -1) for b in (1, -1)]
+    + [(0, a, b) for a in (1, -1) for b in (1, -1)]
+)
+_BODY = [(a, b, c) for a in (1, -1) for b in (1, -1) for c in (1, -1)]
+DIRECTIONS = np.array(_AXIS + _FACE + _BODY, dtype=np.int32)
+
+
+def directions(neighbours: int) -> np.ndarray:
+    """The first ``neighbours`` lattice directions ``(K, 3) int32`` (K = 6, 18 or 26)."""
+    return DIRECTIONS[: check_neighbours(neighbours)]
+
+
+def _half(neighbours: int) -> np.ndarray:
+    """The "positive" half of a neighbourhood (first non-zero component > 0): each spring once,
+    from its lower-index particle (particles are in lexicographic grid order)."""
+    d = DIRECTIONS[:neighbours].astype(np.int64)
+    first = np.where(d[:, 0] != 0, d[:, 0], np.where(d[:, 1] != 0, d[:, 1], d[:, 2]))
+    return d[first > 0]
+
+
+HALF_OFFSETS = {n: _half(n) for n in NEIGHBOURHOODS}
 # corner c of a cell sits at cell_grid + CORNER_OFFSETS[c]; c = dx + 2*dy + 4*dz
 CORNER_OFFSETS = np.array([(c & 1, (c >> 1) & 1, (c >> 2) & 1) for c in range(8)], dtype=np.int64)
 
@@ -171,11 +188,56 @@ def build_lattice(
     )
 
 
-def block_lattice(n: int, *, spacing: float = 1.0, neighbours: int = 26) -> Lattice:
-    """A full block of ``n x n x n`` particles ((n-1)^3 cells) with lattice spacing [m]."""
-    if int(n) < 2:
-        raise UserError(f"block of n={n} particles per side: need n >= 2")
+def sorted_springs(springs: np.ndarray, rest_length: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Springs ``(i, j)`` with ``i < j``, sorted by ``i`` then ``j`` (and their rest lengths)."""
+    springs = np.sort(np.asarray(springs, np.int32).reshape(-1, 2), axis=1)
+    order = np.lexsort((springs[:, 1], springs[:, 0]))
+    return springs[order], np.asarray(rest_length, np.float64)[order]
+
+
+def block_lattice(
+    shape: int | tuple[int, int, int],
+    *,
+    spacing: float = 1.0,
+    neighbours: int = 26,
+    origin=(0.0, 0.0, 0.0),
+) -> Lattice:
+    """A full block of ``nx * ny * nz`` particles (lexicographic order, x slowest) and its
+    ``(nx-1)(ny-1)(nz-1)`` cells; ``spacing`` [m], ``origin`` [m] of particle (0, 0, 0).
+
+    An int ``n`` means an ``n^3`` cube (``n >= 2``); a shape may be one particle thick (e.g.
+    ``(2, 1, 1)``: one spring, no cell). Springs are sorted by ``(i, j)`` (:func:`sorted_springs`).
+    """
+    neighbours = check_neighbours(neighbours)
+    if np.isscalar(shape):
+        if int(shape) < 2:
+            raise UserError(f"block of n={shape} particles per side: need n >= 2")
+        shape = (int(shape),) * 3
+    nx, ny, nz = (int(s) for s in shape)
+    if min(nx, ny, nz) < 1:
+        raise UserError(f"block {shape}: need at least one particle per axis")
     if not np.isfinite(spacing) or spacing <= 0:
         raise UserError(f"spacing {spacing!r} must be a positive number")
-    kept = np.ones((int(n) - 1,) * 3, dtype=bool)
-    return build_lattice(kept, np.zeros(3), float(spacing), neighbours)
+    origin = np.asarray(origin, dtype=np.float64)
+    grid = np.stack(
+        np.meshgrid(np.arange(nx), np.arange(ny), np.arange(nz), indexing="ij"), axis=-1
+    ).reshape(-1, 3)
+    particle_grid = grid.astype(np.int32)
+    particle_pos = origin + particle_grid * float(spacing)
+    springs, rest = sorted_springs(*build_springs(particle_grid, particle_pos, neighbours))
+    cell_grid = np.argwhere(np.ones((max(nx - 1, 0), max(ny - 1, 0), max(nz - 1, 0)), bool))
+    corners = cell_grid[:, None, :] + CORNER_OFFSETS[None, :, :]  # (C, 8, 3)
+    cells = (corners[..., 0] * ny + corners[..., 1]) * nz + corners[..., 2]
+    return Lattice(
+        particle_pos=particle_pos,
+        particle_grid=particle_grid,
+        cells=np.ascontiguousarray(cells, dtype=np.int32),
+        cell_grid=cell_grid.astype(np.int32),
+        cell_centres=origin + (cell_grid + 0.5) * float(spacing),
+        springs=springs,
+        rest_length=rest,
+        stiffness_scale=np.ones(len(springs), dtype=np.float64),
+        neighbours=neighbours,
+        origin=origin.copy(),
+        cell_size=float(spacing),
+    )

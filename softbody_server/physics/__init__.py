@@ -1,9 +1,21 @@
-"""Mass-spring physics: static model, changing state, compiled force kernels, integrators and
-the :class:`Simulator` that steps them (see docs/architecture.md)."""
+"""Mass-spring physics: builder -> model, state, control (forces), compiled kernels, integrators
+and the :class:`Simulator` facade that steps them (see docs/architecture.md)."""
 
+from softbody_server.physics.builder import ModelBuilder
+from softbody_server.physics.control import Control
 from softbody_server.physics.integrators import INTEGRATORS
 from softbody_server.physics.model import Model
 from softbody_server.physics.simulator import Params, Simulator, StepStats, WatchdogEvent
 from softbody_server.physics.state import State
 
-__all__ = ["INTEGRATORS", "Model", "Params", "Simulator", "State", "StepStats", "WatchdogEvent"]
+__all__ = [
+    "INTEGRATORS",
+    "Control",
+    "Model",
+    "ModelBuilder",
+    "Params",
+    "Simulator",
+    "State",
+    "StepStats",
+    "WatchdogEvent",
+]

@@ -1,35 +1,25 @@
-"""The static model: what does not change during a step (rest shape, springs, masses, tables).
+"""The model: what does not change during a step (rest shape, springs, pins, floor, tables).
 
-A :class:`Model` is built from one or more lattices (``geometry.lattice.Lattice`` or anything
-with the same fields) and owns the kernel-side neighbour table. Topology edits (cuts, a new
-neighbourhood) go through :meth:`Model.set_springs` / :meth:`Model.remove_particles`, which
-rebuild the table; the state is kept by the simulator.
+A :class:`Model` is made by :class:`~softbody_server.physics.builder.ModelBuilder` (``finalize``)
+and owns the kernel-side neighbour table. It is not changed after that: a topology edit (a cut,
+a new neighbourhood) returns a *new* model (:meth:`Model.with_springs`,
+:meth:`Model.without_particles`) with rebuilt tables, so ``reset`` goes back to the finalized
+object itself and a snapshot taken by a viewer never changes under it. The state is kept by
+the simulator.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Any
+import dataclasses
+from dataclasses import dataclass
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from softbody_server.errors import UserError
-from softbody_server.params import NEIGHBOURHOODS, check_neighbours  # noqa: F401 (re-export)
-
-# Lattice directions, in neighbourhood order: 6 axis, 12 face diagonals, 8 body diagonals.
-_AXIS = [(1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1)]
-_FACE = (
-    [(a, b, 0) for a in (1, -1) for b in (1, -1)]
-    + [(a, 0, b) for a in (1, -1) for b in (1, -1)]
-    + [(0, a, b) for a in (1, -1) for b in (1, -1)]
-)
-_BODY = [(a, b, c) for a in (1, -1) for b in (1, -1) for c in (1, -1)]
-DIRECTIONS = np.array(_AXIS + _FACE + _BODY, dtype=np.int32)
-
-
-def directions(neighbours: int) -> np.ndarray:
-    """The first ``neighbours`` lattice directions ``(K, 3) int32`` (K = 6, 18 or 26)."""
-    return DIRECTIONS[: check_neighbours(neighbours)]
+from softbody_server.geometry.lattice import DIRECTIONS, directions, sorted_springs
+from softbody_server.geometry.lattice import build_springs as _lattice_springs
+from softbody_server.params import NEIGHBOURHOODS  # noqa: F401 (re-export)
 
 
 def _direction_code(d: np.ndarray) -> np.ndarray:
@@ -40,52 +30,19 @@ _SLOT_OF_CODE = np.full(27, -1, dtype=np.int32)
 _SLOT_OF_CODE[_direction_code(DIRECTIONS)] = np.arange(26, dtype=np.int32)
 
 
-def springs_from_grid(
-    particle_grid: np.ndarray,
-    rest_positions: np.ndarray,
-    neighbours: int,
-    alive: np.ndarray | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Springs ``(S, 2) int32`` (i < j) and rest lengths ``(S,)`` [m] between lattice neighbours.
+class Floor(NamedTuple):
+    """A ground plane ``y = height`` [m] with Coulomb ``friction`` and normal ``restitution``."""
 
-    ``particle_grid (P, 3) int32`` integer lattice coordinates; ``rest_positions (P, 3)`` [m];
-    particles with ``alive == False`` get no spring. (Same rule as
-    ``geometry.lattice.build_springs``; kept here so the physics can rebuild springs on its own.)
-    """
-    grid = np.asarray(particle_grid, dtype=np.int64)
-    P = grid.shape[0]
-    if P == 0:
-        return np.zeros((0, 2), np.int32), np.zeros(0)
-    lo = grid.min(axis=0) - 1
-    g = grid - lo
-    dims = g.max(axis=0) + 2
-    keys = (g[:, 0] * dims[1] + g[:, 1]) * dims[2] + g[:, 2]
-    order = np.argsort(keys)
-    sorted_keys = keys[order]
-    ok = np.ones(P, bool) if alive is None else np.asarray(alive, bool)
-    pairs = []
-    for d in directions(neighbours):
-        if tuple(d) <= (0, 0, 0):  # each unordered pair once: only "positive" directions
-            continue
-        nk = keys + (d[0] * dims[1] + d[1]) * dims[2] + d[2]
-        pos = np.searchsorted(sorted_keys, nk)
-        pos = np.minimum(pos, P - 1)
-        hit = (sorted_keys[pos] == nk) & ok
-        j = order[pos[hit]]
-        i = np.nonzero(hit)[0]
-        keep = ok[j]
-        pairs.append(np.stack([i[keep], j[keep]], axis=1))
-    springs = np.concatenate(pairs).astype(np.int32) if pairs else np.zeros((0, 2), np.int32)
-    springs.sort(axis=1)
-    springs = springs[np.lexsort((springs[:, 1], springs[:, 0]))]
-    rp = np.asarray(rest_positions, dtype=np.float64)
-    rest = np.linalg.norm(rp[springs[:, 1]] - rp[springs[:, 0]], axis=1)
-    return springs, rest
+    height: float = 0.0
+    friction: float = 0.5
+    restitution: float = 0.0
 
 
 @dataclass
 class BodyPart:
-    """Where one body lives inside the concatenated model."""
+    """Where one body lives inside the concatenated model. The mesh fields (``embedding``,
+    ``vertex_*``) mirror :class:`softbody_server.skin.Skin`'s part, for the runtime's lazy mesh
+    snapshot (``server.loop._embedded_parts``), which reads them here."""
 
     name: str
     particle_start: int
@@ -94,10 +51,7 @@ class BodyPart:
     cell_count: int
     vertex_start: int = 0
     vertex_count: int = 0
-    faces: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.int32))  # global ids
     embedding: Any = None  # geometry.embedding.Embedding (body-local indices) or None
-    rest_vertices: np.ndarray | None = None  # (V, 3) float64, world frame
-    source: Any = None  # the geometry Body, when built from a mesh
 
 
 @dataclass
@@ -115,6 +69,7 @@ class Model:
         alive: ``(P,) bool``; removed particles stay in the arrays, frozen.
         pinned: ``(P,) bool`` anchored particles.
         neighbours: 6, 18 or 26.
+        floor: :class:`Floor` or None (no ground contact).
         slot_directions: ``(K, 3) int32`` lattice direction of each neighbour-table slot.
         slot_neighbour: ``(K, P) int32`` the kernel's neighbour table (self = no spring).
         slot_offset: ``(K,) int64`` dominant ``j - p`` per slot; block_mode ``(nblocks, K) uint8``
@@ -147,6 +102,7 @@ class Model:
     uniform: bool = True
     frozen: np.ndarray = None  # (P,) uint8 = pinned | dead
     cell_size: float = 0.0  # [m] lattice spacing of the first body
+    floor: Floor | None = None
     slot_offset: np.ndarray = None
     block_mode: np.ndarray = None
     slot_bits: np.ndarray = None
@@ -162,63 +118,6 @@ class Model:
     @property
     def cell_count(self) -> int:
         return int(self.cells.shape[0])
-
-    @classmethod
-    def from_lattices(
-        cls,
-        lattices: list[Any],
-        *,
-        offsets: list[np.ndarray] | None = None,
-        names: list[str] | None = None,
-        neighbours: int | None = None,
-        dtype: str | np.dtype = "float32",
-    ) -> Model:
-        """Concatenate lattices (each with ``particle_pos, particle_grid, cells, springs,
-        rest_length, stiffness_scale, neighbours``) into one model; ``offsets`` [m] translate."""
-        pos, grid, springs, rest, scale, cells, parts = [], [], [], [], [], [], []
-        p0 = c0 = 0
-        for b, lat in enumerate(lattices):
-            off = np.zeros(3) if offsets is None else np.asarray(offsets[b], float)
-            pp = np.asarray(lat.particle_pos, np.float64) + off
-            P = pp.shape[0]
-            pos.append(pp)
-            grid.append(np.asarray(lat.particle_grid, np.int32))
-            springs.append(np.asarray(lat.springs, np.int32) + p0)
-            rest.append(np.asarray(lat.rest_length, np.float64))
-            sc = getattr(lat, "stiffness_scale", None)
-            scale.append(np.ones(len(lat.springs)) if sc is None else np.asarray(sc, np.float64))
-            cl = np.asarray(lat.cells, np.int32).reshape(-1, 8)
-            cells.append(cl + p0)
-            parts.append(
-                BodyPart(
-                    name=(names[b] if names else f"body{b}"),
-                    particle_start=p0,
-                    particle_count=P,
-                    cell_start=c0,
-                    cell_count=cl.shape[0],
-                )
-            )
-            p0 += P
-            c0 += cl.shape[0]
-        if neighbours is None:
-            neighbours = max(int(lat.neighbours) for lat in lattices)
-        P = p0
-        model = cls(
-            rest_positions=np.concatenate(pos) if pos else np.zeros((0, 3)),
-            particle_grid=np.concatenate(grid) if grid else np.zeros((0, 3), np.int32),
-            springs=np.concatenate(springs) if springs else np.zeros((0, 2), np.int32),
-            rest_length=np.concatenate(rest) if rest else np.zeros(0),
-            stiffness_scale=np.concatenate(scale) if scale else np.zeros(0),
-            cells=np.concatenate(cells) if cells else np.zeros((0, 8), np.int32),
-            cell_alive=np.ones(c0, bool),
-            alive=np.ones(P, bool),
-            pinned=np.zeros(P, bool),
-            neighbours=int(neighbours),
-            parts=parts,
-            dtype=np.dtype(dtype),
-        )
-        model.rebuild_tables()
-        return model
 
     # -- topology -------------------------------------------------------------------------
 
@@ -330,39 +229,62 @@ class Model:
     def refresh_frozen(self) -> None:
         self.frozen = (self.pinned | ~self.alive).astype(np.uint8)
 
-    def set_springs(
-        self, springs: np.ndarray, rest_length: np.ndarray, stiffness_scale=None, *, neighbours=None
-    ) -> None:
-        """Replace the springs (and optionally the neighbourhood), then rebuild the tables."""
-        self.springs = np.asarray(springs, np.int32).reshape(-1, 2)
-        self.rest_length = np.asarray(rest_length, np.float64)
-        self.stiffness_scale = (
-            np.ones(len(self.springs))
-            if stiffness_scale is None
-            else np.asarray(stiffness_scale, np.float64)
+    def with_springs(self, springs, rest_length, stiffness_scale=None, *, neighbours=None):
+        """A new model with these springs (and optionally neighbourhood); this one unchanged."""
+        new = dataclasses.replace(
+            self,
+            springs=np.asarray(springs, np.int32).reshape(-1, 2),
+            rest_length=np.asarray(rest_length, np.float64),
+            stiffness_scale=(
+                np.ones(len(springs))
+                if stiffness_scale is None
+                else np.asarray(stiffness_scale, np.float64)
+            ),
+            neighbours=self.neighbours if neighbours is None else int(neighbours),
+            alive=self.alive.copy(),
+            cell_alive=self.cell_alive.copy(),
         )
-        if neighbours is not None:
-            self.neighbours = int(neighbours)
-        self.rebuild_tables()
+        new.rebuild_tables()
+        return new
 
-    def remove_particles(self, indices: np.ndarray) -> int:
-        """Mark particles dead, drop their springs and cells; returns how many were removed."""
+    def with_neighbours(self, neighbours: int) -> Model:
+        """A new model whose springs join each body's live lattice neighbours for
+        ``neighbours`` (6, 18 or 26; springs from ``geometry.lattice``, sorted by ``(i, j)``)."""
+        springs, rest = [], []
+        for part in self.parts:
+            sl = slice(part.particle_start, part.particle_start + part.particle_count)
+            s, r = sorted_springs(
+                *_lattice_springs(
+                    self.particle_grid[sl], self.rest_positions[sl], neighbours, self.alive[sl]
+                )
+            )
+            springs.append(s + part.particle_start)
+            rest.append(r)
+        return self.with_springs(np.concatenate(springs), np.concatenate(rest),
+                                 neighbours=neighbours)  # fmt: skip
+
+    def without_particles(self, indices) -> tuple[Model, int]:
+        """A new model without these particles (dead, frozen; their springs and cells gone)
+        and how many were removed; ``(self, 0)`` when none was alive."""
         idx = np.unique(np.asarray(indices, np.int64).ravel())
         if idx.size and (idx.min() < 0 or idx.max() >= self.particle_count):
             raise UserError(f"cut: particle index out of range 0..{self.particle_count - 1}")
         idx = idx[self.alive[idx]]
         if idx.size == 0:
-            return 0
-        self.alive[idx] = False
-        keep = self.alive[self.springs[:, 0]] & self.alive[self.springs[:, 1]]
-        self.springs = self.springs[keep]
-        self.rest_length = self.rest_length[keep]
-        self.stiffness_scale = self.stiffness_scale[keep]
+            return self, 0
+        alive = self.alive.copy()
+        alive[idx] = False
+        keep = alive[self.springs[:, 0]] & alive[self.springs[:, 1]]
+        cell_alive = self.cell_alive.copy()
         if self.cell_count:
-            self.cell_alive &= self.alive[self.cells].all(axis=1)
-        self.rebuild_tables()
-        return int(idx.size)
-
-    def set_dtype(self, dtype) -> None:
-        self.dtype = np.dtype(dtype)
-        self.rebuild_tables()
+            cell_alive &= alive[self.cells].all(axis=1)
+        new = dataclasses.replace(
+            self,
+            alive=alive,
+            cell_alive=cell_alive,
+            springs=self.springs[keep],
+            rest_length=self.rest_length[keep],
+            stiffness_scale=self.stiffness_scale[keep],
+        )
+        new.rebuild_tables()
+        return new, int(idx.size)

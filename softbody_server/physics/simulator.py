@@ -1,19 +1,19 @@
 """The simulator: the one object viewers, ``softbody run`` and the studies drive.
 
-Single-threaded: call it only from the simulation thread. One :meth:`Simulator.step` advances one
-frame interval ``params.dt`` (≤ 10 ms) in ``substeps`` integrator steps; a NaN/Inf watchdog keeps
-the state finite (restore the last good frame, pause, record an event with its cause).
+A thin facade over the pieces (docs/architecture.md): a finalized :class:`Model` (from
+:class:`~softbody_server.physics.builder.ModelBuilder`; a scene is turned into builder calls by
+:func:`softbody_server.scene.build_simulation`), the :class:`State`, the :class:`Control` (forces),
+the :class:`~softbody_server.skin.Skin`, live :class:`Params` (``params.SCHEMA``) and the
+integrators. Single-threaded: call it only from the simulation thread. One :meth:`step` advances
+one frame interval ``params.dt`` (<= 10 ms) in ``substeps`` integrator steps; a watchdog keeps the
+state finite (NaN/Inf, divergence or an exception in the step: restore the last good frame,
+pause, record an event with its cause).
 """
 
 from __future__ import annotations
 
-import functools
-import math
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
-from types import SimpleNamespace
-from typing import Any
 
 import numpy as np
 
@@ -22,21 +22,16 @@ from softbody_server.errors import UserError
 from softbody_server.params import Params
 from softbody_server.physics import integrators as _integrators
 from softbody_server.physics import kernels as kn
+from softbody_server.physics import timestep
+from softbody_server.physics.control import Control
 from softbody_server.physics.integrators import INTEGRATORS, STEPPERS, StepArrays  # noqa: F401
-from softbody_server.physics.model import Model, directions, springs_from_grid
+from softbody_server.physics.model import Model
+from softbody_server.physics.outputs import STRAIN_RED, Outputs  # noqa: F401
 from softbody_server.physics.state import State, aligned_empty
-
-
-def aligned_zeros(shape, dtype) -> np.ndarray:
-    a = aligned_empty(shape, dtype)
-    a.fill(0)
-    return a
-
+from softbody_server.physics.timestep import AUTO_SAFETY, lattice_lambda_max  # noqa: F401
 
 MAX_DT = params.MAX_DT  # [s] the stability guard: a frame step is never longer
 MAX_SUBSTEPS = params.MAX_SUBSTEPS
-AUTO_SAFETY = 0.9  # fraction of the estimated critical step used by "auto" substeps
-STRAIN_RED = 0.1  # |strain| shown as stress 1 ("very red")
 DIVERGED_POSITION = 1e6  # [m] a coordinate beyond this counts as diverged
 
 
@@ -73,84 +68,36 @@ class WatchdogEvent:
         )
 
 
-@functools.cache
-def lattice_lambda_max(neighbours: int) -> float:
-    """Largest eigenvalue of the infinite lattice's stiffness operator per unit ``k``.
+class Simulator(Outputs):
+    """Steps a model. ``Simulator(scene)`` builds one from a :class:`~softbody_server.scene.Scene`;
+    ``Simulator(model=..., params=...)`` steps a model built with ``ModelBuilder``.
 
-    The symbol of ``sum_d k u_d u_d^T (y_p - y_{p+d})`` at wave vector ``theta`` is
-    ``S(theta) = sum_d (1 - cos theta.d) u_d u_d^T`` (d over all slot directions); its largest
-    eigenvalue over ``theta`` in ``[0, pi]^3`` (sampled on a grid that contains the maximiser
-    ``(0, 0, pi)``): 4 (6 neighbours), 12 (18), 52/3 (26).
-    """
-    d = directions(neighbours).astype(np.float64)
-    u = d / np.linalg.norm(d, axis=1)[:, None]
-    t = np.linspace(0.0, np.pi, 25)
-    theta = np.stack(np.meshgrid(t, t, t, indexing="ij"), axis=-1).reshape(-1, 3)
-    phase = 1.0 - np.cos(theta @ d.T)
-    sym = np.einsum("nk,ka,kb->nab", phase, u, u)
-    return float(np.linalg.eigvalsh(sym)[:, -1].max())
-
-
-def _vector3(name, value) -> np.ndarray:
-    return np.asarray(params.vector3(value, name), np.float64)
-
-
-def _select(sel, rest: np.ndarray) -> np.ndarray:
-    """Boolean mask of particles a scene selector picks (by rest position [m] or index)."""
-    P = rest.shape[0]
-    m = np.zeros(P, bool)
-    if sel.above is not None:
-        m |= rest[:, 1] >= sel.above
-    if sel.below is not None:
-        m |= rest[:, 1] <= sel.below
-    if sel.box is not None:
-        lo, hi = np.asarray(sel.box[0]), np.asarray(sel.box[1])
-        m |= ((rest >= lo) & (rest <= hi)).all(axis=1)
-    if sel.indices is not None:
-        idx = np.asarray(sel.indices, np.int64)
-        if idx.size and idx.max() >= P:
-            raise UserError(f"scene: particle index {idx.max()} out of range (0..{P - 1})")
-        m[idx] = True
-    return m
-
-
-class Simulator:
-    """Steps the bodies of a :class:`~softbody_server.scene.Scene`.
-
-    Attributes: ``model`` (:class:`Model`), ``state`` (:class:`State`),
-    ``params`` (:class:`Params`), ``paused``, ``time`` [s], ``events`` (:class:`WatchdogEvent`
-    list), ``topology_version``,
-    ``body`` (the first geometry Body or None), ``rest_vertices (V, 3) float32``.
+    Attributes: ``model`` (:class:`Model`, replaced by cuts and neighbourhood changes),
+    ``state`` (:class:`State`), ``params`` (:class:`Params`), ``control`` (:class:`Control`),
+    ``skin`` (:class:`~softbody_server.skin.Skin`), ``paused``, ``time`` [s], ``events``
+    (:class:`WatchdogEvent` list), ``topology_version``, ``body`` (the first geometry Body or
+    None), ``rest_vertices (V, 3) float32``; outputs in :class:`Outputs`.
     """
 
-    def __init__(self, scene, *, lattices: list | None = None):
-        from softbody_server.scene import Scene
+    def __init__(self, scene=None, *, model: Model | None = None, params=None, control=None,
+                 skin=None, body=None):  # fmt: skip
+        if scene is not None:
+            from softbody_server.scene import build_simulation
 
-        if not isinstance(scene, Scene):
-            raise UserError("Simulator needs a Scene (see softbody_server.scene.load_scene)")
+            model, params, control, skin, body = build_simulation(scene)
+        if model is None:
+            raise UserError("Simulator needs a Scene or a model (see physics.builder)")
+        from softbody_server.skin import Skin
+
         self.scene = scene
-        self._lattices = lattices  # pre-built lattices (tests, benchmarks)
-        self.params = Params(
-            stiffness=scene.material.stiffness,
-            damping=scene.material.damping if scene.effects.spring_damping else 0.0,
-            particle_mass=scene.material.particle_mass,
-            gravity=tuple(float(g) for g in scene.effects.gravity),
-            integrator=scene.integrator,
-            dt=scene.dt,
-            substeps=scene.substeps,
-            drag=scene.effects.drag,
-            velocity_clamp=scene.effects.velocity_clamp,
-            neighbours=max(b.neighbours for b in scene.bodies),
-            verlet_friction=scene.verlet_friction,
-            implicit_tolerance=scene.implicit_tolerance,
-            implicit_max_iterations=scene.implicit_max_iterations,
-        )
+        self.params = params if params is not None else Params(neighbours=model.neighbours)
+        self.control = control if control is not None else Control(model.particle_count)
+        self.skin = skin if skin is not None else Skin([])
+        self.body = body
+        self._initial = model
         self.events: list[WatchdogEvent] = []
         self.topology_version = 0
-        self._global_force = np.asarray(scene.effects.global_force, np.float64)
-        self._build()
-
-    # -- construction ---------------------------------------------------------------------
+        self._start(State.at_rest(model.rest_positions, model.dtype))
 
     @classmethod
     def from_mesh(cls, path_or_name, **body_options) -> Simulator:
@@ -159,86 +106,15 @@ class Simulator:
 
         return cls(default_scene(mesh=str(path_or_name), **body_options))
 
-    def _build_lattices(self):
-        scene = self.scene
-        lattices, offsets, names, bodies = [], [], [], []
-        for i, spec in enumerate(scene.bodies):
-            if self._lattices is not None:
-                lat, body = self._lattices[i], None
-            elif spec.block is not None:
-                from softbody_server.physics.blocks import block_lattice
-
-                spacing = spec.size / max(max(spec.block) - 1, 1)
-                lat = block_lattice(spec.block, spacing=spacing, neighbours=spec.neighbours)
-                body = None
-            else:
-                from softbody_server.geometry.body import build_body
-
-                body = build_body(
-                    spec.mesh,
-                    grid_size=spec.grid_size,
-                    resolution=spec.resolution,
-                    voxelizer=spec.voxelizer,
-                    neighbours=spec.neighbours,
-                    embedding=spec.embedding,
-                )
-                lat = body.lattice
-                if spec.size != 1.0:
-                    lat = SimpleNamespace(
-                        particle_pos=lat.particle_pos * spec.size,
-                        particle_grid=lat.particle_grid,
-                        cells=lat.cells,
-                        springs=lat.springs,
-                        rest_length=lat.rest_length * spec.size,
-                        stiffness_scale=getattr(lat, "stiffness_scale", None),
-                        neighbours=lat.neighbours,
-                        cell_size=lat.cell_size * spec.size,
-                    )
-            lattices.append(lat)
-            offsets.append(np.asarray(spec.offset, float))
-            names.append(Path(spec.mesh).stem if spec.mesh else f"block{i}")
-            bodies.append(body)
-        return lattices, offsets, names, bodies
-
-    def _build(self) -> None:
-        scene = self.scene
-        lattices, offsets, names, bodies = self._build_lattices()
-        model = Model.from_lattices(lattices, offsets=offsets, names=names, dtype=scene.precision)
+    def _start(self, state: State) -> None:
+        """(Re)start from ``state`` on the finalized model (in the current neighbourhood)."""
+        model = self._initial
         if model.neighbours != self.params.neighbours:
-            self._rebuild_springs(model, self.params.neighbours)
-        model.cell_size = float(getattr(lattices[0], "cell_size", 0.0) or 0.0)
-        # meshes attached to the lattice
-        v0 = 0
-        rest_vertices = []
-        for part, body, spec, off in zip(model.parts, bodies, scene.bodies, offsets, strict=True):
-            part.source = body
-            if body is None or getattr(body, "attachment", None) is None:
-                continue
-            verts = np.asarray(body.mesh.vertices, np.float64) * spec.size + off
-            part.embedding = body.attachment
-            part.vertex_start = v0
-            part.vertex_count = verts.shape[0]
-            part.faces = np.asarray(body.mesh.faces, np.int32) + v0
-            part.rest_vertices = verts
-            rest_vertices.append(verts)
-            v0 += verts.shape[0]
+            model = model.with_neighbours(self.params.neighbours)
         self.model = model
-        self.body = bodies[0]
-        self.rest_vertices = (
-            np.concatenate(rest_vertices).astype(np.float32)
-            if rest_vertices
-            else np.zeros((0, 3), np.float32)
-        )
-        self._vertex_count = v0
-        rest = model.rest_positions
-        for sel in scene.effects.pins:
-            model.pinned |= _select(sel, rest)
-        model.refresh_frozen()
-        self._scripted = [(f, _select(f.where, rest)) for f in scene.effects.forces]
-        self._scripted_on: tuple = ()
-        self._local_idx = np.zeros(0, np.int64)
-        self._local_force = np.zeros(3)
-        self.state = State.at_rest(rest, model.dtype)
+        self._initial_state = state
+        self.control.reset()
+        self.state = state.copy()
         self._spare = State.like(self.state)
         self._good = self.state.copy()
         self.time = 0.0
@@ -247,8 +123,13 @@ class Simulator:
         self._refresh()
         self._apply_forces()
 
-    # -- parameters -----------------------------------------------------------------------
+    def reset(self) -> None:
+        """Back to the initial state and topology (undoes cuts; keeps the live parameters)."""
+        self._start(self._initial_state)
+        self.events = []
+        self.topology_version += 1
 
+    # -- parameters -----------------------------------------------------------------------
     def set_params(self, **changes) -> None:
         """Validate (``params.SCHEMA``) and apply live parameter changes (raises
         :class:`UserError`; nothing changes when any value is refused)."""
@@ -258,37 +139,24 @@ class Simulator:
         for name, value in new.items():
             setattr(p, name, value)
         if "neighbours" in new and new["neighbours"] != self.model.neighbours:
-            self._rebuild_springs(self.model, new["neighbours"])
+            self.model = self.model.with_neighbours(new["neighbours"])
             self.topology_version += 1
         if p.integrator == "verlet" and old_integrator != "verlet":
             self._sync_verlet(self.state)
         self._refresh()
-
-    def _rebuild_springs(self, model: Model, neighbours: int) -> None:
-        """New neighbourhood: springs from the rest lattice of each body; state untouched."""
-        springs, rest = [], []
-        for part in model.parts:
-            sl = slice(part.particle_start, part.particle_start + part.particle_count)
-            s, r = springs_from_grid(
-                model.particle_grid[sl], model.rest_positions[sl], neighbours, model.alive[sl]
-            )
-            springs.append(s + part.particle_start)
-            rest.append(r)
-        model.set_springs(np.concatenate(springs), np.concatenate(rest), neighbours=neighbours)
 
     def _sync_verlet(self, s: State) -> None:
         h = self.params.dt / max(self._stats_substeps, 1)
         s.x_prev[...] = s.x - h * s.v
 
     def _effects(self) -> kn.Effects:
-        p = self.params
-        m = self.model
+        p, m = self.params, self.model
         return kn.Effects(
             damping=p.damping > 0,
             gravity=any(g != 0 for g in p.gravity),
-            global_force=bool(np.any(self._global_force != 0)),
-            local_force=bool(self._local_idx.size or self._scripted_on),
-            floor=self.scene.effects.floor is not None,
+            global_force=self.control.global_active,
+            local_force=self.control.local_active,
+            floor=m.floor is not None,
             frozen=bool(m.frozen.any()),
             drag=p.drag > 0,
             clamp=p.velocity_clamp > 0,
@@ -297,15 +165,14 @@ class Simulator:
 
     def _refresh(self) -> None:
         """Recompute the kernel coefficients after a parameter/topology change."""
-        p = self.params
-        m = self.model
+        p, m = self.params, self.model
         c = np.zeros(kn.C_COUNT, m.dtype)
         c[kn.C_K] = p.stiffness
         c[kn.C_B] = p.damping
         c[kn.C_INV_M] = 1.0 / p.particle_mass
         c[kn.C_GX : kn.C_GZ + 1] = p.gravity
-        c[kn.C_FX : kn.C_FZ + 1] = self._global_force
-        fl = self.scene.effects.floor
+        c[kn.C_FX : kn.C_FZ + 1] = self.control.global_force
+        fl = m.floor
         if fl is not None:
             c[kn.C_FLOOR_Y] = fl.height
             c[kn.C_FLOOR_MU] = fl.friction
@@ -313,21 +180,20 @@ class Simulator:
         c[kn.C_DRAG] = p.drag
         c[kn.C_VMAX] = p.velocity_clamp
         c[kn.C_VERLET_F] = p.verlet_friction
-        P = m.particle_count
-        nblk = (P + kn.BLOCK - 1) // kn.BLOCK
+        nblk = (m.particle_count + kn.BLOCK - 1) // kn.BLOCK
         old = getattr(self, "_arrays", None)
-        scratch = (
-            old.scratch
-            if old is not None and old.scratch.shape[0] == nblk and old.scratch.dtype == m.dtype
-            else aligned_zeros((nblk, 3, kn.BLOCK), m.dtype)
-        )
+        if old is not None and old.scratch.shape[0] == nblk and old.scratch.dtype == m.dtype:
+            scratch = old.scratch
+        else:
+            scratch = aligned_empty((nblk, 3, kn.BLOCK), m.dtype)
+            scratch.fill(0)
         self._arrays = StepArrays(
             model=m,
             effects=self._effects(),
             c=c,
             scratch=scratch,
-            parallel=P >= _integrators.SERIAL_BELOW,
-            floor=(fl.height, fl.friction, fl.restitution) if fl is not None else None,
+            parallel=m.particle_count >= _integrators.SERIAL_BELOW,
+            floor=tuple(fl) if fl is not None else None,
             vmax=p.velocity_clamp,
             implicit_rtol=p.implicit_tolerance,
             implicit_max_iterations=p.implicit_max_iterations,
@@ -335,50 +201,16 @@ class Simulator:
         )
 
     # -- time step ------------------------------------------------------------------------
-
     def critical_step(self) -> float:
-        """Stability limit [s] of the explicit step, from the stiffest lattice mode.
-
-        A lattice's stiffness matrix is a sum of spring terms ``k u u^T``; a finite (carved) lattice
-        has a subset of the infinite lattice's terms, so its largest eigenvalue is at most the
-        infinite lattice's ``lambda k_max`` (:func:`lattice_lambda_max`: 4, 12, 52/3 for 6/18/26
-        neighbours; a chain gives the familiar omega^2 = 4 k / m). Damping shares the mode:
-        ``gamma = lambda b / m``. Semi-implicit Euler on ``x'' = -omega^2 x - gamma x'`` is stable
-        for ``h^2 omega^2 + 2 h gamma < 4``, i.e. ``h < 4 / (gamma + sqrt(gamma^2 + 4 omega^2))``.
-        """
-        m = self.model
-        if m.spring_count == 0:
-            return math.inf
-        p = self.params
-        lam = lattice_lambda_max(m.neighbours)
-        k_max = p.stiffness * (float(m.stiffness_scale.max()) if m.spring_count else 1.0)
-        omega2 = lam * k_max / p.particle_mass
-        gamma = lam * p.damping / p.particle_mass
-        return 4.0 / (gamma + math.sqrt(gamma * gamma + 4.0 * omega2))
+        """Stability limit [s] of the explicit step (:func:`timestep.critical_step`)."""
+        return timestep.critical_step(self.model, self.params)
 
     def substep_count(self) -> int:
         """Integrator steps per frame (fixed, or from :meth:`critical_step` for "auto")."""
-        p = self.params
-        if p.substeps != "auto":
-            return int(p.substeps)
-        if p.integrator == "implicit-euler":
-            return 1
-        crit = AUTO_SAFETY * self.critical_step()
-        return int(min(MAX_SUBSTEPS, max(1, math.ceil(p.dt / crit - 1e-9))))
-
-    def _update_scripted(self) -> None:
-        on = tuple(i for i, (f, _) in enumerate(self._scripted) if f.start <= self.time < f.stop)
-        if on != self._scripted_on:
-            self._scripted_on = on
-            self._apply_forces()
+        return timestep.substep_count(self.model, self.params)
 
     def _apply_forces(self) -> None:
-        f = np.zeros((3, self.model.particle_count))
-        if self._local_idx.size:
-            f[:, self._local_idx] += self._local_force[:, None]
-        for i in self._scripted_on:
-            sf, mask = self._scripted[i]
-            f[:, mask] += np.asarray(sf.force)[:, None]
+        f = self.control.external_force()
         for s in (self.state, self._spare, self._good):
             s.f_ext[...] = f
         self._arrays.effects = self._effects()
@@ -400,24 +232,17 @@ class Simulator:
         stepper = STEPPERS[p.integrator]
         a = self._arrays
         for _ in range(int(n)):
-            self._update_scripted()
-            if stepper(a, self.state, self._spare, h, sub):
-                self.state, self._spare = self._spare, self.state
+            if self.control.update(self.time):
+                self._apply_forces()
+            try:
+                if stepper(a, self.state, self._spare, h, sub):
+                    self.state, self._spare = self._spare, self.state
+                cause = self._check()
+            except Exception as exc:  # reported like a blow-up: an event, not a silent stop
+                cause = f"the step failed: {type(exc).__name__}: {exc}"
             stats.steps += sub
-            cause = self._check()
             if cause is not None:
-                ev = WatchdogEvent(
-                    time=self.time,
-                    cause=cause,
-                    integrator=p.integrator,
-                    dt=p.dt,
-                    substeps=sub,
-                    params=p.as_dict(),
-                )
-                self.events.append(ev)
-                stats.events.append(ev)
-                self.state.copy_from(self._good)
-                self.paused = True
+                self._trip(cause, sub, stats)
                 break
             self.time += p.dt
             stats.frames += 1
@@ -430,17 +255,34 @@ class Simulator:
         stats.cg_iterations = a.last_iterations
         return stats
 
+    def _trip(self, cause: str, substeps: int, stats: StepStats) -> None:
+        p = self.params
+        ev = WatchdogEvent(time=self.time, cause=cause, integrator=p.integrator, dt=p.dt,
+                           substeps=substeps, params=p.as_dict())  # fmt: skip
+        self.events.append(ev)
+        stats.events.append(ev)
+        self.state.copy_from(self._good)
+        self.paused = True
+
+    def _check(self) -> str | None:
+        s = self.state
+        code = kn.check_state(s.x, s.v, DIVERGED_POSITION)
+        if code == 1:
+            return "non-finite position or velocity (NaN/Inf)"
+        if code == 2:
+            return f"diverged (a coordinate beyond {DIVERGED_POSITION:g} m)"
+        return None
+
     def warm_up(self) -> float:
         """Compile (or load from numba's cache) the kernel variants this simulator is likely to
         need next: the current effects with and without a local force and with and without
-        frozen particles (a cut), for the current integrator. Runs zero substeps, so the state is
-        untouched. Returns the time taken [ms]. Call it at start-up so that the first push or
-        cut does not stall the real-time loop on a compilation."""
+        frozen particles (a cut), for the current integrator, and the outputs' kernels. Runs
+        zero substeps, so the state is untouched. Returns the time taken [ms]. Call it at
+        start-up so that the first push or cut does not stall the real-time loop."""
         t0 = time.perf_counter()
-        a = self._arrays
+        a, m = self._arrays, self.model
         base = a.effects
         scheme = {"semi-implicit-euler": "euler", "verlet": "verlet"}.get(self.params.integrator)
-        m = self.model
         s, o = self.state, self._spare
         for lf in (False, True):
             for fr in (base.frozen, True):
@@ -461,17 +303,9 @@ class Simulator:
         if STEPPERS[self.params.integrator](self._arrays, self.state, self._spare, float(h), 1):
             self.state, self._spare = self._spare, self.state
 
-    def _check(self) -> str | None:
-        s = self.state
-        code = kn.check_state(s.x, s.v, DIVERGED_POSITION)
-        if code == 1:
-            return "non-finite position or velocity (NaN/Inf)"
-        if code == 2:
-            return f"diverged (a coordinate beyond {DIVERGED_POSITION:g} m)"
-        return None
-
     def set_state(self, positions=None, velocities=None) -> None:
-        """Overwrite positions and/or velocities, each ``(P, 3)`` [m], [m/s] (tests, studies)."""
+        """Overwrite positions and/or velocities, each ``(P, 3)`` [m], [m/s] (tests, studies);
+        the watchdog's last good state follows."""
         P = self.model.particle_count
         for name, value, dst in (("positions", positions, "x"), ("velocities", velocities, "v")):
             if value is None:
@@ -486,169 +320,33 @@ class Simulator:
             s.x_prev[...] = s.x - h * s.v
         self._stats_substeps = self.substep_count()
 
-    def reset(self) -> None:
-        """Back to the scene's rest state (undoes cuts and neighbourhood changes)."""
-        self._build()
-        self.events = []
-        self.topology_version += 1
+    def mark_good(self) -> None:
+        """Take the current state as the watchdog's last good one (after editing ``state``)."""
+        self._good.copy_from(self.state)
 
     # -- forces from the viewers ----------------------------------------------------------
-
-    def _indices(self, indices, what: str) -> np.ndarray:
-        try:
-            idx = np.asarray(indices, dtype=np.int64).reshape(-1)
-        except (TypeError, ValueError):
-            raise UserError(f"{what}: particle indices must be integers") from None
-        P = self.model.particle_count
-        if idx.size and (idx.min() < 0 or idx.max() >= P):
-            raise UserError(f"{what}: particle index out of range 0..{P - 1}")
-        return idx
-
     def set_local_force(self, indices, force) -> None:
         """Force [N] on each listed particle (replaces the previous local force)."""
-        self._local_idx = np.unique(self._indices(indices, "local force"))
-        self._local_force = _vector3("local force", force)
-        if not np.any(self._local_force):
-            self._local_idx = np.zeros(0, np.int64)
+        self.control.set_local(indices, force)
         self._apply_forces()
 
     def clear_local_force(self) -> None:
-        self._local_idx = np.zeros(0, np.int64)
+        self.control.clear_local()
         self._apply_forces()
 
     def set_global_force(self, force) -> None:
         """Force [N] on every particle."""
-        self._global_force = _vector3("global force", force)
+        self.control.set_global(force)
         self._refresh()
 
     # -- topology -------------------------------------------------------------------------
-
     def cut(self, indices) -> int:
         """Remove particles (stable indices): their springs and cells go; returns the count."""
-        idx = self._indices(indices, "cut")
-        removed = self.model.remove_particles(idx)
+        idx = self.control.indices(indices, "cut")
+        self.model, removed = self.model.without_particles(idx)
         if removed:
             for s in (self.state, self._spare, self._good):
                 s.v[:, ~self.model.alive] = 0
             self.topology_version += 1
             self._refresh()
         return removed
-
-    # -- outputs --------------------------------------------------------------------------
-
-    @property
-    def positions(self) -> np.ndarray:
-        """``(P, 3)`` [m] view of the current positions (model dtype)."""
-        return self.state.positions
-
-    @property
-    def velocities(self) -> np.ndarray:
-        return self.state.velocities
-
-    @property
-    def alive(self) -> np.ndarray:
-        return self.model.alive
-
-    def spring_lengths(self) -> np.ndarray:
-        out = np.empty(self.model.spring_count, np.float64)
-        kn.spring_lengths(self.state.x, self.model.springs, out)
-        return out
-
-    def spring_stress(self) -> np.ndarray:
-        """``(S,) float32``: |strain| / 0.1 per live spring (0 at rest, 1 = 10 % strain)."""
-        m = self.model
-        if m.spring_count == 0:
-            return np.zeros(0, np.float32)
-        strain = np.abs(self.spring_lengths() / m.rest_length - 1.0)
-        return (strain / STRAIN_RED).astype(np.float32)
-
-    def particle_stress(self) -> np.ndarray:
-        """``(P,) float32``: mean stress of a particle's springs (0 for none)."""
-        m = self.model
-        ss = self.spring_stress()
-        tab = m.slot_spring
-        has = tab >= 0
-        if ss.size == 0:
-            return np.zeros(m.particle_count, np.float32)
-        vals = np.where(has, ss[np.maximum(tab, 0)], 0).sum(axis=0)
-        cnt = has.sum(axis=0)
-        return (vals / np.maximum(cnt, 1)).astype(np.float32)
-
-    def mesh_vertices(self) -> tuple[np.ndarray, np.ndarray]:
-        """Deformed mesh ``(vertices (V, 3) float32, normals (V, 3) float32)``."""
-        V = self._vertex_count
-        verts = np.zeros((V, 3), np.float32)
-        normals = np.zeros((V, 3), np.float32)
-        if V == 0:
-            return verts, normals
-        from softbody_server.geometry.embedding import embed
-
-        pos = np.ascontiguousarray(self.state.positions, dtype=np.float64)
-        for part in self.model.parts:
-            if part.embedding is None:
-                continue
-            sl = slice(part.particle_start, part.particle_start + part.particle_count)
-            vs = slice(part.vertex_start, part.vertex_start + part.vertex_count)
-            embed(part.embedding, pos[sl], verts[vs], normals[vs])
-        return verts, normals
-
-    def vertex_visible(self) -> np.ndarray:
-        """``(V,) bool``: a vertex is shown while its cell is alive."""
-        vis = np.ones(self._vertex_count, bool)
-        for part in self.model.parts:
-            if part.embedding is None:
-                continue
-            vc = np.asarray(part.embedding.vertex_cell, np.int64) + part.cell_start
-            vs = slice(part.vertex_start, part.vertex_start + part.vertex_count)
-            vis[vs] = self.model.cell_alive[vc]
-        return vis
-
-    def visible_faces(self) -> np.ndarray:
-        """``(F', 3) int32`` faces whose three vertices still have a live cell."""
-        faces = [part.faces for part in self.model.parts if part.embedding is not None]
-        if not faces:
-            return np.zeros((0, 3), np.int32)
-        f = np.concatenate(faces)
-        vis = self.vertex_visible()
-        return f[vis[f].all(axis=1)].astype(np.int32)
-
-    def energy(self) -> dict[str, float]:
-        """``kinetic``, ``spring``, ``gravity`` (relative to y = 0) and ``total`` [J]."""
-        m = self.model
-        p = self.params
-        alive = m.alive
-        v = self.state.v[:, alive].astype(np.float64)
-        x = self.state.x[:, alive].astype(np.float64)
-        kinetic = 0.5 * p.particle_mass * float((v * v).sum())
-        if m.spring_count:
-            ext = self.spring_lengths() - m.rest_length
-            spring = 0.5 * p.stiffness * float((m.stiffness_scale * ext * ext).sum())
-        else:
-            spring = 0.0
-        g = np.asarray(p.gravity, np.float64)
-        movable = ~m.pinned[alive]
-        gravity = -p.particle_mass * float((g[:, None] * x[:, movable]).sum())
-        return {
-            "kinetic": kinetic,
-            "spring": spring,
-            "gravity": gravity,
-            "total": kinetic + spring + gravity,
-        }
-
-    def max_speed(self) -> float:
-        """Largest particle speed [m/s]."""
-        if self.model.particle_count == 0:
-            return 0.0
-        return float(kn.max_speed_kernel(self.state.v))
-
-    def describe(self) -> dict[str, Any]:
-        """Particle/spring/cell counts, integrator, dt, substeps (for CLIs and viewers)."""
-        return {
-            "particles": int(self.model.alive.sum()),
-            "springs": self.model.spring_count,
-            "cells": int(self.model.cell_alive.sum()),
-            "integrator": self.params.integrator,
-            "dt": self.params.dt,
-            "substeps": self.substep_count(),
-            "effects": [k for k, v in self._arrays.effects._asdict().items() if v],
-        }

@@ -21,8 +21,8 @@ from typing import Any
 
 import numpy as np
 
+from softbody_server.geometry.lattice import block_lattice
 from softbody_server.physics import Simulator
-from softbody_server.physics.blocks import block_lattice
 from softbody_server.scene import (
     BodySpec,
     Effects,
@@ -31,6 +31,9 @@ from softbody_server.scene import (
     Scene,
     ScriptedForce,
     Selector,
+    build_simulation,
+    scene_control,
+    simulation_params,
 )
 from softbody_server.study import theory
 
@@ -74,16 +77,25 @@ class Case:
 
     def simulator(self, integrator: str, dt: float, substeps) -> Simulator:
         """A fresh simulator of this case (float64 kernels: the error measured is the
-        integrator's, not round-off)."""
+        integrator's, not round-off). The model is built once per body set and shared: a
+        finalized model is never changed."""
         scene = self.scene.with_changes(
             integrator=integrator, dt=dt, substeps=substeps, precision="float64"
         )
-        sim = Simulator(scene, lattices=[self.lattice])
+        key = repr((scene.bodies, scene.effects.pins, scene.effects.floor))
+        if key not in _MODELS:
+            _MODELS[key] = build_simulation(scene)
+        model, _, _, skin, body = _MODELS[key]
+        sim = Simulator(model=model, params=simulation_params(scene),
+                        control=scene_control(scene, model), skin=skin, body=body)  # fmt: skip
         if self.stretch:
             sim.state.x[0, 1] += self.stretch
             sim.state.x_prev[0, 1] += self.stretch
-            sim._good.copy_from(sim.state)
+            sim.mark_good()
         return sim
+
+
+_MODELS: dict[str, tuple] = {}  # built models by body set (voxelise the bunny once)
 
 
 def spring_case(*, seconds: float = 1.0) -> Case:
@@ -141,7 +153,7 @@ def cantilever_case(cells_across: int = 2, *, seconds: float = 2.0) -> Case:
     lattice = block_lattice(shape, spacing=h, neighbours=26, origin=(0.0, 1.0, 0.0))
     scene = Scene(
         name=f"cantilever-{cells_across}",
-        bodies=[BodySpec(block=shape, size=BAR_LENGTH, neighbours=26)],
+        bodies=[BodySpec(block=shape, size=BAR_LENGTH, neighbours=26, offset=(0.0, 1.0, 0.0))],
         material=Material(
             stiffness=mat["stiffness"], damping=mat["damping"], particle_mass=mat["particle_mass"]
         ),

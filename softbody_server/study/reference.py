@@ -86,7 +86,8 @@ def rk4_frame(sim, substeps: int) -> None:
     s = sim.state
     if s.x.dtype != np.float64:
         raise ValueError("rk4_frame: the reference runs in float64")
-    sim._update_scripted()  # scripted forces switch on/off at frame boundaries
+    if sim.control.update(sim.time):  # scripted forces switch on/off at frame boundaries
+        sim._apply_forces()
     work = a.work.setdefault("study_rk4", [np.empty_like(s.x) for _ in range(8)])
     fl = a.floor
     loop = _rk4_loop(a.effects, m.dtype.name)

@@ -21,7 +21,6 @@ from pathlib import Path
 import numpy as np
 
 from softbody_server.physics import Simulator
-from softbody_server.physics.blocks import block_lattice
 from softbody_server.scene import BodySpec, Effects, Material, Scene
 from softbody_server.study import theory
 
@@ -42,7 +41,6 @@ def block_simulator(
     precision: str = "float64",
 ) -> Simulator:
     """An undamped ``n³`` block, no gravity, one integrator step of ``h`` per frame."""
-    lattice = block_lattice(n, spacing=spacing, neighbours=neighbours)
     scene = Scene(
         name=f"block-{neighbours}",
         bodies=[BodySpec(block=(n, n, n), size=spacing * (n - 1), neighbours=neighbours)],
@@ -53,7 +51,7 @@ def block_simulator(
         substeps=1,
         precision=precision,
     )
-    return Simulator(scene, lattices=[lattice])
+    return Simulator(scene)
 
 
 def is_stable(sim: Simulator, *, steps: int, seed: int = 0) -> bool:
@@ -65,7 +63,7 @@ def is_stable(sim: Simulator, *, steps: int, seed: int = 0) -> bool:
     sim.state.x[...] = sim.model.rest_positions.T + disp
     sim.state.x_prev[...] = sim.state.x
     sim.state.v[...] = 0.0
-    sim._good.copy_from(sim.state)
+    sim.mark_good()
     rest = sim.model.rest_positions
     limit = GROWTH * amp * math.sqrt(3.0)
     chunk = 50

@@ -1,0 +1,62 @@
+"""The explicit step's stability limit and the substep count ("auto" substeps)."""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import numpy as np
+
+from softbody_server.geometry.lattice import directions
+from softbody_server.params import MAX_SUBSTEPS
+
+AUTO_SAFETY = 0.9  # fraction of the estimated critical step used by "auto" substeps
+
+
+@functools.cache
+def lattice_lambda_max(neighbours: int) -> float:
+    """Largest eigenvalue of the infinite lattice's stiffness operator per unit ``k``.
+
+    The symbol of ``sum_d k u_d u_d^T (y_p - y_{p+d})`` at wave vector ``theta`` is
+    ``S(theta) = sum_d (1 - cos theta.d) u_d u_d^T`` (d over all slot directions); its largest
+    eigenvalue over ``theta`` in ``[0, pi]^3`` (sampled on a grid that contains the maximiser
+    ``(0, 0, pi)``): 4 (6 neighbours), 12 (18), 52/3 (26).
+    """
+    d = directions(neighbours).astype(np.float64)
+    u = d / np.linalg.norm(d, axis=1)[:, None]
+    t = np.linspace(0.0, np.pi, 25)
+    theta = np.stack(np.meshgrid(t, t, t, indexing="ij"), axis=-1).reshape(-1, 3)
+    phase = 1.0 - np.cos(theta @ d.T)
+    sym = np.einsum("nk,ka,kb->nab", phase, u, u)
+    return float(np.linalg.eigvalsh(sym)[:, -1].max())
+
+
+def critical_step(model, params) -> float:
+    """Stability limit [s] of the explicit step, from the stiffest lattice mode.
+
+    A lattice's stiffness matrix is a sum of spring terms ``k u u^T``; a finite (carved) lattice
+    has a subset of the infinite lattice's terms, so its largest eigenvalue is at most the
+    infinite lattice's ``lambda k_max`` (:func:`lattice_lambda_max`: 4, 12, 52/3 for 6/18/26
+    neighbours; a chain gives the familiar omega^2 = 4 k / m). Damping shares the mode:
+    ``gamma = lambda b / m``. Semi-implicit Euler on ``x'' = -omega^2 x - gamma x'`` is stable
+    for ``h^2 omega^2 + 2 h gamma < 4``, i.e. ``h < 4 / (gamma + sqrt(gamma^2 + 4 omega^2))``.
+    """
+    m, p = model, params
+    if m.spring_count == 0:
+        return math.inf
+    lam = lattice_lambda_max(m.neighbours)
+    k_max = p.stiffness * (float(m.stiffness_scale.max()) if m.spring_count else 1.0)
+    omega2 = lam * k_max / p.particle_mass
+    gamma = lam * p.damping / p.particle_mass
+    return 4.0 / (gamma + math.sqrt(gamma * gamma + 4.0 * omega2))
+
+
+def substep_count(model, params) -> int:
+    """Integrator steps per frame (fixed, or from :func:`critical_step` for "auto")."""
+    p = params
+    if p.substeps != "auto":
+        return int(p.substeps)
+    if p.integrator == "implicit-euler":
+        return 1
+    crit = AUTO_SAFETY * critical_step(model, params)
+    return int(min(MAX_SUBSTEPS, max(1, math.ceil(p.dt / crit - 1e-9))))
