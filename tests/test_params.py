@@ -132,3 +132,22 @@ def test_markdown_table_lists_every_parameter():
     table = params.markdown_table()
     for name in params.SCHEMA:
         assert f"`{name}`" in table
+
+
+def test_viewer_starts_with_values_outside_the_old_slider_ranges():
+    """Issue 13 item 5: serve --resolution 49 (or 1, 100) and upward gravity gave a traceback
+    from add_slider; the slider ranges now come from the schema and contain the value."""
+    from softbody_server.server.app import ViewerApp, default_builder
+    from softbody_server.server.loop import SimulationLoop
+
+    sim = default_builder("cube", resolution=4)
+    sim.set_params(gravity=(0.0, 9.81, 0.0), stiffness=2e6)
+    for resolution in (49, 1, 100):
+        app = ViewerApp(SimulationLoop(sim, log_every=0), port=0, source="cube",
+                        resolution=resolution, texture="checker")  # fmt: skip
+        try:
+            assert app.gui_grid.value == resolution
+            assert app.gui_gravity.value == pytest.approx(9.81)
+            assert app.gui_k.max >= 2e6
+        finally:
+            app.stop()

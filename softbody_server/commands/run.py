@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import time
 from pathlib import Path
 
+from softbody_server import params
 from softbody_server.errors import UserError
 
 
@@ -36,14 +36,13 @@ def run(args: argparse.Namespace) -> int:
     from softbody_server.physics import Simulator
     from softbody_server.scene import load_scene
 
+    out = _out_path(args.out)
     scene = load_scene(args.scene)
-    seconds = scene.duration if args.seconds is None else args.seconds
-    if not math.isfinite(seconds) or seconds <= 0:
-        raise UserError(f"--seconds: must be a positive number (got {args.seconds})")
-    t_build = time.perf_counter()
-    sim = Simulator(scene)
+    seconds = scene.duration if args.seconds is None else params.check("duration", args.seconds,
+                                                                      "--seconds")  # fmt: skip
+    changes = {}
     if args.integrator:
-        sim.set_params(integrator=args.integrator)
+        changes["integrator"] = params.check("integrator", args.integrator, "--integrator")
     if args.substeps:
         sub = args.substeps
         if sub != "auto":
@@ -51,13 +50,17 @@ def run(args: argparse.Namespace) -> int:
                 sub = int(sub)
             except ValueError:
                 raise UserError(f"--substeps: must be an integer or 'auto' (got {sub!r})") from None
-        sim.set_params(substeps=sub)
+        changes["substeps"] = params.check("substeps", sub, "--substeps")
+    t_build = time.perf_counter()
+    sim = Simulator(scene.with_changes(**changes))
     build_ms = 1e3 * (time.perf_counter() - t_build)
     warm_ms = sim.warm_up()
     frames = max(1, round(seconds / sim.params.dt))
-    out = Path(args.out) if args.out else None
-    if out is not None and not out.parent.is_dir():
-        raise UserError(f"--out: folder {out.parent} does not exist")
+    if frames > params.MAX_RUN_FRAMES:
+        raise UserError(
+            f"--seconds: {seconds:g} s at dt = {sim.params.dt:g} s is {frames} frames "
+            f"(at most {params.MAX_RUN_FRAMES})"
+        )
     record = [] if out is not None else None
     times = []
     steps = 0
@@ -108,6 +111,21 @@ def run(args: argparse.Namespace) -> int:
     else:
         print(format_figures(figures, out))
     return 0
+
+
+def _out_path(value: str | None) -> Path | None:
+    """``--out``: a ``.npz`` file in an existing folder (never a folder: numpy would write
+    ``/tmp.npz`` for ``/tmp``)."""
+    if not value:
+        return None
+    out = Path(value)
+    if out.is_dir():
+        raise UserError(f"--out: {value} is a folder; name a file, e.g. {out / 'frames.npz'}")
+    if out.suffix != ".npz":
+        raise UserError(f"--out: {value} must end in .npz")
+    if not out.parent.is_dir():
+        raise UserError(f"--out: folder {out.parent} does not exist")
+    return out
 
 
 def format_figures(f: dict, out: Path | None) -> str:

@@ -13,59 +13,24 @@ pause, record an event with its cause).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
 
 import numpy as np
 
 from softbody_server import params
 from softbody_server.errors import UserError
 from softbody_server.params import Params
-from softbody_server.physics import integrators as _integrators
+from softbody_server.physics import assemble, timestep, watchdog
 from softbody_server.physics import kernels as kn
-from softbody_server.physics import timestep
 from softbody_server.physics.control import Control
 from softbody_server.physics.integrators import INTEGRATORS, STEPPERS, StepArrays  # noqa: F401
 from softbody_server.physics.model import Model
 from softbody_server.physics.outputs import STRAIN_RED, Outputs  # noqa: F401
-from softbody_server.physics.state import State, aligned_empty
+from softbody_server.physics.state import State
 from softbody_server.physics.timestep import AUTO_SAFETY, lattice_lambda_max  # noqa: F401
+from softbody_server.physics.watchdog import DIVERGED_POSITION, StepStats, WatchdogEvent  # noqa
 
 MAX_DT = params.MAX_DT  # [s] the stability guard: a frame step is never longer
 MAX_SUBSTEPS = params.MAX_SUBSTEPS
-DIVERGED_POSITION = 1e6  # [m] a coordinate beyond this counts as diverged
-
-
-@dataclass
-class StepStats:
-    """What one :meth:`Simulator.step` call did."""
-
-    frames: int = 0
-    substeps: int = 0  # integrator steps per frame
-    steps: int = 0  # integrator steps in this call
-    sim_time: float = 0.0  # [s] simulated time advanced
-    wall_ms: float = 0.0
-    real_time_factor: float = 0.0  # simulated / wall time
-    paused: bool = False
-    events: list = field(default_factory=list)  # watchdog events raised in this call
-    cg_iterations: int = 0  # implicit: PCG iterations of the last step
-
-
-@dataclass
-class WatchdogEvent:
-    time: float  # [s] simulated time of the last good frame
-    cause: str
-    integrator: str
-    dt: float
-    substeps: int
-    params: dict
-
-    def __str__(self) -> str:
-        p = self.params
-        return (
-            f"t={self.time:.3f}s: {self.cause} ({self.integrator}, dt={self.dt:g}s, "
-            f"substeps={self.substeps}, k={p['stiffness']:g}, b={p['damping']:g}, "
-            f"m={p['particle_mass']:g}); restored the last good state and paused"
-        )
 
 
 class Simulator(Outputs):
@@ -150,54 +115,12 @@ class Simulator(Outputs):
         s.x_prev[...] = s.x - h * s.v
 
     def _effects(self) -> kn.Effects:
-        p, m = self.params, self.model
-        return kn.Effects(
-            damping=p.damping > 0,
-            gravity=any(g != 0 for g in p.gravity),
-            global_force=self.control.global_active,
-            local_force=self.control.local_active,
-            floor=m.floor is not None,
-            frozen=bool(m.frozen.any()),
-            drag=p.drag > 0,
-            clamp=p.velocity_clamp > 0,
-            table=not m.uniform,
-        )
+        return assemble.effects(self.model, self.params, self.control)
 
     def _refresh(self) -> None:
         """Recompute the kernel coefficients after a parameter/topology change."""
-        p, m = self.params, self.model
-        c = np.zeros(kn.C_COUNT, m.dtype)
-        c[kn.C_K] = p.stiffness
-        c[kn.C_B] = p.damping
-        c[kn.C_INV_M] = 1.0 / p.particle_mass
-        c[kn.C_GX : kn.C_GZ + 1] = p.gravity
-        c[kn.C_FX : kn.C_FZ + 1] = self.control.global_force
-        fl = m.floor
-        if fl is not None:
-            c[kn.C_FLOOR_Y] = fl.height
-            c[kn.C_FLOOR_MU] = fl.friction
-            c[kn.C_FLOOR_E] = fl.restitution
-        c[kn.C_DRAG] = p.drag
-        c[kn.C_VMAX] = p.velocity_clamp
-        c[kn.C_VERLET_F] = p.verlet_friction
-        nblk = (m.particle_count + kn.BLOCK - 1) // kn.BLOCK
-        old = getattr(self, "_arrays", None)
-        if old is not None and old.scratch.shape[0] == nblk and old.scratch.dtype == m.dtype:
-            scratch = old.scratch
-        else:
-            scratch = aligned_empty((nblk, 3, kn.BLOCK), m.dtype)
-            scratch.fill(0)
-        self._arrays = StepArrays(
-            model=m,
-            effects=self._effects(),
-            c=c,
-            scratch=scratch,
-            parallel=m.particle_count >= _integrators.SERIAL_BELOW,
-            floor=tuple(fl) if fl is not None else None,
-            vmax=p.velocity_clamp,
-            implicit_rtol=p.implicit_tolerance,
-            implicit_max_iterations=p.implicit_max_iterations,
-            work=old.work if old is not None else {},
+        self._arrays = assemble.step_arrays(
+            self.model, self.params, self.control, getattr(self, "_arrays", None)
         )
 
     # -- time step ------------------------------------------------------------------------
@@ -216,44 +139,46 @@ class Simulator(Outputs):
         self._arrays.effects = self._effects()
 
     def step(self, n: int = 1) -> StepStats:
-        """Advance ``n`` frames of ``params.dt`` (no-op while paused); never leaves NaN/Inf."""
+        """Advance ``n`` frames of ``params.dt`` (no-op while paused); never leaves NaN/Inf.
+        Any exception in a step is reported like a blow-up (an event, restore, pause)."""
         stats = StepStats(paused=self.paused)
         if self.paused:
             return stats
         t0 = time.perf_counter()
-        p = self.params
-        sub = self.substep_count()
-        if p.integrator == "verlet" and sub != self._stats_substeps:
-            # keep Verlet's implied velocity when the substep length changes
-            h_old = p.dt / max(self._stats_substeps, 1)
-            self.state.x_prev[...] = self.state.x - h_old * self.state.v
-        self._stats_substeps = sub
-        h = p.dt / sub
-        stepper = STEPPERS[p.integrator]
-        a = self._arrays
-        for _ in range(int(n)):
-            if self.control.update(self.time):
-                self._apply_forces()
-            try:
-                if stepper(a, self.state, self._spare, h, sub):
-                    self.state, self._spare = self._spare, self.state
-                cause = self._check()
-            except Exception as exc:  # reported like a blow-up: an event, not a silent stop
-                cause = f"the step failed: {type(exc).__name__}: {exc}"
-            stats.steps += sub
-            if cause is not None:
-                self._trip(cause, sub, stats)
-                break
-            self.time += p.dt
-            stats.frames += 1
-            stats.sim_time += p.dt
-            self._good.copy_from(self.state)
+        p, a, sub = self.params, self._arrays, 0
+        try:
+            sub = self.substep_count()
+            if p.integrator == "verlet" and sub != self._stats_substeps:
+                # keep Verlet's implied velocity when the substep length changes
+                h_old = p.dt / max(self._stats_substeps, 1)
+                self.state.x_prev[...] = self.state.x - h_old * self.state.v
+            self._stats_substeps = sub
+            self._frames(int(n), p.dt / sub, sub, stats)
+        except Exception as exc:
+            self._trip(f"the step failed: {type(exc).__name__}: {str(exc)[:200]}", sub, stats)
         stats.substeps = sub
         stats.wall_ms = 1e3 * (time.perf_counter() - t0)
         stats.real_time_factor = stats.sim_time / max(stats.wall_ms * 1e-3, 1e-12)
         stats.paused = self.paused
         stats.cg_iterations = a.last_iterations
         return stats
+
+    def _frames(self, n: int, h: float, sub: int, stats: StepStats) -> None:
+        stepper, dt = STEPPERS[self.params.integrator], self.params.dt
+        for _ in range(n):
+            if self.control.update(self.time):
+                self._apply_forces()
+            stats.steps += sub
+            if stepper(self._arrays, self.state, self._spare, h, sub):
+                self.state, self._spare = self._spare, self.state
+            cause = watchdog.check(self.state)
+            if cause is not None:
+                self._trip(cause, sub, stats)
+                return
+            self.time += dt
+            stats.frames += 1
+            stats.sim_time += dt
+            self._good.copy_from(self.state)
 
     def _trip(self, cause: str, substeps: int, stats: StepStats) -> None:
         p = self.params
@@ -263,15 +188,6 @@ class Simulator(Outputs):
         stats.events.append(ev)
         self.state.copy_from(self._good)
         self.paused = True
-
-    def _check(self) -> str | None:
-        s = self.state
-        code = kn.check_state(s.x, s.v, DIVERGED_POSITION)
-        if code == 1:
-            return "non-finite position or velocity (NaN/Inf)"
-        if code == 2:
-            return f"diverged (a coordinate beyond {DIVERGED_POSITION:g} m)"
-        return None
 
     def warm_up(self) -> float:
         """Compile (or load from numba's cache) the kernel variants this simulator is likely to

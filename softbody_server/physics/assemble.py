@@ -1,0 +1,72 @@
+"""What a kernel launch needs besides the state, assembled from model + params + control:
+the compiled-in effect flags (:func:`effects`) and the :class:`StepArrays` bundle
+(:func:`step_arrays`: coefficients, scratch, floor, solver settings)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from softbody_server.physics import integrators as _integrators
+from softbody_server.physics import kernels as kn
+from softbody_server.physics.integrators import StepArrays
+from softbody_server.physics.state import aligned_empty
+
+
+def effects(model, params, control) -> kn.Effects:
+    """Which terms the step computes (an absent effect is compiled out)."""
+    p, m = params, model
+    return kn.Effects(
+        damping=p.damping > 0,
+        gravity=any(g != 0 for g in p.gravity),
+        global_force=control.global_active,
+        local_force=control.local_active,
+        floor=m.floor is not None,
+        frozen=bool(m.frozen.any()),
+        drag=p.drag > 0,
+        clamp=p.velocity_clamp > 0,
+        table=not m.uniform,
+    )
+
+
+def coefficients(model, params, control) -> np.ndarray:
+    """``(C_COUNT,)`` kernel coefficients in the model dtype (k, b, 1/m, g, F, floor, ...)."""
+    p, m = params, model
+    c = np.zeros(kn.C_COUNT, m.dtype)
+    c[kn.C_K] = p.stiffness
+    c[kn.C_B] = p.damping
+    c[kn.C_INV_M] = 1.0 / p.particle_mass
+    c[kn.C_GX : kn.C_GZ + 1] = p.gravity
+    c[kn.C_FX : kn.C_FZ + 1] = control.global_force
+    fl = m.floor
+    if fl is not None:
+        c[kn.C_FLOOR_Y] = fl.height
+        c[kn.C_FLOOR_MU] = fl.friction
+        c[kn.C_FLOOR_E] = fl.restitution
+    c[kn.C_DRAG] = p.drag
+    c[kn.C_VMAX] = p.velocity_clamp
+    c[kn.C_VERLET_F] = p.verlet_friction
+    return c
+
+
+def step_arrays(model, params, control, old: StepArrays | None = None) -> StepArrays:
+    """A fresh bundle; the scratch and the integrators' work survive from ``old`` when they fit."""
+    m, p = model, params
+    nblk = (m.particle_count + kn.BLOCK - 1) // kn.BLOCK
+    if old is not None and old.scratch.shape[0] == nblk and old.scratch.dtype == m.dtype:
+        scratch = old.scratch
+    else:
+        scratch = aligned_empty((nblk, 3, kn.BLOCK), m.dtype)
+        scratch.fill(0)
+    fl = m.floor
+    return StepArrays(
+        model=m,
+        effects=effects(m, p, control),
+        c=coefficients(m, p, control),
+        scratch=scratch,
+        parallel=m.particle_count >= _integrators.SERIAL_BELOW,
+        floor=tuple(fl) if fl is not None else None,
+        vmax=p.velocity_clamp,
+        implicit_rtol=p.implicit_tolerance,
+        implicit_max_iterations=p.implicit_max_iterations,
+        work=old.work if old is not None else {},
+    )
