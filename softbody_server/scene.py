@@ -164,14 +164,12 @@ class _Ctx:
 
     def check(self, name: str, value: Any, key: str) -> Any:
         """``value`` checked against the schema entry ``name``; the message names ``key``."""
-        try:
-            return params.check(name, value, key)
-        except UserError as exc:
-            raise UserError(f"{self.where}: {exc}") from None
+        return self.call(params.check, name, value, key)
 
-    def number(self, value: Any, key: str, **limits) -> float:
+    def call(self, fn, *args, **kwargs) -> Any:
+        """``fn(*args, **kwargs)`` with this file named in front of its error."""
         try:
-            return params.number(value, key, **limits)
+            return fn(*args, **kwargs)
         except UserError as exc:
             raise UserError(f"{self.where}: {exc}") from None
 
@@ -212,19 +210,16 @@ _COORD = {"lo": -params.MAX_COORDINATE, "hi": params.MAX_COORDINATE}
 
 
 def _vec3(v: Any, key: str, ctx: _Ctx) -> tuple[float, float, float]:
-    try:
-        return params.vector3(v, key, **_COORD)
-    except UserError as exc:
-        raise UserError(f"{ctx.where}: {exc}") from None
+    return ctx.call(params.vector3, v, key, **_COORD)
 
 
 def _selector(t: dict, section: str, ctx: _Ctx) -> Selector:
     _take(t, {"above", "below", "box", "indices"}, ctx, section)
     sel = Selector()
     if "above" in t:
-        sel.above = ctx.number(t["above"], f"{section}.above", **_COORD)
+        sel.above = ctx.call(params.number, t["above"], f"{section}.above", **_COORD)
     if "below" in t:
-        sel.below = ctx.number(t["below"], f"{section}.below", **_COORD)
+        sel.below = ctx.call(params.number, t["below"], f"{section}.below", **_COORD)
     if "box" in t:
         b = t["box"]
         if not isinstance(b, list) or len(b) != 2:
@@ -238,12 +233,10 @@ def _selector(t: dict, section: str, ctx: _Ctx) -> Selector:
         idx = t["indices"]
         if not isinstance(idx, list):
             ctx.fail(f"{section}.indices", "must be a list of particle indices")
-        try:
-            sel.indices = tuple(
-                params.integer(i, f"{section}.indices", lo=0, hi=params.MAX_INDEX) for i in idx
-            )
-        except UserError as exc:
-            raise UserError(f"{ctx.where}: {exc}") from None
+        sel.indices = tuple(
+            ctx.call(params.integer, i, f"{section}.indices", lo=0, hi=params.MAX_INDEX)
+            for i in idx
+        )
     if sel.above is None and sel.below is None and sel.box is None and sel.indices is None:
         ctx.fail(section, "needs one of above, below, box, indices")
     return sel
@@ -311,8 +304,8 @@ def _scripted_force(ft: Any, sec: str, ctx: _Ctx) -> ScriptedForce:
         ctx.fail(f"{sec}.force", "missing (the force [N] per particle)")
     sel_keys = {k: v for k, v in ft.items() if k not in ("force", "start", "stop")}
     sel = _selector(sel_keys, sec, ctx)
-    start = ctx.number(ft.get("start", 0.0), f"{sec}.start", lo=0)
-    stop = ctx.number(ft["stop"], f"{sec}.stop") if "stop" in ft else math.inf
+    start = ctx.call(params.number, ft.get("start", 0.0), f"{sec}.start", lo=0)
+    stop = ctx.call(params.number, ft["stop"], f"{sec}.stop") if "stop" in ft else math.inf
     if stop <= start:
         ctx.fail(f"{sec}.stop", f"must be after start ({start:g} s)")
     force = ctx.check("global_force", ft["force"], f"{sec}.force")

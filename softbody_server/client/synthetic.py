@@ -8,7 +8,6 @@ it (texture coordinates = its undeformed positions).
 
 from __future__ import annotations
 
-import itertools
 import math
 
 import numpy as np
@@ -18,30 +17,12 @@ from softbody_server.server import protocol as p
 
 def block_lattice_arrays(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(positions (n³,3) float32 [m], cells (C,8) int32, springs (S,2) int32)`` of an
-    ``n × n × n`` block over ``[0, 1]³``; particles in lexicographic order, 26 neighbours."""
-    g = np.stack(np.meshgrid(*[np.arange(n)] * 3, indexing="ij"), axis=-1).reshape(-1, 3)
-    index = np.arange(n**3).reshape(n, n, n)
-    positions = (g / max(n - 1, 1)).astype(np.float32)
-    c = index[:-1, :-1, :-1].ravel()
-    step = np.array([1, n, n * n])[::-1]  # index = x*n² + y*n + z
-    cells = np.stack(
-        [
-            c + dx * step[0] + dy * step[1] + dz * step[2]
-            for dz in (0, 1)
-            for dy in (0, 1)
-            for dx in (0, 1)
-        ],
-        axis=1,
-    )
-    pairs = []
-    for d in itertools.product((-1, 0, 1), repeat=3):
-        if d <= (0, 0, 0):
-            continue  # each pair once
-        sl_a = tuple(slice(max(0, -k), n - max(0, k)) for k in d)
-        sl_b = tuple(slice(max(0, k), n - max(0, -k)) for k in d)
-        pairs.append(np.stack([index[sl_a].ravel(), index[sl_b].ravel()], axis=1))
-    springs = np.concatenate(pairs)
-    return positions, cells.astype(np.int32), springs.astype(np.int32)
+    ``n × n × n`` block over ``[0, 1]³``; particles in lexicographic order, 26 neighbours
+    (``geometry.lattice.block_lattice``, the one block builder)."""
+    from softbody_server.geometry.lattice import block_lattice
+
+    lat = block_lattice(n, spacing=1.0 / max(n - 1, 1), neighbours=26)
+    return lat.particle_pos.astype(np.float32), lat.cells, lat.springs
 
 
 def sphere_mesh(vertex_count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
