@@ -1,7 +1,71 @@
 """softbody_server: real-time mass-spring soft bodies from any triangle mesh.
 
 Data flows one way: mesh -> lattice -> model -> state -> frames -> viewers.
-Viewers send commands back; they never touch the state.
+Viewers send commands back; they never touch the state. SI units, y is up.
+
+The public API (everything else is internal)::
+
+    import softbody_server as sb
+
+    scene = sb.load_scene("drop")             # a TOML file or a bundled scene name
+    # or: sb.default_scene("bunny", resolution=12)   (a mesh dropped on a floor)
+    sim = sb.Simulator(scene)
+    sim.set_params(stiffness=800.0)           # live parameters: sb.SCHEMA (ranges, units)
+    stats = sim.step(100)                     # 100 frames of params.dt [s] each
+    x = sim.positions                         # (P, 3) [m], float32 (or the scene's precision)
+    v = sim.velocities                        # (P, 3) [m/s]
+    verts, normals = sim.mesh_vertices()      # (V, 3) float32 [m], (V, 3) float32 unit
+    stress = sim.particle_stress()            # (P,) float32, 1 = 10 % strain
+    energy = sim.energy()                     # {"kinetic", "spring", "gravity", "total"} [J]
+
+    body = sb.build_body("bunny", resolution=10)   # mesh -> voxels -> lattice -> attachment
+    b = sb.ModelBuilder()                          # or build a model yourself:
+    b.add_lattice(body.lattice, attachment=body.attachment, mesh=body.mesh)
+    b.add_block((4, 4, 4), spacing=0.05, offset=(1.0, 0.5, 0.0))
+    b.set_floor(height=0.0, friction=0.5)
+    sim = sb.Simulator(model=b.finalize("float32"), params=sb.Params(gravity=(0, -9.81, 0)),
+                       skin=b.skin())
+
+Errors a user can cause raise :class:`UserError` with a one-line message.
 """
 
+from __future__ import annotations
+
 __version__ = "0.1.0"
+
+__all__ = [
+    "SCHEMA",
+    "ModelBuilder",
+    "Params",
+    "Simulator",
+    "UserError",
+    "build_body",
+    "default_scene",
+    "load_scene",
+]
+
+# name -> (module, attribute); imported on first use, so `import softbody_server` (and the CLI's
+# start-up) does not load numba
+_LAZY = {
+    "SCHEMA": ("softbody_server.params", "SCHEMA"),
+    "Params": ("softbody_server.params", "Params"),
+    "ModelBuilder": ("softbody_server.physics.builder", "ModelBuilder"),
+    "Simulator": ("softbody_server.physics.simulator", "Simulator"),
+    "UserError": ("softbody_server.errors", "UserError"),
+    "build_body": ("softbody_server.geometry.body", "build_body"),
+    "default_scene": ("softbody_server.scene", "default_scene"),
+    "load_scene": ("softbody_server.scene", "load_scene"),
+}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        module, attr = _LAZY[name]
+        return getattr(importlib.import_module(module), attr)
+    raise AttributeError(f"module 'softbody_server' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(list(globals()) + __all__)
