@@ -4,14 +4,15 @@ A scene file declares everything the simulator needs; only the effects it names 
 (an absent effect is compiled out of the step). Bundled scenes: ``drop``, ``hanging``,
 ``stiff_block``, ``poke_bunny`` (``softbody_server/scenes/*.toml``).
 
-Complete reference (every key optional unless marked; SI units, y is up)::
+Complete reference (every key optional unless marked; SI units, y is up; ranges and units of
+every value: ``softbody_server.params.SCHEMA``)::
 
     name = "drop"                      # shown by the viewers; default: the file's stem
 
     [simulation]
     integrator = "semi-implicit-euler" # | "verlet" | "rk4" | "implicit-euler"
-    dt = 0.01                          # frame step [s], 0 < dt <= 0.01 (physics runs at 1/dt Hz)
-    substeps = "auto"                  # int >= 1, or "auto" (from 2 / omega_max, explicit only)
+    dt = 0.01                          # frame step [s], 1e-6 <= dt <= 0.01 (physics at 1/dt Hz)
+    substeps = "auto"                  # 1..10000, or "auto" (from 2 / omega_max, explicit only)
     duration = 3.0                     # default length of `softbody run` [s]
     verlet_friction = 0.01             # Verlet's f in (0, 1): velocity fraction lost per step
     precision = "float32"              # kernel arrays: "float32" | "float64"
@@ -19,9 +20,9 @@ Complete reference (every key optional unless marked; SI units, y is up)::
     implicit_max_iterations = 200
 
     [material]                         # one material for the scene (live-editable)
-    stiffness = 500.0                  # spring constant k [N/m]            (> 0)
+    stiffness = 500.0                  # spring constant k [N/m]      (0, 1e8]
     damping = 0.5                      # spring damping b [N s/m] along the spring axis (>= 0)
-    particle_mass = 0.01               # mass of every particle [kg]       (> 0)
+    particle_mass = 0.01               # mass of every particle [kg] [1e-6, 1e4]
 
     [[bodies]]                         # at least one body
     mesh = "bunny"                     # bundled mesh name or a path (relative to the scene file)

@@ -151,3 +151,11 @@ def test_viewer_starts_with_values_outside_the_old_slider_ranges():
             assert app.gui_k.max >= 2e6
         finally:
             app.stop()
+
+
+def test_readme_table_is_the_schema():
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parent.parent / "README.md").read_text(encoding="utf-8")
+    table = readme.split("<!-- params table -->\n", 1)[1].split("\n<!-- /params table -->", 1)[0]
+    assert table == params.markdown_table()
