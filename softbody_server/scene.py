@@ -64,6 +64,7 @@ every value: ``softbody_server.params.SCHEMA``)::
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import tomllib
 from dataclasses import dataclass, field, replace
@@ -72,8 +73,6 @@ from typing import Any
 
 from softbody_server import params
 from softbody_server.errors import UserError
-
-INTEGRATOR_NAMES = params.INTEGRATORS
 
 
 @dataclass
@@ -148,6 +147,7 @@ class Scene:
     implicit_tolerance: float = 1e-3
     implicit_max_iterations: int = 200
     source: Path | None = None
+    extra: dict = field(default_factory=dict)  # schema values without a field here, by name
 
     def with_changes(self, **changes) -> Scene:
         return replace(self, **changes)
@@ -268,8 +268,16 @@ def _body(bt: dict, sec: str, ctx: _Ctx, base: Path | None) -> BodySpec:
     return BodySpec(**values)
 
 
+def _own(cls, values: dict, extra: dict) -> dict:
+    """The values that are fields of ``cls``; the others go to ``extra`` (so a new parameter
+    needs only its schema entry)."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    extra.update({k: v for k, v in values.items() if k not in names})
+    return {k: v for k, v in values.items() if k in names}
+
+
 def _simulation(sim: dict, scene: Scene, ctx: _Ctx) -> None:
-    values = _section(sim, "simulation", ctx)
+    values = _own(Scene, _section(sim, "simulation", ctx), scene.extra)
     for name, value in values.items():
         setattr(scene, name, value)
     if scene.duration / scene.dt > params.MAX_RUN_FRAMES:
@@ -280,9 +288,9 @@ def _simulation(sim: dict, scene: Scene, ctx: _Ctx) -> None:
         )
 
 
-def _effects(eff: dict, ctx: _Ctx) -> Effects:
-    values = _section(eff, "effects", ctx, extra=("floor", "pins", "forces"))
-    e = Effects(**values)
+def _effects(eff: dict, ctx: _Ctx, extra: dict) -> Effects:
+    e = Effects(**_own(Effects, _section(eff, "effects", ctx, extra=("floor", "pins", "forces")),
+                       extra))  # fmt: skip
     if "floor" in eff:
         fl = _section(eff["floor"], "effects.floor", ctx)
         e.floor = Floor(**{name.removeprefix("floor_"): v for name, v in fl.items()})
@@ -323,14 +331,15 @@ def parse_scene(data: dict, *, where: str = "scene", base: Path | None = None) -
             ctx.fail("name", f"must be a string (got {data['name']!r:.40})")
         scene.name = data["name"]
     _simulation(data.get("simulation", {}), scene, ctx)
-    scene.material = Material(**_section(data.get("material", {}), "material", ctx))
+    material = _section(data.get("material", {}), "material", ctx)
+    scene.material = Material(**_own(Material, material, scene.extra))
     bodies = data.get("bodies")
     if bodies is None:
         ctx.fail("bodies", "a scene needs at least one [[bodies]] entry")
     if not isinstance(bodies, list) or not bodies:
         ctx.fail("bodies", "must be a non-empty array of tables ([[bodies]])")
     scene.bodies = [_body(bt, f"bodies[{i}]", ctx, base) for i, bt in enumerate(bodies)]
-    scene.effects = _effects(data.get("effects", {}), ctx)
+    scene.effects = _effects(data.get("effects", {}), ctx, scene.extra)
     return scene
 
 
@@ -367,23 +376,9 @@ def load_scene(path: str | Path) -> Scene:
 
 def _select(sel: Selector, rest) -> Any:
     """Boolean mask of particles a selector picks (by rest position [m] or index)."""
-    import numpy as np
+    from softbody_server.physics.builder import select
 
-    P = rest.shape[0]
-    m = np.zeros(P, bool)
-    if sel.above is not None:
-        m |= rest[:, 1] >= sel.above
-    if sel.below is not None:
-        m |= rest[:, 1] <= sel.below
-    if sel.box is not None:
-        lo, hi = np.asarray(sel.box[0]), np.asarray(sel.box[1])
-        m |= ((rest >= lo) & (rest <= hi)).all(axis=1)
-    if sel.indices is not None:
-        idx = np.asarray(sel.indices, np.int64)
-        if idx.size and idx.max() >= P:
-            raise UserError(f"scene: particle index {idx.max()} out of range (0..{P - 1})")
-        m[idx] = True
-    return m
+    return select(rest, **dataclasses.asdict(sel))
 
 
 def build_model(scene: Scene):
@@ -423,23 +418,24 @@ def build_model(scene: Scene):
 
 
 def simulation_params(scene: Scene):
-    """The scene's live parameters (:class:`softbody_server.params.Params`)."""
-    e = scene.effects
-    return params.Params(
-        stiffness=scene.material.stiffness,
-        damping=scene.material.damping if e.spring_damping else 0.0,
-        particle_mass=scene.material.particle_mass,
-        gravity=tuple(float(g) for g in e.gravity),
-        integrator=scene.integrator,
-        dt=scene.dt,
-        substeps=scene.substeps,
-        drag=e.drag,
-        velocity_clamp=e.velocity_clamp,
-        neighbours=max(b.neighbours for b in scene.bodies),
-        verlet_friction=scene.verlet_friction,
-        implicit_tolerance=scene.implicit_tolerance,
-        implicit_max_iterations=scene.implicit_max_iterations,
-    )
+    """The scene's live parameters (:class:`softbody_server.params.Params`), by schema key:
+    ``material.*`` / ``effects.*`` / ``simulation.*`` from their sections (or ``extra``),
+    ``bodies.neighbours`` the largest of the bodies'; no spring damping means ``damping = 0``."""
+    p = params.Params()
+    tables = {"simulation": scene, "material": scene.material, "effects": scene.effects}
+    for name, spec in params.SCHEMA.items():
+        if not spec.live or spec.scene is None:
+            continue
+        section, key = spec.scene.split(".", 1)
+        if section == "bodies":
+            value = max(getattr(b, key) for b in scene.bodies)
+        else:
+            value = getattr(tables[section], key, scene.extra.get(name, spec.default))
+        setattr(p, name, value)
+    p.gravity = tuple(float(g) for g in p.gravity)
+    if not scene.effects.spring_damping:
+        p.damping = 0.0
+    return p
 
 
 def scene_control(scene: Scene, model):

@@ -232,6 +232,27 @@ class ModelBuilder:
         return [b.source for b in self._bodies]
 
 
+def select(rest, *, above=None, below=None, box=None, indices=None) -> np.ndarray:
+    """``(P,) bool``: particles whose rest ``y >= above`` or ``y <= below`` [m], inside ``box``
+    ``((x0, y0, z0), (x1, y1, z1))`` [m], or listed in ``indices`` (any match selects)."""
+    rest = np.asarray(rest)
+    P = rest.shape[0]
+    m = np.zeros(P, bool)
+    if above is not None:
+        m |= rest[:, 1] >= above
+    if below is not None:
+        m |= rest[:, 1] <= below
+    if box is not None:
+        lo, hi = np.asarray(box[0]), np.asarray(box[1])
+        m |= ((rest >= lo) & (rest <= hi)).all(axis=1)
+    if indices is not None:
+        idx = np.asarray(indices, np.int64)
+        if idx.size and idx.max() >= P:
+            raise UserError(f"scene: particle index {idx.max()} out of range (0..{P - 1})")
+        m[idx] = True
+    return m
+
+
 @dataclass
 class _Arrays:
     particle_pos: np.ndarray
