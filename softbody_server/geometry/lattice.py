@@ -172,16 +172,23 @@ def build_lattice(
     corners = cell_grid[:, None, :] + CORNER_OFFSETS[None, :, :]  # (C, 8, 3)
     cells = index[corners[..., 0], corners[..., 1], corners[..., 2]]
     particle_pos = origin + particle_grid * float(cell_size)
-    springs, rest_length = _springs(particle_grid, index, particle_pos, neighbours)
+    springs = _springs(particle_grid, index, particle_pos, neighbours)
+    return _lattice(particle_grid, particle_pos, cells, cell_grid, springs, neighbours, origin,
+                    cell_size)  # fmt: skip
+
+
+def _lattice(grid, pos, cells, cell_grid, springs, neighbours, origin, cell_size) -> Lattice:
+    """The :class:`Lattice` of these arrays (``springs``: ``(pairs, rest lengths)``)."""
+    pairs, rest_length = springs
     return Lattice(
-        particle_pos=particle_pos,
-        particle_grid=particle_grid.astype(np.int32),
+        particle_pos=pos,
+        particle_grid=grid.astype(np.int32),
         cells=np.ascontiguousarray(cells, dtype=np.int32),
         cell_grid=cell_grid.astype(np.int32),
         cell_centres=origin + (cell_grid + 0.5) * float(cell_size),
-        springs=springs,
+        springs=pairs,
         rest_length=rest_length,
-        stiffness_scale=np.ones(len(springs), dtype=np.float64),
+        stiffness_scale=np.ones(len(pairs), dtype=np.float64),
         neighbours=neighbours,
         origin=origin.copy(),
         cell_size=float(cell_size),
@@ -224,20 +231,9 @@ def block_lattice(
     ).reshape(-1, 3)
     particle_grid = grid.astype(np.int32)
     particle_pos = origin + particle_grid * float(spacing)
-    springs, rest = sorted_springs(*build_springs(particle_grid, particle_pos, neighbours))
+    springs = sorted_springs(*build_springs(particle_grid, particle_pos, neighbours))
     cell_grid = np.argwhere(np.ones((max(nx - 1, 0), max(ny - 1, 0), max(nz - 1, 0)), bool))
     corners = cell_grid[:, None, :] + CORNER_OFFSETS[None, :, :]  # (C, 8, 3)
     cells = (corners[..., 0] * ny + corners[..., 1]) * nz + corners[..., 2]
-    return Lattice(
-        particle_pos=particle_pos,
-        particle_grid=particle_grid,
-        cells=np.ascontiguousarray(cells, dtype=np.int32),
-        cell_grid=cell_grid.astype(np.int32),
-        cell_centres=origin + (cell_grid + 0.5) * float(spacing),
-        springs=springs,
-        rest_length=rest,
-        stiffness_scale=np.ones(len(springs), dtype=np.float64),
-        neighbours=neighbours,
-        origin=origin.copy(),
-        cell_size=float(spacing),
-    )
+    return _lattice(particle_grid, particle_pos, cells, cell_grid, springs, neighbours, origin,
+                    spacing)  # fmt: skip
