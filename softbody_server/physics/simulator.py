@@ -12,6 +12,7 @@ pause, record an event with its cause).
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
@@ -190,25 +191,32 @@ class Simulator(Outputs):
         self.paused = True
 
     def warm_up(self) -> float:
-        """Compile (or load from numba's cache) the kernel variants this simulator is likely to
-        need next: the current effects with and without a local force and with and without
-        frozen particles (a cut), for the current integrator, and the outputs' kernels. Runs
-        zero substeps, so the state is untouched. Returns the time taken [ms]. Call it at
-        start-up so that the first push or cut does not stall the real-time loop."""
+        """Compile (or load from numba's cache) what this simulator is likely to need next, so
+        that the first push, wind or cut does not stall the real-time loop: the step with and
+        without a local force, a global force and frozen particles, for the current integrator,
+        and every output. Runs on a throwaway simulator sharing the (immutable) model: this one
+        is untouched. Returns the time taken [ms]."""
         t0 = time.perf_counter()
-        a, m = self._arrays, self.model
-        base = a.effects
-        scheme = {"semi-implicit-euler": "euler", "verlet": "verlet"}.get(self.params.integrator)
-        s, o = self.state, self._spare
-        for lf in (False, True):
-            for fr in (base.frozen, True):
-                eff = base._replace(local_force=lf, frozen=fr)
-                if scheme is not None:
-                    ker = kn.explicit_step_kernel(scheme, eff, m.dtype.name, a.parallel)
-                    ker(s.x, s.v, s.x_prev, *m.topology, m.frozen, s.f_ext, a.c, a.scratch,
-                        o.x, o.v, o.x_prev, 0)  # fmt: skip
-                else:
-                    kn.acceleration_kernel(eff, m.dtype.name, a.parallel)
+        m = self.model
+        if m.particle_count:
+            probe = Simulator(model=m, params=dataclasses.replace(self.params), skin=self.skin)
+            probe.step()
+            for act in (lambda: probe.set_local_force([0], (0.0, 0.0, 1e-9)),
+                        lambda: probe.set_global_force((1e-9, 0.0, 0.0)),
+                        probe.clear_local_force, lambda: probe.set_global_force((0.0, 0.0, 0.0)),
+                        lambda: probe.cut([m.particle_count - 1])):  # fmt: skip
+                act()
+                probe.step()
+            a, s, o, m_integrator = probe._arrays, probe.state, probe._spare, self.params.integrator
+            scheme = {"semi-implicit-euler": "euler", "verlet": "verlet"}.get(m_integrator)
+            for lf in (False, True) if scheme else ():
+                eff = a.effects._replace(local_force=lf)
+                ker = kn.explicit_step_kernel(scheme, eff, m.dtype.name, a.parallel)
+                ker(s.x, s.v, s.x_prev, *probe.model.topology, probe.model.frozen, s.f_ext, a.c,
+                    a.scratch, o.x, o.v, o.x_prev, 0)  # fmt: skip
+            for output in (probe.mesh_vertices, probe.particle_stress, probe.energy,
+                           probe.max_speed, probe.visible_faces):  # fmt: skip
+                output()
         return 1e3 * (time.perf_counter() - t0)
 
     def substep(self, h: float | None = None) -> None:
