@@ -345,3 +345,28 @@ def test_thread_tuner_follows_the_faster_choice():
         tuner.record(t, cost[t])
     assert tuner.best() == 2
     assert ThreadTuner(1).choose() == 1
+
+
+def test_reset_restores_the_finalized_model_without_rebuilding():
+    sim = Simulator(block_scene())
+    model0, x0 = sim.model, np.array(sim.positions)
+    springs0 = model0.springs.copy()
+    run(sim, 5)
+    sim.cut([0, 1, 2])
+    assert sim.model is not model0 and np.array_equal(model0.springs, springs0)  # a new model
+    assert model0.alive.all()  # the finalized one is never changed
+    sim.reset()
+    assert sim.model is model0 and np.array_equal(np.array(sim.positions), x0)
+    sim.set_params(neighbours=6)
+    sim.reset()  # live parameters stay: the reset model has the current neighbourhood
+    assert sim.model.neighbours == 6 and model0.neighbours == 26
+
+
+def test_warm_up_leaves_the_simulation_untouched():
+    for integrator in ("semi-implicit-euler", "implicit-euler"):
+        a = perturbed(Simulator(block_scene(integrator=integrator)))
+        b = perturbed(Simulator(block_scene(integrator=integrator)))
+        assert b.warm_up() > 0
+        xa, va = run(a, 10)
+        xb, vb = run(b, 10)
+        assert np.array_equal(xa, xb) and np.array_equal(va, vb) and b.time == a.time
