@@ -1,0 +1,116 @@
+"""Golden: the frames a viewer receives for a scripted click are bit-identical across refactors.
+
+A real viewer (viser, a raw client connected so it streams) on a paused 5-cell cube; a push
+click through the viewer's own pick-and-command path, held for 10 single steps, released for
+5, then a cut click and 5 more steps. Every frame's float32 arrays (positions, stresses, the
+embedded mesh) and the topology after each step are compared with ``np.array_equal`` to
+``tests/golden/viewer_click.npz``, recorded before the server/runtime restructuring.
+
+Re-record (only when a change of results is intended and explained):
+``SOFTBODY_RECORD_GOLDEN=1 python -m pytest tests/test_golden_viewer.py``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+from live import wait_for
+
+GOLDEN = Path(__file__).parent / "golden" / "viewer_click.npz"
+OUTPUTS = {"positions", "particle_stress", "spring_stress", "mesh", "energy"}
+ORIGIN = np.array([0.5, 0.5, 3.0])
+DIRECTION = np.array([0.0, 0.0, -1.0])
+
+
+def _frame_arrays(frame) -> dict[str, np.ndarray]:
+    topo = frame.topology
+    return {
+        "positions": np.array(frame.positions),
+        "particle_stress": np.array(frame.particle_stress),
+        "spring_stress": np.array(frame.spring_stress),
+        "mesh_vertices": np.array(frame.mesh_vertices),
+        "mesh_normals": np.array(frame.mesh_normals),
+        "energy": np.array([frame.energy[k] for k in ("kinetic", "spring", "gravity", "total")]),
+        "alive": np.array(topo.alive),
+        "faces": np.array(topo.faces),
+        "springs": np.array(topo.springs),
+        "cells": np.array(topo.cells),
+    }
+
+
+def _next_frame(sub, after: float):
+    """The first frame with a simulated time past ``after`` (a command's own frame may come
+    first: it carries the state before the step)."""
+    while True:
+        frame = sub.wait(timeout=10)
+        assert frame is not None, "no frame"
+        if frame.sim_time > after:
+            return frame
+
+
+def record_click() -> dict[str, np.ndarray]:
+    """Run the scripted click; returns the arrays to compare."""
+    from test_server_app import RawClient
+
+    from softbody_server.server.app import ViewerApp, default_builder, warm_up
+    from softbody_server.server.loop import SimulationLoop
+
+    sim = default_builder("cube", resolution=5)
+    warm_up(sim)
+    sim.paused = True
+    loop = SimulationLoop(sim, log_every=0).start()
+    # The viewer copies the loop's ``paused`` into its checkbox, whose callback pauses the loop:
+    # let the loop's stats say "paused" first, so the viewer never resumes it (no step may run
+    # but the scripted ones).
+    wait_for(lambda: loop.stats.paused, what="the loop's stats to say paused")
+    app = ViewerApp(loop, port=0, source="cube", resolution=5, texture="checker")
+    client = RawClient(app.port)
+    out: dict[str, np.ndarray] = {}
+    try:
+        sub = loop.subscribe(OUTPUTS)
+        wait_for(
+            lambda: app._frame is not None and app._frame.positions is not None,
+            what="the viewer's first frame",
+        )
+        first = sub.wait(timeout=10)
+        t = first.sim_time
+        assert t == 0.0
+        frames = []
+        app.gui_radius.value = 0.3  # a few particles of the 5-cell cube
+        pushed = app.apply_ray(ORIGIN, DIRECTION, tool="push", hold=math.inf)
+        out["pushed"] = np.asarray(pushed, np.int64)
+        for step in range(20):
+            if step == 10:
+                app.release()
+            if step == 15:
+                wait_for(lambda t=t: app._frame.sim_time >= t, what="the viewer's latest frame")
+                out["cut"] = np.asarray(app.apply_ray(ORIGIN, DIRECTION, tool="cut"), np.int64)
+            loop.step_once().result(10)
+            frame = _next_frame(sub, t)
+            t = frame.sim_time
+            frames.append(_frame_arrays(frame))
+        sub.close()
+    finally:
+        client.close()
+        app.stop()
+        loop.stop()
+    for i, arrays in enumerate(frames):
+        for name, value in arrays.items():
+            out[f"{i:02d}/{name}"] = value
+    return out
+
+
+def test_scripted_click_frames_are_bit_identical_to_the_golden():
+    got = record_click()
+    assert len(got["pushed"]) > 1 and len(got["cut"]) > 1
+    if os.environ.get("SOFTBODY_RECORD_GOLDEN") == "1":
+        GOLDEN.parent.mkdir(exist_ok=True)
+        np.savez_compressed(GOLDEN, **got)
+    golden = np.load(GOLDEN)
+    assert sorted(golden.files) == sorted(got)
+    for name in golden.files:
+        assert golden[name].dtype == got[name].dtype, name
+        assert np.array_equal(golden[name], got[name]), f"{name} differs from the golden"
