@@ -14,8 +14,8 @@ from live import native_server
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
+from softbody_server import protocol as p
 from softbody_server.errors import UserError
-from softbody_server.server import protocol as p
 
 TOKEN = "s3cret-token"
 

@@ -8,7 +8,7 @@ import struct
 import numpy as np
 import pytest
 
-from softbody_server.server import protocol as p
+from softbody_server import protocol as p
 
 
 def _topology(n: int = 5) -> p.Topology:

@@ -1,7 +1,7 @@
 """OpenGL drawing and selection-buffer picking (compatibility profile, PyOpenGL).
 
-The renderer draws what a :class:`~softbody_server.server.protocol.Topology` and the latest
-:class:`~softbody_server.server.protocol.Frame` describe, in one of four modes:
+The renderer draws what a :class:`~softbody_server.protocol.Topology` and the latest
+:class:`~softbody_server.protocol.Frame` describe, in one of four modes:
 
 - ``particles``: points coloured by particle stress (black at rest, red at stress ≥ 1);
 - ``cubes``: the lattice cells, each shrunk to 80 % around its centre, corners coloured by
@@ -27,8 +27,8 @@ from __future__ import annotations
 import numpy as np
 from OpenGL import GL, GLU
 
+from softbody_server import protocol
 from softbody_server.client.camera import Camera
-from softbody_server.server import protocol
 
 MODES = ("particles", "cubes", "springs", "mesh")
 BACKGROUND = (0.78, 0.80, 0.84, 1.0)

@@ -1,8 +1,8 @@
 """Where the client's frames come from: a server over the WebSocket protocol, or in-process.
 
 Every source exposes the same small surface to :class:`~softbody_server.client.app.ClientApp`:
-``topology`` (a :class:`~softbody_server.server.protocol.Topology`), ``frame`` (the latest
-:class:`~softbody_server.server.protocol.Frame`), ``poll()`` to take what arrived, the commands
+``topology`` (a :class:`~softbody_server.protocol.Topology`), ``frame`` (the latest
+:class:`~softbody_server.protocol.Frame`), ``poll()`` to take what arrived, the commands
 (``local_force``, ``clear_local_force``, ``global_force``, ``cut``, ``set_params``, ``reload``,
 ``toggle_pause``), ``subscribe(outputs=...)``, ``notices`` and ``closed``/``close_reason``.
 """
@@ -15,8 +15,8 @@ from collections import deque
 
 import numpy as np
 
+from softbody_server import protocol as p
 from softbody_server.errors import UserError
-from softbody_server.server import protocol as p
 
 
 class Source:

@@ -1,2 +1,11 @@
 """The simulation server: :mod:`.loop` (the simulation thread, viewer-independent) and :mod:`.app`
 (the viser browser viewer). Importing this package imports neither viser nor numba kernels."""
+
+import sys
+
+from softbody_server import protocol
+
+# The wire protocol moved to ``softbody_server.protocol`` (shared by server and client). For one
+# stage, ``softbody_server.server.protocol`` still names it (no file here, so git follows the
+# rename of the module's text).
+sys.modules[__name__ + ".protocol"] = protocol

@@ -1,11 +1,11 @@
 """The native-client endpoint: a WebSocket server attached to a :class:`SimulationLoop`.
 
 :class:`NativeEndpoint` runs an asyncio event loop on its own thread with a ``websockets``
-server on its own port. Each connection speaks :mod:`softbody_server.server.protocol`:
+server on its own port. Each connection speaks :mod:`softbody_server.protocol`:
 
 1. It has :data:`~protocol.HELLO_TIMEOUT` seconds to send a valid ``Hello`` with this
    server's protocol version and token; otherwise the connection is closed with a code and a
-   one-line reason (``CLOSE_*`` in :mod:`~softbody_server.server.protocol`).
+   one-line reason (``CLOSE_*`` in :mod:`~softbody_server.protocol`).
 2. It receives ``Welcome``, then ``Topology``, then ``Frame`` messages at
    ``min(requested rate, loop stream rate)``; a new ``Topology`` precedes the first frame of
    every topology version (cut, neighbourhood change, reload).
@@ -33,8 +33,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from softbody_server import protocol as p
 from softbody_server.errors import UserError
-from softbody_server.server import protocol as p
 
 log = logging.getLogger("softbody.native")
 
