@@ -4,8 +4,10 @@
 import sys
 
 from softbody_server import protocol
+from softbody_server.runtime import loop
 
 # The wire protocol moved to ``softbody_server.protocol`` (shared by server and client). For one
 # stage, ``softbody_server.server.protocol`` still names it (no file here, so git follows the
 # rename of the module's text).
 sys.modules[__name__ + ".protocol"] = protocol
+sys.modules[__name__ + ".loop"] = loop  # moved to softbody_server.runtime.loop
