@@ -134,7 +134,7 @@ def _zero_gravity_builder(source, **options):
 
 def _serve_child(ports, resolution: int) -> None:
     """The server in its own process, as ``softbody serve`` runs it (loop + native endpoint)."""
-    from softbody_server.server.loop import SimulationLoop
+    from softbody_server.runtime.loop import SimulationLoop
     from softbody_server.server.native import NativeEndpoint
 
     def builder(source, **options):

@@ -135,7 +135,7 @@ def compare_mesh_nodes(sim, *, frames: int = 20) -> dict:
     import trimesh
     import viser
 
-    from softbody_server.server.app import make_palette, split_by_palette
+    from softbody_server.server.viewer.palette import make_palette, split_by_palette
     from softbody_server.textures import load_texture, sample_trilinear
 
     server = viser.ViserServer(port=0, verbose=False)
@@ -216,8 +216,10 @@ def main() -> int:
         return 0
 
     from softbody_server.physics.simulator import Simulator
-    from softbody_server.server.app import ViewerApp, warm_up
-    from softbody_server.server.loop import SimulationLoop
+    from softbody_server.runtime import commands
+    from softbody_server.runtime.builder import warm_up
+    from softbody_server.runtime.loop import SimulationLoop
+    from softbody_server.server.viewer import ViewerApp
 
     tmp = Path(tempfile.mkdtemp(prefix="softbody-bench-"))
     mesh = Path(args.mesh) if args.mesh else make_torus(tmp / "torus.ply", args.vertices)
@@ -250,7 +252,7 @@ def main() -> int:
     while proc.poll() is None:
         t = time.perf_counter() - start
         angle = 2.0 * np.pi * t / 1.5
-        loop.set_global_force(strength * np.array([np.cos(angle), 0.6, np.sin(angle)]))
+        loop.send(commands.SetGlobalForce(strength * np.array([np.cos(angle), 0.6, np.sin(angle)])))
         if not sampled and t > 3.0:  # clients start counting ~3 s after their first frame
             sampled = True
             samples["t0"] = time.perf_counter()

@@ -32,7 +32,7 @@ def native_server(resolution: int, token: str, **endpoint_options):
     """``(loop, endpoint)``: a cube of ``resolution`` cells without gravity (at rest: only the
     test's forces move it), stepped by a loop and served by a started native endpoint."""
     from softbody_server.physics.simulator import Simulator
-    from softbody_server.server.loop import SimulationLoop
+    from softbody_server.runtime.loop import SimulationLoop
     from softbody_server.server.native import NativeEndpoint
 
     sim = Simulator.from_mesh("cube", resolution=resolution)
@@ -49,8 +49,9 @@ def native_server(resolution: int, token: str, **endpoint_options):
 @contextmanager
 def viewer_server():
     """``(app, loop)``: the viser viewer of a warmed-up 4-cell cube, its loop started."""
-    from softbody_server.server.app import ViewerApp, default_builder, warm_up
-    from softbody_server.server.loop import SimulationLoop
+    from softbody_server.runtime.builder import default_builder, warm_up
+    from softbody_server.runtime.loop import SimulationLoop
+    from softbody_server.server.viewer import ViewerApp
 
     sim = default_builder("cube", resolution=4)
     warm_up(sim)

@@ -16,6 +16,8 @@ import pytest
 from conftest import require_chromium
 from live import positions, viewer_server
 
+from softbody_server.runtime import commands
+
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 
 CHROMIUM_ARGS = [
@@ -115,7 +117,7 @@ def test_browser_connects_pushes_changes_params_and_switches_mode(server):
             assert along > 0.005 and along > across, (moved, d)
 
             # Dragging on the body holds the push until the button is released.
-            loop.reset().result(10)
+            loop.send(commands.Reset()).result(10)
             wait_for(lambda: loop.at_rest, timeout=60, what="the body to settle again")
             first_pick = app.last_pick
             cx, cy = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2

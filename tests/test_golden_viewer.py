@@ -19,6 +19,8 @@ from pathlib import Path
 import numpy as np
 from live import wait_for
 
+from softbody_server.runtime import commands
+
 GOLDEN = Path(__file__).parent / "golden" / "viewer_click.npz"
 OUTPUTS = {"positions", "particle_stress", "spring_stress", "mesh", "energy"}
 ORIGIN = np.array([0.5, 0.5, 3.0])
@@ -51,12 +53,45 @@ def _next_frame(sub, after: float):
             return frame
 
 
+NODE_PROPS = ("vertices", "faces", "color", "opacity", "points", "colors", "point_size",
+              "batched_positions", "batched_scales", "batched_colors", "batched_wxyzs")  # fmt: skip
+
+
+def _node_arrays(app) -> dict[str, np.ndarray]:
+    """What the viewer handed to viser: every body node's array properties, by node name."""
+    out = {}
+    for handle in app.body_nodes():
+        for prop in NODE_PROPS:
+            if hasattr(handle, prop) and getattr(handle, prop) is not None:
+                out[f"{handle.name}:{prop}"] = np.asarray(getattr(handle, prop))
+    return out
+
+
+def _render_modes(app, loop, sub, t: float) -> dict[str, np.ndarray]:
+    """Each render mode's nodes: as created from the current frame, then as updated by a step."""
+    out = {}
+    for mode, node in [("particles", "/body/particles"), ("springs", "/body/springs"),
+                       ("cubes", "/body/cubes"), ("mesh", "/body/mesh/0")]:  # fmt: skip
+        app.set_render_mode(mode)
+        wait_for(lambda node=node: node in app.node_names(), what=f"{node} node")
+        for stage in ("created", "updated"):
+            if stage == "updated":
+                loop.send(commands.StepOnce()).result(10)
+                t = _next_frame(sub, t).sim_time
+                wait_for(lambda t=t: app._frame.sim_time >= t, what="the viewer's frame")
+                wait_for(lambda t=t: app.applied_time() >= t, what="the frame applied")
+            for name, value in _node_arrays(app).items():
+                out[f"nodes/{mode}/{stage}/{name}"] = value
+    return out
+
+
 def record_click() -> dict[str, np.ndarray]:
     """Run the scripted click; returns the arrays to compare."""
     from test_server_app import RawClient
 
-    from softbody_server.server.app import ViewerApp, default_builder, warm_up
-    from softbody_server.server.loop import SimulationLoop
+    from softbody_server.runtime.builder import default_builder, warm_up
+    from softbody_server.runtime.loop import SimulationLoop
+    from softbody_server.server.viewer import ViewerApp
 
     sim = default_builder("cube", resolution=5)
     warm_up(sim)
@@ -88,10 +123,12 @@ def record_click() -> dict[str, np.ndarray]:
             if step == 15:
                 wait_for(lambda t=t: app._frame.sim_time >= t, what="the viewer's latest frame")
                 out["cut"] = np.asarray(app.apply_ray(ORIGIN, DIRECTION, tool="cut"), np.int64)
-            loop.step_once().result(10)
+            loop.send(commands.StepOnce()).result(10)
             frame = _next_frame(sub, t)
             t = frame.sim_time
             frames.append(_frame_arrays(frame))
+        wait_for(lambda t=t: app.applied_time() >= t, what="the frame applied")
+        out.update(_render_modes(app, loop, sub, t))
         sub.close()
     finally:
         client.close()

@@ -16,6 +16,7 @@ from websockets.sync.client import connect
 
 from softbody_server import protocol as p
 from softbody_server.errors import UserError
+from softbody_server.runtime import commands
 
 TOKEN = "s3cret-token"
 
@@ -201,7 +202,7 @@ def test_frames_come_at_the_rate_the_client_asks_for(server):
     slow = _remote(endpoint, rate=5.0)
     fast = _remote(endpoint, rate=100.0)
     try:
-        loop.set_global_force(np.array([0.0, 0.0, 0.001]))  # keep the body moving
+        loop.send(commands.SetGlobalForce(np.array([0.0, 0.0, 0.001])))  # keep the body moving
         start = fast.frames_received
         assert fast.wait_for(lambda s: s.frames_received > start + 10, 60)  # (after any JIT)
         counts = (slow.frames_received, fast.frames_received)
@@ -211,7 +212,7 @@ def test_frames_come_at_the_rate_the_client_asks_for(server):
         assert 3 <= slow_n <= 6, (slow_n, fast_n, loop.stats.summary())  # 5 Hz
         assert fast_n > 3 * slow_n, (fast_n, slow_n)  # capped by the loop's stream rate
     finally:
-        loop.set_global_force(np.zeros(3)).result(5)
+        loop.send(commands.SetGlobalForce(np.zeros(3))).result(5)
         slow.close()
         fast.close()
 

@@ -9,7 +9,6 @@ from __future__ import annotations
 import asyncio
 import threading
 import time
-import types
 
 import numpy as np
 import pytest
@@ -17,14 +16,10 @@ from live import positions, viewer_server, wait_for
 
 from softbody_server.assets import bundled_meshes
 from softbody_server.errors import UserError
-from softbody_server.server.app import (
-    cube_instances,
-    direction_from_angles,
-    make_palette,
-    pick_particles,
-    split_by_palette,
-    stress_colours,
-)
+from softbody_server.runtime import commands
+from softbody_server.server.viewer.palette import make_palette, split_by_palette
+from softbody_server.server.viewer.picking import direction_from_angles, pick_particles
+from softbody_server.viz import cube_instances, stress_colours
 
 
 # ------------------------------------------------------------------------------ pure parts
@@ -181,14 +176,6 @@ def served():
         client.close()
 
 
-def upload_event(name: str, content: bytes):
-    from viser._gui_handles import UploadedFile
-
-    return types.SimpleNamespace(
-        target=types.SimpleNamespace(value=UploadedFile(name=name, content=content)), client=None
-    )
-
-
 @pytest.mark.parametrize(
     "name, content, message",
     [
@@ -201,7 +188,7 @@ def upload_event(name: str, content: bytes):
 def test_bad_upload_notifies_and_keeps_the_body(served, name, content, message):
     app, loop, _ = served
     before = (loop.simulator, loop.topology.version, len(app.events))
-    app._on_mesh_upload(upload_event(name, content))
+    app.upload_mesh(name, content)
     time.sleep(0.2)
     assert (loop.simulator, loop.topology.version) == before[:2]
     new = app.events[before[2] :]
@@ -209,12 +196,12 @@ def test_bad_upload_notifies_and_keeps_the_body(served, name, content, message):
 
 
 def test_too_large_upload_is_rejected_before_parsing(served, monkeypatch):
-    import softbody_server.server.app as app_module
+    from softbody_server.server.viewer import uploads
 
     app, loop, _ = served
-    monkeypatch.setattr(app_module, "MAX_UPLOAD_BYTES", 1000)
+    monkeypatch.setattr(uploads, "MAX_UPLOAD_BYTES", 1000)
     n = len(app.events)
-    app._on_mesh_upload(upload_event("big.obj", b"v 0 0 0\n" * 500))
+    app.upload_mesh("big.obj", b"v 0 0 0\n" * 500)
     assert "upload limit" in app.events[n]
 
 
@@ -222,8 +209,8 @@ def test_bad_texture_upload_keeps_the_texture(served):
     app, _, _ = served
     volume = app._volume
     n = len(app.events)
-    app._on_texture_upload(upload_event("bad.npy", b"\x93NUMPY garbage"))
-    app._on_texture_upload(upload_event("pic.png", b"\x89PNG"))
+    app.upload_texture("bad.npy", b"\x93NUMPY garbage")
+    app.upload_texture("pic.png", b"\x89PNG")
     assert app._volume is volume
     assert len(app.events) == n + 2 and all("Texture rejected" in e for e in app.events[n:])
 
@@ -243,9 +230,9 @@ def test_render_modes_switch_nodes_and_requested_outputs(served):
     with pytest.raises(UserError):
         app.set_render_mode("wireframe")
     frames = client.frames
-    loop.set_global_force(np.array([0.0, 1.0, 0.0]))  # keep it moving
+    loop.send(commands.SetGlobalForce(np.array([0.0, 1.0, 0.0])))  # keep it moving
     wait_for(lambda: client.frames > frames + 5, what="frames reaching the client")
-    loop.set_global_force(np.zeros(3)).result(5)
+    loop.send(commands.SetGlobalForce(np.zeros(3))).result(5)
 
 
 def test_a_client_that_stops_reading_slows_neither_physics_nor_others(served):
@@ -258,10 +245,10 @@ def test_a_client_that_stops_reading_slows_neither_physics_nor_others(served):
         t0 = time.perf_counter()
         while time.perf_counter() - t0 < 3.0:  # keep the body moving: frames keep coming
             angle = 4.0 * (time.perf_counter() - t0)
-            loop.set_global_force(0.05 * np.array([np.cos(angle), 0.5, np.sin(angle)]))
+            loop.send(commands.SetGlobalForce(0.05 * np.array([np.cos(angle), 0.5, np.sin(angle)])))
             time.sleep(0.1)
         span = time.perf_counter() - t0
-        loop.set_global_force(np.zeros(3)).result(5)
+        loop.send(commands.SetGlobalForce(np.zeros(3))).result(5)
         rate = (loop._steps - steps0) / span
         fps = (client.frames - frames0) / span
         missed = (loop._missed - missed0) / max(1, loop._steps - steps0)
@@ -273,7 +260,7 @@ def test_a_client_that_stops_reading_slows_neither_physics_nor_others(served):
 
 def test_push_moves_the_picked_particles_along_the_ray_and_cut_removes_them(served):
     app, loop, _ = served
-    loop.reset().result(5)
+    loop.send(commands.Reset()).result(5)
     app.gui_strength.value = 5.0
     app.gui_radius.value = 0.3
     wait_for(lambda: loop.simulator.params.force_strength == 5.0, what="force strength")
@@ -325,7 +312,7 @@ def test_gui_controls_reach_the_simulation(served):
     t = loop.simulator.time
     time.sleep(0.2)
     assert loop.simulator.time == t
-    loop.step_once().result(5)
+    loop.send(commands.StepOnce()).result(5)
     assert loop.simulator.time == pytest.approx(t + loop.simulator.params.dt)
     app.gui_pause.value = False
     wait_for(lambda: not loop.simulator.paused, what="resume")
@@ -336,18 +323,18 @@ def test_gui_controls_reach_the_simulation(served):
 
 
 def test_lazy_mesh_matches_the_simulators_own_embedding(served):
-    from softbody_server.server.loop import LazyMesh, _embedded_parts
+    from softbody_server.runtime.frames import LazyMesh, embedded_parts
 
     _, loop, _ = served
-    loop.set_global_force(np.array([0.0, 0.5, 0.2]))
+    loop.send(commands.SetGlobalForce(np.array([0.0, 0.5, 0.2])))
     time.sleep(0.2)
 
     def both(sim):
-        assert _embedded_parts(sim) is not None  # the off-thread path is the one in use
+        assert embedded_parts(sim)  # the mesh is embedded off the simulation thread
         return LazyMesh.of(sim), sim.mesh_vertices()
 
     lazy, (vertices, normals) = loop.submit(both).result(5)
-    loop.set_global_force(np.zeros(3)).result(5)
+    loop.send(commands.SetGlobalForce(np.zeros(3))).result(5)
     v, n = lazy.get()  # embedded here, on the test's thread
     assert not v.flags.writeable and v.dtype == np.float32
     np.testing.assert_allclose(v, vertices, atol=1e-6)
@@ -356,7 +343,7 @@ def test_lazy_mesh_matches_the_simulators_own_embedding(served):
 
 
 def test_external_force_panel_toggle_and_pulses(served):
-    import softbody_server.server.app as app_module
+    from softbody_server.server.viewer import forces as app_module
 
     app, loop, _ = served
     s = float(app.gui_strength.value)
@@ -369,14 +356,14 @@ def test_external_force_panel_toggle_and_pulses(served):
     np.testing.assert_allclose(app._total_global_force(), [0, 0, s], atol=1e-9)
     app.gui_global.value = False
     wait_for(lambda: not np.any(app._total_global_force()), what="off")
-    loop.set_global_force(np.zeros(3)).result(5)
+    loop.send(commands.SetGlobalForce(np.zeros(3))).result(5)
 
 
 def test_good_upload_replaces_the_body(served):
     app, loop, _ = served
     path = bundled_meshes()["sphere"]
     old = loop.simulator
-    app._on_mesh_upload(upload_event("ball.ply", path.read_bytes()))
+    app.upload_mesh("ball.ply", path.read_bytes())
     wait_for(lambda: loop.simulator is not old, what="the new body")
     wait_for(lambda: loop.topology is not None and loop.topology.vertex_count == 2562, what="topo")
     assert app.source.endswith("ball.ply")
@@ -432,3 +419,17 @@ def test_serve_command_prints_the_address_and_answers_http():
         if proc.poll() is None:
             proc.kill()
             proc.wait(10)
+
+
+def test_one_loopback_rule_for_both_endpoints():
+    import softbody_server.commands.serve as serve
+    import softbody_server.server.native as native
+    from softbody_server.server.addresses import is_loopback
+
+    assert serve.is_loopback is is_loopback and native.is_loopback is is_loopback
+    for host in ("localhost", "LOCALHOST", "localhost.localdomain", "127.0.0.1", "127.8.9.1",
+                 "::1", "[::1]", "::ffff:127.0.0.1"):  # fmt: skip
+        assert is_loopback(host), host
+    for host in ("", "0.0.0.0", "::", "[::]", "192.168.1.4", "10.0.0.1", "example.org",
+                 "localhost.example.org", "::ffff:10.0.0.1", "127.0.0.1.nip.io"):  # fmt: skip
+        assert not is_loopback(host), host

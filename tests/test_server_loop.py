@@ -14,11 +14,13 @@ import numpy as np
 import pytest
 
 from softbody_server.errors import UserError
-from softbody_server.server.loop import OUTPUTS, SimulationLoop
+from softbody_server.runtime import commands
+from softbody_server.runtime.contract import Simulated
+from softbody_server.runtime.loop import OUTPUTS, SimulationLoop
 
 
 class StandInSimulator:
-    """Implements the slice of the Simulator contract the loop calls; counts output calls."""
+    """Implements the runtime's :class:`Simulated` contract (no mesh); counts output calls."""
 
     def __init__(self, step_s: float = 0.0, speed: float = 1.0):
         self.params = types.SimpleNamespace(dt=0.01)
@@ -36,11 +38,20 @@ class StandInSimulator:
         self.model = types.SimpleNamespace(
             springs=np.array([[0, 1], [1, 2]], np.int32),
             cells=np.arange(8, dtype=np.int32).reshape(1, 8),
+            cell_alive=np.ones(1, bool),
             cell_size=0.5,
+            rest_positions=np.zeros((p, 3)),
+            parts=[],
         )
         self.alive = np.ones(p, bool)
         self.positions = np.zeros((p, 3))
-        self.rest_vertices = np.zeros((4, 3))
+        self.rest_vertices = np.zeros((0, 3))
+
+    @property
+    def velocities(self):
+        v = np.zeros((len(self.alive), 3))
+        v[:, 0] = self.speed
+        return v
 
     def step(self):
         if self.paused:  # as the real Simulator: a no-op while paused
@@ -57,7 +68,7 @@ class StandInSimulator:
         self.in_step = False
 
     def visible_faces(self):
-        return np.array([[0, 1, 2]], np.int32)
+        return np.zeros((0, 3), np.int32)
 
     def particle_stress(self):
         self.calls["particle_stress"] += 1
@@ -67,17 +78,9 @@ class StandInSimulator:
         self.calls["spring_stress"] += 1
         return np.zeros(2)
 
-    def mesh_vertices(self):
-        self.calls["mesh"] += 1
-        v = np.zeros((4, 3), np.float32)
-        return v, v
-
     def energy(self):
         self.calls["energy"] += 1
         return {"kinetic": 0.0, "spring": 0.0, "gravity": 0.0, "total": 0.0}
-
-    def max_speed(self):
-        return self.speed
 
     def set_params(self, **changes):
         for k, v in changes.items():
@@ -87,6 +90,24 @@ class StandInSimulator:
 
     def reset(self):
         self.time = 0.0
+
+    def set_local_force(self, indices, force):
+        pass
+
+    def clear_local_force(self):
+        pass
+
+    def set_global_force(self, force):
+        pass
+
+    def cut(self, indices):
+        return 0
+
+
+def test_the_stand_in_implements_the_runtime_contract():
+    sim: Simulated = StandInSimulator()  # type-checked against the Protocol
+    for name in ("step", "reset", "set_params", "cut", "visible_faces", "energy"):
+        assert callable(getattr(sim, name))
 
 
 def run_for(loop: SimulationLoop, seconds: float) -> None:
@@ -147,13 +168,13 @@ def test_command_errors_fail_their_future_but_not_the_loop():
     sim = StandInSimulator()
     loop = SimulationLoop(sim, log_every=0)
     with loop:
-        bad = loop.set_params(dt=float("nan"))
+        bad = loop.send(commands.SetParams({"dt": float("nan")}))
         with pytest.raises(UserError, match="dt"):
             bad.result(timeout=5)
         with pytest.raises(ZeroDivisionError):
             loop.submit(lambda s: 1 / 0).result(timeout=5)
         steps = sim.steps
-        assert loop.set_params(dt=0.005).result(timeout=5) is None
+        assert loop.send(commands.SetParams({"dt": 0.005})).result(timeout=5) is None
         time.sleep(0.2)
         assert loop.running
         assert sim.steps > steps
@@ -210,7 +231,7 @@ def test_rest_stops_frames_and_a_command_resumes_them():
         time.sleep(0.3)
         assert len(frames) <= n + 1  # at most the final "at rest" frame
         sim.speed = 1.0
-        loop.set_params(dt=0.01).result(timeout=2)
+        loop.send(commands.SetParams({"dt": 0.01})).result(timeout=2)
         time.sleep(0.3)
         assert not loop.at_rest
         assert len(frames) >= n + 10
@@ -220,14 +241,14 @@ def test_paused_loop_does_not_step_and_single_step_advances_one():
     sim = StandInSimulator()
     loop = SimulationLoop(sim, log_every=0)
     with loop:
-        loop.set_paused(True).result(timeout=2)
+        loop.send(commands.SetPaused(True)).result(timeout=2)
         time.sleep(0.05)
         n = sim.steps
         time.sleep(0.3)
         assert sim.steps == n
-        loop.step_once().result(timeout=2)
+        loop.send(commands.StepOnce()).result(timeout=2)
         assert sim.steps == n + 1
-        loop.set_paused(False).result(timeout=2)
+        loop.send(commands.SetPaused(False)).result(timeout=2)
         time.sleep(0.2)
         assert sim.steps > n + 5
 
@@ -241,10 +262,10 @@ def test_replace_simulator_failure_keeps_the_current_body():
 
     with loop:
         with pytest.raises(UserError, match="broken.obj"):
-            loop.replace_simulator(broken).result(timeout=2)
+            loop.send(commands.Reload(broken)).result(timeout=2)
         assert loop.simulator is sim
         other = StandInSimulator()
-        loop.replace_simulator(lambda: other).result(timeout=2)
+        loop.send(commands.Reload(lambda: other)).result(timeout=2)
         time.sleep(0.1)
         assert loop.simulator is other and other.steps > 0
         assert loop.topology.version >= 1_000_000

@@ -29,6 +29,7 @@ from OpenGL import GL, GLU
 
 from softbody_server import protocol
 from softbody_server.client.camera import Camera
+from softbody_server.viz import stress_colours
 
 MODES = ("particles", "cubes", "springs", "mesh")
 BACKGROUND = (0.78, 0.80, 0.84, 1.0)
@@ -78,14 +79,6 @@ void main() {
                           * gl_FrontMaterial.specular.rgb, 1.0);
 }
 """
-
-
-def stress_colours(stress: np.ndarray | None, count: int) -> np.ndarray:
-    """Black (0) to red (≥ 1): ``(count,3) float32`` RGB from ``stress (count,)``."""
-    colours = np.zeros((count, 3), np.float32)
-    if stress is not None and len(stress) == count:
-        np.clip(stress, 0.0, 1.0, out=colours[:, 0])
-    return colours
 
 
 class _Buffer:
@@ -235,7 +228,7 @@ class Renderer:
 
     def _draw_particles(self, positions: np.ndarray, stress: np.ndarray | None) -> None:
         self._positions.upload(positions)
-        self._colours.upload(stress_colours(stress, len(positions)))
+        self._colours.upload(stress_colours(stress, len(positions), dtype=np.float32))
         GL.glPointSize(self.point_size)
         with _arrays(vertices=self._positions, colours=self._colours):
             GL.glBindBuffer(GL.GL_ELEMENT_ARRAY_BUFFER, self._alive_index.id)
@@ -249,7 +242,7 @@ class Renderer:
         corners = positions[cells]  # (C,8,3)
         centres = corners.mean(axis=1, keepdims=True)
         verts = (centres + CUBE_SHRINK * (corners - centres)).reshape(-1, 3)
-        colours = stress_colours(stress, len(positions))[cells].reshape(-1, 3)
+        colours = stress_colours(stress, len(positions), dtype=np.float32)[cells].reshape(-1, 3)
         self._cube_vertices.upload(verts.astype(np.float32))
         self._cube_colours.upload(colours)
         GL.glEnable(GL.GL_POLYGON_OFFSET_FILL)
@@ -272,7 +265,7 @@ class Renderer:
         if not len(springs):
             return
         verts = positions[springs].reshape(-1, 3)
-        colours = np.repeat(stress_colours(stress, len(springs)), 2, axis=0)
+        colours = np.repeat(stress_colours(stress, len(springs), dtype=np.float32), 2, axis=0)
         self._spring_vertices.upload(verts)
         self._spring_colours.upload(colours)
         with _arrays(vertices=self._spring_vertices, colours=self._spring_colours):

@@ -20,7 +20,8 @@ from softbody_server.errors import UserError
 
 
 class Source:
-    """Base: holds the latest topology and frame; commands do nothing."""
+    """Base: holds the latest topology and frame; every command becomes one protocol message
+    handed to :meth:`send` (which does nothing here)."""
 
     def __init__(self) -> None:
         self.topology: p.Topology | None = None
@@ -41,26 +42,36 @@ class Source:
         if rate is not None:
             self.rate = rate
 
+    def send(self, message: p.Message) -> None:
+        """Deliver one command message (a subclass: to a server or to an in-process loop)."""
+
     def local_force(self, indices: np.ndarray, direction: np.ndarray, strength: float) -> None:
-        pass
+        self.send(
+            p.LocalForce(
+                indices=np.asarray(indices, np.int32),
+                direction=tuple(float(v) for v in direction),
+                strength=float(strength),
+            )
+        )
 
     def clear_local_force(self) -> None:
-        pass
+        self.send(p.ClearLocalForce())
 
     def global_force(self, force: np.ndarray) -> None:
-        pass
+        self.send(p.GlobalForce(force=tuple(float(v) for v in force)))
 
     def cut(self, indices: np.ndarray) -> None:
-        pass
+        self.send(p.Cut(indices=np.asarray(indices, np.int32)))
 
     def set_params(self, **changes) -> None:
-        pass
+        self.params.update(changes)
+        self.send(p.SetParams(changes=changes))
 
     def reload(self, source: str | None = None, resolution: int | None = None) -> None:
-        pass
+        self.send(p.Reload(source=source, resolution=resolution))
 
     def toggle_pause(self) -> None:
-        pass
+        """Pause or resume (the native protocol has no pause message yet: in-process only)."""
 
     def close(self) -> None:
         self.closed = True
@@ -209,31 +220,6 @@ class RemoteSource(Source):
         super().subscribe(outputs=outputs, rate=rate)
         self.send(p.Subscribe(rate=self.rate, outputs=self.outputs))
 
-    def local_force(self, indices, direction, strength) -> None:
-        self.send(
-            p.LocalForce(
-                indices=np.asarray(indices, np.int32),
-                direction=tuple(float(v) for v in direction),
-                strength=float(strength),
-            )
-        )
-
-    def clear_local_force(self) -> None:
-        self.send(p.ClearLocalForce())
-
-    def global_force(self, force) -> None:
-        self.send(p.GlobalForce(force=tuple(float(v) for v in force)))
-
-    def cut(self, indices) -> None:
-        self.send(p.Cut(indices=np.asarray(indices, np.int32)))
-
-    def set_params(self, **changes) -> None:
-        self.params.update(changes)
-        self.send(p.SetParams(changes=changes))
-
-    def reload(self, source: str | None = None, resolution: int | None = None) -> None:
-        self.send(p.Reload(source=source, resolution=resolution))
-
     def ping(self, id: int = 0) -> None:  # noqa: A002 - the protocol's field name
         self.send(p.Ping(id=id, client_time=time.perf_counter()))
 
@@ -245,52 +231,44 @@ class RemoteSource(Source):
 
 
 class LocalSource(Source):
-    """The simulation in this process: a :class:`~softbody_server.server.loop.SimulationLoop`
+    """The simulation in this process: a :class:`~softbody_server.runtime.loop.SimulationLoop`
     on its own thread (fixed 100 Hz, as the server runs it), read through a subscription like
-    the native endpoint does; no sockets.
+    the native endpoint does; no sockets. Commands are the same protocol messages a
+    :class:`RemoteSource` sends, turned into runtime commands as the endpoint does.
 
     ``source``: a bundled mesh name, a mesh path or a ``.toml`` scene; ``builder`` as the
-    server's (``softbody_server.server.app.default_builder``); ``options`` go to it (e.g.
+    server's (``softbody_server.runtime.builder.default_builder``); ``options`` go to it (e.g.
     ``resolution=12``).
     """
 
     def __init__(self, source: str = "bunny", *, builder=None, rate: float = 100.0, **options):
         super().__init__()
-        from softbody_server.server.loop import SimulationLoop
-        from softbody_server.server.native import frame_message
+        from softbody_server.runtime.loop import SimulationLoop
 
         if builder is None:
-            from softbody_server.server.app import default_builder as builder
+            from softbody_server.runtime.builder import default_builder as builder
         self.source = str(source)
         self._builder = builder
         self._options = {k: v for k, v in options.items() if v is not None}
-        self._frame_message = frame_message
         simulator = builder(self.source, **self._options)
         self.loop = SimulationLoop(simulator, rate=rate, stream_hz=rate, log_every=0).start()
         self._sub = self.loop.subscribe(self._loop_outputs())
-        from softbody_server.server.native import _params
-
-        self.params = self.loop.submit(_params).result(timeout=60)
-        self._rest: tuple[int, np.ndarray] | None = None
+        self.params = dict(self.loop.params)
         self._loop_frame = None
 
     def _loop_outputs(self) -> set[str]:
         return set(self.outputs) | {"positions"}
 
     def poll(self) -> None:
-        from softbody_server.server.native import _rest_positions, topology_message
+        from softbody_server.runtime.wire import frame_message, topology_message
 
         frame = self._sub.latest()
         if frame is None or frame is self._loop_frame:
             return
         self._loop_frame = frame
-        version = int(frame.topology.version)
-        if self.topology is None or self.topology.version != version:
-            rest = self.loop.submit(_rest_positions).result(timeout=30)
-            if len(rest) != len(frame.topology.alive):
-                rest = np.asarray(frame.positions, np.float32)
-            self.topology = topology_message(frame.topology, rest)
-        self.frame = self._frame_message(frame, self.outputs)
+        if self.topology is None or self.topology.version != int(frame.topology.version):
+            self.topology = topology_message(frame.topology)
+        self.frame = frame_message(frame, self.outputs)
 
     def subscribe(self, *, outputs: tuple[str, ...], rate: float | None = None) -> None:
         super().subscribe(outputs=outputs, rate=rate)
@@ -305,26 +283,23 @@ class LocalSource(Source):
 
         future.add_done_callback(done)
 
-    def local_force(self, indices, direction, strength) -> None:
-        d = np.asarray(direction, float)
-        n = float(np.linalg.norm(d))
-        if n > 0 and len(indices):
-            self._report(self.loop.set_local_force(indices, d / n * float(strength)))
+    def send(self, message: p.Message) -> None:
+        from softbody_server.runtime import commands
 
-    def clear_local_force(self) -> None:
-        self._report(self.loop.clear_local_force())
+        if isinstance(message, p.Reload):
+            self._reload(message.source, message.resolution)
+            return
+        try:
+            command = commands.from_message(message)
+        except UserError as exc:
+            self.notices.append(str(exc))
+            return
+        if command is not None:
+            self._report(self.loop.send(command))
 
-    def global_force(self, force) -> None:
-        self._report(self.loop.set_global_force(np.asarray(force, float)))
+    def _reload(self, source: str | None, resolution: int | None) -> None:
+        from softbody_server.runtime import commands
 
-    def cut(self, indices) -> None:
-        self._report(self.loop.cut(indices))
-
-    def set_params(self, **changes) -> None:
-        self.params.update(changes)
-        self._report(self.loop.set_params(**changes))
-
-    def reload(self, source: str | None = None, resolution: int | None = None) -> None:
         options = dict(self._options)
         if resolution is not None:
             options["resolution"] = int(resolution)
@@ -333,13 +308,12 @@ class LocalSource(Source):
         def build():
             return self._builder(chosen, **options)
 
-        self._report(self.loop.replace_simulator(build))
+        self._report(self.loop.send(commands.Reload(build)))
 
     def toggle_pause(self) -> None:
-        def flip(sim) -> None:
-            sim.paused = not sim.paused
+        from softbody_server.runtime import commands
 
-        self._report(self.loop.submit(flip))
+        self._report(self.loop.send(commands.TogglePause()))
 
     def close(self) -> None:
         self.closed = True

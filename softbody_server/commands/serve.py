@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import ipaddress
 import logging
 import os
 import socket
@@ -11,8 +10,7 @@ import time
 
 from softbody_server.commands import add_size_options
 from softbody_server.errors import UserError
-
-LOOPBACK_NAMES = {"localhost", "127.0.0.1", "::1"}
+from softbody_server.server.addresses import is_loopback
 
 
 def register(sub) -> None:
@@ -57,16 +55,6 @@ def register(sub) -> None:
                    help="secret the native clients must send (default $SOFTBODY_TOKEN; required "
                    "off loopback)")  # fmt: skip
     p.set_defaults(func=run)
-
-
-def is_loopback(host: str) -> bool:
-    """True when ``host`` only accepts connections from this machine."""
-    if host in LOOPBACK_NAMES:
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
 
 
 def reachability(host: str, port: int) -> list[str]:
@@ -161,9 +149,10 @@ def run(args) -> int:
         datefmt="%H:%M:%S",
     )
     logging.getLogger("websockets").setLevel(logging.WARNING)
-    from softbody_server.server.app import RENDER_MODES, ViewerApp, default_builder, warm_up
-    from softbody_server.server.loop import SimulationLoop
+    from softbody_server.runtime.builder import default_builder, warm_up
+    from softbody_server.runtime.loop import SimulationLoop
     from softbody_server.server.native import check_bind
+    from softbody_server.server.viewer import RENDER_MODES, ViewerApp
 
     token = args.token if args.token is not None else os.environ.get("SOFTBODY_TOKEN") or None
     if not 0 <= args.native_port <= 65535:

@@ -4,9 +4,9 @@
 single-threaded) and is the only thread that ever calls it. Viewers (the viser app, the native
 client endpoint) never touch the simulator: they
 
-- **submit commands** (:meth:`SimulationLoop.submit` or the typed helpers such as
-  :meth:`SimulationLoop.set_params`); each is a callable ``fn(simulator)`` applied between two
-  steps, in submission order, and returns a :class:`concurrent.futures.Future`. A command that
+- **send commands** (:meth:`SimulationLoop.send` with a :mod:`~softbody_server.runtime.commands`
+  dataclass; :meth:`SimulationLoop.submit` for a raw ``fn(simulator)``): applied between two
+  steps, in submission order; each returns a :class:`concurrent.futures.Future`. A command that
   raises :class:`~softbody_server.errors.UserError` fails only its own future (the submitting
   viewer shows the message); the loop carries on.
 - **subscribe to frames** (:meth:`SimulationLoop.subscribe`): each subscription names the outputs
@@ -21,7 +21,8 @@ ahead (drops the lost steps, counted in ``skipped_steps``) when it is more than 
 behind, instead of bursting. Commands that take long (a model reload) reset the schedule and are
 counted as ``stalls``, not as missed deadlines.
 
-This module must not import viser: it is shared by every endpoint.
+The loop talks to the simulator only through :class:`~softbody_server.runtime.contract.Simulated`.
+This module must not import viser or websockets: it is shared by every endpoint.
 """
 
 from __future__ import annotations
@@ -35,331 +36,38 @@ import threading
 import time
 from collections.abc import Callable, Iterable
 from concurrent.futures import Future
+from types import MappingProxyType
 from typing import Any
 
 import numpy as np
 
 from softbody_server.errors import UserError
+from softbody_server.runtime import commands
+from softbody_server.runtime.contract import Simulated, params_of
+from softbody_server.runtime.frames import (  # noqa: F401 - re-exported: the loop's outputs
+    OUTPUTS,
+    Frame,
+    LazyMesh,
+    LoopStats,
+    Topology,
+    _frozen,
+    embedded_parts,
+    topology_of,
+)
+from softbody_server.runtime.subscriptions import Subscription
 
 log = logging.getLogger("softbody.server")
 
-OUTPUTS = frozenset({"positions", "particle_stress", "spring_stress", "mesh", "energy"})
-"""Outputs a subscription may ask for.
 
-- ``positions``: particle positions ``(P, 3) float32`` [m] and ``alive (P,) bool``.
-- ``particle_stress``: ``(P,) float32``, 0 at rest, ~1 "very red".
-- ``spring_stress``: ``(S,) float32``, same scale.
-- ``mesh``: deformed mesh ``vertices (V, 3) float32`` [m] and ``normals (V, 3) float32``.
-- ``energy``: ``dict(kinetic, spring, gravity, total)`` [J].
-"""
-
-
-def _frozen(array: np.ndarray | None, dtype: Any = None) -> np.ndarray | None:
-    """A private, read-only copy of ``array`` (so published frames are immutable)."""
-    if array is None:
-        return None
-    out = np.array(array, dtype=dtype, copy=True)
-    out.flags.writeable = False
-    return out
-
-
-@dataclasses.dataclass(frozen=True)
-class Topology:
-    """What changes only on a cut, a neighbourhood change or a reload (``version``).
-
-    Attributes:
-        version: the simulator's ``topology_version`` when this was taken (reloads add an offset
-            so the number never repeats within one loop).
-        springs: ``(S, 2) int32`` particle index pairs.
-        cells: ``(C, 8) int32`` corner particle indices (corner ``c = dx + 2*dy + 4*dz``).
-        faces: ``(F', 3) int32`` visible mesh faces.
-        alive: ``(P,) bool`` particles not removed by a cut.
-        rest_vertices: ``(V, 3) float32`` undeformed mesh vertices [m] (texture coordinates).
-        cell_size: lattice spacing [m].
-        particle_count, spring_count, vertex_count: sizes (alive particles, springs, vertices).
-    """
-
-    version: int
-    springs: np.ndarray
-    cells: np.ndarray
-    faces: np.ndarray
-    alive: np.ndarray
-    rest_vertices: np.ndarray
-    cell_size: float
-    particle_count: int
-    spring_count: int
-    vertex_count: int
-
-
-@dataclasses.dataclass(frozen=True)
-class LoopStats:
-    """A snapshot of the loop's counters, refreshed about twice a second.
-
-    Rates are measured over the last refresh window; counts are totals since the loop started.
-    """
-
-    particles: int = 0
-    springs: int = 0
-    vertices: int = 0
-    step_ms: float = 0.0
-    """Median wall time of one ``Simulator.step`` in the window [ms]."""
-    step_ms_max: float = 0.0
-    physics_hz: float = 0.0
-    """Achieved steps per wall second [Hz]."""
-    target_hz: float = 100.0
-    missed_deadlines: int = 0
-    missed_fraction: float = 0.0
-    """``missed_deadlines / steps`` since start."""
-    missed_recent: float = 0.0
-    """Fraction of the steps in the last window that missed their deadline."""
-    skipped_steps: int = 0
-    stalls: int = 0
-    steps: int = 0
-    stream_fps: float = 0.0
-    """Frames published per wall second [Hz] (0 at rest: nothing is sent)."""
-    frame_ms: float = 0.0
-    """Median time to compute and snapshot one frame's outputs [ms]."""
-    real_time_factor: float = 0.0
-    """Simulated seconds per wall second."""
-    watchdog_events: int = 0
-    sim_time: float = 0.0
-    at_rest: bool = False
-    paused: bool = False
-    subscribers: int = 0
-
-    def summary(self) -> str:
-        """One log line."""
-        return (
-            f"particles={self.particles} springs={self.springs} vertices={self.vertices} "
-            f"step={self.step_ms:.2f}ms (max {self.step_ms_max:.2f}) "
-            f"physics={self.physics_hz:.1f}/{self.target_hz:.0f}Hz "
-            f"missed={self.missed_deadlines} ({100 * self.missed_fraction:.2f}%) "
-            f"skipped={self.skipped_steps} stream={self.stream_fps:.1f}fps "
-            f"rtf={self.real_time_factor:.2f} watchdog={self.watchdog_events}"
-            f"{' at-rest' if self.at_rest else ''}{' paused' if self.paused else ''}"
-        )
-
-
-@dataclasses.dataclass(frozen=True)
-class Frame:
-    """One immutable snapshot for viewers; outputs nobody asked for are ``None``.
-
-    Attributes:
-        index: publish counter (strictly increasing).
-        sim_time: simulated time [s].
-        wall_time: ``time.perf_counter()`` when published [s].
-        topology: the current :class:`Topology` (compare ``topology.version`` to resend it).
-        positions: ``(P, 3) float32`` particle positions [m] (dead particles included).
-        particle_stress: ``(P,) float32``.
-        spring_stress: ``(S,) float32``.
-        mesh_vertices / mesh_normals: ``(V, 3) float32`` (properties: embedded on first access,
-            see :class:`LazyMesh`).
-        energy: ``dict(kinetic, spring, gravity, total)`` [J].
-        stats: the loop's latest :class:`LoopStats`.
-    """
-
-    index: int
-    sim_time: float
-    wall_time: float
-    topology: Topology
-    stats: LoopStats
-    positions: np.ndarray | None = None
-    particle_stress: np.ndarray | None = None
-    spring_stress: np.ndarray | None = None
-    energy: dict | None = None
-    mesh: LazyMesh | None = None
-    """Where ``mesh_vertices`` / ``mesh_normals`` come from (computed on first access)."""
-
-    @property
-    def mesh_vertices(self) -> np.ndarray | None:
-        return None if self.mesh is None else self.mesh.get()[0]
-
-    @property
-    def mesh_normals(self) -> np.ndarray | None:
-        return None if self.mesh is None else self.mesh.get()[1]
-
-
-class LazyMesh:
-    """A frame's deformed mesh, embedded on first access by whichever viewer thread asks.
-
-    Embedding 30k vertices takes ~1.5 ms; done here, from a private snapshot of the particle
-    positions and the model's (static) embeddings, it costs the simulation thread only that
-    snapshot. The kernels are serial and GIL-free, so a viewer thread may run them.
-    """
-
-    def __init__(self, vertices=None, normals=None, *, positions=None, parts=(), count=0):
-        self._lock = threading.Lock()
-        self._positions = positions
-        self._parts = parts
-        self._count = count
-        self._result = None
-        if vertices is not None:
-            self._result = (_frozen(vertices, np.float32), _frozen(normals, np.float32))
-
-    @classmethod
-    def of(cls, simulator) -> LazyMesh:
-        """Snapshot ``simulator``'s mesh: lazily when its parts expose their embeddings, else
-        eagerly through ``simulator.mesh_vertices()``."""
-        parts = _embedded_parts(simulator)
-        if parts is None:
-            return cls(*simulator.mesh_vertices())
-        positions = np.array(simulator.positions, dtype=np.float64, order="C")
-        return cls(positions=positions, parts=parts, count=len(simulator.rest_vertices))
-
-    def get(self) -> tuple[np.ndarray, np.ndarray]:
-        """``(vertices (V, 3) float32, normals (V, 3) float32)``, read-only."""
-        with self._lock:
-            if self._result is None:
-                from softbody_server.geometry.embedding import embed
-
-                vertices = np.zeros((self._count, 3), np.float32)
-                normals = np.zeros((self._count, 3), np.float32)
-                for embedding, p0, p1, v0, v1 in self._parts:
-                    embed(embedding, self._positions[p0:p1], vertices[v0:v1], normals[v0:v1])
-                vertices.flags.writeable = False
-                normals.flags.writeable = False
-                self._result = (vertices, normals)
-                self._positions = None
-            return self._result
-
-
-def _embedded_parts(simulator) -> list | None:
-    """``[(embedding, particle_start, particle_end, vertex_start, vertex_end)]`` of the parts
-    with a mesh, when the simulator's model describes them (else ``None``: use its API)."""
-    model = getattr(simulator, "model", None)
-    parts = getattr(model, "parts", None)
-    rest = getattr(simulator, "rest_vertices", None)
-    if parts is None or rest is None:
-        return None
-    out = []
-    try:
-        for part in parts:
-            if part.embedding is None:
-                continue
-            p0, v0 = int(part.particle_start), int(part.vertex_start)
-            out.append(
-                (part.embedding, p0, p0 + int(part.particle_count), v0, v0 + int(part.vertex_count))
-            )
-    except AttributeError:
-        return None
-    if sum(v1 - v0 for *_, v0, v1 in out) != len(rest):
-        return None
-    return out
-
-
-class Subscription:
-    """A viewer's mailbox: the newest frame, and which outputs this viewer needs.
-
-    ``callback(frame)`` (optional) runs **on the simulation thread** right after publishing: it
-    must only hand the frame over (e.g. ``event_loop.call_soon_threadsafe``), never block.
-    Otherwise poll :meth:`wait` from the viewer's own thread.
-    """
-
-    def __init__(
-        self,
-        loop: SimulationLoop,
-        outputs: Iterable[str],
-        callback: Callable[[Frame], None] | None = None,
-    ):
-        self._loop = loop
-        self._cond = threading.Condition()
-        self._frame: Frame | None = None
-        self._taken = -1
-        self._callback = callback
-        self.closed = False
-        self.outputs = outputs  # validated by the setter
-
-    @property
-    def outputs(self) -> frozenset[str]:
-        return self._outputs
-
-    @outputs.setter
-    def outputs(self, names: Iterable[str]) -> None:
-        names = frozenset(names)
-        unknown = names - OUTPUTS
-        if unknown:
-            raise UserError(
-                f"unknown frame output(s) {sorted(unknown)} (known: {', '.join(sorted(OUTPUTS))})"
-            )
-        self._outputs = names
-        self._loop._dirty = True
-        self._loop._wake()  # a viewer that now needs more gets a fresh frame soon
-
-    def _deliver(self, frame: Frame) -> None:
-        with self._cond:
-            self._frame = frame
-            self._cond.notify_all()
-        if self._callback is not None:
-            try:
-                self._callback(frame)
-            except Exception:  # a viewer's bug must not stop the physics
-                log.exception("frame callback failed")
-
-    def latest(self) -> Frame | None:
-        """The newest frame (possibly one already returned)."""
-        return self._frame
-
-    def wait(self, timeout: float | None = None) -> Frame | None:
-        """Block until a frame newer than the last one returned arrives; ``None`` on timeout."""
-        with self._cond:
-
-            def ready() -> bool:
-                return self.closed or (self._frame is not None and self._frame.index > self._taken)
-
-            ok = self._cond.wait_for(ready, timeout)
-            if not ok or self.closed or self._frame is None:
-                return None
-            self._taken = self._frame.index
-            return self._frame
-
-    def close(self) -> None:
-        """Stop receiving frames (idempotent)."""
-        self.closed = True
-        self._loop._unsubscribe(self)
-        with self._cond:
-            self._cond.notify_all()
-
-
-def _max_speed(sim) -> float:
-    """The fastest particle's speed [m/s], in plain numpy when the velocities are exposed: a
-    reduction over a few thousand particles is microseconds serially, while a parallel kernel
-    launch can wait milliseconds for busy worker threads."""
-    v = getattr(sim, "velocities", None)
-    if v is None:
-        return float(sim.max_speed())
-    v = np.asarray(v)
+def _max_speed(sim: Simulated) -> float:
+    """The fastest particle's speed [m/s], in plain numpy: a reduction over a few thousand
+    particles is microseconds serially, while a parallel kernel launch can wait milliseconds for
+    busy worker threads."""
+    v = np.asarray(sim.velocities)
     if v.size == 0:
         return 0.0
     axis = 1 if v.shape[-1] == 3 else 0  # (P, 3) or the kernels' (3, P)
     return float(np.sqrt(np.einsum("ij,ij->" + "ij"[1 - axis], v, v).max()))
-
-
-def topology_of(simulator, version: int) -> Topology:
-    """Snapshot the simulator's topology (springs, cells, visible faces, rest mesh)."""
-    model = simulator.model
-    alive = np.asarray(simulator.alive, dtype=bool)
-    springs = np.asarray(model.springs, dtype=np.int32).reshape(-1, 2)
-    cells = np.asarray(model.cells, dtype=np.int32).reshape(-1, 8)
-    if hasattr(model, "cell_alive"):
-        cells = cells[np.asarray(model.cell_alive, dtype=bool)]
-    faces = np.asarray(simulator.visible_faces(), dtype=np.int32).reshape(-1, 3)
-    rest = getattr(simulator, "rest_vertices", None)
-    if rest is None:
-        body = getattr(simulator, "body", None)
-        rest = body.mesh.vertices if body is not None else simulator.mesh_vertices()[0]
-    cell_size = float(getattr(model, "cell_size", 0.0) or 0.0)
-    return Topology(
-        version=version,
-        springs=_frozen(springs),
-        cells=_frozen(cells),
-        faces=_frozen(faces),
-        alive=_frozen(alive),
-        rest_vertices=_frozen(rest, np.float32),
-        cell_size=cell_size,
-        particle_count=int(alive.sum()),
-        spring_count=len(springs),
-        vertex_count=len(rest),
-    )
 
 
 class SimulationLoop:
@@ -417,11 +125,14 @@ class SimulationLoop:
         self._subs_lock = threading.Lock()
         self._frame_index = 0
         self._version_base = 0
-        self._topology: Topology | None = None
+        # Taken here, on the constructing thread, before the loop owns the simulator: a viewer
+        # built before start() reads these instead of the simulator.
+        self._topology: Topology | None = topology_of(simulator, self._version())
+        self._params = MappingProxyType(params_of(simulator))
         self._dirty = True  # publish a frame at the next opportunity even if at rest
         self._rest_since: float | None = None
         self.at_rest = False
-        self.stats = LoopStats(target_hz=self.rate)
+        self.stats = LoopStats(target_hz=self.rate, paused=bool(simulator.paused))
         # totals
         self._steps = 0
         self._missed = 0
@@ -453,62 +164,18 @@ class SimulationLoop:
         self._wake()
         return future
 
-    def set_params(self, **changes) -> Future:
-        """``simulator.set_params(**changes)`` on the simulation thread."""
-        return self.submit(lambda sim: sim.set_params(**changes))
+    def send(self, command: commands.Command) -> Future:
+        """Queue a :mod:`~softbody_server.runtime.commands` command; the future holds its result
+        (:func:`~softbody_server.runtime.commands.apply`)."""
+        if isinstance(command, commands.Reload):
+            return self.submit(lambda _old: self._swap(command.build()))
+        return self.submit(lambda sim: commands.apply(command, sim))
 
-    def set_local_force(self, indices, force) -> Future:
-        """Force [N per particle] on ``indices``, replacing the previous local force."""
-        indices = np.asarray(indices, dtype=np.int64).copy()
-        force = np.asarray(force, dtype=np.float64).copy()
-        return self.submit(lambda sim: sim.set_local_force(indices, force))
-
-    def clear_local_force(self) -> Future:
-        return self.submit(lambda sim: sim.clear_local_force())
-
-    def set_global_force(self, force) -> Future:
-        force = np.asarray(force, dtype=np.float64).copy()
-        return self.submit(lambda sim: sim.set_global_force(force))
-
-    def cut(self, indices) -> Future:
-        """Remove the particles ``indices`` (and their springs/cells); result: how many went."""
-        indices = np.asarray(indices, dtype=np.int64).copy()
-        return self.submit(lambda sim: sim.cut(indices))
-
-    def set_paused(self, paused: bool) -> Future:
-        def fn(sim):
-            sim.paused = bool(paused)
-
-        return self.submit(fn)
-
-    def step_once(self) -> Future:
-        """Advance exactly one step, also (and mainly) while paused; stays paused."""
-
-        def fn(sim):
-            was_paused = sim.paused
-            sim.paused = False
-            try:
-                return sim.step()
-            finally:
-                sim.paused = was_paused or sim.paused  # the watchdog may have paused it
-
-        return self.submit(fn)
-
-    def reset(self) -> Future:
-        return self.submit(lambda sim: sim.reset())
-
-    def replace_simulator(self, build: Callable[[], Any]) -> Future:
-        """Build a new simulator **on the simulation thread** (the build may use parallel kernels)
-        and swap it in; if ``build`` raises, the current body stays. Result: the new simulator."""
-
-        def fn(_old):
-            new = build()
-            self.simulator = new
-            self._version_base += 1_000_000
-            self._topology = None
-            return new
-
-        return self.submit(fn)
+    def _swap(self, new: Simulated) -> Simulated:
+        self.simulator = new
+        self._version_base += 1_000_000
+        self._topology = None
+        return new
 
     def subscribe(
         self, outputs: Iterable[str] = (), callback: Callable[[Frame], None] | None = None
@@ -520,6 +187,11 @@ class SimulationLoop:
         self._dirty = True
         self._wake()
         return sub
+
+    @property
+    def params(self) -> MappingProxyType:
+        """The live parameters as of the last command (read-only; any thread)."""
+        return self._params
 
     def history(self) -> list[tuple[float, float, float]]:
         """Recent ``(sim_time [s], step_ms, energy_total [J] or nan)`` samples, oldest first."""
@@ -634,18 +306,23 @@ class SimulationLoop:
             ran = True
             if not future.set_running_or_notify_cancel():
                 continue
+            error: BaseException | None = None
             try:
                 result = fn(self.simulator)
             except UserError as exc:
                 log.info("command rejected: %s", exc)
-                future.set_exception(exc)
+                error = exc
             except Exception as exc:  # a bug in a command must not kill the loop
                 self._errors += 1
                 log.exception("command failed")
-                future.set_exception(exc)
+                error = exc
+            self._dirty = True
+            # The snapshot first: a future's callbacks see the parameters the command left.
+            self._params = MappingProxyType(params_of(self.simulator))
+            if error is not None:
+                future.set_exception(error)
             else:
                 future.set_result(result)
-            self._dirty = True
 
     def _step(self, sim) -> None:
         t0 = time.perf_counter()
@@ -715,6 +392,7 @@ class SimulationLoop:
             wall_time=time.perf_counter(),
             topology=self._topology,
             stats=self.stats,
+            params=self._params,
             **fields,
         )
         self._published += 1
@@ -758,7 +436,8 @@ class SimulationLoop:
             stream_fps=self._win_published / span,
             frame_ms=float(np.median(self._win_frame_ms)) if self._win_frame_ms else 0.0,
             real_time_factor=self._win_sim_time / span,
-            watchdog_events=len(getattr(sim, "events", ())),
+            watchdog_events=len(sim.events),
+            events=tuple(str(e) for e in sim.events),  # a few, twice a second
             sim_time=float(sim.time),
             at_rest=self.at_rest,
             paused=bool(sim.paused),

@@ -14,8 +14,8 @@ server on its own port. Each connection speaks :mod:`softbody_server.protocol`:
    the connection stays open. A malformed or oversized message closes only that connection.
 
 The endpoint never touches the simulator directly: frames come from a loop subscription whose
-callback (on the simulation thread) only hands the frame to the event loop, and the rest
-positions of a new topology are read by a command on the simulation thread.
+callback (on the simulation thread) only hands the frame to the event loop; a topology's rest
+positions travel in the loop's topology snapshot, the live parameters in the loop's snapshot.
 
 A token is mandatory when ``host`` is not a loopback address.
 """
@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import asyncio
 import hmac
-import ipaddress
 import logging
 import threading
 import time
@@ -35,20 +34,13 @@ import numpy as np
 
 from softbody_server import protocol as p
 from softbody_server.errors import UserError
+from softbody_server.runtime import commands
+from softbody_server.runtime.wire import frame_message, topology_message  # noqa: F401 - re-export
+from softbody_server.server.addresses import is_loopback
 
 log = logging.getLogger("softbody.native")
 
 MAX_CLIENTS = 16
-
-
-def is_loopback(host: str) -> bool:
-    """True for ``localhost`` and loopback IP literals (127.0.0.0/8, ::1)."""
-    if host in ("localhost", "localhost.localdomain"):
-        return True
-    try:
-        return ipaddress.ip_address(host.strip("[]")).is_loopback
-    except ValueError:
-        return False
 
 
 def check_bind(host: str, token: str | None) -> None:
@@ -57,46 +49,6 @@ def check_bind(host: str, token: str | None) -> None:
         raise UserError(
             f"--token is required when the native endpoint binds to {host!r} (not loopback)"
         )
-
-
-def _rest_positions(simulator) -> np.ndarray:
-    """Undeformed particle positions of the current body, ``(P,3) float32`` [m] (sim thread)."""
-    rest = getattr(simulator, "rest_positions", None)
-    if rest is None:
-        rest = simulator.model.rest_positions
-    return np.array(rest, dtype=np.float32).reshape(-1, 3)
-
-
-def topology_message(topology, rest_positions: np.ndarray) -> p.Topology:
-    """The protocol's :class:`~protocol.Topology` for a loop :class:`~loop.Topology`."""
-    return p.Topology(
-        version=int(topology.version),
-        rest_positions=rest_positions,
-        alive=np.asarray(topology.alive, np.uint8),
-        cells=topology.cells,
-        springs=topology.springs,
-        mesh_rest=topology.rest_vertices,
-        faces=topology.faces,
-        cell_size=float(topology.cell_size),
-    )
-
-
-def frame_message(frame, outputs) -> p.Frame:
-    """The protocol's :class:`~protocol.Frame` for a loop :class:`~loop.Frame`, carrying only
-    ``outputs`` (protocol names)."""
-    mesh = "mesh" in outputs
-    return p.Frame(
-        seq=int(frame.index),
-        time=float(frame.sim_time),
-        topology_version=int(frame.topology.version),
-        paused=bool(frame.stats.paused),
-        step_ms=float(frame.stats.step_ms),
-        positions=frame.positions if "positions" in outputs else None,
-        particle_stress=frame.particle_stress if "particle_stress" in outputs else None,
-        spring_stress=frame.spring_stress if "spring_stress" in outputs else None,
-        mesh_vertices=frame.mesh_vertices if mesh else None,
-        mesh_normals=frame.mesh_normals if mesh else None,
-    )
 
 
 @dataclass
@@ -124,12 +76,12 @@ class NativeEndpoint:
     """Serve native clients for ``loop`` on ``ws://host:port``.
 
     Args:
-        loop: the :class:`~softbody_server.server.loop.SimulationLoop` (started or not).
+        loop: the :class:`~softbody_server.runtime.loop.SimulationLoop` (started or not).
         host: bind address; anything but loopback needs ``token``.
         port: TCP port (0: any free one, see :attr:`port` after :meth:`start`).
         token: shared secret every ``Hello`` must carry (``None``: none needed, loopback only).
         builder: ``builder(source, resolution=...) -> Simulator`` for ``Reload`` (runs on the
-            simulation thread); default: ``softbody_server.server.app.default_builder``.
+            simulation thread); default: ``softbody_server.runtime.builder.default_builder``.
         source: what the current body was built from (``Reload`` with ``source=None``).
         textures: texture name -> volume side, announced in ``Welcome``.
         max_clients: connections beyond this are closed with a reason.
@@ -166,8 +118,6 @@ class NativeEndpoint:
         self._thread: threading.Thread | None = None
         self._ready = threading.Event()
         self._start_error: BaseException | None = None
-        self._rest_cache: dict[int, np.ndarray] = {}
-        self._params: dict = {}
         self._frame_cache: tuple | None = None  # (frame index, outputs, bytes)
 
     # --------------------------------------------------------------------------- lifecycle
@@ -295,24 +245,6 @@ class NativeEndpoint:
         return hello
 
     # ------------------------------------------------------------------------ shared helpers
-    async def rest_positions(self, version: int) -> np.ndarray:
-        """Rest positions of topology ``version``, read once on the simulation thread."""
-        if version not in self._rest_cache:
-            future = self.loop.submit(_rest_positions)
-            rest = await asyncio.wrap_future(future)
-            self._rest_cache = {version: rest}
-        return self._rest_cache[version]
-
-    async def params(self, wait: float = 2.0) -> dict:
-        """The live parameters, read on the simulation thread; if the loop is busy (a reload)
-        for longer than ``wait`` seconds, the last ones read (a Welcome must not wait)."""
-        future = asyncio.wrap_future(self.loop.submit(_params))
-        try:
-            self._params = await asyncio.wait_for(future, wait)
-        except TimeoutError:
-            pass
-        return dict(self._params)
-
     def encoded_frame(self, frame, outputs: tuple) -> bytes:
         """Encode ``frame`` for ``outputs``; shared between sessions that want the same."""
         cache = self._frame_cache
@@ -331,7 +263,7 @@ class NativeEndpoint:
     def build(self, source: str | None, resolution: int | None):
         builder = self.builder
         if builder is None:
-            from softbody_server.server.app import default_builder as builder
+            from softbody_server.runtime.builder import default_builder as builder
         options = {} if resolution is None else {"resolution": int(resolution)}
         return builder(source or self.source, **options)
 
@@ -370,7 +302,7 @@ class _Session:
 
     async def run(self) -> None:
         loop = self.endpoint.loop
-        params = await self.endpoint.params()
+        params = dict(loop.params)  # the loop's snapshot: a Welcome never waits for a reload
         await self.send(
             p.Welcome(
                 protocol=p.PROTOCOL_VERSION,
@@ -410,10 +342,7 @@ class _Session:
                 continue
             version = int(frame.topology.version)
             if version != self.sent_version:
-                rest = await self.endpoint.rest_positions(version)
-                if len(rest) != len(frame.topology.alive):
-                    rest = np.asarray(frame.positions, np.float32)  # reload raced the read
-                await self.send(topology_message(frame.topology, rest))
+                await self.send(topology_message(frame.topology))
                 self.sent_version = version
                 self.particle_count = len(frame.topology.alive)
             data = self.endpoint.encoded_frame(frame, self.outputs)
@@ -449,26 +378,17 @@ class _Session:
             self.sent_index = -1  # resend the current state with the new outputs
             if self.frame is not None:
                 self.new_frame.set()
-        elif isinstance(msg, p.LocalForce):
-            if not self._indices_ok(msg.indices):
+        elif isinstance(msg, (p.LocalForce, p.Cut)) and not self._indices_ok(msg.indices):
+            return
+        elif isinstance(msg, p.Cut) and len(msg.indices) == 0:
+            return
+        elif isinstance(msg, (p.LocalForce, p.ClearLocalForce, p.GlobalForce, p.Cut, p.SetParams)):
+            try:
+                command = commands.from_message(msg)
+            except UserError as exc:
+                await self.notice("error", str(exc))
                 return
-            norm = float(np.linalg.norm(msg.direction))
-            if len(msg.indices) == 0:
-                self._report(loop.clear_local_force(), "clear local force")
-            elif norm == 0.0:
-                await self.notice("error", "local force: direction is the zero vector")
-            else:
-                force = np.asarray(msg.direction) / norm * msg.strength
-                self._report(loop.set_local_force(np.array(msg.indices), force), "local force")
-        elif isinstance(msg, p.ClearLocalForce):
-            self._report(loop.clear_local_force(), "clear local force")
-        elif isinstance(msg, p.GlobalForce):
-            self._report(loop.set_global_force(np.asarray(msg.force)), "global force")
-        elif isinstance(msg, p.Cut):
-            if self._indices_ok(msg.indices) and len(msg.indices):
-                self._report(loop.cut(np.array(msg.indices)), "cut")
-        elif isinstance(msg, p.SetParams):
-            self._report(loop.set_params(**msg.changes), "parameters")
+            self._report(loop.send(command), msg.type)
         elif isinstance(msg, p.Reload):
             if msg.resolution is not None and not 1 <= msg.resolution <= 512:
                 await self.notice("error", f"reload: resolution {msg.resolution} not in 1..512")
@@ -484,7 +404,7 @@ class _Session:
             def build(source=msg.source, resolution=msg.resolution):
                 return endpoint.build(source, resolution)
 
-            future = loop.replace_simulator(build)
+            future = loop.send(commands.Reload(build))
             if msg.source:
                 future.add_done_callback(
                     lambda f, s=msg.source: f.exception() is None and setattr(endpoint, "source", s)
@@ -545,30 +465,3 @@ def _version() -> str:
     from softbody_server import __version__
 
     return __version__
-
-
-def _params(simulator) -> dict:
-    """The live parameters as JSON-able values (simulation thread)."""
-    params = getattr(simulator, "params", None)
-    out = {}
-    for name in (
-        "stiffness",
-        "damping",
-        "particle_mass",
-        "gravity",
-        "force_strength",
-        "integrator",
-        "dt",
-        "substeps",
-        "drag",
-        "velocity_clamp",
-        "neighbours",
-    ):
-        value = getattr(params, name, None)
-        if isinstance(value, np.ndarray):
-            value = [float(v) for v in value]
-        elif isinstance(value, (np.integer, np.floating)):
-            value = value.item()
-        if isinstance(value, (int, float, str, list, tuple)) and not isinstance(value, bool):
-            out[name] = list(value) if isinstance(value, tuple) else value
-    return out

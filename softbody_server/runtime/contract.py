@@ -1,0 +1,111 @@
+"""What the runtime needs from a simulator, written down once (:class:`Simulated`).
+
+The loop, the frames and the commands call only what this protocol names, with no ``getattr``
+fallbacks: :class:`~softbody_server.physics.Simulator` implements it, and so does the loop tests'
+stand-in. Everything here is called on the simulation thread only.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any, Protocol
+
+import numpy as np
+
+LIVE_PARAMS = (
+    "stiffness",
+    "damping",
+    "particle_mass",
+    "gravity",
+    "force_strength",
+    "integrator",
+    "dt",
+    "substeps",
+    "drag",
+    "velocity_clamp",
+    "neighbours",
+)
+"""The live parameters a viewer sees (``Welcome.params``, the viewer's panel)."""
+
+
+class Part(Protocol):
+    """One body of the model: its particle and mesh-vertex ranges and its mesh attachment."""
+
+    embedding: Any  # geometry.embedding.Embedding, or None for a body without a mesh
+    particle_start: int
+    particle_count: int
+    vertex_start: int
+    vertex_count: int
+
+
+class Model(Protocol):
+    springs: np.ndarray  # (S, 2) int
+    cells: np.ndarray  # (C, 8) int, corner c = dx + 2 dy + 4 dz
+    cell_alive: np.ndarray  # (C,) bool
+    cell_size: float  # [m]
+    rest_positions: np.ndarray  # (P, 3) [m]
+    parts: Sequence[Part]
+
+
+class Params(Protocol):
+    dt: float  # [s] one frame interval (one loop step)
+
+
+class Simulated(Protocol):
+    """The slice of :class:`~softbody_server.physics.Simulator` the runtime drives."""
+
+    model: Model
+    params: Params
+    paused: bool
+    time: float  # [s]
+    topology_version: int
+    events: Sequence[Any]  # watchdog events (``str()`` is the message)
+
+    @property
+    def positions(self) -> np.ndarray: ...  # (P, 3) [m]
+
+    @property
+    def velocities(self) -> np.ndarray: ...  # (P, 3) [m/s]
+
+    @property
+    def alive(self) -> np.ndarray: ...  # (P,) bool
+
+    @property
+    def rest_vertices(self) -> np.ndarray: ...  # (V, 3) [m]
+
+    def step(self) -> Any: ...
+
+    def reset(self) -> None: ...
+
+    def set_params(self, **changes: Any) -> None: ...
+
+    def set_local_force(self, indices: np.ndarray, force: np.ndarray) -> None: ...
+
+    def clear_local_force(self) -> None: ...
+
+    def set_global_force(self, force: np.ndarray) -> None: ...
+
+    def cut(self, indices: np.ndarray) -> int: ...
+
+    def visible_faces(self) -> np.ndarray: ...  # (F', 3) int
+
+    def particle_stress(self) -> np.ndarray: ...  # (P,)
+
+    def spring_stress(self) -> np.ndarray: ...  # (S,)
+
+    def energy(self) -> dict[str, float]: ...  # [J]
+
+
+def params_of(simulator: Simulated) -> dict:
+    """The live parameters (:data:`LIVE_PARAMS`) as JSON-able values."""
+    params = simulator.params
+    out = {}
+    for name in LIVE_PARAMS:
+        value = getattr(params, name, None)  # a simulator may lack some of them (the stand-in)
+        if isinstance(value, np.ndarray):
+            value = [float(v) for v in value]
+        elif isinstance(value, (np.integer, np.floating)):
+            value = value.item()
+        if isinstance(value, (int, float, str, list, tuple)) and not isinstance(value, bool):
+            out[name] = list(value) if isinstance(value, tuple) else value
+    return out

@@ -1,0 +1,243 @@
+"""What the simulation thread publishes: immutable :class:`Frame` snapshots and their parts.
+
+A :class:`Frame` holds the outputs its subscribers asked for (:data:`OUTPUTS`), the current
+:class:`Topology` (resent by viewers when its ``version`` changes), the loop's :class:`LoopStats`
+(rates, watchdog events) and the live parameters. Viewers read the simulation only through
+frames and command results.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from softbody_server.runtime.contract import Simulated
+
+OUTPUTS = frozenset({"positions", "particle_stress", "spring_stress", "mesh", "energy"})
+"""Outputs a subscription may ask for.
+
+- ``positions``: particle positions ``(P, 3) float32`` [m] and ``alive (P,) bool``.
+- ``particle_stress``: ``(P,) float32``, 0 at rest, ~1 "very red".
+- ``spring_stress``: ``(S,) float32``, same scale.
+- ``mesh``: deformed mesh ``vertices (V, 3) float32`` [m] and ``normals (V, 3) float32``.
+- ``energy``: ``dict(kinetic, spring, gravity, total)`` [J].
+"""
+
+
+def _frozen(array: np.ndarray | None, dtype: Any = None) -> np.ndarray | None:
+    """A private, read-only copy of ``array`` (so published frames are immutable)."""
+    if array is None:
+        return None
+    out = np.array(array, dtype=dtype, copy=True)
+    out.flags.writeable = False
+    return out
+
+
+@dataclasses.dataclass(frozen=True)
+class Topology:
+    """What changes only on a cut, a neighbourhood change or a reload (``version``).
+
+    Attributes:
+        version: the simulator's ``topology_version`` when this was taken (reloads add an offset
+            so the number never repeats within one loop).
+        springs: ``(S, 2) int32`` particle index pairs.
+        cells: ``(C, 8) int32`` corner particle indices (corner ``c = dx + 2*dy + 4*dz``).
+        faces: ``(F', 3) int32`` visible mesh faces.
+        alive: ``(P,) bool`` particles not removed by a cut.
+        rest_vertices: ``(V, 3) float32`` undeformed mesh vertices [m] (texture coordinates).
+        rest_positions: ``(P, 3) float32`` undeformed particle positions [m] (what a viewer
+            needs once per topology: the native protocol's ``Topology.rest_positions``).
+        cell_size: lattice spacing [m].
+        particle_count, spring_count, vertex_count: sizes (alive particles, springs, vertices).
+    """
+
+    version: int
+    springs: np.ndarray
+    cells: np.ndarray
+    faces: np.ndarray
+    alive: np.ndarray
+    rest_vertices: np.ndarray
+    rest_positions: np.ndarray
+    cell_size: float
+    particle_count: int
+    spring_count: int
+    vertex_count: int
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopStats:
+    """A snapshot of the loop's counters, refreshed about twice a second.
+
+    Rates are measured over the last refresh window; counts are totals since the loop started.
+    """
+
+    particles: int = 0
+    springs: int = 0
+    vertices: int = 0
+    step_ms: float = 0.0
+    """Median wall time of one ``Simulator.step`` in the window [ms]."""
+    step_ms_max: float = 0.0
+    physics_hz: float = 0.0
+    """Achieved steps per wall second [Hz]."""
+    target_hz: float = 100.0
+    missed_deadlines: int = 0
+    missed_fraction: float = 0.0
+    """``missed_deadlines / steps`` since start."""
+    missed_recent: float = 0.0
+    """Fraction of the steps in the last window that missed their deadline."""
+    skipped_steps: int = 0
+    stalls: int = 0
+    steps: int = 0
+    stream_fps: float = 0.0
+    """Frames published per wall second [Hz] (0 at rest: nothing is sent)."""
+    frame_ms: float = 0.0
+    """Median time to compute and snapshot one frame's outputs [ms]."""
+    real_time_factor: float = 0.0
+    """Simulated seconds per wall second."""
+    watchdog_events: int = 0
+    events: tuple[str, ...] = ()
+    """The simulator's watchdog events since its last reset or reload (messages, oldest first;
+    how a viewer learns of them)."""
+    sim_time: float = 0.0
+    at_rest: bool = False
+    paused: bool = False
+    subscribers: int = 0
+
+    def summary(self) -> str:
+        """One log line."""
+        return (
+            f"particles={self.particles} springs={self.springs} vertices={self.vertices} "
+            f"step={self.step_ms:.2f}ms (max {self.step_ms_max:.2f}) "
+            f"physics={self.physics_hz:.1f}/{self.target_hz:.0f}Hz "
+            f"missed={self.missed_deadlines} ({100 * self.missed_fraction:.2f}%) "
+            f"skipped={self.skipped_steps} stream={self.stream_fps:.1f}fps "
+            f"rtf={self.real_time_factor:.2f} watchdog={self.watchdog_events}"
+            f"{' at-rest' if self.at_rest else ''}{' paused' if self.paused else ''}"
+        )
+
+
+@dataclasses.dataclass(frozen=True)
+class Frame:
+    """One immutable snapshot for viewers; outputs nobody asked for are ``None``.
+
+    Attributes:
+        index: publish counter (strictly increasing).
+        sim_time: simulated time [s].
+        wall_time: ``time.perf_counter()`` when published [s].
+        topology: the current :class:`Topology` (compare ``topology.version`` to resend it).
+        positions: ``(P, 3) float32`` particle positions [m] (dead particles included).
+        particle_stress: ``(P,) float32``.
+        spring_stress: ``(S,) float32``.
+        mesh_vertices / mesh_normals: ``(V, 3) float32`` (properties: embedded on first access,
+            see :class:`LazyMesh`).
+        energy: ``dict(kinetic, spring, gravity, total)`` [J].
+        stats: the loop's latest :class:`LoopStats`.
+        params: the live parameters (:func:`~softbody_server.runtime.contract.params_of`) as of
+            this frame, read-only.
+    """
+
+    index: int
+    sim_time: float
+    wall_time: float
+    topology: Topology
+    stats: LoopStats
+    params: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    positions: np.ndarray | None = None
+    particle_stress: np.ndarray | None = None
+    spring_stress: np.ndarray | None = None
+    energy: dict | None = None
+    mesh: LazyMesh | None = None
+    """Where ``mesh_vertices`` / ``mesh_normals`` come from (computed on first access)."""
+
+    @property
+    def mesh_vertices(self) -> np.ndarray | None:
+        return None if self.mesh is None else self.mesh.get()[0]
+
+    @property
+    def mesh_normals(self) -> np.ndarray | None:
+        return None if self.mesh is None else self.mesh.get()[1]
+
+
+class LazyMesh:
+    """A frame's deformed mesh, embedded on first access by whichever viewer thread asks.
+
+    Embedding 30k vertices takes ~1.5 ms; done here, from a private snapshot of the particle
+    positions and the model's (static) embeddings, it costs the simulation thread only that
+    snapshot. The kernels are serial and GIL-free, so a viewer thread may run them.
+    """
+
+    def __init__(self, vertices=None, normals=None, *, positions=None, parts=(), count=0):
+        self._lock = threading.Lock()
+        self._positions = positions
+        self._parts = parts
+        self._count = count
+        self._result = None
+        if vertices is not None:
+            self._result = (_frozen(vertices, np.float32), _frozen(normals, np.float32))
+
+    @classmethod
+    def of(cls, simulator: Simulated) -> LazyMesh:
+        """Snapshot ``simulator``'s mesh: its particle positions and its parts' embeddings."""
+        parts = embedded_parts(simulator)
+        positions = np.array(simulator.positions, dtype=np.float64, order="C")
+        return cls(positions=positions, parts=parts, count=len(simulator.rest_vertices))
+
+    def get(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(vertices (V, 3) float32, normals (V, 3) float32)``, read-only."""
+        with self._lock:
+            if self._result is None:
+                from softbody_server.geometry.embedding import embed
+
+                vertices = np.zeros((self._count, 3), np.float32)
+                normals = np.zeros((self._count, 3), np.float32)
+                for embedding, p0, p1, v0, v1 in self._parts:
+                    embed(embedding, self._positions[p0:p1], vertices[v0:v1], normals[v0:v1])
+                vertices.flags.writeable = False
+                normals.flags.writeable = False
+                self._result = (vertices, normals)
+                self._positions = None
+            return self._result
+
+
+def embedded_parts(simulator: Simulated) -> list[tuple]:
+    """``[(embedding, particle_start, particle_end, vertex_start, vertex_end)]`` of the parts
+    with a mesh; together they cover every vertex of ``simulator.rest_vertices``."""
+    out = []
+    for part in simulator.model.parts:
+        if part.embedding is None:
+            continue
+        p0, v0 = int(part.particle_start), int(part.vertex_start)
+        out.append(
+            (part.embedding, p0, p0 + int(part.particle_count), v0, v0 + int(part.vertex_count))
+        )
+    return out
+
+
+def topology_of(simulator: Simulated, version: int) -> Topology:
+    """Snapshot the simulator's topology (springs, cells, visible faces, rest shapes)."""
+    model = simulator.model
+    alive = np.asarray(simulator.alive, dtype=bool)
+    springs = np.asarray(model.springs, dtype=np.int32).reshape(-1, 2)
+    cells = np.asarray(model.cells, dtype=np.int32).reshape(-1, 8)
+    cells = cells[np.asarray(model.cell_alive, dtype=bool)]
+    faces = np.asarray(simulator.visible_faces(), dtype=np.int32).reshape(-1, 3)
+    rest = simulator.rest_vertices
+    rest_positions = np.asarray(model.rest_positions, dtype=np.float32).reshape(-1, 3)
+    cell_size = float(model.cell_size or 0.0)
+    return Topology(
+        version=version,
+        springs=_frozen(springs),
+        cells=_frozen(cells),
+        faces=_frozen(faces),
+        alive=_frozen(alive),
+        rest_vertices=_frozen(rest, np.float32),
+        rest_positions=_frozen(rest_positions, np.float32),
+        cell_size=cell_size,
+        particle_count=int(alive.sum()),
+        spring_count=len(springs),
+        vertex_count=len(rest),
+    )

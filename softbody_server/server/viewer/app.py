@@ -1,0 +1,413 @@
+"""The browser viewer: a viser server showing the loop's frames, turning GUI input into commands.
+
+Threads: the :class:`~softbody_server.runtime.loop.SimulationLoop` steps the physics; this
+module's *streamer* thread waits for the newest frame and writes it into viser scene nodes inside
+``server.atomic()`` (so a frame is applied at once); viser's own event loop serialises and sends
+per client, coalescing updates of the same property, so a slow or vanished browser only receives
+fewer frames and never slows the physics or the other browsers. GUI callbacks (viser's thread
+pool) pass the panel's gate (:mod:`.panel`: every value checked, every failure reported to its
+viewer) and only send commands.
+
+The viewer reads the simulation only through frames, the loop's published snapshots (topology,
+parameters, stats with the watchdog events) and command results; it never touches the simulator.
+Render modes: :mod:`.nodes`; texture colours: :mod:`.palette`; clicks: :mod:`.picking`;
+uploads: :mod:`.uploads`.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from softbody_server.errors import UserError
+from softbody_server.runtime import commands
+from softbody_server.runtime.builder import default_builder
+from softbody_server.runtime.frames import Frame, Topology
+from softbody_server.runtime.loop import SimulationLoop
+from softbody_server.server.viewer import uploads
+from softbody_server.server.viewer.forces import ForcePanel
+from softbody_server.server.viewer.nodes import RENDER_MODES, BodyNodes, outputs_for
+from softbody_server.server.viewer.panel import Panel
+from softbody_server.server.viewer.picking import ClickTools
+from softbody_server.server.viewer.stream import SceneStreamer, StreamStats
+
+log = logging.getLogger("softbody.server")
+
+MAX_UPLOAD_FACES = 300_000
+
+
+class ViewerApp(ForcePanel, ClickTools, SceneStreamer):
+    """The viser GUI for one :class:`SimulationLoop`.
+
+    Args:
+        loop: a started (or about to be started) loop.
+        host, port: where viser listens (port 0: any free port; viser also moves on when the port
+            is taken, see :attr:`port`).
+        source: what the current body was built from (mesh path / bundled name / scene).
+        resolution: cells along the longest side the body was built with (GUI initial value).
+        builder: ``builder(source, resolution=..., neighbours=...) -> Simulator``; runs on the
+            simulation thread.
+        texture: bundled texture name for the mesh colours.
+        render_mode: initial render mode (:data:`RENDER_MODES`).
+    """
+
+    def __init__(
+        self,
+        loop: SimulationLoop,
+        *,
+        host: str = "127.0.0.1",
+        port: int = 8080,
+        source: str = "bunny",
+        resolution: int = 10,
+        builder: Callable[..., object] = default_builder,
+        texture: str = "marble",
+        render_mode: str = "mesh",
+        texture_repeat: float = 1.0,
+        verbose: bool = False,
+    ):
+        import viser
+
+        from softbody_server.assets import bundled_meshes, bundled_scenes, bundled_textures
+
+        if render_mode not in RENDER_MODES:
+            raise UserError(f"render mode {render_mode!r}: choose one of {', '.join(RENDER_MODES)}")
+        self.loop = loop
+        self.builder = builder
+        self.source = str(source)
+        self.meshes = bundled_meshes()
+        self.textures = bundled_textures()
+        self.render_mode = render_mode
+        self.show_mesh_with_lattice = True
+        self.texture_repeat = float(texture_repeat)
+        self.texture_name = texture
+        self._volume = self._load_texture(texture)
+        self._lock = threading.RLock()  # guards scene nodes + the fields below
+        self._palette: np.ndarray | None = None
+        self._palette_mesh: tuple | None = None  # (key, PaletteMesh)
+        self._colours: tuple | None = None  # (key, (V, 3) uint8)
+        self._needs_rebuild = True
+        self._frame: Frame | None = None
+        self._applied_time = -1.0
+        self._stop = threading.Event()
+        self._click_token = 0
+        self._upload: Path | None = None  # the current body's uploaded file (Reset re-reads it)
+        self._watchdog_seen = 0
+        self.stream = StreamStats()
+        self.events: list[str] = []  # notifications shown (tests read it)
+        self.last_pick: tuple | None = None  # (tool, indices, hit, ray direction)
+        self.drag_phases: list[str] = []
+
+        self.server = viser.ViserServer(host=host, port=port, label="softbody", verbose=verbose)
+        self.server.scene.set_up_direction("+y")
+        self._set_camera_and_floor(loop.topology)
+        self.nodes = BodyNodes(self.server.scene, self._on_node_drag, self._mesh_parts)
+        self.panel = Panel(self.server.gui, self._notify)
+        self.upload_guard = uploads.UploadGuard(
+            self.server, self._notify_id, limit=uploads.MAX_UPLOAD_BYTES
+        )
+        sources = list(self.meshes) + [f"{n}.toml" for n in bundled_scenes()]
+        if self.source not in sources:
+            sources.insert(0, self.source)
+        self._build_gui(sources, resolution)
+        self.subscription = loop.subscribe(set())
+        self.server.scene.on_click()(self._on_scene_click)
+        self.server.on_client_connect(lambda client: self._update_outputs())
+        self.server.on_client_disconnect(lambda client: self._update_outputs())
+        self._update_outputs()
+        self._thread = threading.Thread(target=self._stream, name="softbody-viser", daemon=True)
+        self._thread.start()
+
+    # -------------------------------------------------------------------------- lifecycle
+    @property
+    def host(self) -> str:
+        return self.server.get_host()
+
+    @property
+    def port(self) -> int:
+        return self.server.get_port()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self.subscription.close()
+        self._thread.join(2.0)
+        self.server.stop()
+        uploads.discard(self._upload)
+
+    def _set_camera_and_floor(self, topology: Topology) -> None:
+        rest = np.asarray(topology.rest_positions, np.float64)
+        if len(rest):
+            lo, hi = rest.min(axis=0), rest.max(axis=0)
+            centre, extent = (lo + hi) / 2, float(max((hi - lo).max(), 0.1))
+        else:
+            centre, extent = np.array([0.5, 0.5, 0.5]), 1.0
+        self.server.initial_camera.look_at = tuple(centre - [0.0, 0.1 * extent, 0.0])
+        self.server.initial_camera.position = tuple(centre + [0.0, 0.5 * extent, 1.9 * extent])
+        self.server.scene.add_grid(
+            "/floor",
+            width=4.0 * extent,
+            height=4.0 * extent,
+            plane="xz",
+            cell_size=0.25 * extent,
+            section_size=extent,
+            position=(float(centre[0]), 0.0, float(centre[2])),
+        )
+
+    # ---------------------------------------------------------------------------- helpers
+    def _load_texture(self, name_or_path) -> np.ndarray:
+        from softbody_server.textures import load_texture
+
+        return load_texture(name_or_path)
+
+    def _notify(self, client, title: str, body: str, *, error: bool = True) -> None:
+        self.events.append(f"{title}: {body}")
+        log.info("%s: %s", title, body)
+        targets = [client] if client is not None else list(self.server.get_clients().values())
+        for c in targets:
+            try:
+                c.add_notification(
+                    title, body, color="red" if error else "blue", auto_close_seconds=6.0
+                )
+            except Exception:  # a client that just left
+                log.debug("notification to a client that left", exc_info=True)
+
+    def _notify_id(self, client_id: int, title: str, body: str) -> None:
+        client = self.server.get_clients().get(client_id)
+        if client is not None:
+            self._notify(client, title, body)
+
+    def _report(self, future, client, what: str, *, upload: tuple | None = None):
+        """Show a command's failure to the client that asked for it (a ``UserError``: its
+        message, with an upload's server path replaced by its name)."""
+
+        def done(f):
+            exc = f.exception()
+            if exc is None:
+                return
+            if isinstance(exc, UserError):
+                text = (
+                    str(exc) if upload is None else uploads.public(str(exc), upload[1], upload[0])
+                )
+                self._notify(client, f"{what} rejected", text)
+            else:
+                self._notify(client, f"{what} failed", f"internal error ({type(exc).__name__})")
+
+        future.add_done_callback(done)
+        return future
+
+    def _update_outputs(self) -> None:
+        with self._lock:
+            wanted = set()
+            if self.server.get_clients():
+                wanted = outputs_for(
+                    self.render_mode,
+                    self.loop.topology,
+                    mesh_with_lattice=self.show_mesh_with_lattice,
+                )
+            self.subscription.outputs = wanted
+            self._needs_rebuild = True
+
+    def _refresh(self) -> None:
+        self.loop.send(commands.Refresh())  # wake the stream if the body was at rest
+
+    # -------------------------------------------------------------------------------- GUI
+    def _build_gui(self, sources: list[str], resolution: int) -> None:
+        panel = self.panel
+        params = self.loop.params
+        from softbody_server.physics import INTEGRATORS
+
+        integrators = list(INTEGRATORS)
+        if str(params["integrator"]) not in integrators:
+            integrators.insert(0, str(params["integrator"]))
+        panel.build_model(self.source, sources, resolution)
+        panel.build_texture(list(self.textures), self.texture_name, self.texture_repeat)
+        panel.build_view(RENDER_MODES, self.render_mode)
+        panel.build_physics(params, integrators, self.loop.stats.paused)
+        panel.build_interaction()
+        panel.build_stats()
+        for name, handle in vars(panel).items():  # the controls, as app.gui_* (tests, scripts)
+            if name.startswith("gui_"):
+                setattr(self, name, handle)
+        self._wire_physics()
+        self._wire_forces()
+        on = panel.on
+        for handle, what in (
+            (panel.gui_grid, "grid size"),
+            (panel.gui_tool, "click tool"),
+            (panel.gui_radius, "pick radius"),
+        ):
+            on(handle, lambda client, value: None, what=what)  # checked, read when used
+        on(panel.gui_reload, lambda c, v: self.reload(self.source, c), what="reload")
+        on(panel.gui_model, lambda c, v: self.reload(v, c), what="model")
+        on(panel.gui_upload, lambda c, v: self._upload_mesh(v.name, v.content, c), what="Upload")
+        on(panel.gui_texture, lambda c, v: self.set_texture(v, c), what="texture")
+        on(
+            panel.gui_texture_upload,
+            lambda c, v: self._upload_texture(v.name, v.content, c),
+            what="Texture",
+        )
+        on(panel.gui_repeat, lambda c, v: self._set_repeat(v), what="texture repeat")
+        on(panel.gui_mode, lambda c, v: self.set_render_mode(v), what="render mode")
+        on(panel.gui_show_mesh, lambda c, v: self._set_show_mesh(v), what="mesh with lattice")
+
+    def _wire_physics(self) -> None:
+        panel = self.panel
+
+        def send(make, what):
+            return lambda client, value: self._report(self.loop.send(make(value)), client, what)
+
+        for handle, name, convert in (
+            (panel.gui_k, "stiffness", float),
+            (panel.gui_b, "damping", float),
+            (panel.gui_mass, "particle_mass", float),
+            (panel.gui_strength, "force_strength", float),
+            (panel.gui_neighbours, "neighbours", int),
+            (panel.gui_integrator, "integrator", str),
+        ):
+            make = lambda v, n=name, c=convert: commands.SetParams({n: c(v)})  # noqa: E731
+            panel.on(handle, send(make, name), what=name)
+        gravity = lambda v: commands.SetParams({"gravity": np.array([0.0, float(v), 0.0])})  # noqa: E731
+        panel.on(panel.gui_gravity, send(gravity, "gravity"), what="gravity")
+        panel.on(panel.gui_pause, send(commands.SetPaused, "pause"), what="pause")
+        panel.on(panel.gui_step, send(lambda v: commands.StepOnce(), "step"), what="step")
+        panel.on(panel.gui_reset, send(lambda v: commands.Reset(), "reset"), what="reset")
+
+    # ------------------------------------------------------------------------ GUI actions
+    def set_render_mode(self, mode: str) -> None:
+        if mode not in RENDER_MODES:
+            raise UserError(f"render mode {mode!r}: choose one of {', '.join(RENDER_MODES)}")
+        with self._lock:
+            self.render_mode = mode
+        self.panel.set_quietly(self.gui_mode, mode)  # other browsers see it too
+        self._update_outputs()
+        self._refresh()
+
+    def _set_show_mesh(self, show: bool) -> None:
+        with self._lock:
+            self.show_mesh_with_lattice = bool(show)
+        self._update_outputs()
+        self._refresh()
+
+    def set_texture(self, name_or_path, client=None) -> None:
+        try:
+            volume = self._load_texture(name_or_path)
+        except UserError as exc:
+            self._notify(client, "Texture rejected", str(exc))
+            return
+        with self._lock:
+            self._volume = volume
+            self.texture_name = str(name_or_path)
+            self._palette = None
+            self._needs_rebuild = True
+        self._refresh()
+
+    def _set_repeat(self, repeat: float) -> None:
+        with self._lock:
+            self.texture_repeat = float(repeat)
+            self._palette = None
+            self._needs_rebuild = True
+        self._refresh()
+
+    def reload(self, source: str, client=None, *, upload: tuple | None = None):
+        """Rebuild the body from ``source`` with the GUI's grid size and neighbourhood (and its
+        live parameters). ``upload``: ``(name, path)`` when ``source`` is an uploaded file."""
+        panel = self.panel
+        grid = int(panel.value(self.gui_grid))
+        neighbours = int(panel.value(self.gui_neighbours))
+        live = self._gui_params()
+
+        def build():
+            sim = self.builder(source, resolution=grid, neighbours=neighbours)
+            try:
+                sim.set_params(**live)  # a reload keeps the live parameters
+            except UserError as exc:
+                log.info("reload: kept the new body's parameters (%s)", exc)
+            return sim
+
+        def done(f):
+            if f.exception() is not None:
+                if upload is not None:
+                    uploads.discard(upload[1])
+                return
+            current = self._upload
+            kept = upload[1] if upload is not None else None
+            if current is not None and str(source) == str(current):
+                kept = current  # Reload of the uploaded body: its file stays
+            if current is not None and current != kept:
+                uploads.discard(current)  # the previous upload's body is gone
+            self._upload = kept
+            self.source = str(source)
+            panel.set_quietly(self.gui_integrator, str(self.loop.params["integrator"]))
+            with self._lock:
+                self._palette = None
+                self._needs_rebuild = True
+            self._update_outputs()
+
+        future = self.loop.send(commands.Reload(build))
+        future.add_done_callback(done)
+        name = upload[0] if upload is not None else Path(str(source)).name
+        return self._report(future, client, f"loading {name}", upload=upload)
+
+    def _gui_params(self) -> dict:
+        value = self.panel.value
+        return {
+            "stiffness": float(value(self.gui_k)),
+            "damping": float(value(self.gui_b)),
+            "particle_mass": float(value(self.gui_mass)),
+            "gravity": np.array([0.0, float(value(self.gui_gravity)), 0.0]),
+            "force_strength": float(value(self.gui_strength)),
+            "integrator": str(value(self.gui_integrator)),
+        }
+
+    def upload_mesh(self, name: str, content: bytes, client=None) -> None:
+        """A mesh file from a browser: checked here (name, size, parsed once, face count), so a
+        bad file never reaches the simulation thread; then loaded. Its temporary file is
+        deleted when refused, or when a later body replaces it. A refusal is a notification."""
+        self.panel.run(client, "Upload", lambda: self._upload_mesh(name, content, client))
+
+    def _upload_mesh(self, name: str, content: bytes, client) -> None:
+        from softbody_server.assets import MESH_SUFFIXES
+        from softbody_server.geometry.mesh import load_mesh
+
+        base = uploads.check_name(name)
+        if Path(base).suffix.lower() not in MESH_SUFFIXES:
+            raise UserError(f"{base}: unsupported mesh type (use {', '.join(MESH_SUFFIXES)})")
+        base, path = uploads.save_upload(base, content, limit=uploads.MAX_UPLOAD_BYTES)
+        try:
+            mesh = load_mesh(path)
+            if len(mesh.faces) > MAX_UPLOAD_FACES:
+                raise UserError(
+                    f"{base}: {len(mesh.faces)} faces exceeds the {MAX_UPLOAD_FACES} face limit"
+                )
+        except UserError as exc:
+            uploads.discard(path)
+            raise UserError(uploads.public(str(exc), path, base)) from None
+        except BaseException:
+            uploads.discard(path)
+            raise
+        self.reload(str(path), client, upload=(base, path))
+
+    def upload_texture(self, name: str, content: bytes, client=None) -> None:
+        """A ``.npy`` volume texture from a browser; its temporary file goes once loaded."""
+        self.panel.run(client, "Texture", lambda: self._upload_texture(name, content, client))
+
+    def _upload_texture(self, name: str, content: bytes, client) -> None:
+        base = uploads.check_name(name)
+        if not base.lower().endswith(".npy"):
+            raise UserError(f"{base}: expected a .npy file")
+        base, path = uploads.save_upload(base, content, limit=uploads.MAX_UPLOAD_BYTES)
+        try:
+            volume = self._load_texture(path)
+        except UserError as exc:
+            raise UserError(uploads.public(str(exc), path, base)) from None
+        finally:
+            uploads.discard(path)
+        with self._lock:
+            self._volume = volume
+            self.texture_name = base
+            self._palette = None
+            self._needs_rebuild = True
+        self._refresh()

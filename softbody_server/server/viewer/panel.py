@@ -1,0 +1,250 @@
+"""The viewer's GUI panel: its controls, and the one gate every viewer input passes.
+
+Every value that arrives from a browser is untrusted: viser casts it to the control's type but
+checks neither a dropdown's options nor a slider's range. :meth:`Panel.on` wraps each callback:
+the value is checked against the control (a dropdown's options, a slider's or number's range and
+type, a checkbox's bool) before the callback sees it; a refused value is put back to the last
+accepted one and the viewer that sent it gets a notification. A callback that fails reports to
+its viewer too (a ``UserError`` with its message, anything else as an internal error, logged
+with its traceback): nothing is left in viser's thread pool.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+from softbody_server.errors import UserError
+
+log = logging.getLogger("softbody.server")
+
+TOOLS = ("push", "pull", "cut")
+NEIGHBOURHOODS = ("6", "18", "26")
+GRID_RANGE = (2, 48)
+
+
+def _top(value: float) -> float:
+    value = float(value)
+    return 10.0 * value if value > 0 else 1.0
+
+
+def _step(value: float) -> float:
+    value = float(value)
+    if value <= 0:
+        return 0.01
+    return float(10 ** math.floor(math.log10(value / 100.0)))
+
+
+def check_value(handle, value: Any) -> Any:
+    """``value`` if the control ``handle`` could have produced it, else ``UserError``."""
+    import viser
+
+    if isinstance(handle, (viser.GuiButtonHandle, viser.GuiUploadButtonHandle)):
+        return value  # a click; an upload's name and size are checked by its action
+    label = handle.label
+    if isinstance(handle, viser.GuiDropdownHandle):
+        if not isinstance(value, str) or value not in handle.options:
+            raise UserError(f"{label}: {str(value)[:40]!r} is not one of the choices")
+        return value
+    if isinstance(handle, (viser.GuiSliderHandle, viser.GuiNumberHandle)):
+        lo, hi = handle.min, handle.max
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+        ok = ok and math.isfinite(value) and (lo is None or value >= lo)
+        ok = ok and (hi is None or value <= hi)
+        if not ok:
+            raise UserError(f"{label}: {str(value)[:40]} is outside [{lo:g}, {hi:g}]")
+        return value
+    if isinstance(handle, viser.GuiCheckboxHandle) and not isinstance(value, bool):
+        raise UserError(f"{label}: expected on or off")
+    return value
+
+
+class Panel:
+    """The GUI controls (viser handles as attributes ``gui_*`` of the viewer) and :meth:`on`.
+
+    Args:
+        gui: ``viser.ViserServer.gui``.
+        notify: ``notify(client, title, body)`` shows a notification to one viewer.
+    """
+
+    def __init__(self, gui, notify: Callable[..., None]) -> None:
+        self.gui = gui
+        self._notify = notify
+        self._accepted: dict[int, Any] = {}
+        self._local = threading.local()
+
+    # ------------------------------------------------------------------------ the gate
+    def on(self, handle, action: Callable[[Any, Any], None], *, what: str) -> None:
+        """Call ``action(client, value)`` when ``handle`` changes (or is clicked), after
+        :func:`check_value`; report refusals and failures to the viewer that caused them."""
+        self._accepted[id(handle)] = handle.value
+
+        def callback(event) -> None:
+            if getattr(self._local, "quiet", False):
+                return  # the server itself put a value back
+            client = event.client
+            self.run(client, what, lambda: self._accept(handle, action, client))
+
+        import viser
+
+        if isinstance(handle, viser.GuiButtonHandle):
+            handle.on_click(callback)
+        elif isinstance(handle, viser.GuiUploadButtonHandle):
+            handle.on_upload(callback)
+        else:
+            handle.on_update(callback)
+
+    def _accept(self, handle, action, client) -> None:
+        value = handle.value
+        try:
+            value = check_value(handle, value)
+        except UserError:
+            self.set_quietly(handle, self._accepted.get(id(handle)))
+            raise
+        self._accepted[id(handle)] = value
+        action(client, value)
+
+    def value(self, handle) -> Any:
+        """The control's last accepted value (what the server acts on)."""
+        return self._accepted.get(id(handle), handle.value)
+
+    def run(self, client, what: str, fn: Callable[[], None]) -> None:
+        """Run ``fn``; a failure becomes a notification to ``client`` (and a log line)."""
+        try:
+            fn()
+        except UserError as exc:
+            self._notify(client, f"{what} rejected", str(exc))
+        except Exception as exc:
+            log.exception("%s failed", what)
+            self._notify(client, f"{what} failed", f"internal error ({type(exc).__name__})")
+
+    def set_quietly(self, handle, value) -> None:
+        """Show ``value`` in every browser without running the control's callbacks."""
+        if value is None or handle.value == value:
+            return
+        self._local.quiet = True
+        try:
+            handle.value = value
+            self._accepted[id(handle)] = handle.value
+        finally:
+            self._local.quiet = False
+
+    # ----------------------------------------------------------------------- the folders
+    def build_model(self, source: str, sources: Sequence[str], resolution: int) -> None:
+        gui = self.gui
+        with gui.add_folder("Model"):
+            self.gui_model = gui.add_dropdown("Mesh / scene", sources, initial_value=source)
+            self.gui_upload = gui.add_upload_button("Upload mesh")
+            self.gui_grid = gui.add_slider(
+                "Grid size [cells]",
+                min=GRID_RANGE[0],
+                max=GRID_RANGE[1],
+                step=1,
+                initial_value=int(resolution),
+                hint="cells along the longest side; applied by Reload model",
+            )
+            self.gui_reload = gui.add_button("Reload model")
+
+    def build_texture(self, textures: Sequence[str], texture: str, repeat: float) -> None:
+        gui = self.gui
+        with gui.add_folder("Texture"):
+            tex = list(textures) or [texture]
+            self.gui_texture = gui.add_dropdown(
+                "Volume", tex, initial_value=texture if texture in tex else tex[0]
+            )
+            self.gui_texture_upload = gui.add_upload_button("Load .npy volume")
+            self.gui_repeat = gui.add_slider(
+                "Repeat", min=0.5, max=8.0, step=0.5, initial_value=repeat
+            )
+
+    def build_view(self, modes: Sequence[str], mode: str) -> None:
+        gui = self.gui
+        with gui.add_folder("View"):
+            self.gui_mode = gui.add_dropdown("Render mode", tuple(modes), initial_value=mode)
+            self.gui_show_mesh = gui.add_checkbox("Mesh with lattice", initial_value=True)
+
+    def build_physics(
+        self, params: Mapping[str, Any], integrators: Sequence[str], paused: bool
+    ) -> None:
+        gui = self.gui
+        k, b, m, s = (float(params[n]) for n in
+                      ("stiffness", "damping", "particle_mass", "force_strength"))  # fmt: skip
+        with gui.add_folder("Physics"):
+            self.gui_neighbours = gui.add_dropdown(
+                "Neighbourhood", NEIGHBOURHOODS, initial_value=str(int(params["neighbours"]))
+            )
+            self.gui_k = gui.add_slider("Stiffness k [N/m]", min=0.0, max=_top(k), step=_step(k),
+                                        initial_value=k)  # fmt: skip
+            self.gui_b = gui.add_slider("Damping b [N s/m]", min=0.0, max=_top(b), step=_step(b),
+                                        initial_value=b)  # fmt: skip
+            self.gui_mass = gui.add_slider("Particle mass [kg]", min=_step(m), max=_top(m),
+                                           step=_step(m), initial_value=m)  # fmt: skip
+            self.gui_gravity = gui.add_slider(
+                "Gravity y [m/s²]", min=-20.0, max=0.0, step=0.1,
+                initial_value=float(np.asarray(params["gravity"])[1]),
+            )  # fmt: skip
+            self.gui_strength = gui.add_slider("Force strength [N]", min=0.0, max=_top(s),
+                                               step=_step(s), initial_value=s)  # fmt: skip
+            self.gui_integrator = gui.add_dropdown(
+                "Integrator", tuple(integrators), initial_value=str(params["integrator"])
+            )
+            self.gui_pause = gui.add_checkbox("Pause", initial_value=bool(paused))
+            self.gui_step = gui.add_button("Single step")
+            self.gui_reset = gui.add_button("Reset")
+
+    def build_interaction(self) -> None:
+        gui = self.gui
+        with gui.add_folder("Interaction"):
+            self.gui_tool = gui.add_dropdown("Click tool", TOOLS, initial_value="push")
+            self.gui_radius = gui.add_slider(
+                "Pick radius [m]", min=0.01, max=0.5, step=0.01, initial_value=0.08
+            )
+        with gui.add_folder("External force"):
+            self.gui_xz = gui.add_slider("Direction in XZ [°]", min=-180, max=180, step=5,
+                                         initial_value=0)  # fmt: skip
+            self.gui_yz = gui.add_slider("Direction in YZ [°]", min=-90, max=90, step=5,
+                                         initial_value=0)  # fmt: skip
+            self.gui_global = gui.add_checkbox("Apply global force (toggle)", initial_value=False)
+            self.gui_pulse = gui.add_button("Apply global force (hold: G)")
+            self.gui_press = gui.add_button("Press down (hold: X)")
+            self.gui_lift = gui.add_button("Lift up (hold: Y)")
+
+    def build_stats(self) -> None:
+        gui = self.gui
+        with gui.add_folder("Stats"):
+            self.gui_stats = gui.add_markdown("starting…")
+            x = np.zeros(2)
+            self.gui_plot = gui.add_uplot(
+                data=(x, x, x),
+                series=(
+                    {"label": "sim time [s]"},
+                    {"label": "step [ms]", "stroke": "blue", "scale": "ms"},
+                    {"label": "energy [J]", "stroke": "red", "scale": "J"},
+                ),
+                scales={"x": {"time": False}, "ms": {"auto": True}, "J": {"auto": True}},
+                axes=({}, {"scale": "ms"}, {"scale": "J", "side": 1}),
+                title="step time and energy",
+                aspect=1.6,
+            )
+
+
+def stats_markdown(s, st) -> str:
+    """The stats table: loop stats ``s`` (:class:`LoopStats`), stream stats ``st``."""
+    return (
+        f"| | |\n|---|---|\n"
+        f"| particles / springs / vertices | {s.particles} / {s.springs} / {s.vertices} |\n"
+        f"| step time | {s.step_ms:.2f} ms (max {s.step_ms_max:.2f}) |\n"
+        f"| physics rate | {s.physics_hz:.1f} / {s.target_hz:.0f} Hz |\n"
+        f"| missed deadlines | {s.missed_deadlines} ({100 * s.missed_fraction:.2f} % overall, "
+        f"{100 * s.missed_recent:.1f} % now) |\n"
+        f"| stream | {st.fps:.1f} fps, {st.bytes_per_frame / 1024:.0f} KiB/frame, "
+        f"{st.cpu_ms:.2f} ms CPU |\n"
+        f"| real-time factor | {s.real_time_factor:.2f} |\n"
+        f"| watchdog events | {s.watchdog_events} |\n"
+        f"| clients | {st.clients}{' (at rest)' if s.at_rest else ''} |\n"
+    )

@@ -1,0 +1,194 @@
+"""Clicks and drags on the body: which particles they select, and the command they send.
+
+The selection rules are pure functions (:func:`pick_particles`, :func:`nearest_selection`); the
+:class:`ClickTools` mixin of the viewer applies the click tool (push, pull, cut) to them.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+
+import numpy as np
+
+from softbody_server.runtime import commands
+
+CLICK_FORCE_SECONDS = 0.3
+"""A click's push or pull lasts this long [s] (a drag: until it ends)."""
+
+
+def pick_particles(
+    positions: np.ndarray,
+    alive: np.ndarray,
+    origin,
+    direction,
+    *,
+    hit_radius: float,
+    radius: float,
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """Particles near the first hit of a ray, like the thesis's rectangle around the cursor.
+
+    The first hit is, among the alive particles within ``hit_radius`` [m] of the ray, the one
+    closest to the ray in the layer nearest the camera (half a ``hit_radius`` deep); the
+    selection is every alive particle within ``radius`` [m] of it.
+
+    Args:
+        positions: ``(P, 3)`` particle positions [m].
+        alive: ``(P,) bool``.
+        origin, direction: the ray (world frame; direction need not be unit).
+    Returns:
+        ``(indices (n,) int64, hit point (3,) or None)``; empty when the ray misses.
+    """
+    d = np.asarray(direction, np.float64)
+    norm = np.linalg.norm(d)
+    if not np.isfinite(norm) or norm == 0:
+        return np.zeros(0, np.int64), None
+    d = d / norm
+    rel = np.asarray(positions, np.float64) - np.asarray(origin, np.float64)
+    t = rel @ d
+    dist2 = np.einsum("ij,ij->i", rel, rel) - t * t
+    ok = alive & (t > 0) & (dist2 <= hit_radius * hit_radius)
+    if not ok.any():
+        return np.zeros(0, np.int64), None
+    candidates = np.flatnonzero(ok)
+    # The nearest layer along the ray, then the particle in it closest to the ray.
+    front = candidates[t[candidates] <= t[candidates].min() + 0.5 * hit_radius]
+    first = front[np.argmin(dist2[front])]
+    hit = np.asarray(positions[first], np.float64)
+    near = alive & (np.sum((positions - hit) ** 2, axis=1) <= radius * radius)
+    return np.flatnonzero(near), hit
+
+
+def direction_from_angles(xz_deg: float, yz_deg: float) -> np.ndarray:
+    """Unit force direction: ``xz_deg`` turns it in the XZ plane (0 = +x, 90 = +z), ``yz_deg``
+    tilts it out of that plane in the YZ plane (+90 = straight up, -90 = straight down)."""
+    a, b = math.radians(xz_deg), math.radians(yz_deg)
+    return np.array([math.cos(b) * math.cos(a), math.sin(b), math.cos(b) * math.sin(a)])
+
+
+def nearest_selection(
+    positions: np.ndarray, alive: np.ndarray, point, *, hit_radius: float, radius: float
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """A drag's grab point: the alive particles within ``radius`` [m] of the alive particle
+    nearest to ``point``, if that one is within ``2 * hit_radius``; else nothing."""
+    live = np.flatnonzero(alive)
+    if len(live) == 0:
+        return np.zeros(0, np.int64), None
+    d2 = np.sum((positions[live] - np.asarray(point, np.float32)) ** 2, axis=1)
+    nearest = live[np.argmin(d2)]
+    if d2.min() > (2 * hit_radius) ** 2:
+        return np.zeros(0, np.int64), None
+    hit = np.asarray(positions[nearest], np.float64)
+    near = alive & (np.sum((positions - hit) ** 2, axis=1) <= radius * radius)
+    return np.flatnonzero(near), hit
+
+
+class ClickTools:
+    """Mixed into :class:`~softbody_server.server.viewer.app.ViewerApp`: needs its ``panel``,
+    ``loop``, ``subscription``, ``_frame``, ``_report`` and the ``gui_*`` controls."""
+
+    _click_token = 0
+    last_pick: tuple | None = None  # (tool, indices, hit, ray direction)
+
+    def _latest_positions(self) -> tuple[np.ndarray, np.ndarray] | None:
+        frame = self._frame or self.subscription.latest()
+        if frame is None or frame.positions is None:
+            return None
+        return frame.positions, frame.topology.alive
+
+    def _hit_radius(self) -> float:
+        topo = self.loop.topology
+        cell = topo.cell_size if topo is not None and topo.cell_size > 0 else 0.05
+        return max(cell, 1e-3)
+
+    def pick(self, origin, direction) -> tuple[np.ndarray, np.ndarray | None]:
+        """Particles a ray selects (first hit + the GUI's pick radius)."""
+        latest = self._latest_positions()
+        if latest is None:
+            return np.zeros(0, np.int64), None
+        positions, alive = latest
+        return pick_particles(
+            positions,
+            alive,
+            origin,
+            direction,
+            hit_radius=self._hit_radius(),
+            radius=float(self.panel.value(self.gui_radius)),
+        )
+
+    def apply_ray(self, origin, direction, *, tool: str | None = None, client=None, hold=None):
+        """What a click does: push/pull the particles under the ray, or cut them.
+
+        ``hold`` [s]: how long the push lasts (``None``: :data:`CLICK_FORCE_SECONDS`;
+        ``math.inf``: until :meth:`release`). Returns the selected particle indices.
+        """
+        indices, hit = self.pick(origin, direction)
+        return self._apply(indices, hit, direction, tool=tool, client=client, hold=hold)
+
+    def apply_at(self, point, direction, *, tool: str | None = None, client=None, hold=None):
+        """Like :meth:`apply_ray` for a known surface point (a drag's grab point): the particles
+        within the pick radius of the alive particle nearest to ``point`` (if within 2 cells)."""
+        latest = self._latest_positions()
+        indices, hit = np.zeros(0, np.int64), None
+        if latest is not None:
+            radius = float(self.panel.value(self.gui_radius))
+            indices, hit = nearest_selection(
+                *latest, point, hit_radius=self._hit_radius(), radius=radius
+            )
+        return self._apply(indices, hit, direction, tool=tool, client=client, hold=hold)
+
+    def _apply(self, indices, hit, direction, *, tool, client, hold):
+        tool = tool or self.panel.value(self.gui_tool)
+        self.last_pick = (tool, indices, hit, np.asarray(direction, np.float64))
+        if hit is None or len(indices) == 0:
+            return indices
+        if tool == "cut":
+            self._report(self.loop.send(commands.Cut(indices)), client, "cut")
+            return indices
+        sign = 1.0 if tool == "push" else -1.0
+        self._click_token += 1
+        token = self._click_token
+        push = commands.local_force(
+            indices, sign * np.asarray(direction, np.float64), self._force_strength()
+        )
+        self._report(self.loop.send(push), client, tool)
+        duration = CLICK_FORCE_SECONDS if hold is None else hold
+        if math.isfinite(duration):
+            timer = threading.Timer(duration, self._release_if, args=(token,))
+            timer.daemon = True
+            timer.start()
+        return indices
+
+    def _release_if(self, token: int) -> None:
+        if token == self._click_token:
+            self.loop.send(commands.ClearLocalForce())
+
+    def release(self) -> None:
+        """End a held push/pull."""
+        self._click_token += 1
+        self.loop.send(commands.ClearLocalForce())
+
+    def _on_scene_click(self, event) -> None:
+        if event.ray_origin is None or event.ray_direction is None:
+            return
+        self.panel.run(
+            event.client,
+            "click",
+            lambda: self.apply_ray(event.ray_origin, event.ray_direction, client=event.client),
+        )
+
+    def _on_node_drag(self, event) -> None:
+        """Drag on the body: push/pull along the view ray through the grab point while it lasts."""
+        self.panel.run(event.client, "drag", lambda: self._drag(event))
+
+    def _drag(self, event) -> None:
+        self.drag_phases.append(event.phase)
+        if event.phase == "end":
+            self.release()
+            return
+        tool = self.panel.value(self.gui_tool)
+        if event.phase != "start" or tool == "cut":
+            return
+        eye = np.asarray(event.client.camera.position, np.float64)
+        hit = np.asarray(event.start_position, np.float64)
+        self.apply_at(hit, hit - eye, tool=tool, client=event.client, hold=math.inf)

@@ -1,0 +1,134 @@
+"""The streamer thread: newest frame -> viser scene nodes, and the stats panel."""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+
+import numpy as np
+
+from softbody_server.runtime.frames import Frame, Topology
+from softbody_server.server.viewer.palette import PaletteMesh, make_palette, split_by_palette
+from softbody_server.server.viewer.panel import stats_markdown
+
+log = logging.getLogger("softbody.server")
+
+
+@dataclasses.dataclass
+class StreamStats:
+    """What the streamer thread measured over its last window."""
+
+    fps: float = 0.0
+    cpu_ms: float = 0.0
+    """Median CPU time of the streamer to apply one frame to the scene [ms]."""
+    bytes_per_frame: float = 0.0
+    """Array payload handed to viser per frame (what each client receives) [bytes]."""
+    frames: int = 0
+    clients: int = 0
+
+
+class SceneStreamer:
+    """Mixed into :class:`~softbody_server.server.viewer.app.ViewerApp`: needs its ``server``,
+    ``loop``, ``subscription``, ``nodes``, ``panel`` and the view fields under ``_lock``."""
+
+    def _stream(self) -> None:
+        window_start = time.perf_counter()
+        frames, cpu, payload = 0, [], []
+        while not self._stop.is_set():
+            frame = self.subscription.wait(timeout=0.25)
+            now = time.perf_counter()
+            if frame is not None:
+                self._frame = frame
+                if self.server.get_clients():
+                    c0 = time.thread_time()
+                    try:
+                        payload.append(self._apply_frame(frame))
+                    except Exception:
+                        log.exception("could not apply a frame to the viser scene")
+                        payload.append(0)
+                    cpu.append(1e3 * (time.thread_time() - c0))
+                    frames += 1
+            span = now - window_start
+            if span >= 0.5:
+                self.stream = StreamStats(
+                    fps=frames / span,
+                    cpu_ms=float(np.median(cpu)) if cpu else 0.0,
+                    bytes_per_frame=float(np.median(payload)) if payload else 0.0,
+                    frames=self.stream.frames + frames,
+                    clients=len(self.server.get_clients()),
+                )
+                window_start, frames, cpu, payload = now, 0, [], []
+                try:
+                    self._update_stats_gui()
+                except Exception:
+                    log.exception("could not update the stats panel")
+
+    def _update_stats_gui(self) -> None:
+        s = self.loop.stats
+        events = s.events
+        if len(events) < self._watchdog_seen:
+            self._watchdog_seen = 0  # a reset or reload cleared them
+        for event in events[self._watchdog_seen :]:
+            self._notify(None, "Watchdog", f"{event} (simulation paused; press Reset)")
+        self._watchdog_seen = len(events)
+        self.panel.set_quietly(self.gui_pause, s.paused)
+        self.gui_stats.content = stats_markdown(s, self.stream)
+        history = self.loop.history()[-300:]
+        if len(history) >= 2:
+            h = np.asarray(history, np.float64)
+            h = h[np.isfinite(h[:, 2])]
+            if len(h) >= 2:
+                self.gui_plot.data = (h[:, 0], h[:, 1], h[:, 2])
+
+    def _apply_frame(self, frame: Frame) -> int:
+        """Write one frame into the scene (atomically); returns the array bytes handed over."""
+        with self._lock:
+            topo = frame.topology
+            if self._needs_rebuild or self.nodes.version != topo.version:
+                self.nodes.remove()
+                self._needs_rebuild = True
+                with self.server.atomic():
+                    self.nodes.rebuild(
+                        frame, self.render_mode, mesh_with_lattice=self.show_mesh_with_lattice
+                    )
+                self._needs_rebuild = False
+                sent = (frame.positions, frame.mesh_vertices, frame.particle_stress)
+                nbytes = sum(getattr(a, "nbytes", 0) for a in sent)
+            else:
+                with self.server.atomic():
+                    nbytes = self.nodes.update(frame)
+            self._applied_time = frame.sim_time
+            return nbytes
+
+    def _mesh_parts(self, topo: Topology) -> PaletteMesh:
+        if self._palette is None:
+            self._palette = make_palette(self._vertex_colours(topo), topo.faces)
+        key = (topo.version, id(self._palette))
+        if self._palette_mesh is None or self._palette_mesh[0] != key:
+            parts = split_by_palette(self._vertex_colours(topo), topo.faces, self._palette)
+            self._palette_mesh = (key, parts)
+        return self._palette_mesh[1]
+
+    def _vertex_colours(self, topo: Topology) -> np.ndarray:
+        from softbody_server.textures import sample_trilinear
+
+        key = (topo.version, self.texture_name, self.texture_repeat, id(self._volume))
+        if self._colours is None or self._colours[0] != key:
+            colours = sample_trilinear(self._volume, topo.rest_vertices * self.texture_repeat)
+            self._colours = (key, colours)
+        return self._colours[1]
+
+    def node_names(self) -> list[str]:
+        """Names of the body's scene nodes currently shown."""
+        with self._lock:
+            return [h.name for h in self.nodes.handles()]
+
+    def body_nodes(self) -> list:
+        """The body's viser scene node handles currently shown (tests read their arrays)."""
+        with self._lock:
+            return self.nodes.handles()
+
+    def applied_time(self) -> float:
+        """Simulated time [s] of the last frame written into the scene (-1: none yet)."""
+        return self._applied_time
