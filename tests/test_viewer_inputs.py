@@ -1,0 +1,327 @@
+"""Hostile viewer input (issue 13, items 1, 3 and 9), sent as a raw viser client would send it.
+
+A browser can send any value for any control: viser casts it to the control's type and checks
+neither options nor ranges. These tests speak viser's wire protocol directly (msgpack messages
+over the websocket, as a modified browser would) against a real viewer and a real simulator.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import sys
+import tempfile
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pytest
+from live import viewer_server, wait_for
+
+from softbody_server.assets import bundled_meshes
+from softbody_server.server.viewer import uploads
+
+CAMERA = {
+    "type": "ViewerCameraMessage",
+    "wxyz": (1.0, 0.0, 0.0, 0.0),
+    "position": (0.5, 0.9, 2.4),
+    "fov": 1.0,
+    "near": 0.01,
+    "far": 100.0,
+    "image_height": 480,
+    "image_width": 640,
+    "look_at": (0.5, 0.4, 0.5),
+    "up_direction": (0.0, 1.0, 0.0),
+}
+
+
+class HostileClient:
+    """A raw viser client: sends any message; records the notifications it is shown."""
+
+    def __init__(self, port: int):
+        self.port = port
+        self.notifications: list[tuple[str, str]] = []
+        self.ready = threading.Event()
+        self._stop = False
+        self._thread = threading.Thread(target=lambda: asyncio.run(self._main()), daemon=True)
+        self._thread.start()
+        assert self.ready.wait(20), "raw client did not connect"
+
+    async def _main(self):
+        import msgspec
+        import viser
+        import websockets
+        import zstandard
+
+        dctx = zstandard.ZstdDecompressor()
+        self._aloop = asyncio.get_running_loop()
+        async with websockets.connect(
+            f"ws://127.0.0.1:{self.port}",
+            subprotocols=[f"viser-v{viser.__version__}"],
+            max_size=None,
+        ) as ws:
+            self._ws = ws
+            await ws.send(msgspec.msgpack.encode(CAMERA))
+            self.ready.set()
+            while not self._stop:
+                try:
+                    raw = await asyncio.wait_for(ws.recv(), 0.2)
+                except TimeoutError:
+                    continue
+                n, c = int.from_bytes(raw[:8], "little"), int.from_bytes(raw[8:16], "little")
+                batch = msgspec.msgpack.decode(dctx.decompress(raw[16 : 16 + c], max_output_size=n))
+                for m in batch["messages"]:
+                    if m.get("type") == "NotificationShowMessage":
+                        self.notifications.append((m["props"]["title"], m["props"]["body"]))
+
+    def send(self, message: dict) -> None:
+        import msgspec
+
+        data = msgspec.msgpack.encode(message)
+        asyncio.run_coroutine_threadsafe(self._ws.send(data), self._aloop).result(5)
+
+    def set_value(self, handle, value) -> None:
+        """What a browser sends when a control changes (any value, unchecked)."""
+        self.send(
+            {"type": "GuiUpdateMessage", "uuid": handle._impl.uuid, "updates": {"value": value}}
+        )
+
+    def notified(self, n: int, timeout: float = 10.0) -> list[tuple[str, str]]:
+        """Wait for the ``n``-th notification; returns all so far."""
+        wait_for(lambda: len(self.notifications) >= n, timeout, what=f"notification {n}")
+        return list(self.notifications)
+
+    def close(self):
+        self._stop = True
+        self._thread.join(5)
+
+
+@pytest.fixture(scope="module")
+def viewer():
+    with viewer_server() as (app, loop):
+        client = HostileClient(app.port)
+        wait_for(lambda: app.node_names(), what="body nodes")
+        yield app, loop, client
+        client.close()
+
+
+@pytest.fixture
+def opened(tmp_path):
+    """Every path under ``tmp_path`` this process opens (a Python audit hook)."""
+    seen: list[str] = []
+    root = str(tmp_path)
+
+    def hook(event, args):
+        if event == "open" and args and str(args[0]).startswith(root):
+            seen.append(str(args[0]))
+
+    sys.addaudithook(hook)  # hooks cannot be removed: this one only looks under tmp_path
+    return seen
+
+
+def test_a_path_for_the_model_or_texture_dropdown_is_refused_and_never_opened(
+    viewer, tmp_path, opened, capfd
+):
+    app, loop, client = viewer
+    mesh = tmp_path / "evil.ply"
+    mesh.write_bytes(bundled_meshes()["sphere"].read_bytes())
+    scene = tmp_path / "secret.toml"
+    scene.write_text('first_key_is_secret = "leak"\n')
+    volume = tmp_path / "volume.npy"
+    np.save(volume, np.zeros((4, 4, 4, 3), np.uint8))
+    opened.clear()
+    sim, version = loop.simulator, loop.topology.version
+    model, texture = app.gui_model.value, app.gui_texture.value
+    n = len(client.notifications)
+    client.set_value(app.gui_model, str(mesh))
+    client.set_value(app.gui_model, str(scene))
+    client.set_value(app.gui_texture, str(volume))
+    notes = client.notified(n + 3)[n:]
+    time.sleep(0.3)
+    assert opened == []  # not even opened: the value is checked against the choices first
+    assert loop.simulator is sim and loop.topology.version == version
+    assert app.gui_model.value == model and app.gui_texture.value == texture  # put back
+    assert all("rejected" in title and "not one of the choices" in body for title, body in notes)
+    assert not any("leak" in body or "first_key" in body for _, body in notes)
+    assert "Traceback" not in capfd.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "control, value",
+    [
+        ("gui_grid", 120),  # GUI max 48: a 285k-particle body
+        ("gui_k", float("inf")),
+        ("gui_k", -5.0),
+        ("gui_radius", 1e9),
+        ("gui_neighbours", "abc"),  # was a ValueError traceback in viser's thread pool
+        ("gui_integrator", "euler-of-doom"),
+        ("gui_mode", "evil"),  # was a UserError traceback in viser's thread pool
+        ("gui_tool", "delete-everything"),
+    ],
+)
+def test_out_of_range_or_unknown_values_are_refused_with_a_notice(viewer, control, value, capfd):
+    app, loop, client = viewer
+    handle = getattr(app, control)
+    before = handle.value
+    params = dict(loop.params)
+    n = len(client.notifications)
+    client.set_value(handle, value)
+    title, body = client.notified(n + 1)[n]
+    assert "rejected" in title and ("outside" in body or "not one of the choices" in body)
+    wait_for(lambda: handle.value == before, what="the control put back")
+    assert app.panel.value(handle) == before
+    assert dict(loop.params) == params
+    assert "Traceback" not in capfd.readouterr().err
+
+
+def test_a_nan_for_an_integer_slider_never_reaches_the_viewer(viewer):
+    # viser's own cast (int(nan)) fails before any callback: the control keeps its value.
+    app, loop, client = viewer
+    before = app.gui_grid.value
+    client.set_value(app.gui_grid, float("nan"))
+    client.set_value(app.gui_k, float(app.gui_k.value))  # a later message still arrives
+    time.sleep(0.3)
+    assert app.gui_grid.value == before and app.panel.value(app.gui_grid) == before
+
+
+def test_values_in_range_still_work(viewer):
+    app, loop, client = viewer
+    client.set_value(app.gui_k, 123.0)
+    wait_for(lambda: loop.params["stiffness"] == 123.0, what="stiffness from the browser")
+    client.set_value(app.gui_neighbours, "18")
+    wait_for(lambda: loop.params["neighbours"] == 18, what="18 neighbours")
+    client.set_value(app.gui_neighbours, "26")
+    wait_for(lambda: loop.params["neighbours"] == 26, what="26 neighbours")
+
+
+def test_a_callback_that_fails_notifies_its_viewer_and_leaves_no_traceback(viewer, capfd):
+    app, loop, client = viewer
+    n = len(client.notifications)
+
+    def broken(client, value):
+        raise RuntimeError("a bug")
+
+    handle = app.server.gui.add_button("broken")
+    app.panel.on(handle, broken, what="broken control")
+    client.send({"type": "GuiUpdateMessage", "uuid": handle._impl.uuid, "updates": {"value": True}})
+    title, body = client.notified(n + 1)[n]
+    assert title == "broken control failed" and "internal error (RuntimeError)" in body
+    time.sleep(0.2)
+    err = capfd.readouterr().err
+    assert "Task failed with exception" not in err
+
+
+# --------------------------------------------------------------------------------- uploads
+def _start_upload(client, app, name: str, size: int, parts: int) -> str:
+    transfer = uuid.uuid4().hex
+    client.send({
+        "type": "FileTransferStartUpload",
+        "source_component_uuid": app.gui_upload._impl.uuid,
+        "transfer_uuid": transfer,
+        "filename": name,
+        "mime_type": "application/octet-stream",
+        "part_count": parts,
+        "size_bytes": size,
+    })  # fmt: skip
+    return transfer
+
+
+def _part(client, app, transfer: str, index: int, content: bytes) -> None:
+    client.send({
+        "type": "FileTransferPart",
+        "source_component_uuid": app.gui_upload._impl.uuid,
+        "transfer_uuid": transfer,
+        "part_index": index,
+        "content": content,
+    })  # fmt: skip
+
+
+def _in_flight(app) -> dict:
+    return app.server.gui._current_file_upload_states
+
+
+def test_an_upload_declared_over_the_limit_is_refused_at_its_first_message(viewer):
+    app, _, client = viewer
+    n = len(client.notifications)
+    transfer = _start_upload(client, app, "huge.obj", 196 * 2**20, parts=200)
+    title, body = client.notified(n + 1)[n]
+    assert title == "Upload rejected"
+    assert body == "huge.obj: 196.0 MiB exceeds the 20 MiB upload limit"  # the limit's unit
+    assert transfer not in _in_flight(app)
+    _part(client, app, transfer, 0, b"v 0 0 0\n" * 100_000)  # parts that follow are ignored
+    time.sleep(0.2)
+    assert transfer not in _in_flight(app)
+
+
+def test_an_unfinished_upload_cannot_hold_more_than_it_declared_or_the_limit(viewer):
+    app, _, client = viewer
+    n = len(client.notifications)
+    # Declares 1 KiB, sends 2 MiB in the first of two parts: dropped at once.
+    liar = _start_upload(client, app, "liar.obj", 1024, parts=2)
+    _part(client, app, liar, 0, b"\0" * 2**21)
+    title, body = client.notified(n + 1)[n]
+    assert "more than it declared" in body and liar not in _in_flight(app)
+    # Two honest-looking unfinished uploads of 15 MiB each: together over the 20 MiB limit.
+    a = _start_upload(client, app, "a.obj", 15 * 2**20, parts=2)
+    b = _start_upload(client, app, "b.obj", 15 * 2**20, parts=2)
+    _part(client, app, a, 0, b"\0" * (11 * 2**20))
+    _part(client, app, b, 0, b"\0" * (11 * 2**20))
+    client.notified(n + 2)
+    wait_for(lambda: a not in _in_flight(app) and b not in _in_flight(app), what="dropped")
+    assert "unfinished uploads hold more than the 20 MiB limit" in client.notifications[-1][1]
+
+
+@pytest.mark.parametrize(
+    "name, reason",
+    [("x" * 300 + ".obj", "longer than 255 bytes"), ("evil\x00.obj", "NUL byte")],
+)
+def test_upload_names_that_cannot_be_file_names_get_a_notice(viewer, name, reason, capfd):
+    app, _, client = viewer
+    n = len(client.notifications)
+    _start_upload(client, app, name, 100, parts=1)  # refused while it arrives ...
+    wait_for(lambda: any(reason in b for _, b in client.notifications[n:]), what="the notice")
+    m = len(app.events)
+    app.upload_mesh(name, b"v 0 0 0\n")  # ... and if it ever completed
+    assert len(app.events) == m + 1 and reason in app.events[-1]
+    assert "Traceback" not in capfd.readouterr().err
+
+
+def _upload_dirs() -> set[Path]:
+    return set(Path(tempfile.gettempdir()).glob("softbody-upload-*"))
+
+
+def test_uploaded_files_are_deleted_once_refused_or_replaced_and_notices_hide_paths(viewer):
+    app, loop, _ = viewer
+    before = _upload_dirs()
+    bad = [
+        ("broken.ply", b"ply\nformat ascii 1.0\nelement vertex 3\nend_header\n"),
+        ("noise.stl", bytes(range(256)) * 8),
+        ("empty.obj", b"# nothing\n"),
+    ]
+    for name, content in bad:
+        m = len(app.events)
+        app.upload_mesh(name, content)
+        note = app.events[m]
+        assert "rejected" in note and name in note
+        assert tempfile.gettempdir() not in note and "softbody-upload-" not in note, note
+    app.upload_texture("bad.npy", b"\x93NUMPY garbage")
+    assert tempfile.gettempdir() not in app.events[-1]
+    assert _upload_dirs() == before  # refused: nothing left behind
+    old = loop.simulator
+    app.upload_mesh("ball.ply", bundled_meshes()["sphere"].read_bytes())
+    wait_for(lambda: loop.simulator is not old, what="the uploaded body")
+    wait_for(lambda: len(_upload_dirs() - before) == 1, what="the current body's file")
+    current = loop.simulator
+    app.reload("cube")  # another body replaces the upload: its file goes
+    wait_for(lambda: loop.simulator is not current, what="the cube")
+    wait_for(lambda: _upload_dirs() == before, what="the upload deleted")
+    m = len(app.events)
+    volume = tempfile.NamedTemporaryFile(suffix=".npy", delete=False)
+    np.save(volume, np.full((4, 4, 4, 3), 200, np.uint8))
+    volume.close()
+    app.upload_texture("mine.npy", Path(volume.name).read_bytes())
+    Path(volume.name).unlink()
+    assert app.texture_name == "mine.npy" and len(app.events) == m  # loaded ...
+    assert _upload_dirs() == before  # ... and its file is gone
+    assert uploads.size_text(20 * 2**20) == "20.0 MiB"
