@@ -104,10 +104,12 @@ class StandInSimulator:
         return 0
 
 
-def test_the_stand_in_implements_the_runtime_contract():
-    sim: Simulated = StandInSimulator()  # type-checked against the Protocol
-    for name in ("step", "reset", "set_params", "cut", "visible_faces", "energy"):
-        assert callable(getattr(sim, name))
+def test_the_stand_in_and_the_simulator_implement_the_runtime_contract():
+    from softbody_server.physics.simulator import Simulator
+
+    assert isinstance(StandInSimulator(), Simulated)
+    assert isinstance(Simulator.from_mesh("cube", resolution=2), Simulated)
+    assert not isinstance(types.SimpleNamespace(step=lambda: None), Simulated)
 
 
 def run_for(loop: SimulationLoop, seconds: float) -> None:
@@ -288,3 +290,30 @@ def test_submit_from_many_threads():
             t.join()
         loop.submit(lambda s: None).result(timeout=2)
     assert len(counter) == 200
+
+
+def test_protocol_messages_map_onto_the_same_commands_the_viewer_sends():
+    from softbody_server import protocol as p
+
+    idx = np.array([3, 1], np.int32)
+    push = commands.from_message(p.LocalForce(indices=idx, direction=(0.0, 0.0, -2.0), strength=4))
+    assert isinstance(push, commands.SetLocalForce)
+    assert push.indices.dtype == np.int64 and list(push.indices) == [3, 1]
+    np.testing.assert_array_equal(push.force, [0.0, 0.0, -4.0])
+    assert commands.from_message(p.LocalForce(indices=idx[:0], direction=(1, 0, 0), strength=1)) \
+        == commands.ClearLocalForce()  # fmt: skip
+    with pytest.raises(UserError, match="zero vector"):
+        commands.from_message(p.LocalForce(indices=idx, direction=(0, 0, 0), strength=1))
+    assert isinstance(commands.from_message(p.Cut(indices=idx)), commands.Cut)
+    assert commands.from_message(p.SetParams(changes={"dt": 0.005})).changes == {"dt": 0.005}
+    np.testing.assert_array_equal(
+        commands.from_message(p.GlobalForce(force=(1.0, 2.0, 3.0))).force, [1.0, 2.0, 3.0]
+    )
+    assert commands.from_message(p.Ping(id=1, client_time=0.0)) is None
+    sim = StandInSimulator()
+    commands.apply(commands.TogglePause(), sim)
+    assert sim.paused
+    commands.apply(commands.StepOnce(), sim)
+    assert sim.paused and sim.steps == 1
+    with pytest.raises(TypeError):
+        commands.apply(commands.Reload(lambda: sim), sim)  # the loop swaps simulators itself

@@ -8,7 +8,7 @@ stand-in. Everything here is called on the simulation thread only.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any, Protocol
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -51,6 +51,7 @@ class Params(Protocol):
     dt: float  # [s] one frame interval (one loop step)
 
 
+@runtime_checkable
 class Simulated(Protocol):
     """The slice of :class:`~softbody_server.physics.Simulator` the runtime drives."""
 
