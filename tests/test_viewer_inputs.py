@@ -175,14 +175,17 @@ def test_out_of_range_or_unknown_values_are_refused_with_a_notice(viewer, contro
     assert "Traceback" not in capfd.readouterr().err
 
 
-def test_a_nan_for_an_integer_slider_never_reaches_the_viewer(viewer):
-    # viser's own cast (int(nan)) fails before any callback: the control keeps its value.
+def test_a_value_viser_cannot_even_cast_is_refused_before_viser_sees_it(viewer, capfd, caplog):
+    # int(nan) for the integer grid slider used to fail inside viser's own message handler.
     app, loop, client = viewer
     before = app.gui_grid.value
+    n = len(client.notifications)
     client.set_value(app.gui_grid, float("nan"))
-    client.set_value(app.gui_k, float(app.gui_k.value))  # a later message still arrives
-    time.sleep(0.3)
+    title, body = client.notified(n + 1)[n]
+    assert title == "grid size rejected" and "outside" in body
     assert app.gui_grid.value == before and app.panel.value(app.gui_grid) == before
+    time.sleep(0.2)
+    assert "cannot convert" not in capfd.readouterr().err + caplog.text
 
 
 def test_values_in_range_still_work(viewer):
@@ -291,9 +294,13 @@ def _upload_dirs() -> set[Path]:
     return set(Path(tempfile.gettempdir()).glob("softbody-upload-*"))
 
 
-def test_uploaded_files_are_deleted_once_refused_or_replaced_and_notices_hide_paths(viewer):
+def test_uploaded_files_are_deleted_once_refused_or_replaced_and_notices_hide_paths(
+    viewer, tmp_path, monkeypatch
+):
     app, loop, _ = viewer
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # not the /tmp other tests share
     before = _upload_dirs()
+    assert before == set()
     bad = [
         ("broken.ply", b"ply\nformat ascii 1.0\nelement vertex 3\nend_header\n"),
         ("noise.stl", bytes(range(256)) * 8),

@@ -106,6 +106,7 @@ class ViewerApp(ForcePanel, ClickTools, SceneStreamer):
         self._set_camera_and_floor(loop.topology)
         self.nodes = BodyNodes(self.server.scene, self._on_node_drag, self._mesh_parts)
         self.panel = Panel(self.server.gui, self._notify)
+        self.panel.install(self.server, self._notify_id)
         self.upload_guard = uploads.UploadGuard(
             self.server, self._notify_id, limit=uploads.MAX_UPLOAD_BYTES
         )

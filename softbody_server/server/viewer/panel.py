@@ -1,12 +1,14 @@
 """The viewer's GUI panel: its controls, and the one gate every viewer input passes.
 
 Every value that arrives from a browser is untrusted: viser casts it to the control's type but
-checks neither a dropdown's options nor a slider's range. :meth:`Panel.on` wraps each callback:
-the value is checked against the control (a dropdown's options, a slider's or number's range and
-type, a checkbox's bool) before the callback sees it; a refused value is put back to the last
-accepted one and the viewer that sent it gets a notification. A callback that fails reports to
-its viewer too (a ``UserError`` with its message, anything else as an internal error, logged
-with its traceback): nothing is left in viser's thread pool.
+checks neither a dropdown's options nor a slider's range. Two gates check each value against its
+control (a dropdown's options, a slider's or number's range and type, a checkbox's bool): the
+*update gate* (:meth:`Panel.install`, a message handler run before viser's own) drops a bad
+value from the browser's message before viser stores, casts or broadcasts it; :meth:`Panel.on`
+checks again what the callback is about to see (also for values set on the server) and puts a
+refused one back to the last accepted value. Either way the viewer that sent it is notified.
+A callback that fails reports to its viewer too (a ``UserError`` with its message, anything
+else as an internal error, logged with its traceback): nothing is left in viser's thread pool.
 """
 
 from __future__ import annotations
@@ -77,12 +79,35 @@ class Panel:
         self._notify = notify
         self._accepted: dict[int, Any] = {}
         self._local = threading.local()
+        self._controls: dict[str, tuple[Any, str]] = {}  # uuid -> (handle, what)
+
+    def install(self, server, notify_id: Callable[[int, str, str], None]) -> None:
+        """Put the update gate in front of viser's handler of ``GuiUpdateMessage`` (viser 1.1
+        calls a message's handlers in order)."""
+        from viser import _messages
+
+        handlers = server.gui._websock_interface._incoming_handlers
+        handlers.setdefault(_messages.GuiUpdateMessage, []).insert(0, self._gate)
+        self._notify_id = notify_id
+
+    def _gate(self, client_id: int, message) -> None:
+        control = self._controls.get(message.uuid)
+        if control is None or "value" not in message.updates:
+            return
+        handle, what = control
+        try:
+            check_value(handle, message.updates["value"])
+        except UserError as exc:
+            del message.updates["value"]  # viser sees no change: nothing stored or broadcast
+            log.info("%s rejected: %s", what, exc)
+            self._notify_id(client_id, f"{what} rejected", str(exc))
 
     # ------------------------------------------------------------------------ the gate
     def on(self, handle, action: Callable[[Any, Any], None], *, what: str) -> None:
         """Call ``action(client, value)`` when ``handle`` changes (or is clicked), after
         :func:`check_value`; report refusals and failures to the viewer that caused them."""
         self._accepted[id(handle)] = handle.value
+        self._controls[handle._impl.uuid] = (handle, what)  # viser 1.1: the handle's wire id
 
         def callback(event) -> None:
             if getattr(self._local, "quiet", False):
