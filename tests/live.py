@@ -12,32 +12,18 @@ from contextlib import contextmanager
 import numpy as np
 
 
-def warm_up_forces(sim) -> None:
-    """Compile every path the tests time (forces, outputs) before the loop's clock starts, then
-    rewind: a cold numba cache must not eat a test's 0.3 s push window."""
-    sim.set_local_force([0], np.array([0.0, 0.0, 1e-6]))
-    sim.set_global_force(np.array([0.0, 0.0, 1e-6]))
-    sim.step()
-    sim.clear_local_force()
-    sim.set_global_force(np.zeros(3))
-    sim.step()
-    sim.particle_stress()
-    sim.spring_stress()
-    sim.mesh_vertices()
-    sim.reset()
-
-
 @contextmanager
 def native_server(resolution: int, token: str, **endpoint_options):
     """``(loop, endpoint)``: a cube of ``resolution`` cells without gravity (at rest: only the
     test's forces move it), stepped by a loop and served by a started native endpoint."""
     from softbody_server.physics.simulator import Simulator
+    from softbody_server.runtime.builder import warm_up
     from softbody_server.runtime.loop import SimulationLoop
     from softbody_server.server.native import NativeEndpoint
 
     sim = Simulator.from_mesh("cube", resolution=resolution)
     sim.set_params(gravity=(0.0, 0.0, 0.0))
-    warm_up_forces(sim)
+    warm_up(sim)  # a cold numba cache must not eat a test's push window
     loop = SimulationLoop(sim, log_every=0).start()
     endpoint = NativeEndpoint(loop, port=0, token=token, source="cube", **endpoint_options)
     endpoint.start()
