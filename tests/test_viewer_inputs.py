@@ -332,3 +332,21 @@ def test_uploaded_files_are_deleted_once_refused_or_replaced_and_notices_hide_pa
     assert app.texture_name == "mine.npy" and len(app.events) == m  # loaded ...
     assert _upload_dirs() == before  # ... and its file is gone
     assert uploads.size_text(20 * 2**20) == "20.0 MiB"
+
+
+def test_a_watchdog_event_reaches_every_viewer_through_the_loop_stats(viewer):
+    from softbody_server.runtime import commands
+
+    app, loop, client = viewer
+    n = len(client.notifications)
+    params = {k: loop.params[k] for k in ("stiffness", "substeps")}
+    loop.send(commands.SetParams({"stiffness": 1e7, "substeps": 1})).result(10)
+    wait_for(lambda: loop.stats.paused and loop.stats.events, what="the watchdog")
+    wait_for(lambda: any(t == "Watchdog" for t, _ in client.notifications[n:]), what="notice")
+    body = next(b for t, b in client.notifications[n:] if t == "Watchdog")
+    assert "diverged" in body and "paused" in body
+    wait_for(lambda: app.gui_pause.value, what="the pause box to show it")
+    loop.send(commands.SetParams(params)).result(10)
+    loop.send(commands.Reset()).result(10)
+    loop.send(commands.SetPaused(False)).result(10)
+    wait_for(lambda: not loop.stats.paused and not loop.stats.events, what="running again")
