@@ -99,11 +99,13 @@ CAMERA = {
 
 
 class RawClient:
-    """A websocket client speaking viser's protocol, in its own thread; counts body frames."""
+    """A websocket client speaking viser's protocol, in its own thread; counts body frames,
+    records the notifications it is shown, and sends any message (as a modified browser)."""
 
     def __init__(self, port: int):
         self.port = port
         self.frames = 0
+        self.notifications: list[tuple[str, str]] = []
         self.ready = threading.Event()
         self._stop = False
         self._thread = threading.Thread(target=lambda: asyncio.run(self._main()), daemon=True)
@@ -117,11 +119,13 @@ class RawClient:
         import zstandard
 
         dctx = zstandard.ZstdDecompressor()
+        self._aloop = asyncio.get_running_loop()
         async with websockets.connect(
             f"ws://127.0.0.1:{self.port}",
             subprotocols=[f"viser-v{viser.__version__}"],
             max_size=None,
         ) as ws:
+            self._ws = ws
             await ws.send(msgspec.msgpack.encode(CAMERA))
             self.ready.set()
             while not self._stop:
@@ -133,6 +137,26 @@ class RawClient:
                 batch = msgspec.msgpack.decode(dctx.decompress(raw[16 : 16 + c], max_output_size=n))
                 if any(str(m.get("name", "")).startswith("/body/") for m in batch["messages"]):
                     self.frames += 1
+                for m in batch["messages"]:
+                    if m.get("type") == "NotificationShowMessage":
+                        self.notifications.append((m["props"]["title"], m["props"]["body"]))
+
+    def send(self, message: dict) -> None:
+        import msgspec
+
+        data = msgspec.msgpack.encode(message)
+        asyncio.run_coroutine_threadsafe(self._ws.send(data), self._aloop).result(5)
+
+    def set_value(self, handle, value) -> None:
+        """What a browser sends when a control changes (any value, unchecked)."""
+        message = {"type": "GuiUpdateMessage", "uuid": handle._impl.uuid, "updates": {}}
+        message["updates"]["value"] = value
+        self.send(message)
+
+    def notified(self, n: int, timeout: float = 10.0) -> list[tuple[str, str]]:
+        """Wait for the ``n``-th notification; returns all so far."""
+        wait_for(lambda: len(self.notifications) >= n, timeout, what=f"notification {n}")
+        return list(self.notifications)
 
     def close(self):
         self._stop = True

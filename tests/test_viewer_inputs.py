@@ -7,10 +7,8 @@ over the websocket, as a modified browser would) against a real viewer and a rea
 
 from __future__ import annotations
 
-import asyncio
 import sys
 import tempfile
-import threading
 import time
 import uuid
 from pathlib import Path
@@ -18,89 +16,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 from live import viewer_server, wait_for
+from test_server_app import RawClient
 
 from softbody_server.assets import bundled_meshes
 from softbody_server.server.viewer import uploads
-
-CAMERA = {
-    "type": "ViewerCameraMessage",
-    "wxyz": (1.0, 0.0, 0.0, 0.0),
-    "position": (0.5, 0.9, 2.4),
-    "fov": 1.0,
-    "near": 0.01,
-    "far": 100.0,
-    "image_height": 480,
-    "image_width": 640,
-    "look_at": (0.5, 0.4, 0.5),
-    "up_direction": (0.0, 1.0, 0.0),
-}
-
-
-class HostileClient:
-    """A raw viser client: sends any message; records the notifications it is shown."""
-
-    def __init__(self, port: int):
-        self.port = port
-        self.notifications: list[tuple[str, str]] = []
-        self.ready = threading.Event()
-        self._stop = False
-        self._thread = threading.Thread(target=lambda: asyncio.run(self._main()), daemon=True)
-        self._thread.start()
-        assert self.ready.wait(20), "raw client did not connect"
-
-    async def _main(self):
-        import msgspec
-        import viser
-        import websockets
-        import zstandard
-
-        dctx = zstandard.ZstdDecompressor()
-        self._aloop = asyncio.get_running_loop()
-        async with websockets.connect(
-            f"ws://127.0.0.1:{self.port}",
-            subprotocols=[f"viser-v{viser.__version__}"],
-            max_size=None,
-        ) as ws:
-            self._ws = ws
-            await ws.send(msgspec.msgpack.encode(CAMERA))
-            self.ready.set()
-            while not self._stop:
-                try:
-                    raw = await asyncio.wait_for(ws.recv(), 0.2)
-                except TimeoutError:
-                    continue
-                n, c = int.from_bytes(raw[:8], "little"), int.from_bytes(raw[8:16], "little")
-                batch = msgspec.msgpack.decode(dctx.decompress(raw[16 : 16 + c], max_output_size=n))
-                for m in batch["messages"]:
-                    if m.get("type") == "NotificationShowMessage":
-                        self.notifications.append((m["props"]["title"], m["props"]["body"]))
-
-    def send(self, message: dict) -> None:
-        import msgspec
-
-        data = msgspec.msgpack.encode(message)
-        asyncio.run_coroutine_threadsafe(self._ws.send(data), self._aloop).result(5)
-
-    def set_value(self, handle, value) -> None:
-        """What a browser sends when a control changes (any value, unchecked)."""
-        self.send(
-            {"type": "GuiUpdateMessage", "uuid": handle._impl.uuid, "updates": {"value": value}}
-        )
-
-    def notified(self, n: int, timeout: float = 10.0) -> list[tuple[str, str]]:
-        """Wait for the ``n``-th notification; returns all so far."""
-        wait_for(lambda: len(self.notifications) >= n, timeout, what=f"notification {n}")
-        return list(self.notifications)
-
-    def close(self):
-        self._stop = True
-        self._thread.join(5)
 
 
 @pytest.fixture(scope="module")
 def viewer():
     with viewer_server() as (app, loop):
-        client = HostileClient(app.port)
+        client = RawClient(app.port)
         wait_for(lambda: app.node_names(), what="body nodes")
         yield app, loop, client
         client.close()
