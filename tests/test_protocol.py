@@ -108,7 +108,8 @@ def test_decoded_arrays_are_zero_copy_views():
         ),
         (_raw({"type": "cut", "_arrays": [["indices", "<i4", [2, 2]]]}, b"\0" * 16), "shape"),
         (_raw({"type": "cut", "_arrays": [["indices", "<i4", [-1]]]}), "malformed array"),
-        (_raw({"type": "cut", "_arrays": [["indices", "<i4", [10**30]]]}), "runs past"),
+        (_raw({"type": "cut", "_arrays": [["indices", "<i4", [2**40]]]}), "runs past"),
+        (_raw({"type": "cut", "_arrays": [["indices", "<i4", [10**30]]]}), "64-bit range"),
         (_raw({"type": "cut", "_arrays": "x"}), "'_arrays' must be a list"),
     ],
 )

@@ -70,10 +70,18 @@ CLOSE_MALFORMED = 4400
 CLOSE_UNAUTHENTICATED = 4401
 CLOSE_HELLO_TIMEOUT = 4408
 CLOSE_WRONG_VERSION = 4426
+CLOSE_TOO_MANY = 4429
+CLOSE_TOO_SLOW = 4430
 CLOSE_SERVER_ERROR = 4500
 
 #: Outputs a client may subscribe to (``Hello.outputs`` / ``Subscribe.outputs``).
 OUTPUTS = ("positions", "particle_stress", "spring_stress", "mesh")
+
+#: Integers in a header are 64-bit signed; a larger one (it would also overflow a float field)
+#: makes the message malformed.
+INT_LIMIT = 2**63
+#: A ``dict`` field's values are scalars or flat lists of at most this many scalars.
+MAX_DICT_LIST = 64
 
 _DTYPES = {"<f4": np.dtype("<f4"), "<i4": np.dtype("<i4"), "|u1": np.dtype("|u1")}
 _HEADER_LEN = struct.Struct("<I")
@@ -133,6 +141,16 @@ def _check_scalar(name: str, kind: str, value: Any) -> Any:
     if kind == "dict":
         if not isinstance(value, dict) or not all(isinstance(k, str) for k in value):
             raise ProtocolError(f"field {name!r} must be an object with string keys")
+        for key, v in value.items():
+            if isinstance(v, list) and len(v) <= MAX_DICT_LIST:
+                if all(_is_json_scalar(x) for x in v):
+                    continue
+            elif _is_json_scalar(v):
+                continue
+            raise ProtocolError(
+                f"field {name!r}: value of {key[:40]!r} must be a scalar or a flat list of at "
+                f"most {MAX_DICT_LIST} scalars"
+            )
         return dict(value)
     if kind == "outputs":
         if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
@@ -142,6 +160,10 @@ def _check_scalar(name: str, kind: str, value: Any) -> Any:
             raise ProtocolError(f"field {name!r}: unknown output {unknown[0]!r}")
         return tuple(value)
     raise AssertionError(kind)  # a bug in a declaration, not in a message
+
+
+def _is_json_scalar(value: Any) -> bool:
+    return value is None or isinstance(value, (str, int, float))  # bool is an int
 
 
 # ---------------------------------------------------------------------------------- messages
@@ -433,28 +455,67 @@ def _check_shape(mtype: str, name: str, got: tuple, want: tuple) -> None:
         raise ProtocolError(f"{mtype}: array {name!r} has shape {tuple(got)}, expected {want_s}")
 
 
+def _parse_int(text: str) -> int:
+    # a digit count first: int() of a huge literal is slow (and limited to 4300 digits)
+    if len(text) > 20 or not -INT_LIMIT <= (value := int(text)) < INT_LIMIT:
+        shown = text if len(text) <= 24 else text[:21] + "..."
+        raise ProtocolError(f"integer {shown} is out of the 64-bit range")
+    return value
+
+
+def _parse_float(text: str) -> float:
+    value = float(text)
+    if not math.isfinite(value):
+        shown = text if len(text) <= 24 else text[:21] + "..."
+        raise ProtocolError(f"number {shown} is not finite (out of the float range)")
+    return value
+
+
+def _parse_constant(name: str) -> float:
+    raise ProtocolError(f"{name} is not a finite number (nor valid JSON)")
+
+
+def _parse_header(raw: bytes) -> Any:
+    """The JSON header; every failure (not UTF-8 or JSON, too deep, a number out of range) is a
+    :class:`ProtocolError`."""
+    try:
+        return json.loads(
+            raw.decode("utf-8"),
+            parse_int=_parse_int,
+            parse_float=_parse_float,
+            parse_constant=_parse_constant,
+        )
+    except ProtocolError:
+        raise
+    except RecursionError:
+        raise ProtocolError("header is nested too deeply") from None
+    except (UnicodeDecodeError, ValueError) as exc:
+        raise ProtocolError(f"header is not valid JSON ({exc.__class__.__name__})") from None
+
+
 def decode(data: bytes | bytearray | memoryview, *, sender: str | None = None) -> Message:
     """Parse one payload made by :func:`encode`; raises :class:`ProtocolError` on anything that
     does not follow the protocol. ``sender`` ("client"/"server") restricts the message types
     accepted (a server decodes with ``sender="client"``)."""
     if isinstance(data, str):
         raise ProtocolError("text message; this protocol uses binary messages")
-    buf = memoryview(data).cast("B")
+    try:
+        buf = memoryview(data).cast("B")
+    except TypeError:
+        raise ProtocolError(f"a message is bytes, not {type(data).__name__}") from None
     if len(buf) < 4:
         raise ProtocolError("message shorter than its 4-byte header length")
     (head_len,) = _HEADER_LEN.unpack_from(buf, 0)
     if head_len > MAX_HEADER or 4 + head_len > len(buf):
         raise ProtocolError(f"header length {head_len} is invalid for a {len(buf)}-byte message")
-    try:
-        header = json.loads(bytes(buf[4 : 4 + head_len]).decode("utf-8"))
-    except (UnicodeDecodeError, ValueError) as exc:
-        raise ProtocolError(f"header is not valid JSON ({exc.__class__.__name__})") from None
+    header = _parse_header(bytes(buf[4 : 4 + head_len]))
     if not isinstance(header, dict):
         raise ProtocolError("header is not a JSON object")
     mtype = header.pop("type", None)
     cls = MESSAGES.get(mtype) if isinstance(mtype, str) else None
     if cls is None:
-        raise ProtocolError(f"unknown message type {str(mtype)[:40]!r}")
+        shown = mtype[:40] if isinstance(mtype, str) else type(mtype).__name__
+        raise ProtocolError(f"unknown message type {shown!r}")
     if sender is not None and cls.sender != sender:
         raise ProtocolError(f"message {mtype!r} is not sent by a {sender}")
     specs = header.pop("_arrays", [])
@@ -487,8 +548,9 @@ def decode(data: bytes | bytearray | memoryview, *, sender: str | None = None) -
             raise ProtocolError(f"{mtype}: array {name!r} given twice")
         want_dtype, want_shape = f.metadata["array"]
         if dtype != want_dtype:
+            shown = dtype[:20] if isinstance(dtype, str) else type(dtype).__name__
             raise ProtocolError(
-                f"{mtype}: array {name!r} has dtype {dtype!r}, expected {want_dtype!r}"
+                f"{mtype}: array {name!r} has dtype {shown!r}, expected {want_dtype!r}"
             )
         _check_shape(mtype, name, tuple(shape), want_shape)
         count = math.prod(shape)
