@@ -12,6 +12,11 @@ server on its own port. Each connection speaks :mod:`softbody_server.server.prot
 3. Its commands are validated (index ranges, finite values) and handed to the loop's command
    queue; a rejected command (``UserError`` from the simulator) is answered by a ``Notice`` and
    the connection stays open. A malformed or oversized message closes only that connection.
+4. A client that does not read what it is sent is dropped (``CLOSE_TOO_SLOW``): frames are sent
+   one at a time, newest first, and a message that stays queued (the socket's send buffer above
+   its high-water mark) for more than ``slow_seconds`` plus its size at ``min_throughput`` ends
+   the connection. At most ``max_clients`` sessions, and ``max_per_address`` connections from
+   one address (pending ones included), are open at a time (``CLOSE_TOO_MANY``).
 
 The endpoint never touches the simulator directly: frames come from a loop subscription whose
 callback (on the simulation thread) only hands the frame to the event loop, and the rest
@@ -39,6 +44,14 @@ from softbody_server.server import protocol as p
 log = logging.getLogger("softbody.native")
 
 MAX_CLIENTS = 16
+#: Connections one address may hold open (with or without a ``Hello``).
+MAX_PER_ADDRESS = 8
+#: Seconds a message may stay queued (the client not reading) before the client is dropped ...
+SLOW_SECONDS = 5.0
+#: ... plus its size at this rate [bytes/s] (a big topology on a slow link is not a stuck client).
+MIN_THROUGHPUT = 256 * 1024
+#: Seconds a close handshake may take before the connection is cut.
+CLOSE_TIMEOUT = 2.0
 
 
 def is_loopback(host: str) -> bool:
@@ -109,6 +122,7 @@ class EndpointStats:
     frames_sent: int = 0
     bytes_sent: int = 0
     commands: int = 0
+    slow_drops: int = 0
     last_rejection: str = ""
 
 
@@ -132,8 +146,11 @@ class NativeEndpoint:
             simulation thread); default: ``softbody_server.server.app.default_builder``.
         source: what the current body was built from (``Reload`` with ``source=None``).
         textures: texture name -> volume side, announced in ``Welcome``.
-        max_clients: connections beyond this are closed with a reason.
+        max_clients: sessions beyond this are closed with a reason.
+        max_per_address: open connections one client address may hold.
         hello_timeout: seconds a new connection has to send its ``Hello``.
+        slow_seconds, min_throughput: a message not taken by the client within
+            ``slow_seconds + size / min_throughput`` seconds drops that client.
     """
 
     def __init__(
@@ -147,7 +164,10 @@ class NativeEndpoint:
         source: str = "",
         textures: dict | None = None,
         max_clients: int = MAX_CLIENTS,
+        max_per_address: int = MAX_PER_ADDRESS,
         hello_timeout: float = p.HELLO_TIMEOUT,
+        slow_seconds: float = SLOW_SECONDS,
+        min_throughput: float = MIN_THROUGHPUT,
     ) -> None:
         check_bind(host, token)
         self.loop = loop
@@ -158,17 +178,25 @@ class NativeEndpoint:
         self.source = str(source)
         self.textures = dict(textures) if textures is not None else _texture_sides()
         self.max_clients = int(max_clients)
+        self.max_per_address = int(max_per_address)
         self.hello_timeout = float(hello_timeout)
+        self.slow_seconds = float(slow_seconds)
+        self.min_throughput = float(min_throughput)
         self.stats = EndpointStats()
         self.port: int | None = None
         self._aloop: asyncio.AbstractEventLoop | None = None
         self._server = None
         self._thread: threading.Thread | None = None
         self._ready = threading.Event()
+        self._stopping: asyncio.Event | None = None
+        self._grace = 0.5
         self._start_error: BaseException | None = None
         self._rest_cache: dict[int, np.ndarray] = {}
         self._params: dict = {}
         self._frame_cache: tuple | None = None  # (frame index, outputs, bytes)
+        self._per_address: dict[str, int] = {}  # event-loop thread only
+        self._connections: set = set()
+        self._sessions: set[_Session] = set()
 
     # --------------------------------------------------------------------------- lifecycle
     def start(self, timeout: float = 10.0) -> NativeEndpoint:
@@ -185,9 +213,14 @@ class NativeEndpoint:
         log.info("native clients: ws://%s:%d", self.host, self.port)
         return self
 
-    def stop(self, timeout: float = 5.0) -> None:
-        if self._aloop is not None and self._server is not None:
-            asyncio.run_coroutine_threadsafe(self._shutdown(), self._aloop)
+    def stop(self, timeout: float = 1.0) -> None:
+        """Close every connection (code 1001) and stop; within about ``timeout`` seconds even
+        when clients do not answer (their connections are cut)."""
+        for session in list(self._sessions):
+            session.close()  # no frame callback into an event loop that is going away
+        if self._aloop is not None and self._stopping is not None:
+            self._grace = 0.5 * timeout
+            _call_soon(self._aloop, self._stopping.set)
         if self._thread is not None:
             self._thread.join(timeout)
 
@@ -223,12 +256,28 @@ class NativeEndpoint:
             self._ready.set()
             return
         self.port = int(next(iter(self._server.sockets)).getsockname()[1])
+        self._stopping = asyncio.Event()
         self._ready.set()
-        await self._server.wait_closed()
-
-    async def _shutdown(self) -> None:
+        await self._stopping.wait()
         self._server.close(close_connections=True)
-        await self._server.wait_closed()
+        try:
+            await asyncio.wait_for(asyncio.shield(self._server.wait_closed()), self._grace)
+        except TimeoutError:  # a client that does not take its close frame: cut it
+            for ws in list(self._connections):
+                ws.transport.abort()
+            await self._server.wait_closed()
+
+    async def _close(self, ws, code: int, reason: str) -> None:
+        """Close ``ws`` with ``code`` and ``reason``; cut it if the handshake does not finish in
+        :data:`CLOSE_TIMEOUT` (a client that does not read never takes the close frame)."""
+        from websockets.exceptions import ConnectionClosed
+
+        try:
+            await asyncio.wait_for(ws.close(code, reason), CLOSE_TIMEOUT)
+        except ConnectionClosed:
+            pass
+        except TimeoutError:
+            ws.transport.abort()
 
     # ---------------------------------------------------------------------------- sessions
     def _reject(self, reason: str) -> None:
@@ -240,20 +289,28 @@ class NativeEndpoint:
         from websockets.exceptions import ConnectionClosed
 
         self.stats.connections += 1
+        address = str(ws.remote_address[0]) if ws.remote_address else ""
+        self._per_address[address] = self._per_address.get(address, 0) + 1
+        self._connections.add(ws)
         session = None
         try:
+            if self._per_address[address] > self.max_per_address:
+                raise _Closing(
+                    p.CLOSE_TOO_MANY,
+                    f"too many connections from this address (max {self.max_per_address})",
+                )
             if self.stats.clients >= self.max_clients:
-                raise _Closing(p.CLOSE_SERVER_ERROR, f"too many clients (max {self.max_clients})")
+                raise _Closing(p.CLOSE_TOO_MANY, f"too many clients (max {self.max_clients})")
             hello = await self._hello(ws)
             self.stats.clients += 1
             session = _Session(self, ws, hello)
+            self._sessions.add(session)
             await session.run()
         except _Closing as exc:
             self._reject(exc.reason)
-            try:
-                await ws.close(exc.code, exc.reason)
-            except ConnectionClosed:
-                pass
+            if exc.code == p.CLOSE_TOO_SLOW:
+                self.stats.slow_drops += 1
+            await self._close(ws, exc.code, exc.reason)
         except ConnectionClosed as exc:
             if exc.rcvd is not None and exc.rcvd.code == p.CLOSE_TOO_BIG:
                 self._reject("message too big")
@@ -266,8 +323,13 @@ class NativeEndpoint:
             except ConnectionClosed:
                 pass
         finally:
+            self._connections.discard(ws)
+            self._per_address[address] -= 1
+            if not self._per_address[address]:
+                del self._per_address[address]
             if session is not None:
                 session.close()
+                self._sessions.discard(session)
                 self.stats.clients -= 1
 
     async def _hello(self, ws) -> p.Hello:
@@ -362,7 +424,7 @@ class _Session:
 
     def _on_frame(self, frame) -> None:
         """Simulation thread: hand the frame to the event loop, nothing else."""
-        self.aloop.call_soon_threadsafe(self._set_frame, frame)
+        _call_soon(self.aloop, self._set_frame, frame)
 
     def _set_frame(self, frame) -> None:
         self.frame = frame
@@ -394,8 +456,19 @@ class _Session:
         async for data in self.ws:
             await self._command(data)
 
-    async def send(self, message: p.Message) -> None:
-        await self.ws.send(p.encode(message))
+    async def send(self, message: p.Message | bytes) -> None:
+        """Send one message; :class:`_Closing` (``CLOSE_TOO_SLOW``) when the client does not take
+        it in time."""
+        data = message if isinstance(message, bytes) else p.encode(message)
+        endpoint = self.endpoint
+        limit = endpoint.slow_seconds + len(data) / endpoint.min_throughput
+        try:
+            await asyncio.wait_for(self.ws.send(data), limit)
+        except TimeoutError:
+            raise _Closing(
+                p.CLOSE_TOO_SLOW,
+                f"client not reading: a {len(data)}-byte message still queued after {limit:.1f} s",
+            ) from None
 
     async def _send_frames(self) -> None:
         last = 0.0
@@ -417,7 +490,7 @@ class _Session:
                 self.sent_version = version
                 self.particle_count = len(frame.topology.alive)
             data = self.endpoint.encoded_frame(frame, self.outputs)
-            await self.ws.send(data)
+            await self.send(data)
             self.sent_index = frame.index
             self.endpoint.stats.frames_sent += 1
             self.endpoint.stats.bytes_sent += len(data)
@@ -510,9 +583,7 @@ class _Session:
             if exc is None:
                 return
             text = str(exc) if isinstance(exc, UserError) else f"{what} failed: {exc}"
-            self.aloop.call_soon_threadsafe(
-                lambda: asyncio.ensure_future(self.notice("error", text))
-            )
+            _call_soon(self.aloop, lambda: asyncio.ensure_future(self.notice("error", text)))
 
         future.add_done_callback(done)
 
@@ -523,9 +594,22 @@ class _Session:
             await self.send(p.Notice(level=level, message=message))
         except ConnectionClosed:
             pass
+        except _Closing as exc:  # not reading: drop it (the frame sender may not be sending)
+            self.endpoint._reject(exc.reason)
+            self.endpoint.stats.slow_drops += 1
+            await self.endpoint._close(self.ws, exc.code, exc.reason)
 
     def close(self) -> None:
         self.subscription.close()
+
+
+def _call_soon(aloop: asyncio.AbstractEventLoop, fn, *args) -> None:
+    """``aloop.call_soon_threadsafe(fn, *args)`` from another thread; nothing once the endpoint's
+    event loop has closed (a frame or a command result arriving during shutdown)."""
+    try:
+        aloop.call_soon_threadsafe(fn, *args)
+    except RuntimeError:  # "Event loop is closed"
+        pass
 
 
 def _texture_sides() -> dict[str, int]:
