@@ -13,6 +13,8 @@ from softbody_server.commands import add_size_options
 from softbody_server.errors import UserError
 
 LOOPBACK_NAMES = {"localhost", "127.0.0.1", "::1"}
+#: Ctrl-C / SIGTERM to exit [s], all the stops together (issue 13: within 2 s, always).
+SHUTDOWN_SECONDS = 1.0
 
 
 def register(sub) -> None:
@@ -236,9 +238,19 @@ def run(args) -> int:
     except KeyboardInterrupt:
         pass
     finally:
+        # In this order (the endpoint's sessions may wait on commands), bounded: a client that
+        # does not read is cut, and a command still running on the simulation thread (a kernel
+        # compile, a reload) is left to its daemon thread.
+        deadline = time.perf_counter() + SHUTDOWN_SECONDS
         if endpoint is not None:
-            endpoint.stop()
+            endpoint.stop(timeout=0.5 * SHUTDOWN_SECONDS)
         app.stop()
-        loop.stop()
+        loop.stop(timeout=min(0.5, max(0.05, deadline - time.perf_counter())))
+        if loop.running:
+            # Still inside a command: the garbage it leaves (a compile's) takes the interpreter's
+            # exit seconds to collect. Exiting, so it need not be collected at all.
+            import gc
+
+            gc.freeze()
     say(f"softbody: stopped; {loop.stats.summary()}")
     return 0

@@ -1,0 +1,109 @@
+"""``softbody serve`` stops within 2 s of SIGINT (Ctrl-C) or SIGTERM (``docker stop``), with
+native clients connected, exit code 0 and no traceback (issue 13, item 10).
+
+Before: a client that had stopped reading made the endpoint's close wait 5 s (Ctrl-C took
+5.3 s here), and a frame callback could hit "Event loop is closed" during the stop.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+from websockets.sync.client import connect
+
+from softbody_server.server import protocol as p
+
+pytestmark = pytest.mark.slow
+
+STOP_WITHIN = 2.0  # [s] from the signal to the process's exit
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _serve(native_port: int) -> tuple[subprocess.Popen, list[str]]:
+    """Start the server (a falling cube: frames flow) and wait until it says it is ready."""
+    cmd = [sys.executable, "-m", "softbody_server", "serve", "cube", "--resolution", "10",
+           "--port", "0", "--native-port", str(native_port), "--log-every", "0"]  # fmt: skip
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=os.getcwd()
+    )
+    out: list[str] = []
+    ready = threading.Event()
+
+    def read_stdout():
+        for line in proc.stdout:
+            out.append(line)
+            if "press Ctrl-C" in line:
+                ready.set()
+
+    threading.Thread(target=read_stdout, daemon=True).start()
+    if not ready.wait(120):
+        proc.kill()
+        raise AssertionError("server did not start:\n" + "".join(out) + proc.stderr.read())
+    return proc, out
+
+
+@pytest.mark.parametrize(
+    "sig, reads",
+    [(signal.SIGINT, True), (signal.SIGINT, False), (signal.SIGTERM, True)],
+    ids=["sigint-reading-client", "sigint-client-not-reading", "sigterm-reading-client"],
+)
+def test_serve_stops_within_2_s_with_native_clients(sig, reads):
+    port = _free_port()
+    proc, out = _serve(port)
+    clients, stop = [], threading.Event()
+    try:
+        for _ in range(2):
+            ws = connect(f"ws://127.0.0.1:{port}", max_size=None, compression=None, max_queue=1)
+            ws.send(p.encode(p.Hello(protocol=p.PROTOCOL_VERSION, rate=240.0,
+                                     outputs=("positions", "particle_stress", "spring_stress",
+                                              "mesh"))))  # fmt: skip
+            assert p.decode(ws.recv(timeout=20), sender="server").type == "welcome"
+            clients.append(ws)
+            if reads:
+
+                def read(ws=ws):
+                    try:
+                        while not stop.is_set():
+                            ws.recv(timeout=1)
+                    except TimeoutError:
+                        pass
+                    except Exception:  # closed by the server's shutdown
+                        return
+
+                threading.Thread(target=read, daemon=True).start()
+        time.sleep(3.0)  # frames flow (a client that does not read: its socket fills)
+
+        t0 = time.perf_counter()
+        proc.send_signal(sig)
+        try:
+            proc.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+            pytest.fail(f"serve still running 15 s after {sig.name}")
+        took = time.perf_counter() - t0
+        stderr = proc.stderr.read()
+    finally:
+        stop.set()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        for ws in clients:
+            ws.socket.close()
+    assert took < STOP_WITHIN, f"{sig.name}: exit after {took:.2f} s\n{stderr}"
+    assert proc.returncode == 0, stderr
+    assert "Traceback" not in stderr and "Event loop is closed" not in stderr, stderr
+    assert any("softbody: stopped" in line for line in out)
