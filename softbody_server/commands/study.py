@@ -44,7 +44,23 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
+def _require_study_extra() -> None:
+    """The studies plot and show progress bars; the server (and its Docker image) does without."""
+    missing = []
+    for name in ("matplotlib", "tqdm"):
+        try:
+            __import__(name)
+        except ImportError:
+            missing.append(name)
+    if missing:
+        raise UserError(
+            f"softbody study needs {' and '.join(missing)} (not installed): "
+            "pip install 'softbody_server[study]'"
+        )
+
+
 def run(args: argparse.Namespace) -> int:
+    _require_study_extra()
     if args.threads < 1:
         raise UserError(f"--threads: must be >= 1 (got {args.threads})")
     out = Path(args.out)
