@@ -39,10 +39,18 @@ def bundled_scenes() -> dict[str, Path]:
     return {p.stem: p for p in sorted(folder.glob("*.toml"))}
 
 
+def is_file(path: str | Path) -> bool:
+    """``Path(path).is_file()``, False for a name the OS refuses (too long, a NUL byte)."""
+    try:
+        return Path(path).is_file()
+    except (OSError, ValueError):
+        return False
+
+
 def resolve_mesh(name_or_path: str | Path) -> Path:
     """A path to a mesh file: an existing file, or the name of a bundled mesh."""
     path = Path(name_or_path)
-    if path.is_file():
+    if is_file(path):
         return path
     meshes = bundled_meshes()
     if str(name_or_path) in meshes:

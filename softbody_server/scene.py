@@ -72,6 +72,7 @@ from pathlib import Path
 from typing import Any
 
 from softbody_server import params
+from softbody_server.assets import is_file
 from softbody_server.errors import UserError
 
 
@@ -263,7 +264,7 @@ def _body(bt: dict, sec: str, ctx: _Ctx, base: Path | None) -> BodySpec:
             ctx.fail(f"{sec}.block", f"{n} particles: at most {params.MAX_BLOCK_PARTICLES}")
     else:
         name = values["mesh"]
-        if base is not None and (base / name).is_file():
+        if base is not None and is_file(base / name):
             values["mesh"] = str(base / name)
     return BodySpec(**values)
 
@@ -348,7 +349,7 @@ def load_scene(path: str | Path) -> Scene:
     from softbody_server.assets import bundled_scenes
 
     p = Path(path)
-    if not p.is_file():
+    if not is_file(p):
         scenes = bundled_scenes()
         if str(path) in scenes:
             p = scenes[str(path)]

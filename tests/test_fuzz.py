@@ -230,8 +230,8 @@ def _toml(doc: dict) -> str:
     return "".join(f"{_toml_key(k)} = {_toml_value(v)}\n" for k, v in doc.items())
 
 
-#: Integers a float64 can hold (beyond ~1.8e308 ``float(int)`` overflows: see the xfail below).
-toml_int = st.integers(-(10**300), 10**300) | st.integers(-(2**64), 2**64) | st.integers(-3, 30)
+#: Integers, including ones no float64 can hold (``float(int)`` overflows beyond ~1.8e308).
+toml_int = st.integers(-(10**400), 10**400) | st.integers(-(2**64), 2**64) | st.integers(-3, 30)
 toml_float = st.floats() | st.sampled_from([0.0, -0.0, 1e-300, 5e-324, 1e308, 0.01, 0.5, 1.0])
 text = st.text(st.characters(blacklist_categories=("Cs",)), max_size=12)
 toml_scalar = st.booleans() | toml_int | toml_float | text
@@ -357,13 +357,11 @@ def test_scene_parser_any_text(scene_file, source):
     _loads_or_refuses(scene_file, source)
 
 
-# Inputs the current parser (softbody_server/scene.py, being rewritten with issue 13's item 6)
-# does not turn into a UserError. Kept out of the random search above; strict: once the parser
-# refuses them properly these XPASS, and the marks must go.
+# Inputs the first parser did not turn into a UserError (an OverflowError, a RecursionError, an
+# OSError escaped); each must be one line now.
 HUGE = str(10**400)
 
 
-@pytest.mark.xfail(strict=True, raises=OverflowError, reason="scene.py: float(int) overflows")
 @pytest.mark.parametrize(
     "source",
     [
@@ -377,11 +375,9 @@ def test_scene_parser_refuses_huge_integers(tmp_path, source):
     _loads_or_refuses(tmp_path / "huge.toml", source)
 
 
-@pytest.mark.xfail(strict=True, raises=RecursionError, reason="tomllib recursion, not caught")
 def test_scene_parser_refuses_deep_nesting(tmp_path):
     _loads_or_refuses(tmp_path / "deep.toml", "x = " + "[" * 100_000 + "]" * 100_000 + "\n")
 
 
-@pytest.mark.xfail(strict=True, raises=OSError, reason="scene.py: is_file() of a 300-byte name")
 def test_scene_parser_refuses_overlong_mesh_name(tmp_path):
     _loads_or_refuses(tmp_path / "long.toml", f"[[bodies]]\nmesh = '{'m' * 300}.obj'\n")

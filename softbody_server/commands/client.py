@@ -13,6 +13,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from softbody_server.assets import is_file
 from softbody_server.errors import UserError
 
 MODES = ("particles", "cubes", "springs", "mesh")
@@ -116,7 +117,7 @@ def run(args) -> int:
         raise UserError(f"--texture-repeat {args.texture_repeat:g}: must be in (0, 64]")
     if not 0 < args.rate <= 240:
         raise UserError(f"--rate {args.rate:g}: must be in (0, 240] Hz")
-    if args.texture not in TEXTURES and not Path(args.texture).is_file():
+    if args.texture not in TEXTURES and not is_file(args.texture):
         raise UserError(
             f"--texture {args.texture!r}: not one of {', '.join(TEXTURES)} nor a .npy file"
         )

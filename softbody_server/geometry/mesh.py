@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from softbody_server.assets import is_file
 from softbody_server.errors import UserError
 
 SUPPORTED_SUFFIXES = (".obj", ".stl", ".ply", ".off", ".glb", ".gltf")
@@ -120,7 +121,7 @@ def load_mesh(path: str | Path) -> Mesh:
     NaN/Inf coordinates, bad face indices, coincident vertices or a flat (zero-volume) mesh.
     """
     path = Path(path)
-    if not path.is_file():
+    if not is_file(path):
         raise UserError(f"{path}: no such file")
     if path.suffix.lower() not in SUPPORTED_SUFFIXES:
         raise UserError(

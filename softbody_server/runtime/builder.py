@@ -10,6 +10,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+from softbody_server.assets import is_file
 from softbody_server.errors import UserError
 
 
@@ -50,14 +51,14 @@ def resolve_source(source) -> tuple[str, str]:
     text = str(source)
     scenes = bundled_scenes()
     if text.lower().endswith(".toml"):
-        if Path(text).is_file():
+        if is_file(text):
             return "scene", text
         if Path(text).stem in scenes:
             return "scene", str(scenes[Path(text).stem])
         raise UserError(
             f"{text}: no such scene file (bundled scenes: {', '.join(scenes) or 'none'})"
         )
-    if text not in bundled_meshes() and not Path(text).is_file() and text in scenes:
+    if text not in bundled_meshes() and not is_file(text) and text in scenes:
         return "scene", str(scenes[text])
     return "mesh", text
 
