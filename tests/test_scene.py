@@ -121,6 +121,28 @@ def test_softbody_bench_cli(capsys):
     assert main(["bench", "step", "--resolution", "4", "--neighbours", "7"]) == 2
 
 
+def test_softbody_bench_step_mesh(capsys):
+    """``bench step --mesh`` times the body the viewer builds, with the scene's effects."""
+    import json
+
+    from softbody_server.physics import Simulator as Sim
+    from softbody_server.scene import default_scene
+
+    assert main(["bench", "step", "--mesh", "bunny", "--resolution", "6", "--steps", "5",
+                 "--json"]) == 0  # fmt: skip
+    r = json.loads(capsys.readouterr().out)
+    built = Sim(default_scene("bunny", resolution=6)).model
+    assert (r["body"], r["particles"], r["springs"]) == (
+        "bunny", built.particle_count, built.spring_count)  # fmt: skip
+    assert set(r["effects"]) >= {"damping", "gravity", "floor"}
+    assert r["ms_per_frame"] == pytest.approx(r["ms_per_step"] * r["substeps"])
+    assert main(["bench", "step", "--mesh", "bunny", "--resolution", "6", "--steps", "5",
+                 "--no-damping", "--no-floor", "--no-gravity", "--json"]) == 0  # fmt: skip
+    assert json.loads(capsys.readouterr().out)["effects"] == []
+    assert main(["bench", "step", "--mesh", "nope"]) == 2
+    assert "--mesh: unknown 'nope'" in capsys.readouterr().err
+
+
 def test_default_scene_rejects_unknown_options():
     from softbody_server.scene import default_scene
 

@@ -1,4 +1,4 @@
-"""``softbody bench step|effects``: time the physics step on a full block of particles."""
+"""``softbody bench step|effects``: time the physics step on a full block or a bundled mesh."""
 
 from __future__ import annotations
 
@@ -12,7 +12,8 @@ def register(sub) -> None:
     p = sub.add_parser(
         "bench",
         help="time the physics step (step: one configuration; effects: effects on/off)",
-        description="Step a full N x N x N block of particles and report the time per step.",
+        description="Step a full N x N x N block of particles (or, for step, a bundled mesh at "
+        "resolution N) and report the time per step.",
     )
     bsub = p.add_subparsers(dest="bench", metavar="WHAT")
     for name, text in (
@@ -20,7 +21,27 @@ def register(sub) -> None:
         ("effects", "springs only against each effect and all effects (ms per step)"),
     ):
         q = bsub.add_parser(name, help=text, description=text)
-        q.add_argument("--resolution", type=int, default=13, metavar="N", help="particles/side")
+        q.add_argument(
+            "--resolution",
+            type=int,
+            default=13,
+            metavar="N",
+            help="block: particles per side; mesh: cells along its longest side",
+        )
+        if name == "step":
+            q.add_argument(
+                "--mesh",
+                metavar="NAME",
+                help="a bundled mesh (bunny, cube, sphere, torus) as the viewer builds "
+                "it: default material, gravity, floor, damping (default: a block)",
+            )
+            for flag, what in (
+                ("damping", "spring damping (default on)"),
+                ("gravity", "gravity (default on)"),
+                ("floor", "the floor (default: on for a mesh, off for a block)"),
+            ):
+                q.add_argument(f"--{flag}", action=argparse.BooleanOptionalAction, default=None,
+                               help=what)  # fmt: skip
         q.add_argument("--neighbours", type=int, default=26, metavar="6|18|26")
         q.add_argument("--integrator", default="semi-implicit-euler", metavar="NAME")
         q.add_argument("--steps", type=int, default=100, metavar="K", help="timed steps")
@@ -63,6 +84,13 @@ def _validate(args) -> None:
         integrators.ADAPTIVE_THREADS = False  # measure exactly this thread count
     if args.precision not in ("float32", "float64"):
         raise UserError(f"--precision: must be float32 or float64 (got {args.precision!r})")
+    mesh = getattr(args, "mesh", None)
+    if mesh is not None:
+        from softbody_server.assets import bundled_meshes
+
+        names = sorted(bundled_meshes())
+        if mesh not in names:
+            raise UserError(f"--mesh: unknown {mesh!r} (choose from {', '.join(names)})")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -76,18 +104,23 @@ def run(args: argparse.Namespace) -> int:
         precision=args.precision,
     )
     if args.bench == "step":
-        r = bench_step(args.resolution, **opts)
+        r = bench_step(args.resolution, mesh=args.mesh, damping=args.damping,
+                       gravity=args.gravity, floor=args.floor, **opts)  # fmt: skip
         if args.json:
             print(json.dumps(r))
         else:
             print(
+                f"body         {r['body']} (resolution {r['resolution']}; "
+                f"{', '.join(r['effects']) or 'springs only'})\n"
                 f"particles    {r['particles']}\nsprings      {r['springs']}\n"
                 f"neighbours   {r['neighbours']}\nintegrator   {r['integrator']}\n"
                 f"precision    {r['precision']} ({r['threads']} threads, "
                 f"{'parallel' if r['parallel'] else 'serial'} kernel, "
                 f"{r['threads_used']} in use)\n"
                 f"ms_per_step  {r['ms_per_step']:.4f} (median of {args.steps}; min "
-                f"{r['min_ms']:.4f}, p90 {r['p90_ms']:.4f})\ncompile_ms   {r['compile_ms']:.1f}"
+                f"{r['min_ms']:.4f}, p90 {r['p90_ms']:.4f})\n"
+                f"ms_per_frame {r['ms_per_frame']:.3f} ({r['substeps']} substeps per "
+                f"{1e3 * r['dt']:g} ms frame)\ncompile_ms   {r['compile_ms']:.1f}"
             )
         return 0
     rows = bench_effects(args.resolution, **opts)

@@ -8,9 +8,10 @@ import numpy as np
 
 from softbody_server.physics.kernels import numba_threads
 from softbody_server.physics.simulator import Simulator
-from softbody_server.scene import BodySpec, Effects, Floor, Material, Scene, Selector
+from softbody_server.scene import BodySpec, Effects, Floor, Material, Scene, Selector, default_scene
 
 BENCH_MATERIAL = Material(stiffness=500.0, damping=0.05, particle_mass=0.01)
+GRAVITY = (0.0, -9.81, 0.0)
 
 
 def block_scene(
@@ -40,6 +41,27 @@ def block_scene(
         precision=precision,
         substeps=1,
     )
+
+
+def mesh_scene(
+    mesh: str,
+    resolution: int,
+    *,
+    neighbours: int = 26,
+    integrator: str = "semi-implicit-euler",
+    precision: str = "float32",
+    damping: bool = True,
+    gravity: bool = True,
+    floor: bool = True,
+) -> Scene:
+    """The viewer's scene for ``mesh`` at ``resolution`` (default material, auto substeps, the
+    body dropped onto a floor under gravity), with each of damping, gravity and floor switchable."""
+    scene = default_scene(mesh, resolution=resolution, neighbours=neighbours, floor=floor)
+    scene.effects.spring_damping = damping
+    scene.effects.gravity = GRAVITY if gravity else (0.0, 0.0, 0.0)
+    scene.integrator = integrator
+    scene.precision = precision
+    return scene
 
 
 def time_steps(sim: Simulator, steps: int, *, warmup: int = 3) -> dict:
@@ -78,12 +100,34 @@ def bench_step(
     integrator: str = "semi-implicit-euler",
     steps: int = 100,
     precision: str = "float32",
+    mesh: str | None = None,
+    damping: bool | None = None,
+    gravity: bool | None = None,
+    floor: bool | None = None,
 ) -> dict:
-    """Step a full block with gravity and spring damping; figures of ``softbody bench step``."""
-    sim = Simulator(
-        block_scene(resolution, neighbours=neighbours, integrator=integrator, precision=precision)
-    )
+    """Figures of ``softbody bench step``: a full block (``mesh=None``; gravity and spring
+    damping, no floor, :data:`BENCH_MATERIAL`) or a bundled mesh at ``resolution`` as the viewer
+    builds it (:func:`mesh_scene`). ``damping, gravity, floor``: None keeps that default.
+    ``ms_per_frame`` is ``ms_per_step`` times the scene's substeps per 10 ms frame (auto for a
+    mesh; for a block, from the same stability rule)."""
+    if mesh is None:
+        eff = Effects(
+            gravity=GRAVITY if gravity in (None, True) else (0.0, 0.0, 0.0),
+            spring_damping=damping in (None, True),
+            floor=Floor() if floor else None,
+        )
+        scene = block_scene(resolution, neighbours=neighbours, integrator=integrator,
+                            precision=precision, effects=eff)  # fmt: skip
+    else:
+        flags = {k: v for k, v in (("damping", damping), ("gravity", gravity), ("floor", floor))
+                 if v is not None}  # fmt: skip
+        scene = mesh_scene(mesh, resolution, neighbours=neighbours, integrator=integrator,
+                           precision=precision, **flags)  # fmt: skip
+    scene.substeps = "auto"  # only for ms_per_frame: the timed steps are raw substeps of h
+    sim = Simulator(scene)
+    substeps = sim.substep_count()
     result = {
+        "body": "block" if mesh is None else mesh,
         "resolution": int(resolution),
         "particles": sim.model.particle_count,
         "springs": sim.model.spring_count,
@@ -93,7 +137,11 @@ def bench_step(
         "threads": numba_threads(),
         "parallel": sim._arrays.parallel,
     }
+    result["effects"] = [k for k, v in sim._arrays.effects._asdict().items() if v]
     result.update(time_steps(sim, steps))
+    result["substeps"] = substeps
+    result["dt"] = sim.params.dt
+    result["ms_per_frame"] = result["ms_per_step"] * substeps
     tuner = sim._arrays.work.get("tuner")
     result["threads_used"] = tuner.best() if tuner is not None else 1
     if integrator == "implicit-euler":
