@@ -1,9 +1,9 @@
 """Compiled kernels of the step: spring forces gathered per particle, fused with the update.
 
-Layout (struct of arrays, chosen for SIMD): positions ``X (3, P)``, velocities ``V (3, P)``,
-the neighbour table ``nbr (K, P) int32`` whose slot ``k`` holds the particle joined to ``p``
-along lattice direction ``k`` (or ``p`` itself when there is no spring: the self-spring has zero
-length and contributes exactly zero force, which keeps the inner loop branch-free).
+Layout (struct of arrays, chosen for SIMD): positions ``X (3, P)``, velocities ``V (3, P)``;
+the neighbour of ``p`` along lattice direction (slot) ``k`` is read at a constant index offset
+over a whole block or a run of particles (``_SPRING_LOOP_DOC``, ``physics.layout``), so every
+body, carved mesh lattice or full block, is stepped with contiguous SIMD loads.
 
 Race freedom: every parallel loop runs over blocks of particles and writes only the particles
 of its own block; each spring is evaluated from both of its ends (gather), so no two iterations
@@ -59,31 +59,51 @@ def _consts(dtype):
 
 _SPRING_LOOP_DOC = """The spring (+ damping) force on every particle of one block ``s .. s + n``.
 
-Per slot, a block whose springs all join ``p`` to ``p + off[k]`` (``mode[blk, k] == 1``; typical
-of lattices in grid order) reads its neighbours with contiguous SIMD loads and masks missing
-springs with bit ``k`` of ``bits[p]``; other blocks gather through ``nbr`` (self = no spring:
-zero force). Indices are unsigned so numba emits no negative-index wraparound (which blocks
-SIMD). The loop is :func:`_block_springs`, inlined into each kernel at numba IR level. It is a
-module global, not a closure variable, so that a kernel's closure holds only constants: numba's
-cache key includes the closure, and a function object in it would make every process recompile.
-Its flags are the kernel's compile-time constants, so the disabled branches fold away.
+Per slot ``k``, a block whose springs all join ``p`` to ``p + off[k]`` (``mode[blk, k] == 1``;
+typical of full blocks in grid order) is one contiguous loop over the block; any other block is
+cut into *runs* (``physics.layout``: ``run_ptr[blk * K + k] ..`` rows ``(start, length, offset)``
+of ``runs``), stretches of particles whose springs in slot ``k`` share one offset, each again a
+contiguous loop (a carved lattice's offsets are constant along a grid row). Either way the
+neighbour is read with contiguous SIMD loads at ``p + offset`` and missing springs inside the
+loop are masked with bit ``k`` of ``bits[p]``; particles with no spring in slot ``k`` outside any
+run are skipped (their term is exactly zero). Each particle's sum runs over the slots in order,
+one term per slot, whichever loop computes it. Indices are unsigned so numba emits no
+negative-index wraparound (which blocks SIMD). The loop is :func:`_block_springs`, inlined into
+each kernel at numba IR level. It is a module global, not a closure variable, so that a kernel's
+closure holds only constants: numba's cache key includes the closure, and a function object in it
+would make every process recompile. Its flags are the kernel's compile-time constants, so the
+disabled branches fold away.
 """
 
 
 @njit(inline="always")
-def _block_springs(X, V, nbr, off, mode, bits, slot_rest, rest_tab, kscale_tab, k, b, blk, s, n,
-                   f, TABLE, DAMP, FT, ZERO, ONE, TINY):  # fmt: skip
+def _block_springs(X, V, run_ptr, runs, off, mode, bits, slot_rest, rest_tab, kscale_tab, k, b,
+                   blk, s, n, f, TABLE, DAMP, FT, ZERO, ONE, TINY):  # fmt: skip
     """The spring (+ damping) forces of block ``blk`` (particles ``s .. s + n``) into ``f``."""
     for i in range(n):
         f[0, i] = ZERO
         f[1, i] = ZERO
         f[2, i] = ZERO
-    K = nbr.shape[0]
+    K = slot_rest.shape[0]
     for kk in range(K):
         L0 = slot_rest[kk]
-        o = off[kk]
         if mode[blk, kk] != 0:
-            for i in range(n):
+            r0 = -1  # the whole block is one run with the slot's offset
+            r1 = 0
+        else:
+            r0 = np.int64(run_ptr[blk * K + kk])
+            r1 = np.int64(run_ptr[blk * K + kk + 1])
+        for r in range(r0, r1):
+            if r < 0:
+                i0 = np.int64(0)
+                i1 = np.int64(n)
+                o = np.int64(off[kk])
+            else:
+                i0 = np.int64(runs[r, 0])
+                i1 = i0 + np.int64(runs[r, 1])
+                o = np.int64(runs[r, 2])
+            for i in range(i0, i1):
+                q = np.uintp(i)
                 p = np.uintp(s + i)
                 j = np.uintp(s + i + o)
                 dx = X[0, j] - X[0, p]
@@ -100,29 +120,9 @@ def _block_springs(X, V, nbr, off, mode, bits, slot_rest, rest_tab, kscale_tab, 
                     dvz = V[2, j] - V[2, p]
                     fs += b * (dvx * dx + dvy * dy + dvz * dz) * inv_l * inv_l
                 fs *= FT((bits[p] >> kk) & 1)
-                f[0, i] += fs * dx
-                f[1, i] += fs * dy
-                f[2, i] += fs * dz
-        else:
-            for i in range(n):
-                p = np.uintp(s + i)
-                j = np.uintp(nbr[kk, p])
-                dx = X[0, j] - X[0, p]
-                dy = X[1, j] - X[1, p]
-                dz = X[2, j] - X[2, p]
-                inv_l = ONE / np.sqrt(max(dx * dx + dy * dy + dz * dz, TINY))
-                if TABLE:
-                    fs = k * kscale_tab[kk, p] * (ONE - rest_tab[kk, p] * inv_l)
-                else:
-                    fs = k * (ONE - L0 * inv_l)
-                if DAMP:
-                    dvx = V[0, j] - V[0, p]
-                    dvy = V[1, j] - V[1, p]
-                    dvz = V[2, j] - V[2, p]
-                    fs += b * (dvx * dx + dvy * dy + dvz * dz) * inv_l * inv_l
-                f[0, i] += fs * dx
-                f[1, i] += fs * dy
-                f[2, i] += fs * dz
+                f[0, q] += fs * dx
+                f[1, q] += fs * dy
+                f[2, q] += fs * dz
 
 
 @functools.cache
@@ -131,11 +131,11 @@ def explicit_step_kernel(scheme: str, effects: Effects, dtype_name: str, paralle
 
     Signature of the returned kernel::
 
-        kernel(X, V, Xp, nbr, off, mode, bits, slot_rest, rest_tab, kscale_tab, frozen, fext, c,
-               scratch, Xo, Vo, Xpo)
+        kernel(X, V, Xp, run_ptr, runs, off, mode, bits, slot_rest, rest_tab, kscale_tab, frozen,
+               fext, c, scratch, Xo, Vo, Xpo, nsub)
 
     ``X, V, Xp (3, P)`` [m, m/s, m] in; ``Xo, Vo, Xpo (3, P)`` out (must not alias the inputs);
-    the topology ``nbr .. kscale_tab`` is :attr:`Model.topology` (see ``_SPRING_LOOP_DOC``):
+    the topology ``run_ptr .. kscale_tab`` is :attr:`Model.topology` (see ``_SPRING_LOOP_DOC``):
     ``slot_rest (K,)`` [m]; ``rest_tab, kscale_tab (K, P)`` used only when ``effects.table``;
     ``frozen (P,) uint8``; ``fext (3, P)`` [N]; ``c (C_COUNT,)`` coefficients;
     ``scratch (nblocks, 3, BLOCK)`` force accumulators.
@@ -150,8 +150,8 @@ def explicit_step_kernel(scheme: str, effects: Effects, dtype_name: str, paralle
 
     @njit(parallel=PAR, fastmath=True, cache=True, nogil=True, error_model="numpy")
     def kernel(
-        XA, VA, XpA, nbr, off, mode, bits, slot_rest, rest_tab, kscale_tab, frozen, fext, c,
-        scratch, XB, VB, XpB, nsub,
+        XA, VA, XpA, run_ptr, runs, off, mode, bits, slot_rest, rest_tab, kscale_tab, frozen, fext,
+        c, scratch, XB, VB, XpB, nsub,
     ):  # fmt: skip
         _par = PAR  # referenced so that the closure (numba's cache key) differs per variant
         P = XA.shape[1]
@@ -171,8 +171,9 @@ def explicit_step_kernel(scheme: str, effects: Effects, dtype_name: str, paralle
                 n = min(BL, P - s)
                 f = scratch[blk]
                 # spring (+ damping) forces of this block, see _SPRING_LOOP_DOC
-                _block_springs(X, V, nbr, off, mode, bits, slot_rest, rest_tab, kscale_tab, k, b,
-                               blk, s, n, f, TABLE, DAMP, FT, ZERO, ONE, TINY)  # fmt: skip
+                _block_springs(X, V, run_ptr, runs, off, mode, bits, slot_rest, rest_tab,
+                               kscale_tab, k, b, blk, s, n, f, TABLE, DAMP, FT, ZERO, ONE,
+                               TINY)  # fmt: skip
                 for i in range(n):
                     p = np.uintp(s + i)
                     if FROZEN:
@@ -305,8 +306,9 @@ def acceleration_kernel(effects: Effects, dtype_name: str, parallel: bool):
 
     @njit(parallel=PAR, fastmath=True, cache=True, nogil=True, error_model="numpy")
     def kernel(
-        X, V, nbr, off, mode, bits, slot_rest, rest_tab, kscale_tab, frozen, fext, c, scratch, A
-    ):
+        X, V, run_ptr, runs, off, mode, bits, slot_rest, rest_tab, kscale_tab, frozen, fext, c,
+        scratch, A,
+    ):  # fmt: skip
         _par = PAR  # referenced so that the closure (numba's cache key) differs per variant
         P = X.shape[1]
         k = c[C_K]
@@ -318,8 +320,8 @@ def acceleration_kernel(effects: Effects, dtype_name: str, parallel: bool):
             n = min(BL, P - s)
             f = scratch[blk]
             # spring (+ damping) forces of this block, see _SPRING_LOOP_DOC
-            _block_springs(X, V, nbr, off, mode, bits, slot_rest, rest_tab, kscale_tab, k, b,
-                           blk, s, n, f, TABLE, DAMP, FT, ZERO, ONE, TINY)  # fmt: skip
+            _block_springs(X, V, run_ptr, runs, off, mode, bits, slot_rest, rest_tab, kscale_tab,
+                           k, b, blk, s, n, f, TABLE, DAMP, FT, ZERO, ONE, TINY)  # fmt: skip
             for i in range(n):
                 A[0, s + i] = f[0, i]
                 A[1, s + i] = f[1, i]

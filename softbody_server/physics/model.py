@@ -121,6 +121,8 @@ class Model:
         slot_neighbour: ``(K, P) int32`` the kernel's neighbour table (self = no spring).
         slot_offset: ``(K,) int64`` dominant ``j - p`` per slot; block_mode ``(nblocks, K) uint8``
             1 where a block's springs all follow it; slot_bits ``(P,) uint32`` bit k = has slot k.
+        run_ptr, runs: the other (block, slot) pairs as runs of one offset each
+            (``physics.layout.build_runs``): ``(nblocks * K + 1,) int32`` and ``(R, 3) int32``.
         slot_spring: ``(K, P) int32`` spring index of each slot (-1 = none).
         slot_rest: ``(K,)`` [m] rest length of each slot (uniform path), state dtype.
         slot_rest_table, slot_stiffness_table: ``(K, P)`` (non-uniform path) or ``(1, 1)`` dummies.
@@ -152,6 +154,8 @@ class Model:
     slot_offset: np.ndarray = None
     block_mode: np.ndarray = None
     slot_bits: np.ndarray = None
+    run_ptr: np.ndarray = None
+    runs: np.ndarray = None
 
     @property
     def particle_count(self) -> int:
@@ -285,6 +289,7 @@ class Model:
         """Per slot the dominant index offset ``j - p``, per (block, slot) whether every spring
         of the block follows it (contiguous SIMD loads), and per particle its slot bits."""
         from softbody_server.physics.kernels import BLOCK
+        from softbody_server.physics.layout import build_runs
 
         K, P = nbr.shape
         ids = np.arange(P, dtype=np.int64)
@@ -309,13 +314,15 @@ class Model:
         self.slot_offset = off
         self.block_mode = np.ascontiguousarray(mode)
         self.slot_bits = bits
+        self.run_ptr, self.runs = build_runs(nbr, self.block_mode, BLOCK)
 
     @property
     def topology(self) -> tuple:
-        """The kernel's topology arguments: ``(slot_neighbour, slot_offset, block_mode,
+        """The explicit kernels' topology arguments: ``(run_ptr, runs, slot_offset, block_mode,
         slot_bits, slot_rest, slot_rest_table, slot_stiffness_table)``."""
         return (
-            self.slot_neighbour,
+            self.run_ptr,
+            self.runs,
             self.slot_offset,
             self.block_mode,
             self.slot_bits,

@@ -1,0 +1,137 @@
+"""The constant-offset runs of ``physics.layout``: they cover every spring exactly once, read only
+particle indices, and the kernels that use them give bit-identical results to a neighbour-table
+gather and to the contiguous block path."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from numba import njit
+
+from softbody_server.physics import kernels as kn
+from softbody_server.physics.layout import build_runs, padded_fill
+from softbody_server.physics.simulator import Simulator
+from softbody_server.scene import default_scene
+
+
+def _mesh(name: str, resolution: int, neighbours: int) -> Simulator:
+    return Simulator(default_scene(name, resolution=resolution, neighbours=neighbours))
+
+
+@pytest.mark.parametrize("neighbours", [6, 18, 26])
+@pytest.mark.parametrize("mesh", ["bunny", "torus", "sphere"])
+def test_runs_cover_every_spring_once(mesh, neighbours):
+    m = _mesh(mesh, 12, neighbours).model
+    nbr, mode, off = m.slot_neighbour, m.block_mode, m.slot_offset
+    K, P = nbr.shape
+    BL = kn.BLOCK
+    covered = np.zeros((K, P), np.int32)
+    for blk in range(mode.shape[0]):
+        s, n = blk * BL, min(BL, P - blk * BL)
+        for k in range(K):
+            if mode[blk, k]:
+                pieces = [(0, n, int(off[k]))]
+            else:
+                lo, hi = m.run_ptr[blk * K + k], m.run_ptr[blk * K + k + 1]
+                pieces = [tuple(int(v) for v in r) for r in m.runs[lo:hi]]
+            for i0, length, o in pieces:
+                assert length >= 1 and 0 <= i0 and i0 + length <= n
+                p = np.arange(s + i0, s + i0 + length)
+                assert p[0] + o >= 0 and p[-1] + o < P  # every neighbour read is a particle
+                has = nbr[k, p] != p
+                if not mode[blk, k]:
+                    assert has[0] and has[-1]  # a run starts and ends on a spring
+                assert (nbr[k, p[has]] == p[has] + o).all()  # the one offset is right
+                covered[k, p[has]] += 1
+    springs = nbr != np.arange(P)
+    assert (covered[springs] == 1).all() and (covered[~springs] == 0).all()
+    assert m.runs.shape[1] == 3 and m.run_ptr[-1] <= len(m.runs)
+
+
+def test_runs_of_a_full_block_are_not_needed():
+    m = Simulator(default_scene("cube", resolution=12)).model
+    assert m.contiguous_fraction > 0.75
+    assert m.run_ptr[-1] < m.block_mode.size  # few runs: the blocks are contiguous
+
+
+def test_runs_of_a_hand_made_table():
+    # one slot, blocks of 8: offsets +2 +2 (none) +2 -1 -1 (none) +3 | three without springs
+    nbr = np.array([[2, 3, 2, 5, 3, 4, 6, 10, 8, 9, 10]], np.int32)
+    ptr, runs = build_runs(nbr, np.zeros((2, 1), np.uint8), 8)
+    assert ptr.tolist() == [0, 3, 3]
+    assert runs.tolist() == [[0, 4, 2], [4, 2, -1], [7, 1, 3]]
+
+
+def test_padded_fill():
+    assert padded_fill(np.argwhere(np.ones((3, 4, 5)))) == 1.0
+    assert padded_fill(np.array([[0, 0, 0], [1, 1, 1]])) == 0.25
+
+
+# the former gather loop (neighbour table, self = no spring), same arithmetic as the kernels
+@njit(fastmath=True, error_model="numpy")
+def _gather_forces(X, V, nbr, slot_rest, k, b, F):
+    K, P = nbr.shape
+    one = X.dtype.type(1)
+    tiny = X.dtype.type(1e-30)
+    for p in range(P):
+        fx = X.dtype.type(0)
+        fy = X.dtype.type(0)
+        fz = X.dtype.type(0)
+        for kk in range(K):
+            j = nbr[kk, p]
+            dx = X[0, j] - X[0, p]
+            dy = X[1, j] - X[1, p]
+            dz = X[2, j] - X[2, p]
+            inv_l = one / np.sqrt(max(dx * dx + dy * dy + dz * dz, tiny))
+            fs = k * (one - slot_rest[kk] * inv_l)
+            dvx = V[0, j] - V[0, p]
+            dvy = V[1, j] - V[1, p]
+            dvz = V[2, j] - V[2, p]
+            fs += b * (dvx * dx + dvy * dy + dvz * dz) * inv_l * inv_l
+            fx += fs * dx
+            fy += fs * dy
+            fz += fs * dz
+        F[0, p] = fx
+        F[1, p] = fy
+        F[2, p] = fz
+
+
+@pytest.mark.parametrize("parallel", [False, True])
+@pytest.mark.parametrize("neighbours", [6, 18, 26])
+@pytest.mark.parametrize("mesh", ["bunny", "sphere", "torus"])
+def test_run_forces_equal_a_gather_bit_for_bit(mesh, neighbours, parallel):
+    sim = _mesh(mesh, 14, neighbours)
+    m, s = sim.model, sim.state
+    rng = np.random.default_rng(3)
+    X = (s.x + rng.normal(0, 0.002, s.x.shape)).astype(m.dtype)
+    V = rng.normal(0, 0.05, s.x.shape).astype(m.dtype)
+    c = sim._arrays.c.copy()
+    c[kn.C_INV_M] = 1  # the kernel's acceleration is then the force
+    ker = kn.acceleration_kernel(kn.Effects(damping=True), m.dtype.name, parallel)
+    A = np.empty_like(X)
+    ker(X, V, *m.topology, m.frozen, s.f_ext, c, sim._arrays.scratch, A)
+    F = np.empty_like(X)
+    _gather_forces(X, V, m.slot_neighbour, m.slot_rest, c[kn.C_K], c[kn.C_B], F)
+    assert np.array_equal(A, F)
+
+
+def test_runs_equal_the_contiguous_block_path_bit_for_bit():
+    """A full block stepped once on its contiguous path and once with every (block, slot) pair
+    forced onto runs: the same positions after 30 frames with damping, gravity, floor, pins."""
+    from softbody_server.physics.benchmark import block_scene
+    from softbody_server.scene import Effects, Floor, Selector
+
+    out = []
+    for force_runs in (False, True):
+        eff = Effects(gravity=(0, -9.81, 0), floor=Floor(height=0.55), pins=[Selector(above=1.3)])
+        sim = Simulator(block_scene(10, effects=eff))
+        if force_runs:
+            m = sim.model
+            m.block_mode[...] = 0
+            m.run_ptr, m.runs = build_runs(m.slot_neighbour, m.block_mode, kn.BLOCK)
+            assert m.run_ptr[-1] >= m.block_mode.size
+        sim.set_local_force(np.arange(0, sim.model.particle_count, 9), [0.2, 0.0, 0.1])
+        sim.step(30)
+        out.append(np.asarray(sim.positions).copy())
+    assert np.array_equal(out[0], out[1])
+    assert not np.array_equal(out[0], Simulator(block_scene(10)).positions)  # it moved
