@@ -10,6 +10,9 @@ model, parameters or effects change. The fused kernels run all ``n`` substeps in
 - ``rk4``: classical Runge-Kutta on (x, v), floor and clamp as projections; accuracy reference.
 - ``implicit-euler``: backward Euler, one Newton step solved by matrix-free Jacobi-preconditioned
   conjugate gradients (Baraff & Witkin 1998); stable at dt = 10 ms with k = 1e5 N/m, m = 1 g.
+- ``vbd``: backward Euler by Vertex Block Descent (Chen et al. 2024), a fixed number of
+  colour-parallel sweeps of per-particle 3x3 Newton steps (``physics/solvers/vbd``); the stiff
+  solver whose cost is linear in the particle count.
 """
 
 from __future__ import annotations
@@ -24,7 +27,8 @@ from softbody_server.physics import kernels as kn
 from softbody_server.physics.model import Model
 from softbody_server.physics.state import State
 
-INTEGRATORS = ("semi-implicit-euler", "verlet", "rk4", "implicit-euler")
+INTEGRATORS = ("semi-implicit-euler", "verlet", "rk4", "implicit-euler", "vbd")
+IMPLICIT = ("implicit-euler", "vbd")  # unconditionally stable: one step per frame under "auto"
 EXPLICIT = ("semi-implicit-euler", "verlet", "rk4")
 
 # particles: below this the serial kernel is used. Parallel wins on an idle machine from ~500
@@ -366,6 +370,33 @@ def _newton(a, s, x0, v, free, mass, h, b, drag, solve) -> None:
         v += delta
 
 
+def _vbd_one(a: StepArrays, s: State, o: State, h: float) -> None:
+    """Backward Euler by Vertex Block Descent (the solver object lives with the arrays)."""
+    from softbody_server.physics.solvers.vbd import VBDSolver
+
+    solver = a.work.get("vbd")
+    if solver is None:
+        solver = a.work["vbd"] = VBDSolver(a.model)
+    elif solver.model is not a.model:
+        solver.update(a.model)
+    c = a.c
+    e = a.effects
+    solver.step(
+        s, o, h,
+        k=float(c[kn.C_K]),
+        b=float(c[kn.C_B]) if e.damping else 0.0,
+        mass=1.0 / float(c[kn.C_INV_M]),
+        gravity=np.asarray(c[kn.C_GX : kn.C_GZ + 1], np.float64) if e.gravity else np.zeros(3),
+        global_force=(
+            np.asarray(c[kn.C_FX : kn.C_FZ + 1], np.float64) if e.global_force else np.zeros(3)
+        ),
+        drag=float(c[kn.C_DRAG]) if e.drag else 0.0,
+        vmax=float(a.vmax) if e.clamp else 0.0,
+        floor=(a.floor[0], a.floor[1]) if a.floor is not None else None,
+    )  # fmt: skip
+    a.last_iterations = solver.iterations
+
+
 step_rk4 = _repeat(_rk4_one)
 step_implicit_euler = _repeat(_implicit_one)
 
@@ -374,4 +405,5 @@ STEPPERS = {
     "verlet": step_verlet,
     "rk4": step_rk4,
     "implicit-euler": step_implicit_euler,
+    "vbd": _repeat(_vbd_one),
 }

@@ -450,7 +450,7 @@ class Simulator:
         p = self.params
         if p.substeps != "auto":
             return int(p.substeps)
-        if p.integrator == "implicit-euler":
+        if p.integrator in _integrators.IMPLICIT:
             return 1
         crit = AUTO_SAFETY * self.critical_step()
         return int(min(MAX_SUBSTEPS, max(1, math.ceil(p.dt / crit - 1e-9))))

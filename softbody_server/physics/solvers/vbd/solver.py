@@ -1,0 +1,256 @@
+"""The ``vbd`` integrator: backward Euler by Vertex Block Descent, a fixed iteration count.
+
+:class:`VBDSolver` is built from a :class:`~softbody_server.physics.model.Model` and owns its
+scratch arrays (float64, whatever the state's dtype). :meth:`VBDSolver.step` advances
+``state_in`` by ``h`` into ``state_out``:
+
+1. inertial target ``y = x + h v + h^2 (g + F/m)`` for every active (alive, unpinned) particle;
+2. initial guess ``x + h v + h^2 a~`` (VBD's adaptive start: gravity only to the extent the
+   particle accelerated along it last step, so a resting body starts at rest);
+3. ``iterations`` colour-ordered sweeps of per-particle 3x3 Newton steps (``kernels``);
+4. a body touching nothing (no contact, no pin) is moved by the rigid motion that best fits
+   ``y`` (mass-weighted Kabsch): internal forces then exert no net force or torque whatever the
+   iteration count, exactly as at convergence (see :func:`rigid_fit`);
+5. ``v = (x - x_t) / h``, the speed clamp as the explicit kernels apply it.
+
+Topology changes (cuts, a new neighbourhood) rebuild the colouring and the CSR spring table
+from ``model.springs`` (numpy, no factorisation: 8000 particles in a few ms); a live ``k``,
+``b``, mass or ``dt`` change costs nothing, as every coefficient is read at each step.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numba
+import numpy as np
+
+from softbody_server.physics.solvers.vbd.kernels import sweep_kernel
+
+DEFAULT_ITERATIONS = 10
+CHEBYSHEV_RHO = 0.0  # Chebyshev acceleration's spectral radius (0 = off; see docs/physics)
+FRICTION_EPS_V = 1e-3  # [m/s] below this tangential speed on the floor, friction sticks
+PARALLEL_FROM = 3000  # particles: below this one thread (the sweeps are short)
+
+
+class ThreadChoice:
+    """Median per-step time of 1 vs all threads, re-measured now and then (shared machine)."""
+
+    EVERY = 64
+    TRY = 3
+    KEEP = 7
+
+    def __init__(self):
+        n = numba.get_num_threads()
+        self.options = (n, 1) if n > 1 else (1,)
+        self.samples = {t: [] for t in self.options}
+        self.calls = 0
+
+    def choose(self) -> int:
+        self.calls += 1
+        for t in self.options:
+            if len(self.samples[t]) < self.TRY:
+                return t
+        med = {t: float(np.median(v)) for t, v in self.samples.items()}
+        best = min(med, key=med.get)
+        if len(self.options) > 1 and self.calls % self.EVERY < self.TRY:
+            return next(t for t in self.options if t != best)
+        return best
+
+    def record(self, threads: int, seconds: float) -> None:
+        v = self.samples[threads]
+        v.append(seconds)
+        if len(v) > self.KEEP:
+            del v[0]
+
+
+def colouring(particle_grid: np.ndarray, active: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The lattice's 8 colours by coordinate parity: ``(colour_ptr (9,) int64, order (A,)
+    int32)``, active particles grouped by colour, in index order within a colour. Lattice
+    neighbours differ by one in at least one coordinate, so no spring joins one colour."""
+    g = np.asarray(particle_grid, np.int64) & 1
+    colour = g[:, 0] | (g[:, 1] << 1) | (g[:, 2] << 2)
+    idx = np.nonzero(active)[0]
+    c = colour[idx]
+    sort = np.argsort(c, kind="stable")
+    order = idx[sort].astype(np.int32)
+    ptr = np.zeros(9, np.int64)
+    ptr[1:] = np.cumsum(np.bincount(c, minlength=8))
+    return ptr, order
+
+
+def spring_table(P: int, springs: np.ndarray, rest: np.ndarray, kscale: np.ndarray):
+    """CSR of the springs in both directions: ``rowptr (P+1,) int64, col (E,) int32, rest (E,),
+    kscale (E,)``."""
+    s = np.asarray(springs, np.int64).reshape(-1, 2)
+    src = np.concatenate([s[:, 0], s[:, 1]])
+    dst = np.concatenate([s[:, 1], s[:, 0]])
+    r = np.concatenate([rest, rest]).astype(np.float64)
+    ks = np.concatenate([kscale, kscale]).astype(np.float64)
+    order = np.lexsort((dst, src))
+    rowptr = np.zeros(P + 1, np.int64)
+    rowptr[1:] = np.cumsum(np.bincount(src, minlength=P))
+    return rowptr, dst[order].astype(np.int32), r[order], ks[order]
+
+
+def rigid_fit(x: np.ndarray, y: np.ndarray, sel: np.ndarray) -> None:
+    """Replace ``x[:, sel]`` by the rigid motion of itself closest to ``y[:, sel]`` (equal
+    masses; Kabsch), in place.
+
+    At the minimum of G every rigid motion is stationary; as internal (spring, damping) energy
+    is invariant under rigid motions, this is ``sum m (x - y) = 0`` and
+    ``sum m x × (x - y) = 0``: the internal forces' net force and torque vanish. An unconverged
+    iterate does not satisfy them; the fit does, and lowers G (only the inertia term changes,
+    to its minimum over rigid motions). Linear momentum is then conserved to round-off and the
+    angular momentum changes only by backward Euler's own ``h sum m v+ × v``.
+    """
+    xs = x[:, sel]
+    ys = y[:, sel]
+    cx = xs.mean(axis=1, keepdims=True)
+    cy = ys.mean(axis=1, keepdims=True)
+    a = xs - cx
+    b = ys - cy
+    u, _, vt = np.linalg.svd(a @ b.T)
+    d = np.sign(np.linalg.det(u @ vt)) or 1.0
+    rot = (u @ np.diag([1.0, 1.0, d]) @ vt).T  # rot @ a ≈ b
+    x[:, sel] = rot @ a + cy
+
+
+class VBDSolver:
+    """Backward Euler by Vertex Block Descent on one model (see the module docstring).
+
+    ``iterations``: sweeps per step; ``rho``: Chebyshev acceleration (0 = off).
+    """
+
+    def __init__(self, model, *, iterations: int = DEFAULT_ITERATIONS, rho: float = CHEBYSHEV_RHO):
+        self.iterations = int(iterations)
+        self.rho = float(rho)
+        self.last_contacts = 0
+        self.rebuild_ms = 0.0
+        self._key = None
+        self._threads = ThreadChoice()
+        self.update(model)
+
+    # -- topology ---------------------------------------------------------------------------
+
+    def update(self, model) -> bool:
+        """Rebuild the colouring and spring table if the model's topology changed."""
+        key = (id(model), id(model.springs), model.springs.shape[0], id(model.frozen))
+        if key == self._key:
+            return False
+        t0 = time.perf_counter()
+        P = model.particle_count
+        self.model = model
+        active = ~model.frozen.astype(bool)
+        self.colour_ptr, self.order = colouring(model.particle_grid, active)
+        self.rowptr, self.col, self.rest, self.kscale = spring_table(
+            P, model.springs, model.rest_length, model.stiffness_scale
+        )
+        self.active = active
+        # one translation group per body (see kernels._translate)
+        part_of = np.zeros(P, np.int32)
+        for gi, part in enumerate(model.parts):
+            part_of[part.particle_start : part.particle_start + part.particle_count] = gi
+        self.group = part_of[self.order]
+        self.ngroups = max(len(model.parts), 1)
+        self.T = np.zeros((self.ngroups, 8))
+        self.alive = model.alive.copy()
+        self.pinned_alive = bool((model.pinned & model.alive).any())
+        if getattr(self, "X", None) is None or self.X.shape[1] != P:
+            z = lambda: np.zeros((3, P))  # noqa: E731
+            self.X, self.Xt, self.Vt, self.Y, self.X1, self.X2 = z(), z(), z(), z(), z(), z()
+            self.Vprev = z()
+            self.lam = np.zeros(P)
+        self.parallel = P >= PARALLEL_FROM
+        self._key = key
+        self.rebuild_ms = 1e3 * (time.perf_counter() - t0)
+        return True
+
+    # -- step -------------------------------------------------------------------------------
+
+    def step(self, state_in, state_out, h: float, *, k: float, b: float, mass: float,
+             gravity, global_force, drag: float, vmax: float, floor) -> None:  # fmt: skip
+        """One backward-Euler step of ``h`` [s] from ``state_in`` into ``state_out``.
+
+        ``k`` [N/m], ``b`` [N s/m] spring damping, ``mass`` [kg] per particle, ``gravity`` (3,)
+        [m/s^2], ``global_force`` (3,) [N] per particle (``state_in.f_ext`` adds the local
+        forces), ``drag`` [N s/m], ``vmax`` [m/s] (0 = no clamp), ``floor`` ``(height [m],
+        friction)`` or None. Frozen particles keep their position and get zero velocity.
+        """
+        self.update(self.model)
+        X, Xt, Vt, Y = self.X, self.Xt, self.Vt, self.Y
+        act = self.active
+        np.copyto(Xt, state_in.x)
+        np.copyto(Vt, state_in.v)
+        acc = np.asarray(gravity, np.float64) + np.asarray(global_force, np.float64) / mass
+        # y = x + h v + h^2 (g + F/m)
+        np.multiply(Vt, h, out=Y)
+        Y += Xt
+        Y += (h * h) * (acc[:, None] + state_in.f_ext / mass)
+        # start: the inertial target when the body touches nothing (exact in free fall);
+        # otherwise VBD's adaptive start, with one factor for the whole body (a per-particle
+        # factor would start the solve from a deformed shape): the external acceleration only
+        # as far as the body really accelerated along it last step (resting starts at rest)
+        floor_on = floor is not None
+        fy = float(floor[0]) if floor_on else 0.0
+        mu = float(floor[1]) if floor_on else 0.0
+        a_ext = acc[:, None] + state_in.f_ext[:, act] / mass  # (3, A) [m/s^2]
+        g2 = float((a_ext * a_ext).sum())
+        free = not self.pinned_alive and (not floor_on or float(Y[1, act].min(initial=np.inf)) > fy)
+        along = 1.0
+        if not free and g2 > 0.0:
+            a_prev = (Vt[:, act] - self.Vprev[:, act]) / h
+            along = float(np.clip((a_ext * a_prev).sum() / g2, 0.0, 1.0))
+        X[...] = Xt + h * Vt
+        if g2 > 0.0:
+            X[:, act] += (h * h * along) * a_ext
+        if floor_on and act.any():
+            # no particle starts below the floor: the guess's vertical motion is scaled back as
+            # a whole (a per-particle clamp would start from springs squashed to zero length)
+            dy = X[1, act] - Xt[1, act]
+            down = dy < 0.0
+            if down.any():
+                room = np.maximum(Xt[1, act][down] - fy, 0.0) / -dy[down]
+                s = min(1.0, float(room.min()))
+                if s < 1.0:
+                    X[1] = Xt[1] + s * (X[1] - Xt[1])
+        X[:, ~act] = Xt[:, ~act]
+        if self.rho > 0.0:
+            np.copyto(self.X1, X)
+        sweeps = sweep_kernel(self.parallel)
+        args = (X, Xt, Y, self.colour_ptr, self.order, self.rowptr, self.col, self.rest,
+                self.kscale, float(k), float(b) / h, mass / (h * h), drag / h, floor_on, fy, mu,
+                FRICTION_EPS_V * h, self.iterations, self.rho, self.X1, self.X2, self.lam,
+                self.group, 0 if self.pinned_alive else self.ngroups, self.T)  # fmt: skip
+        if self.parallel:
+            threads = self._threads.choose()
+            before = numba.get_num_threads()
+            numba.set_num_threads(min(threads, before))
+            try:
+                t0 = time.perf_counter()
+                self.last_contacts = sweeps(*args)
+                self._threads.record(threads, time.perf_counter() - t0)
+            finally:
+                numba.set_num_threads(before)
+        else:
+            self.last_contacts = sweeps(*args)
+        if self.last_contacts == 0 and not self.pinned_alive and act.any():
+            # touching nothing: make the internal forces' net force and torque exactly zero,
+            # unless the fitted motion would enter the floor (then it is about to touch it)
+            fit = X.copy()
+            rigid_fit(fit, Y, act)
+            if not floor_on or float(fit[1, act].min()) >= fy:
+                np.copyto(X, fit)
+        V = (X - Xt) / h
+        V[:, ~act] = 0.0
+        if vmax > 0.0:
+            sp = np.sqrt((V * V).sum(axis=0))
+            over = sp > vmax
+            if over.any():
+                V[:, over] *= vmax / sp[over]
+                X[:, over] = Xt[:, over] + h * V[:, over]
+        X[:, ~act] = Xt[:, ~act]
+        np.copyto(self.Vprev, V)
+        state_out.x[...] = X
+        state_out.v[...] = V
+        np.copyto(state_out.x_prev, state_out.x)
