@@ -1,0 +1,268 @@
+"""Stiff block benchmark: wall ms per 10 ms frame against the particle count, per integrator.
+
+The ``stiff_block`` scene's settings (k = 1e5 N/m, 1 g particles, no spring damping, dt = 10 ms,
+gravity, floor with mu = 0.8, float64, a 0.4 m block dropped from 0.5 m) on blocks of n^3
+particles, n in 8..24, for
+
+- ``semi-implicit-euler`` with ``substeps = "auto"`` (explicit, 232 substeps here),
+- ``implicit-euler`` (backward Euler by PCG, 1 step per frame),
+- ``vbd`` (backward Euler by Vertex Block Descent, 1 step per frame),
+- Newton's ``SolverVBD`` on the CPU (an optional comparison, when ``--newton-python`` names an
+  interpreter with ``newton`` and ``warp-lang``; run in that interpreter as a subprocess).
+
+Each configuration runs the drop (fall, impact, rest) for ``--frames`` frames after
+``--warm`` untimed ones (compilation; numba's cache makes later runs warm), and reports the
+median frame, the fitted exponent of ms ~ particles^e, and (``--factor``) the cost of one
+direct solve with the projective-dynamics global matrix (Liu et al. 2013) for comparison.
+
+    python scripts/bench_stiff.py --out docs/physics                  # the figures
+    python scripts/bench_stiff.py --quick                             # smoke test
+    python scripts/bench_stiff.py --newton-python /tmp/nvenv/bin/python
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+K, MASS, DT, SIZE, OFFSET, MU = 1.0e5, 1.0e-3, 0.01, 0.4, 0.5, 0.8
+
+
+def make_sim(n: int, integrator: str, *, k: float = K):
+    from softbody_server.physics import Simulator
+    from softbody_server.scene import BodySpec, Effects, Floor, Material, Scene
+
+    scene = Scene(
+        name="stiff_block",
+        bodies=[BodySpec(block=(n, n, n), size=SIZE, neighbours=26, offset=(0.0, OFFSET, 0.0))],
+        material=Material(stiffness=k, damping=0.0, particle_mass=MASS),
+        effects=Effects(
+            gravity=(0.0, -9.81, 0.0),
+            spring_damping=False,
+            floor=Floor(height=0.0, friction=MU, restitution=0.0),
+        ),
+        integrator=integrator,
+        dt=DT,
+        substeps="auto" if integrator == "semi-implicit-euler" else 1,
+        precision="float64",
+    )
+    return Simulator(scene)
+
+
+def time_ours(n: int, integrator: str, frames: int, warm: int, budget_s: float) -> dict:
+    sim = make_sim(n, integrator)
+    for _ in range(warm):
+        sim.step()
+    times, iters = [], []
+    t_start = time.perf_counter()
+    for _ in range(frames):
+        st = sim.step()
+        if st.events:
+            raise RuntimeError(f"{integrator} {n}^3: {st.events[0]}")
+        times.append(st.wall_ms)
+        iters.append(st.cg_iterations)
+        if time.perf_counter() - t_start > budget_s and len(times) >= 5:
+            break
+    x = np.asarray(sim.positions, np.float64)
+    return {
+        "integrator": integrator,
+        "n": n,
+        "particles": n**3,
+        "substeps": sim.substep_count(),
+        "frames": len(times),
+        "ms_median": float(np.median(times)),
+        "ms_p90": float(np.percentile(times, 90)),
+        "iterations_median": float(np.median(iters)),
+        "height": float(np.ptp(x[:, 1])),
+    }
+
+
+def newton_worker(n: int, frames: int, warm: int, iterations: int) -> dict:
+    """Runs inside the Newton interpreter: the same block with Newton's SolverVBD on the CPU."""
+    import newton
+    import warp as wp
+
+    wp.config.quiet = True
+    wp.set_device("cpu")
+    b = newton.ModelBuilder()
+    g = np.stack(np.meshgrid(*[np.arange(n)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    pos = g * (SIZE / (n - 1)) + np.array([0.0, OFFSET, 0.0])
+    for p in pos:
+        b.add_particle(wp.vec3(*p), wp.vec3(0.0, 0.0, 0.0), MASS, radius=0.25 * SIZE / (n - 1))
+    index = {tuple(c): i for i, c in enumerate(g.tolist())}
+    dirs = [(a, c, d) for a in (-1, 0, 1) for c in (-1, 0, 1) for d in (-1, 0, 1)]
+    dirs = [d for d in dirs if d > (0, 0, 0)]
+    for i, c in enumerate(g.tolist()):
+        for d in dirs:
+            j = index.get((c[0] + d[0], c[1] + d[1], c[2] + d[2]))
+            if j is not None:
+                b.add_spring(i, j, K, 0.0, 0.0)
+    b.add_ground_plane()
+    b.color()
+    model = b.finalize(device="cpu")
+    model.soft_contact_mu = MU
+    solver = newton.solvers.SolverVBD(model, iterations=iterations)
+    s0, s1 = model.state(), model.state()
+    control = model.control()
+    pipeline = newton.CollisionPipeline(model)
+    contacts = pipeline.contacts()
+    times = []
+    for f in range(warm + frames):
+        t0 = time.perf_counter()
+        s0.clear_forces()
+        pipeline.collide(s0, contacts)
+        solver.step(s0, s1, control, contacts, DT)
+        s0, s1 = s1, s0
+        wp.synchronize()
+        if f >= warm:
+            times.append(1e3 * (time.perf_counter() - t0))
+    x = s0.particle_q.numpy()
+    return {
+        "integrator": f"newton-vbd-{iterations}",
+        "n": n,
+        "particles": n**3,
+        "substeps": 1,
+        "frames": len(times),
+        "ms_median": float(np.median(times)),
+        "ms_p90": float(np.percentile(times, 90)),
+        "iterations_median": float(iterations),
+        "height": float(np.ptp(x[:, 1])),
+    }
+
+
+def time_pd_solve(n: int) -> dict:
+    """One direct solve (3 right-hand sides) with the projective-dynamics global matrix
+    M + h^2 L, factored once by SuperLU (minimum degree on A + A^T): a lower bound for one
+    local/global iteration."""
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as sla
+
+    from softbody_server.physics.blocks import block_lattice
+
+    lat = block_lattice(n, spacing=SIZE / (n - 1), neighbours=26)
+    s = lat.springs
+    P = n**3
+    w = np.full(len(s), DT * DT * K)
+    i, j = s[:, 0], s[:, 1]
+    L = sp.coo_matrix((np.r_[-w, -w], (np.r_[i, j], np.r_[j, i])), shape=(P, P)).tocsr()
+    A = (L + sp.diags(-np.asarray(L.sum(axis=1)).ravel() + MASS)).tocsc()
+    t0 = time.perf_counter()
+    lu = sla.splu(A, permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
+    factor_ms = 1e3 * (time.perf_counter() - t0)
+    rhs = np.random.default_rng(0).random((P, 3))
+    ts = []
+    for _ in range(5):
+        t0 = time.perf_counter()
+        lu.solve(rhs)
+        ts.append(1e3 * (time.perf_counter() - t0))
+    return {
+        "integrator": "pd-global-solve",
+        "n": n,
+        "particles": P,
+        "substeps": 1,
+        "frames": 5,
+        "ms_median": float(np.median(ts)),
+        "ms_p90": float(np.max(ts)),
+        "iterations_median": 1.0,
+        "height": float("nan"),
+        "factor_ms": factor_ms,
+    }
+
+
+def exponent(rows: list[dict]) -> float:
+    if len(rows) < 2:
+        return float("nan")
+    p = np.log([r["particles"] for r in rows])
+    t = np.log([r["ms_median"] for r in rows])
+    return float(np.polyfit(p, t, 1)[0])
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[8, 12, 16, 20, 24])
+    ap.add_argument(
+        "--integrators", nargs="+", default=["vbd", "semi-implicit-euler", "implicit-euler"]
+    )
+    ap.add_argument("--frames", type=int, default=100, help="timed frames (1 s: fall and rest)")
+    ap.add_argument("--warm", type=int, default=5, help="untimed frames first")
+    ap.add_argument("--budget", type=float, default=30.0, help="[s] at most per configuration")
+    ap.add_argument("--newton-python", default=None, help="interpreter with newton + warp-lang")
+    ap.add_argument("--newton-iterations", type=int, default=10)
+    ap.add_argument("--factor", action="store_true", help="also time a PD global solve")
+    ap.add_argument("--out", type=Path, default=None, help="folder for stiff.csv / stiff.png")
+    ap.add_argument("--quick", action="store_true", help="smoke test: 2 sizes, few frames")
+    ap.add_argument("--newton-worker", type=int, default=None, help=argparse.SUPPRESS)
+    a = ap.parse_args(argv)
+    if a.newton_worker is not None:
+        print(json.dumps(newton_worker(a.newton_worker, a.frames, a.warm, a.newton_iterations)))
+        return 0
+    if a.quick:
+        a.sizes, a.frames, a.warm, a.budget = [6, 8], 10, 2, 5.0
+    rows = []
+    for n in a.sizes:
+        for integ in a.integrators:
+            r = time_ours(n, integ, a.frames, a.warm, a.budget)
+            rows.append(r)
+            print(f"{integ:>20} {n:>2}^3 {r['particles']:>6} particles: {r['ms_median']:8.2f} ms "
+                  f"median ({r['frames']} frames, {r['substeps']} substeps, "
+                  f"{r['iterations_median']:.0f} iterations)", flush=True)  # fmt: skip
+        if a.newton_python:
+            cmd = [a.newton_python, __file__, "--newton-worker", str(n), "--frames",
+                   str(a.frames), "--warm", str(a.warm), "--newton-iterations",
+                   str(a.newton_iterations)]  # fmt: skip
+            out = subprocess.run(cmd, capture_output=True, text=True, check=False)
+            if out.returncode == 0:
+                r = json.loads(out.stdout.strip().splitlines()[-1])
+                rows.append(r)
+                print(f"{r['integrator']:>20} {n:>2}^3: {r['ms_median']:8.2f} ms median", flush=True)
+            else:
+                print(f"newton failed at {n}^3: {out.stderr.strip().splitlines()[-1:]}")
+        if a.factor:
+            r = time_pd_solve(n)
+            rows.append(r)
+            print(f"{'pd-global-solve':>20} {n:>2}^3: {r['ms_median']:8.2f} ms per solve, "
+                  f"factor {r['factor_ms']:.0f} ms", flush=True)  # fmt: skip
+    names = list(dict.fromkeys(r["integrator"] for r in rows))
+    for name in names:
+        sel = [r for r in rows if r["integrator"] == name]
+        print(f"{name}: ms ~ particles^{exponent(sel):.2f}")
+    if a.out is not None:
+        a.out.mkdir(parents=True, exist_ok=True)
+        keys = ["integrator", "n", "particles", "substeps", "frames", "ms_median", "ms_p90",
+                "iterations_median", "height", "factor_ms"]  # fmt: skip
+        with open(a.out / "stiff.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=keys, extrasaction="ignore")
+            w.writeheader()
+            for r in rows:
+                w.writerow({k: r.get(k, "") for k in keys})
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(6.4, 4.2))
+        for name in names:
+            sel = [r for r in rows if r["integrator"] == name]
+            ax.loglog([r["particles"] for r in sel], [r["ms_median"] for r in sel], "o-",
+                      label=f"{name} (exponent {exponent(sel):.2f})")  # fmt: skip
+        ax.axhline(10.0, color="k", ls="--", lw=0.8, label="10 ms: real time at 100 Hz")
+        ax.set_xlabel("particles")
+        ax.set_ylabel("wall ms per 10 ms frame (median)")
+        ax.set_title("stiff block: k = 1e5 N/m, 1 g, floor mu = 0.8, dt = 10 ms")
+        ax.legend(fontsize=7)
+        ax.grid(True, which="both", alpha=0.3)
+        fig.tight_layout()
+        fig.savefig(a.out / "stiff.png", dpi=120)
+        print(f"wrote {a.out / 'stiff.csv'} and {a.out / 'stiff.png'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
