@@ -176,6 +176,85 @@ def time_pd_solve(n: int) -> dict:
     }
 
 
+def accuracy_run(n: int, integrator: str, *, iterations: int = 0, tol: float = 1e-3,
+                 seconds=(0.2, 1.0)) -> tuple[dict, float]:  # fmt: skip
+    """Positions at ``seconds`` of the accuracy scene: the block released 0.1 m above the floor
+    with 1 m/s sideways and 3 rad/s about z (it lands on an edge at about 0.15 s, then slides,
+    tips over and rests). Returns ({t: (P, 3) positions}, wall ms per frame)."""
+    sim = make_sim(n, integrator)
+    if integrator == "implicit-euler":
+        sim.set_params(implicit_tolerance=tol, implicit_max_iterations=100000)
+    x0 = np.asarray(sim.positions, np.float64).copy()
+    x0[:, 1] -= OFFSET - 0.1 - 0.05
+    c = x0.mean(axis=0)
+    v = np.zeros_like(x0)
+    v[:, 0] = 1.0
+    w = 3.0
+    v[:, 0] += -w * (x0[:, 1] - c[1])
+    v[:, 1] += w * (x0[:, 0] - c[0])
+    sim.set_state(positions=x0, velocities=v)
+    if integrator == "vbd":
+        from softbody_server.physics.solvers.vbd import VBDSolver
+
+        sim._arrays.work["vbd"] = VBDSolver(sim.model, iterations=iterations)
+    out = {}
+    t0 = time.perf_counter()
+    frames = 0
+    for t in seconds:
+        while sim.time < t - 1e-9:
+            st = sim.step()
+            frames += 1
+            if st.events:
+                raise RuntimeError(f"{integrator}: {st.events[0]}")
+        out[t] = np.asarray(sim.positions, np.float64).copy()
+    return out, 1e3 * (time.perf_counter() - t0) / frames
+
+
+def accuracy(n: int, iteration_list, out_dir: Path | None) -> list[dict]:
+    """Position error of ``vbd`` against converged backward Euler (``implicit-euler`` at PCG
+    tolerance 1e-10) and against ``vbd`` itself at 1000 iterations, per iteration count."""
+    ref, ref_ms = accuracy_run(n, "implicit-euler", tol=1e-10)
+    own, _ = accuracy_run(n, "vbd", iterations=1000)
+    rows = []
+    for it in iteration_list:
+        x, ms = accuracy_run(n, "vbd", iterations=it)
+        r = {"n": n, "iterations": it, "ms_per_frame": ms}
+        for t in x:
+            r[f"err_be_{t:g}s"] = float(np.sqrt(((x[t] - ref[t]) ** 2).sum(1).mean())) / SIZE
+            r[f"err_vbd1000_{t:g}s"] = float(np.sqrt(((x[t] - own[t]) ** 2).sum(1).mean())) / SIZE
+        rows.append(r)
+        print(f"vbd {n}^3, {it:>4} iterations: {ms:7.2f} ms/frame; error / size vs BE "
+              f"{r['err_be_0.2s']:.2e} (0.2 s) {r['err_be_1s']:.2e} (1 s); vs vbd-1000 "
+              f"{r['err_vbd1000_0.2s']:.2e} {r['err_vbd1000_1s']:.2e}", flush=True)  # fmt: skip
+    d = float(np.sqrt(((own[1.0] - ref[1.0]) ** 2).sum(1).mean())) / SIZE
+    print(f"vbd-1000 vs BE (tol 1e-10, {ref_ms:.0f} ms/frame) at 1 s: {d:.2e} of the size")
+    if out_dir is not None:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        keys = list(rows[0])
+        with open(out_dir / "stiff_accuracy.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=keys)
+            w.writeheader()
+            w.writerows(rows)
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(6.4, 4.2))
+        its = [r["iterations"] for r in rows]
+        for key, style in (("err_be_0.2s", "o-"), ("err_be_1s", "s-"),
+                           ("err_vbd1000_0.2s", "o:"), ("err_vbd1000_1s", "s:")):  # fmt: skip
+            ax.loglog(its, [max(r[key], 1e-12) for r in rows], style, label=key)
+        ax.set_xlabel("vbd iterations per step")
+        ax.set_ylabel("RMS position error / block size")
+        ax.set_title(f"vbd accuracy, {n}^3 stiff block (k = 1e5 N/m, 1 g, 10 ms)")
+        ax.legend(fontsize=7)
+        ax.grid(True, which="both", alpha=0.3)
+        fig.tight_layout()
+        fig.savefig(out_dir / "stiff_accuracy.png", dpi=120)
+    return rows
+
+
 def exponent(rows: list[dict]) -> float:
     if len(rows) < 2:
         return float("nan")
@@ -198,10 +277,18 @@ def main(argv=None) -> int:
     ap.add_argument("--factor", action="store_true", help="also time a PD global solve")
     ap.add_argument("--out", type=Path, default=None, help="folder for stiff.csv / stiff.png")
     ap.add_argument("--quick", action="store_true", help="smoke test: 2 sizes, few frames")
+    ap.add_argument("--accuracy", type=int, default=None, metavar="N",
+                    help="instead: vbd error against converged BE, N^3 block")  # fmt: skip
+    ap.add_argument(
+        "--iterations", type=int, nargs="+", default=[1, 2, 3, 5, 7, 10, 15, 20, 30, 50]
+    )
     ap.add_argument("--newton-worker", type=int, default=None, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.newton_worker is not None:
         print(json.dumps(newton_worker(a.newton_worker, a.frames, a.warm, a.newton_iterations)))
+        return 0
+    if a.accuracy is not None:
+        accuracy(a.accuracy, a.iterations, a.out)
         return 0
     if a.quick:
         a.sizes, a.frames, a.warm, a.budget = [6, 8], 10, 2, 5.0
@@ -221,7 +308,9 @@ def main(argv=None) -> int:
             if out.returncode == 0:
                 r = json.loads(out.stdout.strip().splitlines()[-1])
                 rows.append(r)
-                print(f"{r['integrator']:>20} {n:>2}^3: {r['ms_median']:8.2f} ms median", flush=True)
+                print(
+                    f"{r['integrator']:>20} {n:>2}^3: {r['ms_median']:8.2f} ms median", flush=True
+                )
             else:
                 print(f"newton failed at {n}^3: {out.stderr.strip().splitlines()[-1:]}")
         if a.factor:

@@ -164,7 +164,7 @@ def _translate(X, Xt, Y, order, group, ngroups, lam, mh2, ch, floor_on, floor_y,
         T[g, 6] = ty
         T[g, 7] = -T[g, 2] / (w * n)
     if floor_on and mu > 0.0:
-        # horizontal translation with the contacts' friction: a few 2D Newton steps
+        # horizontal translation with the contacts' friction: a few majorise-minimise steps
         for g in range(ngroups):
             n = T[g, 3]
             if n == 0.0 or T[g, 6] > 0.0:
@@ -173,7 +173,7 @@ def _translate(X, Xt, Y, order, group, ngroups, lam, mh2, ch, floor_on, floor_y,
             gz0 = T[g, 2]
             tx = 0.0
             tz = 0.0
-            for _ in range(8):
+            for _ in range(16):
                 gx = gx0 + w * n * tx
                 gz = gz0 + w * n * tz
                 hxx = w * n
@@ -198,11 +198,10 @@ def _translate(X, Xt, Y, order, group, ngroups, lam, mh2, ch, floor_on, floor_y,
                     else:
                         gx += ml * ux / s
                         gz += ml * uz / s
-                        # the exact Hessian of mu lam |u|: (I - u u^T / s^2) mu lam / s
-                        c = ml / s
-                        hxx += c * (1.0 - ux * ux / (s * s))
-                        hzz += c * (1.0 - uz * uz / (s * s))
-                        hxz -= c * ux * uz / (s * s)
+                        # majorising (IRLS) curvature mu lam / s >= the exact one: each step
+                        # lowers the convex objective (a plain Newton step can overshoot)
+                        hxx += ml / s
+                        hzz += ml / s
                 det = hxx * hzz - hxz * hxz
                 dx = -(hzz * gx - hxz * gz) / det
                 dz = -(hxx * gz - hxz * gx) / det
@@ -293,3 +292,24 @@ def sweep_kernel(parallel: bool):
         return n
 
     return sweeps
+
+
+@njit(fastmath=True, cache=True, nogil=True, error_model="numpy")
+def energy_change(Xt, X, springs, rest, kscale, k):
+    """``E_spring(X) - E_spring(Xt)`` [J] over ``springs (S, 2)``, ``rest (S,)`` [m],
+    ``kscale (S,)``, stiffness ``k`` [N/m] (one pass over both states)."""
+    d = 0.0
+    for s in range(springs.shape[0]):
+        i = springs[s, 0]
+        j = springs[s, 1]
+        a = 0.0
+        b = 0.0
+        for c in range(3):
+            u = X[c, j] - X[c, i]
+            w = Xt[c, j] - Xt[c, i]
+            a += u * u
+            b += w * w
+        ea = np.sqrt(a) - rest[s]
+        eb = np.sqrt(b) - rest[s]
+        d += kscale[s] * (ea * ea - eb * eb)
+    return 0.5 * k * d

@@ -25,12 +25,13 @@ import time
 import numba
 import numpy as np
 
-from softbody_server.physics.solvers.vbd.kernels import sweep_kernel
+from softbody_server.physics.solvers.vbd.kernels import energy_change, sweep_kernel
 
 DEFAULT_ITERATIONS = 10
 CHEBYSHEV_RHO = 0.0  # Chebyshev acceleration's spectral radius (0 = off; see docs/physics)
 FRICTION_EPS_V = 1e-3  # [m/s] below this tangential speed on the floor, friction sticks
 PARALLEL_FROM = 3000  # particles: below this one thread (the sweeps are short)
+MAX_ROUNDS = 4  # the energy guard: at most this many times ``iterations`` sweeps per step
 
 
 class ThreadChoice:
@@ -126,6 +127,9 @@ class VBDSolver:
         self.iterations = int(iterations)
         self.rho = float(rho)
         self.last_contacts = 0
+        self.last_rounds = 0
+        self.last_gain = 0.0
+        self.energy_clamps = 0  # steps whose excess energy was taken out of the velocities
         self.rebuild_ms = 0.0
         self._key = None
         self._threads = ThreadChoice()
@@ -155,6 +159,7 @@ class VBDSolver:
         self.ngroups = max(len(model.parts), 1)
         self.T = np.zeros((self.ngroups, 8))
         self.alive = model.alive.copy()
+        self.extent = float(np.ptp(model.rest_positions, axis=0).max()) if P else 0.0
         self.pinned_alive = bool((model.pinned & model.alive).any())
         if getattr(self, "X", None) is None or self.X.shape[1] != P:
             z = lambda: np.zeros((3, P))  # noqa: E731
@@ -165,6 +170,29 @@ class VBDSolver:
         self._key = key
         self.rebuild_ms = 1e3 * (time.perf_counter() - t0)
         return True
+
+    def _gain(self, X, Xt, act, h, mass, ke0, e_ext, k) -> tuple[float, float]:
+        """(energy made by the step [J], its kinetic energy [J]) with ``v = (x - x_t) / h``:
+        kinetic + spring change minus the external forces' work (gravity included)."""
+        m = self.model
+        d = X[:, act] - Xt[:, act]
+        ke = 0.5 * mass / (h * h) * float((d * d).sum())
+        spring = energy_change(Xt, X, m.springs, m.rest_length, m.stiffness_scale, k)
+        return ke - ke0 + spring - float((e_ext[:, act] * d).sum()), ke
+
+    def _sweep(self, sweeps, args) -> None:
+        if self.parallel:
+            threads = self._threads.choose()
+            before = numba.get_num_threads()
+            numba.set_num_threads(min(threads, before))
+            try:
+                t0 = time.perf_counter()
+                self.last_contacts = sweeps(*args)
+                self._threads.record(threads, time.perf_counter() - t0)
+            finally:
+                numba.set_num_threads(before)
+        else:
+            self.last_contacts = sweeps(*args)
 
     # -- step -------------------------------------------------------------------------------
 
@@ -222,27 +250,55 @@ class VBDSolver:
                 self.kscale, float(k), float(b) / h, mass / (h * h), drag / h, floor_on, fy, mu,
                 FRICTION_EPS_V * h, self.iterations, self.rho, self.X1, self.X2, self.lam,
                 self.group, 0 if self.pinned_alive else self.ngroups, self.T)  # fmt: skip
-        if self.parallel:
-            threads = self._threads.choose()
-            before = numba.get_num_threads()
-            numba.set_num_threads(min(threads, before))
-            try:
-                t0 = time.perf_counter()
-                self.last_contacts = sweeps(*args)
-                self._threads.record(threads, time.perf_counter() - t0)
-            finally:
-                numba.set_num_threads(before)
-        else:
-            self.last_contacts = sweeps(*args)
-        if self.last_contacts == 0 and not self.pinned_alive and act.any():
-            # touching nothing: make the internal forces' net force and torque exactly zero,
-            # unless the fitted motion would enter the floor (then it is about to touch it)
-            fit = X.copy()
-            rigid_fit(fit, Y, act)
-            if not floor_on or float(fit[1, act].min()) >= fy:
-                np.copyto(X, fit)
+        # the energy guard: an unconverged step can create energy (an edge impact of a spinning
+        # stiff block, 10 sweeps: 9.8 J from 2.1 J); backward Euler converged cannot, so while
+        # the step's total energy exceeds the old one plus the external work, sweep on
+        e_ext = mass * (acc[:, None] + state_in.f_ext / mass)  # (3, P) [N] (gravity included)
+        ke0 = 0.5 * mass * float((Vt[:, act] ** 2).sum())
+        # tolerance: 1e-6 of the kinetic energy plus the external load's energy over the body
+        load = float(np.sqrt((e_ext[:, act] ** 2).sum(axis=0)).sum())
+        tol = 1e-6 * (ke0 + load * self.extent) + 1e-12
+        self.last_rounds = 0
+        for _ in range(MAX_ROUNDS):
+            self._sweep(sweeps, args)
+            self.last_rounds += 1
+            if self.last_contacts == 0 and not self.pinned_alive and act.any():
+                # touching nothing: make the internal forces' net force and torque exactly
+                # zero, unless the fitted motion would enter the floor (it is about to touch it)
+                fit = X.copy()
+                rigid_fit(fit, Y, act)
+                if not floor_on or float(fit[1, act].min()) >= fy:
+                    np.copyto(X, fit)
+            gain, ke = self._gain(X, Xt, act, h, mass, ke0, e_ext, float(k))
+            if gain <= tol:
+                break
+        if gain > tol and gain > ke:
+            # the excess is in the springs (an edge impact not resolved in MAX_ROUNDS): back
+            # off along the step, x_t + alpha (x - x_t), to where the springs hold no excess
+            # (alpha = 0 always does: the old positions at rest); bisection on alpha
+            step = X - Xt
+            lo, hi = 0.0, 1.0
+            for _ in range(12):
+                mid = 0.5 * (lo + hi)
+                np.multiply(step, mid, out=X)
+                X += Xt
+                g, e = self._gain(X, Xt, act, h, mass, ke0, e_ext, float(k))
+                if g <= e + tol:
+                    lo = mid
+                else:
+                    hi = mid
+            np.multiply(step, lo, out=X)
+            X += Xt
+            gain, ke = self._gain(X, Xt, act, h, mass, ke0, e_ext, float(k))
+            self.energy_clamps += 1
         V = (X - Xt) / h
         V[:, ~act] = 0.0
+        if gain > tol and ke > 0.0:
+            # still above after MAX_ROUNDS: take the excess out of the new kinetic energy
+            # (bounded cost per step; the state stays finite and no energy is created)
+            V *= np.sqrt(max(0.0, 1.0 - gain / ke))
+            self.energy_clamps += 1
+        self.last_gain = max(gain, 0.0)
         if vmax > 0.0:
             sp = np.sqrt((V * V).sum(axis=0))
             over = sp > vmax
