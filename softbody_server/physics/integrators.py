@@ -283,9 +283,39 @@ def _implicit_one(a: StepArrays, s: State, o: State, h: float) -> None:
     np.copyto(prev, dv)
     v64 += dv
     _newton(a, s, x64, v64, free, mass, float(h), b, drag, solve)
+    _conserve_momentum(a, s, x64, v64, free, mass, float(h))
     o.v[...] = v64
     o.x[...] = x64 + h * v64
     _post(a, o)
+
+
+def _conserve_momentum(a: StepArrays, s: State, x64, v64, free, mass: float, h: float) -> None:
+    """A body touching nothing (no pin, no contact: every live entry free): replace the step by
+    its rigid motion closest to the inertial target ``y = x + h v + h^2 F_ext / m``
+    (:func:`~softbody_server.physics.solvers.momentum.rigid_fit`), so that the springs exert
+    no net force or torque whatever the PCG tolerance (at 1e-3 a free 5^3 body with random
+    velocities gained 67 % of its momentum in 1 s; now round-off)."""
+    alive = a.model.alive
+    if not alive.any() or float(free[:, alive].min()) < 1.0:
+        return
+    from softbody_server.physics.solvers.momentum import rigid_fit
+
+    c = a.c
+    e = a.effects
+    acc = np.zeros(3)
+    if e.gravity:
+        acc += np.asarray(c[kn.C_GX : kn.C_GZ + 1], np.float64)
+    if e.global_force:
+        acc += np.asarray(c[kn.C_FX : kn.C_FZ + 1], np.float64) / mass
+    y = x64 + h * s.v.astype(np.float64) + (h * h) * acc[:, None]
+    if e.local_force:
+        y += (h * h / mass) * s.f_ext
+    xp = x64 + h * v64
+    rigid_fit(xp, y, alive)
+    if a.floor is not None and float(xp[1, alive].min()) < float(a.floor[0]):
+        return  # the fitted motion would enter the floor: it is about to touch it
+    np.subtract(xp, x64, out=v64)
+    v64 /= h
 
 
 NEWTON_MAX = 4  # extra Newton iterations of the implicit step (only when the first is poor)

@@ -25,6 +25,7 @@ import time
 import numba
 import numpy as np
 
+from softbody_server.physics.solvers.momentum import rigid_fit
 from softbody_server.physics.solvers.vbd.kernels import energy_change, sweep_kernel
 
 DEFAULT_ITERATIONS = 10
@@ -94,27 +95,28 @@ def spring_table(P: int, springs: np.ndarray, rest: np.ndarray, kscale: np.ndarr
     return rowptr, dst[order].astype(np.int32), r[order], ks[order]
 
 
-def rigid_fit(x: np.ndarray, y: np.ndarray, sel: np.ndarray) -> None:
-    """Replace ``x[:, sel]`` by the rigid motion of itself closest to ``y[:, sel]`` (equal
-    masses; Kabsch), in place.
-
-    At the minimum of G every rigid motion is stationary; as internal (spring, damping) energy
-    is invariant under rigid motions, this is ``sum m (x - y) = 0`` and
-    ``sum m x × (x - y) = 0``: the internal forces' net force and torque vanish. An unconverged
-    iterate does not satisfy them; the fit does, and lowers G (only the inertia term changes,
-    to its minimum over rigid motions). Linear momentum is then conserved to round-off and the
-    angular momentum changes only by backward Euler's own ``h sum m v+ × v``.
-    """
-    xs = x[:, sel]
-    ys = y[:, sel]
-    cx = xs.mean(axis=1, keepdims=True)
-    cy = ys.mean(axis=1, keepdims=True)
-    a = xs - cx
-    b = ys - cy
-    u, _, vt = np.linalg.svd(a @ b.T)
-    d = np.sign(np.linalg.det(u @ vt)) or 1.0
-    rot = (u @ np.diag([1.0, 1.0, d]) @ vt).T  # rot @ a ≈ b
-    x[:, sel] = rot @ a + cy
+def take_kinetic_energy(V: np.ndarray, X: np.ndarray, sel: np.ndarray, mass: float, de: float):
+    """Lower the kinetic energy of ``V[:, sel]`` by ``de`` [J] (equal masses ``mass``): the
+    velocity field minus its rigid part (centre-of-mass velocity + the rotation with the same
+    angular momentum about the centre of mass, at positions ``X``) is scaled down, keeping
+    momentum and angular momentum; if that part holds less than ``de``, everything is."""
+    v = V[:, sel]
+    r = X[:, sel] - X[:, sel].mean(axis=1, keepdims=True)
+    vbar = v.mean(axis=1, keepdims=True)
+    L = np.cross(r.T, (v - vbar).T).sum(axis=0)
+    inertia = (r * r).sum() * np.eye(3) - r @ r.T
+    try:
+        w = np.linalg.solve(inertia, L)
+    except np.linalg.LinAlgError:
+        w = np.zeros(3)
+    rigid = vbar + np.cross(w, r.T).T
+    dfm = v - rigid
+    ke_def = 0.5 * mass * float((dfm * dfm).sum())
+    if ke_def >= de:
+        V[:, sel] = rigid + np.sqrt(max(0.0, 1.0 - de / ke_def)) * dfm
+    else:
+        ke = 0.5 * mass * float((v * v).sum())
+        V[:, sel] = v * np.sqrt(max(0.0, 1.0 - de / ke)) if ke > 0 else 0.0
 
 
 class VBDSolver:
@@ -295,8 +297,9 @@ class VBDSolver:
         V[:, ~act] = 0.0
         if gain > tol and ke > 0.0:
             # still above after MAX_ROUNDS: take the excess out of the new kinetic energy
-            # (bounded cost per step; the state stays finite and no energy is created)
-            V *= np.sqrt(max(0.0, 1.0 - gain / ke))
+            # (bounded cost per step; the state stays finite and no energy is created), out of
+            # the deformation's part first, so that momentum and angular momentum are kept
+            take_kinetic_energy(V, X, act, mass, gain)
             self.energy_clamps += 1
         self.last_gain = max(gain, 0.0)
         if vmax > 0.0:
