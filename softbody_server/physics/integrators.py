@@ -323,14 +323,22 @@ NEWTON_TOL = 1e-2  # velocity residual, relative to the step's velocity change
 NEWTON_STRAIN = 0.05  # iterate only when some spring's length changes more than this per step
 
 
+# threads from which the slot-table parallel PCG beats the serial per-spring one: it re-evaluates
+# every spring's axis from both ends in each product, 4.3x the per-spring kernel's work (16^3
+# stiff block, one thread: 2.75 vs 0.63 ms per iteration), and on a shared 2-core machine its
+# five barriers per iteration each wait for a descheduled thread (16^3: 289 iterations took
+# 3-24 s per frame). This was the 16^3 anomaly: 733 ms per frame there, against 274 ms at 20^3.
+IMPLICIT_PARALLEL_THREADS = 8
+
+
 def _be_solve_fn(a: StepArrays):
     """``solve(X, V, F, free, mass, h, b, drag, DV, D, R, Z, Pd, AP) -> iterations``: the
-    parallel slot-table PCG for big bodies, the serial per-spring one below SERIAL_BELOW."""
+    parallel slot-table PCG for big bodies on many threads, else the serial per-spring one."""
     m = a.model
     k = float(a.c[kn.C_K])
     rtol = float(a.implicit_rtol)
     max_iter = int(a.implicit_max_iterations)
-    if a.parallel:
+    if a.parallel and numba.get_num_threads() >= IMPLICIT_PARALLEL_THREADS:
         par = kn.be_solver(True)
         topo = (m.slot_neighbour, m.slot_rest.astype(np.float64),
                 m.slot_rest_table.astype(np.float64), m.slot_stiffness_table.astype(np.float64),
