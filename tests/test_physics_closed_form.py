@@ -103,7 +103,9 @@ def free_particle():
     return lattice([[0, 1.0, 0]], [[0, 0, 0]], np.zeros((0, 2)), [])
 
 
-@pytest.mark.parametrize("integrator", ["semi-implicit-euler", "verlet", "rk4", "implicit-euler"])
+@pytest.mark.parametrize(
+    "integrator", ["semi-implicit-euler", "verlet", "rk4", "implicit-euler", "vbd"]
+)
 def test_free_fall_matches_discrete_solution(integrator):
     g, h, n = -9.81, 0.01, 50
     sim = simulator(free_particle(), gravity=(0, g, 0), dt=h, integrator=integrator, friction=0.0)
@@ -114,7 +116,7 @@ def test_free_fall_matches_discrete_solution(integrator):
         sim.step()
         ys.append(float(sim.positions[0, 1]))
     steps = np.arange(1, n + 1)
-    if integrator in ("semi-implicit-euler", "implicit-euler"):
+    if integrator in ("semi-implicit-euler", "implicit-euler", "vbd"):
         # v_n = v0 + n h g, y_n = y0 + h sum_{i<=n} v_i
         exact = 1.0 + steps * h * v0 + h * h * g * steps * (steps + 1) / 2
     elif integrator == "verlet":
@@ -188,7 +190,7 @@ def test_integrators_agree_with_rk4():
         return np.array(sim.positions, dtype=float), a_max
 
     ref, a_max = run("rk4", 1e-4)
-    for integ in ("semi-implicit-euler", "verlet", "implicit-euler"):
+    for integ in ("semi-implicit-euler", "verlet", "implicit-euler", "vbd"):
         e1 = np.abs(run(integ, 4e-4)[0] - ref).max()
         e2 = np.abs(run(integ, 2e-4)[0] - ref).max()
         # first order (Verlet second): halving h must at least halve the error (+ slack), and
