@@ -177,22 +177,21 @@ def time_pd_solve(n: int) -> dict:
 
 
 def accuracy_run(n: int, integrator: str, *, iterations: int = 0, tol: float = 1e-3,
-                 seconds=(0.2, 1.0)) -> tuple[dict, float]:  # fmt: skip
-    """Positions at ``seconds`` of the accuracy scene: the block released 0.1 m above the floor
-    with 1 m/s sideways and 3 rad/s about z (it lands on an edge at about 0.15 s, then slides,
-    tips over and rests). Returns ({t: (P, 3) positions}, wall ms per frame)."""
+                 seconds=(0.2, 0.5, 1.0)) -> tuple[dict, float]:  # fmt: skip
+    """Positions at ``seconds`` of the accuracy scene: the block released flat 0.05 m above the
+    floor sliding at 1 m/s (it lands at 0.1 s and friction stops it at about 0.23 s), then from
+    0.4 to 0.7 s a 0.2 N push on each particle of its top layer's back edge (it deforms and
+    recovers). No bifurcation (a tipping block would be chaotic). Returns
+    ({t: (P, 3) positions}, wall ms per frame)."""
     sim = make_sim(n, integrator)
     if integrator == "implicit-euler":
         sim.set_params(implicit_tolerance=tol, implicit_max_iterations=100000)
     x0 = np.asarray(sim.positions, np.float64).copy()
-    x0[:, 1] -= OFFSET - 0.1 - 0.05
-    c = x0.mean(axis=0)
+    x0[:, 1] -= OFFSET - 0.05
     v = np.zeros_like(x0)
     v[:, 0] = 1.0
-    w = 3.0
-    v[:, 0] += -w * (x0[:, 1] - c[1])
-    v[:, 1] += w * (x0[:, 0] - c[0])
     sim.set_state(positions=x0, velocities=v)
+    edge = np.nonzero((x0[:, 1] > x0[:, 1].max() - 1e-9) & (x0[:, 0] < x0[:, 0].min() + 1e-9))[0]
     if integrator == "vbd":
         from softbody_server.physics.solvers.vbd import VBDSolver
 
@@ -202,6 +201,10 @@ def accuracy_run(n: int, integrator: str, *, iterations: int = 0, tol: float = 1
     frames = 0
     for t in seconds:
         while sim.time < t - 1e-9:
+            if abs(sim.time - 0.4) < 1e-9:
+                sim.set_local_force(edge, (0.2, 0.0, 0.0))
+            if abs(sim.time - 0.7) < 1e-9:
+                sim.clear_local_force()
             st = sim.step()
             frames += 1
             if st.events:
@@ -224,8 +227,9 @@ def accuracy(n: int, iteration_list, out_dir: Path | None) -> list[dict]:
             r[f"err_vbd1000_{t:g}s"] = float(np.sqrt(((x[t] - own[t]) ** 2).sum(1).mean())) / SIZE
         rows.append(r)
         print(f"vbd {n}^3, {it:>4} iterations: {ms:7.2f} ms/frame; error / size vs BE "
-              f"{r['err_be_0.2s']:.2e} (0.2 s) {r['err_be_1s']:.2e} (1 s); vs vbd-1000 "
-              f"{r['err_vbd1000_0.2s']:.2e} {r['err_vbd1000_1s']:.2e}", flush=True)  # fmt: skip
+              f"{r['err_be_0.2s']:.2e} (0.2 s) {r['err_be_0.5s']:.2e} (0.5 s) {r['err_be_1s']:.2e} "
+              f"(1 s); vs vbd-1000 {r['err_vbd1000_0.2s']:.2e} {r['err_vbd1000_0.5s']:.2e} "
+              f"{r['err_vbd1000_1s']:.2e}", flush=True)  # fmt: skip
     d = float(np.sqrt(((own[1.0] - ref[1.0]) ** 2).sum(1).mean())) / SIZE
     print(f"vbd-1000 vs BE (tol 1e-10, {ref_ms:.0f} ms/frame) at 1 s: {d:.2e} of the size")
     if out_dir is not None:
@@ -242,8 +246,9 @@ def accuracy(n: int, iteration_list, out_dir: Path | None) -> list[dict]:
 
         fig, ax = plt.subplots(figsize=(6.4, 4.2))
         its = [r["iterations"] for r in rows]
-        for key, style in (("err_be_0.2s", "o-"), ("err_be_1s", "s-"),
-                           ("err_vbd1000_0.2s", "o:"), ("err_vbd1000_1s", "s:")):  # fmt: skip
+        for key, style in (("err_be_0.2s", "o-"), ("err_be_0.5s", "^-"), ("err_be_1s", "s-"),
+                           ("err_vbd1000_0.2s", "o:"), ("err_vbd1000_0.5s", "^:"),
+                           ("err_vbd1000_1s", "s:")):  # fmt: skip
             ax.loglog(its, [max(r[key], 1e-12) for r in rows], style, label=key)
         ax.set_xlabel("vbd iterations per step")
         ax.set_ylabel("RMS position error / block size")

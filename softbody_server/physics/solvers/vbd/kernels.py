@@ -130,14 +130,14 @@ def _local_step(p, X, Xt, Y, rowptr, col, rest, kscale, k, bh, inert, FLOOR, flo
 
 
 @njit(inline="always")
-def _translate(X, Xt, Y, order, group, ngroups, lam, mh2, ch, floor_on, floor_y, mu, eps, T):
+def _translate(X, Xt, Y, order, group, ngroups, lam, mh2, ch, floor_on, floor_y, mu, eps, T, C):
     """The coarse correction: each group's (body's) active particles moved by the translation
     that minimises G over translations (exactly: springs and damping do not change, the
     inertia, drag and friction terms are convex in it; particles stay above the floor).
 
     Gauss-Seidel alone removes a stiff body's translation error at a rate of about
     ``m / (h^2 k)`` per sweep (a pushed or sliding body would lag its force by many steps);
-    this step removes it at once. ``T (ngroups, 8)`` scratch.
+    this step removes it at once. ``T (ngroups, 8)``, ``C (A,) int64`` scratch.
     """
     A = order.shape[0]
     for g in range(ngroups):
@@ -164,6 +164,11 @@ def _translate(X, Xt, Y, order, group, ngroups, lam, mh2, ch, floor_on, floor_y,
         T[g, 6] = ty
         T[g, 7] = -T[g, 2] / (w * n)
     if floor_on and mu > 0.0:
+        nc = 0  # the contacts, once (the iterations below visit only them)
+        for q in range(A):
+            if lam[order[q]] > 0.0:
+                C[nc] = q
+                nc += 1
         # horizontal translation with the contacts' friction: a few majorise-minimise steps
         for g in range(ngroups):
             n = T[g, 3]
@@ -179,12 +184,11 @@ def _translate(X, Xt, Y, order, group, ngroups, lam, mh2, ch, floor_on, floor_y,
                 hxx = w * n
                 hzz = w * n
                 hxz = 0.0
-                for q in range(A):
+                for ci in range(nc):
+                    q = C[ci]
                     if group[q] != g:
                         continue
                     p = order[q]
-                    if lam[p] <= 0.0:
-                        continue
                     ux = X[0, p] + tx - Xt[0, p]
                     uz = X[2, p] + tz - Xt[2, p]
                     s = np.sqrt(ux * ux + uz * uz)
@@ -222,7 +226,7 @@ def _translate(X, Xt, Y, order, group, ngroups, lam, mh2, ch, floor_on, floor_y,
 @functools.cache
 def sweep_kernel(parallel: bool):
     """``sweeps(X, Xt, Y, colour_ptr, order, rowptr, col, rest, kscale, k, bh, mh2, ch, floor_on,
-    floor_y, mu, eps, iterations, rho, X1, X2, lam, group, ngroups, T)``: ``iterations`` VBD
+    floor_y, mu, eps, iterations, rho, X1, X2, lam, group, ngroups, T, C)``: ``iterations`` VBD
     iterations in place on ``X (3, P)`` [m] (the initial guess in, the iterate out).
 
     ``colour_ptr (9,) int64`` delimits the 8 colours in ``order (A,) int32`` (active particles;
@@ -233,13 +237,13 @@ def sweep_kernel(parallel: bool):
     estimate, 0 = off; ``X1, X2 (3, P)`` its two previous iterates. ``lam (P,)`` receives the
     floor's normal force [N] (0 off contact). ``group (A,) int32`` the body of each active
     particle, ``ngroups`` of them (0: no translation step, e.g. with pins), ``T`` its scratch
-    (see :func:`_translate`). Returns the number of particles on the floor.
+    and ``C`` (see :func:`_translate`). Returns the number of particles on the floor.
     """
     PAR = parallel
 
     @njit(parallel=PAR, fastmath=True, cache=True, nogil=True, error_model="numpy")
     def sweeps(X, Xt, Y, colour_ptr, order, rowptr, col, rest, kscale, k, bh, mh2, ch, floor_on,
-               floor_y, mu, eps, iterations, rho, X1, X2, lam, group, ngroups, T):  # fmt: skip
+               floor_y, mu, eps, iterations, rho, X1, X2, lam, group, ngroups, T, C):  # fmt: skip
         _par = PAR  # referenced so that the closure (numba's cache key) differs per variant
         A = order.shape[0]
         inert = mh2 + ch
@@ -260,7 +264,7 @@ def sweep_kernel(parallel: bool):
                                     False, floor_y, mu, eps)  # fmt: skip
             if ngroups > 0:
                 _translate(X, Xt, Y, order, group, ngroups, lam, mh2, ch, floor_on, floor_y, mu,
-                           eps, T)  # fmt: skip
+                           eps, T, C)  # fmt: skip
             if rho > 0.0:
                 # x <- omega (x - x_{n-2}) + x_{n-2}; omega_1 = 1, omega_2 = 2 / (2 - rho^2), ...
                 if it == 1:

@@ -89,7 +89,7 @@ def spring_table(P: int, springs: np.ndarray, rest: np.ndarray, kscale: np.ndarr
     dst = np.concatenate([s[:, 1], s[:, 0]])
     r = np.concatenate([rest, rest]).astype(np.float64)
     ks = np.concatenate([kscale, kscale]).astype(np.float64)
-    order = np.lexsort((dst, src))
+    order = np.argsort(src, kind="stable")  # rows by particle; springs arrive sorted by (i, j)
     rowptr = np.zeros(P + 1, np.int64)
     rowptr[1:] = np.cumsum(np.bincount(src, minlength=P))
     return rowptr, dst[order].astype(np.int32), r[order], ks[order]
@@ -160,6 +160,7 @@ class VBDSolver:
         self.group = part_of[self.order]
         self.ngroups = max(len(model.parts), 1)
         self.T = np.zeros((self.ngroups, 8))
+        self.C = np.zeros(self.order.shape[0], np.int64)
         self.alive = model.alive.copy()
         self.extent = float(np.ptp(model.rest_positions, axis=0).max()) if P else 0.0
         self.pinned_alive = bool((model.pinned & model.alive).any())
@@ -251,7 +252,7 @@ class VBDSolver:
         args = (X, Xt, Y, self.colour_ptr, self.order, self.rowptr, self.col, self.rest,
                 self.kscale, float(k), float(b) / h, mass / (h * h), drag / h, floor_on, fy, mu,
                 FRICTION_EPS_V * h, self.iterations, self.rho, self.X1, self.X2, self.lam,
-                self.group, 0 if self.pinned_alive else self.ngroups, self.T)  # fmt: skip
+                self.group, 0 if self.pinned_alive else self.ngroups, self.T, self.C)  # fmt: skip
         # the energy guard: an unconverged step can create energy (an edge impact of a spinning
         # stiff block, 10 sweeps: 9.8 J from 2.1 J); backward Euler converged cannot, so while
         # the step's total energy exceeds the old one plus the external work, sweep on
