@@ -10,10 +10,12 @@ particles, n in 8..24, for
 - Newton's ``SolverVBD`` on the CPU (an optional comparison, when ``--newton-python`` names an
   interpreter with ``newton`` and ``warp-lang``; run in that interpreter as a subprocess).
 
-Each configuration runs the drop (fall, impact, rest) for ``--frames`` frames after
-``--warm`` untimed ones (compilation; numba's cache makes later runs warm), and reports the
-median frame, the fitted exponent of ms ~ particles^e, and (``--factor``) the cost of one
-direct solve with the projective-dynamics global matrix (Liu et al. 2013) for comparison.
+Each configuration runs the drop's first ``--warm`` frames untimed (compilation, the fall, the
+impact: its slowest frame is reported as ``impact_ms``), then times ``--frames`` frames of the
+block resting on the floor, and reports the median (and 90th percentile) frame, the fitted
+exponent of ms ~ particles^e, and (``--factor``) the cost of one direct solve with the
+projective-dynamics global matrix (Liu et al. 2013) for comparison. ``height`` is the block's
+final height [m] (0.4 at rest: a check that the run stayed sane).
 
     python scripts/bench_stiff.py --out docs/physics                  # the figures
     python scripts/bench_stiff.py --quick                             # smoke test
@@ -57,9 +59,14 @@ def make_sim(n: int, integrator: str, *, k: float = K):
 
 
 def time_ours(n: int, integrator: str, frames: int, warm: int, budget_s: float) -> dict:
+    """The drop's first ``warm`` frames (fall and impact; their slowest is ``impact_ms``), then
+    up to ``frames`` timed frames of the block resting on the floor (within ``budget_s``)."""
     sim = make_sim(n, integrator)
-    for _ in range(warm):
-        sim.step()
+    impact = 0.0
+    for f in range(warm):
+        st = sim.step()
+        if f > 0:  # frame 0 may compile
+            impact = max(impact, st.wall_ms)
     times, iters = [], []
     t_start = time.perf_counter()
     for _ in range(frames):
@@ -79,6 +86,7 @@ def time_ours(n: int, integrator: str, frames: int, warm: int, budget_s: float) 
         "frames": len(times),
         "ms_median": float(np.median(times)),
         "ms_p90": float(np.percentile(times, 90)),
+        "impact_ms": impact,
         "iterations_median": float(np.median(iters)),
         "height": float(np.ptp(x[:, 1])),
     }
@@ -114,6 +122,7 @@ def newton_worker(n: int, frames: int, warm: int, iterations: int) -> dict:
     pipeline = newton.CollisionPipeline(model)
     contacts = pipeline.contacts()
     times = []
+    impact = 0.0
     for f in range(warm + frames):
         t0 = time.perf_counter()
         s0.clear_forces()
@@ -121,8 +130,11 @@ def newton_worker(n: int, frames: int, warm: int, iterations: int) -> dict:
         solver.step(s0, s1, control, contacts, DT)
         s0, s1 = s1, s0
         wp.synchronize()
+        ms = 1e3 * (time.perf_counter() - t0)
         if f >= warm:
-            times.append(1e3 * (time.perf_counter() - t0))
+            times.append(ms)
+        elif f > 0:
+            impact = max(impact, ms)
     x = s0.particle_q.numpy()
     return {
         "integrator": f"newton-vbd-{iterations}",
@@ -132,6 +144,7 @@ def newton_worker(n: int, frames: int, warm: int, iterations: int) -> dict:
         "frames": len(times),
         "ms_median": float(np.median(times)),
         "ms_p90": float(np.percentile(times, 90)),
+        "impact_ms": impact,
         "iterations_median": float(iterations),
         "height": float(np.ptp(x[:, 1])),
     }
@@ -274,8 +287,8 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--integrators", nargs="+", default=["vbd", "semi-implicit-euler", "implicit-euler"]
     )
-    ap.add_argument("--frames", type=int, default=100, help="timed frames (1 s: fall and rest)")
-    ap.add_argument("--warm", type=int, default=5, help="untimed frames first")
+    ap.add_argument("--frames", type=int, default=40, help="timed frames, resting on the floor")
+    ap.add_argument("--warm", type=int, default=45, help="untimed frames first (drop, impact)")
     ap.add_argument("--budget", type=float, default=30.0, help="[s] at most per configuration")
     ap.add_argument("--newton-python", default=None, help="interpreter with newton + warp-lang")
     ap.add_argument("--newton-iterations", type=int, default=10)
@@ -296,15 +309,16 @@ def main(argv=None) -> int:
         accuracy(a.accuracy, a.iterations, a.out)
         return 0
     if a.quick:
-        a.sizes, a.frames, a.warm, a.budget = [6, 8], 10, 2, 5.0
+        a.sizes, a.frames, a.warm, a.budget = [6, 8], 5, 40, 5.0
     rows = []
     for n in a.sizes:
         for integ in a.integrators:
             r = time_ours(n, integ, a.frames, a.warm, a.budget)
             rows.append(r)
             print(f"{integ:>20} {n:>2}^3 {r['particles']:>6} particles: {r['ms_median']:8.2f} ms "
-                  f"median ({r['frames']} frames, {r['substeps']} substeps, "
-                  f"{r['iterations_median']:.0f} iterations)", flush=True)  # fmt: skip
+                  f"median, impact {r['impact_ms']:.1f} ms ({r['frames']} frames, "
+                  f"{r['substeps']} substeps, {r['iterations_median']:.0f} iterations)",
+                  flush=True)  # fmt: skip
         if a.newton_python:
             cmd = [a.newton_python, __file__, "--newton-worker", str(n), "--frames",
                    str(a.frames), "--warm", str(a.warm), "--newton-iterations",
@@ -330,7 +344,7 @@ def main(argv=None) -> int:
     if a.out is not None:
         a.out.mkdir(parents=True, exist_ok=True)
         keys = ["integrator", "n", "particles", "substeps", "frames", "ms_median", "ms_p90",
-                "iterations_median", "height", "factor_ms"]  # fmt: skip
+                "impact_ms", "iterations_median", "height", "factor_ms"]  # fmt: skip
         with open(a.out / "stiff.csv", "w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=keys, extrasaction="ignore")
             w.writeheader()
