@@ -36,34 +36,53 @@ MAX_ROUNDS = 4  # the energy guard: at most this many times ``iterations`` sweep
 
 
 class ThreadChoice:
-    """Median per-step time of 1 vs all threads, re-measured now and then (shared machine)."""
+    """One thread or all for the sweeps, from the median per-step time of each.
 
-    EVERY = 64
-    TRY = 3
+    A step is ~80 parallel loops (8 colours x 10 sweeps), each ending at a barrier; on a shared
+    2-core machine a two-thread step then waits for a descheduled thread dozens of times (20^3
+    under load: about 1 s per step against 30 ms on one thread). So one thread is tried first,
+    the other count once per probe, and every probe the other count loses doubles the time to
+    the next one (64 steps at first, at most 8192): a loaded machine costs one slow step in
+    minutes, not every second.
+    """
+
     KEEP = 7
 
     def __init__(self):
         n = numba.get_num_threads()
-        self.options = (n, 1) if n > 1 else (1,)
+        self.options = (1, n) if n > 1 else (1,)
         self.samples = {t: [] for t in self.options}
         self.calls = 0
+        self.every = 64
+        self.next_probe = 1
+
+    def best(self) -> int:
+        med = {t: float(np.median(v)) for t, v in self.samples.items() if v}
+        return min(med, key=med.get) if med else self.options[0]
 
     def choose(self) -> int:
         self.calls += 1
-        for t in self.options:
-            if len(self.samples[t]) < self.TRY:
-                return t
-        med = {t: float(np.median(v)) for t, v in self.samples.items()}
-        best = min(med, key=med.get)
-        if len(self.options) > 1 and self.calls % self.EVERY < self.TRY:
+        if len(self.options) == 1 or not self.samples[1]:
+            return 1
+        if self.calls >= self.next_probe:
+            best = self.best()
+            self.next_probe = self.calls + self.every
             return next(t for t in self.options if t != best)
-        return best
+        return self.best()
 
     def record(self, threads: int, seconds: float) -> None:
+        best = self.best()
         v = self.samples[threads]
         v.append(seconds)
         if len(v) > self.KEEP:
             del v[0]
+        if (
+            threads != best
+            and self.samples[best]
+            and seconds > float(np.median(self.samples[best]))
+        ):
+            self.every = min(2 * self.every, 8192)
+            self.next_probe = self.calls + self.every
 
 
 def colouring(particle_grid: np.ndarray, active: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
