@@ -9,7 +9,7 @@ Complete reference (every key optional unless marked; SI units, y is up)::
     name = "drop"                      # shown by the viewers; default: the file's stem
 
     [simulation]
-    integrator = "semi-implicit-euler" # | "verlet" | "rk4" | "implicit-euler" | "vbd"
+    integrator = "semi-implicit-euler" # | "verlet" | "rk4" | "implicit-euler" | "vbd" | "auto"
     dt = 0.01                          # frame step [s], 0 < dt <= 0.01 (physics runs at 1/dt Hz)
     substeps = "auto"                  # int >= 1, or "auto" (from 2 / omega_max, explicit only)
     duration = 3.0                     # default length of `softbody run` [s]
@@ -71,7 +71,7 @@ from typing import Any
 
 from softbody_server.errors import UserError
 
-INTEGRATOR_NAMES = ("semi-implicit-euler", "verlet", "rk4", "implicit-euler", "vbd")
+INTEGRATOR_NAMES = ("semi-implicit-euler", "verlet", "rk4", "implicit-euler", "vbd", "auto")
 
 
 @dataclass

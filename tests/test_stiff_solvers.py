@@ -207,3 +207,26 @@ def test_stiff_block_dropped_pinned_cut_and_k_changed(k):
     rot = u @ np.diag([1, 1, np.sign(np.linalg.det(u @ vt))]) @ vt
     err = math.sqrt(((a @ rot - c) ** 2).sum(1).mean()) / np.ptp(rest, axis=0).max()
     assert err < 0.02
+
+
+def test_auto_picks_the_cheaper_stable_method_and_follows_live_changes():
+    """``auto``: explicit while its substeps cost less than one vbd step (20 substeps), vbd for
+    stiffer; re-chosen after a live k or mass change; the choice is reported."""
+    from softbody_server.physics.solvers import auto
+    from softbody_server.scene import load_scene
+
+    sim = block_sim("auto", 4, k=1.0e3, m=0.01)
+    assert sim.integrator_in_use == "semi-implicit-euler"
+    n = auto.explicit_substeps(sim.params.dt, sim.critical_step())
+    assert n == sim.substep_count() <= auto.VBD_STEP_IN_SUBSTEPS
+    sim.set_params(stiffness=1.0e5)
+    assert sim.integrator_in_use == "vbd" and sim.substep_count() == 1
+    assert sim.describe()["integrator"] == "auto"
+    assert sim.describe()["integrator_in_use"] == "vbd"
+    for _ in range(5):
+        assert not sim.step().events
+    sim.set_params(particle_mass=10.0)  # heavy particles: soft again
+    assert sim.integrator_in_use == "semi-implicit-euler"
+    scene = load_scene("stiff_block")
+    scene.integrator = "auto"
+    assert Simulator(scene).integrator_in_use == "vbd"  # 232 explicit substeps there

@@ -79,6 +79,7 @@ def run(args: argparse.Namespace) -> int:
     figures = {
         "scene": scene.name,
         "integrator": sim.params.integrator,
+        "integrator_in_use": sim.integrator_in_use,
         "particles": int(sim.model.alive.sum()),
         "springs": sim.model.spring_count,
         "dt": sim.params.dt,

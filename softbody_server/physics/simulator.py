@@ -22,6 +22,7 @@ from softbody_server.physics import integrators as _integrators
 from softbody_server.physics import kernels as kn
 from softbody_server.physics.integrators import INTEGRATORS, STEPPERS, StepArrays
 from softbody_server.physics.model import Model, directions, springs_from_grid
+from softbody_server.physics.solvers import auto
 from softbody_server.physics.state import State, aligned_empty
 
 
@@ -312,9 +313,10 @@ class Simulator:
             elif name == "dt":
                 new[name] = _finite_number("dt", value, lo=0, lo_open=True, hi=MAX_DT)
             elif name == "integrator":
-                if value not in INTEGRATORS:
+                if value not in (*INTEGRATORS, "auto"):
                     raise UserError(
-                        f"integrator: unknown {value!r} (choose from {', '.join(INTEGRATORS)})"
+                        f"integrator: unknown {value!r} "
+                        f"(choose from {', '.join(INTEGRATORS)}, auto)"
                     )
                 new[name] = value
             elif name == "substeps":
@@ -422,6 +424,7 @@ class Simulator:
             implicit_max_iterations=p.implicit_max_iterations,
             work=old.work if old is not None else {},
         )
+        self.integrator_in_use = auto.choose(p.integrator, p.dt, self.critical_step())
 
     # -- time step ------------------------------------------------------------------------
 
@@ -448,9 +451,9 @@ class Simulator:
     def substep_count(self) -> int:
         """Integrator steps per frame (fixed, or from :meth:`critical_step` for "auto")."""
         p = self.params
-        if p.substeps != "auto":
+        if p.substeps != "auto" and p.integrator != "auto":  # "auto" picks explicit with "auto"
             return int(p.substeps)
-        if p.integrator in _integrators.IMPLICIT:
+        if self.integrator_in_use in _integrators.IMPLICIT:
             return 1
         crit = AUTO_SAFETY * self.critical_step()
         return int(min(MAX_SUBSTEPS, max(1, math.ceil(p.dt / crit - 1e-9))))
@@ -486,7 +489,7 @@ class Simulator:
             self.state.x_prev[...] = self.state.x - h_old * self.state.v
         self._stats_substeps = sub
         h = p.dt / sub
-        stepper = STEPPERS[p.integrator]
+        stepper = STEPPERS[self.integrator_in_use]
         a = self._arrays
         for _ in range(int(n)):
             self._update_scripted()
@@ -528,7 +531,7 @@ class Simulator:
         t0 = time.perf_counter()
         a = self._arrays
         base = a.effects
-        scheme = {"semi-implicit-euler": "euler", "verlet": "verlet"}.get(self.params.integrator)
+        scheme = {"semi-implicit-euler": "euler", "verlet": "verlet"}.get(self.integrator_in_use)
         m = self.model
         s, o = self.state, self._spare
         for lf in (False, True):
@@ -547,7 +550,7 @@ class Simulator:
         watchdog or the clock; for benchmarks. ``step`` is the safe entry point."""
         if h is None:
             h = self.params.dt / self.substep_count()
-        if STEPPERS[self.params.integrator](self._arrays, self.state, self._spare, float(h), 1):
+        if STEPPERS[self.integrator_in_use](self._arrays, self.state, self._spare, float(h), 1):
             self.state, self._spare = self._spare, self.state
 
     def _check(self) -> str | None:
@@ -737,6 +740,7 @@ class Simulator:
             "springs": self.model.spring_count,
             "cells": int(self.model.cell_alive.sum()),
             "integrator": self.params.integrator,
+            "integrator_in_use": self.integrator_in_use,  # what "auto" chose
             "dt": self.params.dt,
             "substeps": self.substep_count(),
             "effects": [k for k, v in self._arrays.effects._asdict().items() if v],

@@ -1,0 +1,42 @@
+"""``integrator = "auto"``: the cheapest method that is stable for the scene.
+
+Both candidates are stable at any k, mass and dt: explicit ``semi-implicit-euler`` with
+``substeps = "auto"`` (``n = ceil(dt / (0.9 h_crit))`` substeps per frame, ``h_crit`` the
+stable-step estimate :meth:`Simulator.critical_step`) and ``vbd`` (one backward-Euler step per
+frame). Their costs per frame are ``n`` explicit substeps against one ``vbd`` step, and one
+``vbd`` step (10 sweeps) was measured to cost as much as 21 (8^3, 12^3, 16^3) to 53 (20^3)
+explicit substeps of the same body (``scripts/bench_stiff.py``: 1.34 vs 14.4/232 ms at 8^3, 8.0
+vs 87.4/232 at 16^3, 32.7 vs 142/232 at 20^3). The rule takes the low end, so that where the
+costs are close the explicit method, the more accurate one (no numerical damping), is kept.
+
+The choice is a pure function of the parameters and the topology (no timing at run time), so a
+scene runs the same on every machine; the simulator re-evaluates it after every change of k,
+mass, dt, neighbourhood or topology.
+"""
+
+from __future__ import annotations
+
+import math
+
+from softbody_server.physics.solvers.vbd import DEFAULT_ITERATIONS
+
+EXPLICIT = "semi-implicit-euler"
+STIFF = "vbd"
+VBD_STEP_IN_SUBSTEPS = 20.0  # one vbd step (10 sweeps) costs this many explicit substeps
+AUTO_SAFETY = 0.9  # as the simulator's "auto" substeps
+
+
+def explicit_substeps(dt: float, critical_step: float) -> int:
+    """Explicit substeps per frame that ``substeps = "auto"`` would take."""
+    if not math.isfinite(critical_step):
+        return 1
+    return max(1, math.ceil(dt / (AUTO_SAFETY * critical_step) - 1e-9))
+
+
+def choose(integrator: str, dt: float, critical_step: float) -> str:
+    """The integrator to run for ``integrator`` (itself unless it is ``"auto"``)."""
+    if integrator != "auto":
+        return integrator
+    n = explicit_substeps(dt, critical_step)
+    breakeven = VBD_STEP_IN_SUBSTEPS * DEFAULT_ITERATIONS / 10
+    return EXPLICIT if n <= breakeven else STIFF
