@@ -108,13 +108,13 @@ def test_quick_study_via_the_cli(tmp_path):
         assert (tmp_path / name).stat().st_size > 0, name
     rows = list(csv.DictReader((tmp_path / "accuracy.csv").open()))
     assert {r["integrator"] for r in rows} == {
-        "semi-implicit-euler", "verlet", "rk4", "implicit-euler"
+        "semi-implicit-euler", "verlet", "rk4", "implicit-euler", "vbd"
     }  # fmt: skip
     assert {r["case"] for r in rows} == {"spring", "cantilever", "bunny-medium"}
     # unstable runs are reported, not dropped: the cantilever's explicit 10 ms single step
     bad = [r for r in rows if r["stable"] == "False"]
     assert any(r["case"] == "cantilever" and r["dt_ms"] == "10" for r in bad)
-    assert all(r["integrator"] != "implicit-euler" for r in bad)
+    assert all(r["integrator"] not in ("implicit-euler", "vbd") for r in bad)
     # every explicit run with automatic substeps is stable (the guard works)
     auto = [r for r in rows if r["substeps_option"] == "auto"]
     assert auto and all(r["stable"] == "True" for r in auto)

@@ -43,6 +43,7 @@ COLOURS = {
     "verlet": "tab:orange",
     "rk4": "tab:green",
     "implicit-euler": "tab:red",
+    "vbd": "tab:purple",
 }
 MARKERS = {1: "o", 4: "s", "auto": "^"}
 
@@ -96,7 +97,7 @@ def make_plan(*, quick: bool) -> Plan:
 def _work_units(case, integrator, dt, substeps) -> float:
     """A rough relative cost of one run, for the progress bar's time-left estimate."""
     sim = case.simulator(integrator, dt, substeps)
-    per_step = {"rk4": 4.0, "implicit-euler": 12.0}.get(integrator, 1.0)
+    per_step = {"rk4": 4.0, "implicit-euler": 12.0, "vbd": 12.0}.get(integrator, 1.0)
     return (case.seconds / dt) * (sim.substep_count() * per_step + 3.0)
 
 

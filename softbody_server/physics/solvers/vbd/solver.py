@@ -29,7 +29,9 @@ from softbody_server.physics.solvers.momentum import rigid_fit
 from softbody_server.physics.solvers.vbd.kernels import energy_change, sweep_kernel
 
 DEFAULT_ITERATIONS = 10
-CHEBYSHEV_RHO = 0.0  # Chebyshev acceleration's spectral radius (0 = off; see docs/physics)
+# Chebyshev acceleration's spectral radius (0 = off): measured on the 8^3 drop at 10 sweeps,
+# rho = 0.9 let the resting block creep and tilt (2 mm), 0.95 made energy (5,000 J)
+CHEBYSHEV_RHO = 0.0
 FRICTION_EPS_V = 1e-3  # [m/s] below this tangential speed on the floor, friction sticks
 PARALLEL_FROM = 3000  # particles: below this one thread (the sweeps are short)
 MAX_ROUNDS = 4  # the energy guard: at most this many times ``iterations`` sweeps per step
@@ -160,7 +162,8 @@ class VBDSolver:
 
     def update(self, model) -> bool:
         """Rebuild the colouring and spring table if the model's topology changed."""
-        key = (id(model), id(model.springs), model.springs.shape[0], id(model.frozen))
+        key = (id(model), id(model.springs), model.springs.shape[0], id(model.frozen),
+               int(model.frozen.sum()))  # fmt: skip
         if key == self._key:
             return False
         t0 = time.perf_counter()
