@@ -21,7 +21,10 @@ from typing import Any
 
 from softbody_server.errors import UserError
 
-INTEGRATORS = ("semi-implicit-euler", "verlet", "rk4", "implicit-euler")
+INTEGRATORS = ("semi-implicit-euler", "verlet", "rk4", "implicit-euler", "vbd")
+IMPLICIT = ("implicit-euler", "vbd")  # unconditionally stable: one step per frame under "auto"
+#: what a scene or a viewer may ask for: an integrator, or "auto" (physics/solvers/auto.py)
+INTEGRATOR_CHOICES = (*INTEGRATORS, "auto")
 NEIGHBOURHOODS = (6, 18, 26)
 PRECISIONS = ("float32", "float64")
 VOXELIZERS = ("raster", "raycast")
@@ -173,7 +176,7 @@ SCHEMA: dict[str, Param] = {p.name: p for p in (
           gui=(-20.0, 0.0, 0.1)),
     Param("force_strength", "float", 1.0, "N", 0.0, 1.0e4, live=True,
           help="the viewers' local push/pull per particle"),
-    Param("integrator", "choice", "semi-implicit-euler", choices=INTEGRATORS, live=True,
+    Param("integrator", "choice", "semi-implicit-euler", choices=INTEGRATOR_CHOICES, live=True,
           scene="simulation.integrator", help="time integrator"),
     Param("dt", "float", 0.01, "s", MIN_DT, MAX_DT, live=True, scene="simulation.dt",
           help="frame step (physics runs at 1/dt Hz)"),

@@ -10,7 +10,7 @@ every value: ``softbody_server.params.SCHEMA``)::
     name = "drop"                      # shown by the viewers; default: the file's stem
 
     [simulation]
-    integrator = "semi-implicit-euler" # | "verlet" | "rk4" | "implicit-euler"
+    integrator = "semi-implicit-euler" # | "verlet" | "rk4" | "implicit-euler" | "vbd" | "auto"
     dt = 0.01                          # frame step [s], 1e-6 <= dt <= 0.01 (physics at 1/dt Hz)
     substeps = "auto"                  # 1..10000, or "auto" (from 2 / omega_max, explicit only)
     duration = 3.0                     # default length of `softbody run` [s]

@@ -10,6 +10,9 @@ model, parameters or effects change. The fused kernels run all ``n`` substeps in
 - ``rk4``: classical Runge-Kutta on (x, v), floor and clamp as projections; accuracy reference.
 - ``implicit-euler``: backward Euler, one Newton step solved by matrix-free Jacobi-preconditioned
   conjugate gradients (Baraff & Witkin 1998); stable at dt = 10 ms with k = 1e5 N/m, m = 1 g.
+- ``vbd``: backward Euler by Vertex Block Descent (Chen et al. 2024), a fixed number of
+  colour-parallel sweeps of per-particle 3x3 Newton steps (``physics/solvers/vbd``); the stiff
+  solver whose cost is linear in the particle count.
 """
 
 from __future__ import annotations
@@ -20,11 +23,11 @@ from dataclasses import dataclass, field
 import numba
 import numpy as np
 
+from softbody_server.params import IMPLICIT, INTEGRATORS  # noqa: F401 (re-exported)
 from softbody_server.physics import kernels as kn
 from softbody_server.physics.model import Model
 from softbody_server.physics.state import State
 
-INTEGRATORS = ("semi-implicit-euler", "verlet", "rk4", "implicit-euler")
 EXPLICIT = ("semi-implicit-euler", "verlet", "rk4")
 
 # particles: below this the serial kernel is used. Parallel wins on an idle machine from ~500
@@ -279,9 +282,39 @@ def _implicit_one(a: StepArrays, s: State, o: State, h: float) -> None:
     np.copyto(prev, dv)
     v64 += dv
     _newton(a, s, x64, v64, free, mass, float(h), b, drag, solve)
+    _conserve_momentum(a, s, x64, v64, free, mass, float(h))
     o.v[...] = v64
     o.x[...] = x64 + h * v64
     _post(a, o)
+
+
+def _conserve_momentum(a: StepArrays, s: State, x64, v64, free, mass: float, h: float) -> None:
+    """A body touching nothing (no pin, no contact: every live entry free): replace the step by
+    its rigid motion closest to the inertial target ``y = x + h v + h^2 F_ext / m``
+    (:func:`~softbody_server.physics.solvers.momentum.rigid_fit`), so that the springs exert
+    no net force or torque whatever the PCG tolerance (at 1e-3 a free 5^3 body with random
+    velocities gained 67 % of its momentum in 1 s; now round-off)."""
+    alive = a.model.alive
+    if not alive.any() or float(free[:, alive].min()) < 1.0:
+        return
+    from softbody_server.physics.solvers.momentum import rigid_fit
+
+    c = a.c
+    e = a.effects
+    acc = np.zeros(3)
+    if e.gravity:
+        acc += np.asarray(c[kn.C_GX : kn.C_GZ + 1], np.float64)
+    if e.global_force:
+        acc += np.asarray(c[kn.C_FX : kn.C_FZ + 1], np.float64) / mass
+    y = x64 + h * s.v.astype(np.float64) + (h * h) * acc[:, None]
+    if e.local_force:
+        y += (h * h / mass) * s.f_ext
+    xp = x64 + h * v64
+    rigid_fit(xp, y, alive)
+    if a.floor is not None and float(xp[1, alive].min()) < float(a.floor[0]):
+        return  # the fitted motion would enter the floor: it is about to touch it
+    np.subtract(xp, x64, out=v64)
+    v64 /= h
 
 
 NEWTON_MAX = 4  # extra Newton iterations of the implicit step (only when the first is poor)
@@ -289,14 +322,22 @@ NEWTON_TOL = 1e-2  # velocity residual, relative to the step's velocity change
 NEWTON_STRAIN = 0.05  # iterate only when some spring's length changes more than this per step
 
 
+# threads from which the slot-table parallel PCG beats the serial per-spring one: it re-evaluates
+# every spring's axis from both ends in each product, 4.3x the per-spring kernel's work (16^3
+# stiff block, one thread: 2.75 vs 0.63 ms per iteration), and on a shared 2-core machine its
+# five barriers per iteration each wait for a descheduled thread (16^3: 289 iterations took
+# 3-24 s per frame). This was the 16^3 anomaly: 733 ms per frame there, against 274 ms at 20^3.
+IMPLICIT_PARALLEL_THREADS = 8
+
+
 def _be_solve_fn(a: StepArrays):
     """``solve(X, V, F, free, mass, h, b, drag, DV, D, R, Z, Pd, AP) -> iterations``: the
-    parallel slot-table PCG for big bodies, the serial per-spring one below SERIAL_BELOW."""
+    parallel slot-table PCG for big bodies on many threads, else the serial per-spring one."""
     m = a.model
     k = float(a.c[kn.C_K])
     rtol = float(a.implicit_rtol)
     max_iter = int(a.implicit_max_iterations)
-    if a.parallel:
+    if a.parallel and numba.get_num_threads() >= IMPLICIT_PARALLEL_THREADS:
         par = kn.be_solver(True)
         topo = (m.slot_neighbour, m.slot_rest.astype(np.float64),
                 m.slot_rest_table.astype(np.float64), m.slot_stiffness_table.astype(np.float64),
@@ -366,6 +407,33 @@ def _newton(a, s, x0, v, free, mass, h, b, drag, solve) -> None:
         v += delta
 
 
+def _vbd_one(a: StepArrays, s: State, o: State, h: float) -> None:
+    """Backward Euler by Vertex Block Descent (the solver object lives with the arrays)."""
+    from softbody_server.physics.solvers.vbd import VBDSolver
+
+    solver = a.work.get("vbd")
+    if solver is None:
+        solver = a.work["vbd"] = VBDSolver(a.model)
+    elif solver.model is not a.model:
+        solver.update(a.model)
+    c = a.c
+    e = a.effects
+    solver.step(
+        s, o, h,
+        k=float(c[kn.C_K]),
+        b=float(c[kn.C_B]) if e.damping else 0.0,
+        mass=1.0 / float(c[kn.C_INV_M]),
+        gravity=np.asarray(c[kn.C_GX : kn.C_GZ + 1], np.float64) if e.gravity else np.zeros(3),
+        global_force=(
+            np.asarray(c[kn.C_FX : kn.C_FZ + 1], np.float64) if e.global_force else np.zeros(3)
+        ),
+        drag=float(c[kn.C_DRAG]) if e.drag else 0.0,
+        vmax=float(a.vmax) if e.clamp else 0.0,
+        floor=(a.floor[0], a.floor[1]) if a.floor is not None else None,
+    )  # fmt: skip
+    a.last_iterations = solver.iterations
+
+
 step_rk4 = _repeat(_rk4_one)
 step_implicit_euler = _repeat(_implicit_one)
 
@@ -374,4 +442,5 @@ STEPPERS = {
     "verlet": step_verlet,
     "rk4": step_rk4,
     "implicit-euler": step_implicit_euler,
+    "vbd": _repeat(_vbd_one),
 }

@@ -110,6 +110,7 @@ class Outputs:
             "springs": self.model.spring_count,
             "cells": int(self.model.cell_alive.sum()),
             "integrator": self.params.integrator,
+            "integrator_in_use": self.integrator_in_use,  # what "auto" chose
             "dt": self.params.dt,
             "substeps": self.substep_count(),
             "effects": [k for k, v in self._arrays.effects._asdict().items() if v],

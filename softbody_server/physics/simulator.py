@@ -26,6 +26,7 @@ from softbody_server.physics.control import Control
 from softbody_server.physics.integrators import INTEGRATORS, STEPPERS, StepArrays  # noqa: F401
 from softbody_server.physics.model import Model
 from softbody_server.physics.outputs import STRAIN_RED, Outputs  # noqa: F401
+from softbody_server.physics.solvers import auto
 from softbody_server.physics.state import State
 from softbody_server.physics.timestep import AUTO_SAFETY, lattice_lambda_max  # noqa: F401
 from softbody_server.physics.watchdog import DIVERGED_POSITION, StepStats, WatchdogEvent  # noqa
@@ -107,7 +108,7 @@ class Simulator(Outputs):
         if "neighbours" in new and new["neighbours"] != self.model.neighbours:
             self.model = self.model.with_neighbours(new["neighbours"])
             self.topology_version += 1
-        if p.integrator == "verlet" and old_integrator != "verlet":
+        if p.integrator == "verlet" and old_integrator != "verlet":  # "auto" never picks verlet
             self._sync_verlet(self.state)
         self._refresh()
 
@@ -123,6 +124,9 @@ class Simulator(Outputs):
         self._arrays = assemble.step_arrays(
             self.model, self.params, self.control, getattr(self, "_arrays", None)
         )
+        p = self.params
+        #: the integrator that runs: ``params.integrator``, or what "auto" chose for this scene
+        self.integrator_in_use = auto.choose(p.integrator, p.dt, self.critical_step())
 
     # -- time step ------------------------------------------------------------------------
     def critical_step(self) -> float:
@@ -131,7 +135,7 @@ class Simulator(Outputs):
 
     def substep_count(self) -> int:
         """Integrator steps per frame (fixed, or from :meth:`critical_step` for "auto")."""
-        return timestep.substep_count(self.model, self.params)
+        return timestep.substep_count(self.model, self.params, self.integrator_in_use)
 
     def _apply_forces(self) -> None:
         f = self.control.external_force()
@@ -149,7 +153,7 @@ class Simulator(Outputs):
         p, a, sub = self.params, self._arrays, 0
         try:
             sub = self.substep_count()
-            if p.integrator == "verlet" and sub != self._stats_substeps:
+            if self.integrator_in_use == "verlet" and sub != self._stats_substeps:
                 # keep Verlet's implied velocity when the substep length changes
                 h_old = p.dt / max(self._stats_substeps, 1)
                 self.state.x_prev[...] = self.state.x - h_old * self.state.v
@@ -165,7 +169,7 @@ class Simulator(Outputs):
         return stats
 
     def _frames(self, n: int, h: float, sub: int, stats: StepStats) -> None:
-        stepper, dt = STEPPERS[self.params.integrator], self.params.dt
+        stepper, dt = STEPPERS[self.integrator_in_use], self.params.dt
         for _ in range(n):
             if self.control.update(self.time):
                 self._apply_forces()
@@ -207,7 +211,7 @@ class Simulator(Outputs):
                         lambda: probe.cut([m.particle_count - 1])):  # fmt: skip
                 act()
                 probe.step()
-            a, s, o, m_integrator = probe._arrays, probe.state, probe._spare, self.params.integrator
+            a, s, o, m_integrator = probe._arrays, probe.state, probe._spare, self.integrator_in_use
             scheme = {"semi-implicit-euler": "euler", "verlet": "verlet"}.get(m_integrator)
             for lf in (False, True) if scheme else ():
                 eff = a.effects._replace(local_force=lf)
@@ -224,7 +228,7 @@ class Simulator(Outputs):
         watchdog or the clock; for benchmarks. ``step`` is the safe entry point."""
         if h is None:
             h = self.params.dt / self.substep_count()
-        if STEPPERS[self.params.integrator](self._arrays, self.state, self._spare, float(h), 1):
+        if STEPPERS[self.integrator_in_use](self._arrays, self.state, self._spare, float(h), 1):
             self.state, self._spare = self._spare, self.state
 
     def set_state(self, positions=None, velocities=None) -> None:

@@ -8,7 +8,7 @@ import math
 import numpy as np
 
 from softbody_server.geometry.lattice import directions
-from softbody_server.params import MAX_SUBSTEPS
+from softbody_server.params import IMPLICIT, MAX_SUBSTEPS
 
 AUTO_SAFETY = 0.9  # fraction of the estimated critical step used by "auto" substeps
 
@@ -51,12 +51,16 @@ def critical_step(model, params) -> float:
     return 4.0 / (gamma + math.sqrt(gamma * gamma + 4.0 * omega2))
 
 
-def substep_count(model, params) -> int:
-    """Integrator steps per frame (fixed, or from :func:`critical_step` for "auto")."""
+def substep_count(model, params, integrator: str | None = None) -> int:
+    """Integrator steps per frame (fixed, or from :func:`critical_step` for "auto").
+
+    ``integrator``: the one that runs (what ``integrator = "auto"`` chose; default
+    ``params.integrator``). Under ``"auto"`` the fixed substep count is ignored."""
     p = params
-    if p.substeps != "auto":
+    integrator = integrator or p.integrator
+    if p.substeps != "auto" and p.integrator != "auto":
         return int(p.substeps)
-    if p.integrator == "implicit-euler":
+    if integrator in IMPLICIT:
         return 1
     crit = AUTO_SAFETY * critical_step(model, params)
     return int(min(MAX_SUBSTEPS, max(1, math.ceil(p.dt / crit - 1e-9))))

@@ -218,9 +218,9 @@ class ViewerApp(ForcePanel, ClickTools, SceneStreamer):
     def _build_gui(self, sources: list[str], resolution: int) -> None:
         panel = self.panel
         params = self.loop.params
-        from softbody_server.physics import INTEGRATORS
+        from softbody_server.params import INTEGRATOR_CHOICES
 
-        integrators = list(INTEGRATORS)
+        integrators = list(INTEGRATOR_CHOICES)
         if str(params["integrator"]) not in integrators:
             integrators.insert(0, str(params["integrator"]))
         panel.build_model(self.source, sources, resolution)

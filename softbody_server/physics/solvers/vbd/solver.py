@@ -1,0 +1,338 @@
+"""The ``vbd`` integrator: backward Euler by Vertex Block Descent, a fixed iteration count.
+
+:class:`VBDSolver` is built from a :class:`~softbody_server.physics.model.Model` and owns its
+scratch arrays (float64, whatever the state's dtype). :meth:`VBDSolver.step` advances
+``state_in`` by ``h`` into ``state_out``:
+
+1. inertial target ``y = x + h v + h^2 (g + F/m)`` for every active (alive, unpinned) particle;
+2. initial guess ``x + h v + h^2 a~`` (VBD's adaptive start: gravity only to the extent the
+   particle accelerated along it last step, so a resting body starts at rest);
+3. ``iterations`` colour-ordered sweeps of per-particle 3x3 Newton steps (``kernels``);
+4. a body touching nothing (no contact, no pin) is moved by the rigid motion that best fits
+   ``y`` (mass-weighted Kabsch): internal forces then exert no net force or torque whatever the
+   iteration count, exactly as at convergence (see :func:`rigid_fit`);
+5. ``v = (x - x_t) / h``, the speed clamp as the explicit kernels apply it.
+
+Topology changes (cuts, a new neighbourhood) rebuild the colouring and the CSR spring table
+from ``model.springs`` (numpy, no factorisation: 8000 particles in a few ms); a live ``k``,
+``b``, mass or ``dt`` change costs nothing, as every coefficient is read at each step.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numba
+import numpy as np
+
+from softbody_server.physics.solvers.momentum import rigid_fit
+from softbody_server.physics.solvers.vbd.kernels import energy_change, sweep_kernel
+
+DEFAULT_ITERATIONS = 10
+# Chebyshev acceleration's spectral radius (0 = off): measured on the 8^3 drop at 10 sweeps,
+# rho = 0.9 let the resting block creep and tilt (2 mm), 0.95 made energy (5,000 J)
+CHEBYSHEV_RHO = 0.0
+FRICTION_EPS_V = 1e-3  # [m/s] below this tangential speed on the floor, friction sticks
+PARALLEL_FROM = 3000  # particles: below this one thread (the sweeps are short)
+MAX_ROUNDS = 4  # the energy guard: at most this many times ``iterations`` sweeps per step
+
+
+class ThreadChoice:
+    """One thread or all for the sweeps, from the median per-step time of each.
+
+    A step is ~80 parallel loops (8 colours x 10 sweeps), each ending at a barrier; on a shared
+    2-core machine a two-thread step then waits for a descheduled thread dozens of times (20^3
+    under load: about 1 s per step against 30 ms on one thread). So one thread is tried first,
+    the other count once per probe, and every probe the other count loses doubles the time to
+    the next one (64 steps at first, at most 8192): a loaded machine costs one slow step in
+    minutes, not every second.
+    """
+
+    KEEP = 7
+
+    def __init__(self):
+        n = numba.get_num_threads()
+        self.options = (1, n) if n > 1 else (1,)
+        self.samples = {t: [] for t in self.options}
+        self.calls = 0
+        self.every = 64
+        self.next_probe = 1
+
+    def best(self) -> int:
+        med = {t: float(np.median(v)) for t, v in self.samples.items() if v}
+        return min(med, key=med.get) if med else self.options[0]
+
+    def choose(self) -> int:
+        self.calls += 1
+        if len(self.options) == 1 or not self.samples[1]:
+            return 1
+        if self.calls >= self.next_probe:
+            best = self.best()
+            self.next_probe = self.calls + self.every
+            return next(t for t in self.options if t != best)
+        return self.best()
+
+    def record(self, threads: int, seconds: float) -> None:
+        best = self.best()
+        v = self.samples[threads]
+        v.append(seconds)
+        if len(v) > self.KEEP:
+            del v[0]
+        if (
+            threads != best
+            and self.samples[best]
+            and seconds > float(np.median(self.samples[best]))
+        ):
+            self.every = min(2 * self.every, 8192)
+            self.next_probe = self.calls + self.every
+
+
+def colouring(particle_grid: np.ndarray, active: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The lattice's 8 colours by coordinate parity: ``(colour_ptr (9,) int64, order (A,)
+    int32)``, active particles grouped by colour, in index order within a colour. Lattice
+    neighbours differ by one in at least one coordinate, so no spring joins one colour."""
+    g = np.asarray(particle_grid, np.int64) & 1
+    colour = g[:, 0] | (g[:, 1] << 1) | (g[:, 2] << 2)
+    idx = np.nonzero(active)[0]
+    c = colour[idx]
+    sort = np.argsort(c, kind="stable")
+    order = idx[sort].astype(np.int32)
+    ptr = np.zeros(9, np.int64)
+    ptr[1:] = np.cumsum(np.bincount(c, minlength=8))
+    return ptr, order
+
+
+def spring_table(P: int, springs: np.ndarray, rest: np.ndarray, kscale: np.ndarray):
+    """CSR of the springs in both directions: ``rowptr (P+1,) int64, col (E,) int32, rest (E,),
+    kscale (E,)``."""
+    s = np.asarray(springs, np.int64).reshape(-1, 2)
+    src = np.concatenate([s[:, 0], s[:, 1]])
+    dst = np.concatenate([s[:, 1], s[:, 0]])
+    r = np.concatenate([rest, rest]).astype(np.float64)
+    ks = np.concatenate([kscale, kscale]).astype(np.float64)
+    order = np.argsort(src, kind="stable")  # rows by particle; springs arrive sorted by (i, j)
+    rowptr = np.zeros(P + 1, np.int64)
+    rowptr[1:] = np.cumsum(np.bincount(src, minlength=P))
+    return rowptr, dst[order].astype(np.int32), r[order], ks[order]
+
+
+def take_kinetic_energy(V: np.ndarray, X: np.ndarray, sel: np.ndarray, mass: float, de: float):
+    """Lower the kinetic energy of ``V[:, sel]`` by ``de`` [J] (equal masses ``mass``): the
+    velocity field minus its rigid part (centre-of-mass velocity + the rotation with the same
+    angular momentum about the centre of mass, at positions ``X``) is scaled down, keeping
+    momentum and angular momentum; if that part holds less than ``de``, everything is."""
+    v = V[:, sel]
+    r = X[:, sel] - X[:, sel].mean(axis=1, keepdims=True)
+    vbar = v.mean(axis=1, keepdims=True)
+    L = np.cross(r.T, (v - vbar).T).sum(axis=0)
+    inertia = (r * r).sum() * np.eye(3) - r @ r.T
+    try:
+        w = np.linalg.solve(inertia, L)
+    except np.linalg.LinAlgError:
+        w = np.zeros(3)
+    rigid = vbar + np.cross(w, r.T).T
+    dfm = v - rigid
+    ke_def = 0.5 * mass * float((dfm * dfm).sum())
+    if ke_def >= de:
+        V[:, sel] = rigid + np.sqrt(max(0.0, 1.0 - de / ke_def)) * dfm
+    else:
+        ke = 0.5 * mass * float((v * v).sum())
+        V[:, sel] = v * np.sqrt(max(0.0, 1.0 - de / ke)) if ke > 0 else 0.0
+
+
+class VBDSolver:
+    """Backward Euler by Vertex Block Descent on one model (see the module docstring).
+
+    ``iterations``: sweeps per step; ``rho``: Chebyshev acceleration (0 = off).
+    """
+
+    def __init__(self, model, *, iterations: int = DEFAULT_ITERATIONS, rho: float = CHEBYSHEV_RHO):
+        self.iterations = int(iterations)
+        self.rho = float(rho)
+        self.last_contacts = 0
+        self.last_rounds = 0
+        self.last_gain = 0.0
+        self.energy_clamps = 0  # steps whose excess energy was taken out of the velocities
+        self.rebuild_ms = 0.0
+        self._key = None
+        self._threads = ThreadChoice()
+        self.update(model)
+
+    # -- topology ---------------------------------------------------------------------------
+
+    def update(self, model) -> bool:
+        """Rebuild the colouring and spring table if the model's topology changed."""
+        key = (id(model), id(model.springs), model.springs.shape[0], id(model.frozen),
+               int(model.frozen.sum()))  # fmt: skip
+        if key == self._key:
+            return False
+        t0 = time.perf_counter()
+        P = model.particle_count
+        self.model = model
+        active = ~model.frozen.astype(bool)
+        self.colour_ptr, self.order = colouring(model.particle_grid, active)
+        self.rowptr, self.col, self.rest, self.kscale = spring_table(
+            P, model.springs, model.rest_length, model.stiffness_scale
+        )
+        self.active = active
+        # one translation group per body (see kernels._translate)
+        part_of = np.zeros(P, np.int32)
+        for gi, part in enumerate(model.parts):
+            part_of[part.particle_start : part.particle_start + part.particle_count] = gi
+        self.group = part_of[self.order]
+        self.ngroups = max(len(model.parts), 1)
+        self.T = np.zeros((self.ngroups, 8))
+        self.C = np.zeros(self.order.shape[0], np.int64)
+        self.alive = model.alive.copy()
+        self.extent = float(np.ptp(model.rest_positions, axis=0).max()) if P else 0.0
+        self.pinned_alive = bool((model.pinned & model.alive).any())
+        if getattr(self, "X", None) is None or self.X.shape[1] != P:
+            z = lambda: np.zeros((3, P))  # noqa: E731
+            self.X, self.Xt, self.Vt, self.Y, self.X1, self.X2 = z(), z(), z(), z(), z(), z()
+            self.Vprev = z()
+            self.lam = np.zeros(P)
+        self.parallel = P >= PARALLEL_FROM
+        self._key = key
+        self.rebuild_ms = 1e3 * (time.perf_counter() - t0)
+        return True
+
+    def _gain(self, X, Xt, act, h, mass, ke0, e_ext, k) -> tuple[float, float]:
+        """(energy made by the step [J], its kinetic energy [J]) with ``v = (x - x_t) / h``:
+        kinetic + spring change minus the external forces' work (gravity included)."""
+        m = self.model
+        d = X[:, act] - Xt[:, act]
+        ke = 0.5 * mass / (h * h) * float((d * d).sum())
+        spring = energy_change(Xt, X, m.springs, m.rest_length, m.stiffness_scale, k)
+        return ke - ke0 + spring - float((e_ext[:, act] * d).sum()), ke
+
+    def _sweep(self, sweeps, args) -> None:
+        if self.parallel:
+            threads = self._threads.choose()
+            before = numba.get_num_threads()
+            numba.set_num_threads(min(threads, before))
+            try:
+                t0 = time.perf_counter()
+                self.last_contacts = sweeps(*args)
+                self._threads.record(threads, time.perf_counter() - t0)
+            finally:
+                numba.set_num_threads(before)
+        else:
+            self.last_contacts = sweeps(*args)
+
+    # -- step -------------------------------------------------------------------------------
+
+    def step(self, state_in, state_out, h: float, *, k: float, b: float, mass: float,
+             gravity, global_force, drag: float, vmax: float, floor) -> None:  # fmt: skip
+        """One backward-Euler step of ``h`` [s] from ``state_in`` into ``state_out``.
+
+        ``k`` [N/m], ``b`` [N s/m] spring damping, ``mass`` [kg] per particle, ``gravity`` (3,)
+        [m/s^2], ``global_force`` (3,) [N] per particle (``state_in.f_ext`` adds the local
+        forces), ``drag`` [N s/m], ``vmax`` [m/s] (0 = no clamp), ``floor`` ``(height [m],
+        friction)`` or None. Frozen particles keep their position and get zero velocity.
+        """
+        self.update(self.model)
+        X, Xt, Vt, Y = self.X, self.Xt, self.Vt, self.Y
+        act = self.active
+        np.copyto(Xt, state_in.x)
+        np.copyto(Vt, state_in.v)
+        acc = np.asarray(gravity, np.float64) + np.asarray(global_force, np.float64) / mass
+        # y = x + h v + h^2 (g + F/m)
+        np.multiply(Vt, h, out=Y)
+        Y += Xt
+        Y += (h * h) * (acc[:, None] + state_in.f_ext / mass)
+        # start: the inertial target when the body touches nothing (exact in free fall);
+        # otherwise VBD's adaptive start, with one factor for the whole body (a per-particle
+        # factor would start the solve from a deformed shape): the external acceleration only
+        # as far as the body really accelerated along it last step (resting starts at rest)
+        floor_on = floor is not None
+        fy = float(floor[0]) if floor_on else 0.0
+        mu = float(floor[1]) if floor_on else 0.0
+        a_ext = acc[:, None] + state_in.f_ext[:, act] / mass  # (3, A) [m/s^2]
+        g2 = float((a_ext * a_ext).sum())
+        free = not self.pinned_alive and (not floor_on or float(Y[1, act].min(initial=np.inf)) > fy)
+        along = 1.0
+        if not free and g2 > 0.0:
+            a_prev = (Vt[:, act] - self.Vprev[:, act]) / h
+            along = float(np.clip((a_ext * a_prev).sum() / g2, 0.0, 1.0))
+        X[...] = Xt + h * Vt
+        if g2 > 0.0:
+            X[:, act] += (h * h * along) * a_ext
+        if floor_on and act.any():
+            # no particle starts below the floor: the guess's vertical motion is scaled back as
+            # a whole (a per-particle clamp would start from springs squashed to zero length)
+            dy = X[1, act] - Xt[1, act]
+            down = dy < 0.0
+            if down.any():
+                room = np.maximum(Xt[1, act][down] - fy, 0.0) / -dy[down]
+                s = min(1.0, float(room.min()))
+                if s < 1.0:
+                    X[1] = Xt[1] + s * (X[1] - Xt[1])
+        X[:, ~act] = Xt[:, ~act]
+        if self.rho > 0.0:
+            np.copyto(self.X1, X)
+        sweeps = sweep_kernel(self.parallel)
+        args = (X, Xt, Y, self.colour_ptr, self.order, self.rowptr, self.col, self.rest,
+                self.kscale, float(k), float(b) / h, mass / (h * h), drag / h, floor_on, fy, mu,
+                FRICTION_EPS_V * h, self.iterations, self.rho, self.X1, self.X2, self.lam,
+                self.group, 0 if self.pinned_alive else self.ngroups, self.T, self.C)  # fmt: skip
+        # the energy guard: an unconverged step can create energy (an edge impact of a spinning
+        # stiff block, 10 sweeps: 9.8 J from 2.1 J); backward Euler converged cannot, so while
+        # the step's total energy exceeds the old one plus the external work, sweep on
+        e_ext = mass * (acc[:, None] + state_in.f_ext / mass)  # (3, P) [N] (gravity included)
+        ke0 = 0.5 * mass * float((Vt[:, act] ** 2).sum())
+        # tolerance: 1e-6 of the kinetic energy plus the external load's energy over the body
+        load = float(np.sqrt((e_ext[:, act] ** 2).sum(axis=0)).sum())
+        tol = 1e-6 * (ke0 + load * self.extent) + 1e-12
+        self.last_rounds = 0
+        for _ in range(MAX_ROUNDS):
+            self._sweep(sweeps, args)
+            self.last_rounds += 1
+            if self.last_contacts == 0 and not self.pinned_alive and act.any():
+                # touching nothing: make the internal forces' net force and torque exactly
+                # zero, unless the fitted motion would enter the floor (it is about to touch it)
+                fit = X.copy()
+                rigid_fit(fit, Y, act)
+                if not floor_on or float(fit[1, act].min()) >= fy:
+                    np.copyto(X, fit)
+            gain, ke = self._gain(X, Xt, act, h, mass, ke0, e_ext, float(k))
+            if gain <= tol:
+                break
+        if gain > tol and gain > ke:
+            # the excess is in the springs (an edge impact not resolved in MAX_ROUNDS): back
+            # off along the step, x_t + alpha (x - x_t), to where the springs hold no excess
+            # (alpha = 0 always does: the old positions at rest); bisection on alpha
+            step = X - Xt
+            lo, hi = 0.0, 1.0
+            for _ in range(12):
+                mid = 0.5 * (lo + hi)
+                np.multiply(step, mid, out=X)
+                X += Xt
+                g, e = self._gain(X, Xt, act, h, mass, ke0, e_ext, float(k))
+                if g <= e + tol:
+                    lo = mid
+                else:
+                    hi = mid
+            np.multiply(step, lo, out=X)
+            X += Xt
+            gain, ke = self._gain(X, Xt, act, h, mass, ke0, e_ext, float(k))
+            self.energy_clamps += 1
+        V = (X - Xt) / h
+        V[:, ~act] = 0.0
+        if gain > tol and ke > 0.0:
+            # still above after MAX_ROUNDS: take the excess out of the new kinetic energy
+            # (bounded cost per step; the state stays finite and no energy is created), out of
+            # the deformation's part first, so that momentum and angular momentum are kept
+            take_kinetic_energy(V, X, act, mass, gain)
+            self.energy_clamps += 1
+        self.last_gain = max(gain, 0.0)
+        if vmax > 0.0:
+            sp = np.sqrt((V * V).sum(axis=0))
+            over = sp > vmax
+            if over.any():
+                V[:, over] *= vmax / sp[over]
+                X[:, over] = Xt[:, over] + h * V[:, over]
+        X[:, ~act] = Xt[:, ~act]
+        np.copyto(self.Vprev, V)
+        state_out.x[...] = X
+        state_out.v[...] = V
+        np.copyto(state_out.x_prev, state_out.x)
