@@ -393,8 +393,7 @@ def test_floor_friction_is_coulomb(integrator, friction, push):
     moved = float(np.asarray(sim.positions)[:, 0].mean()) - x0
     expected = 0.5 * max(0.0, push - friction * g) * t * t
     # one frame of lag at the force switch and friction's O(h) start: 2 dt of motion at the end;
-    # sticking: creep below 1 % of the frictionless distance (rk4 creeps ~0.3 %: its contact is a
-    # projection after the whole step, so the cell chatters on the floor)
+    # sticking: creep below 1 % of the frictionless distance
     a_eff = max(0.0, push - friction * g)
     tol = 2 * sim.params.dt * a_eff * t + 0.01 * 0.5 * push * t * t
     assert moved == pytest.approx(expected, abs=tol), (moved, expected)

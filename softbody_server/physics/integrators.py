@@ -7,7 +7,8 @@ model, parameters or effects change. The fused kernels run all ``n`` substeps in
 
 - ``semi-implicit-euler``: v+ = v + h a(x, v), x+ = x + h v+ (the thesis's "Euler"); fused kernel.
 - ``verlet``: x+ = (2 - f) x - (1 - f) x- + h² a (the thesis's form, friction fraction f); fused.
-- ``rk4``: classical Runge-Kutta on (x, v), floor and clamp as projections; accuracy reference.
+- ``rk4``: classical Runge-Kutta on (x, v), floor contact inside every stage (a unilateral
+  constraint with Coulomb friction), clamp as a projection; accuracy reference.
 - ``implicit-euler``: backward Euler, one Newton step solved by matrix-free Jacobi-preconditioned
   conjugate gradients (Baraff & Witkin 1998); stable at dt = 10 ms with k = 1e5 N/m, m = 1 g.
 """
@@ -187,26 +188,49 @@ def _rk4_stage(x, v, vk, ak, c, xt, vt) -> None:
 
 
 def _rk4_one(a: StepArrays, s: State, o: State, h: float) -> None:
-    """Classical RK4 on (x, v)."""
+    """Classical RK4 on (x, v); floor contact inside every stage (:func:`kernels.floor_stage`).
+
+    The particles on the floor at the step's start are the contact set: in each stage their
+    position derivative loses its normal component while they press into the floor, and the floor
+    supplies the normal (and Coulomb friction) acceleration, so a resting body has an exact fixed
+    point at zero velocity. A projection after the step still catches particles that land in it.
+    """
     w = a.work
     if "k" not in w or w["k"][0].shape != s.x.shape or w["k"][0].dtype != s.x.dtype:
-        w["k"] = [np.empty_like(s.x) for _ in range(6)]
-    a1, a2, a3, a4, xt, vt = w["k"]
+        w["k"] = [np.empty_like(s.x) for _ in range(10)]
+        w["k_contact"] = np.zeros(s.x.shape[1], np.bool_)
+    a1, a2, a3, a4, xt, vt, d1, d2, d3, d4 = w["k"]
     x, v = s.x, s.v
+    fl = a.floor
+    if fl is not None:
+        t = x.dtype.type
+        contact, mu = w["k_contact"], t(fl[1])
+        kn.floor_contacts(x, a.model.frozen, t(fl[0]), contact)
+
+        def derivative(vk, ak, dk):
+            kn.floor_stage(vk, ak, dk, contact, mu, t(h))
+            return dk
+    else:
+
+        def derivative(vk, ak, dk):
+            np.copyto(dk, vk)
+            return dk
+
     _accel(a, x, v, s.f_ext, a1)
+    v1 = derivative(v, a1, d1) if fl is not None else v
     half = h / 2
-    _rk4_stage(x, v, v, a1, half, xt, vt)
-    v2 = vt.copy()
+    _rk4_stage(x, v, v1, a1, half, xt, vt)
     _accel(a, xt, vt, s.f_ext, a2)
+    v2 = derivative(vt, a2, d2)
     _rk4_stage(x, v, v2, a2, half, xt, vt)
-    v3 = vt.copy()
     _accel(a, xt, vt, s.f_ext, a3)
+    v3 = derivative(vt, a3, d3)
     _rk4_stage(x, v, v3, a3, h, xt, vt)
-    v4 = vt.copy()
     _accel(a, xt, vt, s.f_ext, a4)
+    v4 = derivative(vt, a4, d4) if fl is not None else vt
     # x+ = x + h/6 (v1 + 2 v2 + 2 v3 + v4), v+ = v + h/6 (a1 + 2 a2 + 2 a3 + a4)
     sixth = h / 6
-    o.x[...] = x + sixth * (v + 2 * v2 + 2 * v3 + v4)
+    o.x[...] = x + sixth * (v1 + 2 * v2 + 2 * v3 + v4)
     o.v[...] = v + sixth * (a1 + 2 * a2 + 2 * a3 + a4)
     fr = a.model.frozen.astype(bool)
     if fr.any():

@@ -4,8 +4,8 @@
 dozen numpy operations per step from Python (≈ 0.2 ms per step on a 100-particle body, almost all
 of it interpreter overhead). The study's references take hundreds of thousands of steps, so this
 module runs the *same* method — the physics' own compiled acceleration kernel, the same stage
-formulas, frozen particles held, the same floor projection after each step — with the loop over
-substeps inside one compiled function.
+formulas, frozen particles held, the same floor contact inside the stages and projection after
+each step — with the loop over substeps inside one compiled function.
 """
 
 from __future__ import annotations
@@ -38,27 +38,41 @@ def _rk4_loop(effects: kn.Effects, dtype_name: str):
     and its output ``A`` (the model's topology tables, frozen mask, forces, coefficients)."""
     acc = kn.acceleration_kernel(effects, dtype_name, False)
     project_floor = kn.project_floor
+    floor_contacts = kn.floor_contacts
+    floor_stage = kn.floor_stage
 
     @njit(cache=True, nogil=True)
     def loop(X, V, args, frozen, h, n, floor_on, floor_y, mu, restitution,
-             A1, A2, A3, A4, XT, VT, V2, V3):  # fmt: skip
+             A1, A2, A3, A4, XT, VT, V2, V3, D1, contact):  # fmt: skip
         P = X.shape[1]
         half = h / 2.0
         sixth = h / 6.0
         for _ in range(n):
+            if floor_on:  # the floor inside every stage, as integrators._rk4_one
+                floor_contacts(X, frozen, floor_y, contact)
             acc(X, V, *args, A1)
-            _stage(X, V, V, A1, half, XT, VT, V2, True)
+            if floor_on:
+                floor_stage(V, A1, D1, contact, mu, h)
+            else:
+                D1[...] = V
+            _stage(X, V, D1, A1, half, XT, VT, V2, True)
             acc(XT, VT, *args, A2)
+            if floor_on:
+                floor_stage(VT, A2, V2, contact, mu, h)
             _stage(X, V, V2, A2, half, XT, VT, V3, True)
             acc(XT, VT, *args, A3)
+            if floor_on:
+                floor_stage(VT, A3, V3, contact, mu, h)
             _stage(X, V, V3, A3, h, XT, VT, VT, False)
             acc(XT, VT, *args, A4)
+            if floor_on:
+                floor_stage(VT, A4, VT, contact, mu, h)
             for a in range(3):
                 for p in range(P):
                     if frozen[p]:
                         V[a, p] = 0.0
                         continue
-                    X[a, p] += sixth * (V[a, p] + 2.0 * V2[a, p] + 2.0 * V3[a, p] + VT[a, p])
+                    X[a, p] += sixth * (D1[a, p] + 2.0 * V2[a, p] + 2.0 * V3[a, p] + VT[a, p])
                     V[a, p] += sixth * (A1[a, p] + 2.0 * A2[a, p] + 2.0 * A3[a, p] + A4[a, p])
             if floor_on:
                 project_floor(X, V, frozen, floor_y, mu, restitution)
@@ -87,7 +101,9 @@ def rk4_frame(sim, substeps: int) -> None:
     if s.x.dtype != np.float64:
         raise ValueError("rk4_frame: the reference runs in float64")
     sim._update_scripted()  # scripted forces switch on/off at frame boundaries
-    work = a.work.setdefault("study_rk4", [np.empty_like(s.x) for _ in range(8)])
+    work = a.work.setdefault(
+        "study_rk4", [np.empty_like(s.x) for _ in range(9)] + [np.zeros(s.x.shape[1], np.bool_)]
+    )
     fl = a.floor
     loop = _rk4_loop(a.effects, m.dtype.name)
     h = sim.params.dt / substeps

@@ -269,8 +269,9 @@ def static_equilibrium(
         [kg].
     gravity : (3,) float64
         [m/s²].
-    pinned : (P,) bool
-        Fixed particles (at least enough of them to remove rigid motions).
+    pinned : (P,) bool or (P, 3) bool
+        Fixed particles, or fixed coordinates (a frictionless floor fixes only ``y``); at least
+        enough of them to remove rigid motions.
     tolerance : float
         Stop when the largest residual force is below ``tolerance × max |m g|``.
 
@@ -282,7 +283,8 @@ def static_equilibrium(
     x = np.array(rest_positions, dtype=np.float64)
     m = np.broadcast_to(np.asarray(masses, dtype=np.float64), (x.shape[0],))
     g = np.asarray(gravity, dtype=np.float64)
-    free = np.repeat(~np.asarray(pinned, dtype=bool), 3)
+    pinned = np.asarray(pinned, dtype=bool)
+    free = ~np.broadcast_to(pinned[:, None] if pinned.ndim == 1 else pinned, x.shape).ravel()
     i, j = springs[:, 0].astype(np.int64), springs[:, 1].astype(np.int64)
     weight = m[:, None] * g[None]
     scale = max(float(np.abs(weight).max()), 1e-300)
