@@ -47,6 +47,9 @@ Complete reference (every key optional unless marked; SI units, y is up)::
     friction = 0.5                     # Coulomb coefficient mu (>= 0)
     restitution = 0.0                  # normal bounce in [0, 1]
 
+    [effects.volume]                   # inversion recovery: each cell resists volume change and
+    stiffness = 0.0                    # inversion; kappa [Pa], 0 = chosen from the material
+
     [[effects.pins]]                   # anchored particles (any of the selectors, combined: OR)
     above = 1.4                        # particles whose rest y [m] >= this
     # below = 0.1                      # rest y <= this
@@ -102,6 +105,13 @@ class Floor:
 
 
 @dataclass
+class Volume:
+    """``[effects.volume]``: inversion recovery (see :mod:`softbody_server.physics.volume`)."""
+
+    stiffness: float = 0.0  # kappa [Pa]; 0 = chosen from the material
+
+
+@dataclass
 class Selector:
     """Particles chosen by rest position or index (any match selects)."""
 
@@ -127,6 +137,7 @@ class Effects:
     velocity_clamp: float = 0.0
     global_force: tuple[float, float, float] = (0.0, 0.0, 0.0)
     floor: Floor | None = None
+    volume: Volume | None = None
     pins: list[Selector] = field(default_factory=list)
     forces: list[ScriptedForce] = field(default_factory=list)
 
@@ -351,7 +362,7 @@ def parse_scene(data: dict, *, where: str = "scene", base: Path | None = None) -
     _take(
         eff,
         {"gravity", "spring_damping", "drag", "velocity_clamp", "global_force", "floor", "pins",
-         "forces"},
+         "forces", "volume"},
         ctx, "effects",
     )  # fmt: skip
     e = Effects()
@@ -376,6 +387,14 @@ def parse_scene(data: dict, *, where: str = "scene", base: Path | None = None) -
         if "restitution" in ft:
             fl.restitution = _num(ft["restitution"], "effects.floor.restitution", ctx, lo=0, hi=1)
         e.floor = fl
+    if "volume" in eff:
+        vt = eff["volume"]
+        if not isinstance(vt, dict):
+            ctx.fail("effects.volume", "must be a table ([effects.volume])")
+        _take(vt, {"stiffness"}, ctx, "effects.volume")
+        e.volume = Volume()
+        if "stiffness" in vt:
+            e.volume.stiffness = _num(vt["stiffness"], "effects.volume.stiffness", ctx, lo=0)
     pins = eff.get("pins", [])
     if not isinstance(pins, list):
         ctx.fail("effects.pins", "must be an array of tables ([[effects.pins]])")

@@ -49,6 +49,7 @@ class StepArrays:
     implicit_max_iterations: int = 200
     last_iterations: int = 0
     work: dict = field(default_factory=dict)
+    volume: object = None  # physics.volume.VolumeTerm when the scene has [effects.volume]
 
 
 # Parallel loops hand out blocks dynamically, CHUNK blocks at a time: on a shared machine a
@@ -127,6 +128,14 @@ def _fused(scheme: str, a: StepArrays, s: State, o: State, h: float, n: int) -> 
     a.c[kn.C_H] = h
     ker = kn.explicit_step_kernel(scheme, a.effects, a.model.dtype.name, a.parallel)
     m = a.model
+    if a.volume is not None:  # the volume forces change within the frame: one launch a substep
+        for i in range(n):
+            src, dst = (s, o) if i % 2 == 0 else (o, s)
+            f = a.volume.with_external(src.x, src.f_ext, a.parallel)
+            args = (src.x, src.v, src.x_prev, *m.topology, m.frozen, f, a.c, a.scratch, dst.x,
+                    dst.v, dst.x_prev, 1)  # fmt: skip
+            _launch(a, ker, args, 1) if a.parallel else ker(*args)
+        return n % 2 == 1
     args = (s.x, s.v, s.x_prev, *m.topology, m.frozen, s.f_ext, a.c, a.scratch, o.x, o.v,
             o.x_prev, n)  # fmt: skip
     if a.parallel:
@@ -146,6 +155,8 @@ def step_verlet(a: StepArrays, s: State, o: State, h: float, n: int = 1) -> bool
 
 def _accel(a: StepArrays, x, v, f_ext, out) -> None:
     m = a.model
+    if a.volume is not None:
+        f_ext = a.volume.with_external(x, f_ext, a.parallel)
     ker = kn.acceleration_kernel(a.effects, m.dtype.name, a.parallel)
     if a.parallel:
         with numba.parallel_chunksize(CHUNK):

@@ -23,6 +23,7 @@ from softbody_server.physics import kernels as kn
 from softbody_server.physics.integrators import INTEGRATORS, STEPPERS, StepArrays
 from softbody_server.physics.model import Model, directions, springs_from_grid
 from softbody_server.physics.state import State, aligned_empty
+from softbody_server.physics.volume import build_volume_term
 
 
 def aligned_zeros(shape, dtype) -> np.ndarray:
@@ -195,6 +196,8 @@ class Simulator:
         self.events: list[WatchdogEvent] = []
         self.topology_version = 0
         self._global_force = np.asarray(scene.effects.global_force, np.float64)
+        vol = getattr(scene.effects, "volume", None)
+        self._volume_stiffness = None if vol is None else float(vol.stiffness)
         self._build()
 
     # -- construction ---------------------------------------------------------------------
@@ -376,7 +379,9 @@ class Simulator:
             damping=p.damping > 0,
             gravity=any(g != 0 for g in p.gravity),
             global_force=bool(np.any(self._global_force != 0)),
-            local_force=bool(self._local_idx.size or self._scripted_on),
+            local_force=bool(
+                self._local_idx.size or self._scripted_on or self._volume_stiffness is not None
+            ),
             floor=self.scene.effects.floor is not None,
             frozen=bool(m.frozen.any()),
             drag=p.drag > 0,
@@ -421,6 +426,11 @@ class Simulator:
             implicit_rtol=p.implicit_tolerance,
             implicit_max_iterations=p.implicit_max_iterations,
             work=old.work if old is not None else {},
+            volume=(
+                None
+                if self._volume_stiffness is None
+                else build_volume_term(m, self._volume_stiffness, p.stiffness)
+            ),
         )
 
     # -- time step ------------------------------------------------------------------------
@@ -441,7 +451,8 @@ class Simulator:
         p = self.params
         lam = lattice_lambda_max(m.neighbours)
         k_max = p.stiffness * (float(m.stiffness_scale.max()) if m.spring_count else 1.0)
-        omega2 = lam * k_max / p.particle_mass
+        vol = self._arrays.volume
+        omega2 = (lam * k_max + (vol.eigen_bound if vol is not None else 0.0)) / p.particle_mass
         gamma = lam * p.damping / p.particle_mass
         return 4.0 / (gamma + math.sqrt(gamma * gamma + 4.0 * omega2))
 
@@ -605,6 +616,19 @@ class Simulator:
         self._local_idx = np.zeros(0, np.int64)
         self._apply_forces()
 
+    def set_volume(self, enabled: bool, stiffness: float = 0.0) -> None:
+        """Switch the inversion-recovery volume term on or off live; ``stiffness`` kappa [Pa],
+        0 = chosen from the material (see :mod:`softbody_server.physics.volume`)."""
+        if enabled:
+            self._volume_stiffness = _finite_number("volume stiffness", stiffness, lo=0)
+        else:
+            self._volume_stiffness = None
+        self._refresh()
+
+    @property
+    def volume_enabled(self) -> bool:
+        return self._volume_stiffness is not None
+
     def set_global_force(self, force) -> None:
         """Force [N] on every particle."""
         self._global_force = _vector3("global force", force)
@@ -717,11 +741,14 @@ class Simulator:
         g = np.asarray(p.gravity, np.float64)
         movable = ~m.pinned[alive]
         gravity = -p.particle_mass * float((g[:, None] * x[:, movable]).sum())
+        vol = self._arrays.volume
+        volume = vol.energy(self.state.x) if vol is not None else 0.0
         return {
             "kinetic": kinetic,
             "spring": spring,
             "gravity": gravity,
-            "total": kinetic + spring + gravity,
+            "volume": volume,
+            "total": kinetic + spring + gravity + volume,
         }
 
     def max_speed(self) -> float:

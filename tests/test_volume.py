@@ -1,0 +1,203 @@
+"""Inversion recovery, ``[effects.volume]`` (issue 12): every integrator brings a body back.
+
+The issue's 5×5×5 block (26 neighbours, 0.4 m, k = 500 N/m, b = 0.5 N s/m, 10 g particles).
+Shape error = largest distance from the best *proper* rigid fit of the rest shape, relative to
+the size. Without the term the poked block stays tangled (111-148 %) and the hard drop folds it
+(30 %); with it every case ends within 2 %.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from softbody_server.physics.integrators import INTEGRATORS
+from softbody_server.physics.simulator import Simulator
+from softbody_server.physics.volume import VOLUME_ALPHA, build_volume_term
+from softbody_server.scene import load_scene
+
+SIZE = 0.4
+SCENE = """
+name = "inversion"
+[simulation]
+integrator = "{integrator}"
+dt = 0.01
+substeps = "auto"
+precision = "float64"
+[material]
+stiffness = 500.0
+damping = {damping}
+particle_mass = 0.01
+[[bodies]]
+block = [{n}, {n}, {nz}]
+size = 0.4
+neighbours = 26
+offset = [0.0, {y}, 0.0]
+[effects]
+gravity = [0.0, {g}, 0.0]
+spring_damping = {spring_damping}
+{extra}
+"""
+FLOOR = "[effects.floor]\nheight = 0.0\nfriction = 0.5\nrestitution = 0.0\n"
+VOLUME = "[effects.volume]\nstiffness = 0.0\n"
+
+
+def block(tmp_path, integrator, *, volume=True, y=1.0, g=0.0, floor=False, n=5, nz=None,
+          damping=0.5):  # fmt: skip
+    extra = (FLOOR if floor else "") + (VOLUME if volume else "")
+    text = SCENE.format(
+        integrator=integrator, y=y, g=g, extra=extra, n=n, nz=nz or n, damping=damping,
+        spring_damping="true" if damping > 0 else "false",
+    )  # fmt: skip
+    path = tmp_path / "scene.toml"
+    path.write_text(text)
+    return Simulator(load_scene(path))
+
+
+def shape_error(sim) -> float:
+    alive = np.asarray(sim.alive)
+    x = np.asarray(sim.positions, np.float64)[alive]
+    rest = np.asarray(sim.model.rest_positions, np.float64)[alive]
+    xc, rc = x - x.mean(0), rest - rest.mean(0)
+    u, _, vt = np.linalg.svd(rc.T @ xc)
+    d = np.sign(np.linalg.det(u @ vt))
+    rot = (u @ np.diag([1.0, 1.0, d]) @ vt).T  # proper: never a reflection
+    return float(np.linalg.norm(xc - rc @ rot.T, axis=1).max()) / SIZE
+
+
+def poke_corner(sim, force=1000.0):
+    """1000 N for 50 ms on the corner particle, towards the body's centre (no torque: a spinning
+    body would stretch by its centrifugal load, not by a failure to recover)."""
+    alive = np.asarray(sim.alive)
+    rest = np.asarray(sim.model.rest_positions)
+    corner = int(np.argmin(np.where(alive, rest.sum(axis=1), np.inf)))
+    d = rest[alive].mean(axis=0) - rest[corner]
+    sim.set_local_force([corner], force * d / np.linalg.norm(d))
+    sim.step(5)  # 50 ms
+    sim.clear_local_force()
+
+
+@pytest.mark.parametrize("integrator", INTEGRATORS)
+def test_a_corner_driven_through_the_body_comes_back(tmp_path, integrator):
+    for volume, bound in ((False, None), (True, 0.02)):
+        sim = block(tmp_path, integrator, volume=volume)
+        poke_corner(sim)
+        sim.step(295)  # 3 s in all
+        assert not sim.paused
+        err = shape_error(sim)
+        if volume:
+            assert err <= bound, err
+        else:  # the springs alone keep it tangled: the test can tell the term works
+            assert err > 0.1, err
+
+
+@pytest.mark.parametrize("integrator", INTEGRATORS)
+def test_a_hard_drop_onto_the_floor_does_not_fold_the_block(tmp_path, integrator):
+    sim = block(tmp_path, integrator, y=5.0, g=-50.0, floor=True)
+    sim.step(400)  # 4 s, a 22 m/s impact
+    assert not sim.paused
+    assert shape_error(sim) <= 0.02
+
+
+@pytest.mark.parametrize("integrator", INTEGRATORS)
+@pytest.mark.parametrize("how", ["crushed", "mirrored"])
+def test_a_crushed_or_mirrored_block_springs_back(tmp_path, integrator, how):
+    sim = block(tmp_path, integrator)
+    x = np.asarray(sim.model.rest_positions, np.float64).copy()
+    centre = x[:, 1].mean()
+    # crushed flat onto a plane (a hair's jitter so that no cell is exactly degenerate), or
+    # mirrored through it (every cell inverted)
+    rng = np.random.default_rng(1)
+    x[:, 1] = centre + (1e-4 * rng.standard_normal(len(x)) if how == "crushed"
+                        else centre - x[:, 1])  # fmt: skip
+    sim.set_state(positions=x, velocities=np.zeros_like(x))
+    sim.step(300)
+    assert not sim.paused
+    assert shape_error(sim) <= 0.02
+
+
+@pytest.mark.parametrize("integrator", ["semi-implicit-euler", "rk4"])
+def test_a_cut_body_and_a_sheet_come_back(tmp_path, integrator):
+    sim = block(tmp_path, integrator)
+    rest = np.asarray(sim.model.rest_positions)
+    sim.cut(np.flatnonzero(rest[:, 0] > rest[:, 0].max() - 1e-9))  # one face layer off
+    poke_corner(sim)
+    sim.step(295)
+    assert shape_error(sim) <= 0.02
+    # a one-cell-thick sheet, mirrored through its mid-plane (every cell inverted), and dropped
+    sheet = block(tmp_path, integrator, nz=2)
+    x = np.asarray(sheet.model.rest_positions, np.float64).copy()
+    mid = x[:, 2].mean()
+    x[:, 2] = 2 * mid - x[:, 2]
+    sheet.set_state(positions=x, velocities=np.zeros_like(x))
+    sheet.step(300)
+    assert not sheet.paused
+    assert shape_error(sheet) <= 0.02
+    dropped = block(tmp_path, integrator, nz=2, y=5.0, g=-50.0, floor=True)
+    dropped.step(400)
+    assert shape_error(dropped) <= 0.02
+
+
+@pytest.mark.parametrize("integrator", ["semi-implicit-euler", "verlet", "rk4"])
+def test_energy_rule_and_momentum_with_the_term_on(tmp_path, integrator):
+    """A free, undamped, strongly strained body with random velocities: the volume term is
+    conservative and exerts no net force or torque. At 80 substeps (h omega_max ~ 0.15) the
+    explicit integrators' energy oscillates by O((h omega)^2 / 4) < 1 %; linear momentum is a
+    linear invariant of every scheme (exact to round-off); angular momentum is exact for
+    semi-implicit Euler with torque-free forces."""
+    sim = block(tmp_path, integrator, damping=0.0)
+    sim.set_params(substeps=80, verlet_friction=0.0)
+    rng = np.random.default_rng(7)
+    x = np.asarray(sim.model.rest_positions, np.float64)
+    x = x + 0.01 * rng.standard_normal(x.shape)
+    v = 0.3 * rng.standard_normal(x.shape)
+    v -= v.mean(axis=0)
+    sim.set_state(positions=x, velocities=v)
+    m = sim.params.particle_mass
+
+    def momenta():
+        xs = np.asarray(sim.positions, np.float64)
+        vs = np.asarray(sim.velocities, np.float64)
+        return m * vs.sum(axis=0), m * np.cross(xs, vs).sum(axis=0)
+
+    e0 = sim.energy()
+    assert e0["volume"] > 0.01 * e0["total"]  # the jitter strains the cells: the term is on
+    p0, l0 = momenta()
+    energies = []
+    for _ in range(100):
+        sim.step()
+        energies.append(sim.energy()["total"])
+    p1, l1 = momenta()
+    scale = m * np.abs(v).sum()
+    assert np.abs(p1 - p0).max() <= 1e-9 * scale
+    if integrator == "semi-implicit-euler":
+        assert np.abs(l1 - l0).max() <= 1e-9 * scale * SIZE
+    assert max(energies) <= e0["total"] * 1.03, (max(energies), e0["total"])
+
+
+def test_the_term_is_zero_at_rest_and_gives_the_cell_gradient(tmp_path):
+    """Forces are the exact negative gradient of the energy (finite differences)."""
+    sim = block(tmp_path, "semi-implicit-euler", n=2)
+    term = build_volume_term(sim.model, 0.0, sim.params.stiffness)
+    rest = np.ascontiguousarray(np.asarray(sim.model.rest_positions, np.float64).T)
+    assert term.energy(rest) == 0.0
+    rng = np.random.default_rng(3)
+    x = rest + 0.02 * rng.standard_normal(rest.shape)
+    term.add_forces(x, False)
+    f = term.forces.copy()
+    eps = 1e-6
+    for p in range(8):
+        for a in range(3):
+            xp, xm = x.copy(), x.copy()
+            xp[a, p] += eps
+            xm[a, p] -= eps
+            grad = (term.energy(xp) - term.energy(xm)) / (2 * eps)
+            assert f[a, p] == pytest.approx(-grad, rel=1e-5, abs=1e-9)
+    assert VOLUME_ALPHA > 0
+
+
+def test_without_the_section_there_is_no_term(tmp_path):
+    sim = block(tmp_path, "semi-implicit-euler", volume=False)
+    assert not sim.volume_enabled and sim.energy()["volume"] == 0.0
+    sim.set_volume(True)
+    assert sim.volume_enabled
