@@ -183,8 +183,7 @@ def test_the_term_is_zero_at_rest_and_gives_the_cell_gradient(tmp_path):
     assert term.energy(rest) == 0.0
     rng = np.random.default_rng(3)
     x = rest + 0.02 * rng.standard_normal(rest.shape)
-    term.add_forces(x, False)
-    f = term.forces.copy()
+    f = term.forces(x)
     eps = 1e-6
     for p in range(8):
         for a in range(3):

@@ -23,8 +23,9 @@ spring stiffness ``k`` and the cell edge ``a``. Its largest eigenvalue contribut
 at most ``12 kappa a`` per particle (Gershgorin over the 8 cells of a particle), which the
 explicit step's stability limit adds to the springs' bound.
 
-Cells of one parity class of their grid coordinates share no corner, so the force kernel sweeps
-the 8 classes one after another, each as a race-free parallel loop.
+The kernel runs in two race-free passes: each live cell's gradient matrix ``G_c`` (9 numbers),
+then each particle gathers ``-G_c s_k`` from the (at most 8) cells of which it is corner ``k``,
+adding the external forces on the way (the fused step reads the sum as its external force).
 """
 
 from __future__ import annotations
@@ -39,14 +40,17 @@ EIGEN_BOUND = 8.0  # the term's largest eigenvalue: 4 kappa a at rest (exact), x
 
 
 @njit(inline="always")
-def _cell_force(c, X, cells, Minv, coef, F):
-    """Add cell ``c``'s volume forces to ``F (3, P)``; return its energy."""
-    d00 = d01 = d02 = d10 = d11 = d12 = d20 = d21 = d22 = 0.0
+def _cell_gradient(c, X, cells, Minv, coef, S, G):
+    """``G[c] = kappa V0 (J - 1) cof(F) D_m^-T`` (row-major 3x3) for cell ``c``; returns
+    ``(J - 1)`` so that the energy is ``coef[c] (J - 1)^2 / 2``. ``S (8, 3)``: corner signs in
+    the state dtype (keeps float32 models in float32 arithmetic)."""
+    zero = S[0, 0] - S[0, 0]
+    d00 = d01 = d02 = d10 = d11 = d12 = d20 = d21 = d22 = zero
     for i in range(8):
         p = cells[c, i]
-        sx = 2.0 * (i & 1) - 1.0
-        sy = 2.0 * ((i >> 1) & 1) - 1.0
-        sz = 2.0 * ((i >> 2) & 1) - 1.0
+        sx = S[i, 0]
+        sy = S[i, 1]
+        sz = S[i, 2]
         x0 = X[0, p]
         x1 = X[1, p]
         x2 = X[2, p]
@@ -80,53 +84,69 @@ def _cell_force(c, X, cells, Minv, coef, F):
     c20 = f01 * f12 - f02 * f11
     c21 = f02 * f10 - f00 * f12
     c22 = f00 * f11 - f01 * f10
-    J = f00 * c00 + f01 * c01 + f02 * c02
-    g = coef[c] * (J - 1.0)
+    jm1 = f00 * c00 + f01 * c01 + f02 * c02 - S[7, 0]
+    g = coef[c] * jm1
     # G = g C M^T: the force on corner i is -G s_i
-    g00 = g * (c00 * m[0, 0] + c01 * m[0, 1] + c02 * m[0, 2])
-    g01 = g * (c00 * m[1, 0] + c01 * m[1, 1] + c02 * m[1, 2])
-    g02 = g * (c00 * m[2, 0] + c01 * m[2, 1] + c02 * m[2, 2])
-    g10 = g * (c10 * m[0, 0] + c11 * m[0, 1] + c12 * m[0, 2])
-    g11 = g * (c10 * m[1, 0] + c11 * m[1, 1] + c12 * m[1, 2])
-    g12 = g * (c10 * m[2, 0] + c11 * m[2, 1] + c12 * m[2, 2])
-    g20 = g * (c20 * m[0, 0] + c21 * m[0, 1] + c22 * m[0, 2])
-    g21 = g * (c20 * m[1, 0] + c21 * m[1, 1] + c22 * m[1, 2])
-    g22 = g * (c20 * m[2, 0] + c21 * m[2, 1] + c22 * m[2, 2])
-    for i in range(8):
-        p = cells[c, i]
-        sx = 2.0 * (i & 1) - 1.0
-        sy = 2.0 * ((i >> 1) & 1) - 1.0
-        sz = 2.0 * ((i >> 2) & 1) - 1.0
-        F[0, p] -= g00 * sx + g01 * sy + g02 * sz
-        F[1, p] -= g10 * sx + g11 * sy + g12 * sz
-        F[2, p] -= g20 * sx + g21 * sy + g22 * sz
-    return 0.5 * coef[c] * (J - 1.0) * (J - 1.0)
+    G[c, 0] = g * (c00 * m[0, 0] + c01 * m[0, 1] + c02 * m[0, 2])
+    G[c, 1] = g * (c00 * m[1, 0] + c01 * m[1, 1] + c02 * m[1, 2])
+    G[c, 2] = g * (c00 * m[2, 0] + c01 * m[2, 1] + c02 * m[2, 2])
+    G[c, 3] = g * (c10 * m[0, 0] + c11 * m[0, 1] + c12 * m[0, 2])
+    G[c, 4] = g * (c10 * m[1, 0] + c11 * m[1, 1] + c12 * m[1, 2])
+    G[c, 5] = g * (c10 * m[2, 0] + c11 * m[2, 1] + c12 * m[2, 2])
+    G[c, 6] = g * (c20 * m[0, 0] + c21 * m[0, 1] + c22 * m[0, 2])
+    G[c, 7] = g * (c20 * m[1, 0] + c21 * m[1, 1] + c22 * m[1, 2])
+    G[c, 8] = g * (c20 * m[2, 0] + c21 * m[2, 1] + c22 * m[2, 2])
+    return jm1
+
+
+@njit(inline="always")
+def _gather(p, particle_cells, S, G, F_ext, F):
+    """``F[:, p] = F_ext[:, p] - sum over the live cells of p of G_c s_k`` (p is corner k)."""
+    fx = F_ext[0, p]
+    fy = F_ext[1, p]
+    fz = F_ext[2, p]
+    for k in range(8):
+        c = particle_cells[p, k]
+        if c < 0:
+            continue
+        sx = S[k, 0]
+        sy = S[k, 1]
+        sz = S[k, 2]
+        fx -= G[c, 0] * sx + G[c, 1] * sy + G[c, 2] * sz
+        fy -= G[c, 3] * sx + G[c, 4] * sy + G[c, 5] * sz
+        fz -= G[c, 6] * sx + G[c, 7] * sy + G[c, 8] * sz
+    F[0, p] = fx
+    F[1, p] = fy
+    F[2, p] = fz
 
 
 @njit(cache=True, nogil=True, fastmath=True)
-def volume_forces_serial(X, cells, order, colour_start, Minv, coef, F):
-    """Add every live cell's volume force to ``F (3, P)`` (one thread)."""
-    for q in range(colour_start[8]):
-        _cell_force(order[q], X, cells, Minv, coef, F)
+def volume_forces_serial(X, cells, live, Minv, coef, S, G, particle_cells, F_ext, F):
+    """``F = F_ext + volume forces at X`` (one thread): per-cell gradients, then a per-particle
+    gather over the particle's (at most 8) cells; no scatter, so no races."""
+    for q in range(live.shape[0]):
+        _cell_gradient(live[q], X, cells, Minv, coef, S, G)
+    for p in range(X.shape[1]):
+        _gather(p, particle_cells, S, G, F_ext, F)
 
 
 @njit(cache=True, nogil=True, fastmath=True, parallel=True)
-def volume_forces_parallel(X, cells, order, colour_start, Minv, coef, F):
-    """Add every live cell's volume force to ``F (3, P)``: one race-free parallel sweep per
-    parity class of cells (cells of one class share no corner)."""
-    for col in range(8):
-        lo = colour_start[col]
-        hi = colour_start[col + 1]
-        for q in prange(lo, hi):
-            _cell_force(order[q], X, cells, Minv, coef, F)
+def volume_forces_parallel(X, cells, live, Minv, coef, S, G, particle_cells, F_ext, F):
+    """As :func:`volume_forces_serial`, both passes as parallel loops."""
+    for q in prange(live.shape[0]):
+        _cell_gradient(live[q], X, cells, Minv, coef, S, G)
+    for p in prange(X.shape[1]):
+        _gather(p, particle_cells, S, G, F_ext, F)
 
 
 @njit(cache=True, nogil=True)
-def volume_energy(X, cells, order, colour_start, Minv, coef, scratch):
-    """Total volume energy [J] (``scratch (3, P)`` receives the forces as a by-product)."""
+def volume_energy(X, cells, live, Minv, coef, S, G):
+    """Total volume energy [J] (``G`` is overwritten)."""
     e = 0.0
-    for q in range(colour_start[8]):
-        e += _cell_force(order[q], X, cells, Minv, coef, scratch)
+    for q in range(live.shape[0]):
+        c = live[q]
+        jm1 = _cell_gradient(c, X, cells, Minv, coef, S, G)
+        e += 0.5 * coef[c] * jm1 * jm1
     return e
 
 
@@ -135,12 +155,13 @@ class VolumeTerm:
     """The compiled term's arrays for one model (rebuilt on cuts and k changes)."""
 
     cells: np.ndarray  # (C, 8) int32, the model's cells
-    order: np.ndarray  # (C_live,) int64 live cells sorted by parity class
-    colour_start: np.ndarray  # (9,) int64 class boundaries in ``order``
+    live: np.ndarray  # (C_live,) int64 live cells
+    particle_cells: np.ndarray  # (P, 8) int32: the live cell of which p is corner k, or -1
     Minv: np.ndarray  # (C, 3, 3) D_m^-1 of each cell (model dtype)
     coef: np.ndarray  # (C,) kappa V0 [J] (model dtype)
+    signs: np.ndarray  # (8, 3) corner signs (model dtype)
     kappa_a_max: float  # [N/m] max kappa a, for the stability bound
-    forces: np.ndarray  # (3, P) scratch (model dtype)
+    gradients: np.ndarray  # (C, 9) scratch (model dtype)
     total: np.ndarray  # (3, P) external + volume forces (model dtype)
 
     @property
@@ -148,25 +169,20 @@ class VolumeTerm:
         """Bound [N/m] on the term's stiffness per particle near rest."""
         return EIGEN_BOUND * self.kappa_a_max
 
-    def add_forces(self, X, parallel: bool) -> None:
-        """``forces = volume forces at X`` (overwrites)."""
-        self.forces.fill(0)
-        kernel = volume_forces_parallel if parallel else volume_forces_serial
-        kernel(X, self.cells, self.order, self.colour_start, self.Minv, self.coef, self.forces)
-
     def with_external(self, X, f_ext, parallel: bool) -> np.ndarray:
         """``f_ext + volume forces at X`` in :attr:`total` (returned)."""
-        self.add_forces(X, parallel)
-        np.add(self.forces, f_ext, out=self.total)
+        kernel = volume_forces_parallel if parallel else volume_forces_serial
+        kernel(X, self.cells, self.live, self.Minv, self.coef, self.signs, self.gradients,
+               self.particle_cells, f_ext, self.total)  # fmt: skip
         return self.total
 
+    def forces(self, X) -> np.ndarray:
+        """``(3, P)`` volume forces at ``X`` (a new array; tests and diagnostics)."""
+        return self.with_external(X, np.zeros_like(self.total), False).copy()
+
     def energy(self, X) -> float:
-        scratch = np.zeros_like(self.forces)
-        return float(
-            volume_energy(
-                X, self.cells, self.order, self.colour_start, self.Minv, self.coef, scratch
-            )  # fmt: skip
-        )
+        g = np.empty_like(self.gradients)
+        return float(volume_energy(X, self.cells, self.live, self.Minv, self.coef, self.signs, g))
 
 
 def build_volume_term(model, stiffness: float, spring_stiffness: float) -> VolumeTerm:
@@ -190,21 +206,19 @@ def build_volume_term(model, stiffness: float, spring_stiffness: float) -> Volum
     else:
         kappa = VOLUME_ALPHA * float(spring_stiffness) / np.maximum(edge, 1e-300)
     coef = np.where(live, kappa * v0, 0.0)
-    # parity class of each cell from its corner 0's lattice coordinates
-    g = np.asarray(model.particle_grid, np.int64)[cells[:, 0]] if C else np.zeros((0, 3), np.int64)
-    colour = (g[:, 0] & 1) + 2 * (g[:, 1] & 1) + 4 * (g[:, 2] & 1)
     idx = np.flatnonzero(live)
-    order = idx[np.argsort(colour[idx], kind="stable")].astype(np.int64)
-    counts = np.bincount(colour[idx], minlength=8)
-    colour_start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    particle_cells = np.full((P, 8), -1, np.int32)
+    for k in range(8):
+        particle_cells[cells[idx, k], k] = idx
     dtype = model.dtype
     return VolumeTerm(
         cells=cells,
-        order=order,
-        colour_start=colour_start,
+        live=idx.astype(np.int64),
+        particle_cells=particle_cells,
         Minv=np.ascontiguousarray(minv, dtype),
         coef=np.ascontiguousarray(coef, dtype),
+        signs=np.ascontiguousarray(signs, dtype),
         kappa_a_max=float((kappa * edge)[live].max()) if live.any() else 0.0,
-        forces=np.zeros((3, P), dtype),
+        gradients=np.zeros((C, 9), dtype),
         total=np.zeros((3, P), dtype),
     )
