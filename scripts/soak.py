@@ -159,7 +159,7 @@ def _figures(samples, gaps, reloads, server, t0, rc, out, quiet) -> dict:
     after_first = rss[t >= (reloads[1] if len(reloads) > 1 else t[len(t) // 2])]
     base = float(after_first[:5].mean()) if after_first.size else float(rss[0])
     # missed deadlines from the stats lines, outside the 3 s after each reload
-    missed, steps = [], []
+    missed = []
     for when, line in server.lines:
         m, s = MISSED.search(line), STEPS.search(line)
         if m and s:

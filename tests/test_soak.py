@@ -12,7 +12,6 @@ import importlib.util
 from pathlib import Path
 
 import pytest
-
 from conftest import require_chromium
 
 pytestmark = pytest.mark.slow
