@@ -189,6 +189,12 @@ SCHEMA: dict[str, Param] = {p.name: p for p in (
           scene="effects.velocity_clamp", help="per-particle speed limit (> 0 enables)"),
     Param("neighbours", "choice", 26, choices=NEIGHBOURHOODS, live=True,
           scene="bodies.neighbours", help="lattice neighbourhood (springs per particle)"),
+    Param("volume", "bool", False, live=True,
+          help="inversion recovery: each cell resists volume change and inversion "
+               "(the scene's [effects.volume] section)"),
+    Param("volume_stiffness", "float", 0.0, "Pa", 0.0, 1.0e12, live=True,
+          scene="effects.volume.stiffness",
+          help="kappa of the volume term; 0 = 2 k / a (k the spring stiffness, a the cell edge)"),
     Param("verlet_friction", "float", 0.01, "", 0.0, 1.0, hi_open=True, live=True,
           scene="simulation.verlet_friction", help="Verlet's velocity fraction lost per step"),
     Param("implicit_tolerance", "float", 1e-3, "", 0.0, 1.0, lo_open=True, live=True,
@@ -288,7 +294,7 @@ def live_values(params: Any) -> dict:
             value = value.tolist()
         if isinstance(value, tuple):
             value = list(value)
-        if value is not None and not isinstance(value, bool):
+        if value is not None:
             out[name] = value
     return out
 

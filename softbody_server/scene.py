@@ -48,6 +48,9 @@ every value: ``softbody_server.params.SCHEMA``)::
     friction = 0.5                     # Coulomb coefficient mu (>= 0)
     restitution = 0.0                  # normal bounce in [0, 1]
 
+    [effects.volume]                   # inversion recovery: each cell resists volume change and
+    stiffness = 0.0                    # inversion; kappa [Pa], 0 = 2 k / a from the material
+
     [[effects.pins]]                   # anchored particles (any of the selectors, combined: OR)
     above = 1.4                        # particles whose rest y [m] >= this
     # below = 0.1                      # rest y <= this
@@ -104,6 +107,13 @@ class Floor:
 
 
 @dataclass
+class Volume:
+    """``[effects.volume]``: inversion recovery (see :mod:`softbody_server.physics.volume`)."""
+
+    stiffness: float = 0.0  # kappa [Pa]; 0 = chosen from the material
+
+
+@dataclass
 class Selector:
     """Particles chosen by rest position or index (any match selects)."""
 
@@ -129,6 +139,7 @@ class Effects:
     velocity_clamp: float = 0.0
     global_force: tuple[float, float, float] = (0.0, 0.0, 0.0)
     floor: Floor | None = None
+    volume: Volume | None = None
     pins: list[Selector] = field(default_factory=list)
     forces: list[ScriptedForce] = field(default_factory=list)
 
@@ -290,11 +301,14 @@ def _simulation(sim: dict, scene: Scene, ctx: _Ctx) -> None:
 
 
 def _effects(eff: dict, ctx: _Ctx, extra: dict) -> Effects:
-    e = Effects(**_own(Effects, _section(eff, "effects", ctx, extra=("floor", "pins", "forces")),
-                       extra))  # fmt: skip
+    sections = ("floor", "volume", "pins", "forces")
+    e = Effects(**_own(Effects, _section(eff, "effects", ctx, extra=sections), extra))
     if "floor" in eff:
         fl = _section(eff["floor"], "effects.floor", ctx)
         e.floor = Floor(**{name.removeprefix("floor_"): v for name, v in fl.items()})
+    if "volume" in eff:
+        vol = _section(eff["volume"], "effects.volume", ctx)
+        e.volume = Volume(**{name.removeprefix("volume_"): v for name, v in vol.items()})
     pins = eff.get("pins", [])
     if not isinstance(pins, list):
         ctx.fail("effects.pins", "must be an array of tables ([[effects.pins]])")
@@ -434,6 +448,9 @@ def simulation_params(scene: Scene):
             value = getattr(tables[section], key, scene.extra.get(name, spec.default))
         setattr(p, name, value)
     p.gravity = tuple(float(g) for g in p.gravity)
+    vol = scene.effects.volume
+    p.volume = vol is not None
+    p.volume_stiffness = vol.stiffness if vol is not None else 0.0
     if not scene.effects.spring_damping:
         p.damping = 0.0
     return p

@@ -10,6 +10,7 @@ from softbody_server.physics import integrators as _integrators
 from softbody_server.physics import kernels as kn
 from softbody_server.physics.integrators import StepArrays
 from softbody_server.physics.state import aligned_empty
+from softbody_server.physics.volume import build_volume_term
 
 
 def effects(model, params, control) -> kn.Effects:
@@ -19,7 +20,7 @@ def effects(model, params, control) -> kn.Effects:
         damping=p.damping > 0,
         gravity=any(g != 0 for g in p.gravity),
         global_force=control.global_active,
-        local_force=control.local_active,
+        local_force=control.local_active or p.volume,  # the volume forces travel as f_ext
         floor=m.floor is not None,
         frozen=bool(m.frozen.any()),
         drag=p.drag > 0,
@@ -69,4 +70,17 @@ def step_arrays(model, params, control, old: StepArrays | None = None) -> StepAr
         implicit_rtol=p.implicit_tolerance,
         implicit_max_iterations=p.implicit_max_iterations,
         work=old.work if old is not None else {},
+        volume=_volume(m, p, old),
     )
+
+
+def _volume(model, params, old: StepArrays | None):
+    """The inversion-recovery term (``params.volume``), reused while model and k stay."""
+    if not params.volume:
+        return None
+    key = (id(model), params.volume_stiffness, params.stiffness)
+    if old is not None and old.volume is not None and old.volume.key == key:
+        return old.volume
+    term = build_volume_term(model, params.volume_stiffness, params.stiffness)
+    term.key = key
+    return term

@@ -90,11 +90,14 @@ class Outputs:
         g = np.asarray(p.gravity, np.float64)
         movable = ~m.pinned[alive]
         gravity = -p.particle_mass * float((g[:, None] * x[:, movable]).sum())
+        vol = self._arrays.volume
+        volume = vol.energy(self.state.x) if vol is not None else 0.0
         return {
             "kinetic": kinetic,
             "spring": spring,
             "gravity": gravity,
-            "total": kinetic + spring + gravity,
+            "volume": volume,
+            "total": kinetic + spring + gravity + volume,
         }
 
     def max_speed(self) -> float:

@@ -262,6 +262,15 @@ class Simulator(Outputs):
         self.control.clear_local()
         self._apply_forces()
 
+    def set_volume(self, enabled: bool, stiffness: float = 0.0) -> None:
+        """Switch the inversion-recovery volume term on or off (``set_params(volume=...,
+        volume_stiffness=...)``); ``stiffness`` kappa [Pa], 0 = chosen from the material."""
+        self.set_params(volume=bool(enabled), volume_stiffness=stiffness)
+
+    @property
+    def volume_enabled(self) -> bool:
+        return bool(self.params.volume)
+
     def set_global_force(self, force) -> None:
         """Force [N] on every particle."""
         self.control.set_global(force)

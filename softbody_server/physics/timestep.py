@@ -9,6 +9,7 @@ import numpy as np
 
 from softbody_server.geometry.lattice import directions
 from softbody_server.params import IMPLICIT, MAX_SUBSTEPS
+from softbody_server.physics.volume import volume_stiffness_bound
 
 AUTO_SAFETY = 0.9  # fraction of the estimated critical step used by "auto" substeps
 
@@ -46,7 +47,7 @@ def critical_step(model, params) -> float:
         return math.inf
     lam = lattice_lambda_max(m.neighbours)
     k_max = p.stiffness * (float(m.stiffness_scale.max()) if m.spring_count else 1.0)
-    omega2 = lam * k_max / p.particle_mass
+    omega2 = (lam * k_max + volume_stiffness_bound(model, p)) / p.particle_mass
     gamma = lam * p.damping / p.particle_mass
     return 4.0 / (gamma + math.sqrt(gamma * gamma + 4.0 * omega2))
 
