@@ -9,7 +9,7 @@ import pytest
 from numba import njit
 
 from softbody_server.physics import kernels as kn
-from softbody_server.physics.layout import build_runs, padded_fill
+from softbody_server.physics.layout import LANES, build_runs, padded_fill
 from softbody_server.physics.simulator import Simulator
 from softbody_server.scene import default_scene
 
@@ -30,14 +30,17 @@ def test_runs_cover_every_spring_once(mesh, neighbours):
         s, n = blk * BL, min(BL, P - blk * BL)
         for k in range(K):
             if mode[blk, k]:
-                pieces = [(0, n, int(off[k]))]
+                pieces = [(0, n, int(off[k]), 0, n)]
             else:
                 lo, hi = m.run_ptr[blk * K + k], m.run_ptr[blk * K + k + 1]
                 pieces = [tuple(int(v) for v in r) for r in m.runs[lo:hi]]
-            for i0, length, o in pieces:
-                assert length >= 1 and 0 <= i0 and i0 + length <= n
-                p = np.arange(s + i0, s + i0 + length)
-                assert p[0] + o >= 0 and p[-1] + o < P  # every neighbour read is a particle
+            for c0, length, o, first, end in pieces:
+                assert 0 <= c0 <= first < end <= c0 + length <= n  # the loop covers the run
+                if not mode[blk, k] and length != end - first:
+                    assert length % LANES == 0  # widened to whole vectors
+                read = np.arange(s + c0, s + c0 + length)
+                assert read[0] + o >= 0 and read[-1] + o < P  # every neighbour read is a particle
+                p = np.arange(s + first, s + end)
                 has = nbr[k, p] != p
                 if not mode[blk, k]:
                     assert has[0] and has[-1]  # a run starts and ends on a spring
@@ -45,7 +48,9 @@ def test_runs_cover_every_spring_once(mesh, neighbours):
                 covered[k, p[has]] += 1
     springs = nbr != np.arange(P)
     assert (covered[springs] == 1).all() and (covered[~springs] == 0).all()
-    assert m.runs.shape[1] == 3 and m.run_ptr[-1] <= len(m.runs)
+    assert m.runs.shape[1] == 5 and m.run_ptr[-1] <= len(m.runs)
+    R = m.run_ptr[-1]
+    assert (m.runs[:R, 1] % LANES == 0).mean() > 0.95  # almost no run has a scalar rest
 
 
 def test_runs_of_a_full_block_are_not_needed():
@@ -57,9 +62,14 @@ def test_runs_of_a_full_block_are_not_needed():
 def test_runs_of_a_hand_made_table():
     # one slot, blocks of 8: offsets +2 +2 (none) +2 -1 -1 (none) +3 | three without springs
     nbr = np.array([[2, 3, 2, 5, 3, 4, 6, 10, 8, 9, 10]], np.int32)
-    ptr, runs = build_runs(nbr, np.zeros((2, 1), np.uint8), 8)
+    ptr, runs = build_runs(nbr, np.zeros((2, 1), np.uint8), 8, lanes=8)
     assert ptr.tolist() == [0, 3, 3]
-    assert runs.tolist() == [[0, 4, 2], [4, 2, -1], [7, 1, 3]]
+    # (loop start, loop length, offset, first, end): the first run widens forward to 8 lanes,
+    # the second cannot widen (it would leave the block or read before particle 0), the third
+    # widens backward
+    assert runs.tolist() == [[0, 8, 2, 0, 4], [4, 2, -1, 4, 6], [0, 8, 3, 7, 8]]
+    ptr, runs = build_runs(nbr, np.zeros((2, 1), np.uint8), 8, lanes=1)
+    assert runs.tolist() == [[0, 4, 2, 0, 4], [4, 2, -1, 4, 6], [7, 1, 3, 7, 8]]
 
 
 def test_padded_fill():

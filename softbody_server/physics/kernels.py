@@ -61,25 +61,29 @@ _SPRING_LOOP_DOC = """The spring (+ damping) force on every particle of one bloc
 
 Per slot ``k``, a block whose springs all join ``p`` to ``p + off[k]`` (``mode[blk, k] == 1``;
 typical of full blocks in grid order) is one contiguous loop over the block; any other block is
-cut into *runs* (``physics.layout``: ``run_ptr[blk * K + k] ..`` rows ``(start, length, offset)``
-of ``runs``), stretches of particles whose springs in slot ``k`` share one offset, each again a
-contiguous loop (a carved lattice's offsets are constant along a grid row). Either way the
-neighbour is read with contiguous SIMD loads at ``p + offset`` and missing springs inside the
-loop are masked with bit ``k`` of ``bits[p]``; particles with no spring in slot ``k`` outside any
-run are skipped (their term is exactly zero). Each particle's sum runs over the slots in order,
-one term per slot, whichever loop computes it. Indices are unsigned so numba emits no
-negative-index wraparound (which blocks SIMD). The loop is :func:`_block_springs`, inlined into
-each kernel at numba IR level. It is a module global, not a closure variable, so that a kernel's
-closure holds only constants: numba's cache key includes the closure, and a function object in it
-would make every process recompile. Its flags are the kernel's compile-time constants, so the
-disabled branches fold away.
+cut into *runs* (``physics.layout``: rows ``run_ptr[blk * K + k] ..`` of ``runs``, each
+``(loop start, loop length, offset, first, end)``), stretches ``first .. end`` of particles whose
+springs in slot ``k`` share one offset, each again a contiguous loop (a carved lattice's offsets
+are constant along a grid row), widened to whole SIMD vectors where that stays in bounds. Either
+way the neighbour is read with contiguous SIMD loads at ``p + offset``; lanes without the spring
+(bit ``k`` of ``bits[p]``) or outside ``first .. end`` are masked, and particles with no spring
+in slot ``k`` outside any run are skipped (their term is exactly zero). Each particle's sum runs
+over the slots in order, one term per slot, whichever loop computes it. Indices are unsigned so
+numba emits no negative-index wraparound (which blocks SIMD). The loop is
+:func:`_block_springs`, inlined into each kernel at numba IR level. It is a module global, not a
+closure variable, so that a kernel's closure holds only constants: numba's cache key includes
+the closure, and a function object in it would make every process recompile. Its flags are the
+kernel's compile-time constants, so the disabled branches fold away.
 """
 
 
 @njit(inline="always")
 def _block_springs(X, V, run_ptr, runs, off, mode, bits, slot_rest, rest_tab, kscale_tab, k, b,
                    blk, s, n, f, TABLE, DAMP, FT, ZERO, ONE, TINY):  # fmt: skip
-    """The spring (+ damping) forces of block ``blk`` (particles ``s .. s + n``) into ``f``."""
+    """The spring (+ damping) forces of block ``blk`` (particles ``s .. s + n``) into ``f``.
+
+    The lane arithmetic is written out twice, in the block loop and in the run loop: an inlined
+    helper function for it stops LLVM vectorising either loop."""
     for i in range(n):
         f[0, i] = ZERO
         f[1, i] = ZERO
@@ -88,20 +92,35 @@ def _block_springs(X, V, run_ptr, runs, off, mode, bits, slot_rest, rest_tab, ks
     for kk in range(K):
         L0 = slot_rest[kk]
         if mode[blk, kk] != 0:
-            r0 = -1  # the whole block is one run with the slot's offset
-            r1 = 0
-        else:
-            r0 = np.int64(run_ptr[blk * K + kk])
-            r1 = np.int64(run_ptr[blk * K + kk + 1])
-        for r in range(r0, r1):
-            if r < 0:
-                i0 = np.int64(0)
-                i1 = np.int64(n)
-                o = np.int64(off[kk])
-            else:
-                i0 = np.int64(runs[r, 0])
-                i1 = i0 + np.int64(runs[r, 1])
-                o = np.int64(runs[r, 2])
+            # the whole block: one loop at the slot's offset
+            o = off[kk]
+            for i in range(n):
+                p = np.uintp(s + i)
+                j = np.uintp(s + i + o)
+                dx = X[0, j] - X[0, p]
+                dy = X[1, j] - X[1, p]
+                dz = X[2, j] - X[2, p]
+                inv_l = ONE / np.sqrt(max(dx * dx + dy * dy + dz * dz, TINY))
+                if TABLE:
+                    fs = k * kscale_tab[kk, p] * (ONE - rest_tab[kk, p] * inv_l)
+                else:
+                    fs = k * (ONE - L0 * inv_l)
+                if DAMP:
+                    dvx = V[0, j] - V[0, p]
+                    dvy = V[1, j] - V[1, p]
+                    dvz = V[2, j] - V[2, p]
+                    fs += b * (dvx * dx + dvy * dy + dvz * dz) * inv_l * inv_l
+                fs *= FT((bits[p] >> kk) & 1)
+                f[0, i] += fs * dx
+                f[1, i] += fs * dy
+                f[2, i] += fs * dz
+            continue
+        for r in range(run_ptr[blk * K + kk], run_ptr[blk * K + kk + 1]):
+            i0 = np.int64(runs[r, 0])
+            i1 = i0 + np.int64(runs[r, 1])
+            o = np.int64(runs[r, 2])
+            lo = np.int64(runs[r, 3])  # the run's springs; i0 .. i1 is widened to vectors
+            hi = np.int64(runs[r, 4])
             for i in range(i0, i1):
                 q = np.uintp(i)
                 p = np.uintp(s + i)
@@ -119,7 +138,10 @@ def _block_springs(X, V, run_ptr, runs, off, mode, bits, slot_rest, rest_tab, ks
                     dvy = V[1, j] - V[1, p]
                     dvz = V[2, j] - V[2, p]
                     fs += b * (dvx * dx + dvy * dy + dvz * dz) * inv_l * inv_l
-                fs *= FT((bits[p] >> kk) & 1)
+                has = (bits[p] >> kk) & 1
+                if i < lo or i >= hi:
+                    has = 0
+                fs *= FT(has)
                 f[0, q] += fs * dx
                 f[1, q] += fs * dy
                 f[2, q] += fs * dz

@@ -8,7 +8,9 @@ within one row it is constant. :func:`build_runs` cuts every other (block, slot)
 *runs*: maximal stretches of consecutive particles whose springs in that slot all have the same
 offset ``j - p``. Particles without that spring may sit inside a run (the kernel masks them with
 ``Model.slot_bits``, as it does on a contiguous block), but never at its ends, so every
-``p + off`` a run reads is a particle index. A run is then a contiguous loop, like a block.
+``p + off`` a run reads is a particle index. A run is then a contiguous loop, like a block; its
+loop is widened to a multiple of ``LANES`` (masked lanes) where that stays in bounds, because a
+SIMD loop's scalar remainder costs several times its vector lanes.
 
 Why runs and not a padded grid (the body's bounding box, or sparse tiles of it, with missing
 particles masked): the padded lanes cost as much as real ones, and the bundled meshes fill their
@@ -22,9 +24,31 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+LANES = 8  # runs are widened to whole SIMD vectors (8 float32 / 2 x 4 float64 per AVX2 register)
+
 
 @njit(cache=True, nogil=True)
-def _runs(nbr, mode, block, count_only, ptr, runs):
+def _emit(runs, r, s, n, P, i0, i1, o, lanes):
+    """Row ``r`` of ``runs`` for the spring run ``i0 .. i1`` (block-local) of offset ``o``,
+    widened to a multiple of ``lanes`` where the extra lanes stay inside the block and read
+    particles (forward, else backward), so that the SIMD loop has no scalar remainder."""
+    L = i1 - i0
+    W = ((L + lanes - 1) // lanes) * lanes
+    c0 = i0
+    c1 = i1
+    if i0 + W <= n and s + i0 + W - 1 + o < P:
+        c1 = i0 + W
+    elif i1 - W >= 0 and s + i1 - W + o >= 0:
+        c0 = i1 - W
+    runs[r, 0] = c0
+    runs[r, 1] = c1 - c0
+    runs[r, 2] = o
+    runs[r, 3] = i0
+    runs[r, 4] = i1
+
+
+@njit(cache=True, nogil=True)
+def _runs(nbr, mode, block, lanes, count_only, ptr, runs):
     K, P = nbr.shape
     nblk = mode.shape[0]
     r = 0
@@ -49,40 +73,41 @@ def _runs(nbr, mode, block, count_only, ptr, runs):
                     continue
                 if start >= 0:
                     if not count_only:
-                        runs[r, 0] = start - s
-                        runs[r, 1] = last + 1 - start
-                        runs[r, 2] = cur
+                        _emit(runs, r, s, e - s, P, start - s, last + 1 - s, cur, lanes)
                     r += 1
                 start = p
                 last = p
                 cur = d
             if start >= 0:
                 if not count_only:
-                    runs[r, 0] = start - s
-                    runs[r, 1] = last + 1 - start
-                    runs[r, 2] = cur
+                    _emit(runs, r, s, e - s, P, start - s, last + 1 - s, cur, lanes)
                 r += 1
     if not count_only:
         ptr[nblk * K] = r
     return r
 
 
-def build_runs(nbr: np.ndarray, mode: np.ndarray, block: int) -> tuple[np.ndarray, np.ndarray]:
+def build_runs(
+    nbr: np.ndarray, mode: np.ndarray, block: int, lanes: int = LANES
+) -> tuple[np.ndarray, np.ndarray]:
     """Runs of the (block, slot) pairs that are not contiguous (``mode == 0``).
 
     ``nbr (K, P) int32`` neighbour table (self = no spring); ``mode (nblocks, K) uint8``.
     Returns ``run_ptr (nblocks * K + 1,) int32`` (the runs of pair ``(blk, k)`` are rows
-    ``run_ptr[blk * K + k] .. run_ptr[blk * K + k + 1]``) and ``runs (R, 3) int32`` rows
-    ``(first particle - block start, length, offset j - p)``.
+    ``run_ptr[blk * K + k] .. run_ptr[blk * K + k + 1]``) and ``runs (R, 5) int32`` rows
+    ``(loop start, loop length, offset j - p, first, end)``, block-local: the springs are those
+    of particles ``first .. end - 1``; the loop covers ``start .. start + length - 1``, widened
+    to a multiple of ``lanes`` where that stays inside the block and every ``p + offset`` is a
+    particle (the widened lanes are masked off: their term is exactly zero).
     """
     nbr = np.ascontiguousarray(nbr, np.int32)
     mode = np.ascontiguousarray(mode, np.uint8)
     K = nbr.shape[0]
     ptr = np.zeros(mode.shape[0] * K + 1, np.int32)
-    none = np.zeros((1, 3), np.int32)
-    R = _runs(nbr, mode, block, True, ptr, none)
-    runs = np.zeros((max(R, 1), 3), np.int32)  # one dummy row keeps the array non-empty
-    _runs(nbr, mode, block, False, ptr, runs)
+    none = np.zeros((1, 5), np.int32)
+    R = _runs(nbr, mode, block, lanes, True, ptr, none)
+    runs = np.zeros((max(R, 1), 5), np.int32)  # one dummy row keeps the array non-empty
+    _runs(nbr, mode, block, lanes, False, ptr, runs)
     return ptr, runs
 
 

@@ -122,7 +122,7 @@ class Model:
         slot_offset: ``(K,) int64`` dominant ``j - p`` per slot; block_mode ``(nblocks, K) uint8``
             1 where a block's springs all follow it; slot_bits ``(P,) uint32`` bit k = has slot k.
         run_ptr, runs: the other (block, slot) pairs as runs of one offset each
-            (``physics.layout.build_runs``): ``(nblocks * K + 1,) int32`` and ``(R, 3) int32``.
+            (``physics.layout.build_runs``): ``(nblocks * K + 1,) int32`` and ``(R, 5) int32``.
         slot_spring: ``(K, P) int32`` spring index of each slot (-1 = none).
         slot_rest: ``(K,)`` [m] rest length of each slot (uniform path), state dtype.
         slot_rest_table, slot_stiffness_table: ``(K, P)`` (non-uniform path) or ``(1, 1)`` dummies.
