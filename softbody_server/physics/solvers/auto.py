@@ -4,10 +4,11 @@ Both candidates are stable at any k, mass and dt: explicit ``semi-implicit-euler
 ``substeps = "auto"`` (``n = ceil(dt / (0.9 h_crit))`` substeps per frame, ``h_crit`` the
 stable-step estimate :meth:`Simulator.critical_step`) and ``vbd`` (one backward-Euler step per
 frame). Their costs per frame are ``n`` explicit substeps against one ``vbd`` step, and one
-``vbd`` step (10 sweeps) was measured to cost as much as 21 (8^3, 12^3, 16^3) to 53 (20^3)
-explicit substeps of the same body (``scripts/bench_stiff.py``: 1.34 vs 14.4/232 ms at 8^3, 8.0
-vs 87.4/232 at 16^3, 32.7 vs 142/232 at 20^3). The rule takes the low end, so that where the
-costs are close the explicit method, the more accurate one (no numerical damping), is kept.
+``vbd`` step (10 sweeps) was measured to cost as much as 12 (8^3) to 48 (20^3) explicit
+substeps of the same body (``scripts/bench_stiff.py``, stiff block resting on the floor: 0.88
+vs 17.0/232 ms at 8^3, 2.98 vs 25.6/232 at 12^3, 11.3 vs 54.9/232 at 20^3). The threshold sits
+near the low end, so that where the costs are close the explicit method, the more accurate one
+(no numerical damping), is kept.
 
 The choice is a pure function of the parameters and the topology (no timing at run time), so a
 scene runs the same on every machine; the simulator re-evaluates it after every change of k,
