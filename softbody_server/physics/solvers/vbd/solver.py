@@ -56,7 +56,8 @@ class ThreadChoice:
         self.samples = {t: [] for t in self.options}
         self.calls = 0
         self.every = 64
-        self.next_probe = 1
+        self.next_probe = 4  # after three one-thread samples (the first call, which may
+        # compile or load the kernel, is not recorded)
 
     def best(self) -> int:
         med = {t: float(np.median(v)) for t, v in self.samples.items() if v}
@@ -64,7 +65,7 @@ class ThreadChoice:
 
     def choose(self) -> int:
         self.calls += 1
-        if len(self.options) == 1 or not self.samples[1]:
+        if len(self.options) == 1 or len(self.samples[1]) < 2:
             return 1
         if self.calls >= self.next_probe:
             best = self.best()
@@ -73,6 +74,8 @@ class ThreadChoice:
         return self.best()
 
     def record(self, threads: int, seconds: float) -> None:
+        if self.calls <= 1:
+            return
         best = self.best()
         v = self.samples[threads]
         v.append(seconds)
@@ -175,6 +178,10 @@ class VBDSolver:
             P, model.springs, model.rest_length, model.stiffness_scale
         )
         self.active = active
+        # index of the active particles: a slice (views, no copies) when all are active
+        self.sel = slice(None) if active.all() else active
+        self.inactive = None if active.all() else ~active
+        self.any_active = bool(active.any())
         # one translation group per body (see kernels._translate)
         part_of = np.zeros(P, np.int32)
         for gi, part in enumerate(model.parts):
@@ -232,7 +239,7 @@ class VBDSolver:
         """
         self.update(self.model)
         X, Xt, Vt, Y = self.X, self.Xt, self.Vt, self.Y
-        act = self.active
+        act = self.sel
         np.copyto(Xt, state_in.x)
         np.copyto(Vt, state_in.v)
         acc = np.asarray(gravity, np.float64) + np.asarray(global_force, np.float64) / mass
@@ -257,7 +264,7 @@ class VBDSolver:
         X[...] = Xt + h * Vt
         if g2 > 0.0:
             X[:, act] += (h * h * along) * a_ext
-        if floor_on and act.any():
+        if floor_on and self.any_active:
             # no particle starts below the floor: the guess's vertical motion is scaled back as
             # a whole (a per-particle clamp would start from springs squashed to zero length)
             dy = X[1, act] - Xt[1, act]
@@ -267,7 +274,8 @@ class VBDSolver:
                 s = min(1.0, float(room.min()))
                 if s < 1.0:
                     X[1] = Xt[1] + s * (X[1] - Xt[1])
-        X[:, ~act] = Xt[:, ~act]
+        if self.inactive is not None:
+            X[:, self.inactive] = Xt[:, self.inactive]
         if self.rho > 0.0:
             np.copyto(self.X1, X)
         sweeps = sweep_kernel(self.parallel)
@@ -287,7 +295,7 @@ class VBDSolver:
         for _ in range(MAX_ROUNDS):
             self._sweep(sweeps, args)
             self.last_rounds += 1
-            if self.last_contacts == 0 and not self.pinned_alive and act.any():
+            if self.last_contacts == 0 and not self.pinned_alive and self.any_active:
                 # touching nothing: make the internal forces' net force and torque exactly
                 # zero, unless the fitted motion would enter the floor (it is about to touch it)
                 fit = X.copy()
@@ -317,7 +325,8 @@ class VBDSolver:
             gain, ke = self._gain(X, Xt, act, h, mass, ke0, e_ext, float(k))
             self.energy_clamps += 1
         V = (X - Xt) / h
-        V[:, ~act] = 0.0
+        if self.inactive is not None:
+            V[:, self.inactive] = 0.0
         if gain > tol and ke > 0.0:
             # still above after MAX_ROUNDS: take the excess out of the new kinetic energy
             # (bounded cost per step; the state stays finite and no energy is created), out of
@@ -331,7 +340,8 @@ class VBDSolver:
             if over.any():
                 V[:, over] *= vmax / sp[over]
                 X[:, over] = Xt[:, over] + h * V[:, over]
-        X[:, ~act] = Xt[:, ~act]
+        if self.inactive is not None:
+            X[:, self.inactive] = Xt[:, self.inactive]
         np.copyto(self.Vprev, V)
         state_out.x[...] = X
         state_out.v[...] = V
