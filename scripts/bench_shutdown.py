@@ -90,7 +90,9 @@ def trial(scenario: str, sig: signal.Signals, clients: int, wait: float) -> tupl
     stop.set()
     for ws in sockets:
         ws.socket.close()
-    note = "traceback" if "Traceback" in stderr else f"rc={proc.returncode}"
+    note = f"rc={proc.returncode}"
+    if "Traceback" in stderr:
+        note += ", traceback:\n" + stderr[stderr.index("Traceback") :].rstrip()
     return took, note
 
 

@@ -451,6 +451,9 @@ class _Session:
         finally:
             for task in tasks:
                 task.cancel()
+            # collect them all: the other one may have ended too (the connection closed under
+            # both), and an exception never retrieved is logged with a traceback
+            await asyncio.gather(*tasks, return_exceptions=True)
 
     async def _receive(self) -> None:
         async for data in self.ws:
