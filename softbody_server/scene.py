@@ -72,6 +72,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from softbody_server.collision_scene import parse_collisions
 from softbody_server.errors import UserError
 
 INTEGRATOR_NAMES = ("semi-implicit-euler", "verlet", "rk4", "implicit-euler")
@@ -138,6 +139,7 @@ class Effects:
     global_force: tuple[float, float, float] = (0.0, 0.0, 0.0)
     floor: Floor | None = None
     volume: Volume | None = None
+    collisions: Any = None  # collision_scene.Collisions ([effects.collisions]) or None
     pins: list[Selector] = field(default_factory=list)
     forces: list[ScriptedForce] = field(default_factory=list)
 
@@ -156,6 +158,7 @@ class Scene:
     precision: str = "float32"
     implicit_tolerance: float = 1e-3
     implicit_max_iterations: int = 200
+    obstacles: list = field(default_factory=list)  # collision_scene.ObstacleSpec ([[obstacles]])
     source: Path | None = None
 
     def with_changes(self, **changes) -> Scene:
@@ -254,7 +257,7 @@ def _selector(t: dict, section: str, ctx: _Ctx, extra: set[str] = frozenset()) -
 def parse_scene(data: dict, *, where: str = "scene", base: Path | None = None) -> Scene:
     """Validate a scene dictionary (the parsed TOML); errors name the key."""
     ctx = _Ctx(where)
-    _take(data, {"name", "simulation", "material", "bodies", "effects"}, ctx, "")
+    _take(data, {"name", "simulation", "material", "bodies", "effects", "obstacles"}, ctx, "")
     scene = Scene(source=None)
     if "name" in data:
         scene.name = _str(data["name"], "name", ctx)
@@ -362,7 +365,7 @@ def parse_scene(data: dict, *, where: str = "scene", base: Path | None = None) -
     _take(
         eff,
         {"gravity", "spring_damping", "drag", "velocity_clamp", "global_force", "floor", "pins",
-         "forces", "volume"},
+         "forces", "volume", "collisions"},
         ctx, "effects",
     )  # fmt: skip
     e = Effects()
@@ -416,6 +419,7 @@ def parse_scene(data: dict, *, where: str = "scene", base: Path | None = None) -
             ctx.fail(f"{sec}.stop", f"must be after start ({start:g} s)")
         e.forces.append(ScriptedForce(_vec3(ft["force"], f"{sec}.force", ctx), start, stop, sel))
     scene.effects = e
+    e.collisions, scene.obstacles = parse_collisions(data, where=where, base=base)
     return scene
 
 

@@ -49,7 +49,32 @@ class StepArrays:
     implicit_max_iterations: int = 200
     last_iterations: int = 0
     work: dict = field(default_factory=dict)
-    volume: object = None  # physics.volume.VolumeTerm when the scene has [effects.volume]
+    # force terms, applied in this order: each ``term.with_external(X, V, f, parallel)`` returns
+    # ``f`` plus its forces at (X, V) in an array it owns (volume.VolumeTerm, collide.ContactTerm)
+    terms: tuple = ()
+    # physics.obstacles.ObstacleSet, projected after every substep (its clock: ``time``), or None
+    obstacles: object = None
+
+    @property
+    def volume(self):
+        """The volume term (``[effects.volume]``) among :attr:`terms`, or None."""
+        return next((t for t in self.terms if getattr(t, "kind", "") == "volume"), None)
+
+
+def with_terms(a: StepArrays, x, v, f_ext, h: float):
+    """External forces plus every force term's at (x, v) (``f_ext`` itself when none)."""
+    f = f_ext
+    for t in a.terms:
+        t.h = h
+        f = t.with_external(x, v, f, a.parallel)
+    return f
+
+
+def project_obstacles(a: StepArrays, o: State, h: float, verlet: bool) -> None:
+    """The obstacles' contact rule on the state just written, at the end of a substep of ``h``."""
+    obs = a.obstacles
+    if obs is not None:
+        obs.project(o.x, o.v, o.x_prev, a.model.frozen, h, verlet)
 
 
 # Parallel loops hand out blocks dynamically, CHUNK blocks at a time: on a shared machine a
@@ -128,13 +153,16 @@ def _fused(scheme: str, a: StepArrays, s: State, o: State, h: float, n: int) -> 
     a.c[kn.C_H] = h
     ker = kn.explicit_step_kernel(scheme, a.effects, a.model.dtype.name, a.parallel)
     m = a.model
-    if a.volume is not None:  # the volume forces change within the frame: one launch a substep
+    if a.terms or a.obstacles is not None:
+        # the terms' forces change within the frame, obstacles act after every substep:
+        # one launch a substep
         for i in range(n):
             src, dst = (s, o) if i % 2 == 0 else (o, s)
-            f = a.volume.with_external(src.x, src.f_ext, a.parallel)
+            f = with_terms(a, src.x, src.v, src.f_ext, h)
             args = (src.x, src.v, src.x_prev, *m.topology, m.frozen, f, a.c, a.scratch, dst.x,
                     dst.v, dst.x_prev, 1)  # fmt: skip
             _launch(a, ker, args, 1) if a.parallel else ker(*args)
+            project_obstacles(a, dst, h, scheme == "verlet")
         return n % 2 == 1
     args = (s.x, s.v, s.x_prev, *m.topology, m.frozen, s.f_ext, a.c, a.scratch, o.x, o.v,
             o.x_prev, n)  # fmt: skip
@@ -155,8 +183,8 @@ def step_verlet(a: StepArrays, s: State, o: State, h: float, n: int = 1) -> bool
 
 def _accel(a: StepArrays, x, v, f_ext, out) -> None:
     m = a.model
-    if a.volume is not None:
-        f_ext = a.volume.with_external(x, f_ext, a.parallel)
+    if a.terms:
+        f_ext = with_terms(a, x, v, f_ext, float(a.c[kn.C_H]))
     ker = kn.acceleration_kernel(a.effects, m.dtype.name, a.parallel)
     if a.parallel:
         with numba.parallel_chunksize(CHUNK):
@@ -171,6 +199,7 @@ def _post(a: StepArrays, o: State) -> None:
     if a.floor is not None:
         t = o.x.dtype.type
         kn.project_floor(o.x, o.v, a.model.frozen, t(a.floor[0]), t(a.floor[1]), t(a.floor[2]))
+    project_obstacles(a, o, float(a.c[kn.C_H]), False)
     np.copyto(o.x_prev, o.x)
 
 
@@ -178,6 +207,7 @@ def _repeat(one):
     """``n`` substeps of a one-step integrator, ping-ponging the buffers."""
 
     def step(a: StepArrays, s: State, o: State, h: float, n: int = 1) -> bool:
+        a.c[kn.C_H] = h  # the force terms' and obstacles' substep (no kernel here reads it)
         for i in range(n):
             if i % 2 == 0:
                 one(a, s, o, h)

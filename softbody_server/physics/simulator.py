@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from softbody_server.collision_scene import build_obstacles
 from softbody_server.errors import UserError
 from softbody_server.physics import integrators as _integrators
 from softbody_server.physics import kernels as kn
@@ -24,6 +25,8 @@ from softbody_server.physics.integrators import INTEGRATORS, STEPPERS, StepArray
 from softbody_server.physics.model import Model, directions, springs_from_grid
 from softbody_server.physics.state import State, aligned_empty
 from softbody_server.physics.volume import build_volume_term
+
+CFL = 0.5  # a particle moves at most this fraction of the contact length per substep
 
 
 def aligned_zeros(shape, dtype) -> np.ndarray:
@@ -198,6 +201,8 @@ class Simulator:
         self._global_force = np.asarray(scene.effects.global_force, np.float64)
         vol = getattr(scene.effects, "volume", None)
         self._volume_stiffness = None if vol is None else float(vol.stiffness)
+        self._collisions = getattr(scene.effects, "collisions", None)
+        self._obstacles = build_obstacles(getattr(scene, "obstacles", ()))  # once: mesh grids
         self._build()
 
     # -- construction ---------------------------------------------------------------------
@@ -380,7 +385,10 @@ class Simulator:
             gravity=any(g != 0 for g in p.gravity),
             global_force=bool(np.any(self._global_force != 0)),
             local_force=bool(
-                self._local_idx.size or self._scripted_on or self._volume_stiffness is not None
+                self._local_idx.size
+                or self._scripted_on
+                or self._volume_stiffness is not None
+                or self._collisions is not None
             ),
             floor=self.scene.effects.floor is not None,
             frozen=bool(m.frozen.any()),
@@ -426,12 +434,37 @@ class Simulator:
             implicit_rtol=p.implicit_tolerance,
             implicit_max_iterations=p.implicit_max_iterations,
             work=old.work if old is not None else {},
-            volume=(
-                None
-                if self._volume_stiffness is None
-                else build_volume_term(m, self._volume_stiffness, p.stiffness)
-            ),
+            terms=self._terms(old),
+            obstacles=self._obstacles,
         )
+
+    def _terms(self, old) -> tuple:
+        """The force terms of the scene's effects, in order: volume, contacts."""
+        p = self.params
+        m = self.model
+        terms = []
+        if self._volume_stiffness is not None:
+            terms.append(build_volume_term(m, self._volume_stiffness, p.stiffness))
+        col = self._collisions
+        if col is not None:
+            from softbody_server.physics.collide import ContactTerm, default_radius
+
+            coef = dict(
+                radius=col.radius or default_radius(m),
+                stiffness=col.stiffness or p.stiffness,
+                damping=p.damping,
+                friction=col.friction,
+                mass=p.particle_mass,
+                bodies=col.bodies,
+                self_contacts=col.self_contacts,
+            )
+            prev = next((t for t in (old.terms if old else ()) if t.kind == "contacts"), None)
+            if prev is not None and prev.model is m and prev.total.shape[1] == m.particle_count:
+                prev.set_coefficients(**coef)  # keep the preallocated arrays
+                terms.append(prev)
+            else:
+                terms.append(ContactTerm(m, **coef))
+        return tuple(terms)
 
     # -- time step ------------------------------------------------------------------------
 
@@ -451,20 +484,56 @@ class Simulator:
         p = self.params
         lam = lattice_lambda_max(m.neighbours)
         k_max = p.stiffness * (float(m.stiffness_scale.max()) if m.spring_count else 1.0)
-        vol = self._arrays.volume
-        omega2 = (lam * k_max + (vol.eigen_bound if vol is not None else 0.0)) / p.particle_mass
-        gamma = lam * p.damping / p.particle_mass
+        terms = self._arrays.terms
+        extra_k = sum(t.eigen_bound for t in terms)
+        extra_b = sum(getattr(t, "damping_bound", 0.0) for t in terms)
+        omega2 = (lam * k_max + extra_k) / p.particle_mass
+        gamma = (lam * p.damping + extra_b) / p.particle_mass
         return 4.0 / (gamma + math.sqrt(gamma * gamma + 4.0 * omega2))
 
     def substep_count(self) -> int:
         """Integrator steps per frame (fixed, or from :meth:`critical_step` for "auto")."""
         p = self.params
+        contact = self._contact_substeps()  # 1 without contacts and obstacles
         if p.substeps != "auto":
-            return int(p.substeps)
+            return max(int(p.substeps), contact)
         if p.integrator == "implicit-euler":
-            return 1
+            return contact
         crit = AUTO_SAFETY * self.critical_step()
-        return int(min(MAX_SUBSTEPS, max(1, math.ceil(p.dt / crit - 1e-9))))
+        return int(min(MAX_SUBSTEPS, max(contact, math.ceil(p.dt / crit - 1e-9))))
+
+    def contact_length(self) -> float:
+        """[m] the shortest distance a particle must not cross in one substep: the contact
+        distance and half the thinnest obstacle's thickness (inf without either)."""
+        a = self._arrays
+        lengths = [t.distance for t in a.terms if t.kind == "contacts"]
+        if a.obstacles is not None:
+            lengths.append(a.obstacles.thickness)
+        return min(lengths) if lengths else math.inf
+
+    def _contact_substeps(self) -> int:
+        """Substeps a frame needs so that no particle crosses a contact (CFL-like): the speed
+        bound is the current largest speed plus what gravity and the push strength add over a
+        frame, plus the obstacles' speed; a substep moves at most ``CFL`` of the contact length.
+        Implicit-euler treats contacts explicitly, so it also keeps the contact term's explicit
+        stability limit. 1 without contacts or obstacles."""
+        L = self.contact_length()
+        if not math.isfinite(L):
+            return 1
+        p = self.params
+        a = self._arrays
+        g = float(np.linalg.norm(p.gravity))
+        push = p.force_strength / p.particle_mass if self._local_idx.size else 0.0
+        vobs = a.obstacles.max_speed() if a.obstacles is not None else 0.0
+        vmax = self.max_speed() + p.dt * (g + push) + vobs
+        if p.velocity_clamp > 0:
+            vmax = min(vmax, p.velocity_clamp + vobs)
+        n = math.ceil(vmax * p.dt / (CFL * L) - 1e-9)
+        if p.integrator == "implicit-euler":
+            k = sum(t.eigen_bound for t in a.terms if t.kind == "contacts")
+            if k > 0:
+                n = max(n, math.ceil(p.dt * math.sqrt(k / p.particle_mass) / (2 * AUTO_SAFETY)))
+        return int(min(MAX_SUBSTEPS, max(1, n)))
 
     def _update_scripted(self) -> None:
         on = tuple(i for i, (f, _) in enumerate(self._scripted) if f.start <= self.time < f.stop)
@@ -500,6 +569,8 @@ class Simulator:
         stepper = STEPPERS[p.integrator]
         a = self._arrays
         for _ in range(int(n)):
+            if a.obstacles is not None:
+                a.obstacles.time = self.time
             self._update_scripted()
             if stepper(a, self.state, self._spare, h, sub):
                 self.state, self._spare = self._spare, self.state
@@ -741,15 +812,26 @@ class Simulator:
         g = np.asarray(p.gravity, np.float64)
         movable = ~m.pinned[alive]
         gravity = -p.particle_mass * float((g[:, None] * x[:, movable]).sum())
-        vol = self._arrays.volume
-        volume = vol.energy(self.state.x) if vol is not None else 0.0
+        terms = {t.kind: t.energy(self.state.x) for t in self._arrays.terms}
+        volume = terms.get("volume", 0.0)
+        contact = terms.get("contacts", 0.0)
         return {
             "kinetic": kinetic,
             "spring": spring,
             "gravity": gravity,
             "volume": volume,
-            "total": kinetic + spring + gravity + volume,
+            "contact": contact,
+            "total": kinetic + spring + gravity + volume + contact,
         }
+
+    def obstacle_distance(self) -> np.ndarray:
+        """``(P_live,)`` smallest signed distance [m] of each live particle to the obstacles
+        (+inf without obstacles)."""
+        obs = self._arrays.obstacles
+        x = np.asarray(self.state.positions, np.float64)[self.model.alive]
+        if obs is None:
+            return np.full(x.shape[0], np.inf)
+        return obs.signed_distance(x, self.time)
 
     def max_speed(self) -> float:
         """Largest particle speed [m/s]."""

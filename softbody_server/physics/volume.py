@@ -169,8 +169,12 @@ class VolumeTerm:
         """Bound [N/m] on the term's stiffness per particle near rest."""
         return EIGEN_BOUND * self.kappa_a_max
 
-    def with_external(self, X, f_ext, parallel: bool) -> np.ndarray:
-        """``f_ext + volume forces at X`` in :attr:`total` (returned)."""
+    kind = "volume"
+    h = 0.0  # [s] the substep (set by the step; unused: the term depends on X only)
+
+    def with_external(self, X, V, f_ext, parallel: bool) -> np.ndarray:
+        """``f_ext + volume forces at X`` in :attr:`total` (returned); ``V`` unused (the force
+        term interface of :attr:`integrators.StepArrays.terms`)."""
         kernel = volume_forces_parallel if parallel else volume_forces_serial
         kernel(X, self.cells, self.live, self.Minv, self.coef, self.signs, self.gradients,
                self.particle_cells, f_ext, self.total)  # fmt: skip
@@ -178,7 +182,7 @@ class VolumeTerm:
 
     def forces(self, X) -> np.ndarray:
         """``(3, P)`` volume forces at ``X`` (a new array; tests and diagnostics)."""
-        return self.with_external(X, np.zeros_like(self.total), False).copy()
+        return self.with_external(X, None, np.zeros_like(self.total), False).copy()
 
     def energy(self, X) -> float:
         g = np.empty_like(self.gradients)

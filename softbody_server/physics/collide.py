@@ -1,0 +1,331 @@
+"""Particle contacts between bodies and within a body (``[effects.collisions]``, issue 10).
+
+Every live particle is a sphere of the contact ``radius`` r; two particles closer than the
+contact distance ``d = 2 r`` repel with the penalty force
+
+    f_n = max(k_c (d - |x_p - x_q|) - c_n w_n, 0) n,   n = (x_p - x_q) / |x_p - x_q|,
+
+(``w_n`` the normal relative velocity, ``c_n`` the material's damping b: dissipative only, and the
+clamp at 0 never pulls), plus Coulomb friction against the tangential relative velocity ``w_t``:
+
+    f_t = -min(mu |f_n|, m |w_t| / (2 h CONTACTS)) w_t / |w_t|,
+
+the cap regularising the stick: the friction of one substep never reverses ``w_t`` (the pair's
+relative velocity changes by 2 h f / m, shared among at most ``CONTACTS`` contacts). Friction
+and damping only dissipate; the elastic part has the energy ``1/2 k_c (d - r)^2`` per pair,
+counted in :meth:`ContactTerm.energy`, so contacts create no energy (the hard-case rule).
+
+Which pairs: particles of different bodies when ``bodies``, particles of one body when ``self``,
+except lattice neighbours (same body, integer grid coordinates within 1 on every axis) and dead
+particles, which never collide. Particles are numbered body by body in ``[[bodies]]`` order
+(:meth:`Model.from_lattices`); ``body_of`` maps a particle to its body.
+
+Broad phase: a uniform hash grid (Teschner et al. 2003) of cell edge ``d``, rebuilt every force
+evaluation by a counting sort of the particles into ``T`` hashed buckets (``T`` a power of two
+>= 2 P). Every pair within ``d`` lies in one of the 27 cells around a particle's cell; cells
+farther than ``d`` from the particle are skipped, and a bucket entry counts only when its integer
+cell coordinates are the cell looked for (two cells can share a bucket). The forces are
+GATHERED: each particle sums its own contacts (every pair is evaluated from both sides, with
+exactly negated differences), so the parallel loop has no races and Newton's third law holds to
+rounding. All arrays are allocated when the term is built (no allocation in the step).
+
+Defaults: ``radius = 0`` -> ``RADIUS_FRACTION`` a (a = the smallest lattice spacing). The issue
+proposed a / 4 (d = a / 2); but a particle centred over another lattice's square cell face is
+a / sqrt(2) = 0.71 a from the face's four corners, so with d = a / 2 an offset block sinks into
+the one below (measured: tests/test_collisions.py::test_default_radius_closes_face_gaps).
+``RADIUS_FRACTION = 0.4`` (d = 0.8 a) closes the gaps. ``stiffness = 0`` -> k_c = the spring
+stiffness k; the explicit step's stability bound adds :attr:`ContactTerm.eigen_bound`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+RADIUS_FRACTION = 0.4  # default radius / lattice spacing (0.25 lets an offset block sink)
+CONTACTS = 4  # contacts a particle has at most against an undeformed lattice within d = 0.8 a
+
+# parameter vector slots
+P_D, P_K, P_C, P_MU, P_M, P_H, P_BODIES, P_SELF = range(8)
+P_COUNT = 8
+
+
+@njit(inline="always")
+def _hash(cx, cy, cz, mask):
+    return ((cx * 73856093) ^ (cy * 19349663) ^ (cz * 83492791)) & mask
+
+
+@njit(cache=True, nogil=True)
+def build_grid(X, alive, inv_cell, mask, cell, hsh, start, cursor, order):
+    """Counting sort of the live particles into ``mask + 1`` hashed buckets: bucket ``t`` holds
+    ``order[start[t]:start[t + 1]]``; ``cell (3, P) int64`` the integer cell of each particle,
+    ``hsh (P,)`` its bucket (-1: dead or non-finite, never collides)."""
+    P = X.shape[1]
+    T = mask + 1
+    for t in range(T + 1):
+        start[t] = 0
+    for p in range(P):
+        x = X[0, p] * inv_cell
+        y = X[1, p] * inv_cell
+        z = X[2, p] * inv_cell
+        if not alive[p] or not (abs(x) < 1e15 and abs(y) < 1e15 and abs(z) < 1e15):
+            hsh[p] = -1
+            continue
+        cx = np.int64(math.floor(x))
+        cy = np.int64(math.floor(y))
+        cz = np.int64(math.floor(z))
+        cell[0, p] = cx
+        cell[1, p] = cy
+        cell[2, p] = cz
+        hh = _hash(cx, cy, cz, mask)
+        hsh[p] = hh
+        start[hh + 1] += 1
+    for t in range(T):
+        start[t + 1] += start[t]
+    for t in range(T):
+        cursor[t] = start[t]
+    for p in range(P):
+        hh = hsh[p]
+        if hh >= 0:
+            order[cursor[hh]] = p
+            cursor[hh] += 1
+
+
+@njit(inline="always")
+def _gather(p, X, V, body, grid, cell, hsh, start, order, mask, par, F_ext, F):
+    fx = F_ext[0, p]
+    fy = F_ext[1, p]
+    fz = F_ext[2, p]
+    if hsh[p] >= 0:
+        d = par[P_D]
+        d2 = d * d
+        kc = par[P_K]
+        cn = par[P_C]
+        mu = par[P_MU]
+        cap_coef = par[P_M] / (2.0 * par[P_H] * CONTACTS) if par[P_H] > 0 else 0.0
+        bodies = par[P_BODIES] != 0
+        selfc = par[P_SELF] != 0
+        xp = X[0, p]
+        yp = X[1, p]
+        zp = X[2, p]
+        cx = cell[0, p]
+        cy = cell[1, p]
+        cz = cell[2, p]
+        # distances from the particle to its cell's lower and upper faces, per axis
+        lx = xp - cx * d
+        ly = yp - cy * d
+        lz = zp - cz * d
+        bp = body[p]
+        for dz in range(-1, 2):
+            ez = lz if dz < 0 else (d - lz if dz > 0 else 0.0)
+            for dy in range(-1, 2):
+                ey = ly if dy < 0 else (d - ly if dy > 0 else 0.0)
+                for dx in range(-1, 2):
+                    ex = lx if dx < 0 else (d - lx if dx > 0 else 0.0)
+                    if ex * ex + ey * ey + ez * ez >= d2:
+                        continue  # the whole cell is farther than d
+                    qx = cx + dx
+                    qy = cy + dy
+                    qz = cz + dz
+                    hh = _hash(qx, qy, qz, mask)
+                    for s in range(start[hh], start[hh + 1]):
+                        q = order[s]
+                        if q == p or cell[0, q] != qx or cell[1, q] != qy or cell[2, q] != qz:
+                            continue
+                        rx = xp - X[0, q]
+                        ry = yp - X[1, q]
+                        rz = zp - X[2, q]
+                        r2 = rx * rx + ry * ry + rz * rz
+                        if r2 >= d2 or r2 == 0.0:
+                            continue
+                        if body[q] == bp:
+                            if not selfc:
+                                continue
+                            if (abs(grid[p, 0] - grid[q, 0]) <= 1
+                                    and abs(grid[p, 1] - grid[q, 1]) <= 1
+                                    and abs(grid[p, 2] - grid[q, 2]) <= 1):  # fmt: skip
+                                continue
+                        elif not bodies:
+                            continue
+                        r = math.sqrt(r2)
+                        nx = rx / r
+                        ny = ry / r
+                        nz = rz / r
+                        wx = V[0, p] - V[0, q]
+                        wy = V[1, p] - V[1, q]
+                        wz = V[2, p] - V[2, q]
+                        wn = wx * nx + wy * ny + wz * nz
+                        fn = kc * (d - r) - cn * wn
+                        if fn <= 0.0:
+                            continue
+                        fx += fn * nx
+                        fy += fn * ny
+                        fz += fn * nz
+                        if mu > 0.0:
+                            tx = wx - wn * nx
+                            ty = wy - wn * ny
+                            tz = wz - wn * nz
+                            wt = math.sqrt(tx * tx + ty * ty + tz * tz)
+                            if wt > 0.0:
+                                ft = min(mu * fn, cap_coef * wt) / wt
+                                fx -= ft * tx
+                                fy -= ft * ty
+                                fz -= ft * tz
+    F[0, p] = fx
+    F[1, p] = fy
+    F[2, p] = fz
+
+
+@njit(cache=True, nogil=True, fastmath=True)
+def contact_forces_serial(X, V, body, grid, cell, hsh, start, order, mask, par, F_ext, F):
+    """``F = F_ext + contact forces at (X, V)`` (one thread, grid already built)."""
+    for p in range(X.shape[1]):
+        _gather(p, X, V, body, grid, cell, hsh, start, order, mask, par, F_ext, F)
+
+
+@njit(cache=True, nogil=True, fastmath=True, parallel=True)
+def contact_forces_parallel(X, V, body, grid, cell, hsh, start, order, mask, par, F_ext, F):
+    """As :func:`contact_forces_serial`, a parallel gather (race-free: each particle writes its
+    own column)."""
+    for p in prange(X.shape[1]):
+        _gather(p, X, V, body, grid, cell, hsh, start, order, mask, par, F_ext, F)
+
+
+@njit(cache=True, nogil=True)
+def contact_pairs(X, body, grid, cell, hsh, start, order, mask, par, out_energy):
+    """Number of colliding pairs (p < q) and their elastic energy ``1/2 k_c (d - r)^2`` summed
+    into ``out_energy[0]`` (grid already built)."""
+    d = par[P_D]
+    kc = par[P_K]
+    bodies = par[P_BODIES] != 0
+    selfc = par[P_SELF] != 0
+    n = 0
+    e = 0.0
+    for p in range(X.shape[1]):
+        if hsh[p] < 0:
+            continue
+        for dz in range(-1, 2):
+            for dy in range(-1, 2):
+                for dx in range(-1, 2):
+                    qx = cell[0, p] + dx
+                    qy = cell[1, p] + dy
+                    qz = cell[2, p] + dz
+                    hh = _hash(qx, qy, qz, mask)
+                    for s in range(start[hh], start[hh + 1]):
+                        q = order[s]
+                        if q <= p or cell[0, q] != qx or cell[1, q] != qy or cell[2, q] != qz:
+                            continue
+                        if body[q] == body[p]:
+                            if not selfc:
+                                continue
+                            if (abs(grid[p, 0] - grid[q, 0]) <= 1
+                                    and abs(grid[p, 1] - grid[q, 1]) <= 1
+                                    and abs(grid[p, 2] - grid[q, 2]) <= 1):  # fmt: skip
+                                continue
+                        elif not bodies:
+                            continue
+                        r2 = 0.0
+                        for a in range(3):
+                            r2 += (X[a, p] - X[a, q]) ** 2
+                        if r2 < d * d:
+                            pen = d - math.sqrt(r2)
+                            e += 0.5 * kc * pen * pen
+                            n += 1
+    out_energy[0] = e
+    return n
+
+
+class ContactTerm:
+    """The compiled contact term of one model (a force term of ``StepArrays.terms``)."""
+
+    kind = "contacts"
+
+    def __init__(self, model, *, radius: float, stiffness: float, damping: float, friction: float,
+                 mass: float, bodies: bool, self_contacts: bool):  # fmt: skip
+        P = model.particle_count
+        self.model = model
+        body = np.zeros(P, np.int32)
+        for i, part in enumerate(model.parts):
+            body[part.particle_start : part.particle_start + part.particle_count] = i
+        self.body_of = body
+        self.grid = np.ascontiguousarray(model.particle_grid, np.int32)
+        T = 1024
+        while T < 2 * P:
+            T *= 2
+        self.mask = T - 1
+        self.cell = np.zeros((3, P), np.int64)
+        self.hsh = np.full(P, -1, np.int64)
+        self.start = np.zeros(T + 1, np.int64)
+        self.cursor = np.zeros(T, np.int64)
+        self.order = np.zeros(max(P, 1), np.int64)
+        self.total = np.zeros((3, P), model.dtype)
+        self.par = np.zeros(P_COUNT, np.float64)
+        self.h = 0.0
+        self.set_coefficients(radius=radius, stiffness=stiffness, damping=damping,
+                              friction=friction, mass=mass, bodies=bodies,
+                              self_contacts=self_contacts)  # fmt: skip
+
+    def set_coefficients(self, *, radius, stiffness, damping, friction, mass, bodies,
+                         self_contacts) -> None:  # fmt: skip
+        self.radius = float(radius)
+        self.distance = 2.0 * self.radius
+        self.stiffness = float(stiffness)
+        self.damping = float(damping)
+        par = self.par
+        par[P_D] = self.distance
+        par[P_K] = self.stiffness
+        par[P_C] = self.damping
+        par[P_MU] = float(friction)
+        par[P_M] = float(mass)
+        par[P_BODIES] = 1.0 if bodies else 0.0
+        par[P_SELF] = 1.0 if self_contacts else 0.0
+
+    @property
+    def eigen_bound(self) -> float:
+        """Bound [N/m] on the term's stiffness per particle: ``CONTACTS`` contacts, each 2 k_c
+        on a row (Gershgorin: its own diagonal and the partner's off-diagonal entry)."""
+        return 2.0 * CONTACTS * self.stiffness
+
+    @property
+    def damping_bound(self) -> float:
+        """Bound [N s/m] on the term's damping per particle (as :attr:`eigen_bound`)."""
+        return 2.0 * CONTACTS * self.damping
+
+    def _build(self, X) -> None:
+        build_grid(X, self.model.alive, 1.0 / self.distance, self.mask, self.cell, self.hsh,
+                   self.start, self.cursor, self.order)  # fmt: skip
+
+    def with_external(self, X, V, f_ext, parallel: bool) -> np.ndarray:
+        """``f_ext + contact forces at (X, V)`` in :attr:`total` (returned)."""
+        self.par[P_H] = self.h
+        self._build(X)
+        kernel = contact_forces_parallel if parallel else contact_forces_serial
+        kernel(X, V, self.body_of, self.grid, self.cell, self.hsh, self.start, self.order,
+               self.mask, self.par, f_ext, self.total)  # fmt: skip
+        return self.total
+
+    def forces(self, X, V) -> np.ndarray:
+        """``(3, P)`` contact forces at (X, V) (a new array; tests and diagnostics)."""
+        return self.with_external(X, V, np.zeros_like(self.total), False).copy()
+
+    def pairs(self, X) -> tuple[int, float]:
+        """(number of pairs in contact, their elastic energy [J]) at X."""
+        self._build(X)
+        e = np.zeros(1)
+        n = contact_pairs(X, self.body_of, self.grid, self.cell, self.hsh, self.start, self.order,
+                          self.mask, self.par, e)  # fmt: skip
+        return int(n), float(e[0])
+
+    def energy(self, X) -> float:
+        return self.pairs(X)[1]
+
+
+def default_radius(model) -> float:
+    """``RADIUS_FRACTION`` of the smallest lattice spacing (the shortest rest spring)."""
+    if model.spring_count:
+        a = float(np.min(model.rest_length))
+    else:
+        a = float(model.cell_size or 0.01)
+    return RADIUS_FRACTION * a

@@ -1,0 +1,370 @@
+"""Static and moving colliders (``[[obstacles]]``, issue 10): the floor's rule against any shape.
+
+Each obstacle has a signed distance ``phi(x, t)`` (negative inside) with outward normal
+``n = grad phi``: analytic for ``plane`` / ``sphere`` / ``box`` (rotation quaternion
+``[w, x, y, z]``) / ``capsule``; a ``mesh`` through a signed distance grid made once at load
+(:func:`mesh_distance_grid`: exact point-triangle distances in a narrow band around the surface,
+the sign from the voxeliser's inside test, trilinear lookup). A moving obstacle translates with
+``velocity`` between the simulated times ``start`` and ``stop``.
+
+After every substep each movable particle with ``phi < 0`` is projected as the floor projects
+(:func:`kernels.project_floor`): pushed out along ``n`` onto the surface, its normal velocity
+relative to the obstacle removed (no restitution), and Coulomb friction on the relative
+tangential velocity: it drops by ``mu`` times the normal velocity change, to zero at most (stick),
+and the position follows the changed tangential velocity over the substep (as the fused floor
+recomputes ``x = x0 + h v``). Verlet's previous position encodes the new velocity.
+
+Tunnelling: a particle is caught only if its centre ends a substep inside; the simulator bounds
+the substep so that no particle moves more than ``CFL`` of :attr:`ObstacleSet.thickness` (half
+the thinnest obstacle's thickness) per substep (:meth:`Simulator.substep_count`).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+PLANE, SPHERE, BOX, CAPSULE, MESH = range(5)
+SHAPES = {"plane": PLANE, "sphere": SPHERE, "box": BOX, "capsule": CAPSULE, "mesh": MESH}
+# row layout of the obstacle table (float64)
+R_C = 0  # centre / plane point / capsule a / mesh grid origin (3)
+R_U = 3  # plane normal / capsule b / box half extents / mesh grid shape (3)
+R_RAD = 6  # sphere / capsule radius; mesh grid spacing
+R_ROT = 7  # box rotation matrix, row-major world-from-local (9)
+R_VEL = 16  # velocity (3)
+R_START, R_STOP, R_MU, R_MESH0 = 19, 20, 21, 22  # moving window [s], friction, mesh data offset
+R_COUNT = 23
+MESH_BAND = 3  # cells on each side of a mesh surface with exact distances
+
+
+def quaternion_matrix(q) -> np.ndarray:
+    """Rotation matrix of a quaternion ``[w, x, y, z]`` (normalised here)."""
+    w, x, y, z = np.asarray(q, np.float64) / np.linalg.norm(q)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])  # fmt: skip
+
+
+@njit(inline="always")
+def _shift(row, t):
+    """Displacement [m] of a moving obstacle at time ``t`` and its velocity now."""
+    t0 = row[R_START]
+    t1 = row[R_STOP]
+    tt = min(max(t, t0), t1)
+    moving = t0 <= t < t1
+    dt = tt - t0
+    vx = row[R_VEL]
+    vy = row[R_VEL + 1]
+    vz = row[R_VEL + 2]
+    if moving:
+        return vx * dt, vy * dt, vz * dt, vx, vy, vz
+    return vx * dt, vy * dt, vz * dt, 0.0, 0.0, 0.0
+
+
+@njit(inline="always")
+def _trilinear(data, o, nx, ny, nz, gx, gy, gz):
+    """Value and gradient (grid units) of the trilinear interpolant at grid point (gx, gy, gz)."""
+    i = min(max(int(math.floor(gx)), 0), nx - 2)
+    j = min(max(int(math.floor(gy)), 0), ny - 2)
+    k = min(max(int(math.floor(gz)), 0), nz - 2)
+    fx = gx - i
+    fy = gy - j
+    fz = gz - k
+    s = ny * nz
+    b = o + i * s + j * nz + k
+    c000 = data[b]
+    c001 = data[b + 1]
+    c010 = data[b + nz]
+    c011 = data[b + nz + 1]
+    c100 = data[b + s]
+    c101 = data[b + s + 1]
+    c110 = data[b + s + nz]
+    c111 = data[b + s + nz + 1]
+    c00 = c000 + (c001 - c000) * fz
+    c01 = c010 + (c011 - c010) * fz
+    c10 = c100 + (c101 - c100) * fz
+    c11 = c110 + (c111 - c110) * fz
+    c0 = c00 + (c01 - c00) * fy
+    c1 = c10 + (c11 - c10) * fy
+    val = c0 + (c1 - c0) * fx
+    dx = c1 - c0
+    d0z = (c001 - c000) + ((c011 - c010) - (c001 - c000)) * fy
+    d1z = (c101 - c100) + ((c111 - c110) - (c101 - c100)) * fy
+    dz = d0z + (d1z - d0z) * fx
+    d0y = c01 - c00
+    d1y = c11 - c10
+    dy = d0y + (d1y - d0y) * fx
+    return val, dx, dy, dz
+
+
+@njit(inline="always")
+def _distance(kind, row, data, x, y, z, t):
+    """``(phi, nx, ny, nz, ux, uy, uz)``: signed distance [m], outward unit normal and the
+    obstacle's velocity, at the point (x, y, z) and time t."""
+    sx, sy, sz, ux, uy, uz = _shift(row, t)
+    px = x - row[R_C] - sx
+    py = y - row[R_C + 1] - sy
+    pz = z - row[R_C + 2] - sz
+    big = 1e30
+    if kind == PLANE:
+        nx = row[R_U]
+        ny = row[R_U + 1]
+        nz = row[R_U + 2]
+        return px * nx + py * ny + pz * nz, nx, ny, nz, ux, uy, uz
+    if kind == SPHERE or kind == CAPSULE:
+        if kind == CAPSULE:
+            bx = row[R_U] - row[R_C]
+            by = row[R_U + 1] - row[R_C + 1]
+            bz = row[R_U + 2] - row[R_C + 2]
+            bb = bx * bx + by * by + bz * bz
+            s = (px * bx + py * by + pz * bz) / bb if bb > 0 else 0.0
+            s = min(max(s, 0.0), 1.0)
+            px -= s * bx
+            py -= s * by
+            pz -= s * bz
+        r = math.sqrt(px * px + py * py + pz * pz)
+        if r == 0.0:
+            return -row[R_RAD], 0.0, 1.0, 0.0, ux, uy, uz
+        return r - row[R_RAD], px / r, py / r, pz / r, ux, uy, uz
+    if kind == BOX:
+        R = row[R_ROT : R_ROT + 9]
+        # local = R^T p
+        lx = R[0] * px + R[3] * py + R[6] * pz
+        ly = R[1] * px + R[4] * py + R[7] * pz
+        lz = R[2] * px + R[5] * py + R[8] * pz
+        qx = abs(lx) - row[R_U]
+        qy = abs(ly) - row[R_U + 1]
+        qz = abs(lz) - row[R_U + 2]
+        if qx > 0.0 or qy > 0.0 or qz > 0.0:
+            ox = max(qx, 0.0)
+            oy = max(qy, 0.0)
+            oz = max(qz, 0.0)
+            dd = math.sqrt(ox * ox + oy * oy + oz * oz)
+            mx = math.copysign(ox, lx) / dd
+            my = math.copysign(oy, ly) / dd
+            mz = math.copysign(oz, lz) / dd
+        else:
+            dd = max(qx, max(qy, qz))
+            mx = my = mz = 0.0
+            if qx >= qy and qx >= qz:
+                mx = math.copysign(1.0, lx)
+            elif qy >= qz:
+                my = math.copysign(1.0, ly)
+            else:
+                mz = math.copysign(1.0, lz)
+        nx = R[0] * mx + R[1] * my + R[2] * mz
+        ny = R[3] * mx + R[4] * my + R[5] * mz
+        nz = R[6] * mx + R[7] * my + R[8] * mz
+        return dd, nx, ny, nz, ux, uy, uz
+    # MESH: trilinear lookup in the signed distance grid
+    nxg = int(row[R_U])
+    nyg = int(row[R_U + 1])
+    nzg = int(row[R_U + 2])
+    hg = row[R_RAD]
+    gx = px / hg
+    gy = py / hg
+    gz = pz / hg
+    if gx < 0 or gy < 0 or gz < 0 or gx > nxg - 1 or gy > nyg - 1 or gz > nzg - 1:
+        return big, 0.0, 1.0, 0.0, ux, uy, uz
+    val, dx, dy, dz = _trilinear(data, int(row[R_MESH0]), nxg, nyg, nzg, gx, gy, gz)
+    g = math.sqrt(dx * dx + dy * dy + dz * dz)
+    if g == 0.0:
+        return val, 0.0, 1.0, 0.0, ux, uy, uz
+    return val, dx / g, dy / g, dz / g, ux, uy, uz
+
+
+@njit(cache=True, nogil=True)
+def project(X, V, Xp, frozen, kinds, table, data, t, h, verlet):
+    """Every obstacle's contact rule on the positions/velocities at the end of a substep of ``h``
+    ending at time ``t`` (see the module docstring). Returns the number of contacts."""
+    n_contacts = 0
+    for p in range(X.shape[1]):
+        if frozen[p]:
+            continue
+        touched = False
+        for o in range(kinds.shape[0]):
+            row = table[o]
+            phi, nx, ny, nz, ux, uy, uz = _distance(
+                kinds[o], row, data, X[0, p], X[1, p], X[2, p], t
+            )
+            if phi >= 0.0:
+                continue
+            touched = True
+            n_contacts += 1
+            X[0, p] -= phi * nx
+            X[1, p] -= phi * ny
+            X[2, p] -= phi * nz
+            # velocity relative to the obstacle
+            wx = V[0, p] - ux
+            wy = V[1, p] - uy
+            wz = V[2, p] - uz
+            wn = wx * nx + wy * ny + wz * nz
+            if wn < 0.0:
+                tx = wx - wn * nx
+                ty = wy - wn * ny
+                tz = wz - wn * nz
+                wt = math.sqrt(tx * tx + ty * ty + tz * tz)
+                dwt = row[R_MU] * (-wn)
+                sc = (wt - dwt) / wt if wt > dwt else 0.0
+                # removed normal part, reduced tangential part; the position follows the
+                # tangential change over the substep (stick: no creep)
+                cx = (sc - 1.0) * tx
+                cy = (sc - 1.0) * ty
+                cz = (sc - 1.0) * tz
+                V[0, p] = ux + sc * tx
+                V[1, p] = uy + sc * ty
+                V[2, p] = uz + sc * tz
+                X[0, p] += h * cx
+                X[1, p] += h * cy
+                X[2, p] += h * cz
+        if touched and verlet:
+            for a in range(3):
+                Xp[a, p] = X[a, p] - h * V[a, p]
+    return n_contacts
+
+
+@njit(cache=True, nogil=True)
+def distances(P, kinds, table, data, t, out):
+    """``out (N,)``: the smallest signed distance of each point ``P (N, 3)`` to the obstacles."""
+    for i in range(P.shape[0]):
+        best = 1e30
+        for o in range(kinds.shape[0]):
+            phi = _distance(kinds[o], table[o], data, P[i, 0], P[i, 1], P[i, 2], t)[0]
+            best = min(best, phi)
+        out[i] = best
+
+
+class ObstacleSet:
+    """The compiled obstacles of a scene (:attr:`integrators.StepArrays.obstacles`)."""
+
+    def __init__(self, kinds, table, data, thickness: float, specs=()):
+        self.kinds = np.ascontiguousarray(kinds, np.int64)
+        self.table = np.ascontiguousarray(table, np.float64)
+        self.data = np.ascontiguousarray(data, np.float64) if len(data) else np.zeros(1)
+        self.thickness = float(thickness)  # [m] smallest half-thickness (tunnelling bound)
+        self.specs = list(specs)
+        self.time = 0.0  # [s] simulated time of the state the next substep starts from
+        self.last_contacts = 0
+
+    def project(self, X, V, Xp, frozen, h: float, verlet: bool) -> None:
+        self.time += h
+        t = X.dtype.type
+        self.last_contacts = project(X, V, Xp, frozen, self.kinds, self.table, self.data,
+                                     self.time, t(h), verlet)  # fmt: skip
+
+    def signed_distance(self, points, t: float | None = None) -> np.ndarray:
+        """``(N,)`` smallest signed distance [m] of ``points (N, 3)`` at time t (default: now)."""
+        pts = np.ascontiguousarray(points, np.float64).reshape(-1, 3)
+        out = np.empty(pts.shape[0])
+        distances(pts, self.kinds, self.table, self.data, self.time if t is None else t, out)
+        return out
+
+    def max_speed(self) -> float:
+        v = self.table[:, R_VEL : R_VEL + 3]
+        return float(np.linalg.norm(v, axis=1).max()) if len(v) else 0.0
+
+
+# -- the mesh signed distance grid -----------------------------------------------------------
+
+
+@njit(inline="always")
+def _point_triangle(px, py, pz, a, b, c):
+    """Squared distance from a point to a triangle (Ericson, Real-Time Collision Detection)."""
+    abx, aby, abz = b[0] - a[0], b[1] - a[1], b[2] - a[2]
+    acx, acy, acz = c[0] - a[0], c[1] - a[1], c[2] - a[2]
+    apx, apy, apz = px - a[0], py - a[1], pz - a[2]
+    d1 = abx * apx + aby * apy + abz * apz
+    d2 = acx * apx + acy * apy + acz * apz
+    if d1 <= 0 and d2 <= 0:
+        return apx * apx + apy * apy + apz * apz
+    bpx, bpy, bpz = px - b[0], py - b[1], pz - b[2]
+    d3 = abx * bpx + aby * bpy + abz * bpz
+    d4 = acx * bpx + acy * bpy + acz * bpz
+    if d3 >= 0 and d4 <= d3:
+        return bpx * bpx + bpy * bpy + bpz * bpz
+    vc = d1 * d4 - d3 * d2
+    if vc <= 0 and d1 >= 0 and d3 <= 0:
+        v = d1 / (d1 - d3)
+        qx, qy, qz = apx - v * abx, apy - v * aby, apz - v * abz
+        return qx * qx + qy * qy + qz * qz
+    cpx, cpy, cpz = px - c[0], py - c[1], pz - c[2]
+    d5 = abx * cpx + aby * cpy + abz * cpz
+    d6 = acx * cpx + acy * cpy + acz * cpz
+    if d6 >= 0 and d5 <= d6:
+        return cpx * cpx + cpy * cpy + cpz * cpz
+    vb = d5 * d2 - d1 * d6
+    if vb <= 0 and d2 >= 0 and d6 <= 0:
+        w = d2 / (d2 - d6)
+        qx, qy, qz = apx - w * acx, apy - w * acy, apz - w * acz
+        return qx * qx + qy * qy + qz * qz
+    va = d3 * d6 - d5 * d4
+    if va <= 0 and (d4 - d3) >= 0 and (d5 - d6) >= 0:
+        w = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+        qx = bpx - w * (c[0] - b[0])
+        qy = bpy - w * (c[1] - b[1])
+        qz = bpz - w * (c[2] - b[2])
+        return qx * qx + qy * qy + qz * qz
+    denom = 1.0 / (va + vb + vc)
+    v = vb * denom
+    w = vc * denom
+    qx = apx - abx * v - acx * w
+    qy = apy - aby * v - acy * w
+    qz = apz - abz * v - acz * w
+    return qx * qx + qy * qy + qz * qz
+
+
+@njit(cache=True, nogil=True)
+def _band_distances(verts, faces, origin, hg, band, D2):
+    """``D2`` (nodes) = min squared distance to the triangles whose box (grown by ``band``
+    cells) holds the node; untouched nodes keep their initial value."""
+    nx, ny, nz = D2.shape
+    for f in range(faces.shape[0]):
+        a = verts[faces[f, 0]]
+        b = verts[faces[f, 1]]
+        c = verts[faces[f, 2]]
+        lo = np.empty(3, np.int64)
+        hi = np.empty(3, np.int64)
+        dims = (nx, ny, nz)
+        for ax in range(3):
+            m0 = min(a[ax], min(b[ax], c[ax]))
+            m1 = max(a[ax], max(b[ax], c[ax]))
+            lo[ax] = max(int(math.floor((m0 - origin[ax]) / hg)) - band, 0)
+            hi[ax] = min(int(math.ceil((m1 - origin[ax]) / hg)) + band, dims[ax] - 1)
+        for i in range(lo[0], hi[0] + 1):
+            px = origin[0] + i * hg
+            for j in range(lo[1], hi[1] + 1):
+                py = origin[1] + j * hg
+                for k in range(lo[2], hi[2] + 1):
+                    pz = origin[2] + k * hg
+                    d2 = _point_triangle(px, py, pz, a, b, c)
+                    if d2 < D2[i, j, k]:
+                        D2[i, j, k] = d2
+
+
+def mesh_distance_grid(vertices, faces, spacing: float):
+    """Signed distance grid of a closed mesh: ``(origin (3,), spacing, values (nx, ny, nz))``.
+
+    Nodes within ``MESH_BAND`` cells of the surface hold the exact distance to the nearest
+    triangle; farther nodes are clamped to the band (``±MESH_BAND spacing``), which particles
+    never reach under the substep bound. The sign: a node is inside when the voxeliser's
+    ``raycast`` inside test (winding number, 3-ray majority) puts the cell of edge ``spacing``
+    centred on it inside.
+    """
+    from softbody_server.geometry.voxelize import voxelize
+
+    v = np.ascontiguousarray(vertices, np.float64)
+    f = np.ascontiguousarray(faces, np.int32)
+    # the voxeliser's grid has cell centres at origin + (i + 1/2) spacing: our nodes
+    vox = voxelize(v, f, spacing, method="raycast")
+    origin = vox.origin + 0.5 * spacing
+    inside = vox.state == 3  # voxelize.INSIDE
+    band = MESH_BAND * spacing
+    D2 = np.full(vox.shape, band * band)
+    _band_distances(v, f, origin, float(spacing), MESH_BAND, D2)
+    values = np.sqrt(D2)
+    values[inside] *= -1.0
+    return origin, float(spacing), values
