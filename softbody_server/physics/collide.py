@@ -15,10 +15,11 @@ relative velocity changes by 2 h f / m, shared among at most ``CONTACTS`` contac
 and damping only dissipate; the elastic part has the energy ``1/2 k_c (d - r)^2`` per pair,
 counted in :meth:`ContactTerm.energy`, so contacts create no energy (the hard-case rule).
 
-Which pairs: particles of different bodies when ``bodies``, particles of one body when ``self``,
-except lattice neighbours (same body, integer grid coordinates within 1 on every axis) and dead
-particles, which never collide. Particles are numbered body by body in ``[[bodies]]`` order
-(:meth:`Model.from_lattices`); ``body_of`` maps a particle to its body.
+Which pairs: surface particles (:func:`surface_particles`) of different bodies when ``bodies``,
+of one body when ``self``, except lattice neighbours (same body, integer grid coordinates within
+1 on every axis); dead and interior particles never collide. Particles are numbered body by
+body in ``[[bodies]]`` order (:meth:`Model.from_lattices`); ``body_of`` maps a particle to its
+body.
 
 Broad phase: a uniform hash grid (Teschner et al. 2003) of cell edge ``d``, rebuilt every force
 evaluation by a counting sort of the particles into ``T`` hashed buckets (``T`` a power of two
@@ -57,8 +58,15 @@ def _hash(cx, cy, cz, mask):
     return ((cx * 73856093) ^ (cy * 19349663) ^ (cz * 83492791)) & mask
 
 
+@njit(inline="always")
+def _key(cx, cy, cz):
+    """One int64 per cell (21 bits an axis; cells 2^21 apart share a key only if they also share
+    a bucket, and then lie farther apart than any contact: the distance test rejects them)."""
+    return (cx & 0x1FFFFF) | ((cy & 0x1FFFFF) << 21) | ((cz & 0x1FFFFF) << 42)
+
+
 @njit(cache=True, nogil=True)
-def build_grid(X, alive, inv_cell, mask, cell, hsh, start, cursor, order):
+def build_grid(X, alive, inv_cell, mask, cell, hsh, start, cursor, order, skey, sX):
     """Counting sort of the live particles into ``mask + 1`` hashed buckets: bucket ``t`` holds
     ``order[start[t]:start[t + 1]]``; ``cell (3, P) int64`` the integer cell of each particle,
     ``hsh (P,)`` its bucket (-1: dead or non-finite, never collides)."""
@@ -91,10 +99,17 @@ def build_grid(X, alive, inv_cell, mask, cell, hsh, start, cursor, order):
         if hh >= 0:
             order[cursor[hh]] = p
             cursor[hh] += 1
+    # the sorted copy: a bucket's keys and positions lie contiguous
+    for s in range(start[T]):
+        q = order[s]
+        skey[s] = _key(cell[0, q], cell[1, q], cell[2, q])
+        sX[0, s] = X[0, q]
+        sX[1, s] = X[1, q]
+        sX[2, s] = X[2, q]
 
 
 @njit(inline="always")
-def _gather(p, X, V, body, grid, cell, hsh, start, order, mask, par, F_ext, F):
+def _gather(p, X, V, body, grid, cell, hsh, start, order, skey, sX, mask, par, F_ext, F):
     fx = F_ext[0, p]
     fy = F_ext[1, p]
     fz = F_ext[2, p]
@@ -130,16 +145,17 @@ def _gather(p, X, V, body, grid, cell, hsh, start, order, mask, par, F_ext, F):
                     qy = cy + dy
                     qz = cz + dz
                     hh = _hash(qx, qy, qz, mask)
+                    key = _key(qx, qy, qz)
                     for s in range(start[hh], start[hh + 1]):
-                        q = order[s]
-                        if q == p or cell[0, q] != qx or cell[1, q] != qy or cell[2, q] != qz:
-                            continue
-                        rx = xp - X[0, q]
-                        ry = yp - X[1, q]
-                        rz = zp - X[2, q]
+                        if skey[s] != key:
+                            continue  # another cell in this bucket
+                        rx = xp - sX[0, s]
+                        ry = yp - sX[1, s]
+                        rz = zp - sX[2, s]
                         r2 = rx * rx + ry * ry + rz * rz
                         if r2 >= d2 or r2 == 0.0:
-                            continue
+                            continue  # too far, or p itself
+                        q = order[s]
                         if body[q] == bp:
                             if not selfc:
                                 continue
@@ -179,18 +195,20 @@ def _gather(p, X, V, body, grid, cell, hsh, start, order, mask, par, F_ext, F):
 
 
 @njit(cache=True, nogil=True, fastmath=True)
-def contact_forces_serial(X, V, body, grid, cell, hsh, start, order, mask, par, F_ext, F):
+def contact_forces_serial(X, V, body, grid, cell, hsh, start, order, skey, sX, mask, par, F_ext,
+                          F):  # fmt: skip
     """``F = F_ext + contact forces at (X, V)`` (one thread, grid already built)."""
     for p in range(X.shape[1]):
-        _gather(p, X, V, body, grid, cell, hsh, start, order, mask, par, F_ext, F)
+        _gather(p, X, V, body, grid, cell, hsh, start, order, skey, sX, mask, par, F_ext, F)
 
 
 @njit(cache=True, nogil=True, fastmath=True, parallel=True)
-def contact_forces_parallel(X, V, body, grid, cell, hsh, start, order, mask, par, F_ext, F):
+def contact_forces_parallel(X, V, body, grid, cell, hsh, start, order, skey, sX, mask, par, F_ext,
+                            F):  # fmt: skip
     """As :func:`contact_forces_serial`, a parallel gather (race-free: each particle writes its
     own column)."""
     for p in prange(X.shape[1]):
-        _gather(p, X, V, body, grid, cell, hsh, start, order, mask, par, F_ext, F)
+        _gather(p, X, V, body, grid, cell, hsh, start, order, skey, sX, mask, par, F_ext, F)
 
 
 @njit(cache=True, nogil=True)
@@ -252,7 +270,7 @@ class ContactTerm:
         self.body_of = body
         self.grid = np.ascontiguousarray(model.particle_grid, np.int32)
         T = 1024
-        while T < 2 * P:
+        while T < 8 * P:
             T *= 2
         self.mask = T - 1
         self.cell = np.zeros((3, P), np.int64)
@@ -260,9 +278,12 @@ class ContactTerm:
         self.start = np.zeros(T + 1, np.int64)
         self.cursor = np.zeros(T, np.int64)
         self.order = np.zeros(max(P, 1), np.int64)
+        self.skey = np.zeros(max(P, 1), np.int64)
+        self.sX = np.zeros((3, max(P, 1)), model.dtype)
         self.total = np.zeros((3, P), model.dtype)
         self.par = np.zeros(P_COUNT, np.float64)
         self.h = 0.0
+        self.surface = surface_particles(model)
         self.set_coefficients(radius=radius, stiffness=stiffness, damping=damping,
                               friction=friction, mass=mass, bodies=bodies,
                               self_contacts=self_contacts)  # fmt: skip
@@ -294,8 +315,8 @@ class ContactTerm:
         return 2.0 * CONTACTS * self.damping
 
     def _build(self, X) -> None:
-        build_grid(X, self.model.alive, 1.0 / self.distance, self.mask, self.cell, self.hsh,
-                   self.start, self.cursor, self.order)  # fmt: skip
+        build_grid(X, self.surface, 1.0 / self.distance, self.mask, self.cell, self.hsh,
+                   self.start, self.cursor, self.order, self.skey, self.sX)  # fmt: skip
 
     def with_external(self, X, V, f_ext, parallel: bool) -> np.ndarray:
         """``f_ext + contact forces at (X, V)`` in :attr:`total` (returned)."""
@@ -303,7 +324,7 @@ class ContactTerm:
         self._build(X)
         kernel = contact_forces_parallel if parallel else contact_forces_serial
         kernel(X, V, self.body_of, self.grid, self.cell, self.hsh, self.start, self.order,
-               self.mask, self.par, f_ext, self.total)  # fmt: skip
+               self.skey, self.sX, self.mask, self.par, f_ext, self.total)  # fmt: skip
         return self.total
 
     def forces(self, X, V) -> np.ndarray:
@@ -320,6 +341,32 @@ class ContactTerm:
 
     def energy(self, X) -> float:
         return self.pairs(X)[1]
+
+
+def surface_particles(model) -> np.ndarray:
+    """``(P,) bool``: live particles with fewer than 26 live lattice neighbours in their body.
+    Only these collide: an interior particle is reached only through its body's surface layer,
+    which the penalty and the substep bound keep from being crossed (at 21^3 this drops 70 % of
+    the particles from the broad phase)."""
+    P = model.particle_count
+    out = np.zeros(P, bool)
+    alive = np.asarray(model.alive, bool)
+    for part in model.parts:
+        sl = slice(part.particle_start, part.particle_start + part.particle_count)
+        g = np.asarray(model.particle_grid[sl], np.int64)
+        if g.shape[0] == 0:
+            continue
+        g = g - g.min(0) + 1
+        occ = np.zeros(tuple(g.max(0) + 2), np.int8)
+        occ[g[:, 0], g[:, 1], g[:, 2]] = alive[sl]
+        count = np.zeros(g.shape[0], np.int64)
+        for dx in (-1, 0, 1):
+            for dy in (-1, 0, 1):
+                for dz in (-1, 0, 1):
+                    if dx or dy or dz:
+                        count += occ[g[:, 0] + dx, g[:, 1] + dy, g[:, 2] + dz]
+        out[sl] = alive[sl] & (count < 26)
+    return out
 
 
 def default_radius(model) -> float:

@@ -26,6 +26,9 @@ from softbody_server.physics.model import Model, directions, springs_from_grid
 from softbody_server.physics.state import State, aligned_empty
 from softbody_server.physics.volume import build_volume_term
 
+# implicit-euler with contacts: substep <= this x 2 / omega_contact (0.9 lets an offset block
+# tip off the one below: tests/test_collisions.py::test_two_blocks_stack_at_rest)
+IMPLICIT_CONTACT = 0.5
 CFL = 0.5  # a particle moves at most this fraction of the contact length per substep
 
 
@@ -447,7 +450,11 @@ class Simulator:
             terms.append(build_volume_term(m, self._volume_stiffness, p.stiffness))
         col = self._collisions
         if col is not None:
-            from softbody_server.physics.collide import ContactTerm, default_radius
+            from softbody_server.physics.collide import (
+                ContactTerm,
+                default_radius,
+                surface_particles,
+            )
 
             coef = dict(
                 radius=col.radius or default_radius(m),
@@ -461,6 +468,7 @@ class Simulator:
             prev = next((t for t in (old.terms if old else ()) if t.kind == "contacts"), None)
             if prev is not None and prev.model is m and prev.total.shape[1] == m.particle_count:
                 prev.set_coefficients(**coef)  # keep the preallocated arrays
+                prev.surface = surface_particles(m)  # cuts expose new surface
                 terms.append(prev)
             else:
                 terms.append(ContactTerm(m, **coef))
@@ -532,7 +540,8 @@ class Simulator:
         if p.integrator == "implicit-euler":
             k = sum(t.eigen_bound for t in a.terms if t.kind == "contacts")
             if k > 0:
-                n = max(n, math.ceil(p.dt * math.sqrt(k / p.particle_mass) / (2 * AUTO_SAFETY)))
+                omega = math.sqrt(k / p.particle_mass)
+                n = max(n, math.ceil(p.dt * omega / (2 * IMPLICIT_CONTACT)))
         return int(min(MAX_SUBSTEPS, max(1, n)))
 
     def _update_scripted(self) -> None:
