@@ -41,11 +41,16 @@ stiffness k; the explicit step's stability bound adds :attr:`ContactTerm.eigen_b
 from __future__ import annotations
 
 import math
+import time
 
+import numba
 import numpy as np
 from numba import njit, prange
 
+from softbody_server.physics import integrators
+
 RADIUS_FRACTION = 0.4  # default radius / lattice spacing (0.25 lets an offset block sink)
+PARTICLE_CHUNK = 256  # particles a parallel worker takes at a time (dynamic schedule)
 CONTACTS = 4  # contacts a particle has at most against an undeformed lattice within d = 0.8 a
 
 # parameter vector slots
@@ -66,12 +71,29 @@ def _key(cx, cy, cz):
 
 
 @njit(cache=True, nogil=True)
-def build_grid(X, alive, inv_cell, mask, cell, hsh, start, cursor, order, skey, sX):
-    """Counting sort of the live particles into ``mask + 1`` hashed buckets: bucket ``t`` holds
-    ``order[start[t]:start[t + 1]]``; ``cell (3, P) int64`` the integer cell of each particle,
-    ``hsh (P,)`` its bucket (-1: dead or non-finite, never collides)."""
+def build_grid(X, alive, body, boxes, selfc, d, mask, cell, hsh, start, cursor, order, skey, sX):
+    """Counting sort of the colliding particles into ``mask + 1`` hashed buckets of cells of
+    edge ``d``: bucket ``t`` holds ``order[start[t]:start[t + 1]]``; ``cell (3, P) int64`` the
+    integer cell of each particle, ``hsh (P,)`` its bucket, -1 for a particle that cannot
+    collide now: not in ``alive`` (the surface), non-finite, or (without self contacts) outside
+    every other body's bounding box grown by ``d`` (``boxes (B, 6)`` scratch). The box test is
+    symmetric: a particle within d of another body's particle lies in that body's grown box, so
+    both of a pair are in the grid or neither is."""
     P = X.shape[1]
     T = mask + 1
+    B = boxes.shape[0]
+    inv_cell = 1.0 / d
+    for b in range(B):
+        for a in range(3):
+            boxes[b, a] = np.inf
+            boxes[b, 3 + a] = -np.inf
+    if not selfc:
+        for p in range(P):
+            if alive[p]:
+                b = body[p]
+                for a in range(3):
+                    boxes[b, a] = min(boxes[b, a], X[a, p])
+                    boxes[b, 3 + a] = max(boxes[b, 3 + a], X[a, p])
     for t in range(T + 1):
         start[t] = 0
     for p in range(P):
@@ -81,6 +103,18 @@ def build_grid(X, alive, inv_cell, mask, cell, hsh, start, cursor, order, skey, 
         if not alive[p] or not (abs(x) < 1e15 and abs(y) < 1e15 and abs(z) < 1e15):
             hsh[p] = -1
             continue
+        if not selfc:
+            near = False
+            bp = body[p]
+            for b in range(B):
+                if b != bp and (boxes[b, 0] - d <= X[0, p] <= boxes[b, 3] + d
+                                and boxes[b, 1] - d <= X[1, p] <= boxes[b, 4] + d
+                                and boxes[b, 2] - d <= X[2, p] <= boxes[b, 5] + d):  # fmt: skip
+                    near = True
+                    break
+            if not near:
+                hsh[p] = -1
+                continue
         cx = np.int64(math.floor(x))
         cy = np.int64(math.floor(y))
         cz = np.int64(math.floor(z))
@@ -194,19 +228,13 @@ def _gather(p, X, V, body, grid, cell, hsh, start, order, skey, sX, mask, par, F
     F[2, p] = fz
 
 
-@njit(cache=True, nogil=True, fastmath=True)
-def contact_forces_serial(X, V, body, grid, cell, hsh, start, order, skey, sX, mask, par, F_ext,
-                          F):  # fmt: skip
-    """``F = F_ext + contact forces at (X, V)`` (one thread, grid already built)."""
-    for p in range(X.shape[1]):
-        _gather(p, X, V, body, grid, cell, hsh, start, order, skey, sX, mask, par, F_ext, F)
-
-
 @njit(cache=True, nogil=True, fastmath=True, parallel=True)
 def contact_forces_parallel(X, V, body, grid, cell, hsh, start, order, skey, sX, mask, par, F_ext,
                             F):  # fmt: skip
-    """As :func:`contact_forces_serial`, a parallel gather (race-free: each particle writes its
-    own column)."""
+    """``F = F_ext + contact forces at (X, V)`` (grid already built): a parallel gather,
+    race-free (each particle writes its own column). Also the one-thread path: numba compiles
+    this loop body 6x faster than the same loop without ``parallel`` (2 x 22^3 bodies: 1.3 vs
+    7.9 ms on one thread)."""
     for p in prange(X.shape[1]):
         _gather(p, X, V, body, grid, cell, hsh, start, order, skey, sX, mask, par, F_ext, F)
 
@@ -268,9 +296,12 @@ class ContactTerm:
         for i, part in enumerate(model.parts):
             body[part.particle_start : part.particle_start + part.particle_count] = i
         self.body_of = body
+        self.boxes = np.zeros((max(len(model.parts), 1), 6))
         self.grid = np.ascontiguousarray(model.particle_grid, np.int32)
+        self.surface = surface_particles(model)
+        # buckets: 4 per colliding (surface) particle; clearing them is part of every rebuild
         T = 1024
-        while T < 8 * P:
+        while T < 4 * int(self.surface.sum()):
             T *= 2
         self.mask = T - 1
         self.cell = np.zeros((3, P), np.int64)
@@ -283,7 +314,7 @@ class ContactTerm:
         self.total = np.zeros((3, P), model.dtype)
         self.par = np.zeros(P_COUNT, np.float64)
         self.h = 0.0
-        self.surface = surface_particles(model)
+        self.tuner = integrators.ThreadTuner(numba.get_num_threads())
         self.set_coefficients(radius=radius, stiffness=stiffness, damping=damping,
                               friction=friction, mass=mass, bodies=bodies,
                               self_contacts=self_contacts)  # fmt: skip
@@ -315,16 +346,33 @@ class ContactTerm:
         return 2.0 * CONTACTS * self.damping
 
     def _build(self, X) -> None:
-        build_grid(X, self.surface, 1.0 / self.distance, self.mask, self.cell, self.hsh,
-                   self.start, self.cursor, self.order, self.skey, self.sX)  # fmt: skip
+        build_grid(X, self.surface, self.body_of, self.boxes, self.par[P_SELF] != 0,
+                   self.distance, self.mask, self.cell, self.hsh, self.start, self.cursor,
+                   self.order, self.skey, self.sX)  # fmt: skip
 
     def with_external(self, X, V, f_ext, parallel: bool) -> np.ndarray:
-        """``f_ext + contact forces at (X, V)`` in :attr:`total` (returned)."""
+        """``f_ext + contact forces at (X, V)`` in :attr:`total` (returned). ``parallel``: on
+        the thread count a :class:`ThreadTuner` picks from measured times, else one thread."""
         self.par[P_H] = self.h
         self._build(X)
-        kernel = contact_forces_parallel if parallel else contact_forces_serial
-        kernel(X, V, self.body_of, self.grid, self.cell, self.hsh, self.start, self.order,
-               self.skey, self.sX, self.mask, self.par, f_ext, self.total)  # fmt: skip
+        args = (X, V, self.body_of, self.grid, self.cell, self.hsh, self.start, self.order,
+                self.skey, self.sX, self.mask, self.par, f_ext, self.total)  # fmt: skip
+        before = numba.get_num_threads()
+        if not parallel:
+            threads = 1
+        elif integrators.ADAPTIVE_THREADS:
+            threads = self.tuner.choose()
+        else:
+            threads = before
+        numba.set_num_threads(min(threads, before))
+        try:
+            t0 = time.perf_counter()
+            with numba.parallel_chunksize(PARTICLE_CHUNK):
+                contact_forces_parallel(*args)
+            if parallel and integrators.ADAPTIVE_THREADS:
+                self.tuner.record(threads, time.perf_counter() - t0)
+        finally:
+            numba.set_num_threads(before)
         return self.total
 
     def forces(self, X, V) -> np.ndarray:

@@ -1,0 +1,168 @@
+"""Cost of collisions (issue 10): contacts between bodies, and a 100k-face mesh obstacle.
+
+    python scripts/bench_collisions.py [--repeats 40] [--csv out.csv]
+
+1. Two 22^3 blocks (10,648 particles each, spacing 0.05 m), the upper resting on the lower:
+   the wall time of one substep (forces + update) and of one frame (dt = 10 ms, "auto"
+   substeps) with and without ``[effects.collisions]``.
+2. 1, 4 and 16 blocks of 10^3 particles side by side and stacked, in contact: per substep with
+   and without ``[effects.collisions]``.
+3. A static mesh obstacle of ~100k faces (a UV sphere): the signed distance grid's build time at
+   load, and the per-substep cost of the projection with a 10^3 block on it.
+
+semi-implicit Euler, float32, damping + gravity + floor, ``--threads`` fixed. The variants of
+each case are measured alternately in one run; medians of per-call wall times.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from softbody_server.physics.simulator import Simulator
+from softbody_server.scene import load_scene
+
+HEAD = """
+[simulation]
+integrator = "semi-implicit-euler"
+[material]
+stiffness = 500.0
+damping = 0.5
+particle_mass = 0.01
+[effects]
+gravity = [0.0, -9.81, 0.0]
+[effects.floor]
+height = 0.0
+"""
+
+
+def block(n, spacing, offset):
+    return (f"[[bodies]]\nblock = [{n}, {n}, {n}]\nsize = {spacing * (n - 1)}\n"
+            f"offset = [{offset[0]}, {offset[1]}, {offset[2]}]\n")  # fmt: skip
+
+
+def make(folder: Path, name: str, text: str) -> Simulator:
+    path = folder / f"{name}.toml"
+    path.write_text(text)
+    sim = Simulator(load_scene(path))
+    sim.step(2)  # compile / load
+    return sim
+
+
+def substep(sim) -> None:
+    """One raw substep of the frame's current substep length (computed once per sim)."""
+    h = sim.__dict__.setdefault("_bench_h", sim.params.dt / sim.substep_count())
+    sim.substep(h)
+
+
+def alternate(sims: dict, fn, repeats: int) -> dict:
+    times = {k: [] for k in sims}
+    for _ in range(repeats):
+        for k, sim in sims.items():
+            t0 = time.perf_counter()
+            fn(sim)
+            times[k].append(time.perf_counter() - t0)
+    return {k: float(np.median(v)) for k, v in times.items()}
+
+
+def stack_bodies(count: int, n: int, a: float) -> str:
+    """``count`` n^3 blocks: columns of up to 4, side by side, each resting on the one below."""
+    size = a * (n - 1)
+    gap = 0.8 * a  # the contact distance: resting in contact
+    cols = max(1, count // 4)
+    out = []
+    for i in range(count):
+        col, level = divmod(i, 4) if count >= 4 else (0, i)
+        x = (col % max(1, int(np.sqrt(cols)))) * (size + gap)
+        z = (col // max(1, int(np.sqrt(cols)))) * (size + gap)
+        out.append(block(n, a, (x, level * (size + gap), z)))
+    return "".join(out)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=40)
+    ap.add_argument("--csv", type=Path, default=None)
+    ap.add_argument("--threads", type=int, default=1,
+                    help="numba threads, fixed (default 1: on a shared machine a two-thread step "
+                    "waits for a descheduled thread, and the tuner's choice would differ between "
+                    "the variants)")  # fmt: skip
+    args = ap.parse_args()
+    import numba
+
+    from softbody_server.physics import integrators
+
+    integrators.ADAPTIVE_THREADS = False
+    numba.set_num_threads(args.threads)
+    print(f"numba threads: {args.threads}")
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp)
+        # 1. two 10k bodies in contact
+        a, n = 0.05, 22
+        bodies = stack_bodies(2, n, a)
+        sims = {c: make(folder, f"two{c}", HEAD + bodies + ("[effects.collisions]\n" if c else ""))
+                for c in (False, True)}  # fmt: skip
+        sub = alternate(sims, substep, args.repeats)
+        frame = alternate(sims, lambda s: s.step(1), max(5, args.repeats // 4))
+        P = sims[True].model.particle_count
+        subs = {c: s.substep_count() for c, s in sims.items()}
+        pairs = sims[True]._arrays.terms[0].pairs(sims[True].state.x)[0]
+        print(f"two {n}^3 bodies ({P} particles, {pairs} contact pairs):")
+        print(f"  substep  without {sub[False] * 1e3:.2f} ms  with {sub[True] * 1e3:.2f} ms  "
+              f"ratio {sub[True] / sub[False]:.2f}")  # fmt: skip
+        print(f"  frame    without {frame[False] * 1e3:.1f} ms ({subs[False]} substeps)  with "
+              f"{frame[True] * 1e3:.1f} ms ({subs[True]} substeps)  ratio "
+              f"{frame[True] / frame[False]:.2f}")  # fmt: skip
+        rows.append(["two_bodies", P, sub[False], sub[True], frame[False], frame[True]])
+        # 2. 1, 4, 16 bodies of 10^3
+        for count in (1, 4, 16):
+            bodies = stack_bodies(count, 10, 0.1)
+            sims = {c: make(folder, f"m{count}{c}",
+                            HEAD + bodies + ("[effects.collisions]\n" if c else ""))
+                    for c in (False, True)}  # fmt: skip
+            sub = alternate(sims, substep, args.repeats)
+            P = sims[True].model.particle_count
+            print(f"{count:2d} bodies ({P:5d} particles): substep without "
+                  f"{sub[False] * 1e3:.3f} ms  with {sub[True] * 1e3:.3f} ms  ratio "
+                  f"{sub[True] / sub[False]:.2f}")  # fmt: skip
+            rows.append([f"bodies_{count}", P, sub[False], sub[True], "", ""])
+        # 3. a 100k-face mesh obstacle
+        import trimesh
+
+        mesh = trimesh.creation.uv_sphere(radius=1.0, count=[224, 224])
+        path = folder / "sphere100k.obj"
+        mesh.export(path)
+        faces = len(mesh.faces)
+        obstacle = (f'[[obstacles]]\nshape = "mesh"\nmesh = "{path}"\nsize = 0.8\n'
+                    "offset = [-0.4, 0.0, -0.4]\n")  # fmt: skip
+        body = block(10, 0.05, (-0.22, 0.85, -0.22))
+        t0 = time.perf_counter()
+        sim_mesh = make(folder, "mesh", HEAD + obstacle + body)
+        build = time.perf_counter() - t0
+        sim_none = make(folder, "nomesh", HEAD + body)
+        sims = {True: sim_mesh, False: sim_none}
+        for s in sims.values():
+            s.step(20)  # onto the obstacle (or the floor)
+        sub = alternate(sims, substep, args.repeats)
+        grid = sim_mesh._arrays.obstacles.table[0, 3:6].astype(int)
+        print(f"mesh obstacle ({faces} faces, grid {grid[0]}x{grid[1]}x{grid[2]}): load incl. "
+              f"grid {build * 1e3:.0f} ms; substep (1000 particles) without "
+              f"{sub[False] * 1e3:.3f} ms  with {sub[True] * 1e3:.3f} ms  ratio "
+              f"{sub[True] / sub[False]:.2f}")  # fmt: skip
+        rows.append(["mesh_100k", 1000, sub[False], sub[True], build, ""])
+    if args.csv:
+        with args.csv.open("w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["case", "particles", "without_s", "with_s", "frame_without_s_or_build",
+                        "frame_with_s"])  # fmt: skip
+            w.writerows(rows)
+
+
+if __name__ == "__main__":
+    main()
