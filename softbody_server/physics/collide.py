@@ -21,14 +21,19 @@ of one body when ``self``, except lattice neighbours (same body, integer grid co
 body in ``[[bodies]]`` order (:meth:`Model.from_lattices`); ``body_of`` maps a particle to its
 body.
 
-Broad phase: a uniform hash grid (Teschner et al. 2003) of cell edge ``d``, rebuilt every force
-evaluation by a counting sort of the particles into ``T`` hashed buckets (``T`` a power of two
->= 2 P). Every pair within ``d`` lies in one of the 27 cells around a particle's cell; cells
-farther than ``d`` from the particle are skipped, and a bucket entry counts only when its integer
-cell coordinates are the cell looked for (two cells can share a bucket). The forces are
-GATHERED: each particle sums its own contacts (every pair is evaluated from both sides, with
-exactly negated differences), so the parallel loop has no races and Newton's third law holds to
-rounding. All arrays are allocated when the term is built (no allocation in the step).
+Broad phase: a uniform grid, rebuilt at every force evaluation by a counting sort (the
+equivalent of Teschner et al. 2003's spatial hash without hashing): the grid covers the bounding
+box of the particles that can collide now, with cells of edge ``d`` (coarser only when the box
+would need more than ``8 P`` cells), numbered x fastest, so the three cells of a row around a
+particle are one contiguous range of the sorted particles (9 ranges instead of 27 hashed cells,
+no hash collisions to filter; measured on the ``pile`` scene: 170 -> see the README). Every pair
+within ``d`` lies in the 27 cells around a particle's cell; rows farther than ``d`` are skipped.
+Which particles enter the grid: surface particles only, and without self contacts only those
+inside another body's bounding box grown by ``d`` (for two stacked bodies: the contact layer).
+The forces are GATHERED: each particle sums its own contacts (every pair is evaluated from both
+sides, with exactly negated differences), so the parallel loop has no races and Newton's third
+law holds to rounding. All arrays are allocated when the term is built (no allocation in the
+step).
 
 Defaults: ``radius = 0`` -> ``RADIUS_FRACTION`` a (a = the smallest lattice spacing). The issue
 proposed a / 4 (d = a / 2); but a particle centred over another lattice's square cell face is
@@ -56,33 +61,25 @@ CONTACTS = 4  # contacts a particle has at most against an undeformed lattice wi
 # parameter vector slots
 P_D, P_K, P_C, P_MU, P_M, P_H, P_BODIES, P_SELF = range(8)
 P_COUNT = 8
-
-
-@njit(inline="always")
-def _hash(cx, cy, cz, mask):
-    return ((cx * 73856093) ^ (cy * 19349663) ^ (cz * 83492791)) & mask
-
-
-@njit(inline="always")
-def _key(cx, cy, cz):
-    """One int64 per cell (21 bits an axis; cells 2^21 apart share a key only if they also share
-    a bucket, and then lie farther apart than any contact: the distance test rejects them)."""
-    return (cx & 0x1FFFFF) | ((cy & 0x1FFFFF) << 21) | ((cz & 0x1FFFFF) << 42)
+# grid geometry slots (written by build_grid): lower corner, cell edge, cells per axis
+G_LO, G_E, G_N = 0, 3, 4
+G_COUNT = 7
 
 
 @njit(cache=True, nogil=True)
-def build_grid(X, alive, body, boxes, selfc, d, mask, cell, hsh, start, cursor, order, skey, sX):
-    """Counting sort of the colliding particles into ``mask + 1`` hashed buckets of cells of
-    edge ``d``: bucket ``t`` holds ``order[start[t]:start[t + 1]]``; ``cell (3, P) int64`` the
-    integer cell of each particle, ``hsh (P,)`` its bucket, -1 for a particle that cannot
-    collide now: not in ``alive`` (the surface), non-finite, or (without self contacts) outside
-    every other body's bounding box grown by ``d`` (``boxes (B, 6)`` scratch). The box test is
-    symmetric: a particle within d of another body's particle lies in that body's grown box, so
-    both of a pair are in the grid or neither is."""
+def build_grid(X, alive, body, boxes, selfc, d, capacity, geo, cid, start, cursor, order, sX):
+    """Counting sort of the colliding particles into a dense grid over their bounding box.
+
+    A particle collides now when it is in ``alive`` (the surface), finite, and (without self
+    contacts) inside another body's bounding box grown by ``d`` (``boxes (B, 6)`` scratch). The
+    box test is symmetric: a particle within d of another body's particle lies in that body's
+    grown box, so both of a pair are in the grid or neither is. Cells have edge ``e >= d``
+    (``e = d`` unless the box would need more than ``capacity`` cells), numbered x fastest:
+    cell ``c`` holds ``order[start[c]:start[c + 1]]``, and the three cells of a row around a
+    particle are one contiguous range. ``cid[p]`` is p's cell, -1 when it does not collide;
+    ``geo`` the grid's corner, edge and shape; ``sX`` the positions in sorted order."""
     P = X.shape[1]
-    T = mask + 1
     B = boxes.shape[0]
-    inv_cell = 1.0 / d
     for b in range(B):
         for a in range(3):
             boxes[b, a] = np.inf
@@ -94,60 +91,99 @@ def build_grid(X, alive, body, boxes, selfc, d, mask, cell, hsh, start, cursor, 
                 for a in range(3):
                     boxes[b, a] = min(boxes[b, a], X[a, p])
                     boxes[b, 3 + a] = max(boxes[b, 3 + a], X[a, p])
-    for t in range(T + 1):
-        start[t] = 0
+    lo0 = lo1 = lo2 = np.inf
+    hi0 = hi1 = hi2 = -np.inf
+    n_in = 0
     for p in range(P):
-        x = X[0, p] * inv_cell
-        y = X[1, p] * inv_cell
-        z = X[2, p] * inv_cell
-        if not alive[p] or not (abs(x) < 1e15 and abs(y) < 1e15 and abs(z) < 1e15):
-            hsh[p] = -1
+        x = X[0, p]
+        y = X[1, p]
+        z = X[2, p]
+        cid[p] = -1
+        if not alive[p] or not (abs(x) < 1e12 and abs(y) < 1e12 and abs(z) < 1e12):
             continue
         if not selfc:
             near = False
             bp = body[p]
             for b in range(B):
-                if b != bp and (boxes[b, 0] - d <= X[0, p] <= boxes[b, 3] + d
-                                and boxes[b, 1] - d <= X[1, p] <= boxes[b, 4] + d
-                                and boxes[b, 2] - d <= X[2, p] <= boxes[b, 5] + d):  # fmt: skip
+                if b != bp and (boxes[b, 0] - d <= x <= boxes[b, 3] + d
+                                and boxes[b, 1] - d <= y <= boxes[b, 4] + d
+                                and boxes[b, 2] - d <= z <= boxes[b, 5] + d):  # fmt: skip
                     near = True
                     break
             if not near:
-                hsh[p] = -1
                 continue
-        cx = np.int64(math.floor(x))
-        cy = np.int64(math.floor(y))
-        cz = np.int64(math.floor(z))
-        cell[0, p] = cx
-        cell[1, p] = cy
-        cell[2, p] = cz
-        hh = _hash(cx, cy, cz, mask)
-        hsh[p] = hh
-        start[hh + 1] += 1
-    for t in range(T):
-        start[t + 1] += start[t]
-    for t in range(T):
-        cursor[t] = start[t]
+        cid[p] = 0
+        n_in += 1
+        lo0 = min(lo0, x)
+        lo1 = min(lo1, y)
+        lo2 = min(lo2, z)
+        hi0 = max(hi0, x)
+        hi1 = max(hi1, y)
+        hi2 = max(hi2, z)
+    if n_in == 0:
+        geo[G_E] = d
+        geo[G_N] = geo[G_N + 1] = geo[G_N + 2] = 1
+        start[0] = start[1] = 0
+        return
+    e = d
+    while ((hi0 - lo0) / e + 1.0) * ((hi1 - lo1) / e + 1.0) * ((hi2 - lo2) / e + 1.0) > capacity:
+        e *= 1.25  # coarser cells: still >= d, so the 27 around a particle hold all partners
+    nx = int((hi0 - lo0) / e) + 1
+    ny = int((hi1 - lo1) / e) + 1
+    nz = int((hi2 - lo2) / e) + 1
+    geo[G_LO] = lo0
+    geo[G_LO + 1] = lo1
+    geo[G_LO + 2] = lo2
+    geo[G_E] = e
+    geo[G_N] = nx
+    geo[G_N + 1] = ny
+    geo[G_N + 2] = nz
+    C = nx * ny * nz
+    inv = 1.0 / e
+    for c in range(C + 1):
+        start[c] = 0
     for p in range(P):
-        hh = hsh[p]
-        if hh >= 0:
-            order[cursor[hh]] = p
-            cursor[hh] += 1
-    # the sorted copy: a bucket's keys and positions lie contiguous
-    for s in range(start[T]):
-        q = order[s]
-        skey[s] = _key(cell[0, q], cell[1, q], cell[2, q])
-        sX[0, s] = X[0, q]
-        sX[1, s] = X[1, q]
-        sX[2, s] = X[2, q]
+        if cid[p] < 0:
+            continue
+        ix = min(int((X[0, p] - lo0) * inv), nx - 1)
+        iy = min(int((X[1, p] - lo1) * inv), ny - 1)
+        iz = min(int((X[2, p] - lo2) * inv), nz - 1)
+        c = ix + nx * (iy + ny * iz)
+        cid[p] = c
+        start[c + 1] += 1
+    for c in range(C):
+        start[c + 1] += start[c]
+    for c in range(C):
+        cursor[c] = start[c]
+    for p in range(P):
+        c = cid[p]
+        if c >= 0:
+            k = cursor[c]
+            order[k] = p
+            sX[0, k] = X[0, p]
+            sX[1, k] = X[1, p]
+            sX[2, k] = X[2, p]
+            cursor[c] = k + 1
 
 
 @njit(inline="always")
-def _gather(p, X, V, body, grid, cell, hsh, start, order, skey, sX, mask, par, F_ext, F):
+def _skip(p, q, body, grid, bodies, selfc):
+    """True when the pair (p, q) never collides: lattice neighbours, or a kind not asked for."""
+    if body[q] == body[p]:
+        if not selfc:
+            return True
+        return (abs(grid[p, 0] - grid[q, 0]) <= 1 and abs(grid[p, 1] - grid[q, 1]) <= 1
+                and abs(grid[p, 2] - grid[q, 2]) <= 1)  # fmt: skip
+    return not bodies
+
+
+@njit(inline="always")
+def _gather(p, X, V, body, grid, geo, cid, start, order, sX, par, F_ext, F):
     fx = F_ext[0, p]
     fy = F_ext[1, p]
     fz = F_ext[2, p]
-    if hsh[p] >= 0:
+    c = cid[p]
+    if c >= 0:
         d = par[P_D]
         d2 = d * d
         kc = par[P_K]
@@ -156,129 +192,117 @@ def _gather(p, X, V, body, grid, cell, hsh, start, order, skey, sX, mask, par, F
         cap_coef = par[P_M] / (2.0 * par[P_H] * CONTACTS) if par[P_H] > 0 else 0.0
         bodies = par[P_BODIES] != 0
         selfc = par[P_SELF] != 0
+        e = geo[G_E]
+        nx = int(geo[G_N])
+        ny = int(geo[G_N + 1])
+        nz = int(geo[G_N + 2])
         xp = X[0, p]
         yp = X[1, p]
         zp = X[2, p]
-        cx = cell[0, p]
-        cy = cell[1, p]
-        cz = cell[2, p]
-        # distances from the particle to its cell's lower and upper faces, per axis
-        lx = xp - cx * d
-        ly = yp - cy * d
-        lz = zp - cz * d
-        bp = body[p]
+        ix = c % nx
+        iy = (c // nx) % ny
+        iz = c // (nx * ny)
+        # distances from the particle to its cell's lower and upper faces in y and z
+        ly = yp - (geo[G_LO + 1] + iy * e)
+        lz = zp - (geo[G_LO + 2] + iz * e)
+        x0 = max(ix - 1, 0)
+        x1 = min(ix + 1, nx - 1)
         for dz in range(-1, 2):
-            ez = lz if dz < 0 else (d - lz if dz > 0 else 0.0)
+            jz = iz + dz
+            if jz < 0 or jz >= nz:
+                continue
+            ez = lz if dz < 0 else (e - lz if dz > 0 else 0.0)
             for dy in range(-1, 2):
-                ey = ly if dy < 0 else (d - ly if dy > 0 else 0.0)
-                for dx in range(-1, 2):
-                    ex = lx if dx < 0 else (d - lx if dx > 0 else 0.0)
-                    if ex * ex + ey * ey + ez * ez >= d2:
-                        continue  # the whole cell is farther than d
-                    qx = cx + dx
-                    qy = cy + dy
-                    qz = cz + dz
-                    hh = _hash(qx, qy, qz, mask)
-                    key = _key(qx, qy, qz)
-                    for s in range(start[hh], start[hh + 1]):
-                        if skey[s] != key:
-                            continue  # another cell in this bucket
-                        rx = xp - sX[0, s]
-                        ry = yp - sX[1, s]
-                        rz = zp - sX[2, s]
-                        r2 = rx * rx + ry * ry + rz * rz
-                        if r2 >= d2 or r2 == 0.0:
-                            continue  # too far, or p itself
-                        q = order[s]
-                        if body[q] == bp:
-                            if not selfc:
-                                continue
-                            if (abs(grid[p, 0] - grid[q, 0]) <= 1
-                                    and abs(grid[p, 1] - grid[q, 1]) <= 1
-                                    and abs(grid[p, 2] - grid[q, 2]) <= 1):  # fmt: skip
-                                continue
-                        elif not bodies:
-                            continue
-                        r = math.sqrt(r2)
-                        nx = rx / r
-                        ny = ry / r
-                        nz = rz / r
-                        wx = V[0, p] - V[0, q]
-                        wy = V[1, p] - V[1, q]
-                        wz = V[2, p] - V[2, q]
-                        wn = wx * nx + wy * ny + wz * nz
-                        fn = kc * (d - r) - cn * wn
-                        if fn <= 0.0:
-                            continue
-                        fx += fn * nx
-                        fy += fn * ny
-                        fz += fn * nz
-                        if mu > 0.0:
-                            tx = wx - wn * nx
-                            ty = wy - wn * ny
-                            tz = wz - wn * nz
-                            wt = math.sqrt(tx * tx + ty * ty + tz * tz)
-                            if wt > 0.0:
-                                ft = min(mu * fn, cap_coef * wt) / wt
-                                fx -= ft * tx
-                                fy -= ft * ty
-                                fz -= ft * tz
+                jy = iy + dy
+                if jy < 0 or jy >= ny:
+                    continue
+                ey = ly if dy < 0 else (e - ly if dy > 0 else 0.0)
+                if ey * ey + ez * ez >= d2:
+                    continue  # the whole row is farther than d
+                row = nx * (jy + ny * jz)
+                for s in range(start[row + x0], start[row + x1 + 1]):
+                    rx = xp - sX[0, s]
+                    ry = yp - sX[1, s]
+                    rz = zp - sX[2, s]
+                    r2 = rx * rx + ry * ry + rz * rz
+                    if r2 >= d2 or r2 == 0.0:
+                        continue  # too far, or p itself
+                    q = order[s]
+                    if _skip(p, q, body, grid, bodies, selfc):
+                        continue
+                    r = math.sqrt(r2)
+                    nxv = rx / r
+                    nyv = ry / r
+                    nzv = rz / r
+                    wx = V[0, p] - V[0, q]
+                    wy = V[1, p] - V[1, q]
+                    wz = V[2, p] - V[2, q]
+                    wn = wx * nxv + wy * nyv + wz * nzv
+                    fn = kc * (d - r) - cn * wn
+                    if fn <= 0.0:
+                        continue
+                    fx += fn * nxv
+                    fy += fn * nyv
+                    fz += fn * nzv
+                    if mu > 0.0:
+                        tx = wx - wn * nxv
+                        ty = wy - wn * nyv
+                        tz = wz - wn * nzv
+                        wt = math.sqrt(tx * tx + ty * ty + tz * tz)
+                        if wt > 0.0:
+                            ft = min(mu * fn, cap_coef * wt) / wt
+                            fx -= ft * tx
+                            fy -= ft * ty
+                            fz -= ft * tz
     F[0, p] = fx
     F[1, p] = fy
     F[2, p] = fz
 
 
 @njit(cache=True, nogil=True, fastmath=True, parallel=True)
-def contact_forces_parallel(X, V, body, grid, cell, hsh, start, order, skey, sX, mask, par, F_ext,
-                            F):  # fmt: skip
+def contact_forces_parallel(X, V, body, grid, geo, cid, start, order, sX, par, F_ext, F):
     """``F = F_ext + contact forces at (X, V)`` (grid already built): a parallel gather,
     race-free (each particle writes its own column). Also the one-thread path: numba compiles
     this loop body 6x faster than the same loop without ``parallel`` (2 x 22^3 bodies: 1.3 vs
     7.9 ms on one thread)."""
     for p in prange(X.shape[1]):
-        _gather(p, X, V, body, grid, cell, hsh, start, order, skey, sX, mask, par, F_ext, F)
+        _gather(p, X, V, body, grid, geo, cid, start, order, sX, par, F_ext, F)
 
 
 @njit(cache=True, nogil=True)
-def contact_pairs(X, body, grid, cell, hsh, start, order, mask, par, out_energy):
+def contact_pairs(X, body, grid, geo, cid, start, order, par, out_energy):
     """Number of colliding pairs (p < q) and their elastic energy ``1/2 k_c (d - r)^2`` summed
     into ``out_energy[0]`` (grid already built)."""
     d = par[P_D]
     kc = par[P_K]
     bodies = par[P_BODIES] != 0
     selfc = par[P_SELF] != 0
+    nx = int(geo[G_N])
+    ny = int(geo[G_N + 1])
+    nz = int(geo[G_N + 2])
     n = 0
     e = 0.0
     for p in range(X.shape[1]):
-        if hsh[p] < 0:
+        c = cid[p]
+        if c < 0:
             continue
-        for dz in range(-1, 2):
-            for dy in range(-1, 2):
-                for dx in range(-1, 2):
-                    qx = cell[0, p] + dx
-                    qy = cell[1, p] + dy
-                    qz = cell[2, p] + dz
-                    hh = _hash(qx, qy, qz, mask)
-                    for s in range(start[hh], start[hh + 1]):
-                        q = order[s]
-                        if q <= p or cell[0, q] != qx or cell[1, q] != qy or cell[2, q] != qz:
-                            continue
-                        if body[q] == body[p]:
-                            if not selfc:
-                                continue
-                            if (abs(grid[p, 0] - grid[q, 0]) <= 1
-                                    and abs(grid[p, 1] - grid[q, 1]) <= 1
-                                    and abs(grid[p, 2] - grid[q, 2]) <= 1):  # fmt: skip
-                                continue
-                        elif not bodies:
-                            continue
-                        r2 = 0.0
-                        for a in range(3):
-                            r2 += (X[a, p] - X[a, q]) ** 2
-                        if r2 < d * d:
-                            pen = d - math.sqrt(r2)
-                            e += 0.5 * kc * pen * pen
-                            n += 1
+        ix = c % nx
+        iy = (c // nx) % ny
+        iz = c // (nx * ny)
+        for jz in range(max(iz - 1, 0), min(iz + 2, nz)):
+            for jy in range(max(iy - 1, 0), min(iy + 2, ny)):
+                row = nx * (jy + ny * jz)
+                for s in range(start[row + max(ix - 1, 0)], start[row + min(ix + 1, nx - 1) + 1]):
+                    q = order[s]
+                    if q <= p or _skip(p, q, body, grid, bodies, selfc):
+                        continue
+                    r2 = 0.0
+                    for a in range(3):
+                        r2 += (X[a, p] - X[a, q]) ** 2
+                    if r2 < d * d:
+                        pen = d - math.sqrt(r2)
+                        e += 0.5 * kc * pen * pen
+                        n += 1
     out_energy[0] = e
     return n
 
@@ -299,17 +323,14 @@ class ContactTerm:
         self.boxes = np.zeros((max(len(model.parts), 1), 6))
         self.grid = np.ascontiguousarray(model.particle_grid, np.int32)
         self.surface = surface_particles(model)
-        # buckets: 4 per colliding (surface) particle; clearing them is part of every rebuild
-        T = 1024
-        while T < 4 * int(self.surface.sum()):
-            T *= 2
-        self.mask = T - 1
-        self.cell = np.zeros((3, P), np.int64)
-        self.hsh = np.full(P, -1, np.int64)
-        self.start = np.zeros(T + 1, np.int64)
-        self.cursor = np.zeros(T, np.int64)
+        # dense grid cells: 8 per particle at most (a coarser edge beyond; clearing them is part
+        # of every rebuild)
+        self.capacity = max(1024, 8 * P)
+        self.geo = np.zeros(G_COUNT)
+        self.cid = np.full(P, -1, np.int64)
+        self.start = np.zeros(self.capacity + 1, np.int64)
+        self.cursor = np.zeros(self.capacity, np.int64)
         self.order = np.zeros(max(P, 1), np.int64)
-        self.skey = np.zeros(max(P, 1), np.int64)
         self.sX = np.zeros((3, max(P, 1)), model.dtype)
         self.total = np.zeros((3, P), model.dtype)
         self.par = np.zeros(P_COUNT, np.float64)
@@ -347,16 +368,16 @@ class ContactTerm:
 
     def _build(self, X) -> None:
         build_grid(X, self.surface, self.body_of, self.boxes, self.par[P_SELF] != 0,
-                   self.distance, self.mask, self.cell, self.hsh, self.start, self.cursor,
-                   self.order, self.skey, self.sX)  # fmt: skip
+                   self.distance, self.capacity, self.geo, self.cid, self.start, self.cursor,
+                   self.order, self.sX)  # fmt: skip
 
     def with_external(self, X, V, f_ext, parallel: bool) -> np.ndarray:
         """``f_ext + contact forces at (X, V)`` in :attr:`total` (returned). ``parallel``: on
         the thread count a :class:`ThreadTuner` picks from measured times, else one thread."""
         self.par[P_H] = self.h
         self._build(X)
-        args = (X, V, self.body_of, self.grid, self.cell, self.hsh, self.start, self.order,
-                self.skey, self.sX, self.mask, self.par, f_ext, self.total)  # fmt: skip
+        args = (X, V, self.body_of, self.grid, self.geo, self.cid, self.start, self.order,
+                self.sX, self.par, f_ext, self.total)  # fmt: skip
         before = numba.get_num_threads()
         if not parallel:
             threads = 1
@@ -383,8 +404,8 @@ class ContactTerm:
         """(number of pairs in contact, their elastic energy [J]) at X."""
         self._build(X)
         e = np.zeros(1)
-        n = contact_pairs(X, self.body_of, self.grid, self.cell, self.hsh, self.start, self.order,
-                          self.mask, self.par, e)  # fmt: skip
+        n = contact_pairs(X, self.body_of, self.grid, self.geo, self.cid, self.start, self.order,
+                          self.par, e)  # fmt: skip
         return int(n), float(e[0])
 
     def energy(self, X) -> float:
