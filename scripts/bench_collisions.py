@@ -109,7 +109,7 @@ def main() -> None:
         sims = {c: make(folder, f"two{c}", HEAD + bodies + ("[effects.collisions]\n" if c else ""))
                 for c in (False, True)}  # fmt: skip
         sub = alternate(sims, substep, args.repeats)
-        frame = alternate(sims, lambda s: s.step(1), max(5, args.repeats // 4))
+        frame = alternate(sims, lambda s: s.step(1), args.repeats)
         P = sims[True].model.particle_count
         subs = {c: s.substep_count() for c, s in sims.items()}
         pairs = sims[True]._arrays.terms[0].pairs(sims[True].state.x)[0]
@@ -156,6 +156,25 @@ def main() -> None:
               f"{sub[False] * 1e3:.3f} ms  with {sub[True] * 1e3:.3f} ms  ratio "
               f"{sub[True] / sub[False]:.2f}")  # fmt: skip
         rows.append(["mesh_100k", 1000, sub[False], sub[True], build, ""])
+        # the alternative: exact point-triangle queries (every face; no acceleration structure)
+        from softbody_server.physics.obstacles import nearest_triangle_distance
+
+        verts = np.asarray(mesh.vertices, np.float64)
+        tri = np.asarray(mesh.faces, np.int64)
+        pts = verts[:20] * 1.01
+        out = np.empty(len(pts))
+        nearest_triangle_distance(verts, tri, pts[:1], out[:1])  # compile
+        t0 = time.perf_counter()
+        nearest_triangle_distance(verts, tri, pts, out)
+        exact = (time.perf_counter() - t0) / len(pts)
+        obs = sim_mesh._arrays.obstacles
+        many = np.asarray(sim_mesh.positions, np.float64)
+        t0 = time.perf_counter()
+        for _ in range(20):
+            obs.signed_distance(many)
+        lookup = (time.perf_counter() - t0) / (20 * len(many))
+        print(f"  per particle: grid lookup {lookup * 1e9:.0f} ns, exact query over all faces "
+              f"{exact * 1e6:.0f} us ({exact / lookup:.0f}x)")  # fmt: skip
     if args.csv:
         with args.csv.open("w", newline="") as f:
             w = csv.writer(f)

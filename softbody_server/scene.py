@@ -56,6 +56,8 @@ Complete reference (every key optional unless marked; SI units, y is up)::
     # box = [[x0, y0, z0], [x1, y1, z1]]  # rest position inside the box [m]
     # indices = [0, 1, 2]              # explicit particle indices
 
+    [effects.collisions] / [[obstacles]]  # contacts and colliders: see collision_scene.py
+
     [[effects.forces]]                 # scripted local forces (e.g. a poke)
     force = [-2.0, 0.0, 0.0]           # [N] per selected particle
     start = 0.5                        # [s] switched on at this simulated time

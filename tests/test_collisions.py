@@ -434,3 +434,32 @@ def test_contact_term_interface():
     assert isinstance(term, ContactTerm)
     assert term.distance == pytest.approx(D)
     assert sim.energy()["contact"] > 0  # overlapping at the start: penalty energy counted
+
+
+def test_mesh_grid_matches_exact_point_triangle_distances():
+    """The torus (4096 faces) as an obstacle: within one grid cell of the surface (where the 8
+    nodes of a lookup all lie in the exact band) the grid's |phi| is the exact point-triangle
+    distance to 0.1 cell, and points moved
+    1.5 cells along the outward vertex normal are outside (phi > 0), inward inside (phi < 0)."""
+    from softbody_server.assets import resolve_mesh
+    from softbody_server.collision_scene import build_obstacles, parse_collisions
+    from softbody_server.geometry.mesh import load_mesh
+    from softbody_server.physics.obstacles import nearest_triangle_distance
+
+    _, specs = parse_collisions({"obstacles": [{"shape": "mesh", "mesh": "torus", "size": 0.5}]})
+    obs = build_obstacles(specs)
+    hg = obs.table[0, 6]
+    mesh = load_mesh(resolve_mesh("torus"))
+    v = mesh.vertices * 0.5
+    rng = np.random.default_rng(0)
+    pts = v[rng.integers(0, len(v), 2000)] + rng.normal(0, 2 * hg, (2000, 3))
+    exact = np.empty(len(pts))
+    nearest_triangle_distance(v, mesh.faces.astype(np.int64), pts, exact)
+    got = obs.signed_distance(pts)
+    near = (got < 1e29) & (exact < hg)
+    assert near.sum() > 300
+    assert np.abs(np.abs(got[near]) - exact[near]).max() < 0.1 * hg
+    idx = rng.integers(0, len(v), 500)
+    n = mesh.normals[idx]
+    assert (obs.signed_distance(v[idx] + 1.5 * hg * n) > 0).all()
+    assert (obs.signed_distance(v[idx] - 1.5 * hg * n) < 0).all()

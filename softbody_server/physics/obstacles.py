@@ -36,7 +36,7 @@ R_ROT = 7  # box rotation matrix, row-major world-from-local (9)
 R_VEL = 16  # velocity (3)
 R_START, R_STOP, R_MU, R_MESH0 = 19, 20, 21, 22  # moving window [s], friction, mesh data offset
 R_COUNT = 23
-MESH_BAND = 3  # cells on each side of a mesh surface with exact distances
+MESH_BAND = 2  # cells on each side of a mesh surface with exact distances (3: 2.7x the build)
 
 
 def quaternion_matrix(q) -> np.ndarray:
@@ -343,6 +343,20 @@ def _band_distances(verts, faces, origin, hg, band, D2):
                     d2 = _point_triangle(px, py, pz, a, b, c)
                     if d2 < D2[i, j, k]:
                         D2[i, j, k] = d2
+
+
+@njit(cache=True, nogil=True)
+def nearest_triangle_distance(verts, faces, P, out):
+    """``out (N,)``: exact distance of each point ``P (N, 3)`` to the nearest triangle (every
+    triangle tested: the reference for the grid, and the cost of the exact query without an
+    acceleration structure)."""
+    for i in range(P.shape[0]):
+        best = np.inf
+        for f in range(faces.shape[0]):
+            d2 = _point_triangle(P[i, 0], P[i, 1], P[i, 2], verts[faces[f, 0]], verts[faces[f, 1]],
+                                 verts[faces[f, 2]])  # fmt: skip
+            best = min(best, d2)
+        out[i] = math.sqrt(best)
 
 
 def mesh_distance_grid(vertices, faces, spacing: float):

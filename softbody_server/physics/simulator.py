@@ -631,6 +631,12 @@ class Simulator:
                         o.x, o.v, o.x_prev, 0)  # fmt: skip
                 else:
                     kn.acceleration_kernel(eff, m.dtype.name, a.parallel)
+        for term in a.terms:  # forces into the term's own buffer: the state is untouched
+            term.with_external(s.x, s.v, s.f_ext, a.parallel)
+        if a.obstacles is not None:  # the projection on a copy
+            x, v = s.x.copy(), s.v.copy()
+            a.obstacles.project(x, v, x.copy(), m.frozen, 0.0, False)
+            a.obstacles.time = self.time
         return 1e3 * (time.perf_counter() - t0)
 
     def substep(self, h: float | None = None) -> None:
