@@ -56,7 +56,8 @@ Complete reference (every key optional unless marked; SI units, y is up)::
     # box = [[x0, y0, z0], [x1, y1, z1]]  # rest position inside the box [m]
     # indices = [0, 1, 2]              # explicit particle indices
 
-    [effects.collisions] / [[obstacles]]  # contacts and colliders: see collision_scene.py
+    [effects.collisions]               # particle contacts: bodies, self, radius, stiffness,
+    friction = 0.5                     # friction (every key: collision_scene.py)
 
     [[effects.forces]]                 # scripted local forces (e.g. a poke)
     force = [-2.0, 0.0, 0.0]           # [N] per selected particle
@@ -64,6 +65,11 @@ Complete reference (every key optional unless marked; SI units, y is up)::
     stop = 1.0                         # [s] and off here
     box = [[0.8, 0.0, 0.0], [2.0, 2.0, 2.0]]  # which particles (rest positions), or:
     # indices = [...]  /  above = ...  /  below = ...
+
+    [[obstacles]]                      # colliders: plane, sphere, box, capsule, mesh; moving
+    shape = "sphere"                   # (every key: collision_scene.py)
+    centre = [0.0, 0.4, 0.0]
+    radius = 0.3
 """
 
 from __future__ import annotations
