@@ -463,3 +463,20 @@ def test_mesh_grid_matches_exact_point_triangle_distances():
     n = mesh.normals[idx]
     assert (obs.signed_distance(v[idx] + 1.5 * hg * n) > 0).all()
     assert (obs.signed_distance(v[idx] - 1.5 * hg * n) < 0).all()
+
+
+@pytest.mark.parametrize(
+    ("name", "contacts", "obstacles"),
+    [("pile", True, False), ("drape", False, True), ("press", False, True), ("fold", True, False)],
+)
+def test_bundled_collision_scenes_load_and_step(name, contacts, obstacles):
+    from softbody_server.scene import load_scene
+
+    sim = Simulator(load_scene(name))
+    assert any(t.kind == "contacts" for t in sim._arrays.terms) == contacts
+    assert (sim._arrays.obstacles is not None) == obstacles
+    if name == "pile":
+        assert len(sim.model.parts) == 4
+    sim.step(10)
+    assert not sim.events
+    assert (sim.obstacle_distance() >= -1e-6).all()
