@@ -16,7 +16,7 @@ The public API (everything else is internal)::
     v = sim.velocities                        # (P, 3) [m/s]
     verts, normals = sim.mesh_vertices()      # (V, 3) float32 [m], (V, 3) float32 unit
     stress = sim.particle_stress()            # (P,) float32, 1 = 10 % strain
-    energy = sim.energy()                     # {"kinetic", "spring", "gravity", "total"} [J]
+    energy = sim.energy()    # {"kinetic", "spring", "gravity", "volume", "contact", "total"} [J]
 
     body = sb.build_body("bunny", resolution=10)   # mesh -> voxels -> lattice -> attachment
     b = sb.ModelBuilder()                          # or build a model yourself:

@@ -63,6 +63,14 @@ every value: ``softbody_server.params.SCHEMA``)::
     stop = 1.0                         # [s] and off here
     box = [[0.8, 0.0, 0.0], [2.0, 2.0, 2.0]]  # which particles (rest positions), or:
     # indices = [...]  /  above = ...  /  below = ...
+
+    [effects.collisions]               # particle contacts: bodies, self, radius, stiffness,
+    friction = 0.5                     # friction (every key: collision_scene.py)
+
+    [[obstacles]]                      # colliders: plane, sphere, box, capsule, mesh; moving
+    shape = "sphere"                   # (every key: collision_scene.py)
+    centre = [0.0, 0.4, 0.0]
+    radius = 0.3
 """
 
 from __future__ import annotations
@@ -76,6 +84,7 @@ from typing import Any
 
 from softbody_server import params
 from softbody_server.assets import is_file
+from softbody_server.collision_scene import parse_collisions
 from softbody_server.errors import UserError
 
 
@@ -140,6 +149,7 @@ class Effects:
     global_force: tuple[float, float, float] = (0.0, 0.0, 0.0)
     floor: Floor | None = None
     volume: Volume | None = None
+    collisions: Any = None  # collision_scene.Collisions ([effects.collisions]) or None
     pins: list[Selector] = field(default_factory=list)
     forces: list[ScriptedForce] = field(default_factory=list)
 
@@ -158,6 +168,7 @@ class Scene:
     precision: str = "float32"
     implicit_tolerance: float = 1e-3
     implicit_max_iterations: int = 200
+    obstacles: list = field(default_factory=list)  # collision_scene.ObstacleSpec ([[obstacles]])
     source: Path | None = None
     extra: dict = field(default_factory=dict)  # schema values without a field here, by name
 
@@ -301,7 +312,7 @@ def _simulation(sim: dict, scene: Scene, ctx: _Ctx) -> None:
 
 
 def _effects(eff: dict, ctx: _Ctx, extra: dict) -> Effects:
-    sections = ("floor", "volume", "pins", "forces")
+    sections = ("floor", "volume", "collisions", "pins", "forces")
     e = Effects(**_own(Effects, _section(eff, "effects", ctx, extra=sections), extra))
     if "floor" in eff:
         fl = _section(eff["floor"], "effects.floor", ctx)
@@ -339,7 +350,7 @@ def _scripted_force(ft: Any, sec: str, ctx: _Ctx) -> ScriptedForce:
 def parse_scene(data: dict, *, where: str = "scene", base: Path | None = None) -> Scene:
     """Validate a scene dictionary (the parsed TOML); errors name the key."""
     ctx = _Ctx(where)
-    _take(data, {"name", "simulation", "material", "bodies", "effects"}, ctx, "")
+    _take(data, {"name", "simulation", "material", "bodies", "effects", "obstacles"}, ctx, "")
     scene = Scene(source=None)
     if "name" in data:
         if not isinstance(data["name"], str):
@@ -355,6 +366,7 @@ def parse_scene(data: dict, *, where: str = "scene", base: Path | None = None) -
         ctx.fail("bodies", "must be a non-empty array of tables ([[bodies]])")
     scene.bodies = [_body(bt, f"bodies[{i}]", ctx, base) for i, bt in enumerate(bodies)]
     scene.effects = _effects(data.get("effects", {}), ctx, scene.extra)
+    scene.effects.collisions, scene.obstacles = parse_collisions(data, where=where, base=base)
     return scene
 
 
@@ -429,6 +441,12 @@ def build_model(scene: Scene):
     fl = scene.effects.floor
     if fl is not None:
         builder.set_floor(fl.height, fl.friction, fl.restitution)
+    if scene.effects.collisions is not None:
+        builder.set_collisions(scene.effects.collisions)
+    if scene.obstacles:
+        from softbody_server.collision_scene import build_obstacles
+
+        builder.set_obstacles(build_obstacles(scene.obstacles))
     return builder
 
 

@@ -21,7 +21,7 @@ def test_the_documented_example_runs():
     sim.step(2)
     assert np.isfinite(sim.positions).all() and sim.model.particle_count > 64
     assert env["verts"].dtype == np.float32 and env["stress"].dtype == np.float32
-    assert set(env["energy"]) == {"kinetic", "spring", "gravity", "total"}
+    assert set(env["energy"]) == {"kinetic", "spring", "gravity", "volume", "contact", "total"}
     assert len(sim.visible_faces()) == len(env["body"].mesh.faces)
 
 

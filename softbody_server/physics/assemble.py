@@ -20,7 +20,8 @@ def effects(model, params, control) -> kn.Effects:
         damping=p.damping > 0,
         gravity=any(g != 0 for g in p.gravity),
         global_force=control.global_active,
-        local_force=control.local_active or p.volume,  # the volume forces travel as f_ext
+        # the volume and contact forces travel as external forces
+        local_force=control.local_active or p.volume or m.collisions is not None,
         floor=m.floor is not None,
         frozen=bool(m.frozen.any()),
         drag=p.drag > 0,
@@ -70,17 +71,56 @@ def step_arrays(model, params, control, old: StepArrays | None = None) -> StepAr
         implicit_rtol=p.implicit_tolerance,
         implicit_max_iterations=p.implicit_max_iterations,
         work=old.work if old is not None else {},
-        volume=_volume(m, p, old),
+        terms=terms(m, p, old),
+        obstacles=m.obstacles,
     )
 
 
-def _volume(model, params, old: StepArrays | None):
+def terms(model, params, old: StepArrays | None = None) -> tuple:
+    """The force terms of the model's effects, in order: volume, contacts (each reused from
+    ``old`` while it still fits, so its preallocated arrays survive a parameter change)."""
+    out = []
+    prev = {t.kind: t for t in old.terms} if old is not None else {}
+    vol = _volume(model, params, prev.get("volume"))
+    if vol is not None:
+        out.append(vol)
+    if model.collisions is not None:
+        out.append(_contacts(model, params, prev.get("contacts")))
+    return tuple(out)
+
+
+def _contacts(model, params, prev):
+    """The particle contact term (``[effects.collisions]``), coefficients from the material."""
+    from softbody_server.physics.collide import ContactTerm, default_radius, surface_particles
+
+    col, p = model.collisions, params
+    coef = dict(
+        radius=col.radius or default_radius(model),
+        stiffness=col.stiffness or p.stiffness,
+        damping=p.damping,
+        friction=col.friction,
+        mass=p.particle_mass,
+        bodies=col.bodies,
+        self_contacts=col.self_contacts,
+    )
+    if prev is not None and prev.model is model:
+        prev.set_coefficients(**coef)  # keep the preallocated arrays
+        return prev
+    if prev is not None and prev.total.shape[1] == model.particle_count:
+        prev.model = model
+        prev.set_coefficients(**coef)
+        prev.surface = surface_particles(model)  # cuts expose new surface
+        return prev
+    return ContactTerm(model, **coef)
+
+
+def _volume(model, params, prev):
     """The inversion-recovery term (``params.volume``), reused while model and k stay."""
     if not params.volume:
         return None
     key = (id(model), params.volume_stiffness, params.stiffness)
-    if old is not None and old.volume is not None and old.volume.key == key:
-        return old.volume
+    if prev is not None and prev.key == key:
+        return prev
     term = build_volume_term(model, params.volume_stiffness, params.stiffness)
     term.key = key
     return term

@@ -51,6 +51,8 @@ class ModelBuilder:
         self._bodies: list[_Body] = []
         self._pinned: list[np.ndarray] = []
         self.floor: Floor | None = None
+        self.collisions = None
+        self.obstacles = None
 
     # -- bodies ----------------------------------------------------------------------------
     def add_lattice(
@@ -165,6 +167,17 @@ class ModelBuilder:
             self._pinned[i] |= sel[start : start + n]
             start += n
 
+    def set_collisions(self, collisions) -> None:
+        """Particle contacts (a :class:`~softbody_server.collision_scene.Collisions`): between
+        bodies and/or within one (``self_contacts``); particles are numbered body by body, in
+        the order the bodies were added."""
+        self.collisions = collisions
+
+    def set_obstacles(self, obstacles) -> None:
+        """Static or moving colliders (:class:`~softbody_server.physics.obstacles.ObstacleSet`,
+        from ``collision_scene.build_obstacles``; a mesh's distance grid is built there, once)."""
+        self.obstacles = obstacles
+
     def set_floor(self, height: float = 0.0, friction: float = 0.5, restitution: float = 0.0):
         """A ground plane ``y = height`` [m] (Coulomb ``friction``, normal ``restitution``)."""
         self.floor = Floor(float(height), float(friction), float(restitution))
@@ -207,6 +220,8 @@ class ModelBuilder:
             dtype=np.dtype(dtype),
             cell_size=bodies[0].cell_size,
             floor=self.floor,
+            collisions=self.collisions,
+            obstacles=self.obstacles,
         )
         model.rebuild_tables()
         return model

@@ -105,6 +105,8 @@ class Model:
     frozen: np.ndarray = None  # (P,) uint8 = pinned | dead
     cell_size: float = 0.0  # [m] lattice spacing of the first body
     floor: Floor | None = None
+    collisions: Any = None  # collision_scene.Collisions ([effects.collisions]) or None
+    obstacles: Any = None  # physics.obstacles.ObstacleSet ([[obstacles]]) or None
     slot_offset: np.ndarray = None
     block_mode: np.ndarray = None
     slot_bits: np.ndarray = None

@@ -90,15 +90,26 @@ class Outputs:
         g = np.asarray(p.gravity, np.float64)
         movable = ~m.pinned[alive]
         gravity = -p.particle_mass * float((g[:, None] * x[:, movable]).sum())
-        vol = self._arrays.volume
-        volume = vol.energy(self.state.x) if vol is not None else 0.0
+        terms = {t.kind: t.energy(self.state.x) for t in self._arrays.terms}
+        volume = terms.get("volume", 0.0)
+        contact = terms.get("contacts", 0.0)
         return {
             "kinetic": kinetic,
             "spring": spring,
             "gravity": gravity,
             "volume": volume,
-            "total": kinetic + spring + gravity + volume,
+            "contact": contact,
+            "total": kinetic + spring + gravity + volume + contact,
         }
+
+    def obstacle_distance(self) -> np.ndarray:
+        """``(P_live,)`` smallest signed distance [m] of each live particle to the obstacles
+        (+inf without obstacles)."""
+        obs = self._arrays.obstacles
+        x = np.asarray(self.state.positions, np.float64)[self.model.alive]
+        if obs is None:
+            return np.full(x.shape[0], np.inf)
+        return obs.signed_distance(x, self.time)
 
     def max_speed(self) -> float:
         """Largest particle speed [m/s]."""

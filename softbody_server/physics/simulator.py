@@ -135,7 +135,11 @@ class Simulator(Outputs):
 
     def substep_count(self) -> int:
         """Integrator steps per frame (fixed, or from :meth:`critical_step` for "auto")."""
-        return timestep.substep_count(self.model, self.params, self.integrator_in_use)
+        contact = timestep.contact_substeps(
+            self.model, self.params, self._arrays, max_speed=self.max_speed,
+            pushing=self.control.local_active, integrator=self.integrator_in_use,
+        )  # fmt: skip
+        return timestep.substep_count(self.model, self.params, self.integrator_in_use, contact)
 
     def _apply_forces(self) -> None:
         f = self.control.external_force()
@@ -170,7 +174,10 @@ class Simulator(Outputs):
 
     def _frames(self, n: int, h: float, sub: int, stats: StepStats) -> None:
         stepper, dt = STEPPERS[self.integrator_in_use], self.params.dt
+        obstacles = self._arrays.obstacles
         for _ in range(n):
+            if obstacles is not None:
+                obstacles.time = self.time  # moving obstacles move in simulated time
             if self.control.update(self.time):
                 self._apply_forces()
             stats.steps += sub

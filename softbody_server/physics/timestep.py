@@ -47,21 +47,76 @@ def critical_step(model, params) -> float:
         return math.inf
     lam = lattice_lambda_max(m.neighbours)
     k_max = p.stiffness * (float(m.stiffness_scale.max()) if m.spring_count else 1.0)
-    omega2 = (lam * k_max + volume_stiffness_bound(model, p)) / p.particle_mass
-    gamma = lam * p.damping / p.particle_mass
+    kc, bc = contact_bounds(model, p)
+    omega2 = (lam * k_max + volume_stiffness_bound(model, p) + kc) / p.particle_mass
+    gamma = (lam * p.damping + bc) / p.particle_mass
     return 4.0 / (gamma + math.sqrt(gamma * gamma + 4.0 * omega2))
 
 
-def substep_count(model, params, integrator: str | None = None) -> int:
-    """Integrator steps per frame (fixed, or from :func:`critical_step` for "auto").
+def contact_bounds(model, params) -> tuple[float, float]:
+    """``(stiffness [N/m], damping [N s/m])`` the contact term adds per particle (Gershgorin
+    over ``collide.CONTACTS`` contacts, each ``2 k_c`` on a row); ``(0, 0)`` without it."""
+    col = model.collisions
+    if col is None:
+        return 0.0, 0.0
+    from softbody_server.physics.collide import CONTACTS
+
+    kc = col.stiffness or params.stiffness
+    return 2.0 * CONTACTS * kc, 2.0 * CONTACTS * params.damping
+
+
+# implicit-euler with contacts: substep <= this x 2 / omega_contact (0.9 lets an offset block
+# tip off the one below: tests/test_collisions.py::test_two_blocks_stack_at_rest)
+IMPLICIT_CONTACT = 0.5
+CFL = 0.5  # a particle moves at most this fraction of the contact length per substep
+
+
+def contact_length(arrays) -> float:
+    """[m] the shortest distance a particle must not cross in one substep: the contact
+    distance and half the thinnest obstacle's thickness (inf without either)."""
+    lengths = [t.distance for t in arrays.terms if t.kind == "contacts"]
+    if arrays.obstacles is not None:
+        lengths.append(arrays.obstacles.thickness)
+    return min(lengths) if lengths else math.inf
+
+
+def contact_substeps(model, params, arrays, *, max_speed, pushing: bool,
+                     integrator: str) -> int:  # fmt: skip
+    """Substeps a frame needs so that no particle crosses a contact (CFL-like): the speed bound
+    is the current largest speed [m/s] (``max_speed()``, asked only when there are contacts)
+    plus what gravity and the push strength add over a frame,
+    plus the obstacles' speed; a substep moves at most ``CFL`` of the contact length.
+    The backward-Euler solvers treat contacts explicitly, so they also keep the contact term's
+    explicit stability limit. 1 without contacts and obstacles."""
+    L = contact_length(arrays)
+    if not math.isfinite(L):
+        return 1
+    p = params
+    g = float(np.linalg.norm(p.gravity))
+    push = p.force_strength / p.particle_mass if pushing else 0.0
+    vobs = arrays.obstacles.max_speed() if arrays.obstacles is not None else 0.0
+    vmax = max_speed() + p.dt * (g + push) + vobs
+    if p.velocity_clamp > 0:
+        vmax = min(vmax, p.velocity_clamp + vobs)
+    n = math.ceil(vmax * p.dt / (CFL * L) - 1e-9)
+    if integrator in IMPLICIT:
+        k = contact_bounds(model, p)[0]
+        if k > 0:
+            n = max(n, math.ceil(p.dt * math.sqrt(k / p.particle_mass) / (2 * IMPLICIT_CONTACT)))
+    return int(min(MAX_SUBSTEPS, max(1, n)))
+
+
+def substep_count(model, params, integrator: str | None = None, contact: int = 1) -> int:
+    """Integrator steps per frame (fixed, or from :func:`critical_step` for "auto"), at least
+    ``contact`` (:func:`contact_substeps`, 1 without contacts and obstacles).
 
     ``integrator``: the one that runs (what ``integrator = "auto"`` chose; default
     ``params.integrator``). Under ``"auto"`` the fixed substep count is ignored."""
     p = params
     integrator = integrator or p.integrator
     if p.substeps != "auto" and p.integrator != "auto":
-        return int(p.substeps)
+        return max(int(p.substeps), contact)
     if integrator in IMPLICIT:
-        return 1
+        return contact
     crit = AUTO_SAFETY * critical_step(model, params)
-    return int(min(MAX_SUBSTEPS, max(1, math.ceil(p.dt / crit - 1e-9))))
+    return int(min(MAX_SUBSTEPS, max(contact, math.ceil(p.dt / crit - 1e-9))))

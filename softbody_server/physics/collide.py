@@ -1,0 +1,447 @@
+"""Particle contacts between bodies and within a body (``[effects.collisions]``, issue 10).
+
+Every live particle is a sphere of the contact ``radius`` r; two particles closer than the
+contact distance ``d = 2 r`` repel with the penalty force
+
+    f_n = max(k_c (d - |x_p - x_q|) - c_n w_n, 0) n,   n = (x_p - x_q) / |x_p - x_q|,
+
+(``w_n`` the normal relative velocity, ``c_n`` the material's damping b: dissipative only, and the
+clamp at 0 never pulls), plus Coulomb friction against the tangential relative velocity ``w_t``:
+
+    f_t = -min(mu |f_n|, m |w_t| / (2 h CONTACTS)) w_t / |w_t|,
+
+the cap regularising the stick: the friction of one substep never reverses ``w_t`` (the pair's
+relative velocity changes by 2 h f / m, shared among at most ``CONTACTS`` contacts). Friction
+and damping only dissipate; the elastic part has the energy ``1/2 k_c (d - r)^2`` per pair,
+counted in :meth:`ContactTerm.energy`, so contacts create no energy (the hard-case rule).
+
+Which pairs: surface particles (:func:`surface_particles`) of different bodies when ``bodies``,
+of one body when ``self``, except lattice neighbours (same body, integer grid coordinates within
+1 on every axis); dead and interior particles never collide. Particles are numbered body by
+body in ``[[bodies]]`` order (:meth:`Model.from_lattices`); ``body_of`` maps a particle to its
+body.
+
+Broad phase: a uniform grid, rebuilt at every force evaluation by a counting sort (the
+equivalent of Teschner et al. 2003's spatial hash without hashing): the grid covers the bounding
+box of the particles that can collide now, with cells of edge ``d`` (coarser only when the box
+would need more than ``8 P`` cells), numbered x fastest, so the three cells of a row around a
+particle are one contiguous range of the sorted particles (9 ranges instead of 27 hashed cells,
+no hash collisions to filter; measured on the ``pile`` scene: 170 -> see the README). Every pair
+within ``d`` lies in the 27 cells around a particle's cell; rows farther than ``d`` are skipped.
+Which particles enter the grid: surface particles only, and without self contacts only those
+inside another body's bounding box grown by ``d`` (for two stacked bodies: the contact layer).
+The forces are GATHERED: each particle sums its own contacts (every pair is evaluated from both
+sides, with exactly negated differences), so the parallel loop has no races and Newton's third
+law holds to rounding. All arrays are allocated when the term is built (no allocation in the
+step).
+
+Defaults: ``radius = 0`` -> ``RADIUS_FRACTION`` a (a = the smallest lattice spacing). The issue
+proposed a / 4 (d = a / 2); but a particle centred over another lattice's square cell face is
+a / sqrt(2) = 0.71 a from the face's four corners, so with d = a / 2 an offset block sinks into
+the one below (measured: tests/test_collisions.py::test_default_radius_closes_face_gaps).
+``RADIUS_FRACTION = 0.4`` (d = 0.8 a) closes the gaps. ``stiffness = 0`` -> k_c = the spring
+stiffness k; the explicit step's stability bound adds :attr:`ContactTerm.eigen_bound`.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numba
+import numpy as np
+from numba import njit, prange
+
+from softbody_server.physics import integrators
+
+RADIUS_FRACTION = 0.4  # default radius / lattice spacing (0.25 lets an offset block sink)
+PARTICLE_CHUNK = 256  # particles a parallel worker takes at a time (dynamic schedule)
+CONTACTS = 4  # contacts a particle has at most against an undeformed lattice within d = 0.8 a
+
+# parameter vector slots
+P_D, P_K, P_C, P_MU, P_M, P_H, P_BODIES, P_SELF = range(8)
+P_COUNT = 8
+# grid geometry slots (written by build_grid): lower corner, cell edge, cells per axis
+G_LO, G_E, G_N = 0, 3, 4
+G_COUNT = 7
+
+
+@njit(cache=True, nogil=True)
+def build_grid(X, alive, body, boxes, selfc, d, capacity, geo, cid, start, cursor, order, sX):
+    """Counting sort of the colliding particles into a dense grid over their bounding box.
+
+    A particle collides now when it is in ``alive`` (the surface), finite, and (without self
+    contacts) inside another body's bounding box grown by ``d`` (``boxes (B, 6)`` scratch). The
+    box test is symmetric: a particle within d of another body's particle lies in that body's
+    grown box, so both of a pair are in the grid or neither is. Cells have edge ``e >= d``
+    (``e = d`` unless the box would need more than ``capacity`` cells), numbered x fastest:
+    cell ``c`` holds ``order[start[c]:start[c + 1]]``, and the three cells of a row around a
+    particle are one contiguous range. ``cid[p]`` is p's cell, -1 when it does not collide;
+    ``geo`` the grid's corner, edge and shape; ``sX`` the positions in sorted order."""
+    P = X.shape[1]
+    B = boxes.shape[0]
+    for b in range(B):
+        for a in range(3):
+            boxes[b, a] = np.inf
+            boxes[b, 3 + a] = -np.inf
+    if not selfc:
+        for p in range(P):
+            if alive[p]:
+                b = body[p]
+                for a in range(3):
+                    boxes[b, a] = min(boxes[b, a], X[a, p])
+                    boxes[b, 3 + a] = max(boxes[b, 3 + a], X[a, p])
+    lo0 = lo1 = lo2 = np.inf
+    hi0 = hi1 = hi2 = -np.inf
+    n_in = 0
+    for p in range(P):
+        x = X[0, p]
+        y = X[1, p]
+        z = X[2, p]
+        cid[p] = -1
+        if not alive[p] or not (abs(x) < 1e12 and abs(y) < 1e12 and abs(z) < 1e12):
+            continue
+        if not selfc:
+            near = False
+            bp = body[p]
+            for b in range(B):
+                if b != bp and (boxes[b, 0] - d <= x <= boxes[b, 3] + d
+                                and boxes[b, 1] - d <= y <= boxes[b, 4] + d
+                                and boxes[b, 2] - d <= z <= boxes[b, 5] + d):  # fmt: skip
+                    near = True
+                    break
+            if not near:
+                continue
+        cid[p] = 0
+        n_in += 1
+        lo0 = min(lo0, x)
+        lo1 = min(lo1, y)
+        lo2 = min(lo2, z)
+        hi0 = max(hi0, x)
+        hi1 = max(hi1, y)
+        hi2 = max(hi2, z)
+    if n_in == 0:
+        geo[G_E] = d
+        geo[G_N] = geo[G_N + 1] = geo[G_N + 2] = 1
+        start[0] = start[1] = 0
+        return
+    e = d
+    while ((hi0 - lo0) / e + 1.0) * ((hi1 - lo1) / e + 1.0) * ((hi2 - lo2) / e + 1.0) > capacity:
+        e *= 1.25  # coarser cells: still >= d, so the 27 around a particle hold all partners
+    nx = int((hi0 - lo0) / e) + 1
+    ny = int((hi1 - lo1) / e) + 1
+    nz = int((hi2 - lo2) / e) + 1
+    geo[G_LO] = lo0
+    geo[G_LO + 1] = lo1
+    geo[G_LO + 2] = lo2
+    geo[G_E] = e
+    geo[G_N] = nx
+    geo[G_N + 1] = ny
+    geo[G_N + 2] = nz
+    C = nx * ny * nz
+    inv = 1.0 / e
+    for c in range(C + 1):
+        start[c] = 0
+    for p in range(P):
+        if cid[p] < 0:
+            continue
+        ix = min(int((X[0, p] - lo0) * inv), nx - 1)
+        iy = min(int((X[1, p] - lo1) * inv), ny - 1)
+        iz = min(int((X[2, p] - lo2) * inv), nz - 1)
+        c = ix + nx * (iy + ny * iz)
+        cid[p] = c
+        start[c + 1] += 1
+    for c in range(C):
+        start[c + 1] += start[c]
+    for c in range(C):
+        cursor[c] = start[c]
+    for p in range(P):
+        c = cid[p]
+        if c >= 0:
+            k = cursor[c]
+            order[k] = p
+            sX[0, k] = X[0, p]
+            sX[1, k] = X[1, p]
+            sX[2, k] = X[2, p]
+            cursor[c] = k + 1
+
+
+@njit(inline="always")
+def _skip(p, q, body, grid, bodies, selfc):
+    """True when the pair (p, q) never collides: lattice neighbours, or a kind not asked for."""
+    if body[q] == body[p]:
+        if not selfc:
+            return True
+        return (abs(grid[p, 0] - grid[q, 0]) <= 1 and abs(grid[p, 1] - grid[q, 1]) <= 1
+                and abs(grid[p, 2] - grid[q, 2]) <= 1)  # fmt: skip
+    return not bodies
+
+
+@njit(inline="always")
+def _gather(p, X, V, body, grid, geo, cid, start, order, sX, par, F_ext, F):
+    fx = F_ext[0, p]
+    fy = F_ext[1, p]
+    fz = F_ext[2, p]
+    c = cid[p]
+    if c >= 0:
+        d = par[P_D]
+        d2 = d * d
+        kc = par[P_K]
+        cn = par[P_C]
+        mu = par[P_MU]
+        cap_coef = par[P_M] / (2.0 * par[P_H] * CONTACTS) if par[P_H] > 0 else 0.0
+        bodies = par[P_BODIES] != 0
+        selfc = par[P_SELF] != 0
+        e = geo[G_E]
+        nx = int(geo[G_N])
+        ny = int(geo[G_N + 1])
+        nz = int(geo[G_N + 2])
+        xp = X[0, p]
+        yp = X[1, p]
+        zp = X[2, p]
+        ix = c % nx
+        iy = (c // nx) % ny
+        iz = c // (nx * ny)
+        # distances from the particle to its cell's lower and upper faces in y and z
+        ly = yp - (geo[G_LO + 1] + iy * e)
+        lz = zp - (geo[G_LO + 2] + iz * e)
+        x0 = max(ix - 1, 0)
+        x1 = min(ix + 1, nx - 1)
+        for dz in range(-1, 2):
+            jz = iz + dz
+            if jz < 0 or jz >= nz:
+                continue
+            ez = lz if dz < 0 else (e - lz if dz > 0 else 0.0)
+            for dy in range(-1, 2):
+                jy = iy + dy
+                if jy < 0 or jy >= ny:
+                    continue
+                ey = ly if dy < 0 else (e - ly if dy > 0 else 0.0)
+                if ey * ey + ez * ez >= d2:
+                    continue  # the whole row is farther than d
+                row = nx * (jy + ny * jz)
+                for s in range(start[row + x0], start[row + x1 + 1]):
+                    rx = xp - sX[0, s]
+                    ry = yp - sX[1, s]
+                    rz = zp - sX[2, s]
+                    r2 = rx * rx + ry * ry + rz * rz
+                    if r2 >= d2 or r2 == 0.0:
+                        continue  # too far, or p itself
+                    q = order[s]
+                    if _skip(p, q, body, grid, bodies, selfc):
+                        continue
+                    r = math.sqrt(r2)
+                    nxv = rx / r
+                    nyv = ry / r
+                    nzv = rz / r
+                    wx = V[0, p] - V[0, q]
+                    wy = V[1, p] - V[1, q]
+                    wz = V[2, p] - V[2, q]
+                    wn = wx * nxv + wy * nyv + wz * nzv
+                    fn = kc * (d - r) - cn * wn
+                    if fn <= 0.0:
+                        continue
+                    fx += fn * nxv
+                    fy += fn * nyv
+                    fz += fn * nzv
+                    if mu > 0.0:
+                        tx = wx - wn * nxv
+                        ty = wy - wn * nyv
+                        tz = wz - wn * nzv
+                        wt = math.sqrt(tx * tx + ty * ty + tz * tz)
+                        if wt > 0.0:
+                            ft = min(mu * fn, cap_coef * wt) / wt
+                            fx -= ft * tx
+                            fy -= ft * ty
+                            fz -= ft * tz
+    F[0, p] = fx
+    F[1, p] = fy
+    F[2, p] = fz
+
+
+@njit(cache=True, nogil=True, fastmath=True, parallel=True)
+def contact_forces_parallel(X, V, body, grid, geo, cid, start, order, sX, par, F_ext, F):
+    """``F = F_ext + contact forces at (X, V)`` (grid already built): a parallel gather,
+    race-free (each particle writes its own column). Also the one-thread path: numba compiles
+    this loop body 6x faster than the same loop without ``parallel`` (2 x 22^3 bodies: 1.3 vs
+    7.9 ms on one thread)."""
+    for p in prange(X.shape[1]):
+        _gather(p, X, V, body, grid, geo, cid, start, order, sX, par, F_ext, F)
+
+
+@njit(cache=True, nogil=True)
+def contact_pairs(X, body, grid, geo, cid, start, order, par, out_energy):
+    """Number of colliding pairs (p < q) and their elastic energy ``1/2 k_c (d - r)^2`` summed
+    into ``out_energy[0]`` (grid already built)."""
+    d = par[P_D]
+    kc = par[P_K]
+    bodies = par[P_BODIES] != 0
+    selfc = par[P_SELF] != 0
+    nx = int(geo[G_N])
+    ny = int(geo[G_N + 1])
+    nz = int(geo[G_N + 2])
+    n = 0
+    e = 0.0
+    for p in range(X.shape[1]):
+        c = cid[p]
+        if c < 0:
+            continue
+        ix = c % nx
+        iy = (c // nx) % ny
+        iz = c // (nx * ny)
+        for jz in range(max(iz - 1, 0), min(iz + 2, nz)):
+            for jy in range(max(iy - 1, 0), min(iy + 2, ny)):
+                row = nx * (jy + ny * jz)
+                for s in range(start[row + max(ix - 1, 0)], start[row + min(ix + 1, nx - 1) + 1]):
+                    q = order[s]
+                    if q <= p or _skip(p, q, body, grid, bodies, selfc):
+                        continue
+                    r2 = 0.0
+                    for a in range(3):
+                        r2 += (X[a, p] - X[a, q]) ** 2
+                    if r2 < d * d:
+                        pen = d - math.sqrt(r2)
+                        e += 0.5 * kc * pen * pen
+                        n += 1
+    out_energy[0] = e
+    return n
+
+
+class ContactTerm:
+    """The compiled contact term of one model (a force term of ``StepArrays.terms``)."""
+
+    kind = "contacts"
+
+    def __init__(self, model, *, radius: float, stiffness: float, damping: float, friction: float,
+                 mass: float, bodies: bool, self_contacts: bool):  # fmt: skip
+        P = model.particle_count
+        self.model = model
+        body = np.zeros(P, np.int32)
+        for i, part in enumerate(model.parts):
+            body[part.particle_start : part.particle_start + part.particle_count] = i
+        self.body_of = body
+        self.boxes = np.zeros((max(len(model.parts), 1), 6))
+        self.grid = np.ascontiguousarray(model.particle_grid, np.int32)
+        self.surface = surface_particles(model)
+        # dense grid cells: 8 per particle at most (a coarser edge beyond; clearing them is part
+        # of every rebuild)
+        self.capacity = max(1024, 8 * P)
+        self.geo = np.zeros(G_COUNT)
+        self.cid = np.full(P, -1, np.int64)
+        self.start = np.zeros(self.capacity + 1, np.int64)
+        self.cursor = np.zeros(self.capacity, np.int64)
+        self.order = np.zeros(max(P, 1), np.int64)
+        self.sX = np.zeros((3, max(P, 1)), model.dtype)
+        self.total = np.zeros((3, P), model.dtype)
+        self.par = np.zeros(P_COUNT, np.float64)
+        self.h = 0.0
+        self.tuner = integrators.ThreadTuner(numba.get_num_threads())
+        self.set_coefficients(radius=radius, stiffness=stiffness, damping=damping,
+                              friction=friction, mass=mass, bodies=bodies,
+                              self_contacts=self_contacts)  # fmt: skip
+
+    def set_coefficients(self, *, radius, stiffness, damping, friction, mass, bodies,
+                         self_contacts) -> None:  # fmt: skip
+        self.radius = float(radius)
+        self.distance = 2.0 * self.radius
+        self.stiffness = float(stiffness)
+        self.damping = float(damping)
+        par = self.par
+        par[P_D] = self.distance
+        par[P_K] = self.stiffness
+        par[P_C] = self.damping
+        par[P_MU] = float(friction)
+        par[P_M] = float(mass)
+        par[P_BODIES] = 1.0 if bodies else 0.0
+        par[P_SELF] = 1.0 if self_contacts else 0.0
+
+    @property
+    def eigen_bound(self) -> float:
+        """Bound [N/m] on the term's stiffness per particle: ``CONTACTS`` contacts, each 2 k_c
+        on a row (Gershgorin: its own diagonal and the partner's off-diagonal entry)."""
+        return 2.0 * CONTACTS * self.stiffness
+
+    @property
+    def damping_bound(self) -> float:
+        """Bound [N s/m] on the term's damping per particle (as :attr:`eigen_bound`)."""
+        return 2.0 * CONTACTS * self.damping
+
+    def _build(self, X) -> None:
+        build_grid(X, self.surface, self.body_of, self.boxes, self.par[P_SELF] != 0,
+                   self.distance, self.capacity, self.geo, self.cid, self.start, self.cursor,
+                   self.order, self.sX)  # fmt: skip
+
+    def with_external(self, X, V, f_ext, parallel: bool) -> np.ndarray:
+        """``f_ext + contact forces at (X, V)`` in :attr:`total` (returned). ``parallel``: on
+        the thread count a :class:`ThreadTuner` picks from measured times, else one thread."""
+        self.par[P_H] = self.h
+        self._build(X)
+        args = (X, V, self.body_of, self.grid, self.geo, self.cid, self.start, self.order,
+                self.sX, self.par, f_ext, self.total)  # fmt: skip
+        before = numba.get_num_threads()
+        if not parallel:
+            threads = 1
+        elif integrators.ADAPTIVE_THREADS:
+            threads = self.tuner.choose()
+        else:
+            threads = before
+        numba.set_num_threads(min(threads, before))
+        try:
+            t0 = time.perf_counter()
+            with numba.parallel_chunksize(PARTICLE_CHUNK):
+                contact_forces_parallel(*args)
+            if parallel and integrators.ADAPTIVE_THREADS:
+                self.tuner.record(threads, time.perf_counter() - t0)
+        finally:
+            numba.set_num_threads(before)
+        return self.total
+
+    def forces(self, X, V) -> np.ndarray:
+        """``(3, P)`` contact forces at (X, V) (a new array; tests and diagnostics)."""
+        return self.with_external(X, V, np.zeros_like(self.total), False).copy()
+
+    def pairs(self, X) -> tuple[int, float]:
+        """(number of pairs in contact, their elastic energy [J]) at X."""
+        self._build(X)
+        e = np.zeros(1)
+        n = contact_pairs(X, self.body_of, self.grid, self.geo, self.cid, self.start, self.order,
+                          self.par, e)  # fmt: skip
+        return int(n), float(e[0])
+
+    def energy(self, X) -> float:
+        return self.pairs(X)[1]
+
+
+def surface_particles(model) -> np.ndarray:
+    """``(P,) bool``: live particles with fewer than 26 live lattice neighbours in their body.
+    Only these collide: an interior particle is reached only through its body's surface layer,
+    which the penalty and the substep bound keep from being crossed (at 21^3 this drops 70 % of
+    the particles from the broad phase)."""
+    P = model.particle_count
+    out = np.zeros(P, bool)
+    alive = np.asarray(model.alive, bool)
+    for part in model.parts:
+        sl = slice(part.particle_start, part.particle_start + part.particle_count)
+        g = np.asarray(model.particle_grid[sl], np.int64)
+        if g.shape[0] == 0:
+            continue
+        g = g - g.min(0) + 1
+        occ = np.zeros(tuple(g.max(0) + 2), np.int8)
+        occ[g[:, 0], g[:, 1], g[:, 2]] = alive[sl]
+        count = np.zeros(g.shape[0], np.int64)
+        for dx in (-1, 0, 1):
+            for dy in (-1, 0, 1):
+                for dz in (-1, 0, 1):
+                    if dx or dy or dz:
+                        count += occ[g[:, 0] + dx, g[:, 1] + dy, g[:, 2] + dz]
+        out[sl] = alive[sl] & (count < 26)
+    return out
+
+
+def default_radius(model) -> float:
+    """``RADIUS_FRACTION`` of the smallest lattice spacing (the shortest rest spring)."""
+    if model.spring_count:
+        a = float(np.min(model.rest_length))
+    else:
+        a = float(model.cell_size or 0.01)
+    return RADIUS_FRACTION * a
