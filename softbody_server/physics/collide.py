@@ -46,7 +46,6 @@ stiffness k; the explicit step's stability bound adds :attr:`ContactTerm.eigen_b
 from __future__ import annotations
 
 import math
-import time
 
 import numba
 import numpy as np
@@ -378,22 +377,7 @@ class ContactTerm:
         self._build(X)
         args = (X, V, self.body_of, self.grid, self.geo, self.cid, self.start, self.order,
                 self.sX, self.par, f_ext, self.total)  # fmt: skip
-        before = numba.get_num_threads()
-        if not parallel:
-            threads = 1
-        elif integrators.ADAPTIVE_THREADS:
-            threads = self.tuner.choose()
-        else:
-            threads = before
-        numba.set_num_threads(min(threads, before))
-        try:
-            t0 = time.perf_counter()
-            with numba.parallel_chunksize(PARTICLE_CHUNK):
-                contact_forces_parallel(*args)
-            if parallel and integrators.ADAPTIVE_THREADS:
-                self.tuner.record(threads, time.perf_counter() - t0)
-        finally:
-            numba.set_num_threads(before)
+        integrators.run_tuned(self.tuner, parallel, contact_forces_parallel, args, PARTICLE_CHUNK)
         return self.total
 
     def forces(self, X, V) -> np.ndarray:

@@ -132,6 +132,27 @@ class ThreadTuner:
 ADAPTIVE_THREADS = True  # False: always numba.get_num_threads() (``softbody bench --threads``)
 
 
+def run_tuned(tuner: ThreadTuner, parallel: bool, kernel, args, chunk: int) -> None:
+    """``kernel(*args)`` (a parallel kernel) on one thread, or on the thread count ``tuner``
+    picks from measured times (a force term's own tuner), with dynamic chunks of ``chunk``."""
+    before = numba.get_num_threads()
+    if not parallel:
+        threads = 1
+    elif ADAPTIVE_THREADS:
+        threads = tuner.choose()
+    else:
+        threads = before
+    numba.set_num_threads(min(threads, before))
+    try:
+        t0 = time.perf_counter()
+        with numba.parallel_chunksize(chunk):
+            kernel(*args)
+        if parallel and ADAPTIVE_THREADS:
+            tuner.record(threads, time.perf_counter() - t0)
+    finally:
+        numba.set_num_threads(before)
+
+
 def _launch(a: StepArrays, ker, args, n: int) -> None:
     """Call a parallel kernel with dynamic chunks on the tuned thread count."""
     tuner = a.work.get("tuner")

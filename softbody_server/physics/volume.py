@@ -32,6 +32,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from numba import njit, prange
 
@@ -164,6 +165,7 @@ class VolumeTerm:
     key: tuple  # what it was built from (assemble reuses it while that stays)
     gradients: np.ndarray  # (C, 9) scratch (model dtype)
     total: np.ndarray  # (3, P) external + volume forces (model dtype)
+    tuner: object = None  # integrators.ThreadTuner of the parallel kernel (made on first use)
 
     @property
     def eigen_bound(self) -> float:
@@ -176,9 +178,17 @@ class VolumeTerm:
     def with_external(self, X, V, f_ext, parallel: bool) -> np.ndarray:
         """``f_ext + volume forces at X`` in :attr:`total` (returned); ``V`` unused (the force
         term interface of :attr:`integrators.StepArrays.terms`)."""
-        kernel = volume_forces_parallel if parallel else volume_forces_serial
-        kernel(X, self.cells, self.live, self.Minv, self.coef, self.signs, self.gradients,
-               self.particle_cells, f_ext, self.total)  # fmt: skip
+        args = (X, self.cells, self.live, self.Minv, self.coef, self.signs, self.gradients,
+                self.particle_cells, f_ext, self.total)  # fmt: skip
+        if not parallel:
+            volume_forces_serial(*args)
+            return self.total
+        from softbody_server.physics import integrators
+
+        if self.tuner is None:
+            self.tuner = integrators.ThreadTuner(numba.get_num_threads())
+        # a loaded machine stalls a two-thread sweep at its barrier: the tuner falls back
+        integrators.run_tuned(self.tuner, True, volume_forces_parallel, args, 256)
         return self.total
 
     def forces(self, X) -> np.ndarray:

@@ -15,31 +15,16 @@ from softbody_server.errors import UserError
 
 
 def warm_up(simulator) -> float:
-    """Compile the kernel variants a viewer switches to (a local push, a global force) and every
-    output, then :meth:`reset` the simulator; returns the seconds spent.
+    """Compile the kernel variants a viewer switches to (a local push, a global force, a cut)
+    and every output (:meth:`Simulator.warm_up`: on a throwaway simulator sharing the model, so
+    this one is untouched); returns the seconds spent.
 
     The physics compiles one kernel per combination of active force terms on first use; without
     this the first click would stall the simulation thread for as long as that compile takes.
     Call it before the loop starts (or on the simulation thread).
     """
     t0 = time.perf_counter()
-    sim = simulator
-    if sim.model.particle_count:
-        sim.step()
-        sim.set_local_force([0], [0.0, 0.0, 1e-9])
-        sim.step()
-        sim.set_global_force([1e-9, 0.0, 0.0])
-        sim.step()
-        sim.clear_local_force()
-        sim.step()
-        sim.set_global_force([0.0, 0.0, 0.0])
-        sim.step()
-        sim.mesh_vertices()
-        sim.particle_stress()
-        sim.spring_stress()
-        sim.energy()
-        sim.max_speed()
-        sim.reset()
+    simulator.warm_up()
     return time.perf_counter() - t0
 
 
