@@ -31,14 +31,19 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _serve(native_port: int) -> tuple[subprocess.Popen, list[str]]:
+def _ignore_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _serve(native_port: int, preexec=None) -> tuple[subprocess.Popen, list[str]]:
     """Start the server (a falling cube: frames flow) and wait until it says it is ready."""
     cmd = [sys.executable, "-m", "softbody_server", "serve", "cube", "--resolution", "10",
            "--port", "0", "--native-port", str(native_port), "--log-every", "0"]  # fmt: skip
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     proc = subprocess.Popen(
-        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=os.getcwd()
-    )
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=os.getcwd(),
+        preexec_fn=preexec,
+    )  # fmt: skip
     out: list[str] = []
     ready = threading.Event()
 
@@ -56,13 +61,20 @@ def _serve(native_port: int) -> tuple[subprocess.Popen, list[str]]:
 
 
 @pytest.mark.parametrize(
-    "sig, reads",
-    [(signal.SIGINT, True), (signal.SIGINT, False), (signal.SIGTERM, True)],
-    ids=["sigint-reading-client", "sigint-client-not-reading", "sigterm-reading-client"],
-)
-def test_serve_stops_within_2_s_with_native_clients(sig, reads):
+    "sig, reads, preexec",
+    [
+        (signal.SIGINT, True, None),
+        (signal.SIGINT, False, None),
+        (signal.SIGTERM, True, None),
+        # started with SIGINT ignored, as `softbody serve &` in a script is: it stops anyway
+        (signal.SIGINT, True, _ignore_sigint),
+    ],
+    ids=["sigint-reading-client", "sigint-client-not-reading", "sigterm-reading-client",
+         "sigint-inherited-ignored"],
+)  # fmt: skip
+def test_serve_stops_within_2_s_with_native_clients(sig, reads, preexec):
     port = _free_port()
-    proc, out = _serve(port)
+    proc, out = _serve(port, preexec)
     clients, stop = [], threading.Event()
     try:
         for _ in range(2):

@@ -102,7 +102,9 @@ def reachability(host: str, port: int) -> list[str]:
 
 def _stop_on_sigterm() -> None:
     """``docker stop`` / ``kill`` stop the server as Ctrl-C does (as PID 1 in a container an
-    unhandled SIGTERM would be ignored until the SIGKILL)."""
+    unhandled SIGTERM would be ignored until the SIGKILL). SIGINT too, even when it came
+    ignored (a server started with ``&`` from a script inherits SIGINT ignored, and then
+    ``kill -INT`` did nothing)."""
     import signal
     import threading
 
@@ -111,6 +113,7 @@ def _stop_on_sigterm() -> None:
 
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, handler)
+        signal.signal(signal.SIGINT, handler)
 
 
 def _resolution(args) -> int:
