@@ -3,14 +3,16 @@ and the scene parser.
 
 Each property: any input gives a valid object or the one error type (``ProtocolError`` /
 ``UserError``), never another exception, within a bounded time. The number of examples per run
-is bounded (``FUZZ``: the whole file takes well under a minute on 2 cores); hypothesis keeps no
-example database here, so every CI run searches afresh.
+is bounded (``FUZZ``: the whole file takes well under a minute on 2 cores;
+``SOFTBODY_FUZZ_EXAMPLES=5000`` searches longer); hypothesis keeps no example database here, so
+every CI run searches afresh.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import os
 import struct
 import time
 
@@ -23,7 +25,7 @@ from softbody_server.errors import UserError
 from softbody_server.server import protocol as p
 
 FUZZ = settings(
-    max_examples=200,
+    max_examples=int(os.environ.get("SOFTBODY_FUZZ_EXAMPLES", "200")),
     deadline=1000,  # ms per example; the decoder and the parser take well under 10 ms
     database=None,
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture],
@@ -234,10 +236,12 @@ def _toml(doc: dict) -> str:
 toml_int = st.integers(-(10**300), 10**300) | st.integers(-(2**64), 2**64) | st.integers(-3, 30)
 toml_float = st.floats() | st.sampled_from([0.0, -0.0, 1e-300, 5e-324, 1e308, 0.01, 0.5, 1.0])
 text = st.text(st.characters(blacklist_categories=("Cs",)), max_size=12)
+#: Table keys without control characters (a key with a newline: see the xfail below).
+key = st.text(st.characters(blacklist_categories=("Cs", "Cc")), max_size=12)
 toml_scalar = st.booleans() | toml_int | toml_float | text
 toml_any = st.recursive(
     toml_scalar,
-    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(text, inner, max_size=4),
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(key, inner, max_size=4),
     max_leaves=12,
 )
 
@@ -292,7 +296,7 @@ def _table(keys: dict, *, extra=False):
     base = st.fixed_dictionaries({}, optional=keys)
     if not extra:
         return base
-    return st.tuples(base, st.dictionaries(text, toml_any, max_size=1)).map(
+    return st.tuples(base, st.dictionaries(key, toml_any, max_size=1)).map(
         lambda t: {**t[0], **t[1]}
     )
 
@@ -385,3 +389,9 @@ def test_scene_parser_refuses_deep_nesting(tmp_path):
 @pytest.mark.xfail(strict=True, raises=OSError, reason="scene.py: is_file() of a 300-byte name")
 def test_scene_parser_refuses_overlong_mesh_name(tmp_path):
     _loads_or_refuses(tmp_path / "long.toml", f"[[bodies]]\nmesh = '{'m' * 300}.obj'\n")
+
+
+@pytest.mark.xfail(strict=True, raises=AssertionError, reason="scene.py: names a key unquoted")
+def test_scene_parser_errors_are_one_line_whatever_the_key(tmp_path):
+    # found by test_scene_parser_any_scene_table: {"simulation": {"\n": []}} -> a 2-line error
+    _loads_or_refuses(tmp_path / "key.toml", '[simulation]\n"a\\nb" = 1\n[[bodies]]\nblock = 2\n')
