@@ -203,8 +203,9 @@ def _take(table: dict, allowed: set[str], ctx: _Ctx, section: str) -> None:
         ctx.fail(section, "must be a table")
     for key in table:
         if key not in allowed:
+            shown = key if key.replace("_", "").isalnum() else repr(key)  # one line, always
             ctx.fail(
-                f"{section}.{key}" if section else key,
+                f"{section}.{shown}" if section else shown,
                 f"unknown key (allowed: {', '.join(sorted(allowed))})",
             )
 
