@@ -505,13 +505,15 @@ def default_scene(
     voxelizer: str = "raster",
     embedding: str = "trilinear",
     floor: bool = True,
+    volume: bool = True,
     **unknown,
 ) -> Scene:
-    """The scene the viewers start with: one body dropped under gravity on a floor."""
+    """The scene the viewers start with: one body dropped under gravity on a floor, with
+    inversion recovery (``volume``: the ``[effects.volume]`` term, material-chosen stiffness)."""
     if unknown:
         raise UserError(
             f"unknown body option {sorted(unknown)[0]!r} (allowed: grid_size, resolution, "
-            "neighbours, voxelizer, embedding, floor)"
+            "neighbours, voxelizer, embedding, floor, volume)"
         )
     if grid_size is not None and resolution is not None:
         raise UserError("give grid_size or resolution, not both")
@@ -529,5 +531,9 @@ def default_scene(
     return Scene(
         name=Path(str(mesh)).stem,
         bodies=[body],
-        effects=Effects(gravity=(0.0, -9.81, 0.0), floor=Floor() if floor else None),
+        effects=Effects(
+            gravity=(0.0, -9.81, 0.0),
+            floor=Floor() if floor else None,
+            volume=Volume() if volume else None,
+        ),
     )

@@ -33,6 +33,9 @@ def test_bundled_scene_runs_finite(name):
 def test_poke_bunny_force_is_scripted():
     scene = load_scene("poke_bunny")
     sim = Simulator(scene)
+    # the volume term's forces travel as external forces (the local-force kernel stays on with
+    # it), so the switch of the scripted force's kernel variant shows with the term off
+    sim.set_params(volume=False)
     ((force, mask),) = sim.control.scripted
     assert mask.sum() > 0
     sim.step(int(force.start / scene.dt) + 1)
@@ -40,6 +43,7 @@ def test_poke_bunny_force_is_scripted():
     assert np.allclose(sim.state.external_force[mask], force.force)
     sim.step(int((force.stop - force.start) / scene.dt) + 1)
     assert not sim._arrays.effects.local_force
+    assert not np.any(sim.state.external_force[mask])
 
 
 def test_hanging_scene_pins_the_top_layer():
@@ -134,10 +138,11 @@ def test_softbody_bench_step_mesh(capsys):
     built = Sim(default_scene("bunny", resolution=6)).model
     assert (r["body"], r["particles"], r["springs"]) == (
         "bunny", built.particle_count, built.spring_count)  # fmt: skip
-    assert set(r["effects"]) >= {"damping", "gravity", "floor"}
+    assert set(r["effects"]) >= {"damping", "gravity", "floor", "volume"}
     assert r["ms_per_frame"] == pytest.approx(r["ms_per_step"] * r["substeps"])
     assert main(["bench", "step", "--mesh", "bunny", "--resolution", "6", "--steps", "5",
-                 "--no-damping", "--no-floor", "--no-gravity", "--json"]) == 0  # fmt: skip
+                 "--no-damping", "--no-floor", "--no-gravity", "--no-volume",
+                 "--json"]) == 0  # fmt: skip
     assert json.loads(capsys.readouterr().out)["effects"] == []
     assert main(["bench", "step", "--mesh", "nope"]) == 2
     assert "--mesh: unknown 'nope'" in capsys.readouterr().err

@@ -269,7 +269,9 @@ def test_a_watchdog_event_reaches_every_viewer_through_the_loop_stats(viewer):
     wait_for(lambda: loop.stats.paused and loop.stats.events, what="the watchdog")
     wait_for(lambda: any(t == "Watchdog" for t, _ in client.notifications[n:]), what="notice")
     body = next(b for t, b in client.notifications[n:] if t == "Watchdog")
-    assert "diverged" in body and "paused" in body
+    # the cause: k = 1e7 at one substep blows up (a diverged coordinate, or NaN first when the
+    # volume term's cubic forces run away within the frame)
+    assert ("diverged" in body or "non-finite" in body) and "paused" in body
     wait_for(lambda: app.gui_pause.value, what="the pause box to show it")
     loop.send(commands.SetParams(params)).result(10)
     loop.send(commands.Reset()).result(10)

@@ -13,6 +13,7 @@ W / S, A / D            camera forwards / backwards, left / right; mouse drag or
 1 2 3 4                 render mode: particles, cubes, springs, mesh
 K / L                   spring stiffness ÷1.25 / ×1.25 (a live parameter change)
 N                       spring neighbourhood 6 → 18 → 26 → 6
+V                       inversion recovery (the volume term) on / off
 T                       next volume texture (none, checker, marble, wood)
 P                       per-pixel Phong shader on/off (mesh mode)
 [ / ]                   picking rectangle smaller / larger
@@ -262,6 +263,8 @@ class ClientApp:
         elif name == "n" and first:
             n = int(self.source.params.get("neighbours", 26))
             self.source.set_params(neighbours={6: 18, 18: 26}.get(n, 6))
+        elif name == "v" and first:
+            self.source.set_params(volume=not bool(self.source.params.get("volume", False)))
         elif name == "r" and first:
             self.source.reload()
         elif name == "space" and first:

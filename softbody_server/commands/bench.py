@@ -39,6 +39,11 @@ def register(sub) -> None:
                 ("damping", "spring damping (default on)"),
                 ("gravity", "gravity (default on)"),
                 ("floor", "the floor (default: on for a mesh, off for a block)"),
+                (
+                    "volume",
+                    "inversion recovery, [effects.volume] (default: on for a mesh, as the "
+                    "viewer has it; off for a block)",
+                ),
             ):
                 q.add_argument(f"--{flag}", action=argparse.BooleanOptionalAction, default=None,
                                help=what)  # fmt: skip
@@ -100,7 +105,8 @@ def run(args: argparse.Namespace) -> int:
     )
     if args.bench == "step":
         r = bench_step(args.resolution, mesh=args.mesh, damping=args.damping,
-                       gravity=args.gravity, floor=args.floor, **opts)  # fmt: skip
+                       gravity=args.gravity, floor=args.floor, volume=args.volume,
+                       **opts)  # fmt: skip
         if args.json:
             print(json.dumps(r))
         else:

@@ -8,7 +8,16 @@ import numpy as np
 
 from softbody_server.physics.kernels import numba_threads
 from softbody_server.physics.simulator import Simulator
-from softbody_server.scene import BodySpec, Effects, Floor, Material, Scene, Selector, default_scene
+from softbody_server.scene import (
+    BodySpec,
+    Effects,
+    Floor,
+    Material,
+    Scene,
+    Selector,
+    Volume,
+    default_scene,
+)
 
 BENCH_MATERIAL = Material(stiffness=500.0, damping=0.05, particle_mass=0.01)
 GRAVITY = (0.0, -9.81, 0.0)
@@ -53,10 +62,13 @@ def mesh_scene(
     damping: bool = True,
     gravity: bool = True,
     floor: bool = True,
+    volume: bool = True,
 ) -> Scene:
     """The viewer's scene for ``mesh`` at ``resolution`` (default material, auto substeps, the
-    body dropped onto a floor under gravity), with each of damping, gravity and floor switchable."""
-    scene = default_scene(mesh, resolution=resolution, neighbours=neighbours, floor=floor)
+    body dropped onto a floor under gravity, inversion recovery), with each of damping, gravity,
+    floor and volume switchable."""
+    scene = default_scene(mesh, resolution=resolution, neighbours=neighbours, floor=floor,
+                          volume=volume)  # fmt: skip
     scene.effects.spring_damping = damping
     scene.effects.gravity = GRAVITY if gravity else (0.0, 0.0, 0.0)
     scene.integrator = integrator
@@ -104,6 +116,7 @@ def bench_step(
     damping: bool | None = None,
     gravity: bool | None = None,
     floor: bool | None = None,
+    volume: bool | None = None,
 ) -> dict:
     """Figures of ``softbody bench step``: a full block (``mesh=None``; gravity and spring
     damping, no floor, :data:`BENCH_MATERIAL`) or a bundled mesh at ``resolution`` as the viewer
@@ -115,12 +128,13 @@ def bench_step(
             gravity=GRAVITY if gravity in (None, True) else (0.0, 0.0, 0.0),
             spring_damping=damping in (None, True),
             floor=Floor() if floor else None,
+            volume=Volume() if volume else None,
         )
         scene = block_scene(resolution, neighbours=neighbours, integrator=integrator,
                             precision=precision, effects=eff)  # fmt: skip
     else:
-        flags = {k: v for k, v in (("damping", damping), ("gravity", gravity), ("floor", floor))
-                 if v is not None}  # fmt: skip
+        flags = {k: v for k, v in (("damping", damping), ("gravity", gravity), ("floor", floor),
+                                   ("volume", volume)) if v is not None}  # fmt: skip
         scene = mesh_scene(mesh, resolution, neighbours=neighbours, integrator=integrator,
                            precision=precision, **flags)  # fmt: skip
     scene.substeps = "auto"  # only for ms_per_frame: the timed steps are raw substeps of h
@@ -137,7 +151,7 @@ def bench_step(
         "threads": numba_threads(),
         "parallel": sim._arrays.parallel,
     }
-    result["effects"] = [k for k, v in sim._arrays.effects._asdict().items() if v]
+    result["effects"] = sim.describe()["effects"]
     result.update(time_steps(sim, steps))
     result["substeps"] = substeps
     result["dt"] = sim.params.dt

@@ -117,6 +117,17 @@ class Outputs:
             return 0.0
         return float(kn.max_speed_kernel(self.state.v))
 
+    def _effect_names(self) -> list[str]:
+        """The compiled-in kernel effects (``local_force`` only while a viewer or script pushes:
+        the force terms ride on that flag) and the force terms and obstacles by name."""
+        names = [k for k, v in self._arrays.effects._asdict().items() if v]
+        if not self.control.local_active and "local_force" in names:
+            names.remove("local_force")
+        names += [t.kind for t in self._arrays.terms]
+        if self._arrays.obstacles is not None:
+            names.append("obstacles")
+        return names
+
     def describe(self) -> dict[str, Any]:
         """Particle/spring/cell counts, integrator, dt, substeps (for CLIs and viewers)."""
         return {
@@ -127,5 +138,5 @@ class Outputs:
             "integrator_in_use": self.integrator_in_use,  # what "auto" chose
             "dt": self.params.dt,
             "substeps": self.substep_count(),
-            "effects": [k for k, v in self._arrays.effects._asdict().items() if v],
+            "effects": self._effect_names(),
         }

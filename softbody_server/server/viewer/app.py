@@ -114,6 +114,7 @@ class ViewerApp(ForcePanel, ClickTools, SceneStreamer):
         if self.source not in sources:
             sources.insert(0, self.source)
         self._build_gui(sources, resolution)
+        self.built_resolution = int(resolution)  # the grid the running body was built with
         self.subscription = loop.subscribe(set())
         self.server.scene.on_click()(self._on_scene_click)
         self.server.on_client_connect(lambda client: self._update_outputs())
@@ -267,6 +268,7 @@ class ViewerApp(ForcePanel, ClickTools, SceneStreamer):
             (panel.gui_strength, "force_strength", float),
             (panel.gui_neighbours, "neighbours", int),
             (panel.gui_integrator, "integrator", str),
+            (panel.gui_volume, "volume", bool),
         ):
             make = lambda v, n=name, c=convert: commands.SetParams({n: c(v)})  # noqa: E731
             panel.on(handle, send(make, name), what=name)
@@ -341,6 +343,7 @@ class ViewerApp(ForcePanel, ClickTools, SceneStreamer):
                 uploads.discard(current)  # the previous upload's body is gone
             self._upload = kept
             self.source = str(source)
+            self.built_resolution = grid
             panel.set_quietly(self.gui_integrator, str(self.loop.params["integrator"]))
             with self._lock:
                 self._palette = None

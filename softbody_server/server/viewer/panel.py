@@ -201,6 +201,11 @@ class Panel:
             self.gui_integrator = gui.add_dropdown(
                 "Integrator", tuple(integrators), initial_value=str(params["integrator"])
             )
+            self.gui_volume = gui.add_checkbox(
+                "Inversion recovery", initial_value=bool(params.get("volume", False)),
+                hint="each cell resists volume change and inversion, so a body pushed through "
+                     "itself or folded flat comes back (the scene's [effects.volume])",
+            )  # fmt: skip
             self.gui_pause = gui.add_checkbox("Pause", initial_value=bool(paused))
             self.gui_step = gui.add_button("Single step")
             self.gui_reset = gui.add_button("Reset")

@@ -15,6 +15,13 @@ from softbody_server.server.viewer.panel import stats_markdown
 log = logging.getLogger("softbody.server")
 
 
+#: [ms] step time the grid slider's maximum aims for: half the 10 ms frame (the rest serves the
+#: viewers: about 9 ms of server CPU per frame for 4 clients, README's benchmarks)
+GRID_BUDGET_MS = 5.0
+#: the fitted maximum stays within these (the schema's resolution range goes to 1000)
+GRID_LIMITS = (12, 64)
+
+
 @dataclasses.dataclass
 class StreamStats:
     """What the streamer thread measured over its last window."""
@@ -73,6 +80,7 @@ class SceneStreamer:
             self._notify(None, "Watchdog", f"{event} (simulation paused; press Reset)")
         self._watchdog_seen = len(events)
         self.panel.set_quietly(self.gui_pause, s.paused)
+        self._fit_grid_slider(s)
         self.gui_stats.content = stats_markdown(s, self.stream)
         history = self.loop.history()[-300:]
         if len(history) >= 2:
@@ -80,6 +88,22 @@ class SceneStreamer:
             h = h[np.isfinite(h[:, 2])]
             if len(h) >= 2:
                 self.gui_plot.data = (h[:, 0], h[:, 1], h[:, 2])
+
+    def _fit_grid_slider(self, s) -> None:
+        """The grid slider's maximum from the measured cost (issue 15): the step time of the
+        running body (``s.step_ms``, a median) grows with its particle count, about as the cube
+        of the grid, so the largest grid predicted to step within :data:`GRID_BUDGET_MS` is
+        ``r (budget / step)^(1/3)``. Kept within the schema's range and never below the running
+        grid; the server refuses values above it like any out-of-range value."""
+        r = int(getattr(self, "built_resolution", 0) or 0)
+        if s.paused or s.at_rest or s.step_ms <= 0 or r <= 0:
+            return
+        lo, hi = GRID_LIMITS
+        fit = int(r * (GRID_BUDGET_MS / s.step_ms) ** (1.0 / 3.0))
+        fit = max(min(fit, hi), r, lo)
+        handle = self.gui_grid
+        if abs(fit - handle.max) >= 2:  # not on every wobble of the median
+            handle.max = fit
 
     def _apply_frame(self, frame: Frame) -> int:
         """Write one frame into the scene (atomically); returns the array bytes handed over."""
