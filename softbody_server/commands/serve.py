@@ -10,7 +10,11 @@ import time
 
 from softbody_server.commands import add_size_options
 from softbody_server.errors import UserError
+from softbody_server.runtime.loop import ClientLimits
 from softbody_server.server.addresses import is_loopback
+
+DEFAULT_LIMITS = ClientLimits()
+log = logging.getLogger("softbody.server")
 
 #: Ctrl-C / SIGTERM to exit [s], all the stops together (issue 13: within 2 s, always).
 SHUTDOWN_SECONDS = 1.0
@@ -51,6 +55,12 @@ def register(sub) -> None:
                    help="seconds between stats log lines (0: off)")  # fmt: skip
     p.add_argument("--duration", type=float, default=None, metavar="SECONDS",
                    help="stop after this many seconds (default: run until Ctrl-C)")  # fmt: skip
+    p.add_argument("--max-particles", type=int, default=None, metavar="N",
+                   help=f"largest body a viewer may reload (default {DEFAULT_LIMITS.max_particles}"
+                   ": what runs in real time here)")  # fmt: skip
+    p.add_argument("--max-substeps", type=int, default=None, metavar="N",
+                   help="largest fixed substep count a viewer may set (default "
+                   f"{DEFAULT_LIMITS.max_substeps})")  # fmt: skip
     p.add_argument("--quiet", action="store_true", help="log warnings only")
     p.add_argument("--native-port", type=int, default=8765, metavar="PORT",
                    help="WebSocket port for 'softbody client' (default 8765; 0: off)")  # fmt: skip
@@ -58,6 +68,29 @@ def register(sub) -> None:
                    help="secret the native clients must send (default $SOFTBODY_TOKEN; required "
                    "off loopback)")  # fmt: skip
     p.set_defaults(func=run)
+
+
+def _limits(args, simulator, say) -> ClientLimits:
+    """The limits on viewers' requests (issue 13): the defaults, or the operator's values (a
+    value beyond a default is allowed, with a warning); the operator's own body is not checked."""
+    d = DEFAULT_LIMITS
+    values = {}
+    for name, given in (("max_particles", args.max_particles), ("max_substeps", args.max_substeps)):
+        if given is None:
+            values[name] = getattr(d, name)
+            continue
+        if given < 1:
+            raise UserError(f"--{name.replace('_', '-')}: must be >= 1 (got {given})")
+        if given > getattr(d, name):
+            log.warning("--%s %d is beyond the default %d: viewers may ask for bodies or steps "
+                        "that do not run in real time", name.replace("_", "-"), given,
+                        getattr(d, name))  # fmt: skip
+        values[name] = given
+    n = simulator.model.particle_count
+    if n > values["max_particles"]:
+        say(f"softbody: note: the body has {n} particles, over the {values['max_particles']} a "
+            "viewer may reload (--max-particles)", flush=True)  # fmt: skip
+    return ClientLimits(**values)
 
 
 def reachability(host: str, port: int) -> list[str]:
@@ -183,9 +216,11 @@ def run(args) -> int:
         neighbours=args.neighbours,
     )
     warm_up(simulator)
+    limits = _limits(args, simulator, say)
     loop = SimulationLoop(
-        simulator, rate=args.rate, stream_hz=args.stream_hz, log_every=args.log_every
-    )
+        simulator, rate=args.rate, stream_hz=args.stream_hz, log_every=args.log_every,
+        limits=limits,
+    )  # fmt: skip
     try:
         app = ViewerApp(
             loop,

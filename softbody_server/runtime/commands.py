@@ -107,8 +107,9 @@ class Refresh:
 
 @dataclasses.dataclass(frozen=True)
 class Reload:
-    """Build a new simulator with ``build()`` **on the simulation thread** and swap it in; if
-    ``build`` raises, the current body stays. Result: the new simulator."""
+    """Build a new simulator with ``build()`` on a worker thread (the current body keeps
+    stepping and streaming meanwhile) and swap it in on the simulation thread; if ``build``
+    raises, the current body stays. Result: the new simulator."""
 
     build: Callable[[], Simulated]
 

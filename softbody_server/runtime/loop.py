@@ -70,6 +70,54 @@ def _max_speed(sim: Simulated) -> float:
     return float(np.sqrt(np.einsum("ij,ij->" + "ij"[1 - axis], v, v).max()))
 
 
+@dataclasses.dataclass(frozen=True)
+class ClientLimits:
+    """What a viewer (browser or native client) may ask of the server: the operator's
+    ``softbody serve --max-particles / --max-substeps``. A request over them is refused with a
+    notice that says why; the body and the parameters stay. The operator's own command line is
+    not a request (it may go beyond, with a warning)."""
+
+    max_particles: int = 30_000  # a body a viewer reloads [particles]
+    max_substeps: int = 100  # a fixed substep count a viewer sets
+    #: a substep change is refused when the measured step cost predicts more than this many
+    #: frame periods per frame (the loop would stall)
+    stall_periods: float = 2.0
+
+    def check_params(self, changes, loop) -> None:
+        sub = changes.get("substeps")
+        if isinstance(sub, int) and not isinstance(sub, bool):
+            if sub > self.max_substeps:
+                raise UserError(
+                    f"substeps: {sub} is over this server's limit of {self.max_substeps} "
+                    "(softbody serve --max-substeps)"
+                )
+            stats = loop.stats
+            now = max(int(loop.last_substeps), 1)
+            if stats.step_ms > 0 and sub > now:
+                predicted = stats.step_ms * sub / now
+                budget = self.stall_periods * 1e3 * loop.period
+                if predicted > budget:
+                    raise UserError(
+                        f"substeps: {sub} would take about {predicted:.0f} ms per "
+                        f"{1e3 * loop.period:.0f} ms frame (measured {stats.step_ms:.1f} ms at "
+                        f"{now}); refused so that the simulation keeps its rate"
+                    )
+
+    def check_body(self, simulator) -> None:
+        n = int(simulator.model.particle_count)
+        if n > self.max_particles:
+            raise UserError(
+                f"reload: {n} particles is over this server's limit of {self.max_particles} "
+                "(softbody serve --max-particles); choose a coarser grid"
+            )
+
+
+def _failed(exc: BaseException) -> Future:
+    future: Future = Future()
+    future.set_exception(exc)
+    return future
+
+
 class SimulationLoop:
     """Steps one simulator at a fixed wall-clock rate on its own thread.
 
@@ -101,6 +149,7 @@ class SimulationLoop:
         spin_s: float = 0.0005,
         log_every: float = 10.0,
         gil_switch_s: float | None = 0.0005,
+        limits: ClientLimits | None = None,
     ):
         if not (rate > 0 and np.isfinite(rate)):
             raise UserError(f"physics rate must be a positive number of Hz, got {rate}")
@@ -116,6 +165,9 @@ class SimulationLoop:
         self.spin_s = float(spin_s)
         self.log_every = float(log_every)
         self.gil_switch_s = gil_switch_s
+        #: what a viewer's request may ask of this server (None: anything the schema allows)
+        self.limits = limits
+        self.last_substeps = 1  # integrator steps of the last frame (the step-cost prediction)
 
         self._commands: queue.SimpleQueue = queue.SimpleQueue()
         self._wake_event = threading.Event()
@@ -168,8 +220,38 @@ class SimulationLoop:
         """Queue a :mod:`~softbody_server.runtime.commands` command; the future holds its result
         (:func:`~softbody_server.runtime.commands.apply`)."""
         if isinstance(command, commands.Reload):
-            return self.submit(lambda _old: self._swap(command.build()))
+            return self._reload(command.build)
+        if isinstance(command, commands.SetParams) and self.limits is not None:
+            try:
+                self.limits.check_params(command.changes, self)
+            except UserError as exc:
+                return _failed(exc)
         return self.submit(lambda sim: commands.apply(command, sim))
+
+    def _reload(self, build: Callable[[], Simulated]) -> Future:
+        """Build off the simulation thread (the current body keeps stepping and streaming until
+        the new one is ready; a build runs no parallel kernel), then swap it in between steps.
+        A failed build fails the future and keeps the current body."""
+        future: Future = Future()
+
+        def swapped(f: Future) -> None:
+            if f.exception() is not None:
+                future.set_exception(f.exception())
+            else:
+                future.set_result(f.result())
+
+        def work() -> None:
+            try:
+                new = build()
+                if self.limits is not None:
+                    self.limits.check_body(new)
+            except BaseException as exc:  # noqa: BLE001 - handed to the caller's future
+                future.set_exception(exc)
+                return
+            self.submit(lambda _old: self._swap(new)).add_done_callback(swapped)
+
+        threading.Thread(target=work, name="softbody-build", daemon=True).start()
+        return future
 
     def _swap(self, new: Simulated) -> Simulated:
         self.simulator = new
@@ -327,7 +409,8 @@ class SimulationLoop:
     def _step(self, sim) -> None:
         t0 = time.perf_counter()
         try:
-            sim.step()
+            st = sim.step()
+            self.last_substeps = int(getattr(st, "substeps", 0) or self.last_substeps)
         except Exception:
             # The watchdog should have caught it; pause rather than die.
             self._errors += 1
