@@ -277,3 +277,12 @@ def test_a_watchdog_event_reaches_every_viewer_through_the_loop_stats(viewer):
     loop.send(commands.Reset()).result(10)
     loop.send(commands.SetPaused(False)).result(10)
     wait_for(lambda: not loop.stats.paused and not loop.stats.events, what="running again")
+
+
+def test_the_default_pick_radius_covers_a_cell_and_a_half(viewer):
+    from softbody_server.server.viewer.panel import pick_radius
+
+    app, loop, _client = viewer
+    cell = float(loop.topology.cell_size)
+    assert app.gui_radius.value >= 1.5 * cell - 1e-9
+    assert pick_radius(0.2) == 0.3 and pick_radius(0.01) == 0.08

@@ -228,7 +228,7 @@ class ViewerApp(ForcePanel, ClickTools, SceneStreamer):
         panel.build_texture(list(self.textures), self.texture_name, self.texture_repeat)
         panel.build_view(RENDER_MODES, self.render_mode)
         panel.build_physics(params, integrators, self.loop.stats.paused)
-        panel.build_interaction()
+        panel.build_interaction(float(getattr(self.loop.topology, "cell_size", 0.0) or 0.0))
         panel.build_stats()
         for name, handle in vars(panel).items():  # the controls, as app.gui_* (tests, scripts)
             if name.startswith("gui_"):

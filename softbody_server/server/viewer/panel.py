@@ -30,6 +30,12 @@ TOOLS = ("push", "pull", "cut")
 NEIGHBOURHOODS = ("6", "18", "26")
 
 
+def pick_radius(cell_size: float) -> float:
+    """The default pick radius [m]: at least 1.5 lattice cells (a click always catches a few
+    particles), and never below 0.08 m."""
+    return round(max(0.08, 1.5 * float(cell_size or 0.0)), 2)
+
+
 def check_value(handle, value: Any) -> Any:
     """``value`` if the control ``handle`` could have produced it, else ``UserError``."""
     import viser
@@ -210,13 +216,16 @@ class Panel:
             self.gui_step = gui.add_button("Single step")
             self.gui_reset = gui.add_button("Reset")
 
-    def build_interaction(self) -> None:
+    def build_interaction(self, cell_size: float = 0.0) -> None:
         gui = self.gui
+        radius = pick_radius(cell_size)
         with gui.add_folder("Interaction"):
             self.gui_tool = gui.add_dropdown("Click tool", TOOLS, initial_value="push")
             self.gui_radius = gui.add_slider(
-                "Pick radius [m]", min=0.01, max=0.5, step=0.01, initial_value=0.08
-            )
+                "Pick radius [m]", min=0.01, max=max(0.5, 4.0 * radius), step=0.01,
+                initial_value=radius,
+                hint="particles this close to the clicked point are pushed, pulled or cut",
+            )  # fmt: skip
         with gui.add_folder("External force"):
             self.gui_xz = gui.add_slider("Direction in XZ [°]", min=-180, max=180, step=5,
                                          initial_value=0)  # fmt: skip
