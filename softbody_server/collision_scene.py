@@ -35,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+from softbody_server import params
 from softbody_server.errors import UserError
 
 
@@ -84,14 +85,14 @@ def _fail(where, key, problem):
 
 
 def _num(v, where, key, lo=None, lo_open=False):
-    if isinstance(v, bool) or not isinstance(v, int | float):
-        _fail(where, key, f"must be a number (got {v!r})")
-    x = float(v)
-    if math.isnan(x) or (math.isinf(x) and key.split(".")[-1] != "stop"):
-        _fail(where, key, "must be finite")
-    if lo is not None and (x < lo or (lo_open and x <= lo)):
-        _fail(where, key, f"must be {'>' if lo_open else '>='} {lo:g} (got {x:g})")
-    return x
+    """A finite number (``params.number``: no bools, no overflow, no NaN); a ``stop`` may be
+    +inf (never stops)."""
+    if key.split(".")[-1] == "stop" and isinstance(v, float) and v == math.inf:
+        return v
+    try:
+        return params.number(v, key, lo=lo, lo_open=lo_open)
+    except UserError as exc:
+        raise UserError(f"{where}: {exc}") from None
 
 
 def _vec(v, where, key, n=3):

@@ -372,8 +372,11 @@ HUGE = str(10**400)
         f"[material]\nstiffness = {HUGE}\n[[bodies]]\nblock = 2\n",
         f"[simulation]\ndt = {HUGE}\n[[bodies]]\nblock = 2\n",
         f"[[bodies]]\nblock = 2\noffset = [{HUGE}, 0, 0]\n",
+        f"[[bodies]]\nblock = 2\n[[obstacles]]\nshape = 'sphere'\ncentre = [0, 0, 0]\n"
+        f"radius = {HUGE}\n",
+        f"[[bodies]]\nblock = 2\n[effects.collisions]\nstiffness = {HUGE}\n",
     ],
-    ids=["stiffness", "dt", "offset"],
+    ids=["stiffness", "dt", "offset", "obstacle radius", "contact stiffness"],
 )
 def test_scene_parser_refuses_huge_integers(tmp_path, source):
     _loads_or_refuses(tmp_path / "huge.toml", source)
