@@ -132,9 +132,10 @@ class ThreadTuner:
 ADAPTIVE_THREADS = True  # False: always numba.get_num_threads() (``softbody bench --threads``)
 
 
-def run_tuned(tuner: ThreadTuner, parallel: bool, kernel, args, chunk: int) -> None:
+def run_tuned(tuner: ThreadTuner, parallel: bool, kernel, args, chunk: int, steps: int = 1):
     """``kernel(*args)`` (a parallel kernel) on one thread, or on the thread count ``tuner``
-    picks from measured times (a force term's own tuner), with dynamic chunks of ``chunk``."""
+    picks from measured times, with dynamic chunks of ``chunk``; the time per step (the call
+    ran ``steps`` of them; 0: not recorded) goes back to the tuner."""
     before = numba.get_num_threads()
     if not parallel:
         threads = 1
@@ -147,31 +148,18 @@ def run_tuned(tuner: ThreadTuner, parallel: bool, kernel, args, chunk: int) -> N
         t0 = time.perf_counter()
         with numba.parallel_chunksize(chunk):
             kernel(*args)
-        if parallel and ADAPTIVE_THREADS:
-            tuner.record(threads, time.perf_counter() - t0)
+        if parallel and ADAPTIVE_THREADS and steps > 0:
+            tuner.record(threads, (time.perf_counter() - t0) / steps)
     finally:
         numba.set_num_threads(before)
 
 
 def _launch(a: StepArrays, ker, args, n: int) -> None:
-    """Call a parallel kernel with dynamic chunks on the tuned thread count."""
+    """Call the step's parallel kernel (``n`` substeps) on the tuned thread count."""
     tuner = a.work.get("tuner")
     if tuner is None:
-        tuner = a.work["tuner"] = ThreadTuner(numba.get_num_threads() if ADAPTIVE_THREADS else 1)
-        if not ADAPTIVE_THREADS:
-            tuner.options = (numba.get_num_threads(),)
-            tuner.samples = {tuner.options[0]: []}
-    threads = tuner.choose()
-    before = numba.get_num_threads()
-    numba.set_num_threads(min(threads, before) if before else threads)
-    try:
-        t0 = time.perf_counter()
-        with numba.parallel_chunksize(CHUNK):
-            ker(*args)
-        if n > 0:
-            tuner.record(threads, (time.perf_counter() - t0) / n)
-    finally:
-        numba.set_num_threads(before)
+        tuner = a.work["tuner"] = ThreadTuner(numba.get_num_threads())
+    run_tuned(tuner, True, ker, args, CHUNK, steps=n)
 
 
 def _fused(scheme: str, a: StepArrays, s: State, o: State, h: float, n: int) -> bool:
