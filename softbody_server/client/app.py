@@ -79,6 +79,7 @@ class ClientApp:
         visible: bool = True,
         vsync: bool = False,
         title: str = "softbody",
+        panel: bool = False,
     ) -> None:
         from softbody_server.client.renderer import MODES
 
@@ -124,6 +125,12 @@ class ClientApp:
         glfw.set_cursor_pos_callback(self.window, self.on_cursor)
         glfw.set_mouse_button_callback(self.window, self.on_mouse_button)
         glfw.set_scroll_callback(self.window, self.on_scroll)
+        #: the Dear ImGui panel beside the view (client/panel.py); it forwards the callbacks
+        self.panel = None
+        if panel:
+            from softbody_server.client.panel import Panel
+
+            self.panel = Panel(self)
         self.source.subscribe(outputs=self.outputs())
 
     # ------------------------------------------------------------------------------ state
@@ -156,6 +163,12 @@ class ClientApp:
         """Framebuffer size [pixels] (differs from the window size on HiDPI screens)."""
         return tuple(_glfw().get_framebuffer_size(self.window))
 
+    @property
+    def view_size(self) -> tuple[int, int]:
+        """Framebuffer pixels of the 3D view: the window less the panel (at the right)."""
+        w, h = self.size
+        return (self.panel.view_width(w) if self.panel is not None else w), h
+
     def _cursor_pixels(self) -> tuple[float, float]:
         glfw = _glfw()
         ww, wh = glfw.get_window_size(self.window)
@@ -169,7 +182,7 @@ class ClientApp:
         if frame is None or frame.positions is None:
             return np.zeros(0, np.int32)
         x, y = self._cursor_pixels()
-        w, h = self.size
+        w, h = self.view_size
         s = self.controls.pick_size
         self.picked = self.renderer.pick(x, y, frame.positions, self.camera, w, h, size=(s, s))
         return self.picked
@@ -319,9 +332,11 @@ class ClientApp:
                 lo[1] = min(lo[1], 0.0) if lo[1] < 1.0 else lo[1]
                 self.camera.frame_bounds(lo, hi)
                 self._framed = True
-        w, h = self.size
+        w, h = self.view_size
         t0 = time.perf_counter()
         self.renderer.draw(self.mode, frame, self.camera, w, h)
+        if self.panel is not None:
+            self.panel.draw()
         from OpenGL import GL
 
         GL.glFinish()
@@ -410,6 +425,9 @@ class ClientApp:
     def close(self) -> None:
         glfw = _glfw()
         self.source.close()
+        if self.panel is not None:
+            self.panel.close()
+            self.panel = None
         if self.window:
             glfw.destroy_window(self.window)
             self.window = None

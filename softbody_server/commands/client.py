@@ -62,6 +62,12 @@ def register(sub) -> None:
         help="texture repeats per metre, as the browser viewer's Repeat (default 1)",
     )
     p.add_argument("--phong", action="store_true", help="per-pixel Phong shader (key P)")
+    p.add_argument(
+        "--no-panel",
+        dest="panel",
+        action="store_false",
+        help="no control panel beside the view (F1 shows / hides it)",
+    )
     p.add_argument("--size", default="1024x768", metavar="WxH", help="window size in pixels")
     p.add_argument("--rate", type=float, default=60.0, help="frames per second wanted [Hz]")
     p.add_argument(
@@ -123,6 +129,7 @@ def run(args) -> int:
         )
     address = _address(args.connect) if args.connect else "127.0.0.1:8765"
     token = args.token if args.token is not None else os.environ.get("SOFTBODY_TOKEN", "")
+    _check_installed(args.panel)
 
     if args.xvfb or not os.environ.get("DISPLAY") and not os.environ.get("WAYLAND_DISPLAY"):
         from softbody_server.client.xvfb import virtual_display
@@ -130,6 +137,25 @@ def run(args) -> int:
         with virtual_display():
             return _run(args, address, token, width, height, frames)
     return _run(args, address, token, width, height, frames)
+
+
+def _check_installed(panel: bool) -> None:
+    """The client's packages are the ``client`` extra: say so in one line if one is missing."""
+    import importlib
+
+    wanted = ["glfw", "OpenGL"] + (["imgui_bundle"] if panel else [])
+    missing = []
+    for name in wanted:
+        try:
+            importlib.import_module(name)
+        except ImportError:
+            missing.append(name)
+    if missing:
+        raise UserError(
+            f"softbody client needs {', '.join(missing)} (not installed): "
+            "pip install 'softbody_server[client]'"
+            + ("" if missing != ["imgui_bundle"] else ", or run it with --no-panel")
+        )
 
 
 def _run(args, address, token, width, height, frames) -> int:
@@ -154,6 +180,7 @@ def _run(args, address, token, width, height, frames) -> int:
             width=width,
             height=height,
             title=title,
+            panel=args.panel,
         )
     except BaseException:
         source.close()
