@@ -24,6 +24,25 @@ def register(sub) -> None:
     p.add_argument("scene", metavar="SCENE", help="scene file or bundled scene name")
     p.add_argument("--seconds", type=float, metavar="T", help="simulated time (default: scene)")
     p.add_argument("--out", metavar="FRAMES.npz", help="write every frame's positions")
+    p.add_argument(
+        "--record",
+        metavar="FILE.viser|FILE.html",
+        help="write a recording a browser plays without a server (viser's static client; "
+        ".html: one self-contained page)",
+    )
+    p.add_argument(
+        "--record-fps",
+        type=float,
+        default=30.0,
+        metavar="HZ",
+        help="recorded frames per simulated second (default 30)",
+    )
+    p.add_argument(
+        "--texture",
+        default="marble",
+        metavar="NAME",
+        help="the recording's volume texture (checker, marble, wood, or a .npy file)",
+    )
     p.add_argument("--integrator", metavar="NAME", help="override the scene's integrator")
     p.add_argument("--substeps", metavar="N|auto", help="override the scene's substeps")
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -37,6 +56,7 @@ def run(args: argparse.Namespace) -> int:
     from softbody_server.scene import load_scene
 
     out = _out_path(args.out)
+    recording = _record_path(args.record, args.record_fps)
     scene = load_scene(args.scene)
     seconds = scene.duration if args.seconds is None else params.check("duration", args.seconds,
                                                                       "--seconds")  # fmt: skip
@@ -62,9 +82,16 @@ def run(args: argparse.Namespace) -> int:
             f"(at most {params.MAX_RUN_FRAMES})"
         )
     record = [] if out is not None else None
+    recorder = None
+    if recording is not None:
+        from softbody_server.record import Recorder
+
+        recorder = Recorder(recording, fps=args.record_fps, texture=args.texture)
+        recorder.capture(sim, force=True)
     times = []
     steps = 0
     first_ms = 0.0
+    record_s = 0.0
     t0 = time.perf_counter()
     for i in range(frames):
         stats = sim.step()
@@ -76,7 +103,11 @@ def run(args: argparse.Namespace) -> int:
         if record is not None:
             record.append(np.asarray(sim.positions, dtype=np.float32).copy())
             times.append(sim.time)
-    wall = time.perf_counter() - t0
+        if recorder is not None:
+            t_rec = time.perf_counter()
+            recorder.capture(sim)
+            record_s += time.perf_counter() - t_rec
+    wall = time.perf_counter() - t0 - record_s  # the recording's own time is not the physics'
     energy = sim.energy()
     steady = max(wall - first_ms * 1e-3, 1e-9)
     figures = {
@@ -99,6 +130,10 @@ def run(args: argparse.Namespace) -> int:
         "energy": energy,
         "events": [str(e) for e in sim.events],
     }
+    if recorder is not None:
+        t_rec = time.perf_counter()
+        figures["recording"] = recorder.close()
+        figures["recording"]["wall_s"] = record_s + time.perf_counter() - t_rec
     if out is not None:
         np.savez_compressed(
             out,
@@ -129,6 +164,17 @@ def _out_path(value: str | None) -> Path | None:
     return out
 
 
+def _record_path(value: str | None, fps: float) -> Path | None:
+    """``--record``: checked before anything is built (one line, exit 2)."""
+    if value is None:
+        return None
+    from softbody_server.record import MAX_FPS, check_path
+
+    if not 0 < fps <= MAX_FPS:  # NaN fails both
+        raise UserError(f"--record-fps: must be in (0, {MAX_FPS:g}] (got {fps:g})")
+    return check_path(value, "--record")
+
+
 def format_figures(f: dict, out: Path | None) -> str:
     e = f["energy"]
     lines = [
@@ -146,4 +192,11 @@ def format_figures(f: dict, out: Path | None) -> str:
     lines += [f"  {ev}" for ev in f["events"]]
     if out is not None:
         lines.append(f"frames written to {out}")
+    rec = f.get("recording")
+    if rec is not None:
+        lines.append(
+            f"recording        {rec['path']}: {rec['frames']} frames over {rec['seconds']:.2f} s, "
+            f"{rec['bytes'] / 1e6:.2f} MB (written in {rec['wall_s']:.1f} s; play it with "
+            "viser's client: softbody_server.record)"
+        )
     return "\n".join(lines)

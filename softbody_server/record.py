@@ -1,0 +1,251 @@
+"""Recordings that a browser plays without a running simulation (viser's scene serializer).
+
+``softbody run SCENE --record FILE`` (and :class:`Recorder` from Python) draws the body with the
+browser viewer's own scene nodes (:class:`~softbody_server.server.viewer.nodes.BodyNodes`: the
+textured mesh split per palette colour, or the stress-coloured lattice cubes of a body without
+a mesh) on a private, loopback-only viser server that no browser connects to, and records every
+scene message with viser's ``get_scene_serializer()`` / ``insert_sleep()`` / ``serialize()``.
+
+Two kinds of file:
+
+- ``FILE.viser``: viser's recording format (zstd-compressed msgpack). viser's static client
+  plays it: serve a folder holding the client's ``index.html`` (:func:`client_html`, shipped in
+  the viser wheel) and the recording from any static file server, and open
+  ``http://HOST:PORT/?playbackPath=/FILE.viser`` (:func:`write_player` copies the client).
+- ``FILE.html``: one self-contained page (the client with the recording inside, viser's
+  ``as_html``): open it from disk or any web server.
+
+Frames are recorded at ``fps`` (default 30 per simulated second) and played at their simulated
+times: one simulated second plays in one second.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from softbody_server.errors import UserError
+
+SUFFIXES = (".viser", ".html")
+MAX_FPS = 120.0
+
+
+def check_path(value: str | Path, label: str = "--record") -> Path:
+    """``value`` as a recording path: ``.viser`` or ``.html``, in an existing folder, not a
+    folder (raises :class:`UserError` in one line)."""
+    path = Path(value)
+    if str(value).strip() == "":
+        raise UserError(f"{label}: empty path; name a file, e.g. body.viser")
+    if path.is_dir():
+        raise UserError(f"{label}: {value} is a folder; name a file, e.g. {path / 'body.viser'}")
+    if path.suffix.lower() not in SUFFIXES:
+        raise UserError(f"{label}: {value} must end in .viser or .html")
+    if not path.parent.is_dir():
+        raise UserError(f"{label}: folder {path.parent} does not exist")
+    if not os.access(path.parent, os.W_OK) or (path.exists() and not os.access(path, os.W_OK)):
+        raise UserError(f"{label}: {value} is not writable")
+    return path
+
+
+def read_recording(path: str | Path) -> dict:
+    """A ``.viser`` file's contents: ``durationSeconds``, ``messages`` (``[(time, message)]``),
+    ``viserVersion``, ``binaryBufferLengths`` (checks and scripts; the browser plays it)."""
+    import msgspec
+    import zstandard
+
+    data = Path(path).read_bytes()
+    inner = int.from_bytes(data[:8], "little")
+    raw = zstandard.ZstdDecompressor().decompress(data[8:], max_output_size=inner)
+    n = int.from_bytes(raw[:8], "little")
+    return msgspec.msgpack.decode(raw[8 : 8 + n])
+
+
+def client_html() -> Path:
+    """viser's static client build (one ``index.html``) that plays ``.viser`` recordings."""
+    import viser
+
+    path = Path(viser.__file__).parent / "client" / "build" / "index.html"
+    if not path.is_file():
+        raise UserError(f"viser's client build is missing ({path.name}); reinstall viser")
+    return path
+
+
+def write_player(folder: str | Path) -> Path:
+    """Copy viser's static client into ``folder`` as ``index.html`` (serve the folder, open
+    ``/?playbackPath=/NAME.viser``); returns the copy."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise UserError(f"{folder}: not a folder")
+    out = folder / "index.html"
+    shutil.copyfile(client_html(), out)
+    return out
+
+
+class Recorder:
+    """Records a simulator's frames into a ``.viser`` or ``.html`` file.
+
+    ``Recorder(path, fps=30, texture="marble", mode="mesh")``; :meth:`capture(simulator)` after
+    each ``step()`` (it keeps the frames due at ``fps``), :meth:`close` writes the file and
+    returns ``{"path", "frames", "seconds", "bytes"}``. The simulator is only read.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        fps: float = 30.0,
+        texture: str = "marble",
+        mode: str = "mesh",
+    ) -> None:
+        import viser
+
+        from softbody_server.server.viewer.nodes import RENDER_MODES, BodyNodes
+
+        self.path = check_path(path, "record")
+        if not (isinstance(fps, int | float) and 0 < fps <= MAX_FPS):
+            raise UserError(f"record fps: must be in (0, {MAX_FPS:g}] (got {fps!r})")
+        if mode not in RENDER_MODES:
+            raise UserError(f"record mode {mode!r}: choose from {', '.join(RENDER_MODES)}")
+        from softbody_server.textures import load_texture
+
+        self._volume = load_texture(texture)
+        self.fps = float(fps)
+        self.mode = mode
+        self.frames = 0
+        with _quiet():  # viser prints its address box: nobody is to connect to this one
+            self._server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+        self._server.scene.set_up_direction("+y")
+        self._serializer = self._server.get_scene_serializer()
+        self._nodes = BodyNodes(self._server.scene, lambda event: None, self._mesh_parts)
+        self._parts = None
+        self._topology = None
+        self._topology_key = None
+        self._next_time = None
+        self._first_time = None
+        self._last_time = None
+        self._framed = False
+        self._closed = False
+
+    # ---------------------------------------------------------------------------- frames
+    def _mesh_parts(self, topo):
+        from softbody_server.server.viewer.palette import make_palette, split_by_palette
+        from softbody_server.textures import sample_trilinear
+
+        if self._parts is None or self._parts[0] != topo.version:
+            colours = sample_trilinear(self._volume, topo.rest_vertices)
+            palette = make_palette(colours, topo.faces)
+            self._parts = (topo.version, split_by_palette(colours, topo.faces, palette))
+        return self._parts[1]
+
+    def _frame(self, sim):
+        from softbody_server.runtime.frames import Frame, LazyMesh, LoopStats, topology_of
+
+        key = int(sim.topology_version)
+        if self._topology is None or self._topology_key != key:
+            self._topology_key = key
+            self._topology = topology_of(sim, self.frames + 1)  # a new version: new nodes
+        return Frame(
+            index=self.frames + 1,
+            sim_time=float(sim.time),
+            wall_time=0.0,
+            topology=self._topology,
+            stats=LoopStats(),
+            positions=np.array(sim.positions, np.float32),
+            particle_stress=np.array(sim.particle_stress(), np.float32),
+            spring_stress=np.array(sim.spring_stress(), np.float32),
+            mesh=LazyMesh.of(sim),
+        )
+
+    def _frame_camera(self, topology) -> None:
+        rest = np.asarray(topology.rest_positions, np.float64)
+        if len(rest):
+            lo, hi = rest.min(axis=0), rest.max(axis=0)
+            centre, extent = (lo + hi) / 2, float(max((hi - lo).max(), 0.1))
+        else:
+            centre, extent = np.array([0.5, 0.5, 0.5]), 1.0
+        self._server.initial_camera.look_at = tuple(centre - [0.0, 0.1 * extent, 0.0])
+        self._server.initial_camera.position = tuple(centre + [0.0, 0.5 * extent, 1.9 * extent])
+        self._server.scene.add_grid(
+            "/floor",
+            width=4.0 * extent,
+            height=4.0 * extent,
+            plane="xz",
+            cell_size=0.25 * extent,
+            section_size=extent,
+            position=(float(centre[0]), 0.0, float(centre[2])),
+        )
+
+    def capture(self, sim, *, force: bool = False) -> bool:
+        """Record the simulator's current state if a frame is due (every ``1/fps`` simulated
+        seconds; ``force``: now). Returns whether it recorded."""
+        if self._closed:
+            raise UserError(f"{self.path}: the recording is already written")
+        t = float(sim.time)
+        if not force and self._next_time is not None and t + 1e-9 < self._next_time:
+            return False
+        frame = self._frame(sim)
+        if not self._framed:
+            self._frame_camera(frame.topology)
+            self._framed = True
+        if self._last_time is not None:
+            self._serializer.insert_sleep(max(t - self._last_time, 0.0))
+        if self._nodes.version != frame.topology.version:
+            self._nodes.rebuild(frame, self.mode, mesh_with_lattice=False)
+        else:
+            self._nodes.update(frame)
+        if self._first_time is None:
+            self._first_time = t
+        self._last_time = t
+        period = 1.0 / self.fps  # on a fixed schedule (not t + period: frames come every dt)
+        due = t + period if self._next_time is None else self._next_time + period
+        self._next_time = due if due > t else t + period
+        self.frames += 1
+        return True
+
+    def close(self) -> dict:
+        """Write the file (once); returns what was written."""
+        if self._closed:
+            raise UserError(f"{self.path}: the recording is already written")
+        self._closed = True
+        try:
+            if self.path.suffix.lower() == ".html":
+                data = self._serializer.as_html().encode("utf-8")
+            else:
+                data = self._serializer.serialize()
+            try:
+                self.path.write_bytes(data)
+            except OSError as exc:
+                raise UserError(f"record: cannot write {self.path}: {exc.strerror}") from None
+        finally:
+            self._stop_server()
+        seconds = 0.0 if self._last_time is None else self._last_time - self._first_time
+        return {
+            "path": str(self.path),
+            "frames": self.frames,
+            "seconds": seconds,
+            "bytes": len(data),
+        }
+
+    def __enter__(self) -> Recorder:
+        return self
+
+    def __exit__(self, exc_type, *exc) -> None:
+        if not self._closed:
+            if exc_type is None:
+                self.close()
+            else:
+                self._closed = True
+                self._stop_server()
+
+    def _stop_server(self) -> None:
+        with _quiet():
+            self._server.stop()
+
+
+def _quiet():
+    return contextlib.redirect_stdout(io.StringIO())

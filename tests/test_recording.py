@@ -1,0 +1,163 @@
+"""Recordings that play without a server: ``softbody run SCENE --record FILE`` writes viser's
+``.viser`` format (or one self-contained ``.html`` page); a real chromium (Debian's, via
+playwright) plays it from a plain static file server on loopback, and the body moves."""
+
+from __future__ import annotations
+
+import functools
+import http.server
+import io
+import threading
+import time
+
+import numpy as np
+import pytest
+from conftest import require_chromium
+
+from softbody_server.cli import main
+
+CHROMIUM_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
+
+
+@pytest.mark.parametrize(
+    ("value", "message"),
+    [
+        ("{tmp}", "is a folder"),
+        ("{tmp}/drop.mp4", "must end in .viser or .html"),
+        ("{tmp}/no/such/drop.viser", "does not exist"),
+        ("", "empty path"),
+    ],
+)
+def test_bad_record_paths_are_one_line(tmp_path, capsys, value, message):
+    assert main(["run", "drop", "--record", value.format(tmp=tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("softbody: error: --record") and message in err[0]
+    assert not list(tmp_path.rglob("*.viser"))
+
+
+def test_bad_record_fps_is_one_line(tmp_path, capsys):
+    argv = ["run", "drop", "--record", str(tmp_path / "a.viser"), "--record-fps", "0"]
+    assert main(argv) == 2
+    assert "--record-fps" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    """``drop`` (a sphere falling 0.6 m onto the floor) for 1.5 s, as .viser and as .html."""
+    folder = tmp_path_factory.mktemp("recording")
+    for name in ("drop.viser", "drop.html"):
+        argv = ["run", "drop", "--seconds", "1.5", "--record", str(folder / name),
+                "--texture", "checker", "--record-fps", "20"]  # fmt: skip
+        assert main(argv) == 0
+    return folder
+
+
+def test_the_recording_holds_every_frame_and_the_body_moves(recording):
+    from softbody_server.record import read_recording
+
+    rec = read_recording(recording / "drop.viser")
+    assert rec["durationSeconds"] == pytest.approx(1.5, abs=0.011)
+    times = sorted({t for t, m in rec["messages"] if m["type"] == "SceneNodeUpdateMessage"})
+    assert len(times) == pytest.approx(1.5 * 20, abs=1)  # one update per recorded frame
+    assert np.all(np.diff(times) > 0.04)  # every 1/20 s of simulated time
+    meshes = [m for _, m in rec["messages"] if m["type"] == "MeshMessage"]
+    assert meshes and all(m["name"].startswith("/body/mesh/") for m in meshes)
+    html = (recording / "drop.html").read_text()
+    assert "__VISER_EMBED_DATA__" in html
+
+
+class _Quiet(http.server.SimpleHTTPRequestHandler):
+    def log_message(self, *args):  # noqa: ARG002 - no request log on stderr
+        pass
+
+
+@pytest.fixture(scope="module")
+def static_server(recording):
+    """A plain static file server on loopback over the recording's folder, with viser's client
+    copied in as index.html: nothing of softbody runs behind it."""
+    from softbody_server.record import write_player
+
+    write_player(recording)
+    handler = functools.partial(_Quiet, directory=str(recording))
+    httpd = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
+    thread = threading.Thread(target=httpd.serve_forever, daemon=True)
+    thread.start()
+    yield f"http://127.0.0.1:{httpd.server_address[1]}"
+    httpd.shutdown()
+    httpd.server_close()
+
+
+def _checker_rows(page) -> tuple[float, float]:
+    """(fraction of a central strip of the page showing the checker's blue or yellow, their
+    mean row [px]). The strip (the middle fifth of the columns, above the playback bar) leaves
+    out viser's notices (top left) and its blue progress bar (bottom)."""
+    from PIL import Image
+
+    rgb = np.asarray(Image.open(io.BytesIO(page.screenshot())).convert("RGB"), int)
+    h, w, _ = rgb.shape
+    rgb = rgb[: h - 50, int(0.4 * w) : int(0.6 * w)]
+    r, b = rgb[..., 0], rgb[..., 2]
+    body = (b > r + 60) | (r > b + 60)
+    if not body.any():
+        return 0.0, float("nan")
+    return float(body.mean()), float(np.argwhere(body)[:, 0].mean())
+
+
+def _wait(predicate, timeout, what):
+    end = time.monotonic() + timeout
+    while not predicate():
+        assert time.monotonic() < end, f"timed out waiting for {what}"
+        time.sleep(0.2)
+
+
+def _play_and_scrub(browser, url: str) -> None:
+    page = browser.new_page(viewport={"width": 800, "height": 600})
+    page.goto(url, timeout=60_000)
+    page.locator("canvas[data-engine]").wait_for(timeout=60_000)
+    _wait(lambda: _checker_rows(page)[0] > 0.01, 60, f"the body drawn from {url}")
+    # it plays by itself: the player's clock moves
+    clock = page.locator('input[inputmode="decimal"]').first
+    first = clock.input_value()
+    _wait(lambda: clock.input_value() != first, 30, "the playback clock")
+    # pause (space over the view), then scrub: the sphere falls 0.6 m and lands
+    page.mouse.click(700, 300)
+    page.keyboard.press("Space")
+    rows: dict[str, list[float]] = {}
+    for t in ("0", "0.2", "1.4", "0"):
+        clock.fill(t)
+        clock.press("Enter")
+        page.mouse.click(700, 300)  # off the field (a space typed there would not pause)
+        time.sleep(1.0)
+        share, row = _checker_rows(page)
+        assert share > 0.01, (url, t, share)
+        rows.setdefault(t, []).append(row)
+    assert rows["0"][0] < rows["0.2"][0] - 10 < rows["1.4"][0] - 70, (url, rows)
+    assert abs(rows["0"][1] - rows["0"][0]) < 3, (url, rows)  # the same frame again
+    page.close()
+
+
+@pytest.mark.browser
+@pytest.mark.slow
+def test_chromium_plays_the_recording_from_a_static_server_and_the_body_moves(
+    static_server, recording
+):
+    executable = require_chromium()
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=executable, args=CHROMIUM_ARGS)
+        try:
+            _play_and_scrub(browser, f"{static_server}/?playbackPath=/drop.viser")
+            # the self-contained page, opened from disk
+            _play_and_scrub(browser, (recording / "drop.html").as_uri())
+        finally:
+            browser.close()
