@@ -26,6 +26,14 @@ The public API (everything else is internal)::
     sim = sb.Simulator(model=b.finalize("float32"), params=sb.Params(gravity=(0, -9.81, 0)),
                        skin=b.skin())
 
+    import tempfile                            # a recording a browser plays (or .html):
+    folder = tempfile.mkdtemp()
+    with sb.Recorder(f"{folder}/drop.viser", fps=30) as rec:
+        for _ in range(100):
+            sim.step()
+            rec.capture(sim)
+    sb.write_player(folder)   # viser's client: serve folder, open /?playbackPath=/drop.viser
+
 Errors a user can cause raise :class:`UserError` with a one-line message.
 """
 
@@ -37,11 +45,13 @@ __all__ = [
     "SCHEMA",
     "ModelBuilder",
     "Params",
+    "Recorder",
     "Simulator",
     "UserError",
     "build_body",
     "default_scene",
     "load_scene",
+    "write_player",
 ]
 
 # name -> (module, attribute); imported on first use, so `import softbody_server` (and the CLI's
@@ -49,6 +59,8 @@ __all__ = [
 _LAZY = {
     "SCHEMA": ("softbody_server.params", "SCHEMA"),
     "Params": ("softbody_server.params", "Params"),
+    "Recorder": ("softbody_server.record", "Recorder"),
+    "write_player": ("softbody_server.record", "write_player"),
     "ModelBuilder": ("softbody_server.physics.builder", "ModelBuilder"),
     "Simulator": ("softbody_server.physics.simulator", "Simulator"),
     "UserError": ("softbody_server.errors", "UserError"),

@@ -91,7 +91,8 @@ class Recorder:
 
     ``Recorder(path, fps=30, texture="marble", mode="mesh")``; :meth:`capture(simulator)` after
     each ``step()`` (it keeps the frames due at ``fps``), :meth:`close` writes the file and
-    returns ``{"path", "frames", "seconds", "bytes"}``. The simulator is only read.
+    returns ``{"path", "frames", "seconds", "bytes"}`` (also ``result``). As a context
+    manager it writes the file on a normal exit. The simulator is only read.
     """
 
     def __init__(
@@ -130,6 +131,8 @@ class Recorder:
         self._last_time = None
         self._framed = False
         self._closed = False
+        #: what :meth:`close` wrote (``path``, ``frames``, ``seconds``, ``bytes``), else None
+        self.result: dict | None = None
 
     # ---------------------------------------------------------------------------- frames
     def _mesh_parts(self, topo):
@@ -224,12 +227,17 @@ class Recorder:
         finally:
             self._stop_server()
         seconds = 0.0 if self._last_time is None else self._last_time - self._first_time
-        return {
+        self.result = {
             "path": str(self.path),
             "frames": self.frames,
             "seconds": seconds,
             "bytes": len(data),
         }
+        return self.result
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
 
     def __enter__(self) -> Recorder:
         return self

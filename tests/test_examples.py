@@ -15,6 +15,7 @@ EXPECT = {
     "01_poke.py": "peak dent",
     "02_scene_from_code.py": "top of the block",
     "03_serve_custom_body.py": "stopped after",
+    "04_record.py": "play it:",
 }
 
 
