@@ -23,8 +23,11 @@ from __future__ import annotations
 
 import contextlib
 import io
+import logging
 import os
 import shutil
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +36,14 @@ from softbody_server.errors import UserError
 
 SUFFIXES = (".viser", ".html")
 MAX_FPS = 120.0
+MAX_LIVE_SECONDS = 60.0
+"""A viewer's recording stops by itself after this long [s] ..."""
+MAX_LIVE_BYTES = 256 * 2**20
+"""... or once it holds this many bytes of arrays (the server keeps them until the download)."""
+RECORD_LABEL = "Record (download .viser)"
+STOP_LABEL = "Stop recording and download"
+
+log = logging.getLogger("softbody.server")
 
 
 def check_path(value: str | Path, label: str = "--record") -> Path:
@@ -257,3 +268,86 @@ class Recorder:
 
 def _quiet():
     return contextlib.redirect_stdout(io.StringIO())
+
+
+class LiveRecording:
+    """What a running viser server broadcasts to every browser, recorded from now on (the
+    browser viewer's Record button): the current scene, then every scene message at its wall
+    time. A ticker thread advances the recording's clock every ``tick`` seconds and stops
+    recording after :data:`MAX_LIVE_SECONDS` or :data:`MAX_LIVE_BYTES`."""
+
+    def __init__(self, server, *, tick: float = 0.01) -> None:
+        self._serializer = server.get_scene_serializer()
+        self._start = time.perf_counter()
+        self._clock = 0.0
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self.full = False
+        self._thread = threading.Thread(
+            target=self._tick, args=(tick,), name="softbody-record", daemon=True
+        )
+        self._thread.start()
+
+    @property
+    def seconds(self) -> float:
+        return self._clock
+
+    def _tick(self, tick: float) -> None:
+        checked = 0.0
+        while not self._stop.wait(tick):
+            with self._lock:
+                if self._stop.is_set():
+                    return
+                now = time.perf_counter() - self._start
+                self._serializer.insert_sleep(max(now - self._clock, 0.0))
+                self._clock = now
+                if now - checked > 0.25:
+                    checked = now
+                    held = sum(b.nbytes for b in self._serializer._binary_buffers)
+                    if now > MAX_LIVE_SECONDS or held > MAX_LIVE_BYTES:
+                        self.full = True
+                        return  # the clock stops; messages still land at its last time
+
+    def stop(self) -> bytes:
+        """Stop and return the ``.viser`` file's bytes."""
+        with self._lock:
+            self._stop.set()
+        self._thread.join(2.0)
+        return self._serializer.serialize()
+
+
+def attach_record_button(panel, server, button) -> None:
+    """Wire the viewer's Record button: the first click starts a :class:`LiveRecording`, the
+    next stops it and sends the ``.viser`` file to that browser as a download (``panel``: the
+    viewer's :class:`~softbody_server.server.viewer.panel.Panel`, for its input gate and
+    notifications)."""
+    state: dict = {"recording": None}
+
+    def toggle(client, _value) -> None:
+        recording = state["recording"]
+        if recording is None:
+            state["recording"] = LiveRecording(server)
+            button.label = STOP_LABEL
+            panel._notify(
+                client,
+                "Recording",
+                f"what every viewer sees, up to {MAX_LIVE_SECONDS:g} s; click again to stop "
+                "and download the .viser file",
+                error=False,
+            )
+            return
+        state["recording"] = None
+        button.label = RECORD_LABEL
+        data = recording.stop()
+        name = f"softbody-{time.strftime('%Y%m%d-%H%M%S')}.viser"
+        log.info("recording of %.1f s, %d bytes, sent to a viewer", recording.seconds, len(data))
+        client.send_file_download(name, data)
+        panel._notify(
+            client,
+            "Recording saved",
+            f"{name}: {recording.seconds:.1f} s, {len(data) / 1e6:.1f} MB; play it with "
+            "viser's static client (?playbackPath=)",
+            error=False,
+        )
+
+    panel.on(button, toggle, what="record")

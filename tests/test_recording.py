@@ -161,3 +161,129 @@ def test_chromium_plays_the_recording_from_a_static_server_and_the_body_moves(
             _play_and_scrub(browser, (recording / "drop.html").as_uri())
         finally:
             browser.close()
+
+
+class _Browser:
+    """A websocket client speaking viser's protocol (what a browser sends first is its camera:
+    that makes it a client), in its own thread; keeps the files the server sends it."""
+
+    CAMERA = {
+        "type": "ViewerCameraMessage",
+        "wxyz": (1.0, 0.0, 0.0, 0.0),
+        "position": (0.5, 0.9, 2.4),
+        "fov": 1.0,
+        "near": 0.01,
+        "far": 100.0,
+        "image_height": 480,
+        "image_width": 640,
+        "look_at": (0.5, 0.4, 0.5),
+        "up_direction": (0.0, 1.0, 0.0),
+    }
+
+    def __init__(self, port: int):
+        import asyncio
+
+        self.port = port
+        self.starts: dict[str, dict] = {}
+        self.parts: dict[str, dict[int, bytes]] = {}
+        self.ready = threading.Event()
+        self._stop = False
+        self._thread = threading.Thread(target=lambda: asyncio.run(self._main()), daemon=True)
+        self._thread.start()
+        assert self.ready.wait(20), "the client did not connect"
+
+    async def _main(self):
+        import asyncio
+
+        import msgspec
+        import viser
+        import websockets
+        import zstandard
+
+        dctx = zstandard.ZstdDecompressor()
+        self._aloop = asyncio.get_running_loop()
+        async with websockets.connect(
+            f"ws://127.0.0.1:{self.port}",
+            subprotocols=[f"viser-v{viser.__version__}"],
+            max_size=None,
+        ) as ws:
+            self._ws = ws
+            await ws.send(msgspec.msgpack.encode(self.CAMERA))
+            self.ready.set()
+            while not self._stop:
+                try:
+                    raw = await asyncio.wait_for(ws.recv(), 0.2)
+                except TimeoutError:
+                    continue
+                n, c = int.from_bytes(raw[:8], "little"), int.from_bytes(raw[8:16], "little")
+                batch = msgspec.msgpack.decode(dctx.decompress(raw[16 : 16 + c], max_output_size=n))
+                for m in batch["messages"]:
+                    if m.get("type") == "FileTransferStartDownload":
+                        self.starts[m["transfer_uuid"]] = m
+                    elif m.get("type") == "FileTransferPart":
+                        content = m["content"]
+                        assert isinstance(content, bytes), type(content)  # sent inline
+                        self.parts.setdefault(m["transfer_uuid"], {})[m["part_index"]] = content
+
+    def click(self, handle) -> None:
+        import asyncio
+
+        import msgspec
+
+        message = {"type": "GuiUpdateMessage", "uuid": handle._impl.uuid, "updates": {}}
+        message["updates"]["value"] = True
+        data = msgspec.msgpack.encode(message)
+        asyncio.run_coroutine_threadsafe(self._ws.send(data), self._aloop).result(5)
+
+    def files(self) -> dict[str, bytes]:
+        out = {}
+        for uuid, start in self.starts.items():
+            parts = self.parts.get(uuid, {})
+            if len(parts) == start["part_count"]:
+                out[start["filename"]] = b"".join(bytes(parts[i]) for i in range(len(parts)))
+        return out
+
+    def close(self):
+        self._stop = True
+        self._thread.join(5)
+
+
+@pytest.mark.slow
+def test_the_viewers_record_button_downloads_a_recording_of_the_moving_body(tmp_path):
+    from live import viewer_server, wait_for
+
+    from softbody_server.record import RECORD_LABEL, STOP_LABEL, read_recording
+    from softbody_server.runtime import commands
+
+    with viewer_server() as (app, loop):
+        browser = _Browser(app.port)
+        try:
+            wait_for(lambda: app.node_names(), what="the body's nodes")
+            wait_for(lambda: loop.at_rest, timeout=60, what="the body at rest")
+            browser.click(app.gui_record)
+            wait_for(lambda: app.gui_record.label == STOP_LABEL, what="recording")
+            time.sleep(0.5)  # at rest: nothing is streamed, the clock runs on
+            everything = np.arange(loop.topology.particle_count)
+            loop.send(commands.SetLocalForce(everything, np.array([0.0, 0.0, -2.0]))).result(5)
+            time.sleep(0.6)
+            loop.send(commands.ClearLocalForce()).result(5)
+            time.sleep(0.6)
+            browser.click(app.gui_record)
+            wait_for(lambda: browser.files(), what="the download")
+            assert app.gui_record.label == RECORD_LABEL
+        finally:
+            browser.close()
+    (name, data), *others = browser.files().items()
+    assert not others and name.endswith(".viser")
+    path = tmp_path / name
+    path.write_bytes(data)
+    rec = read_recording(path)
+    assert 1.5 < rec["durationSeconds"] < 5.0
+    updates = [t for t, m in rec["messages"] if m["type"] == "SceneNodeUpdateMessage"]
+    meshes = [m["name"] for t, m in rec["messages"] if m["type"] == "MeshMessage" and t == 0]
+    assert meshes, "the recording starts with the body as it was"
+    # the push streamed frames into it after the first 0.5 s at rest (t = 0: the scene's state
+    # when recording began), as the frames were sent
+    moving = sorted({t for t in updates if t > 0})
+    assert len(moving) >= 10 and moving[0] > 0.4, moving[:5]
+    assert moving[-1] - moving[0] > 0.5

@@ -83,6 +83,7 @@ class Panel:
         handlers = server.gui._websock_interface._incoming_handlers
         handlers.setdefault(_messages.GuiUpdateMessage, []).insert(0, self._gate)
         self._notify_id = notify_id
+        self._server = server
 
     def _gate(self, client_id: int, message) -> None:
         control = self._controls.get(message.uuid)
@@ -253,6 +254,10 @@ class Panel:
                 title="step time and energy",
                 aspect=1.6,
             )
+            from softbody_server.record import RECORD_LABEL, attach_record_button
+
+            self.gui_record = gui.add_button(RECORD_LABEL)  # a .viser file of what all see
+            attach_record_button(self, self._server, self.gui_record)
 
 
 def stats_markdown(s, st) -> str:
