@@ -63,6 +63,17 @@ def check_path(value: str | Path, label: str = "--record") -> Path:
     return path
 
 
+def check_texture(name: str, label: str = "--texture") -> str:
+    """A bundled texture name or an existing ``.npy`` file (one-line :class:`UserError`)."""
+    from softbody_server.assets import bundled_textures, is_file
+    from softbody_server.textures.procedural import TEXTURE_NAMES
+
+    names = sorted(set(bundled_textures()) | set(TEXTURE_NAMES))
+    if str(name) in names or (str(name).endswith(".npy") and is_file(name)):
+        return str(name)
+    raise UserError(f"{label} {str(name)[:80]!r}: not one of {', '.join(names)} nor a .npy file")
+
+
 def read_recording(path: str | Path) -> dict:
     """A ``.viser`` file's contents: ``durationSeconds``, ``messages`` (``[(time, message)]``),
     ``viserVersion``, ``binaryBufferLengths`` (checks and scripts; the browser plays it)."""
@@ -125,7 +136,7 @@ class Recorder:
             raise UserError(f"record mode {mode!r}: choose from {', '.join(RENDER_MODES)}")
         from softbody_server.textures import load_texture
 
-        self._volume = load_texture(texture)
+        self._volume = load_texture(check_texture(texture, "record texture"))
         self.fps = float(fps)
         self.mode = mode
         self.frames = 0

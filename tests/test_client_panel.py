@@ -214,3 +214,27 @@ def test_client_without_imgui_is_one_line():
         "softbody: error: softbody client needs imgui_bundle (not installed): "
         "pip install 'softbody_server[client]', or run it with --no-panel"
     ]
+
+
+def test_f1_hides_and_shows_the_panel_and_keys_still_reach_the_client(client):
+    import glfw
+
+    assert _draw_until(client, lambda a: a.source.frame is not None)
+    w, _ = client.size
+    assert client.view_size[0] < w
+    client.panel.on_key(client.window, glfw.KEY_F1, 0, glfw.PRESS, 0)
+    client.panel.on_key(client.window, glfw.KEY_F1, 0, glfw.RELEASE, 0)
+    _frames(client, 2)
+    assert client.view_size[0] == w  # the view takes the whole window
+    from softbody_server.client.panel import PANEL_BACKGROUND
+
+    img = client.screenshot().astype(int)
+    pbg = np.round(np.array(PANEL_BACKGROUND) * 255)
+    assert np.mean(np.all(np.abs(img - pbg) <= 3, axis=-1)) < 0.001
+    client.panel.on_key(client.window, glfw.KEY_F1, 0, glfw.PRESS, 0)
+    _frames(client, 2)
+    assert client.view_size[0] < w
+    # a key the panel does not want goes to the client: 2 = cubes
+    client.panel.on_key(client.window, glfw.KEY_2, 0, glfw.PRESS, 0)
+    client.panel.on_key(client.window, glfw.KEY_2, 0, glfw.RELEASE, 0)
+    assert client.mode == "cubes"

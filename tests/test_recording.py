@@ -44,10 +44,14 @@ def test_bad_record_paths_are_one_line(tmp_path, capsys, value, message):
     assert not list(tmp_path.rglob("*.viser"))
 
 
-def test_bad_record_fps_is_one_line(tmp_path, capsys):
-    argv = ["run", "drop", "--record", str(tmp_path / "a.viser"), "--record-fps", "0"]
-    assert main(argv) == 2
-    assert "--record-fps" in capsys.readouterr().err
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [(["--record-fps", "0"], "--record-fps"), (["--texture", "plaid"], "--texture 'plaid'")],
+)
+def test_bad_record_options_are_one_line(tmp_path, capsys, extra, message):
+    assert main(["run", "drop", "--record", str(tmp_path / "a.viser"), *extra]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0], err
 
 
 @pytest.fixture(scope="module")

@@ -56,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
     from softbody_server.scene import load_scene
 
     out = _out_path(args.out)
-    recording = _record_path(args.record, args.record_fps)
+    recording = _record_path(args.record, args.record_fps, args.texture)
     scene = load_scene(args.scene)
     seconds = scene.duration if args.seconds is None else params.check("duration", args.seconds,
                                                                       "--seconds")  # fmt: skip
@@ -164,12 +164,14 @@ def _out_path(value: str | None) -> Path | None:
     return out
 
 
-def _record_path(value: str | None, fps: float) -> Path | None:
-    """``--record``: checked before anything is built (one line, exit 2)."""
+def _record_path(value: str | None, fps: float, texture: str) -> Path | None:
+    """``--record`` (and its fps and texture): checked before anything is built (one line,
+    exit 2)."""
     if value is None:
         return None
-    from softbody_server.record import MAX_FPS, check_path
+    from softbody_server.record import MAX_FPS, check_path, check_texture
 
+    check_texture(texture)
     if not 0 < fps <= MAX_FPS:  # NaN fails both
         raise UserError(f"--record-fps: must be in (0, {MAX_FPS:g}] (got {fps:g})")
     return check_path(value, "--record")
