@@ -238,3 +238,32 @@ def test_f1_hides_and_shows_the_panel_and_keys_still_reach_the_client(client):
     client.panel.on_key(client.window, glfw.KEY_2, 0, glfw.PRESS, 0)
     client.panel.on_key(client.window, glfw.KEY_2, 0, glfw.RELEASE, 0)
     assert client.mode == "cubes"
+
+
+def test_a_refused_change_shows_the_servers_value_again(display):  # noqa: ARG001
+    from softbody_server.client.app import ClientApp
+    from softbody_server.client.sources import RemoteSource
+    from softbody_server.physics.simulator import Simulator
+    from softbody_server.runtime.loop import ClientLimits, SimulationLoop
+    from softbody_server.server.native import NativeEndpoint
+
+    sim = Simulator.from_mesh("cube", resolution=4)
+    loop = SimulationLoop(sim, log_every=0, limits=ClientLimits(max_substeps=10)).start()
+    endpoint = NativeEndpoint(loop, port=0, token=TOKEN, source="cube")
+    endpoint.start()
+    app = None
+    try:
+        source = RemoteSource(f"127.0.0.1:{endpoint.port}", token=TOKEN)
+        app = ClientApp(source, mode="mesh", width=900, height=700, panel=True)
+        assert _draw_until(app, lambda a: a.source.frame is not None)
+        before = app.source.params["substeps"]
+        app.panel.send("substeps", 50)  # what the substeps slider sends
+        assert app.source.params["substeps"] == 50
+        assert _draw_until(app, lambda a: a.source.params["substeps"] == before, 10)
+        assert "over this server's limit of 10" in app.last_notice
+        assert loop.params["substeps"] == before
+    finally:
+        if app is not None:
+            app.close()
+        endpoint.stop()
+        loop.stop()

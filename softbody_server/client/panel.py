@@ -74,6 +74,10 @@ class Panel:
         self.rects: dict[str, tuple[float, float, float, float]] = {}
         self._ranges: dict[str, tuple[float, float]] = {}
         self._held_press: str | None = None
+        #: per parameter, the value shown before the last change sent (put back when the
+        #: server refuses the change: its notice starts with the parameter's name)
+        self._before: dict[str, object] = {}
+        self._seen_notice: str | None = None
         self._last_frame = time.perf_counter()
         self._fps = 0.0
         window = app.window
@@ -307,8 +311,26 @@ class Panel:
             app.source.toggle_pause()
         imgui.set_item_tooltip("--local only: the protocol has no pause message")
 
+    def send(self, name: str, value) -> None:
+        """Send one parameter change (``SetParams``), remembering the value it replaces."""
+        source = self.app.source
+        self._before[name] = source.params.get(name)
+        source.set_params(**{name: value})
+
+    def _take_refusals(self) -> None:
+        """The server refused a change (a notice ``"name: why"``): show its value again."""
+        notices = self.app.source.notices
+        last = notices[-1] if notices else None
+        if last is None or last is self._seen_notice:
+            return
+        self._seen_notice = last
+        name = last.split(":", 1)[0]
+        if name in self._before:
+            self.app.source.params[name] = self._before.pop(name)
+
     def _parameters(self) -> None:
         imgui = _imgui()
+        self._take_refusals()
         source = self.app.source
         imgui.separator_text("Parameters (shared)")
         imgui.text_wrapped("Every viewer of this server sees these.")
@@ -328,7 +350,7 @@ class Panel:
                 except Exception as exc:  # noqa: BLE001 - shown, nothing sent
                     self.app.last_notice = str(exc)
                     continue
-                source.set_params(**{name: new})
+                self.send(name, new)
 
     def _range(self, name: str, value: float) -> tuple[float, float]:
         """A slider's range, fixed while its value stays inside (a range that followed the
