@@ -168,6 +168,10 @@ def test_the_panel_takes_its_mouse_events_and_the_view_keeps_its_own(client):
     # the same drag over the view orbits the camera
     _click(client, vw / 2, h / 2, to=(vw / 2 - 110, h / 2 + 20))
     assert not np.allclose(state(), start)
+    # a drag begun on the view stays the view's when it crosses into the panel
+    yaw = cam.yaw
+    _click(client, vw - 40, h / 2, to=(vw + 150, h / 2))
+    assert cam.yaw == pytest.approx(yaw - 190 * 0.01, abs=1e-6)  # Camera.orbit: 0.01 rad/px
     # the render-mode control is the panel's: open the combo, pick the second entry
     x0, y0, x1, y1 = client.panel.rects["mode"]
     _click(client, (x0 + x1) / 2, (y0 + y1) / 2)

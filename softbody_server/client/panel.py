@@ -78,6 +78,7 @@ class Panel:
         #: server refuses the change: its notice starts with the parameter's name)
         self._before: dict[str, object] = {}
         self._seen_notice: str | None = None
+        self._view_buttons: set[int] = set()  # mouse buttons pressed on the view, still held
         self._last_frame = time.perf_counter()
         self._fps = 0.0
         window = app.window
@@ -142,8 +143,8 @@ class Panel:
         imgui = _imgui()
         imgui.set_current_context(self.context)
         imgui.get_io().add_mouse_pos_event(float(x), float(y))
-        dragging_view = self.app.drag_from is not None
-        if dragging_view or not (self.wants_mouse() or self._over_panel(x)):
+        # a drag that began on the view stays the view's, over the panel too
+        if self._view_buttons or not (self.wants_mouse() or self._over_panel(x)):
             self.app.on_cursor(window, x, y)
         else:
             self.app.cursor = (float(x), float(y))
@@ -154,7 +155,11 @@ class Panel:
         imgui = _imgui()
         imgui.set_current_context(self.context)
         imgui.get_io().add_mouse_button_event(button, action == glfw.PRESS)
-        if action == glfw.RELEASE or not self.wants_mouse():
+        if action == glfw.PRESS and not self.wants_mouse():
+            self._view_buttons.add(button)
+            self.app.on_mouse_button(window, button, action, mods)
+        elif action == glfw.RELEASE:  # releases always pass: nothing stays held
+            self._view_buttons.discard(button)
             self.app.on_mouse_button(window, button, action, mods)
 
     def on_scroll(self, window, dx, dy) -> None:
