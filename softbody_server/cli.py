@@ -1,4 +1,4 @@
-"""One entry point: ``softbody build | run | bench | serve | client | study``.
+"""One entry point: ``softbody build | run | play | bench | serve | client | study``.
 
 Each subcommand lives in ``softbody_server/commands/<name>.py`` and exposes ``register(subparsers)``
 (cheap: it only declares arguments) and sets ``func`` on its parser; heavy imports happen inside
@@ -15,7 +15,7 @@ import sys
 from softbody_server import __version__
 from softbody_server.errors import UserError
 
-COMMANDS = ("build", "run", "bench", "serve", "client", "study")
+COMMANDS = ("build", "run", "play", "bench", "serve", "client", "study")
 
 
 def make_parser() -> argparse.ArgumentParser:

@@ -106,7 +106,8 @@ def _checker_rows(page) -> tuple[float, float]:
     out viser's notices (top left) and its blue progress bar (bottom)."""
     from PIL import Image
 
-    rgb = np.asarray(Image.open(io.BytesIO(page.screenshot())).convert("RGB"), int)
+    shot = page.screenshot(timeout=120_000)
+    rgb = np.asarray(Image.open(io.BytesIO(shot)).convert("RGB"), int)
     h, w, _ = rgb.shape
     rgb = rgb[: h - 50, int(0.4 * w) : int(0.6 * w)]
     r, b = rgb[..., 0], rgb[..., 2]
@@ -123,15 +124,30 @@ def _wait(predicate, timeout, what):
         time.sleep(0.2)
 
 
+def _settled(page, timeout: float = 60.0) -> tuple[float, float]:
+    """:func:`_checker_rows` once two shots 0.5 s apart agree (a loaded machine draws the
+    scrubbed frame late)."""
+    end = time.monotonic() + timeout
+    last = _checker_rows(page)
+    while True:
+        time.sleep(0.5)
+        now = _checker_rows(page)
+        if abs(now[0] - last[0]) < 1e-3 and abs(now[1] - last[1]) < 0.5:
+            return now
+        assert time.monotonic() < end, f"the view never settled: {last} -> {now}"
+        last = now
+
+
 def _play_and_scrub(browser, url: str) -> None:
     page = browser.new_page(viewport={"width": 800, "height": 600})
     page.goto(url, timeout=60_000)
     page.locator("canvas[data-engine]").wait_for(timeout=60_000)
-    _wait(lambda: _checker_rows(page)[0] > 0.01, 60, f"the body drawn from {url}")
-    # it plays by itself: the player's clock moves
+    # it plays by itself: the player's clock moves (no screenshots while it plays: software
+    # WebGL on a loaded machine can take tens of seconds for one)
     clock = page.locator('input[inputmode="decimal"]').first
+    clock.wait_for(timeout=60_000)
     first = clock.input_value()
-    _wait(lambda: clock.input_value() != first, 30, "the playback clock")
+    _wait(lambda: clock.input_value() != first, 60, "the playback clock")
     # pause (space over the view), then scrub: the sphere falls 0.6 m and lands
     page.mouse.click(700, 300)
     page.keyboard.press("Space")
@@ -140,8 +156,7 @@ def _play_and_scrub(browser, url: str) -> None:
         clock.fill(t)
         clock.press("Enter")
         page.mouse.click(700, 300)  # off the field (a space typed there would not pause)
-        time.sleep(1.0)
-        share, row = _checker_rows(page)
+        share, row = _settled(page)
         assert share > 0.01, (url, t, share)
         rows.setdefault(t, []).append(row)
     assert rows["0"][0] < rows["0.2"][0] - 10 < rows["1.4"][0] - 70, (url, rows)
@@ -291,3 +306,37 @@ def test_the_viewers_record_button_downloads_a_recording_of_the_moving_body(tmp_
     moving = sorted({t for t in updates if t > 0})
     assert len(moving) >= 10 and moving[0] > 0.4, moving[:5]
     assert moving[-1] - moving[0] > 0.5
+
+
+def test_softbody_play_serves_the_recording_and_the_client(recording, tmp_path, capsys):
+    import subprocess
+    import sys
+    import urllib.request
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "softbody_server", "play", str(recording / "drop.viser"),
+         "--port", "0", "--duration", "60"],
+        cwd=root, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        line = proc.stdout.readline()
+        assert line.startswith("play it: http://127.0.0.1:"), (line, proc.stderr.read())
+        url = line.split()[2]
+        base = url.split("/?")[0]
+        with urllib.request.urlopen(url, timeout=10) as r:
+            page = r.read()
+        with urllib.request.urlopen(f"{base}/drop.viser", timeout=10) as r:
+            data = r.read()
+        from softbody_server.record import client_html
+
+        assert page == client_html().read_bytes()
+        assert data == (recording / "drop.viser").read_bytes()
+    finally:
+        proc.terminate()
+        proc.wait(10)
+    for bad, message in ((recording / "drop.html", "not a .viser file"),
+                         (tmp_path / "none.viser", "no such file")):  # fmt: skip
+        assert main(["play", str(bad)]) == 2
+        assert message in capsys.readouterr().err
