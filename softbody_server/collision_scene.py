@@ -194,9 +194,9 @@ def build_obstacles(specs):
 
     if not specs:
         return None
-    kinds, rows, data, thick = [], [], [], []
+    kinds, rows, data, thick, meshes = [], [], [], [], {}
     n_data = 0
-    for o in specs:
+    for i, o in enumerate(specs):
         row = np.zeros(ob.R_COUNT)
         kind = ob.SHAPES[o.shape]
         row[ob.R_VEL : ob.R_VEL + 3] = o.velocity
@@ -228,6 +228,7 @@ def build_obstacles(specs):
             except UserError as exc:
                 raise UserError(f"obstacle mesh {o.mesh}: {exc}") from None
             verts = mesh.vertices * o.size + np.asarray(o.offset)
+            meshes[i] = (verts, np.asarray(mesh.faces))  # what the viewers draw
             ext = float((verts.max(0) - verts.min(0)).max())
             origin, hg, values = ob.mesh_distance_grid(verts, mesh.faces, ext / MESH_CELLS)
             row[ob.R_C : ob.R_C + 3] = origin
@@ -242,4 +243,4 @@ def build_obstacles(specs):
         rows.append(row)
     flat = np.concatenate(data) if data else np.zeros(1)
     return ob.ObstacleSet(np.array(kinds), np.array(rows), flat,
-                          min(thick) if thick else math.inf, specs)  # fmt: skip
+                          min(thick) if thick else math.inf, specs, meshes)  # fmt: skip

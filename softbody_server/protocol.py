@@ -307,6 +307,9 @@ class Topology(Message):
       order
     - ``mesh_rest (V,3) float32`` [m] undeformed mesh vertices = 3D texture coordinates
     - ``faces (F,3) int32`` visible mesh triangles (indices into the mesh vertices)
+    - ``obstacle_vertices (N,3) float32`` [m], ``obstacle_faces (M,3) int32``,
+      ``obstacle_owner (N,) int32``: the scene's obstacles' surfaces at t = 0 and the obstacle
+      of each vertex (absent without obstacles; a frame's ``obstacle_offsets`` moves them)
     """
 
     type: ClassVar[str] = "topology"
@@ -319,6 +322,9 @@ class Topology(Message):
     mesh_rest: np.ndarray = _array("<f4", (None, 3))
     faces: np.ndarray = _array("<i4", (None, 3))
     cell_size: float = _scalar("float", 0.0)
+    obstacle_vertices: np.ndarray | None = _array("<f4", (None, 3), optional=True)
+    obstacle_faces: np.ndarray | None = _array("<i4", (None, 3), optional=True)
+    obstacle_owner: np.ndarray | None = _array("<i4", (None,), optional=True)
 
     def check(self) -> None:
         """Cross-array consistency (sizes and index ranges); raises :class:`ProtocolError`."""
@@ -332,6 +338,15 @@ class Topology(Message):
         ):
             if idx.size and (idx.min() < 0 or idx.max() >= n):
                 raise ProtocolError(f"topology: {name} index out of range")
+        parts = (self.obstacle_vertices, self.obstacle_faces, self.obstacle_owner)
+        if any(a is not None for a in parts):
+            if any(a is None for a in parts) or len(parts[2]) != len(parts[0]):
+                raise ProtocolError("topology: obstacle arrays incomplete or of unequal length")
+            f = parts[1]
+            if f.size and (f.min() < 0 or f.max() >= len(parts[0])):
+                raise ProtocolError("topology: obstacle_faces index out of range")
+            if parts[2].size and parts[2].min() < 0:
+                raise ProtocolError("topology: obstacle_owner index out of range")
 
 
 @dataclass
@@ -345,6 +360,8 @@ class Frame(Message):
     - ``particle_stress (P,) float32`` (0 at rest, 1 = very red)
     - ``spring_stress (S,) float32`` in the topology's spring order
     - ``mesh_vertices (V,3) float32`` [m] and ``mesh_normals (V,3) float32`` (unit)
+    - ``obstacle_offsets (K,3) float32`` [m] each obstacle's displacement from its topology
+      pose (sent whenever the topology has obstacles)
     """
 
     type: ClassVar[str] = "frame"
@@ -360,6 +377,7 @@ class Frame(Message):
     spring_stress: np.ndarray | None = _array("<f4", (None,), optional=True)
     mesh_vertices: np.ndarray | None = _array("<f4", (None, 3), optional=True)
     mesh_normals: np.ndarray | None = _array("<f4", (None, 3), optional=True)
+    obstacle_offsets: np.ndarray | None = _array("<f4", (None, 3), optional=True)
 
 
 @dataclass

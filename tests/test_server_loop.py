@@ -42,6 +42,7 @@ class StandInSimulator:
             cell_size=0.5,
             rest_positions=np.zeros((p, 3)),
             parts=[],
+            obstacles=None,
         )
         self.alive = np.ones(p, bool)
         self.positions = np.zeros((p, 3))

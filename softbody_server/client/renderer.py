@@ -136,6 +136,7 @@ class Renderer:
         self._mesh_faces = _Buffer(E)
         self._alive_indices = np.zeros(0, np.int32)
         self._mesh_ready = False
+        self._obstacles = _ObstacleDrawing()
         GL.glClearColor(*BACKGROUND)
         GL.glEnable(GL.GL_DEPTH_TEST)
         GL.glShadeModel(GL.GL_SMOOTH)
@@ -171,6 +172,7 @@ class Renderer:
             np.asarray(topology.faces, np.uint32).ravel(), usage=GL.GL_STATIC_DRAW
         )
         self._mesh_ready = False
+        self._obstacles.set_topology(topology)
 
     def set_texture(self, name: str, volume: np.ndarray | None) -> None:
         """Use ``volume (n1,n2,n3,3) uint8`` indexed ``[x, y, z]`` as the mesh's 3D texture;
@@ -225,6 +227,7 @@ class Renderer:
             self._draw_cubes(positions, frame.particle_stress)
         else:
             self._draw_particles(positions, frame.particle_stress)
+        self._obstacles.draw(frame)
 
     def _draw_particles(self, positions: np.ndarray, stress: np.ndarray | None) -> None:
         self._positions.upload(positions)
@@ -428,3 +431,61 @@ class _arrays:  # noqa: N801 - used as a context manager, reads like a statement
         for state, buf, _ in self.parts:
             if buf is not None:
                 GL.glDisableClientState(state)
+
+
+OBSTACLE_COLOUR = (0.36, 0.5, 0.66)
+"""The scene's obstacles are drawn lit, flat shaded, in this slate blue (as the browser)."""
+
+
+class _ObstacleDrawing:
+    """The topology's obstacles (issue 10): their triangles, each vertex moved by its
+    obstacle's offset from the frame; uploaded again only when the offsets change."""
+
+    def __init__(self) -> None:
+        self._vertices = _Buffer(GL.GL_ARRAY_BUFFER)
+        self._normals = _Buffer(GL.GL_ARRAY_BUFFER)
+        self._corners = np.zeros((0, 3), np.float32)  # (3M, 3) the faces' corners at t = 0
+        self._owner = np.zeros(0, np.int64)  # obstacle of each corner
+        self._offsets: np.ndarray | None = None
+
+    def set_topology(self, topology: protocol.Topology) -> None:
+        v, f, owner = topology.obstacle_vertices, topology.obstacle_faces, topology.obstacle_owner
+        if v is None or f is None or owner is None or not len(f):
+            self._corners = np.zeros((0, 3), np.float32)
+            return
+        tri = np.asarray(v, np.float32)[np.asarray(f)]  # (M, 3, 3)
+        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+        self._corners = tri.reshape(-1, 3)
+        self._owner = np.asarray(owner, np.int64)[np.asarray(f).ravel()]
+        self._normals.upload(np.repeat(n, 3, axis=0).astype(np.float32), usage=GL.GL_STATIC_DRAW)
+        self._offsets = None
+
+    def draw(self, frame: protocol.Frame) -> None:
+        if not len(self._corners):
+            return
+        offsets = frame.obstacle_offsets
+        offsets = np.zeros((0, 3), np.float32) if offsets is None else np.asarray(offsets)
+        if self._offsets is None or not np.array_equal(offsets, self._offsets):
+            moved = self._corners.copy()
+            if len(offsets) > self._owner.max():
+                moved += offsets[self._owner]
+            self._vertices.upload(moved)
+            self._offsets = offsets.copy()
+        GL.glPushMatrix()
+        GL.glLoadIdentity()
+        GL.glLightfv(GL.GL_LIGHT0, GL.GL_POSITION, (0.3, 0.6, 1.0, 0.0))
+        GL.glPopMatrix()
+        GL.glEnable(GL.GL_LIGHTING)
+        GL.glEnable(GL.GL_LIGHT0)
+        GL.glEnable(GL.GL_COLOR_MATERIAL)
+        GL.glColorMaterial(GL.GL_FRONT_AND_BACK, GL.GL_AMBIENT_AND_DIFFUSE)
+        GL.glColor3f(*OBSTACLE_COLOUR)
+        with _arrays(vertices=self._vertices, normals=self._normals):
+            GL.glDrawArrays(GL.GL_TRIANGLES, 0, len(self._corners))
+        GL.glDisable(GL.GL_COLOR_MATERIAL)
+        GL.glDisable(GL.GL_LIGHTING)
+        # colour material wrote the obstacles' colour into the material: the body's is white
+        GL.glColor3f(1.0, 1.0, 1.0)
+        GL.glMaterialfv(GL.GL_FRONT_AND_BACK, GL.GL_AMBIENT, (1.0, 1.0, 1.0, 1.0))
+        GL.glMaterialfv(GL.GL_FRONT_AND_BACK, GL.GL_DIFFUSE, (1.0, 1.0, 1.0, 1.0))

@@ -241,14 +241,17 @@ def distances(P, kinds, table, data, t, out):
 class ObstacleSet:
     """The compiled obstacles of a scene (:attr:`integrators.StepArrays.obstacles`)."""
 
-    def __init__(self, kinds, table, data, thickness: float, specs=()):
+    def __init__(self, kinds, table, data, thickness: float, specs=(), meshes=None):
         self.kinds = np.ascontiguousarray(kinds, np.int64)
         self.table = np.ascontiguousarray(table, np.float64)
         self.data = np.ascontiguousarray(data, np.float64) if len(data) else np.zeros(1)
         self.thickness = float(thickness)  # [m] smallest half-thickness (tunnelling bound)
         self.specs = list(specs)
+        # {obstacle index: (vertices (N, 3), faces (M, 3))} of the mesh obstacles (drawing)
+        self.meshes = dict(meshes or {})
         self.time = 0.0  # [s] simulated time of the state the next substep starts from
         self.last_contacts = 0
+        self._surface = None
 
     def project(self, X, V, Xp, frozen, h: float, verlet: bool) -> None:
         self.time += h
@@ -266,6 +269,114 @@ class ObstacleSet:
     def max_speed(self) -> float:
         v = self.table[:, R_VEL : R_VEL + 3]
         return float(np.linalg.norm(v, axis=1).max()) if len(v) else 0.0
+
+    def offsets(self, t: float) -> np.ndarray:
+        """``(K, 3) float32``: each obstacle's displacement [m] at time ``t`` from its pose at
+        t = 0 (moving obstacles translate; the viewers add it to :meth:`surface`)."""
+        out = np.zeros((len(self.kinds), 3), np.float32)
+        for o, row in enumerate(self.table):
+            out[o] = _shift(row, float(t))[:3]
+        return out
+
+    @property
+    def moving(self) -> bool:
+        """True when some obstacle has a velocity (its offsets change with time)."""
+        return bool(np.any(self.table[:, R_VEL : R_VEL + 3]))
+
+    def surface(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """What the viewers draw, at t = 0: ``(vertices (N, 3) float32 [m], faces (M, 3) int32,
+        owner (N,) int32)``, ``owner`` the obstacle of each vertex. Analytic shapes are
+        tessellated (a plane: a square of :data:`PLANE_HALF` around its point), a mesh is its
+        own triangles. Made once and kept (read-only)."""
+        if self._surface is None:
+            vs, fs, owner, n = [], [], [], 0
+            for o, (kind, row) in enumerate(zip(self.kinds, self.table, strict=True)):
+                if kind == MESH:
+                    v, f = self.meshes.get(o, (np.zeros((0, 3)), np.zeros((0, 3), np.int64)))
+                else:
+                    v, f = tessellate(int(kind), row)
+                vs.append(np.asarray(v, np.float32).reshape(-1, 3))
+                fs.append(np.asarray(f, np.int64).reshape(-1, 3) + n)
+                owner.append(np.full(len(vs[-1]), o, np.int32))
+                n += len(vs[-1])
+            arrays = (
+                np.concatenate(vs) if vs else np.zeros((0, 3), np.float32),
+                (np.concatenate(fs) if fs else np.zeros((0, 3))).astype(np.int32),
+                np.concatenate(owner) if owner else np.zeros(0, np.int32),
+            )
+            for a in arrays:
+                a.flags.writeable = False
+            self._surface = arrays
+        return self._surface
+
+
+# -- drawing: triangle meshes of the analytic shapes ----------------------------------------
+
+PLANE_HALF = 3.0  # [m] half the side of the square drawn for a plane
+_RINGS, _SEGMENTS = 12, 24  # a sphere's latitude rings and longitude segments when drawn
+
+
+def _uv_sphere(split: bool = False):
+    """Unit sphere about +z: ``(vertices, faces, upper)``, ``upper`` marking the rings with
+    z >= 0; ``split`` doubles the equator ring so a capsule can move its upper half."""
+    theta = np.linspace(0.0, math.pi, _RINGS + 1)
+    half = _RINGS // 2
+    if split:
+        theta = np.concatenate([theta[: half + 1], theta[half:]])
+    phi = np.linspace(0.0, 2.0 * math.pi, _SEGMENTS, endpoint=False)
+    st, ct = np.sin(theta)[:, None], np.cos(theta)[:, None]
+    v = np.stack(np.broadcast_arrays(st * np.cos(phi), st * np.sin(phi), ct), axis=-1)
+    upper = np.repeat(np.arange(len(theta)) <= half, _SEGMENTS)
+    faces = []
+    for i in range(len(theta) - 1):
+        for j in range(_SEGMENTS):
+            a = i * _SEGMENTS + j
+            b = i * _SEGMENTS + (j + 1) % _SEGMENTS
+            faces += [(a, a + _SEGMENTS, b), (b, a + _SEGMENTS, b + _SEGMENTS)]
+    return v.reshape(-1, 3), np.array(faces, np.int64), upper
+
+
+def _frame_of(axis) -> np.ndarray:
+    """A rotation taking +z to the unit vector ``axis`` (columns: two normals and the axis)."""
+    z = np.asarray(axis, np.float64)
+    z = z / np.linalg.norm(z)
+    t = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    x = np.cross(t, z)
+    x /= np.linalg.norm(x)
+    return np.stack([x, np.cross(z, x), z], axis=1)
+
+
+def tessellate(kind: int, row) -> tuple[np.ndarray, np.ndarray]:
+    """``(vertices (N, 3), faces (M, 3))`` of an analytic obstacle (a table row) at t = 0,
+    faces wound outward."""
+    c = np.asarray(row[R_C : R_C + 3], np.float64)
+    u = np.asarray(row[R_U : R_U + 3], np.float64)
+    if kind == PLANE:
+        R = _frame_of(u)
+        s = PLANE_HALF
+        corners = np.array([[-s, -s, 0], [s, -s, 0], [s, s, 0], [-s, s, 0]], np.float64)
+        return c + corners @ R.T, np.array([[0, 1, 2], [0, 2, 3]])
+    if kind == SPHERE:
+        v, f, _ = _uv_sphere()
+        return c + row[R_RAD] * v, f
+    if kind == CAPSULE:
+        v, f, upper = _uv_sphere(split=True)
+        axis = u - c
+        length = float(np.linalg.norm(axis))
+        R = _frame_of(axis if length > 0 else (0.0, 0.0, 1.0))
+        w = (row[R_RAD] * v) @ R.T + c
+        # the upper hemisphere (about +axis) sits on b, the lower one on a
+        w[upper] += axis
+        return w, f
+    if kind == BOX:
+        R = np.asarray(row[R_ROT : R_ROT + 9], np.float64).reshape(3, 3)
+        local = np.array([[x, y, z] for z in (-1, 1) for y in (-1, 1) for x in (-1, 1)], float)
+        faces = np.array([
+            [0, 2, 1], [1, 2, 3], [4, 5, 6], [5, 7, 6], [0, 1, 4], [1, 5, 4],
+            [2, 6, 3], [3, 6, 7], [0, 4, 2], [2, 4, 6], [1, 3, 5], [3, 7, 5],
+        ])  # fmt: skip
+        return c + (local * u) @ R.T, faces
+    raise ValueError(f"no tessellation for obstacle kind {kind}")
 
 
 # -- the mesh signed distance grid -----------------------------------------------------------

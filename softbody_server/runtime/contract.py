@@ -30,6 +30,7 @@ class Model(Protocol):
     cell_size: float  # [m]
     rest_positions: np.ndarray  # (P, 3) [m]
     parts: Sequence[Part]
+    obstacles: Any  # physics.obstacles.ObstacleSet (surface(), offsets(t)) or None
 
 
 class Params(Protocol):

@@ -37,6 +37,11 @@ def _frozen(array: np.ndarray | None, dtype: Any = None) -> np.ndarray | None:
     return out
 
 
+_EMPTY3F = _frozen(np.zeros((0, 3), np.float32))
+_EMPTY3I = _frozen(np.zeros((0, 3), np.int32))
+_EMPTY1I = _frozen(np.zeros(0, np.int32))
+
+
 @dataclasses.dataclass(frozen=True)
 class Topology:
     """What changes only on a cut, a neighbourhood change or a reload (``version``).
@@ -53,6 +58,11 @@ class Topology:
             needs once per topology: the native protocol's ``Topology.rest_positions``).
         cell_size: lattice spacing [m].
         particle_count, spring_count, vertex_count: sizes (alive particles, springs, vertices).
+        body_particles: alive particles of each body, in ``[[bodies]]`` order (particles are
+            numbered body by body).
+        obstacle_vertices / obstacle_faces / obstacle_owner: the obstacles' surfaces at t = 0
+            (``(N, 3) float32`` [m], ``(M, 3) int32``, ``(N,) int32`` the obstacle of each
+            vertex; empty without ``[[obstacles]]``); a frame's ``obstacle_offsets`` moves them.
     """
 
     version: int
@@ -66,6 +76,10 @@ class Topology:
     particle_count: int
     spring_count: int
     vertex_count: int
+    body_particles: tuple[int, ...] = ()
+    obstacle_vertices: np.ndarray = dataclasses.field(default_factory=lambda: _EMPTY3F)
+    obstacle_faces: np.ndarray = dataclasses.field(default_factory=lambda: _EMPTY3I)
+    obstacle_owner: np.ndarray = dataclasses.field(default_factory=lambda: _EMPTY1I)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -135,6 +149,8 @@ class Frame:
         mesh_vertices / mesh_normals: ``(V, 3) float32`` (properties: embedded on first access,
             see :class:`LazyMesh`).
         energy: ``dict(kinetic, spring, gravity, total)`` [J].
+        obstacle_offsets: ``(K, 3) float32`` [m] each obstacle's displacement from its pose in
+            the topology (None without obstacles).
         stats: the loop's latest :class:`LoopStats`.
         params: the live parameters (:func:`~softbody_server.runtime.contract.params_of`) as of
             this frame, read-only.
@@ -150,6 +166,7 @@ class Frame:
     particle_stress: np.ndarray | None = None
     spring_stress: np.ndarray | None = None
     energy: dict | None = None
+    obstacle_offsets: np.ndarray | None = None
     mesh: LazyMesh | None = None
     """Where ``mesh_vertices`` / ``mesh_normals`` come from (computed on first access)."""
 
@@ -228,6 +245,14 @@ def topology_of(simulator: Simulated, version: int) -> Topology:
     rest = simulator.rest_vertices
     rest_positions = np.asarray(model.rest_positions, dtype=np.float32).reshape(-1, 3)
     cell_size = float(model.cell_size or 0.0)
+    bodies = tuple(
+        int(alive[p.particle_start : p.particle_start + p.particle_count].sum())
+        for p in model.parts
+    )
+    extra = {}
+    if model.obstacles is not None:
+        v, f, owner = model.obstacles.surface()
+        extra = {"obstacle_vertices": v, "obstacle_faces": f, "obstacle_owner": owner}
     return Topology(
         version=version,
         springs=_frozen(springs),
@@ -240,4 +265,15 @@ def topology_of(simulator: Simulated, version: int) -> Topology:
         particle_count=int(alive.sum()),
         spring_count=len(springs),
         vertex_count=len(rest),
+        body_particles=bodies,
+        **extra,
     )
+
+
+def obstacle_offsets(simulator: Simulated) -> np.ndarray | None:
+    """``(K, 3) float32`` the obstacles' displacements at the simulator's time (None without
+    obstacles): read-only, a frame's ``obstacle_offsets``."""
+    obstacles = simulator.model.obstacles
+    if obstacles is None:
+        return None
+    return _frozen(obstacles.offsets(simulator.time))

@@ -52,6 +52,7 @@ from softbody_server.runtime.frames import (  # noqa: F401 - re-exported: the lo
     Topology,
     _frozen,
     embedded_parts,
+    obstacle_offsets,
     topology_of,
 )
 from softbody_server.runtime.subscriptions import Subscription
@@ -460,6 +461,8 @@ class SimulationLoop:
         if "energy" in wanted:
             energy = {k: float(v) for k, v in sim.energy().items()}
             fields["energy"] = energy
+        if self._topology is not None and len(self._topology.obstacle_owner):
+            fields["obstacle_offsets"] = obstacle_offsets(sim)
         if wanted:
             self._win_frame_ms.append(1e3 * (time.perf_counter() - t0))
         step_ms = self._win_step_ms[-1] if self._win_step_ms else float("nan")

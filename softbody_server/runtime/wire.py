@@ -10,6 +10,13 @@ from softbody_server.runtime.frames import Frame, Topology
 
 def topology_message(topology: Topology) -> p.Topology:
     """The protocol's :class:`~protocol.Topology` for a loop :class:`~loop.Topology`."""
+    obstacles = {}
+    if len(topology.obstacle_owner):
+        obstacles = {
+            "obstacle_vertices": topology.obstacle_vertices,
+            "obstacle_faces": topology.obstacle_faces,
+            "obstacle_owner": topology.obstacle_owner,
+        }
     return p.Topology(
         version=int(topology.version),
         rest_positions=topology.rest_positions,
@@ -19,6 +26,7 @@ def topology_message(topology: Topology) -> p.Topology:
         mesh_rest=topology.rest_vertices,
         faces=topology.faces,
         cell_size=float(topology.cell_size),
+        **obstacles,
     )
 
 
@@ -37,4 +45,5 @@ def frame_message(frame: Frame, outputs) -> p.Frame:
         spring_stress=frame.spring_stress if "spring_stress" in outputs else None,
         mesh_vertices=frame.mesh_vertices if mesh else None,
         mesh_normals=frame.mesh_normals if mesh else None,
+        obstacle_offsets=frame.obstacle_offsets,
     )

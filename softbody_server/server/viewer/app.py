@@ -31,6 +31,7 @@ from softbody_server.runtime.loop import SimulationLoop
 from softbody_server.server.viewer import uploads
 from softbody_server.server.viewer.forces import ForcePanel
 from softbody_server.server.viewer.nodes import RENDER_MODES, BodyNodes, outputs_for
+from softbody_server.server.viewer.obstacles import ObstacleNodes
 from softbody_server.server.viewer.panel import Panel
 from softbody_server.server.viewer.picking import ClickTools
 from softbody_server.server.viewer.stream import SceneStreamer, StreamStats
@@ -105,6 +106,7 @@ class ViewerApp(ForcePanel, ClickTools, SceneStreamer):
         self.server.scene.set_up_direction("+y")
         self._set_camera_and_floor(loop.topology)
         self.nodes = BodyNodes(self.server.scene, self._on_node_drag, self._mesh_parts)
+        self.obstacle_nodes = ObstacleNodes(self.server.scene)
         self.panel = Panel(self.server.gui, self._notify)
         self.panel.install(self.server, self._notify_id)
         self.upload_guard = uploads.UploadGuard(

@@ -35,6 +35,14 @@ class StreamStats:
     clients: int = 0
 
 
+def body_rows(topology: Topology | None) -> str:
+    """The stats table's row of per-body particle counts (alive), for a multi-body scene."""
+    counts = topology.body_particles if topology is not None else ()
+    if len(counts) < 2:
+        return ""
+    return f"| particles per body | {' / '.join(str(n) for n in counts)} |\n"
+
+
 class SceneStreamer:
     """Mixed into :class:`~softbody_server.server.viewer.app.ViewerApp`: needs its ``server``,
     ``loop``, ``subscription``, ``nodes``, ``panel`` and the view fields under ``_lock``."""
@@ -81,7 +89,7 @@ class SceneStreamer:
         self._watchdog_seen = len(events)
         self.panel.set_quietly(self.gui_pause, s.paused)
         self._fit_grid_slider(s)
-        self.gui_stats.content = stats_markdown(s, self.stream)
+        self.gui_stats.content = stats_markdown(s, self.stream) + body_rows(self.loop.topology)
         history = self.loop.history()[-300:]
         if len(history) >= 2:
             h = np.asarray(history, np.float64)
@@ -122,6 +130,8 @@ class SceneStreamer:
             else:
                 with self.server.atomic():
                     nbytes = self.nodes.update(frame)
+            with self.server.atomic():
+                nbytes += self.obstacle_nodes.apply(frame)
             self._applied_time = frame.sim_time
             return nbytes
 

@@ -1,0 +1,256 @@
+"""Collision scenes in the browser viewer (issue 10): obstacles drawn and moving, every body of a
+multi-body scene picked, pushed, pulled and cut, per-body particle counts in the stats.
+
+A real Simulator behind a real viser server; the client is a raw websocket speaking viser's
+protocol (as in ``test_server_app``), recording what the server sends it.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+from contextlib import contextmanager
+
+import numpy as np
+import pytest
+from live import positions, wait_for
+
+from softbody_server.runtime import commands
+
+CAMERA = {
+    "type": "ViewerCameraMessage",
+    "wxyz": (1.0, 0.0, 0.0, 0.0),
+    "position": (0.0, 1.0, 3.0),
+    "fov": 1.0,
+    "near": 0.01,
+    "far": 100.0,
+    "image_height": 480,
+    "image_width": 640,
+    "look_at": (0.0, 0.5, 0.0),
+    "up_direction": (0.0, 1.0, 0.0),
+}
+
+
+class Recorder:
+    """A viser client that keeps every scene message naming an obstacle node."""
+
+    def __init__(self, port: int):
+        self.port = port
+        self.obstacle_messages: list[dict] = []
+        self.ready = threading.Event()
+        self._stop = False
+        self._thread = threading.Thread(target=lambda: asyncio.run(self._main()), daemon=True)
+        self._thread.start()
+        assert self.ready.wait(20), "client did not connect"
+
+    async def _main(self):
+        import msgspec
+        import viser
+        import websockets
+        import zstandard
+
+        dctx = zstandard.ZstdDecompressor()
+        async with websockets.connect(
+            f"ws://127.0.0.1:{self.port}",
+            subprotocols=[f"viser-v{viser.__version__}"],
+            max_size=None,
+        ) as ws:
+            await ws.send(msgspec.msgpack.encode(CAMERA))
+            self.ready.set()
+            while not self._stop:
+                try:
+                    raw = await asyncio.wait_for(ws.recv(), 0.2)
+                except TimeoutError:
+                    continue
+                n, c = int.from_bytes(raw[:8], "little"), int.from_bytes(raw[8:16], "little")
+                batch = msgspec.msgpack.decode(dctx.decompress(raw[16 : 16 + c], max_output_size=n))
+                for m in batch["messages"]:
+                    if str(m.get("name", "")).startswith("/obstacles/"):
+                        self.obstacle_messages.append(m)
+
+    def positions_sent(self, name: str) -> list[tuple]:
+        """Every position the server sent for node ``name`` (creation and updates)."""
+        out = []
+        for m in self.obstacle_messages:
+            if m.get("name") != name:
+                continue
+            if m.get("type") == "SetPositionMessage":
+                out.append(tuple(m["position"]))
+            props = m.get("props") or {}
+            if "position" in props:
+                out.append(tuple(props["position"]))
+        return out
+
+    def close(self):
+        self._stop = True
+        self._thread.join(5)
+
+
+@contextmanager
+def scene_viewer(name: str):
+    from softbody_server.runtime.builder import default_builder, warm_up
+    from softbody_server.runtime.loop import SimulationLoop
+    from softbody_server.server.viewer import ViewerApp
+
+    sim = default_builder(name)
+    warm_up(sim)
+    loop = SimulationLoop(sim, log_every=0)
+    app = ViewerApp(loop, port=0, source=f"{name}.toml", resolution=8, texture="checker")
+    loop.start()
+    client = Recorder(app.port)
+    try:
+        yield app, loop, client
+    finally:
+        client.close()
+        app.stop()
+        loop.stop()
+
+
+def test_press_box_is_drawn_and_moves_with_the_frames():
+    """The press scene's box: one mesh node whose vertices are the box's corners, moved by the
+    frames to the box's simulated displacement (velocity -0.25 m/s from 0.5 s to 2 s)."""
+    with scene_viewer("press") as (app, loop, client):
+        wait_for(lambda: app.obstacle_nodes.handles, what="obstacle node")
+        (handle,) = app.obstacle_nodes.handles
+        assert handle.name == "/obstacles/0"
+        v = np.asarray(handle.vertices)
+        np.testing.assert_allclose(v.min(0), [-0.5, 0.75, -0.5], atol=1e-6)
+        np.testing.assert_allclose(v.max(0), [0.5, 0.95, 0.5], atol=1e-6)
+        wait_for(lambda: loop.stats.sim_time > 1.2, timeout=60, what="the press moving")
+        frame = app._frame
+        expected = -0.25 * (min(frame.sim_time, 2.0) - 0.5)
+        wait_for(
+            lambda: abs(app.obstacle_nodes.positions()[0][1] - expected) < 0.1,
+            what="the node following the frames",
+        )
+        # the browser received the moving positions, going down
+        wait_for(lambda: len(client.positions_sent("/obstacles/0")) > 5, what="positions sent")
+        ys = [p[1] for p in client.positions_sent("/obstacles/0")]
+        assert min(ys) < -0.1 and all(b <= a + 1e-7 for a, b in zip(ys, ys[1:], strict=False))
+        # the bunny under it stays below the box's underside (the obstacle acts as drawn)
+        low = np.asarray(handle.vertices)[:, 1].min() + app.obstacle_nodes.positions()[0][1]
+        assert positions(loop)[:, 1].max() < low + 0.02
+
+
+def test_drape_sphere_is_drawn_where_the_physics_has_it():
+    with scene_viewer("drape") as (app, loop, client):
+        wait_for(lambda: app.obstacle_nodes.handles, what="obstacle node")
+        v = np.asarray(app.obstacle_nodes.handles[0].vertices, np.float64)
+        np.testing.assert_allclose(np.linalg.norm(v - [0.0, 0.4, 0.0], axis=1), 0.3, atol=1e-6)
+        wait_for(lambda: client.obstacle_messages, what="the sphere reaching the browser")
+
+
+def _body_ranges(loop) -> list[tuple[int, int]]:
+    return loop.submit(
+        lambda sim: [
+            (p.particle_start, p.particle_start + p.particle_count) for p in sim.model.parts
+        ]
+    ).result(10)
+
+
+@pytest.mark.parametrize("tool", ["push", "pull", "cut"])
+def test_every_body_of_the_pile_is_picked_pushed_pulled_and_cut(tool):
+    """A horizontal ray at each body's height selects only that body's particles; push and
+    pull move that body (gravity off, bodies still apart), a cut removes particles from it
+    alone (the others not touched yet stay still); the stats table shows the particles per body."""
+    with scene_viewer("pile") as (app, loop, client):
+        loop.send(commands.SetParams({"gravity": np.zeros(3)})).result(10)
+        loop.send(commands.Reset()).result(10)  # at rest where the scene put the bodies
+        wait_for(lambda: app._frame is not None and app._frame.positions is not None)
+        ranges = _body_ranges(loop)
+        assert len(ranges) == 4
+        counts = list(loop.topology.body_particles)
+        assert counts == [b - a for a, b in ranges]
+        wait_for(
+            lambda: (
+                f"| particles per body | {' / '.join(map(str, counts))} |" in app.gui_stats.content
+            ),
+            what="per-body counts in the stats",
+        )
+        app.gui_radius.value = 0.12
+        for b, (p0, p1) in enumerate(ranges):
+            x = positions(loop)
+            centre = x[p0:p1].mean(axis=0)
+            before = x.copy()
+            indices = app.apply_ray(centre + [0.0, 0.0, 5.0], [0.0, 0.0, -1.0], tool=tool)
+            assert len(indices) > 0, f"body {b}: nothing picked"
+            assert np.all((indices >= p0) & (indices < p1)), f"body {b}: another body picked"
+            if tool == "cut":
+                n = counts[b]
+                wait_for(lambda b=b, n=n: loop.topology.body_particles[b] < n, what=f"cut {b}")
+                now = list(loop.topology.body_particles)
+                assert now[:b] + now[b + 1 :] == counts[:b] + counts[b + 1 :]
+                counts = now
+                continue
+            sign = -1.0 if tool == "push" else 1.0  # push: along the ray (-z)
+            z0 = before[p0:p1, 2]
+
+            def moved_along(s=sign, p0=p0, p1=p1, z0=z0):
+                return s * (positions(loop)[p0:p1, 2] - z0).mean() > 0.005
+
+            wait_for(moved_along, what=f"body {b} {tool}ed")
+            app.release()
+            moved = positions(loop) - before
+            # the bodies not touched yet have not moved (those pushed before drift on)
+            assert np.abs(moved[p1:]).max(initial=0.0) < 1e-3
+
+
+# ------------------------------------------------------------------ the native client
+@pytest.mark.gl
+def test_native_client_draws_the_press_moving_down():
+    """The press over the native protocol: the topology carries the box's surface, the frames
+    its offset; the client's screenshots show the box (its slate blue) and it lower later."""
+    from conftest import require_xvfb
+
+    require_xvfb()
+    from softbody_server.client.app import ClientApp
+    from softbody_server.client.sources import RemoteSource
+    from softbody_server.client.xvfb import virtual_display
+    from softbody_server.runtime.builder import default_builder, warm_up
+    from softbody_server.runtime.loop import SimulationLoop
+    from softbody_server.server.native import NativeEndpoint
+
+    sim = default_builder("press")
+    warm_up(sim)
+    loop = SimulationLoop(sim, log_every=0)
+    endpoint = NativeEndpoint(loop, port=0, token="t", source="press.toml")
+    endpoint.start()
+    with virtual_display():
+        app = ClientApp(
+            RemoteSource(f"127.0.0.1:{endpoint.port}", token="t"),
+            mode="particles",
+            width=320,
+            height=240,
+        )
+        try:
+            loop.start()
+
+            def shot_at(t: float):
+                for _ in range(3000):
+                    app.step()  # takes the newest frame and draws it
+                    frame = app.source.frame
+                    if frame is not None and frame.time >= t:
+                        break
+                    app.present()
+                else:
+                    raise AssertionError(f"the client never drew t = {t}")
+                topo = app.source.topology
+                assert topo.obstacle_vertices is not None and len(topo.obstacle_faces) == 12
+                img = app.screenshot().astype(int)
+                r, g, b = img[..., 0], img[..., 1], img[..., 2]
+                box = (b - r > 40) & (b - g > 10) & (b > 80)  # slate blue, lit or shaded
+                assert box.sum() > 200, box.sum()
+                rows = np.flatnonzero(box.any(axis=1))
+                return frame, rows.max()  # the box's lowest row on screen
+
+            frame0, low0 = shot_at(0.3)  # before the press starts (0.5 s)
+            np.testing.assert_allclose(frame0.obstacle_offsets, 0.0)
+            frame1, low1 = shot_at(1.5)
+            np.testing.assert_allclose(
+                frame1.obstacle_offsets[0], [0.0, -0.25 * (frame1.time - 0.5), 0.0], atol=0.01
+            )
+            assert low1 > low0 + 5  # drawn lower: the box came down 0.25 m
+        finally:
+            app.close()
+            endpoint.stop()
+            loop.stop()
