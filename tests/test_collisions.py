@@ -63,16 +63,20 @@ def min_separation(x, s0, s1):
 # -- the broad phase against brute force --------------------------------------------------------
 
 
-def brute_force(sim, term, X, V):
-    """O(P^2) reference of the contact forces (the module's formula, no hash grid)."""
+def brute_force(sim, term, X, V, anchors=None):
+    """O(P^2) reference of the contact forces (the module's formula, no hash grid).
+
+    ``anchors``: ``{(p, q): anchor}`` of the previous evaluation (the pairs' relative positions
+    less their tangential spring extensions); the dict is replaced by this evaluation's."""
     x, v = X.T.astype(np.float64), V.T.astype(np.float64)
     body = term.body_of
     grid = term.grid
     P = x.shape[0]
     F = np.zeros((P, 3))
     par = term.par
-    d, kc, cn, mu = par[0], par[1], par[2], par[3]
-    cap = par[4] / (2 * par[5] * 4)
+    d, kc, cn, mu, kt = par[0], par[1], par[2], par[3], par[8]
+    old = dict(anchors or {})
+    new = {}
     alive = term.surface  # live particles with a missing lattice neighbour
     for p in range(P):
         for q in range(P):
@@ -94,18 +98,32 @@ def brute_force(sim, term, X, V):
             if fn <= 0:
                 continue
             F[p] += fn * n
-            t = w - wn * n
-            wt = np.linalg.norm(t)
-            if mu > 0 and wt > 0:
-                F[p] -= min(mu * fn, cap * wt) * t / wt
+            if mu <= 0:
+                continue
+            ext = np.zeros(3)
+            if (p, q) in old:
+                ext = r - old[(p, q)]
+                ext -= (ext @ n) * n
+                if np.linalg.norm(ext) > mu * fn / kt:
+                    ext *= mu * fn / kt / np.linalg.norm(ext)
+            new[(p, q)] = r - ext
+            ft = -kt * ext - cn * (w - wn * n)
+            if np.linalg.norm(ft) > mu * fn:
+                ft *= mu * fn / np.linalg.norm(ft)
+            F[p] += ft
+    if anchors is not None:
+        anchors.clear()
+        anchors.update(new)
     return F.T
 
 
 @pytest.mark.parametrize("self_contacts", [False, True])
 def test_hash_grid_matches_brute_force_and_newton_third_law(self_contacts):
     """Two overlapping, randomly jittered blocks: the hashed gather finds exactly the brute-force
-    pairs (no missed pair, no pair counted twice), and the forces sum to zero (third law).
-    Only surface particles collide (4^3: 56 of 64; the brute force uses the same set)."""
+    pairs (no missed pair, no pair counted twice), and the forces sum to zero (third law), at a
+    first evaluation (new contacts: no anchors) and at a second one that reads the tangential
+    anchors the first left. Only surface particles collide (4^3: 56 of 64; the brute force
+    uses the same set)."""
     extra = COLLIDE + ("self = true\n" if self_contacts else "")
     sim = make("semi-implicit-euler", block(4, 0.3, (0, 0, 0)) + block(4, 0.3, (0.13, 0.21, 0.05)),
                extra)  # fmt: skip
@@ -116,13 +134,21 @@ def test_hash_grid_matches_brute_force_and_newton_third_law(self_contacts):
     term = next(t for t in sim._arrays.terms if t.kind == "contacts")
     term.h = 0.001
     X, V = sim.state.x, sim.state.v
+    anchors = {}
     got = term.forces(X, V)
-    ref = brute_force(sim, term, X, V)
+    ref = brute_force(sim, term, X, V, anchors)
     assert np.abs(ref).max() > 1.0  # contacts do happen
     np.testing.assert_allclose(got, ref, rtol=1e-9, atol=1e-9)
     assert np.abs(got.sum(axis=1)).max() < 1e-9 * np.abs(got).sum()
     n, e = term.pairs(X)
     assert n > 10 and e > 0
+    # a second evaluation, moved: the anchors of the first hold (stick) or slide (the cone)
+    X2 = X + rng.normal(0, 0.004, X.shape)
+    got = term.forces(X2, V)
+    ref = brute_force(sim, term, X2, V, anchors)
+    np.testing.assert_allclose(got, ref, rtol=1e-9, atol=1e-9)
+    assert np.abs(got.sum(axis=1)).max() < 1e-9 * np.abs(got).sum()
+    assert len(anchors) > 10
 
 
 def test_dead_particles_and_lattice_neighbours_never_collide():
@@ -233,6 +259,69 @@ def test_incline_sticks_below_the_friction_angle(integrator):
     assert abs((c1 - c0) @ down) < 1e-3
 
 
+def body_incline(integrator, degrees, mu):
+    """A 3^3 block (a = 0.1 m) resting on a pinned plate 0.8 m long of spacing 0.02 m (2 layers),
+    the slope made by tilting gravity by ``degrees`` about x (down the slope: +z). Contact radius
+    0.04 m (d = 4 plate spacings, about 13 plate particles under each block particle), so the
+    plate's particle bumps are small and their phases under the block's 9 bottom particles
+    differ."""
+    th = math.radians(degrees)
+    head = HEAD.replace("gravity = [0.0, -9.81, 0.0]",
+                        f"gravity = [0.0, {-G * math.cos(th)}, {G * math.sin(th)}]")  # fmt: skip
+    text = (head.format(integrator=integrator)
+            + f"[effects.collisions]\nradius = 0.04\nfriction = {mu}\n"
+            + "[[effects.pins]]\nbox = [[-1.0, -1.0, -1.0], [2.0, 0.03, 2.0]]\n"
+            + block(21, 0.8, (-0.1, 0.0, 0.0), nz=41, ny=2)
+            + block(3, 0.2, (0.0, 0.1, 0.1)))  # fmt: skip
+    sim = Simulator(parse_scene(tomllib.loads(text)))
+    return sim, body_slices(sim)[1]
+
+
+def _slope_motion(sim, top, settle, frames):
+    """(acceleration [m/s^2] and displacement [m] of the block down the slope) over ``frames``
+    after ``settle`` frames."""
+    sim.step(settle)
+    v0 = np.asarray(sim.velocities, np.float64)[top, 2].mean()
+    z0 = np.asarray(sim.positions, np.float64)[top, 2].mean()
+    t0 = sim.time
+    sim.step(frames)
+    v1 = np.asarray(sim.velocities, np.float64)[top, 2].mean()
+    z1 = np.asarray(sim.positions, np.float64)[top, 2].mean()
+    return (v1 - v0) / (sim.time - t0), z1 - z0
+
+
+@pytest.mark.parametrize("integrator", INTEGRATORS)
+def test_body_on_an_inclined_body_sticks_below_the_friction_angle(integrator):
+    """Body-body friction, tan 20 deg < mu = 0.5: after settling (0.6 s) the block does not move
+    down the plate: under 0.1 mm over 1 s (the tangential anchors hold; the regularised
+    friction before them crept at 1.4 cm/s)."""
+    sim, top = body_incline(integrator, 20.0, 0.5)
+    _, dz = _slope_motion(sim, top, 60, 100)
+    assert abs(dz) < 1e-4
+    assert not sim.events
+
+
+@pytest.mark.parametrize("integrator", INTEGRATORS)
+def test_body_on_an_inclined_body_slides_with_coulomb_acceleration(integrator):
+    """Body-body friction, tan 40 deg > mu = 0.5: the block slides; friction takes
+    mu g cos(theta) = 3.757 m/s^2 off the frictionless slide on the same plate within 2 % plus
+    the dt tolerance 2 h g / T (the block's own velocity against the plate's bumps, measured
+    frictionless at 6.19 instead of g sin(theta) = 6.31 m/s^2, is the same in both runs), and
+    the acceleration is g (sin - mu cos) = 2.548 m/s^2 within 6 % (the bumps' 0.12 m/s^2
+    included). Energy: the pile and press tests."""
+    th = math.radians(40.0)
+    sim0, top = body_incline(integrator, 40.0, 0.0)
+    a0, _ = _slope_motion(sim0, top, 20, 40)
+    sim, top = body_incline(integrator, 40.0, 0.5)
+    a, dz = _slope_motion(sim, top, 20, 40)
+    h = sim.params.dt / sim.substep_count()
+    friction = 0.5 * G * math.cos(th)
+    assert abs((a0 - a) - friction) <= 0.02 * friction + 2 * h * G / 0.4
+    exact = G * (math.sin(th) - 0.5 * math.cos(th))
+    assert abs(a - exact) <= 0.06 * exact
+    assert dz > 0.1 and not sim.events
+
+
 @pytest.mark.parametrize("integrator", INTEGRATORS)
 def test_sheet_drapes_over_a_sphere(integrator):
     """A one-cell-thick 11 x 11 sheet (spacing 0.06 m) dropped centred on a sphere of radius
@@ -321,9 +410,12 @@ def test_folded_bar_does_not_pass_through_itself(integrator):
 @pytest.mark.parametrize("integrator", INTEGRATORS)
 def test_pile_of_four_bodies_creates_no_energy(integrator):
     """Four blocks dropped onto each other: the total energy (kinetic + spring + gravity +
-    contact) never rises above its start (no external work), they end piled (no pair of bodies
-    closer than d / 2) and nothing diverges."""
-    bodies = "".join(block(3, 0.2, (0.03 * i, 0.3 * i, 0.02 * i)) for i in range(4))
+    contact, the tangential anchors' springs included) never rises above its start (no
+    external work), they end piled (no pair of bodies closer than d / 2) and nothing diverges.
+    Each block sits over the pockets of the one below (offset a / 2): offsets of 0.3 a put the
+    particles on the bumps' flanks, tilted 27 deg, where mu = 0.5 (26.6 deg) lets them slide
+    off and the soft stack topples, as Coulomb friction should."""
+    bodies = "".join(block(3, 0.2, (0.05 * (i % 2), 0.3 * i, 0.05 * (i % 2))) for i in range(4))
     sim = make(integrator, bodies, FLOOR + COLLIDE)
     e0 = sim.energy()["total"]
     worst = -math.inf

@@ -6,14 +6,24 @@ contact distance ``d = 2 r`` repel with the penalty force
     f_n = max(k_c (d - |x_p - x_q|) - c_n w_n, 0) n,   n = (x_p - x_q) / |x_p - x_q|,
 
 (``w_n`` the normal relative velocity, ``c_n`` the material's damping b: dissipative only, and the
-clamp at 0 never pulls), plus Coulomb friction against the tangential relative velocity ``w_t``:
+clamp at 0 never pulls), plus Coulomb friction by a persistent tangential anchor per contact pair
+(the spring-and-slider of Cundall & Strack 1979): the pair keeps the relative position
+``a = r - s`` where its tangential spring is relaxed; at each force evaluation
 
-    f_t = -min(mu |f_n|, m |w_t| / (2 h CONTACTS)) w_t / |w_t|,
+    s = P_t (r - a)  limited to |s| <= mu f_n / k_t  (the anchor slides along with the cone),
+    f_t = -k_t s - c_n w_t  limited to |f_t| <= mu f_n,
 
-the cap regularising the stick: the friction of one substep never reverses ``w_t`` (the pair's
-relative velocity changes by 2 h f / m, shared among at most ``CONTACTS`` contacts). Friction
-and damping only dissipate; the elastic part has the energy ``1/2 k_c (d - r)^2`` per pair,
-counted in :meth:`ContactTerm.energy`, so contacts create no energy (the hard-case rule).
+with ``P_t`` the projection onto the contact plane and ``k_t = k_c`` (the pair's stiffness
+matrix stays k_c I, so the explicit stability bound is unchanged). A new contact starts with
+s = 0. Below the cone the spring holds the pair still (no creep: a block on a 20 deg incline of
+another body moves under 0.1 mm/s); on it the friction is exactly mu f_n (sliding at
+g (sin - mu cos)). Anchors live per particle, ``ANCHORS`` slots of (partner, a), written only by
+that particle, in two buffers (read the last, write the next, swap): race-free and
+allocation-free; both sides of a pair compute exactly negated s, so the third law still holds
+to rounding. Anchors are cleared on a reset, a parameter change and a cut. Friction and damping
+only dissipate, the anchor's slide and the loss of an anchor only lose its spring energy; the
+elastic parts ``1/2 k_c (d - r)^2`` and ``1/2 k_t |s|^2`` per pair are counted in
+:meth:`ContactTerm.energy`, so contacts create no energy (the hard-case rule).
 
 Which pairs: surface particles (:func:`surface_particles`) of different bodies when ``bodies``,
 of one body when ``self``, except lattice neighbours (same body, integer grid coordinates within
@@ -58,8 +68,9 @@ PARTICLE_CHUNK = 256  # particles a parallel worker takes at a time (dynamic sch
 CONTACTS = 4  # contacts a particle has at most against an undeformed lattice within d = 0.8 a
 
 # parameter vector slots
-P_D, P_K, P_C, P_MU, P_M, P_H, P_BODIES, P_SELF = range(8)
-P_COUNT = 8
+P_D, P_K, P_C, P_MU, P_M, P_H, P_BODIES, P_SELF, P_KT = range(9)
+P_COUNT = 9
+ANCHORS = 16  # tangential anchors a particle keeps (contacts beyond get damping friction only)
 # grid geometry slots (written by build_grid): lower corner, cell edge, cells per axis
 G_LO, G_E, G_N = 0, 3, 4
 G_COUNT = 7
@@ -177,18 +188,22 @@ def _skip(p, q, body, grid, bodies, selfc):
 
 
 @njit(inline="always")
-def _gather(p, X, V, body, grid, geo, cid, start, order, sX, par, F_ext, F):
+def _gather(p, X, V, body, grid, geo, cid, start, order, sX, par, arow, aq, ar, an, bq, br, bn,
+            F_ext, F):  # fmt: skip
     fx = F_ext[0, p]
     fy = F_ext[1, p]
     fz = F_ext[2, p]
     c = cid[p]
+    row_a = arow[p]
+    n_new = 0
     if c >= 0:
         d = par[P_D]
         d2 = d * d
         kc = par[P_K]
         cn = par[P_C]
         mu = par[P_MU]
-        cap_coef = par[P_M] / (2.0 * par[P_H] * CONTACTS) if par[P_H] > 0 else 0.0
+        kt = par[P_KT]
+        n_old = an[row_a] if row_a >= 0 else 0
         bodies = par[P_BODIES] != 0
         selfc = par[P_SELF] != 0
         e = geo[G_E]
@@ -243,37 +258,76 @@ def _gather(p, X, V, body, grid, geo, cid, start, order, sX, par, F_ext, F):
                     fx += fn * nxv
                     fy += fn * nyv
                     fz += fn * nzv
-                    if mu > 0.0:
+                    if mu > 0.0 and row_a >= 0:
+                        # the pair's anchor (stored relative position r - s), if it has one
+                        sx = sy = sz = 0.0
+                        for k in range(n_old):
+                            if aq[row_a, k] == q:
+                                sx = rx - ar[row_a, k, 0]
+                                sy = ry - ar[row_a, k, 1]
+                                sz = rz - ar[row_a, k, 2]
+                                sn = sx * nxv + sy * nyv + sz * nzv
+                                sx -= sn * nxv
+                                sy -= sn * nyv
+                                sz -= sn * nzv
+                                sm = math.sqrt(sx * sx + sy * sy + sz * sz)
+                                smax = mu * fn / kt
+                                if sm > smax:  # slide: the anchor follows to the cone
+                                    sc = smax / sm
+                                    sx *= sc
+                                    sy *= sc
+                                    sz *= sc
+                                break
+                        if n_new < ANCHORS:
+                            bq[row_a, n_new] = q
+                            br[row_a, n_new, 0] = rx - sx
+                            br[row_a, n_new, 1] = ry - sy
+                            br[row_a, n_new, 2] = rz - sz
+                            n_new += 1
                         tx = wx - wn * nxv
                         ty = wy - wn * nyv
                         tz = wz - wn * nzv
-                        wt = math.sqrt(tx * tx + ty * ty + tz * tz)
-                        if wt > 0.0:
-                            ft = min(mu * fn, cap_coef * wt) / wt
-                            fx -= ft * tx
-                            fy -= ft * ty
-                            fz -= ft * tz
+                        gx = -kt * sx - cn * tx
+                        gy = -kt * sy - cn * ty
+                        gz = -kt * sz - cn * tz
+                        gm = math.sqrt(gx * gx + gy * gy + gz * gz)
+                        if gm > mu * fn:
+                            sc = mu * fn / gm
+                            gx *= sc
+                            gy *= sc
+                            gz *= sc
+                        fx += gx
+                        fy += gy
+                        fz += gz
+    if row_a >= 0:
+        bn[row_a] = n_new
     F[0, p] = fx
     F[1, p] = fy
     F[2, p] = fz
 
 
 @njit(cache=True, nogil=True, fastmath=True, parallel=True)
-def contact_forces_parallel(X, V, body, grid, geo, cid, start, order, sX, par, F_ext, F):
+def contact_forces_parallel(X, V, body, grid, geo, cid, start, order, sX, par, arow, aq, ar, an,
+                            bq, br, bn, F_ext, F):  # fmt: skip
     """``F = F_ext + contact forces at (X, V)`` (grid already built): a parallel gather,
     race-free (each particle writes its own column). Also the one-thread path: numba compiles
     this loop body 6x faster than the same loop without ``parallel`` (2 x 22^3 bodies: 1.3 vs
     7.9 ms on one thread)."""
     for p in prange(X.shape[1]):
-        _gather(p, X, V, body, grid, geo, cid, start, order, sX, par, F_ext, F)
+        _gather(p, X, V, body, grid, geo, cid, start, order, sX, par, arow, aq, ar, an, bq, br,
+                bn, F_ext, F)  # fmt: skip
 
 
 @njit(cache=True, nogil=True)
-def contact_pairs(X, body, grid, geo, cid, start, order, par, out_energy):
-    """Number of colliding pairs (p < q) and their elastic energy ``1/2 k_c (d - r)^2`` summed
-    into ``out_energy[0]`` (grid already built)."""
+def contact_pairs(X, body, grid, geo, cid, start, order, par, arow, aq, ar, an, out_energy):
+    """Number of colliding pairs (p < q) and their elastic energy summed into
+    ``out_energy[0]`` (grid already built): ``1/2 k_c (d - r)^2`` normal, plus the tangential
+    anchor spring's ``1/2 k_t |s|^2`` with s as the next force evaluation takes it (within the
+    friction cone of the elastic normal force)."""
     d = par[P_D]
     kc = par[P_K]
+    kt = par[P_KT]
+    mu = par[P_MU]
     bodies = par[P_BODIES] != 0
     selfc = par[P_SELF] != 0
     nx = int(geo[G_N])
@@ -299,9 +353,29 @@ def contact_pairs(X, body, grid, geo, cid, start, order, par, out_energy):
                     for a in range(3):
                         r2 += (X[a, p] - X[a, q]) ** 2
                     if r2 < d * d:
-                        pen = d - math.sqrt(r2)
+                        r = math.sqrt(r2)
+                        pen = d - r
                         e += 0.5 * kc * pen * pen
                         n += 1
+                        row_a = arow[p]
+                        if mu <= 0.0 or row_a < 0 or r == 0.0:
+                            continue
+                        for k in range(an[row_a]):
+                            if aq[row_a, k] != q:
+                                continue
+                            s2 = 0.0
+                            sn = 0.0
+                            for a in range(3):
+                                sn += (X[a, p] - X[a, q] - ar[row_a, k, a]) * (X[a, p] - X[a, q])
+                            sn /= r
+                            for a in range(3):
+                                sa = X[a, p] - X[a, q] - ar[row_a, k, a]
+                                sa -= sn * (X[a, p] - X[a, q]) / r
+                                s2 += sa * sa
+                            smax = mu * kc * pen / kt
+                            s2 = min(s2, smax * smax)
+                            e += 0.5 * kt * s2
+                            break
     out_energy[0] = e
     return n
 
@@ -321,7 +395,7 @@ class ContactTerm:
         self.body_of = body
         self.boxes = np.zeros((max(len(model.parts), 1), 6))
         self.grid = np.ascontiguousarray(model.particle_grid, np.int32)
-        self.surface = surface_particles(model)
+        self.surface = surface_particles(model)  # also (re)allocates the anchors
         # dense grid cells: 8 per particle at most (a coarser edge beyond; clearing them is part
         # of every rebuild)
         self.capacity = max(1024, 8 * P)
@@ -339,8 +413,33 @@ class ContactTerm:
                               friction=friction, mass=mass, bodies=bodies,
                               self_contacts=self_contacts)  # fmt: skip
 
+    @property
+    def surface(self) -> np.ndarray:
+        """``(P,) bool`` the particles that collide (:func:`surface_particles`)."""
+        return self._surface
+
+    @surface.setter
+    def surface(self, surface) -> None:
+        """New colliding particles (a new model, a cut): one anchor row each, all cleared."""
+        self._surface = np.asarray(surface, bool)
+        rows = np.flatnonzero(self._surface)
+        self.anchor_row = np.full(len(self._surface), -1, np.int64)
+        self.anchor_row[rows] = np.arange(len(rows))
+        R = max(len(rows), 1)
+        # two buffers: a force evaluation reads one and writes the other (then they swap)
+        self._anchors = [
+            (np.zeros((R, ANCHORS), np.int64), np.zeros((R, ANCHORS, 3)), np.zeros(R, np.int64))
+            for _ in range(2)
+        ]
+
+    def clear_anchors(self) -> None:
+        """Forget every tangential anchor (a reset, a parameter change)."""
+        for _, _, count in self._anchors:
+            count[:] = 0
+
     def set_coefficients(self, *, radius, stiffness, damping, friction, mass, bodies,
                          self_contacts) -> None:  # fmt: skip
+        self.clear_anchors()
         self.radius = float(radius)
         self.distance = 2.0 * self.radius
         self.stiffness = float(stiffness)
@@ -353,6 +452,7 @@ class ContactTerm:
         par[P_M] = float(mass)
         par[P_BODIES] = 1.0 if bodies else 0.0
         par[P_SELF] = 1.0 if self_contacts else 0.0
+        par[P_KT] = self.stiffness  # tangential anchor springs: k_t = k_c (same bound)
 
     @property
     def eigen_bound(self) -> float:
@@ -375,9 +475,11 @@ class ContactTerm:
         the thread count a :class:`ThreadTuner` picks from measured times, else one thread."""
         self.par[P_H] = self.h
         self._build(X)
+        old, new = self._anchors
         args = (X, V, self.body_of, self.grid, self.geo, self.cid, self.start, self.order,
-                self.sX, self.par, f_ext, self.total)  # fmt: skip
+                self.sX, self.par, self.anchor_row, *old, *new, f_ext, self.total)  # fmt: skip
         integrators.run_tuned(self.tuner, parallel, contact_forces_parallel, args, PARTICLE_CHUNK)
+        self._anchors = [new, old]
         return self.total
 
     def forces(self, X, V) -> np.ndarray:
@@ -389,7 +491,7 @@ class ContactTerm:
         self._build(X)
         e = np.zeros(1)
         n = contact_pairs(X, self.body_of, self.grid, self.geo, self.cid, self.start, self.order,
-                          self.par, e)  # fmt: skip
+                          self.par, self.anchor_row, *self._anchors[0], e)  # fmt: skip
         return int(n), float(e[0])
 
     def energy(self, X) -> float:
