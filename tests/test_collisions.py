@@ -404,6 +404,37 @@ def test_folded_bar_does_not_pass_through_itself(integrator):
     assert low[False] < 0.02
 
 
+@pytest.mark.parametrize("integrator", INTEGRATORS)
+def test_fold_scene_folds_neatly(integrator):
+    """The bundled ``fold`` scene (a 16 x 2 x 2 bar, a = 0.05 m, its left half pinned, the right
+    half lifted over and pressed down; self contacts, d = a): at no frame is a flap particle over
+    the bar lower than the bar's top layer (y = 0.05) plus d / 4 (measured: d / 2, 0.075 m), so
+    none passes into or through the other layer; at the end the flap lies flat on the bar, its
+    two layers at 0.05 + d = 0.10 m and 0.15 m within 2 cm (main's scene left a flap layer at
+    0.047 m: in the bar), the flap's end back over the bar."""
+    from softbody_server.runtime.builder import default_builder
+
+    sim = default_builder("fold")
+    sim.set_params(integrator=integrator)
+    g = np.asarray(sim.model.particle_grid)
+    flap = g[:, 0] >= 9  # the unpinned half (rest x >= 0.45)
+    lowest = math.inf
+    for _ in range(300):
+        sim.step(1)
+        x = np.asarray(sim.positions, np.float64)
+        over = flap & (x[:, 0] > 0.02) & (x[:, 0] < 0.38)
+        if over.any():
+            lowest = min(lowest, float(x[over, 1].min()))
+    assert not sim.events
+    assert lowest >= 0.05 + 0.05 / 4
+    x = np.asarray(sim.positions, np.float64)
+    for layer, height in ((1, 0.10), (0, 0.15)):  # folded over: the flap is upside down
+        sel = flap & (g[:, 1] == layer) & (x[:, 0] < 0.38)
+        assert sel.sum() >= 6
+        assert np.abs(x[sel, 1] - height).max() <= 0.02
+    assert x[flap, 0].min() < 0.3
+
+
 # -- hard cases --------------------------------------------------------------------------------
 
 
