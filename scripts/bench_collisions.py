@@ -1,6 +1,6 @@
 """Cost of collisions (issue 10): contacts between bodies, and a 100k-face mesh obstacle.
 
-    python scripts/bench_collisions.py [--repeats 40] [--csv out.csv]
+    python scripts/bench_collisions.py [--repeats 40] [--csv out.csv] [--only two,bodies,mesh]
 
 1. Two 22^3 blocks (10,648 particles each, spacing 0.05 m), the upper resting on the lower:
    the wall time of one substep (forces + update) and of one frame (dt = 10 ms, "auto"
@@ -55,18 +55,24 @@ def make(folder: Path, name: str, text: str) -> Simulator:
 
 
 def substep(sim) -> None:
-    """One raw substep of the frame's current substep length (computed once per sim)."""
-    h = sim.__dict__.setdefault("_bench_h", sim.params.dt / sim.substep_count())
+    """One raw substep of the frame's current substep length (computed once per sim: the
+    simulator computes it once per frame, so it is not part of a substep's cost)."""
+    h = sim.__dict__.get("_bench_h")
+    if h is None:
+        h = sim.__dict__["_bench_h"] = sim.params.dt / sim.substep_count()
     sim.substep(h)
+
+
+CLOCK = time.perf_counter  # --clock cpu: time.thread_time (one thread: the work is this thread's)
 
 
 def alternate(sims: dict, fn, repeats: int) -> dict:
     times = {k: [] for k in sims}
     for _ in range(repeats):
         for k, sim in sims.items():
-            t0 = time.perf_counter()
+            t0 = CLOCK()
             fn(sim)
-            times[k].append(time.perf_counter() - t0)
+            times[k].append(CLOCK() - t0)
     return {k: float(np.median(v)) for k, v in times.items()}
 
 
@@ -92,89 +98,102 @@ def main() -> None:
                     help="numba threads, fixed (default 1: on a shared machine a two-thread step "
                     "waits for a descheduled thread, and the tuner's choice would differ between "
                     "the variants)")  # fmt: skip
+    ap.add_argument("--only", default="two,bodies,mesh",
+                    help="cases to run, comma separated (two, bodies, mesh)")  # fmt: skip
+    ap.add_argument("--clock", choices=("wall", "cpu"), default="wall",
+                    help="wall: perf_counter; cpu: this thread's CPU time (on a loaded machine "
+                    "it leaves out the time waited descheduled; needs --threads 1)")  # fmt: skip
     args = ap.parse_args()
+    only = set(args.only.split(","))
+    global CLOCK
+    if args.clock == "cpu":
+        CLOCK = time.thread_time
     import numba
 
     from softbody_server.physics import integrators
 
     integrators.ADAPTIVE_THREADS = False
     numba.set_num_threads(args.threads)
-    print(f"numba threads: {args.threads}")
+    print(f"numba threads: {args.threads}, clock: {args.clock}")
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
         # 1. two 10k bodies in contact
-        a, n = 0.05, 22
-        bodies = stack_bodies(2, n, a)
-        sims = {c: make(folder, f"two{c}", HEAD + bodies + ("[effects.collisions]\n" if c else ""))
-                for c in (False, True)}  # fmt: skip
-        sub = alternate(sims, substep, args.repeats)
-        frame = alternate(sims, lambda s: s.step(1), args.repeats)
-        P = sims[True].model.particle_count
-        subs = {c: s.substep_count() for c, s in sims.items()}
-        pairs = sims[True]._arrays.terms[0].pairs(sims[True].state.x)[0]
-        print(f"two {n}^3 bodies ({P} particles, {pairs} contact pairs):")
-        print(f"  substep  without {sub[False] * 1e3:.2f} ms  with {sub[True] * 1e3:.2f} ms  "
-              f"ratio {sub[True] / sub[False]:.2f}")  # fmt: skip
-        print(f"  frame    without {frame[False] * 1e3:.1f} ms ({subs[False]} substeps)  with "
-              f"{frame[True] * 1e3:.1f} ms ({subs[True]} substeps)  ratio "
-              f"{frame[True] / frame[False]:.2f}")  # fmt: skip
-        rows.append(["two_bodies", P, sub[False], sub[True], frame[False], frame[True]])
-        # 2. 1, 4, 16 bodies of 10^3
-        for count in (1, 4, 16):
-            bodies = stack_bodies(count, 10, 0.1)
-            sims = {c: make(folder, f"m{count}{c}",
-                            HEAD + bodies + ("[effects.collisions]\n" if c else ""))
+        if "two" in only:
+            a, n = 0.05, 22
+            bodies = stack_bodies(2, n, a)
+            col = "[effects.collisions]\n"
+            sims = {c: make(folder, f"two{c}", HEAD + bodies + (col if c else ""))
                     for c in (False, True)}  # fmt: skip
             sub = alternate(sims, substep, args.repeats)
+            frame = alternate(sims, lambda s: s.step(1), args.repeats)
             P = sims[True].model.particle_count
-            print(f"{count:2d} bodies ({P:5d} particles): substep without "
+            subs = {c: s.substep_count() for c, s in sims.items()}
+            pairs = sims[True]._arrays.terms[0].pairs(sims[True].state.x)[0]
+            print(f"two {n}^3 bodies ({P} particles, {pairs} contact pairs):")
+            print(f"  substep  without {sub[False] * 1e3:.2f} ms  with {sub[True] * 1e3:.2f} ms  "
+                  f"ratio {sub[True] / sub[False]:.2f}")  # fmt: skip
+            print(f"  frame    without {frame[False] * 1e3:.1f} ms ({subs[False]} substeps)  with "
+                  f"{frame[True] * 1e3:.1f} ms ({subs[True]} substeps)  ratio "
+                  f"{frame[True] / frame[False]:.2f}")  # fmt: skip
+            rows.append(["two_bodies", P, sub[False], sub[True], frame[False], frame[True]])
+        # 2. 1, 4, 16 bodies of 10^3
+        if "bodies" in only:
+            for count in (1, 4, 16):
+                bodies = stack_bodies(count, 10, 0.1)
+                sims = {c: make(folder, f"m{count}{c}",
+                                HEAD + bodies + ("[effects.collisions]\n" if c else ""))
+                        for c in (False, True)}  # fmt: skip
+                sub = alternate(sims, substep, args.repeats)
+                P = sims[True].model.particle_count
+                print(f"{count:2d} bodies ({P:5d} particles): substep without "
+                      f"{sub[False] * 1e3:.3f} ms  with {sub[True] * 1e3:.3f} ms  ratio "
+                      f"{sub[True] / sub[False]:.2f}")  # fmt: skip
+                rows.append([f"bodies_{count}", P, sub[False], sub[True], "", ""])
+        # 3. a 100k-face mesh obstacle
+        if "mesh" in only:
+            import trimesh
+
+            mesh = trimesh.creation.uv_sphere(radius=1.0, count=[224, 224])
+            path = folder / "sphere100k.obj"
+            mesh.export(path)
+            faces = len(mesh.faces)
+            obstacle = (f'[[obstacles]]\nshape = "mesh"\nmesh = "{path}"\nsize = 0.8\n'
+                        "offset = [-0.4, 0.0, -0.4]\n")  # fmt: skip
+            body = block(10, 0.05, (-0.22, 0.85, -0.22))
+            t0 = time.perf_counter()
+            sim_mesh = make(folder, "mesh", HEAD + obstacle + body)
+            build = time.perf_counter() - t0
+            sim_none = make(folder, "nomesh", HEAD + body)
+            sims = {True: sim_mesh, False: sim_none}
+            for s in sims.values():
+                s.step(20)  # onto the obstacle (or the floor)
+            sub = alternate(sims, substep, args.repeats)
+            grid = sim_mesh._arrays.obstacles.table[0, 3:6].astype(int)
+            print(f"mesh obstacle ({faces} faces, grid {grid[0]}x{grid[1]}x{grid[2]}): load incl. "
+                  f"grid {build * 1e3:.0f} ms; substep (1000 particles) without "
                   f"{sub[False] * 1e3:.3f} ms  with {sub[True] * 1e3:.3f} ms  ratio "
                   f"{sub[True] / sub[False]:.2f}")  # fmt: skip
-            rows.append([f"bodies_{count}", P, sub[False], sub[True], "", ""])
-        # 3. a 100k-face mesh obstacle
-        import trimesh
+            rows.append(["mesh_100k", 1000, sub[False], sub[True], build, ""])
+            # the alternative: exact point-triangle queries (every face; no acceleration structure)
+            from softbody_server.physics.obstacles import nearest_triangle_distance
 
-        mesh = trimesh.creation.uv_sphere(radius=1.0, count=[224, 224])
-        path = folder / "sphere100k.obj"
-        mesh.export(path)
-        faces = len(mesh.faces)
-        obstacle = (f'[[obstacles]]\nshape = "mesh"\nmesh = "{path}"\nsize = 0.8\n'
-                    "offset = [-0.4, 0.0, -0.4]\n")  # fmt: skip
-        body = block(10, 0.05, (-0.22, 0.85, -0.22))
-        t0 = time.perf_counter()
-        sim_mesh = make(folder, "mesh", HEAD + obstacle + body)
-        build = time.perf_counter() - t0
-        sim_none = make(folder, "nomesh", HEAD + body)
-        sims = {True: sim_mesh, False: sim_none}
-        for s in sims.values():
-            s.step(20)  # onto the obstacle (or the floor)
-        sub = alternate(sims, substep, args.repeats)
-        grid = sim_mesh._arrays.obstacles.table[0, 3:6].astype(int)
-        print(f"mesh obstacle ({faces} faces, grid {grid[0]}x{grid[1]}x{grid[2]}): load incl. "
-              f"grid {build * 1e3:.0f} ms; substep (1000 particles) without "
-              f"{sub[False] * 1e3:.3f} ms  with {sub[True] * 1e3:.3f} ms  ratio "
-              f"{sub[True] / sub[False]:.2f}")  # fmt: skip
-        rows.append(["mesh_100k", 1000, sub[False], sub[True], build, ""])
-        # the alternative: exact point-triangle queries (every face; no acceleration structure)
-        from softbody_server.physics.obstacles import nearest_triangle_distance
-
-        verts = np.asarray(mesh.vertices, np.float64)
-        tri = np.asarray(mesh.faces, np.int64)
-        pts = verts[:20] * 1.01
-        out = np.empty(len(pts))
-        nearest_triangle_distance(verts, tri, pts[:1], out[:1])  # compile
-        t0 = time.perf_counter()
-        nearest_triangle_distance(verts, tri, pts, out)
-        exact = (time.perf_counter() - t0) / len(pts)
-        obs = sim_mesh._arrays.obstacles
-        many = np.asarray(sim_mesh.positions, np.float64)
-        t0 = time.perf_counter()
-        for _ in range(20):
-            obs.signed_distance(many)
-        lookup = (time.perf_counter() - t0) / (20 * len(many))
-        print(f"  per particle: grid lookup {lookup * 1e9:.0f} ns, exact query over all faces "
-              f"{exact * 1e6:.0f} us ({exact / lookup:.0f}x)")  # fmt: skip
+            verts = np.asarray(mesh.vertices, np.float64)
+            tri = np.asarray(mesh.faces, np.int64)
+            pts = verts[:20] * 1.01
+            out = np.empty(len(pts))
+            nearest_triangle_distance(verts, tri, pts[:1], out[:1])  # compile
+            t0 = time.perf_counter()
+            nearest_triangle_distance(verts, tri, pts, out)
+            exact = (time.perf_counter() - t0) / len(pts)
+            obs = sim_mesh._arrays.obstacles
+            many = np.asarray(sim_mesh.positions, np.float64)
+            t0 = time.perf_counter()
+            for _ in range(20):
+                obs.signed_distance(many)
+            lookup = (time.perf_counter() - t0) / (20 * len(many))
+            print(f"  per particle: grid lookup {lookup * 1e9:.0f} ns, exact query over all faces "
+                  f"{exact * 1e6:.0f} us ({exact / lookup:.0f}x)")  # fmt: skip
     if args.csv:
         with args.csv.open("w", newline="") as f:
             w = csv.writer(f)

@@ -77,50 +77,64 @@ G_COUNT = 7
 
 
 @njit(cache=True, nogil=True)
-def build_grid(X, alive, body, boxes, selfc, d, capacity, geo, cid, start, cursor, order, sX):
+def build_grid(X, surf, body, boxes, near, selfc, d, capacity, geo, cid, start, cursor, order,
+               sX):  # fmt: skip
     """Counting sort of the colliding particles into a dense grid over their bounding box.
 
-    A particle collides now when it is in ``alive`` (the surface), finite, and (without self
-    contacts) inside another body's bounding box grown by ``d`` (``boxes (B, 6)`` scratch). The
-    box test is symmetric: a particle within d of another body's particle lies in that body's
-    grown box, so both of a pair are in the grid or neither is. Cells have edge ``e >= d``
-    (``e = d`` unless the box would need more than ``capacity`` cells), numbered x fastest:
-    cell ``c`` holds ``order[start[c]:start[c + 1]]``, and the three cells of a row around a
-    particle are one contiguous range. ``cid[p]`` is p's cell, -1 when it does not collide;
-    ``geo`` the grid's corner, edge and shape; ``sX`` the positions in sorted order."""
-    P = X.shape[1]
+    ``surf`` lists the particles that may collide (the surface). One collides now when it is
+    finite and (without self contacts) inside another body's bounding box grown by ``d``
+    (``boxes (B, 6)`` scratch), tested only against the bodies whose grown box meets its own
+    body's (``near (B, B)`` scratch; 16 stacked blocks: 3-4 of 16). The box test is symmetric:
+    a particle within d of another body's particle lies in that body's grown box, so both of a
+    pair are in the grid or neither is. Cells have edge ``e >= d`` (``e = d`` unless the box
+    would need more than ``capacity`` cells), numbered x fastest: cell ``c`` holds
+    ``order[start[c]:start[c + 1]]``, and the three cells of a row around a particle are one
+    contiguous range. ``cid[p]`` is p's cell, -1 when it does not collide (set for ``surf``
+    only: the others stay -1); ``geo`` the grid's corner, edge, shape and particle count;
+    ``sX`` the positions in sorted order. Returns the number of particles in the grid."""
     B = boxes.shape[0]
-    for b in range(B):
-        for a in range(3):
-            boxes[b, a] = np.inf
-            boxes[b, 3 + a] = -np.inf
     if not selfc:
-        for p in range(P):
-            if alive[p]:
-                b = body[p]
+        for b in range(B):
+            for a in range(3):
+                boxes[b, a] = np.inf
+                boxes[b, 3 + a] = -np.inf
+        for i in range(surf.shape[0]):
+            p = surf[i]
+            b = body[p]
+            for a in range(3):
+                boxes[b, a] = min(boxes[b, a], X[a, p])
+                boxes[b, 3 + a] = max(boxes[b, 3 + a], X[a, p])
+        for b in range(B):
+            for c in range(B):
+                ok = b != c
                 for a in range(3):
-                    boxes[b, a] = min(boxes[b, a], X[a, p])
-                    boxes[b, 3 + a] = max(boxes[b, 3 + a], X[a, p])
+                    ok = (
+                        ok
+                        and boxes[b, a] - d <= boxes[c, 3 + a]
+                        and boxes[c, a] <= boxes[b, 3 + a] + d
+                    )
+                near[b, c] = ok
     lo0 = lo1 = lo2 = np.inf
     hi0 = hi1 = hi2 = -np.inf
     n_in = 0
-    for p in range(P):
+    for i in range(surf.shape[0]):
+        p = surf[i]
         x = X[0, p]
         y = X[1, p]
         z = X[2, p]
         cid[p] = -1
-        if not alive[p] or not (abs(x) < 1e12 and abs(y) < 1e12 and abs(z) < 1e12):
+        if not (abs(x) < 1e12 and abs(y) < 1e12 and abs(z) < 1e12):
             continue
         if not selfc:
-            near = False
+            inside = False
             bp = body[p]
             for b in range(B):
-                if b != bp and (boxes[b, 0] - d <= x <= boxes[b, 3] + d
-                                and boxes[b, 1] - d <= y <= boxes[b, 4] + d
-                                and boxes[b, 2] - d <= z <= boxes[b, 5] + d):  # fmt: skip
-                    near = True
+                if near[bp, b] and (boxes[b, 0] - d <= x <= boxes[b, 3] + d
+                                    and boxes[b, 1] - d <= y <= boxes[b, 4] + d
+                                    and boxes[b, 2] - d <= z <= boxes[b, 5] + d):  # fmt: skip
+                    inside = True
                     break
-            if not near:
+            if not inside:
                 continue
         cid[p] = 0
         n_in += 1
@@ -134,7 +148,7 @@ def build_grid(X, alive, body, boxes, selfc, d, capacity, geo, cid, start, curso
         geo[G_E] = d
         geo[G_N] = geo[G_N + 1] = geo[G_N + 2] = 1
         start[0] = start[1] = 0
-        return
+        return 0
     e = d
     while ((hi0 - lo0) / e + 1.0) * ((hi1 - lo1) / e + 1.0) * ((hi2 - lo2) / e + 1.0) > capacity:
         e *= 1.25  # coarser cells: still >= d, so the 27 around a particle hold all partners
@@ -152,7 +166,8 @@ def build_grid(X, alive, body, boxes, selfc, d, capacity, geo, cid, start, curso
     inv = 1.0 / e
     for c in range(C + 1):
         start[c] = 0
-    for p in range(P):
+    for i in range(surf.shape[0]):
+        p = surf[i]
         if cid[p] < 0:
             continue
         ix = min(int((X[0, p] - lo0) * inv), nx - 1)
@@ -165,7 +180,8 @@ def build_grid(X, alive, body, boxes, selfc, d, capacity, geo, cid, start, curso
         start[c + 1] += start[c]
     for c in range(C):
         cursor[c] = start[c]
-    for p in range(P):
+    for i in range(surf.shape[0]):
+        p = surf[i]
         c = cid[p]
         if c >= 0:
             k = cursor[c]
@@ -174,6 +190,7 @@ def build_grid(X, alive, body, boxes, selfc, d, capacity, geo, cid, start, curso
             sX[1, k] = X[1, p]
             sX[2, k] = X[2, p]
             cursor[c] = k + 1
+    return n_in
 
 
 @njit(inline="always")
@@ -307,15 +324,16 @@ def _gather(p, X, V, body, grid, geo, cid, start, order, sX, par, arow, aq, ar, 
 
 
 @njit(cache=True, nogil=True, fastmath=True, parallel=True)
-def contact_forces_parallel(X, V, body, grid, geo, cid, start, order, sX, par, arow, aq, ar, an,
-                            bq, br, bn, F_ext, F):  # fmt: skip
-    """``F = F_ext + contact forces at (X, V)`` (grid already built): a parallel gather,
-    race-free (each particle writes its own column). Also the one-thread path: numba compiles
-    this loop body 6x faster than the same loop without ``parallel`` (2 x 22^3 bodies: 1.3 vs
-    7.9 ms on one thread)."""
-    for p in prange(X.shape[1]):
-        _gather(p, X, V, body, grid, geo, cid, start, order, sX, par, arow, aq, ar, an, bq, br,
-                bn, F_ext, F)  # fmt: skip
+def contact_forces_parallel(n_in, X, V, body, grid, geo, cid, start, order, sX, par, arow, aq,
+                            ar, an, bq, br, bn, F_ext, F):  # fmt: skip
+    """``F += contact forces at (X, V)`` for the ``n_in`` particles in the grid (already built;
+    ``F`` holds ``F_ext``, the anchors' new counts ``bn`` zeros): a parallel gather in sorted
+    order, race-free (each particle writes its own column and anchor row). Also the one-thread
+    path: numba compiles this loop body 6x faster than the same loop without ``parallel``
+    (2 x 22^3 bodies: 1.3 vs 7.9 ms on one thread)."""
+    for s in prange(n_in):
+        _gather(order[s], X, V, body, grid, geo, cid, start, order, sX, par, arow, aq, ar, an,
+                bq, br, bn, F_ext, F)  # fmt: skip
 
 
 @njit(cache=True, nogil=True)
@@ -394,16 +412,18 @@ class ContactTerm:
             body[part.particle_start : part.particle_start + part.particle_count] = i
         self.body_of = body
         self.boxes = np.zeros((max(len(model.parts), 1), 6))
+        self.near = np.zeros((len(self.boxes), len(self.boxes)), np.bool_)
         self.grid = np.ascontiguousarray(model.particle_grid, np.int32)
+        self.cid = np.full(P, -1, np.int32)
         self.surface = surface_particles(model)  # also (re)allocates the anchors
         # dense grid cells: 8 per particle at most (a coarser edge beyond; clearing them is part
         # of every rebuild)
         self.capacity = max(1024, 8 * P)
         self.geo = np.zeros(G_COUNT)
-        self.cid = np.full(P, -1, np.int64)
-        self.start = np.zeros(self.capacity + 1, np.int64)
-        self.cursor = np.zeros(self.capacity, np.int64)
-        self.order = np.zeros(max(P, 1), np.int64)
+        # int32 indices: half the memory the step streams through (P < 2^31)
+        self.start = np.zeros(self.capacity + 1, np.int32)
+        self.cursor = np.zeros(self.capacity, np.int32)
+        self.order = np.zeros(max(P, 1), np.int32)
         self.sX = np.zeros((3, max(P, 1)), model.dtype)
         self.total = np.zeros((3, P), model.dtype)
         self.par = np.zeros(P_COUNT, np.float64)
@@ -423,14 +443,18 @@ class ContactTerm:
         """New colliding particles (a new model, a cut): one anchor row each, all cleared."""
         self._surface = np.asarray(surface, bool)
         rows = np.flatnonzero(self._surface)
+        self.surface_index = rows.astype(np.int32)
+        self.cid[:] = -1
         self.anchor_row = np.full(len(self._surface), -1, np.int64)
         self.anchor_row[rows] = np.arange(len(rows))
         R = max(len(rows), 1)
         # two buffers: a force evaluation reads one and writes the other (then they swap)
+        dtype = self.model.dtype  # float32 models keep float32 anchors (half the memory)
         self._anchors = [
-            (np.zeros((R, ANCHORS), np.int64), np.zeros((R, ANCHORS, 3)), np.zeros(R, np.int64))
+            (np.zeros((R, ANCHORS), np.int32), np.zeros((R, ANCHORS, 3), dtype),
+             np.zeros(R, np.int32))
             for _ in range(2)
-        ]
+        ]  # fmt: skip
 
     def clear_anchors(self) -> None:
         """Forget every tangential anchor (a reset, a parameter change)."""
@@ -465,18 +489,20 @@ class ContactTerm:
         """Bound [N s/m] on the term's damping per particle (as :attr:`eigen_bound`)."""
         return 2.0 * CONTACTS * self.damping
 
-    def _build(self, X) -> None:
-        build_grid(X, self.surface, self.body_of, self.boxes, self.par[P_SELF] != 0,
-                   self.distance, self.capacity, self.geo, self.cid, self.start, self.cursor,
-                   self.order, self.sX)  # fmt: skip
+    def _build(self, X) -> int:
+        return build_grid(X, self.surface_index, self.body_of, self.boxes, self.near,
+                          self.par[P_SELF] != 0, self.distance, self.capacity, self.geo, self.cid,
+                          self.start, self.cursor, self.order, self.sX)  # fmt: skip
 
     def with_external(self, X, V, f_ext, parallel: bool) -> np.ndarray:
         """``f_ext + contact forces at (X, V)`` in :attr:`total` (returned). ``parallel``: on
         the thread count a :class:`ThreadTuner` picks from measured times, else one thread."""
         self.par[P_H] = self.h
-        self._build(X)
+        n_in = self._build(X)
         old, new = self._anchors
-        args = (X, V, self.body_of, self.grid, self.geo, self.cid, self.start, self.order,
+        np.copyto(self.total, f_ext)
+        new[2][:] = 0
+        args = (n_in, X, V, self.body_of, self.grid, self.geo, self.cid, self.start, self.order,
                 self.sX, self.par, self.anchor_row, *old, *new, f_ext, self.total)  # fmt: skip
         integrators.run_tuned(self.tuner, parallel, contact_forces_parallel, args, PARTICLE_CHUNK)
         self._anchors = [new, old]
