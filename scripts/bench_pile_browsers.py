@@ -1,0 +1,161 @@
+"""The ``pile`` scene served to real browsers (issue 10): does physics keep 100 Hz?
+
+Starts the viewer in this process on the bundled ``pile`` scene (4 bodies with body-body
+contacts), opens ``--browsers`` pages of Debian's headless chromium (software WebGL) on it, and
+re-drops the pile every ``--reset`` seconds so the bodies keep colliding and the frames keep
+streaming. After ``--warmup`` seconds with every page connected it counts, over ``--seconds``:
+the loop's steps per wall second, its missed deadlines (a step that ended after its 10 ms slot),
+the frames the viewer applied per second, and the load of the machine.
+
+    python scripts/bench_pile_browsers.py                    # 4 browsers, 20 s
+    python scripts/bench_pile_browsers.py --browsers 0       # nobody watching
+    python scripts/bench_pile_browsers.py --json out.json
+
+Exit status 0 when physics holds 100 Hz (within 2 Hz) with < 1 % missed deadlines, 1 when not.
+Chromium runs on the same machine: on a 2-core machine its rendering competes with the server.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
+
+
+def measure(
+    seconds: float = 20.0,
+    *,
+    browsers: int = 4,
+    scene: str = "pile",
+    warmup: float = 5.0,
+    reset: float = 3.0,
+    width: int = 800,
+    height: int = 600,
+    quiet: bool = False,
+) -> dict:
+    """Run the server with ``browsers`` chromium pages; returns the figures (a dict)."""
+    from softbody_server.runtime import commands
+    from softbody_server.runtime.builder import default_builder, warm_up
+    from softbody_server.runtime.loop import SimulationLoop
+    from softbody_server.server.viewer import ViewerApp
+
+    sim = default_builder(scene)
+    warm_up(sim)
+    loop = SimulationLoop(sim, log_every=0)
+    app = ViewerApp(loop, port=0, source=f"{scene}.toml", resolution=8, texture="marble")
+    loop.start()
+    pw = browser = None
+    try:
+        pages = []
+        if browsers:
+            from playwright.sync_api import sync_playwright
+
+            pw = sync_playwright().start()
+            browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+            for _ in range(browsers):
+                page = browser.new_page(viewport={"width": width, "height": height})
+                page.goto(f"http://127.0.0.1:{app.port}/", timeout=60_000)
+                pages.append(page)
+            end = time.monotonic() + 60.0
+            while len(app.server.get_clients()) < browsers:
+                if time.monotonic() > end:
+                    raise RuntimeError("the browsers did not connect within 60 s")
+                time.sleep(0.1)
+        loop.send(commands.Reset()).result(10)
+        t_start = time.perf_counter()
+        last_reset = t_start
+        samples: dict = {}
+        frames_at = {}
+        while True:
+            now = time.perf_counter()
+            if now - last_reset >= reset:
+                loop.send(commands.Reset())  # drop the pile again: contacts, frames
+                last_reset = now
+            if "t0" not in samples and now - t_start >= warmup:
+                samples.update(t0=now, steps0=loop._steps, missed0=loop._missed,
+                               published0=loop._published, load0=os.getloadavg()[0])  # fmt: skip
+                frames_at[0] = app.stream.frames
+            if "t0" in samples and now - samples["t0"] >= seconds:
+                samples.update(t1=now, steps1=loop._steps, missed1=loop._missed,
+                               published1=loop._published)  # fmt: skip
+                frames_at[1] = app.stream.frames
+                break
+            time.sleep(0.05)
+        clients = len(app.server.get_clients())
+        stats = loop.stats
+        events = list(loop.stats.events)
+    finally:
+        if browser is not None:
+            browser.close()
+        if pw is not None:
+            pw.stop()
+        app.stop()
+        loop.stop()
+    wall = samples["t1"] - samples["t0"]
+    steps = samples["steps1"] - samples["steps0"]
+    missed = samples["missed1"] - samples["missed0"]
+    fig = {
+        "scene": scene,
+        "browsers": browsers,
+        "viewport": f"{width}x{height}",
+        "clients_connected": clients,
+        "seconds": round(wall, 2),
+        "particles": int(sim.model.particle_count),
+        "bodies": len(sim.model.parts),
+        "physics_hz": steps / wall,
+        "steps": steps,
+        "missed_deadlines": missed,
+        "missed_fraction": missed / max(steps, 1),
+        "step_ms_median": stats.step_ms,
+        "frames_published_per_s": (samples["published1"] - samples["published0"]) / wall,
+        "viewer_frames_applied_per_s": (frames_at[1] - frames_at[0]) / wall,
+        "watchdog_events": len(events),
+        "cpu_count": os.cpu_count(),
+        "load_average_1min": samples["load0"],
+    }
+    fig["targets_met"] = bool(
+        abs(fig["physics_hz"] - 100.0) < 2.0 and fig["missed_fraction"] < 0.01
+    )
+    if not quiet:
+        for k, v in fig.items():
+            print(f"{k:30s} {round(v, 4) if isinstance(v, float) else v}")
+    return fig
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=20.0)
+    ap.add_argument("--browsers", type=int, default=4)
+    ap.add_argument("--scene", default="pile")
+    ap.add_argument("--warmup", type=float, default=5.0)
+    ap.add_argument("--size", default="800x600", help="each page's viewport, WxH")
+    ap.add_argument("--json", type=Path, default=None)
+    args = ap.parse_args()
+    if args.browsers and not Path(CHROMIUM).exists():
+        print(f"{CHROMIUM} is not installed", file=sys.stderr)
+        return 2
+    width, height = (int(v) for v in args.size.split("x"))
+    fig = measure(args.seconds, browsers=args.browsers, scene=args.scene, warmup=args.warmup,
+                  width=width, height=height)  # fmt: skip
+    if args.json:
+        args.json.write_text(json.dumps(fig, indent=2))
+    return 0 if fig["targets_met"] else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
