@@ -604,3 +604,21 @@ def test_bundled_collision_scenes_load_and_step(name, contacts, obstacles):
     sim.step(10)
     assert not sim.events
     assert (sim.obstacle_distance() >= -1e-6).all()
+
+
+def test_reset_forgets_the_friction_anchors():
+    """Two blocks that start in contact: a reset replays the run bit for bit (the anchors of the
+    first run are forgotten, not applied to the restarted state); a global force (a wind)
+    keeps them."""
+    bodies = block(3, 0.2, (0, 0, 0)) + block(3, 0.2, (0.02, 0.2 + 0.9 * D, 0.0))
+    sim = make("semi-implicit-euler", bodies, FLOOR + COLLIDE)
+    sim.step(30)
+    first = np.array(sim.positions)
+    term = next(t for t in sim._arrays.terms if t.kind == "contacts")
+    assert term._anchors[0][2].sum() > 0  # resting contacts hold anchors
+    sim.set_global_force(np.zeros(3))
+    assert term._anchors[0][2].sum() > 0
+    sim.reset()
+    assert term._anchors[0][2].sum() == 0
+    sim.step(30)
+    np.testing.assert_array_equal(np.asarray(sim.positions), first)

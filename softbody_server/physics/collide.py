@@ -20,8 +20,9 @@ another body moves under 0.1 mm/s); on it the friction is exactly mu f_n (slidin
 g (sin - mu cos)). Anchors live per particle, ``ANCHORS`` slots of (partner, a), written only by
 that particle, in two buffers (read the last, write the next, swap): race-free and
 allocation-free; both sides of a pair compute exactly negated s, so the third law still holds
-to rounding. Anchors are cleared on a reset, a parameter change and a cut. Friction and damping
-only dissipate, the anchor's slide and the loss of an anchor only lose its spring energy; the
+to rounding. Anchors are cleared on a reset, a change of the contact coefficients and a cut.
+Friction and damping only dissipate, the anchor's slide and the loss of an anchor only lose its
+spring energy; the
 elastic parts ``1/2 k_c (d - r)^2`` and ``1/2 k_t |s|^2`` per pair are counted in
 :meth:`ContactTerm.energy`, so contacts create no energy (the hard-case rule).
 
@@ -84,14 +85,14 @@ def build_grid(X, surf, body, boxes, near, selfc, d, capacity, geo, cid, start, 
     ``surf`` lists the particles that may collide (the surface). One collides now when it is
     finite and (without self contacts) inside another body's bounding box grown by ``d``
     (``boxes (B, 6)`` scratch), tested only against the bodies whose grown box meets its own
-    body's (``near (B, B)`` scratch; 16 stacked blocks: 3-4 of 16). The box test is symmetric:
+    body's (``near (B, B)`` scratch, from the bodies' boxes). The box test is symmetric:
     a particle within d of another body's particle lies in that body's grown box, so both of a
     pair are in the grid or neither is. Cells have edge ``e >= d`` (``e = d`` unless the box
     would need more than ``capacity`` cells), numbered x fastest: cell ``c`` holds
     ``order[start[c]:start[c + 1]]``, and the three cells of a row around a particle are one
     contiguous range. ``cid[p]`` is p's cell, -1 when it does not collide (set for ``surf``
-    only: the others stay -1); ``geo`` the grid's corner, edge, shape and particle count;
-    ``sX`` the positions in sorted order. Returns the number of particles in the grid."""
+    only: the others stay -1); ``geo`` the grid's corner, edge and shape; ``sX`` the positions
+    in sorted order. Returns the number of particles in the grid (``order[:n]``)."""
     B = boxes.shape[0]
     if not selfc:
         for b in range(B):
@@ -457,13 +458,15 @@ class ContactTerm:
         ]  # fmt: skip
 
     def clear_anchors(self) -> None:
-        """Forget every tangential anchor (a reset, a parameter change)."""
+        """Forget every tangential anchor (a restart of the simulator, a coefficient change)."""
         for _, _, count in self._anchors:
             count[:] = 0
 
     def set_coefficients(self, *, radius, stiffness, damping, friction, mass, bodies,
                          self_contacts) -> None:  # fmt: skip
-        self.clear_anchors()
+        """Set the coefficients; the anchors are forgotten when any changes (a wind or a push
+        re-assembles the step with the same ones: the anchors stay)."""
+        before = self.par.copy()
         self.radius = float(radius)
         self.distance = 2.0 * self.radius
         self.stiffness = float(stiffness)
@@ -477,6 +480,8 @@ class ContactTerm:
         par[P_BODIES] = 1.0 if bodies else 0.0
         par[P_SELF] = 1.0 if self_contacts else 0.0
         par[P_KT] = self.stiffness  # tangential anchor springs: k_t = k_c (same bound)
+        if not np.array_equal(before, par):
+            self.clear_anchors()
 
     @property
     def eigen_bound(self) -> float:

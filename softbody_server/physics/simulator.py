@@ -88,6 +88,8 @@ class Simulator(Outputs):
         self.paused = False
         self._stats_substeps = 1
         self._refresh()
+        for term in self._arrays.terms:  # contacts keep per-pair friction anchors: forget them
+            getattr(term, "clear_anchors", lambda: None)()
         self._apply_forces()
 
     def reset(self) -> None:
