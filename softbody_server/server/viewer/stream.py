@@ -130,8 +130,9 @@ class SceneStreamer:
             else:
                 with self.server.atomic():
                     nbytes = self.nodes.update(frame)
-            with self.server.atomic():
-                nbytes += self.obstacle_nodes.apply(frame)
+            if len(topo.obstacle_owner) or self.obstacle_nodes.handles:
+                with self.server.atomic():
+                    nbytes += self.obstacle_nodes.apply(frame)
             self._applied_time = frame.sim_time
             return nbytes
 
