@@ -95,9 +95,9 @@ def main() -> None:
     args = ap.parse_args()
     import numba
 
-    from softbody_server.physics import integrators
+    from softbody_server.physics.kernels import threads
 
-    integrators.ADAPTIVE_THREADS = False
+    threads.ADAPTIVE_THREADS = False
     numba.set_num_threads(args.threads)
     print(f"numba threads: {args.threads}")
     rows = []

@@ -33,9 +33,9 @@ for f in ("damping", "gravity", "floor"):
 a = ap.parse_args(sys.argv[2:])
 if a.threads:
     import numba
-    from softbody_server.physics import integrators
+    from softbody_server.physics.kernels import threads
     numba.set_num_threads(a.threads)
-    integrators.ADAPTIVE_THREADS = False
+    threads.ADAPTIVE_THREADS = False
 spec = importlib.util.spec_from_file_location("nb", sys.argv[1])
 nb = importlib.util.module_from_spec(spec); spec.loader.exec_module(nb)
 print(json.dumps(nb.bench_step(a.resolution, mesh=a.mesh, steps=a.steps, neighbours=a.neighbours,

@@ -208,7 +208,7 @@ def accuracy_run(n: int, integrator: str, *, iterations: int = 0, tol: float = 1
     if integrator == "vbd":
         from softbody_server.physics.solvers.vbd import VBDSolver
 
-        sim._arrays.work["vbd"] = VBDSolver(sim.model, iterations=iterations)
+        sim.solver.vbd = VBDSolver(sim.model, iterations=iterations)
     out = {}
     t0 = time.perf_counter()
     frames = 0

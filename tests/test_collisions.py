@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from softbody_server.errors import UserError
+from softbody_server.params import IMPLICIT, INTEGRATORS
 from softbody_server.physics.collide import RADIUS_FRACTION, ContactTerm
-from softbody_server.physics.integrators import IMPLICIT, INTEGRATORS
 from softbody_server.physics.simulator import Simulator
 from softbody_server.scene import parse_scene
 

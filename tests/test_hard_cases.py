@@ -25,8 +25,8 @@ import numpy as np
 import pytest
 
 from softbody_server.errors import UserError
+from softbody_server.params import INTEGRATORS
 from softbody_server.physics import Simulator
-from softbody_server.physics.integrators import INTEGRATORS
 from softbody_server.physics.simulator import MAX_DT
 from softbody_server.scene import BodySpec, Effects, Floor, Material, Scene, Selector
 from softbody_server.study import theory

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from numba import njit
 
-from softbody_server.physics import kernels as kn
+from softbody_server.physics.kernels import springs as kn
 from softbody_server.physics.layout import LANES, build_runs, padded_fill
 from softbody_server.physics.simulator import Simulator
 from softbody_server.scene import default_scene

@@ -11,7 +11,7 @@ import pytest
 from softbody_server import params
 from softbody_server.errors import UserError
 from softbody_server.physics import Simulator
-from softbody_server.physics.integrators import STEPPERS
+from softbody_server.physics.solvers import REGISTRY
 from softbody_server.scene import Scene, parse_scene
 
 BLOCK = {"bodies": [{"block": 3}]}
@@ -22,7 +22,7 @@ def block_sim() -> Simulator:
 
 
 def test_integrator_names_match_the_steppers():
-    assert params.INTEGRATORS == tuple(STEPPERS)
+    assert params.INTEGRATORS == tuple(REGISTRY)
 
 
 @pytest.mark.parametrize(

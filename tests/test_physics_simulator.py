@@ -329,7 +329,7 @@ def test_neighbourhood_change_on_a_mesh_matches_the_geometry_springs():
 
 
 def test_thread_tuner_follows_the_faster_choice():
-    from softbody_server.physics.integrators import ThreadTuner
+    from softbody_server.physics.kernels.threads import ThreadTuner
 
     tuner = ThreadTuner(2)
     cost = {2: 8.0, 1: 2.6}  # a loaded machine: two threads wait at the barrier

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from softbody_server.physics.integrators import INTEGRATORS
+from softbody_server.params import INTEGRATORS
 from softbody_server.physics.simulator import Simulator
 from softbody_server.physics.volume import VOLUME_ALPHA, build_volume_term
 from softbody_server.scene import load_scene

@@ -80,9 +80,9 @@ def _validate(args) -> None:
                 f"--threads: must be in 1..{numba.config.NUMBA_NUM_THREADS} (got {args.threads})"
             )
         numba.set_num_threads(args.threads)
-        from softbody_server.physics import integrators
+        from softbody_server.physics.kernels import threads
 
-        integrators.ADAPTIVE_THREADS = False  # measure exactly this thread count
+        threads.ADAPTIVE_THREADS = False  # measure exactly this thread count
     params.check("precision", args.precision, "--precision")
     mesh = getattr(args, "mesh", None)
     if mesh is not None:

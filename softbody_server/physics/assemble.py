@@ -6,9 +6,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from softbody_server.physics import integrators as _integrators
-from softbody_server.physics import kernels as kn
-from softbody_server.physics.integrators import StepArrays
+from softbody_server.physics.kernels import springs as kn
+from softbody_server.physics.kernels.threads import SERIAL_BELOW
+from softbody_server.physics.solvers.base import StepArrays
 from softbody_server.physics.state import aligned_empty
 from softbody_server.physics.volume import build_volume_term
 
@@ -51,7 +51,7 @@ def coefficients(model, params, control) -> np.ndarray:
 
 
 def step_arrays(model, params, control, old: StepArrays | None = None) -> StepArrays:
-    """A fresh bundle; the scratch and the integrators' work survive from ``old`` when they fit."""
+    """A fresh bundle; the scratch and the force terms survive from ``old`` when they fit."""
     m, p = model, params
     nblk = (m.particle_count + kn.BLOCK - 1) // kn.BLOCK
     if old is not None and old.scratch.shape[0] == nblk and old.scratch.dtype == m.dtype:
@@ -65,12 +65,11 @@ def step_arrays(model, params, control, old: StepArrays | None = None) -> StepAr
         effects=effects(m, p, control),
         c=coefficients(m, p, control),
         scratch=scratch,
-        parallel=m.particle_count >= _integrators.SERIAL_BELOW,
+        parallel=m.particle_count >= SERIAL_BELOW,
         floor=tuple(fl) if fl is not None else None,
         vmax=p.velocity_clamp,
         implicit_rtol=p.implicit_tolerance,
         implicit_max_iterations=p.implicit_max_iterations,
-        work=old.work if old is not None else {},
         terms=terms(m, p, old),
         obstacles=m.obstacles,
     )

@@ -6,7 +6,7 @@ import time
 
 import numpy as np
 
-from softbody_server.physics.kernels import numba_threads
+from softbody_server.physics.kernels.checks import numba_threads
 from softbody_server.physics.simulator import Simulator
 from softbody_server.scene import (
     BodySpec,
@@ -156,10 +156,10 @@ def bench_step(
     result["substeps"] = substeps
     result["dt"] = sim.params.dt
     result["ms_per_frame"] = result["ms_per_step"] * substeps
-    tuner = sim._arrays.work.get("tuner")
+    tuner = getattr(sim.solver, "tuner", None)
     result["threads_used"] = tuner.best() if tuner is not None else 1
     if integrator == "implicit-euler":
-        result["cg_iterations"] = sim._arrays.last_iterations
+        result["cg_iterations"] = sim.solver.last_iterations
     return result
 
 

@@ -51,7 +51,7 @@ import numba
 import numpy as np
 from numba import njit, prange
 
-from softbody_server.physics import integrators
+from softbody_server.physics.kernels import threads
 
 RADIUS_FRACTION = 0.4  # default radius / lattice spacing (0.25 lets an offset block sink)
 PARTICLE_CHUNK = 256  # particles a parallel worker takes at a time (dynamic schedule)
@@ -334,7 +334,7 @@ class ContactTerm:
         self.total = np.zeros((3, P), model.dtype)
         self.par = np.zeros(P_COUNT, np.float64)
         self.h = 0.0
-        self.tuner = integrators.ThreadTuner(numba.get_num_threads())
+        self.tuner = threads.ThreadTuner(numba.get_num_threads())
         self.set_coefficients(radius=radius, stiffness=stiffness, damping=damping,
                               friction=friction, mass=mass, bodies=bodies,
                               self_contacts=self_contacts)  # fmt: skip
@@ -377,7 +377,7 @@ class ContactTerm:
         self._build(X)
         args = (X, V, self.body_of, self.grid, self.geo, self.cid, self.start, self.order,
                 self.sX, self.par, f_ext, self.total)  # fmt: skip
-        integrators.run_tuned(self.tuner, parallel, contact_forces_parallel, args, PARTICLE_CHUNK)
+        threads.run_tuned(self.tuner, parallel, contact_forces_parallel, args, PARTICLE_CHUNK)
         return self.total
 
     def forces(self, X, V) -> np.ndarray:

@@ -187,7 +187,7 @@ class Model:
     def _contiguity(self, nbr: np.ndarray) -> None:
         """Per slot the dominant index offset ``j - p``, per (block, slot) whether every spring
         of the block follows it (contiguous SIMD loads), and per particle its slot bits."""
-        from softbody_server.physics.kernels import BLOCK
+        from softbody_server.physics.kernels.springs import BLOCK
         from softbody_server.physics.layout import build_runs
 
         K, P = nbr.shape

@@ -8,7 +8,7 @@ the sign from the voxeliser's inside test, trilinear lookup). A moving obstacle 
 ``velocity`` between the simulated times ``start`` and ``stop``.
 
 After every substep each movable particle with ``phi < 0`` is projected as the floor projects
-(:func:`kernels.project_floor`): pushed out along ``n`` onto the surface, its normal velocity
+(``kernels.contact.project_floor``): pushed out along ``n`` onto the surface, its normal velocity
 relative to the obstacle removed (no restitution), and Coulomb friction on the relative
 tangential velocity: it drops by ``mu`` times the normal velocity change, to zero at most (stick),
 and the position follows the changed tangential velocity over the substep (as the fused floor
@@ -239,7 +239,7 @@ def distances(P, kinds, table, data, t, out):
 
 
 class ObstacleSet:
-    """The compiled obstacles of a scene (:attr:`integrators.StepArrays.obstacles`)."""
+    """The compiled obstacles of a scene (:attr:`solvers.base.StepArrays.obstacles`)."""
 
     def __init__(self, kinds, table, data, thickness: float, specs=()):
         self.kinds = np.ascontiguousarray(kinds, np.int64)

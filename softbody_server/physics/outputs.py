@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from softbody_server.physics import kernels as kn
+from softbody_server.physics.kernels import checks as kn
 
 STRAIN_RED = 0.1  # |strain| shown as stress 1 ("very red")
 

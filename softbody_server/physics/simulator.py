@@ -20,10 +20,9 @@ import numpy as np
 from softbody_server import params
 from softbody_server.errors import UserError
 from softbody_server.params import Params
-from softbody_server.physics import assemble, timestep, watchdog
-from softbody_server.physics import kernels as kn
+from softbody_server.physics import assemble, solvers, timestep, watchdog
 from softbody_server.physics.control import Control
-from softbody_server.physics.integrators import INTEGRATORS, STEPPERS, StepArrays  # noqa: F401
+from softbody_server.physics.kernels.springs import Effects
 from softbody_server.physics.model import Model
 from softbody_server.physics.outputs import STRAIN_RED, Outputs  # noqa: F401
 from softbody_server.physics.solvers import auto
@@ -62,6 +61,8 @@ class Simulator(Outputs):
         self.skin = skin if skin is not None else Skin([])
         self.body = body
         self._initial = model
+        #: integrator name -> its solver (kept across changes: a warm start survives)
+        self._solvers: dict[str, solvers.Solver] = {}
         self.events: list[WatchdogEvent] = []
         self.topology_version = 0
         self._start(State.at_rest(model.rest_positions, model.dtype))
@@ -116,7 +117,7 @@ class Simulator(Outputs):
         h = self.params.dt / max(self._stats_substeps, 1)
         s.x_prev[...] = s.x - h * s.v
 
-    def _effects(self) -> kn.Effects:
+    def _effects(self) -> Effects:
         return assemble.effects(self.model, self.params, self.control)
 
     def _refresh(self) -> None:
@@ -127,6 +128,16 @@ class Simulator(Outputs):
         p = self.params
         #: the integrator that runs: ``params.integrator``, or what "auto" chose for this scene
         self.integrator_in_use = auto.choose(p.integrator, p.dt, self.critical_step())
+        #: the solver of :attr:`integrator_in_use` (``physics.solvers``), on the current model
+        self.solver = self._solver(self.integrator_in_use)
+
+    def _solver(self, name: str) -> solvers.Solver:
+        solver = self._solvers.get(name)
+        if solver is None:
+            solver = self._solvers[name] = solvers.make(name, self.model)
+        elif solver.model is not self.model:
+            solver.update(self.model)
+        return solver
 
     # -- time step ------------------------------------------------------------------------
     def critical_step(self) -> float:
@@ -154,7 +165,7 @@ class Simulator(Outputs):
         if self.paused:
             return stats
         t0 = time.perf_counter()
-        p, a, sub = self.params, self._arrays, 0
+        p, sub = self.params, 0
         try:
             sub = self.substep_count()
             if self.integrator_in_use == "verlet" and sub != self._stats_substeps:
@@ -169,11 +180,11 @@ class Simulator(Outputs):
         stats.wall_ms = 1e3 * (time.perf_counter() - t0)
         stats.real_time_factor = stats.sim_time / max(stats.wall_ms * 1e-3, 1e-12)
         stats.paused = self.paused
-        stats.cg_iterations = a.last_iterations
+        stats.cg_iterations = self.solver.last_iterations
         return stats
 
     def _frames(self, n: int, h: float, sub: int, stats: StepStats) -> None:
-        stepper, dt = STEPPERS[self.integrator_in_use], self.params.dt
+        solver, dt = self.solver, self.params.dt
         obstacles = self._arrays.obstacles
         for _ in range(n):
             if obstacles is not None:
@@ -181,7 +192,7 @@ class Simulator(Outputs):
             if self.control.update(self.time):
                 self._apply_forces()
             stats.steps += sub
-            if stepper(self._arrays, self.state, self._spare, h, sub):
+            if solver.step(self.state, self._spare, self._arrays, h, sub):
                 self.state, self._spare = self._spare, self.state
             cause = watchdog.check(self.state)
             if cause is not None:
@@ -218,13 +229,7 @@ class Simulator(Outputs):
                         lambda: probe.cut([m.particle_count - 1])):  # fmt: skip
                 act()
                 probe.step()
-            a, s, o, m_integrator = probe._arrays, probe.state, probe._spare, self.integrator_in_use
-            scheme = {"semi-implicit-euler": "euler", "verlet": "verlet"}.get(m_integrator)
-            for lf in (False, True) if scheme else ():
-                eff = a.effects._replace(local_force=lf)
-                ker = kn.explicit_step_kernel(scheme, eff, m.dtype.name, a.parallel)
-                ker(s.x, s.v, s.x_prev, *probe.model.topology, probe.model.frozen, s.f_ext, a.c,
-                    a.scratch, o.x, o.v, o.x_prev, 0)  # fmt: skip
+            probe.solver.warm_up(probe.state, probe._spare, probe._arrays)
             for output in (probe.mesh_vertices, probe.particle_stress, probe.energy,
                            probe.max_speed, probe.visible_faces):  # fmt: skip
                 output()
@@ -235,7 +240,7 @@ class Simulator(Outputs):
         watchdog or the clock; for benchmarks. ``step`` is the safe entry point."""
         if h is None:
             h = self.params.dt / self.substep_count()
-        if STEPPERS[self.integrator_in_use](self._arrays, self.state, self._spare, float(h), 1):
+        if self.solver.step(self.state, self._spare, self._arrays, float(h), 1):
             self.state, self._spare = self._spare, self.state
 
     def set_state(self, positions=None, velocities=None) -> None:

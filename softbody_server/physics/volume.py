@@ -165,7 +165,7 @@ class VolumeTerm:
     key: tuple  # what it was built from (assemble reuses it while that stays)
     gradients: np.ndarray  # (C, 9) scratch (model dtype)
     total: np.ndarray  # (3, P) external + volume forces (model dtype)
-    tuner: object = None  # integrators.ThreadTuner of the parallel kernel (made on first use)
+    tuner: object = None  # kernels.threads.ThreadTuner of the parallel kernel (made on first use)
 
     @property
     def eigen_bound(self) -> float:
@@ -177,18 +177,18 @@ class VolumeTerm:
 
     def with_external(self, X, V, f_ext, parallel: bool) -> np.ndarray:
         """``f_ext + volume forces at X`` in :attr:`total` (returned); ``V`` unused (the force
-        term interface of :attr:`integrators.StepArrays.terms`)."""
+        term interface of :attr:`solvers.base.StepArrays.terms`)."""
         args = (X, self.cells, self.live, self.Minv, self.coef, self.signs, self.gradients,
                 self.particle_cells, f_ext, self.total)  # fmt: skip
         if not parallel:
             volume_forces_serial(*args)
             return self.total
-        from softbody_server.physics import integrators
+        from softbody_server.physics.kernels import threads
 
         if self.tuner is None:
-            self.tuner = integrators.ThreadTuner(numba.get_num_threads())
+            self.tuner = threads.ThreadTuner(numba.get_num_threads())
         # a loaded machine stalls a two-thread sweep at its barrier: the tuner falls back
-        integrators.run_tuned(self.tuner, True, volume_forces_parallel, args, 256)
+        threads.run_tuned(self.tuner, True, volume_forces_parallel, args, 256)
         return self.total
 
     def forces(self, X) -> np.ndarray:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from softbody_server.physics import kernels as kn
+from softbody_server.physics.kernels import checks as kn
 
 DIVERGED_POSITION = 1e6  # [m] a coordinate beyond this counts as diverged
 

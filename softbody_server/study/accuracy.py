@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from softbody_server.physics.integrators import INTEGRATORS
+from softbody_server.params import INTEGRATORS
 from softbody_server.study import cases as cs
 from softbody_server.study import reference, runner, theory
 

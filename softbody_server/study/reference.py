@@ -1,21 +1,24 @@
 """A fast reference stepper: classic RK4 at a tiny step, the whole substep loop compiled.
 
-:func:`~softbody_server.physics.integrators.step_rk4` launches four acceleration kernels and a
-dozen numpy operations per step from Python (≈ 0.2 ms per step on a 100-particle body, almost all
-of it interpreter overhead). The study's references take hundreds of thousands of steps, so this
-module runs the *same* method — the physics' own compiled acceleration kernel, the same stage
-formulas, frozen particles held, the same floor contact inside the stages and projection after
-each step — with the loop over substeps inside one compiled function.
+The ``rk4`` solver (:class:`~softbody_server.physics.solvers.rk4.RK4`) launches four
+acceleration kernels and a dozen numpy operations per step from Python (≈ 0.2 ms per step on a
+100-particle body, almost all of it interpreter overhead). The study's references take hundreds
+of thousands of steps, so this module runs the *same* method — the physics' own compiled
+acceleration kernel, the same stage formulas, frozen particles held, the same floor contact
+inside the stages and projection after each step — with the loop over substeps inside one
+compiled function.
 """
 
 from __future__ import annotations
 
 import functools
+import weakref
 
 import numpy as np
 from numba import njit
 
-from softbody_server.physics import kernels as kn
+from softbody_server.physics.kernels import contact
+from softbody_server.physics.kernels import springs as kn
 
 
 @njit(inline="always")
@@ -37,9 +40,9 @@ def _rk4_loop(effects: kn.Effects, dtype_name: str):
     """The compiled loop; ``args`` are the acceleration kernel's arguments between ``(X, V)``
     and its output ``A`` (the model's topology tables, frozen mask, forces, coefficients)."""
     acc = kn.acceleration_kernel(effects, dtype_name, False)
-    project_floor = kn.project_floor
-    floor_contacts = kn.floor_contacts
-    floor_stage = kn.floor_stage
+    project_floor = contact.project_floor
+    floor_contacts = contact.floor_contacts
+    floor_stage = contact.floor_stage
 
     @njit(cache=True, nogil=True)
     def loop(X, V, args, frozen, h, n, floor_on, floor_y, mu, restitution,
@@ -48,7 +51,7 @@ def _rk4_loop(effects: kn.Effects, dtype_name: str):
         half = h / 2.0
         sixth = h / 6.0
         for _ in range(n):
-            if floor_on:  # the floor inside every stage, as integrators._rk4_one
+            if floor_on:  # the floor inside every stage, as the rk4 solver
                 floor_contacts(X, frozen, floor_y, contact)
             acc(X, V, *args, A1)
             if floor_on:
@@ -82,12 +85,25 @@ def _rk4_loop(effects: kn.Effects, dtype_name: str):
 
 def _accel_args(a, s) -> tuple:
     """The acceleration kernel's arguments after ``(X, V)`` and before ``A``, exactly as
-    ``physics.integrators`` passes them (two generations of the kernel's signature)."""
+    ``physics.solvers.base.acceleration`` passes them (two generations of its signature)."""
     m = a.model
     if hasattr(m, "topology"):
         return (*m.topology, m.frozen, s.f_ext, a.c, a.scratch)
     return (m.slot_neighbour, m.slot_rest, m.slot_rest_table, m.slot_stiffness_table, m.frozen,
             s.f_ext, a.c)  # fmt: skip
+
+
+_SCRATCH: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _scratch(sim, x: np.ndarray) -> list:
+    """The loop's stage arrays for ``sim`` (nine like ``x`` and the contact set), made once."""
+    work = _SCRATCH.get(sim)
+    if work is None or work[0].shape != x.shape:
+        work = _SCRATCH[sim] = [np.empty_like(x) for _ in range(9)] + [
+            np.zeros(x.shape[1], np.bool_)
+        ]
+    return work
 
 
 def rk4_frame(sim, substeps: int) -> None:
@@ -102,9 +118,7 @@ def rk4_frame(sim, substeps: int) -> None:
         raise ValueError("rk4_frame: the reference runs in float64")
     if sim.control.update(sim.time):  # scripted forces switch on/off at frame boundaries
         sim._apply_forces()
-    work = a.work.setdefault(
-        "study_rk4", [np.empty_like(s.x) for _ in range(9)] + [np.zeros(s.x.shape[1], np.bool_)]
-    )
+    work = _scratch(sim, s.x)
     fl = a.floor
     loop = _rk4_loop(a.effects, m.dtype.name)
     h = sim.params.dt / substeps

@@ -1,0 +1,197 @@
+"""The explicit solvers' fused step: spring forces (``kernels.springs``) and the update in one
+compiled loop over blocks, ``nsub`` substeps per launch (semi-implicit Euler or Verlet)."""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+from numba import njit, prange
+
+from softbody_server.physics.kernels.springs import (
+    BLOCK,
+    C_B,
+    C_DRAG,
+    C_FLOOR_E,
+    C_FLOOR_MU,
+    C_FLOOR_Y,
+    C_FX,
+    C_FY,
+    C_FZ,
+    C_GX,
+    C_GY,
+    C_GZ,
+    C_H,
+    C_INV_M,
+    C_K,
+    C_VERLET_F,
+    C_VMAX,
+    Effects,
+    _block_springs,
+    _consts,
+)
+
+
+@functools.cache
+def explicit_step_kernel(scheme: str, effects: Effects, dtype_name: str, parallel: bool):
+    """A compiled fused step (forces + update) for ``scheme`` in ``{"euler", "verlet"}``.
+
+    Signature of the returned kernel::
+
+        kernel(X, V, Xp, run_ptr, runs, off, mode, bits, slot_rest, rest_tab, kscale_tab, frozen,
+               fext, c, scratch, Xo, Vo, Xpo, nsub)
+
+    ``X, V, Xp (3, P)`` [m, m/s, m] in; ``Xo, Vo, Xpo (3, P)`` out (must not alias the inputs);
+    the topology ``run_ptr .. kscale_tab`` is :attr:`Model.topology` (see ``_SPRING_LOOP_DOC``):
+    ``slot_rest (K,)`` [m]; ``rest_tab, kscale_tab (K, P)`` used only when ``effects.table``;
+    ``frozen (P,) uint8``; ``fext (3, P)`` [N]; ``c (C_COUNT,)`` coefficients;
+    ``scratch (nblocks, 3, BLOCK)`` force accumulators.
+    """
+    DAMP, GRAV, GF, LF, FLOOR, FROZEN, DRAG, CLAMP, TABLE = effects
+    VERLET = scheme == "verlet"
+    ZERO, ONE, TWO, TINY = _consts(dtype_name)
+    BL = BLOCK
+    PAR = parallel
+
+    FT = np.dtype(dtype_name).type
+
+    @njit(parallel=PAR, fastmath=True, cache=True, nogil=True, error_model="numpy")
+    def kernel(
+        XA, VA, XpA, run_ptr, runs, off, mode, bits, slot_rest, rest_tab, kscale_tab, frozen, fext,
+        c, scratch, XB, VB, XpB, nsub,
+    ):  # fmt: skip
+        _par = PAR  # referenced so that the closure (numba's cache key) differs per variant
+        P = XA.shape[1]
+        k = c[C_K]
+        b = c[C_B]
+        inv_m = c[C_INV_M]
+        h = c[C_H]
+        nblk = (P + BL - 1) // BL
+        for it in range(nsub):
+            # double buffering: even substeps read A and write B, odd ones the reverse
+            if it % 2 == 0:
+                X, V, Xp, Xo, Vo, Xpo = XA, VA, XpA, XB, VB, XpB
+            else:
+                X, V, Xp, Xo, Vo, Xpo = XB, VB, XpB, XA, VA, XpA
+            for blk in prange(nblk):
+                s = blk * BL
+                n = min(BL, P - s)
+                f = scratch[blk]
+                # spring (+ damping) forces of this block, see _SPRING_LOOP_DOC
+                _block_springs(X, V, run_ptr, runs, off, mode, bits, slot_rest, rest_tab,
+                               kscale_tab, k, b, blk, s, n, f, TABLE, DAMP, FT, ZERO, ONE,
+                               TINY)  # fmt: skip
+                for i in range(n):
+                    p = np.uintp(s + i)
+                    if FROZEN:
+                        if frozen[p]:
+                            for a in range(3):
+                                Xo[a, p] = X[a, p]
+                                Vo[a, p] = ZERO
+                                if VERLET:
+                                    Xpo[a, p] = X[a, p]
+                            continue
+                    fx = f[0, i]
+                    fy = f[1, i]
+                    fz = f[2, i]
+                    if LF:
+                        fx += fext[0, p]
+                        fy += fext[1, p]
+                        fz += fext[2, p]
+                    if GF:
+                        fx += c[C_FX]
+                        fy += c[C_FY]
+                        fz += c[C_FZ]
+                    ax = fx * inv_m
+                    ay = fy * inv_m
+                    az = fz * inv_m
+                    if GRAV:
+                        ax += c[C_GX]
+                        ay += c[C_GY]
+                        az += c[C_GZ]
+                    x0 = X[0, p]
+                    y0 = X[1, p]
+                    z0 = X[2, p]
+                    if VERLET:
+                        # thesis form: x+ = (2 - f) x - (1 - f) x- + a h^2
+                        if DRAG:
+                            dr = c[C_DRAG] * inv_m
+                            ax -= dr * V[0, p]
+                            ay -= dr * V[1, p]
+                            az -= dr * V[2, p]
+                        keep = ONE - c[C_VERLET_F]
+                        h2 = h * h
+                        x = x0 + keep * (x0 - Xp[0, p]) + ax * h2
+                        y = y0 + keep * (y0 - Xp[1, p]) + ay * h2
+                        z = z0 + keep * (z0 - Xp[2, p]) + az * h2
+                        vx = (x - x0) / h
+                        vy = (y - y0) / h
+                        vz = (z - z0) / h
+                    else:
+                        vx = V[0, p] + h * ax
+                        vy = V[1, p] + h * ay
+                        vz = V[2, p] + h * az
+                        if DRAG:
+                            # implicit in the drag term: unconditionally stable
+                            dfac = ONE / (ONE + c[C_DRAG] * inv_m * h)
+                            vx *= dfac
+                            vy *= dfac
+                            vz *= dfac
+                    if CLAMP:
+                        vmax = c[C_VMAX]
+                        sp2 = vx * vx + vy * vy + vz * vz
+                        if sp2 > vmax * vmax:
+                            sc = vmax / np.sqrt(sp2)
+                            vx *= sc
+                            vy *= sc
+                            vz *= sc
+                            if VERLET:
+                                x = x0 + vx * h
+                                y = y0 + vy * h
+                                z = z0 + vz * h
+                    if not VERLET:
+                        x = x0 + h * vx
+                        y = y0 + h * vy
+                        z = z0 + h * vz
+                    if VERLET:
+                        xpx = x0
+                        xpy = y0
+                        xpz = z0
+                    if FLOOR:
+                        fy0 = c[C_FLOOR_Y]
+                        if y < fy0:
+                            y = fy0
+                            vn = vy
+                            if vn < ZERO:
+                                e = c[C_FLOOR_E]
+                                vy = -e * vn
+                                # Coulomb: the tangential speed drops by mu * normal impulse / m
+                                vt = np.sqrt(vx * vx + vz * vz)
+                                dvt = c[C_FLOOR_MU] * (ONE + e) * (-vn)
+                                if vt > dvt:
+                                    sc = (vt - dvt) / vt
+                                else:
+                                    sc = ZERO
+                                vx *= sc
+                                vz *= sc
+                                x = x0 + h * vx
+                                z = z0 + h * vz
+                            elif vy < ZERO:
+                                vy = ZERO
+                            if VERLET:
+                                # encode the post-contact velocity in the previous position
+                                xpx = x - vx * h
+                                xpy = y - vy * h
+                                xpz = z - vz * h
+                    Xo[0, p] = x
+                    Xo[1, p] = y
+                    Xo[2, p] = z
+                    Vo[0, p] = vx
+                    Vo[1, p] = vy
+                    Vo[2, p] = vz
+                    if VERLET:
+                        Xpo[0, p] = xpx
+                        Xpo[1, p] = xpy
+                        Xpo[2, p] = xpz
+
+    return kernel

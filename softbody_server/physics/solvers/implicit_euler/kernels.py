@@ -1,0 +1,428 @@
+"""Compiled pieces of the implicit-euler solver: constraints, floor contacts and friction, and
+the matrix-free PCG solves (parallel slot-table and serial per-spring)."""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+from numba import njit, prange
+
+# ---------------------------------------------------------------------------------------------
+# Backward Euler (Baraff & Witkin 1998), matrix-free preconditioned conjugate gradients.
+#   (M + h B + h^2 K) dv = h (f + h (df/dx) v),  v+ = v + dv,  x+ = x + h v+
+# with, per spring along unit u with length l and rest length L,
+#   K_ij = k [u u^T + max(0, 1 - L/l) (I - u u^T)]  (clamped: positive semi-definite),
+#   B_ij = b u u^T, and (A y)_i = m y_i + sum_j (h B_ij + h^2 K_ij)(y_i - y_j) (+ h c_drag y_i).
+# Frozen particles are constrained (dv = 0) by filtering the residual.
+
+
+@njit(cache=True, nogil=True)
+def be_constraints(X, V, A, frozen, h, floor_on, floor_y, free, DV, contact_vn):
+    """Constraint filter and prescribed ``DV`` for the implicit step.
+
+    Frozen particles: all three axes fixed (``DV = -v``). Floor contact (``y <= floor_y`` and the
+    free motion ``v_y + h a_y`` heading down): ``v+_y = 0``; ``contact_vn (P,)`` records that
+    normal velocity [m/s] (< 0; 0 = no contact) for :func:`be_friction_constraints`.
+    """
+    P = X.shape[1]
+    for p in range(P):
+        contact_vn[p] = 0.0
+        for a in range(3):
+            free[a, p] = 1.0
+            DV[a, p] = 0.0
+        if frozen[p]:
+            for a in range(3):
+                free[a, p] = 0.0
+                DV[a, p] = -V[a, p]
+            continue
+        if floor_on and X[1, p] <= floor_y + 1e-9:
+            vn = V[1, p] + h * A[1, p]
+            if vn <= 0.0:
+                free[1, p] = 0.0
+                DV[1, p] = -V[1, p]
+                contact_vn[p] = min(vn, -1e-300)
+
+
+@njit(cache=True, nogil=True)
+def be_new_contacts(X, V, DV, free, h, floor_y, contact_vn):
+    """After a solve: fix the y axis of every free particle that would end below the floor so
+    that it lands on it (``DV_y = (floor_y - y) / h - v_y``); ``contact_vn`` gets the normal
+    velocity the floor removes. Returns how many were added."""
+    P = X.shape[1]
+    added = 0
+    for p in range(P):
+        if free[1, p] == 0.0:
+            continue
+        vy = V[1, p] + DV[1, p]
+        if X[1, p] + h * vy < floor_y:
+            land = (floor_y - X[1, p]) / h
+            free[1, p] = 0.0
+            DV[1, p] = land - V[1, p]
+            contact_vn[p] = min(vy - land, -1e-300)
+            added += 1
+    return added
+
+
+@njit(cache=True, nogil=True)
+def be_friction_forces(V, DV, free, contact_vn, mu, mass, h, F, FR):
+    """Coulomb friction on floor contacts, from the frictionless solution ``v* = V + DV``: a
+    kinetic friction force ``mu N`` against ``v*_t`` (``N = m |vn| / h``, the normal force that
+    removed ``vn``) is added to ``F`` and recorded in ``FR (3, P)`` [N] for a re-solve. A contact
+    with no tangential motion sticks (``v+_t = 0``, a constraint). Returns the contact count."""
+    P = V.shape[1]
+    n = 0
+    for p in range(P):
+        FR[0, p] = 0.0
+        FR[1, p] = 0.0
+        FR[2, p] = 0.0
+        vn = contact_vn[p]
+        if vn >= 0.0 or free[0, p] == 0.0:
+            continue
+        tx = V[0, p] + DV[0, p]
+        tz = V[2, p] + DV[2, p]
+        vt = np.sqrt(tx * tx + tz * tz)
+        n += 1
+        if vt < 1e-12:
+            free[0, p] = 0.0
+            free[2, p] = 0.0
+            DV[0, p] = -V[0, p]
+            DV[2, p] = -V[2, p]
+            continue
+        fmag = mu * mass * (-vn) / h
+        FR[0, p] = -fmag * tx / vt
+        FR[2, p] = -fmag * tz / vt
+        F[0, p] += FR[0, p]
+        F[2, p] += FR[2, p]
+    return n
+
+
+@njit(cache=True, nogil=True)
+def be_stick_reversed(V, DV, free, F, FR):
+    """Contacts whose tangential velocity the friction force reversed stick instead
+    (``v+_t = 0`` constraint, friction force withdrawn). Returns how many."""
+    P = V.shape[1]
+    n = 0
+    for p in range(P):
+        if FR[0, p] == 0.0 and FR[2, p] == 0.0:
+            continue
+        tx = V[0, p] + DV[0, p]
+        tz = V[2, p] + DV[2, p]
+        # friction points against the frictionless motion; moving along it means reversed
+        if tx * FR[0, p] + tz * FR[2, p] > 0.0:
+            F[0, p] -= FR[0, p]
+            F[2, p] -= FR[2, p]
+            FR[0, p] = 0.0
+            FR[2, p] = 0.0
+            free[0, p] = 0.0
+            free[2, p] = 0.0
+            DV[0, p] = -V[0, p]
+            DV[2, p] = -V[2, p]
+            n += 1
+    return n
+
+
+@functools.cache
+def be_solver(parallel: bool):
+    """The backward-Euler PCG solve, one compiled function (serial or parallel loops inline).
+
+    ``solve(X, V, F, nbr, slot_rest, rest_tab, kscale_tab, use_table, free, k, b, m, h, drag,
+    rtol, max_iter, DV, D, R, Z, Pd, AP) -> iterations``, all float64:
+    ``X, V (3, P)`` [m, m/s]; ``F (3, P)`` forces at (x, v) [N]; ``free (3, P)`` the filter
+    (1 free, 0 constrained: that entry of ``DV`` keeps its initial value); ``DV (3, P)`` initial
+    guess in, velocity change [m/s] out; ``D, R, Z, Pd, AP (3, P)`` work. The matrix is never
+    stored: each product re-evaluates the spring axes from ``X`` (no (K, P) tables).
+    Converged when ``r.z <= rtol^2 b.D^-1.b`` (preconditioned residual relative to the
+    right-hand side, so a good initial guess converges in fewer iterations, possibly none).
+    """
+    PAR = parallel
+
+    @njit(parallel=PAR, fastmath=True, cache=True, nogil=True, error_model="numpy")
+    def solve(X, V, F, nbr, slot_rest, rest_tab, kscale_tab, use_table, free, k, b, m, h, drag,
+              rtol, max_iter, DV, D, R, Z, Pd, AP):  # fmt: skip
+        _par = PAR  # referenced so that the closure (numba's cache key) differs per variant
+        P = X.shape[1]
+        K = nbr.shape[0]
+        md = m + h * drag
+        # 1. per spring end, (h B + h^2 K) = ca u u^T + ci I: the Jacobi diagonal D and the
+        #    right-hand side R = h (f - h K v)
+        for p in prange(P):
+            dxx = md
+            dyy = md
+            dzz = md
+            kvx = 0.0
+            kvy = 0.0
+            kvz = 0.0
+            for kk in range(K):
+                j = nbr[kk, p]
+                if j == p:
+                    continue
+                dx = X[0, j] - X[0, p]
+                dy = X[1, j] - X[1, p]
+                dz = X[2, j] - X[2, p]
+                l = np.sqrt(dx * dx + dy * dy + dz * dz)
+                if l <= 0.0:
+                    continue
+                ux = dx / l
+                uy = dy / l
+                uz = dz / l
+                if use_table:
+                    ks = k * kscale_tab[kk, p]
+                    L = rest_tab[kk, p]
+                else:
+                    ks = k
+                    L = slot_rest[kk]
+                alpha = max(0.0, 1.0 - L / l)
+                ca = h * b + h * h * ks * (1.0 - alpha)
+                ci = h * h * ks * alpha
+                dxx += ca * ux * ux + ci
+                dyy += ca * uy * uy + ci
+                dzz += ca * uz * uz + ci
+                wx = V[0, p] - V[0, j]
+                wy = V[1, p] - V[1, j]
+                wz = V[2, p] - V[2, j]
+                uw = ux * wx + uy * wy + uz * wz
+                ka = ks * (1.0 - alpha)
+                kvx += ka * uw * ux + ks * alpha * wx
+                kvy += ka * uw * uy + ks * alpha * wy
+                kvz += ka * uw * uz + ks * alpha * wz
+            D[0, p] = dxx
+            D[1, p] = dyy
+            D[2, p] = dzz
+            R[0, p] = h * (F[0, p] - h * kvx)
+            R[1, p] = h * (F[1, p] - h * kvy)
+            R[2, p] = h * (F[2, p] - h * kvz)
+        rb = 0.0
+        for p in prange(P):
+            for a in range(3):
+                rb += R[a, p] * R[a, p] * free[a, p] / D[a, p]
+        it = 0
+        first = True
+        rz0 = max(rb, 1e-300)  # convergence is relative to the right-hand side
+        rz = 0.0
+        # 2. filtered PCG; iteration -1 computes r0 = S (b - A dv0)
+        while True:
+            Y = DV if first else Pd
+            for p in prange(P):
+                ox = md * Y[0, p]
+                oy = md * Y[1, p]
+                oz = md * Y[2, p]
+                for kk in range(K):
+                    j = nbr[kk, p]
+                    if j == p:
+                        continue
+                    dx = X[0, j] - X[0, p]
+                    dy = X[1, j] - X[1, p]
+                    dz = X[2, j] - X[2, p]
+                    l2 = dx * dx + dy * dy + dz * dz
+                    if l2 <= 0.0:
+                        continue
+                    inv_l = 1.0 / np.sqrt(l2)
+                    ux = dx * inv_l
+                    uy = dy * inv_l
+                    uz = dz * inv_l
+                    if use_table:
+                        ks = k * kscale_tab[kk, p]
+                        L = rest_tab[kk, p]
+                    else:
+                        ks = k
+                        L = slot_rest[kk]
+                    alpha = max(0.0, 1.0 - L * inv_l)
+                    wx = Y[0, p] - Y[0, j]
+                    wy = Y[1, p] - Y[1, j]
+                    wz = Y[2, p] - Y[2, j]
+                    cu = (h * b + h * h * ks * (1.0 - alpha)) * (ux * wx + uy * wy + uz * wz)
+                    ci = h * h * ks * alpha
+                    ox += cu * ux + ci * wx
+                    oy += cu * uy + ci * wy
+                    oz += cu * uz + ci * wz
+                AP[0, p] = ox * free[0, p]
+                AP[1, p] = oy * free[1, p]
+                AP[2, p] = oz * free[2, p]
+            if first:
+                first = False
+                acc = 0.0
+                for p in prange(P):
+                    for a in range(3):
+                        r = (R[a, p] - AP[a, p]) * free[a, p]
+                        R[a, p] = r
+                        z = r / D[a, p]
+                        Z[a, p] = z
+                        Pd[a, p] = z
+                        acc += r * z
+                rz = acc
+                if rz <= rtol * rtol * rz0 or rz <= 1e-300:
+                    break
+                continue
+            pap = 0.0
+            for p in prange(P):
+                pap += Pd[0, p] * AP[0, p] + Pd[1, p] * AP[1, p] + Pd[2, p] * AP[2, p]
+            if pap <= 0.0:
+                break
+            alpha = rz / pap
+            acc = 0.0
+            for p in prange(P):
+                for a in range(3):
+                    DV[a, p] += alpha * Pd[a, p]
+                    r = R[a, p] - alpha * AP[a, p]
+                    R[a, p] = r
+                    z = r / D[a, p]
+                    Z[a, p] = z
+                    acc += r * z
+            it += 1
+            if acc <= rtol * rtol * rz0 or it >= max_iter:
+                break
+            beta = acc / rz
+            rz = acc
+            for p in prange(P):
+                for a in range(3):
+                    Pd[a, p] = Z[a, p] + beta * Pd[a, p]
+        return it
+
+    return solve
+
+
+@njit(fastmath=True, cache=True, nogil=True, error_model="numpy")
+def be_solve_springs(X, V, F, springs, rest, kscale, free, k, b, m, h, drag, rtol, max_iter,
+                     DV, D, R, Z, Pd, AP, U, CA, CI):  # fmt: skip
+    """Serial backward-Euler PCG over the spring list (each spring once, scattered to both ends).
+
+    Same system, filter and convergence rule as :func:`be_solver`, but the spring axes ``U (S, 3)``
+    and coefficients ``CA, CI (S,)`` are evaluated once per solve, so a product costs ~20 flops
+    per spring instead of a square root and a division per spring end (4x faster at 13^3).
+    ``springs (S, 2) int32``, ``rest (S,)`` [m], ``kscale (S,)``; other arguments as there.
+    """
+    P = X.shape[1]
+    S = springs.shape[0]
+    md = m + h * drag
+    for p in range(P):
+        for a in range(3):
+            D[a, p] = md
+            AP[a, p] = 0.0  # K v accumulator for the right-hand side
+    for q in range(S):
+        i = springs[q, 0]
+        j = springs[q, 1]
+        dx = X[0, j] - X[0, i]
+        dy = X[1, j] - X[1, i]
+        dz = X[2, j] - X[2, i]
+        l2 = dx * dx + dy * dy + dz * dz
+        if l2 <= 0.0:
+            U[q, 0] = 0.0
+            U[q, 1] = 0.0
+            U[q, 2] = 0.0
+            CA[q] = 0.0
+            CI[q] = 0.0
+            continue
+        inv_l = 1.0 / np.sqrt(l2)
+        ux = dx * inv_l
+        uy = dy * inv_l
+        uz = dz * inv_l
+        ks = k * kscale[q]
+        alpha = max(0.0, 1.0 - rest[q] * inv_l)
+        ca = h * b + h * h * ks * (1.0 - alpha)
+        ci = h * h * ks * alpha
+        U[q, 0] = ux
+        U[q, 1] = uy
+        U[q, 2] = uz
+        CA[q] = ca
+        CI[q] = ci
+        dd0 = ca * ux * ux + ci
+        dd1 = ca * uy * uy + ci
+        dd2 = ca * uz * uz + ci
+        D[0, i] += dd0
+        D[1, i] += dd1
+        D[2, i] += dd2
+        D[0, j] += dd0
+        D[1, j] += dd1
+        D[2, j] += dd2
+        wx = V[0, i] - V[0, j]
+        wy = V[1, i] - V[1, j]
+        wz = V[2, i] - V[2, j]
+        kuw = ks * (1.0 - alpha) * (ux * wx + uy * wy + uz * wz)
+        ka = ks * alpha
+        tx = kuw * ux + ka * wx
+        ty = kuw * uy + ka * wy
+        tz = kuw * uz + ka * wz
+        AP[0, i] += tx
+        AP[1, i] += ty
+        AP[2, i] += tz
+        AP[0, j] -= tx
+        AP[1, j] -= ty
+        AP[2, j] -= tz
+    rb = 0.0
+    for p in range(P):
+        for a in range(3):
+            r = h * (F[a, p] - h * AP[a, p])
+            R[a, p] = r
+            rb += r * r * free[a, p] / D[a, p]
+    it = 0
+    rz0 = max(rb, 1e-300)  # convergence is relative to the right-hand side
+    rz = 0.0
+    first = True
+    while True:
+        Y = DV if first else Pd
+        for p in range(P):
+            for a in range(3):
+                AP[a, p] = md * Y[a, p]
+        for q in range(S):
+            i = springs[q, 0]
+            j = springs[q, 1]
+            wx = Y[0, i] - Y[0, j]
+            wy = Y[1, i] - Y[1, j]
+            wz = Y[2, i] - Y[2, j]
+            ux = U[q, 0]
+            uy = U[q, 1]
+            uz = U[q, 2]
+            cu = CA[q] * (ux * wx + uy * wy + uz * wz)
+            ci = CI[q]
+            tx = cu * ux + ci * wx
+            ty = cu * uy + ci * wy
+            tz = cu * uz + ci * wz
+            AP[0, i] += tx
+            AP[1, i] += ty
+            AP[2, i] += tz
+            AP[0, j] -= tx
+            AP[1, j] -= ty
+            AP[2, j] -= tz
+        if first:
+            first = False
+            acc = 0.0
+            for p in range(P):
+                for a in range(3):
+                    r = (R[a, p] - AP[a, p] * free[a, p]) * free[a, p]
+                    R[a, p] = r
+                    z = r / D[a, p]
+                    Z[a, p] = z
+                    Pd[a, p] = z
+                    acc += r * z
+            rz = acc
+            if rz <= rtol * rtol * rz0 or rz <= 1e-300:
+                break
+            continue
+        pap = 0.0
+        for p in range(P):
+            for a in range(3):
+                ap = AP[a, p] * free[a, p]
+                AP[a, p] = ap
+                pap += Pd[a, p] * ap
+        if pap <= 0.0:
+            break
+        alpha = rz / pap
+        acc = 0.0
+        for p in range(P):
+            for a in range(3):
+                DV[a, p] += alpha * Pd[a, p]
+                r = R[a, p] - alpha * AP[a, p]
+                R[a, p] = r
+                z = r / D[a, p]
+                Z[a, p] = z
+                acc += r * z
+        it += 1
+        if acc <= rtol * rtol * rz0 or it >= max_iter:
+            break
+        beta = acc / rz
+        rz = acc
+        for p in range(P):
+            for a in range(3):
+                Pd[a, p] = Z[a, p] + beta * Pd[a, p]
+    return it
