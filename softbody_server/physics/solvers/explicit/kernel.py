@@ -46,6 +46,14 @@ def explicit_step_kernel(scheme: str, effects: Effects, dtype_name: str, paralle
     ``slot_rest (K,)`` [m]; ``rest_tab, kscale_tab (K, P)`` used only when ``effects.table``;
     ``frozen (P,) uint8``; ``fext (3, P)`` [N]; ``c (C_COUNT,)`` coefficients;
     ``scratch (nblocks, 3, BLOCK)`` force accumulators.
+
+    Why the per-particle update below is one 110-line loop and not helpers: moving any part of
+    it into an ``inline="always"`` helper (the acceleration, the scheme's update and clamp, or
+    only the floor rule) changes the compiled arithmetic (fastmath contraction and vectorisation
+    of the loop follow the IR's shape): 3 of the 40 golden runs (pile, poke_bunny, press under
+    semi-implicit-euler) then differ in the last bits, which a pure refactor may not do. The
+    spring loop is already apart (:func:`_block_springs`, a whole loop inlined, which keeps the
+    machine code).
     """
     DAMP, GRAV, GF, LF, FLOOR, FROZEN, DRAG, CLAMP, TABLE = effects
     VERLET = scheme == "verlet"

@@ -122,6 +122,104 @@ def be_stick_reversed(V, DV, free, F, FR):
     return n
 
 
+@njit(inline="always")
+def _slot_system(X, V, F, nbr, slot_rest, rest_tab, kscale_tab, use_table, k, b, h, md, D, R):
+    """Per spring end, ``(h B + h^2 K) = ca u u^T + ci I``: the Jacobi diagonal ``D`` (from
+    ``md``) and the right-hand side ``R = h (f - h K v)``; a ``prange`` loop over particles."""
+    P = X.shape[1]
+    K = nbr.shape[0]
+    for p in prange(P):
+        dxx = md
+        dyy = md
+        dzz = md
+        kvx = 0.0
+        kvy = 0.0
+        kvz = 0.0
+        for kk in range(K):
+            j = nbr[kk, p]
+            if j == p:
+                continue
+            dx = X[0, j] - X[0, p]
+            dy = X[1, j] - X[1, p]
+            dz = X[2, j] - X[2, p]
+            l = np.sqrt(dx * dx + dy * dy + dz * dz)
+            if l <= 0.0:
+                continue
+            ux = dx / l
+            uy = dy / l
+            uz = dz / l
+            if use_table:
+                ks = k * kscale_tab[kk, p]
+                L = rest_tab[kk, p]
+            else:
+                ks = k
+                L = slot_rest[kk]
+            alpha = max(0.0, 1.0 - L / l)
+            ca = h * b + h * h * ks * (1.0 - alpha)
+            ci = h * h * ks * alpha
+            dxx += ca * ux * ux + ci
+            dyy += ca * uy * uy + ci
+            dzz += ca * uz * uz + ci
+            wx = V[0, p] - V[0, j]
+            wy = V[1, p] - V[1, j]
+            wz = V[2, p] - V[2, j]
+            uw = ux * wx + uy * wy + uz * wz
+            ka = ks * (1.0 - alpha)
+            kvx += ka * uw * ux + ks * alpha * wx
+            kvy += ka * uw * uy + ks * alpha * wy
+            kvz += ka * uw * uz + ks * alpha * wz
+        D[0, p] = dxx
+        D[1, p] = dyy
+        D[2, p] = dzz
+        R[0, p] = h * (F[0, p] - h * kvx)
+        R[1, p] = h * (F[1, p] - h * kvy)
+        R[2, p] = h * (F[2, p] - h * kvz)
+
+
+@njit(inline="always")
+def _slot_product(X, Y, nbr, slot_rest, rest_tab, kscale_tab, use_table, free, k, b, h, md, AP):
+    """``AP = S A Y`` (filtered by ``free``), the spring axes re-evaluated from ``X`` from both
+    ends of every spring; a ``prange`` loop over particles."""
+    P = X.shape[1]
+    K = nbr.shape[0]
+    for p in prange(P):
+        ox = md * Y[0, p]
+        oy = md * Y[1, p]
+        oz = md * Y[2, p]
+        for kk in range(K):
+            j = nbr[kk, p]
+            if j == p:
+                continue
+            dx = X[0, j] - X[0, p]
+            dy = X[1, j] - X[1, p]
+            dz = X[2, j] - X[2, p]
+            l2 = dx * dx + dy * dy + dz * dz
+            if l2 <= 0.0:
+                continue
+            inv_l = 1.0 / np.sqrt(l2)
+            ux = dx * inv_l
+            uy = dy * inv_l
+            uz = dz * inv_l
+            if use_table:
+                ks = k * kscale_tab[kk, p]
+                L = rest_tab[kk, p]
+            else:
+                ks = k
+                L = slot_rest[kk]
+            alpha = max(0.0, 1.0 - L * inv_l)
+            wx = Y[0, p] - Y[0, j]
+            wy = Y[1, p] - Y[1, j]
+            wz = Y[2, p] - Y[2, j]
+            cu = (h * b + h * h * ks * (1.0 - alpha)) * (ux * wx + uy * wy + uz * wz)
+            ci = h * h * ks * alpha
+            ox += cu * ux + ci * wx
+            oy += cu * uy + ci * wy
+            oz += cu * uz + ci * wz
+        AP[0, p] = ox * free[0, p]
+        AP[1, p] = oy * free[1, p]
+        AP[2, p] = oz * free[2, p]
+
+
 @functools.cache
 def be_solver(parallel: bool):
     """The backward-Euler PCG solve, one compiled function (serial or parallel loops inline).
@@ -131,9 +229,9 @@ def be_solver(parallel: bool):
     ``X, V (3, P)`` [m, m/s]; ``F (3, P)`` forces at (x, v) [N]; ``free (3, P)`` the filter
     (1 free, 0 constrained: that entry of ``DV`` keeps its initial value); ``DV (3, P)`` initial
     guess in, velocity change [m/s] out; ``D, R, Z, Pd, AP (3, P)`` work. The matrix is never
-    stored: each product re-evaluates the spring axes from ``X`` (no (K, P) tables).
-    Converged when ``r.z <= rtol^2 b.D^-1.b`` (preconditioned residual relative to the
-    right-hand side, so a good initial guess converges in fewer iterations, possibly none).
+    stored: each product (:func:`_slot_product`) re-evaluates the spring axes from ``X`` (no
+    (K, P) tables). Converged when ``r.z <= rtol^2 b.D^-1.b`` (preconditioned residual relative
+    to the right-hand side, so a good initial guess converges in fewer iterations, possibly none).
     """
     PAR = parallel
 
@@ -142,56 +240,9 @@ def be_solver(parallel: bool):
               rtol, max_iter, DV, D, R, Z, Pd, AP):  # fmt: skip
         _par = PAR  # referenced so that the closure (numba's cache key) differs per variant
         P = X.shape[1]
-        K = nbr.shape[0]
         md = m + h * drag
-        # 1. per spring end, (h B + h^2 K) = ca u u^T + ci I: the Jacobi diagonal D and the
-        #    right-hand side R = h (f - h K v)
-        for p in prange(P):
-            dxx = md
-            dyy = md
-            dzz = md
-            kvx = 0.0
-            kvy = 0.0
-            kvz = 0.0
-            for kk in range(K):
-                j = nbr[kk, p]
-                if j == p:
-                    continue
-                dx = X[0, j] - X[0, p]
-                dy = X[1, j] - X[1, p]
-                dz = X[2, j] - X[2, p]
-                l = np.sqrt(dx * dx + dy * dy + dz * dz)
-                if l <= 0.0:
-                    continue
-                ux = dx / l
-                uy = dy / l
-                uz = dz / l
-                if use_table:
-                    ks = k * kscale_tab[kk, p]
-                    L = rest_tab[kk, p]
-                else:
-                    ks = k
-                    L = slot_rest[kk]
-                alpha = max(0.0, 1.0 - L / l)
-                ca = h * b + h * h * ks * (1.0 - alpha)
-                ci = h * h * ks * alpha
-                dxx += ca * ux * ux + ci
-                dyy += ca * uy * uy + ci
-                dzz += ca * uz * uz + ci
-                wx = V[0, p] - V[0, j]
-                wy = V[1, p] - V[1, j]
-                wz = V[2, p] - V[2, j]
-                uw = ux * wx + uy * wy + uz * wz
-                ka = ks * (1.0 - alpha)
-                kvx += ka * uw * ux + ks * alpha * wx
-                kvy += ka * uw * uy + ks * alpha * wy
-                kvz += ka * uw * uz + ks * alpha * wz
-            D[0, p] = dxx
-            D[1, p] = dyy
-            D[2, p] = dzz
-            R[0, p] = h * (F[0, p] - h * kvx)
-            R[1, p] = h * (F[1, p] - h * kvy)
-            R[2, p] = h * (F[2, p] - h * kvz)
+        # 1. the Jacobi diagonal D and the right-hand side R = h (f - h K v)
+        _slot_system(X, V, F, nbr, slot_rest, rest_tab, kscale_tab, use_table, k, b, h, md, D, R)
         rb = 0.0
         for p in prange(P):
             for a in range(3):
@@ -203,42 +254,8 @@ def be_solver(parallel: bool):
         # 2. filtered PCG; iteration -1 computes r0 = S (b - A dv0)
         while True:
             Y = DV if first else Pd
-            for p in prange(P):
-                ox = md * Y[0, p]
-                oy = md * Y[1, p]
-                oz = md * Y[2, p]
-                for kk in range(K):
-                    j = nbr[kk, p]
-                    if j == p:
-                        continue
-                    dx = X[0, j] - X[0, p]
-                    dy = X[1, j] - X[1, p]
-                    dz = X[2, j] - X[2, p]
-                    l2 = dx * dx + dy * dy + dz * dz
-                    if l2 <= 0.0:
-                        continue
-                    inv_l = 1.0 / np.sqrt(l2)
-                    ux = dx * inv_l
-                    uy = dy * inv_l
-                    uz = dz * inv_l
-                    if use_table:
-                        ks = k * kscale_tab[kk, p]
-                        L = rest_tab[kk, p]
-                    else:
-                        ks = k
-                        L = slot_rest[kk]
-                    alpha = max(0.0, 1.0 - L * inv_l)
-                    wx = Y[0, p] - Y[0, j]
-                    wy = Y[1, p] - Y[1, j]
-                    wz = Y[2, p] - Y[2, j]
-                    cu = (h * b + h * h * ks * (1.0 - alpha)) * (ux * wx + uy * wy + uz * wz)
-                    ci = h * h * ks * alpha
-                    ox += cu * ux + ci * wx
-                    oy += cu * uy + ci * wy
-                    oz += cu * uz + ci * wz
-                AP[0, p] = ox * free[0, p]
-                AP[1, p] = oy * free[1, p]
-                AP[2, p] = oz * free[2, p]
+            _slot_product(X, Y, nbr, slot_rest, rest_tab, kscale_tab, use_table, free, k, b, h,
+                          md, AP)  # fmt: skip
             if first:
                 first = False
                 acc = 0.0
@@ -282,23 +299,16 @@ def be_solver(parallel: bool):
     return solve
 
 
-@njit(fastmath=True, cache=True, nogil=True, error_model="numpy")
-def be_solve_springs(X, V, F, springs, rest, kscale, free, k, b, m, h, drag, rtol, max_iter,
-                     DV, D, R, Z, Pd, AP, U, CA, CI):  # fmt: skip
-    """Serial backward-Euler PCG over the spring list (each spring once, scattered to both ends).
-
-    Same system, filter and convergence rule as :func:`be_solver`, but the spring axes ``U (S, 3)``
-    and coefficients ``CA, CI (S,)`` are evaluated once per solve, so a product costs ~20 flops
-    per spring instead of a square root and a division per spring end (4x faster at 13^3).
-    ``springs (S, 2) int32``, ``rest (S,)`` [m], ``kscale (S,)``; other arguments as there.
-    """
+@njit(inline="always")
+def _spring_system(X, V, springs, rest, kscale, k, b, h, md, D, KV, U, CA, CI):
+    """Per spring, its axis ``U`` and coefficients ``CA, CI`` (``h B + h^2 K = CA u u^T + CI I``),
+    scattered to both ends: the Jacobi diagonal ``D`` (from ``md``) and ``KV = K v``."""
     P = X.shape[1]
     S = springs.shape[0]
-    md = m + h * drag
     for p in range(P):
         for a in range(3):
             D[a, p] = md
-            AP[a, p] = 0.0  # K v accumulator for the right-hand side
+            KV[a, p] = 0.0  # K v accumulator for the right-hand side
     for q in range(S):
         i = springs[q, 0]
         j = springs[q, 1]
@@ -343,12 +353,58 @@ def be_solve_springs(X, V, F, springs, rest, kscale, free, k, b, m, h, drag, rto
         tx = kuw * ux + ka * wx
         ty = kuw * uy + ka * wy
         tz = kuw * uz + ka * wz
+        KV[0, i] += tx
+        KV[1, i] += ty
+        KV[2, i] += tz
+        KV[0, j] -= tx
+        KV[1, j] -= ty
+        KV[2, j] -= tz
+
+
+@njit(inline="always")
+def _spring_product(Y, springs, md, U, CA, CI, AP):
+    """``AP = A Y`` (unfiltered) from the per-spring axes and coefficients."""
+    P = Y.shape[1]
+    S = springs.shape[0]
+    for p in range(P):
+        for a in range(3):
+            AP[a, p] = md * Y[a, p]
+    for q in range(S):
+        i = springs[q, 0]
+        j = springs[q, 1]
+        wx = Y[0, i] - Y[0, j]
+        wy = Y[1, i] - Y[1, j]
+        wz = Y[2, i] - Y[2, j]
+        ux = U[q, 0]
+        uy = U[q, 1]
+        uz = U[q, 2]
+        cu = CA[q] * (ux * wx + uy * wy + uz * wz)
+        ci = CI[q]
+        tx = cu * ux + ci * wx
+        ty = cu * uy + ci * wy
+        tz = cu * uz + ci * wz
         AP[0, i] += tx
         AP[1, i] += ty
         AP[2, i] += tz
         AP[0, j] -= tx
         AP[1, j] -= ty
         AP[2, j] -= tz
+
+
+@njit(fastmath=True, cache=True, nogil=True, error_model="numpy")
+def be_solve_springs(X, V, F, springs, rest, kscale, free, k, b, m, h, drag, rtol, max_iter,
+                     DV, D, R, Z, Pd, AP, U, CA, CI):  # fmt: skip
+    """Serial backward-Euler PCG over the spring list (each spring once, scattered to both ends).
+
+    Same system, filter and convergence rule as :func:`be_solver`, but the spring axes ``U (S, 3)``
+    and coefficients ``CA, CI (S,)`` are evaluated once per solve (:func:`_spring_system`), so a
+    product (:func:`_spring_product`) costs ~20 flops per spring instead of a square root and a
+    division per spring end (4x faster at 13^3).
+    ``springs (S, 2) int32``, ``rest (S,)`` [m], ``kscale (S,)``; other arguments as there.
+    """
+    P = X.shape[1]
+    md = m + h * drag
+    _spring_system(X, V, springs, rest, kscale, k, b, h, md, D, AP, U, CA, CI)
     rb = 0.0
     for p in range(P):
         for a in range(3):
@@ -361,29 +417,7 @@ def be_solve_springs(X, V, F, springs, rest, kscale, free, k, b, m, h, drag, rto
     first = True
     while True:
         Y = DV if first else Pd
-        for p in range(P):
-            for a in range(3):
-                AP[a, p] = md * Y[a, p]
-        for q in range(S):
-            i = springs[q, 0]
-            j = springs[q, 1]
-            wx = Y[0, i] - Y[0, j]
-            wy = Y[1, i] - Y[1, j]
-            wz = Y[2, i] - Y[2, j]
-            ux = U[q, 0]
-            uy = U[q, 1]
-            uz = U[q, 2]
-            cu = CA[q] * (ux * wx + uy * wy + uz * wz)
-            ci = CI[q]
-            tx = cu * ux + ci * wx
-            ty = cu * uy + ci * wy
-            tz = cu * uz + ci * wz
-            AP[0, i] += tx
-            AP[1, i] += ty
-            AP[2, i] += tz
-            AP[0, j] -= tx
-            AP[1, j] -= ty
-            AP[2, j] -= tz
+        _spring_product(Y, springs, md, U, CA, CI, AP)
         if first:
             first = False
             acc = 0.0
