@@ -238,11 +238,50 @@ class VBDSolver:
         friction)`` or None. Frozen particles keep their position and get zero velocity.
         """
         self.update(self.model)
+        X, Xt, Y = self.X, self.Xt, self.Y
+        act = self.sel
+        acc = np.asarray(gravity, np.float64) + np.asarray(global_force, np.float64) / mass
+        floor_on = floor is not None
+        fy = float(floor[0]) if floor_on else 0.0
+        mu = float(floor[1]) if floor_on else 0.0
+        self._start(state_in, h, acc, mass, floor_on, fy)
+        sweeps = sweep_kernel(self.parallel)
+        args = (X, Xt, Y, self.colour_ptr, self.order, self.rowptr, self.col, self.rest,
+                self.kscale, float(k), float(b) / h, mass / (h * h), drag / h, floor_on, fy, mu,
+                FRICTION_EPS_V * h, self.iterations, self.rho, self.X1, self.X2, self.lam,
+                self.group, 0 if self.pinned_alive else self.ngroups, self.T, self.C)  # fmt: skip
+        # the energy guard: an unconverged step can create energy (an edge impact of a spinning
+        # stiff block, 10 sweeps: 9.8 J from 2.1 J); backward Euler converged cannot, so while
+        # the step's total energy exceeds the old one plus the external work, sweep on
+        e_ext = mass * (acc[:, None] + state_in.f_ext / mass)  # (3, P) [N] (gravity included)
+        ke0 = 0.5 * mass * float((self.Vt[:, act] ** 2).sum())
+        # tolerance: 1e-6 of the kinetic energy plus the external load's energy over the body
+        load = float(np.sqrt((e_ext[:, act] ** 2).sum(axis=0)).sum())
+        tol = 1e-6 * (ke0 + load * self.extent) + 1e-12
+        self.last_rounds = 0
+        for _ in range(MAX_ROUNDS):
+            self._sweep(sweeps, args)
+            self.last_rounds += 1
+            if self.last_contacts == 0 and not self.pinned_alive and self.any_active:
+                # touching nothing: make the internal forces' net force and torque exactly
+                # zero, unless the fitted motion would enter the floor (it is about to touch it)
+                fit = X.copy()
+                rigid_fit(fit, Y, act)
+                if not floor_on or float(fit[1, act].min()) >= fy:
+                    np.copyto(X, fit)
+            gain, ke = self._gain(X, Xt, act, h, mass, ke0, e_ext, float(k))
+            if gain <= tol:
+                break
+        if gain > tol and gain > ke:
+            gain, ke = self._back_off(h, mass, ke0, e_ext, float(k), tol)
+        self._finish(state_out, h, mass, gain, ke, tol, vmax)
+
+    def _start(self, state_in, h: float, acc, mass: float, floor_on: bool, fy: float) -> None:
+        """The step's inertial target ``Y`` and initial guess ``X`` (``Xt, Vt``: the state in)."""
         X, Xt, Vt, Y = self.X, self.Xt, self.Vt, self.Y
         act = self.sel
         np.copyto(Xt, state_in.x)
         np.copyto(Vt, state_in.v)
-        acc = np.asarray(gravity, np.float64) + np.asarray(global_force, np.float64) / mass
         # y = x + h v + h^2 (g + F/m)
         np.multiply(Vt, h, out=Y)
         Y += Xt
@@ -251,9 +290,6 @@ class VBDSolver:
         # otherwise VBD's adaptive start, with one factor for the whole body (a per-particle
         # factor would start the solve from a deformed shape): the external acceleration only
         # as far as the body really accelerated along it last step (resting starts at rest)
-        floor_on = floor is not None
-        fy = float(floor[0]) if floor_on else 0.0
-        mu = float(floor[1]) if floor_on else 0.0
         a_ext = acc[:, None] + state_in.f_ext[:, act] / mass  # (3, A) [m/s^2]
         g2 = float((a_ext * a_ext).sum())
         free = not self.pinned_alive and (not floor_on or float(Y[1, act].min(initial=np.inf)) > fy)
@@ -278,52 +314,31 @@ class VBDSolver:
             X[:, self.inactive] = Xt[:, self.inactive]
         if self.rho > 0.0:
             np.copyto(self.X1, X)
-        sweeps = sweep_kernel(self.parallel)
-        args = (X, Xt, Y, self.colour_ptr, self.order, self.rowptr, self.col, self.rest,
-                self.kscale, float(k), float(b) / h, mass / (h * h), drag / h, floor_on, fy, mu,
-                FRICTION_EPS_V * h, self.iterations, self.rho, self.X1, self.X2, self.lam,
-                self.group, 0 if self.pinned_alive else self.ngroups, self.T, self.C)  # fmt: skip
-        # the energy guard: an unconverged step can create energy (an edge impact of a spinning
-        # stiff block, 10 sweeps: 9.8 J from 2.1 J); backward Euler converged cannot, so while
-        # the step's total energy exceeds the old one plus the external work, sweep on
-        e_ext = mass * (acc[:, None] + state_in.f_ext / mass)  # (3, P) [N] (gravity included)
-        ke0 = 0.5 * mass * float((Vt[:, act] ** 2).sum())
-        # tolerance: 1e-6 of the kinetic energy plus the external load's energy over the body
-        load = float(np.sqrt((e_ext[:, act] ** 2).sum(axis=0)).sum())
-        tol = 1e-6 * (ke0 + load * self.extent) + 1e-12
-        self.last_rounds = 0
-        for _ in range(MAX_ROUNDS):
-            self._sweep(sweeps, args)
-            self.last_rounds += 1
-            if self.last_contacts == 0 and not self.pinned_alive and self.any_active:
-                # touching nothing: make the internal forces' net force and torque exactly
-                # zero, unless the fitted motion would enter the floor (it is about to touch it)
-                fit = X.copy()
-                rigid_fit(fit, Y, act)
-                if not floor_on or float(fit[1, act].min()) >= fy:
-                    np.copyto(X, fit)
-            gain, ke = self._gain(X, Xt, act, h, mass, ke0, e_ext, float(k))
-            if gain <= tol:
-                break
-        if gain > tol and gain > ke:
-            # the excess is in the springs (an edge impact not resolved in MAX_ROUNDS): back
-            # off along the step, x_t + alpha (x - x_t), to where the springs hold no excess
-            # (alpha = 0 always does: the old positions at rest); bisection on alpha
-            step = X - Xt
-            lo, hi = 0.0, 1.0
-            for _ in range(12):
-                mid = 0.5 * (lo + hi)
-                np.multiply(step, mid, out=X)
-                X += Xt
-                g, e = self._gain(X, Xt, act, h, mass, ke0, e_ext, float(k))
-                if g <= e + tol:
-                    lo = mid
-                else:
-                    hi = mid
-            np.multiply(step, lo, out=X)
+
+    def _back_off(self, h, mass, ke0, e_ext, k, tol) -> tuple[float, float]:
+        """The excess is in the springs (an edge impact not resolved in MAX_ROUNDS): back off
+        along the step, x_t + alpha (x - x_t), to where the springs hold no excess (alpha = 0
+        always does: the old positions at rest); bisection on alpha. Returns ``_gain``'s pair."""
+        X, Xt, act = self.X, self.Xt, self.sel
+        step = X - Xt
+        lo, hi = 0.0, 1.0
+        for _ in range(12):
+            mid = 0.5 * (lo + hi)
+            np.multiply(step, mid, out=X)
             X += Xt
-            gain, ke = self._gain(X, Xt, act, h, mass, ke0, e_ext, float(k))
-            self.energy_clamps += 1
+            g, e = self._gain(X, Xt, act, h, mass, ke0, e_ext, k)
+            if g <= e + tol:
+                lo = mid
+            else:
+                hi = mid
+        np.multiply(step, lo, out=X)
+        X += Xt
+        self.energy_clamps += 1
+        return self._gain(X, Xt, act, h, mass, ke0, e_ext, k)
+
+    def _finish(self, state_out, h, mass, gain, ke, tol, vmax) -> None:
+        """``v = (x - x_t) / h``, the remaining excess energy taken out, the clamp, the output."""
+        X, Xt, act = self.X, self.Xt, self.sel
         V = (X - Xt) / h
         if self.inactive is not None:
             V[:, self.inactive] = 0.0
