@@ -179,21 +179,12 @@ def _start_native(args, loop, token, default_builder, app, say):
     return endpoint
 
 
-def run(args) -> int:
+def _check_ports(args, token) -> None:
+    """Refuse out-of-range ports, and native clients off loopback without a token."""
+    from softbody_server.server.native import check_bind
+
     if not 0 <= args.port <= 65535:
         raise UserError(f"--port {args.port}: must be between 0 and 65535")
-    logging.basicConfig(
-        level=logging.WARNING if args.quiet else logging.INFO,
-        format="%(asctime)s %(name)s: %(message)s",
-        datefmt="%H:%M:%S",
-    )
-    logging.getLogger("websockets").setLevel(logging.WARNING)
-    from softbody_server.runtime.builder import default_builder, warm_up
-    from softbody_server.runtime.loop import SimulationLoop
-    from softbody_server.server.native import check_bind
-    from softbody_server.server.viewer import RENDER_MODES, ViewerApp
-
-    token = args.token if args.token is not None else os.environ.get("SOFTBODY_TOKEN") or None
     if not 0 <= args.native_port <= 65535:
         raise UserError(f"--native-port {args.native_port}: must be between 0 and 65535")
     if args.native_port:
@@ -204,6 +195,72 @@ def run(args) -> int:
                 f"--token is required for native clients when --host is {args.host} "
                 "(or turn them off with --native-port 0)"
             ) from None
+
+
+def _announce(args, loop, app, t0: float, say) -> None:
+    """The ready line (sizes once the first topology is out) and where browsers can connect."""
+    if app.port != args.port and args.port != 0:
+        say(f"softbody: port {args.port} is busy; using {app.port}")
+    topo_wait = time.perf_counter() + 5.0
+    while loop.topology is None and time.perf_counter() < topo_wait:
+        time.sleep(0.01)
+    topo = loop.topology
+    sizes = (
+        f"{topo.particle_count} particles, {topo.spring_count} springs, "
+        f"{topo.vertex_count} vertices"
+        if topo
+        else "building"
+    )
+    say(f"softbody: {args.source} ready in {time.perf_counter() - t0:.1f} s ({sizes})")
+    for line in reachability(args.host, app.port):
+        if line.startswith("REACHABLE"):  # a security warning: shown even with --quiet
+            print(f"softbody: warning: {line}", file=sys.stderr, flush=True)
+        else:
+            say(f"softbody: {line}")
+    say("softbody: press Ctrl-C to stop", flush=True)
+    sys.stdout.flush()
+
+
+def _serve(args, loop, app, endpoint) -> None:
+    """Until the duration ends, the loop stops, Ctrl-C or SIGTERM; then a bounded shutdown."""
+    _stop_on_sigterm()
+    try:
+        if args.duration is not None:
+            time.sleep(max(0.0, args.duration))
+        else:
+            while loop.running:
+                time.sleep(0.5)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        # In this order (the endpoint's sessions may wait on commands), bounded: a client that
+        # does not read is cut, and a command still running on the simulation thread (a kernel
+        # compile, a reload) is left to its daemon thread.
+        deadline = time.perf_counter() + SHUTDOWN_SECONDS
+        if endpoint is not None:
+            endpoint.stop(timeout=0.5 * SHUTDOWN_SECONDS)
+        app.stop()
+        loop.stop(timeout=min(0.5, max(0.05, deadline - time.perf_counter())))
+        if loop.running:
+            # Still inside a command: the garbage it leaves (a compile's) takes the interpreter's
+            # exit seconds to collect. Exiting, so it need not be collected at all.
+            import gc
+
+            gc.freeze()
+
+
+def run(args) -> int:
+    token = args.token if args.token is not None else os.environ.get("SOFTBODY_TOKEN") or None
+    _check_ports(args, token)
+    logging.basicConfig(
+        level=logging.WARNING if args.quiet else logging.INFO,
+        format="%(asctime)s %(name)s: %(message)s",
+        datefmt="%H:%M:%S",
+    )
+    logging.getLogger("websockets").setLevel(logging.WARNING)
+    from softbody_server.runtime.builder import default_builder, warm_up
+    from softbody_server.runtime.loop import SimulationLoop
+    from softbody_server.server.viewer import RENDER_MODES, ViewerApp
 
     assert args.render_mode in RENDER_MODES
     say = print if not args.quiet else (lambda *a, **k: None)
@@ -236,49 +293,7 @@ def run(args) -> int:
         raise UserError(f"cannot listen on {args.host}:{args.port}: {reason}") from None
     loop.start()
     endpoint = _start_native(args, loop, token, default_builder, app, say)
-    if app.port != args.port and args.port != 0:
-        say(f"softbody: port {args.port} is busy; using {app.port}")
-    topo_wait = time.perf_counter() + 5.0
-    while loop.topology is None and time.perf_counter() < topo_wait:
-        time.sleep(0.01)
-    topo = loop.topology
-    sizes = (
-        f"{topo.particle_count} particles, {topo.spring_count} springs, "
-        f"{topo.vertex_count} vertices"
-        if topo
-        else "building"
-    )
-    say(f"softbody: {args.source} ready in {time.perf_counter() - t0:.1f} s ({sizes})")
-    for line in reachability(args.host, app.port):
-        if line.startswith("REACHABLE"):  # a security warning: shown even with --quiet
-            print(f"softbody: warning: {line}", file=sys.stderr, flush=True)
-        else:
-            say(f"softbody: {line}")
-    say("softbody: press Ctrl-C to stop", flush=True)
-    sys.stdout.flush()
-    _stop_on_sigterm()
-    try:
-        if args.duration is not None:
-            time.sleep(max(0.0, args.duration))
-        else:
-            while loop.running:
-                time.sleep(0.5)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        # In this order (the endpoint's sessions may wait on commands), bounded: a client that
-        # does not read is cut, and a command still running on the simulation thread (a kernel
-        # compile, a reload) is left to its daemon thread.
-        deadline = time.perf_counter() + SHUTDOWN_SECONDS
-        if endpoint is not None:
-            endpoint.stop(timeout=0.5 * SHUTDOWN_SECONDS)
-        app.stop()
-        loop.stop(timeout=min(0.5, max(0.05, deadline - time.perf_counter())))
-        if loop.running:
-            # Still inside a command: the garbage it leaves (a compile's) takes the interpreter's
-            # exit seconds to collect. Exiting, so it need not be collected at all.
-            import gc
-
-            gc.freeze()
+    _announce(args, loop, app, t0, say)
+    _serve(args, loop, app, endpoint)
     say(f"softbody: stopped; {loop.stats.summary()}")
     return 0
