@@ -35,7 +35,7 @@ sys.path.insert(0, str(ROOT))
 
 from websockets.sync.client import connect  # noqa: E402
 
-from softbody_server.server import protocol as p  # noqa: E402
+from softbody_server import protocol as p  # noqa: E402
 
 OUTPUTS = ("positions", "particle_stress", "spring_stress", "mesh")
 

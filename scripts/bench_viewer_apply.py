@@ -7,8 +7,8 @@ that writes a frame into viser's nodes, over the same 39 frames of a pushed 30k-
     python scripts/bench_viewer_apply.py mesh     # or particles, springs, cubes
 
 Prints one JSON line with the median [ms]. Uses the tests' raw viser client (a connected client
-makes viser serialise for real). Works against ``softbody_server.server.app`` before and after
-the viewer moved to ``server/viewer`` (that module is now a re-export).
+makes viser serialise for real). Works against ``softbody_server.server.viewer`` and, for
+comparisons with older checkouts, the former ``server.app`` module.
 """
 
 from __future__ import annotations
@@ -55,7 +55,12 @@ def main() -> int:
     from test_server_app import RawClient
 
     from softbody_server.physics.simulator import Simulator
-    from softbody_server.server.app import ViewerApp, warm_up
+
+    try:
+        from softbody_server.runtime.builder import warm_up
+        from softbody_server.server.viewer import ViewerApp
+    except ImportError:  # an older checkout
+        from softbody_server.server.app import ViewerApp, warm_up
 
     mode = sys.argv[1] if len(sys.argv) > 1 else "mesh"
     SimulationLoop, push, step = _loop_api()

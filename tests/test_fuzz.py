@@ -21,8 +21,8 @@ import pytest
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
+from softbody_server import protocol as p
 from softbody_server.errors import UserError
-from softbody_server.server import protocol as p
 
 FUZZ = settings(
     max_examples=int(os.environ.get("SOFTBODY_FUZZ_EXAMPLES", "200")),

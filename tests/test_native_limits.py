@@ -20,8 +20,8 @@ import pytest
 from websockets.asyncio.client import connect
 from websockets.exceptions import ConnectionClosed
 
+from softbody_server import protocol as p
 from softbody_server.runtime.builder import warm_up as warm_up_forces
-from softbody_server.server import protocol as p
 
 ALL_OUTPUTS = ("positions", "particle_stress", "spring_stress", "mesh")
 
@@ -30,9 +30,8 @@ ALL_OUTPUTS = ("positions", "particle_stress", "spring_stress", "mesh")
 def streaming_loop():
     """A loop that never comes to rest (``rest_speed=0``): frames go out at 50 Hz for as long as
     anyone subscribes, as for a body that keeps moving."""
-    from softbody_server.server.loop import SimulationLoop
-
     from softbody_server.physics.simulator import Simulator
+    from softbody_server.runtime.loop import SimulationLoop
 
     sim = Simulator.from_mesh("cube", resolution=8)
     sim.set_params(gravity=(0.0, 0.0, 0.0))

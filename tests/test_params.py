@@ -137,9 +137,9 @@ def test_markdown_table_lists_every_parameter():
 def test_viewer_starts_with_values_outside_the_old_slider_ranges():
     """Issue 13 item 5: serve --resolution 49 (or 1, 100) and upward gravity gave a traceback
     from add_slider; the slider ranges now come from the schema and contain the value."""
-    from softbody_server.server.loop import SimulationLoop
-
-    from softbody_server.server.app import ViewerApp, default_builder
+    from softbody_server.runtime.builder import default_builder
+    from softbody_server.runtime.loop import SimulationLoop
+    from softbody_server.server.viewer import ViewerApp
 
     sim = default_builder("cube", resolution=4)
     sim.set_params(gravity=(0.0, 9.81, 0.0), stiffness=2e6)

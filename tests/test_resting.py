@@ -15,10 +15,10 @@ import time
 
 import numpy as np
 import pytest
-from softbody_server.server.loop import SimulationLoop
 
 from softbody_server.params import INTEGRATORS
 from softbody_server.physics.simulator import Simulator
+from softbody_server.runtime.loop import SimulationLoop
 from softbody_server.scene import load_scene
 from softbody_server.study import theory
 

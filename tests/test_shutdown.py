@@ -18,7 +18,7 @@ import time
 import pytest
 from websockets.sync.client import connect
 
-from softbody_server.server import protocol as p
+from softbody_server import protocol as p
 
 pytestmark = pytest.mark.slow
 

@@ -1,7 +1,7 @@
 """Synthetic bodies for renderer tests, benchmarks and pictures (no physics needed).
 
-:func:`block_body` makes the :class:`~softbody_server.server.protocol.Topology` and a matching
-:class:`~softbody_server.server.protocol.Frame` of an ``n³`` particle block spanning the unit
+:func:`block_body` makes the :class:`~softbody_server.protocol.Topology` and a matching
+:class:`~softbody_server.protocol.Frame` of an ``n³`` particle block spanning the unit
 cube with 26-neighbour springs, plus a UV sphere mesh of about ``mesh_vertices`` vertices inside
 it (texture coordinates = its undeformed positions).
 """
@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from softbody_server.server import protocol as p
+from softbody_server import protocol as p
 
 
 def block_lattice_arrays(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
