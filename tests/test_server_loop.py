@@ -41,8 +41,8 @@ class StandInSimulator:
             cell_alive=np.ones(1, bool),
             cell_size=0.5,
             rest_positions=np.zeros((p, 3)),
-            parts=[],
         )
+        self.skin = types.SimpleNamespace(parts=[])
         self.alive = np.ones(p, bool)
         self.positions = np.zeros((p, 3))
         self.rest_vertices = np.zeros((0, 3))

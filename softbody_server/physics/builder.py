@@ -188,21 +188,15 @@ class ModelBuilder:
         bodies = self._bodies
         if not bodies:
             raise UserError("a model needs at least one body")
-        parts, v0 = [], 0
+        parts = []
         p0 = c0 = 0
         springs, cells = [], []
         for b in bodies:
             P, C = b.pos.shape[0], b.cells.shape[0]
             springs.append(b.springs + p0)
             cells.append(b.cells + p0)
-            part = BodyPart(name=b.name, particle_start=p0, particle_count=P, cell_start=c0,
-                            cell_count=C)  # fmt: skip
-            if b.attachment is not None:
-                part.embedding = b.attachment
-                part.vertex_start = v0
-                part.vertex_count = b.mesh_vertices.shape[0]
-                v0 += part.vertex_count
-            parts.append(part)
+            parts.append(BodyPart(name=b.name, particle_start=p0, particle_count=P, cell_start=c0,
+                                  cell_count=C))  # fmt: skip
             p0 += P
             c0 += C
         model = Model(

@@ -40,18 +40,14 @@ class Floor(NamedTuple):
 
 @dataclass
 class BodyPart:
-    """Where one body lives inside the concatenated model. The mesh fields (``embedding``,
-    ``vertex_*``) mirror :class:`softbody_server.skin.Skin`'s part, for the runtime's lazy mesh
-    snapshot (``server.loop._embedded_parts``), which reads them here."""
+    """Where one body lives inside the concatenated model (its mesh, if any, is a part of
+    :class:`softbody_server.skin.Skin`)."""
 
     name: str
     particle_start: int
     particle_count: int
     cell_start: int
     cell_count: int
-    vertex_start: int = 0
-    vertex_count: int = 0
-    embedding: Any = None  # geometry.embedding.Embedding (body-local indices) or None
 
 
 @dataclass

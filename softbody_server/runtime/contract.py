@@ -14,9 +14,9 @@ import numpy as np
 
 
 class Part(Protocol):
-    """One body of the model: its particle and mesh-vertex ranges and its mesh attachment."""
+    """One body's mesh (``skin.SkinPart``): its particle and vertex ranges and its attachment."""
 
-    embedding: Any  # geometry.embedding.Embedding, or None for a body without a mesh
+    embedding: Any  # geometry.embedding.Embedding
     particle_start: int
     particle_count: int
     vertex_start: int
@@ -29,7 +29,10 @@ class Model(Protocol):
     cell_alive: np.ndarray  # (C,) bool
     cell_size: float  # [m]
     rest_positions: np.ndarray  # (P, 3) [m]
-    parts: Sequence[Part]
+
+
+class Skin(Protocol):
+    parts: Sequence[Part]  # the bodies with a mesh
 
 
 class Params(Protocol):
@@ -41,6 +44,7 @@ class Simulated(Protocol):
     """The slice of :class:`~softbody_server.physics.Simulator` the runtime drives."""
 
     model: Model
+    skin: Skin
     params: Params
     paused: bool
     time: float  # [s]

@@ -205,11 +205,9 @@ class LazyMesh:
 
 def embedded_parts(simulator: Simulated) -> list[tuple]:
     """``[(embedding, particle_start, particle_end, vertex_start, vertex_end)]`` of the parts
-    with a mesh; together they cover every vertex of ``simulator.rest_vertices``."""
+    with a mesh (``simulator.skin``); together they cover every vertex of ``rest_vertices``."""
     out = []
-    for part in simulator.model.parts:
-        if part.embedding is None:
-            continue
+    for part in simulator.skin.parts:
         p0, v0 = int(part.particle_start), int(part.vertex_start)
         out.append(
             (part.embedding, p0, p0 + int(part.particle_count), v0, v0 + int(part.vertex_count))
