@@ -10,7 +10,7 @@ import time
 
 from softbody_server.commands import add_size_options
 from softbody_server.errors import UserError
-from softbody_server.runtime.loop import ClientLimits
+from softbody_server.runtime.limits import ClientLimits
 from softbody_server.server.addresses import is_loopback
 
 DEFAULT_LIMITS = ClientLimits()
