@@ -35,8 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
-from softbody_server import params
 from softbody_server.errors import UserError
+from softbody_server.tables import Reader
 
 
 @dataclass
@@ -80,103 +80,77 @@ _OPTIONAL = {"box": ("rotation",), "mesh": ("size", "offset")}
 _COMMON = ("shape", "velocity", "start", "stop", "friction")
 
 
-def _fail(where, key, problem):
-    raise UserError(f"{where}: {key}: {problem}")
-
-
-def _num(v, where, key, lo=None, lo_open=False):
+def _num(r: Reader, v, key, lo=None, lo_open=False):
     """A finite number (``params.number``: no bools, no overflow, no NaN); a ``stop`` may be
     +inf (never stops)."""
     if key.split(".")[-1] == "stop" and isinstance(v, float) and v == math.inf:
         return v
-    try:
-        return params.number(v, key, lo=lo, lo_open=lo_open)
-    except UserError as exc:
-        raise UserError(f"{where}: {exc}") from None
-
-
-def _vec(v, where, key, n=3):
-    if not isinstance(v, list) or len(v) != n:
-        _fail(where, key, f"must be a list of {n} numbers (got {v!r})")
-    return tuple(_num(x, where, key) for x in v)
-
-
-def _bool(v, where, key):
-    if not isinstance(v, bool):
-        _fail(where, key, f"must be true or false (got {v!r})")
-    return v
-
-
-def _keys(t, allowed, where, section):
-    if not isinstance(t, dict):
-        _fail(where, section, "must be a table")
-    for k in t:
-        if k not in allowed:
-            _fail(where, f"{section}.{k}", f"unknown key (allowed: {', '.join(sorted(allowed))})")
+    return r.number(v, key, lo=lo, lo_open=lo_open)
 
 
 def parse_collisions(data: dict, *, where: str = "scene", base: Path | None = None):
     """``(Collisions | None, [ObstacleSpec])`` from a scene dictionary (the parsed TOML)."""
+    r = Reader(where)
     col = None
     eff = data.get("effects", {})
     ct = eff.get("collisions") if isinstance(eff, dict) else None
     if ct is not None:
         sec = "effects.collisions"
-        _keys(ct, {"bodies", "self", "radius", "stiffness", "friction"}, where, sec)
+        r.take(ct, {"bodies", "self", "radius", "stiffness", "friction"}, sec)
         col = Collisions()
         if "bodies" in ct:
-            col.bodies = _bool(ct["bodies"], where, f"{sec}.bodies")
+            col.bodies = r.boolean(ct["bodies"], f"{sec}.bodies")
         if "self" in ct:
-            col.self_contacts = _bool(ct["self"], where, f"{sec}.self")
+            col.self_contacts = r.boolean(ct["self"], f"{sec}.self")
         if "radius" in ct:
-            col.radius = _num(ct["radius"], where, f"{sec}.radius", lo=0)
+            col.radius = _num(r, ct["radius"], f"{sec}.radius", lo=0)
         if "stiffness" in ct:
-            col.stiffness = _num(ct["stiffness"], where, f"{sec}.stiffness", lo=0)
+            col.stiffness = _num(r, ct["stiffness"], f"{sec}.stiffness", lo=0)
         if "friction" in ct:
-            col.friction = _num(ct["friction"], where, f"{sec}.friction", lo=0)
+            col.friction = _num(r, ct["friction"], f"{sec}.friction", lo=0)
     obs = data.get("obstacles", [])
     if not isinstance(obs, list):
-        _fail(where, "obstacles", "must be an array of tables ([[obstacles]])")
+        r.fail("obstacles", "must be an array of tables ([[obstacles]])")
     specs = []
     for i, t in enumerate(obs):
         sec = f"obstacles[{i}]"
         if not isinstance(t, dict):
-            _fail(where, sec, "must be a table")
+            r.fail(sec, "must be a table")
         shape = t.get("shape")
         if shape not in _NEEDS:
-            _fail(where, f"{sec}.shape", f"must be one of {', '.join(_NEEDS)} (got {shape!r})")
-        _keys(t, set(_COMMON) | set(_NEEDS[shape]) | set(_OPTIONAL.get(shape, ())), where, sec)
+            r.fail(f"{sec}.shape", f"must be one of {', '.join(_NEEDS)} (got {shape!r})")
+        r.take(t, set(_COMMON) | set(_NEEDS[shape]) | set(_OPTIONAL.get(shape, ())), sec)
         for k in _NEEDS[shape]:
             if k not in t:
-                _fail(where, f"{sec}.{k}", f"missing (a {shape} needs {', '.join(_NEEDS[shape])})")
+                r.fail(f"{sec}.{k}", f"missing (a {shape} needs {', '.join(_NEEDS[shape])})")
         o = ObstacleSpec(shape=shape, friction=col.friction if col is not None else 0.5)
         for k in ("centre", "half_extents", "a", "b", "point", "normal", "offset", "velocity"):
             if k in t:
-                setattr(o, k, _vec(t[k], where, f"{sec}.{k}"))
+                setattr(o, k, r.vector(t[k], f"{sec}.{k}"))
         if "rotation" in t:
-            o.rotation = _vec(t["rotation"], where, f"{sec}.rotation", 4)
+            o.rotation = r.vector(t["rotation"], f"{sec}.rotation", 4)
             if not any(o.rotation):
-                _fail(where, f"{sec}.rotation", "must be a non-zero quaternion [w, x, y, z]")
+                r.fail(f"{sec}.rotation", "must be a non-zero quaternion [w, x, y, z]")
         if "radius" in t:
-            o.radius = _num(t["radius"], where, f"{sec}.radius", lo=0, lo_open=True)
+            o.radius = _num(r, t["radius"], f"{sec}.radius", lo=0, lo_open=True)
         if "size" in t:
-            o.size = _num(t["size"], where, f"{sec}.size", lo=0, lo_open=True)
+            o.size = _num(r, t["size"], f"{sec}.size", lo=0, lo_open=True)
         if "friction" in t:
-            o.friction = _num(t["friction"], where, f"{sec}.friction", lo=0)
+            o.friction = _num(r, t["friction"], f"{sec}.friction", lo=0)
         if "start" in t:
-            o.start = _num(t["start"], where, f"{sec}.start", lo=0)
+            o.start = _num(r, t["start"], f"{sec}.start", lo=0)
         if "stop" in t:
-            o.stop = _num(t["stop"], where, f"{sec}.stop")
+            o.stop = _num(r, t["stop"], f"{sec}.stop")
             if o.stop <= o.start:
-                _fail(where, f"{sec}.stop", f"must be after start ({o.start:g} s)")
+                r.fail(f"{sec}.stop", f"must be after start ({o.start:g} s)")
         if shape == "box" and min(o.half_extents) <= 0:
-            _fail(where, f"{sec}.half_extents", "must be 3 positive numbers")
+            r.fail(f"{sec}.half_extents", "must be 3 positive numbers")
         if shape == "plane" and not any(o.normal):
-            _fail(where, f"{sec}.normal", "must be a non-zero vector")
+            r.fail(f"{sec}.normal", "must be a non-zero vector")
         if shape == "mesh":
             name = t["mesh"]
             if not isinstance(name, str):
-                _fail(where, f"{sec}.mesh", f"must be a string (got {name!r})")
+                r.fail(f"{sec}.mesh", f"must be a string (got {name!r})")
             if base is not None and (base / name).is_file():
                 name = str(base / name)
             o.mesh = name

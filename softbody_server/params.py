@@ -71,15 +71,27 @@ def integer(value: Any, label: str, *, lo=None, hi=None) -> int:
     return v
 
 
-def vector3(value: Any, label: str, *, lo=None, hi=None) -> tuple[float, float, float]:
-    """Three finite numbers (a list, tuple or array), each in ``[lo, hi]``."""
+def vector(value: Any, label: str, n: int = 3, *, lo=None, hi=None) -> tuple[float, ...]:
+    """``n`` finite numbers (a list, tuple or array), each in ``[lo, hi]``."""
     try:
         items = list(value.tolist() if hasattr(value, "tolist") else value)
     except TypeError:
         items = None
-    if items is None or isinstance(value, str | bytes | dict) or len(items) != 3:
-        raise UserError(f"{label}: must be 3 numbers (got {value!r:.60})")
-    return tuple(number(x, label, lo=lo, hi=hi) for x in items)  # type: ignore[return-value]
+    if items is None or isinstance(value, str | bytes | dict) or len(items) != n:
+        raise UserError(f"{label}: must be {n} numbers (got {value!r:.60})")
+    return tuple(number(x, label, lo=lo, hi=hi) for x in items)
+
+
+def vector3(value: Any, label: str, *, lo=None, hi=None) -> tuple[float, float, float]:
+    """Three finite numbers, each in ``[lo, hi]`` (:func:`vector`)."""
+    return vector(value, label, 3, lo=lo, hi=hi)  # type: ignore[return-value]
+
+
+def boolean(value: Any, label: str) -> bool:
+    """``true`` or ``false`` (no numbers, no strings)."""
+    if not isinstance(value, bool):
+        raise UserError(f"{label}: must be true or false (got {value!r:.40})")
+    return value
 
 
 def choice(value: Any, label: str, choices: tuple) -> Any:
@@ -142,9 +154,7 @@ class Param:
         if k == "choice":
             return choice(value, label, self.choices)
         if k == "bool":
-            if not isinstance(value, bool):
-                raise UserError(f"{label}: must be true or false (got {value!r:.40})")
-            return value
+            return boolean(value, label)
         if k == "str":
             if not isinstance(value, str):
                 raise UserError(f"{label}: must be a string (got {value!r:.40})")

@@ -86,6 +86,7 @@ from softbody_server import params
 from softbody_server.assets import is_file
 from softbody_server.collision_scene import parse_collisions
 from softbody_server.errors import UserError
+from softbody_server.tables import COORD, Reader
 
 
 @dataclass
@@ -179,37 +180,6 @@ class Scene:
 # -- validation (every value through params.SCHEMA) -------------------------------------------
 
 
-class _Ctx:
-    def __init__(self, where: str):
-        self.where = where
-
-    def fail(self, key: str, problem: str):
-        raise UserError(f"{self.where}: {key}: {problem}")
-
-    def check(self, name: str, value: Any, key: str) -> Any:
-        """``value`` checked against the schema entry ``name``; the message names ``key``."""
-        return self.call(params.check, name, value, key)
-
-    def call(self, fn, *args, **kwargs) -> Any:
-        """``fn(*args, **kwargs)`` with this file named in front of its error."""
-        try:
-            return fn(*args, **kwargs)
-        except UserError as exc:
-            raise UserError(f"{self.where}: {exc}") from None
-
-
-def _take(table: dict, allowed: set[str], ctx: _Ctx, section: str) -> None:
-    if not isinstance(table, dict):
-        ctx.fail(section, "must be a table")
-    for key in table:
-        if key not in allowed:
-            shown = key if key.replace("_", "").isalnum() else repr(key)  # one line, always
-            ctx.fail(
-                f"{section}.{shown}" if section else shown,
-                f"unknown key (allowed: {', '.join(sorted(allowed))})",
-            )
-
-
 def _keys(section: str) -> dict[str, str]:
     """Scene key -> schema name for the schema entries of one section (``material`` ...)."""
     prefix = f"{section}."
@@ -220,10 +190,10 @@ def _keys(section: str) -> dict[str, str]:
     }
 
 
-def _section(table: dict, section: str, ctx: _Ctx, label: str | None = None, extra=()) -> dict:
+def _section(table: dict, section: str, ctx: Reader, label: str | None = None, extra=()) -> dict:
     """The validated values of one section, by schema name (absent keys are left out)."""
     keys = _keys(section)
-    _take(table, set(keys) | set(extra), ctx, label or section)
+    ctx.take(table, set(keys) | set(extra), label or section)
     return {
         keys[k]: ctx.check(keys[k], v, f"{label or section}.{k}")
         for k, v in table.items()
@@ -231,26 +201,19 @@ def _section(table: dict, section: str, ctx: _Ctx, label: str | None = None, ext
     }
 
 
-_COORD = {"lo": -params.MAX_COORDINATE, "hi": params.MAX_COORDINATE}
-
-
-def _vec3(v: Any, key: str, ctx: _Ctx) -> tuple[float, float, float]:
-    return ctx.call(params.vector3, v, key, **_COORD)
-
-
-def _selector(t: dict, section: str, ctx: _Ctx) -> Selector:
-    _take(t, {"above", "below", "box", "indices"}, ctx, section)
+def _selector(t: dict, section: str, ctx: Reader) -> Selector:
+    ctx.take(t, {"above", "below", "box", "indices"}, section)
     sel = Selector()
     if "above" in t:
-        sel.above = ctx.call(params.number, t["above"], f"{section}.above", **_COORD)
+        sel.above = ctx.number(t["above"], f"{section}.above", **COORD)
     if "below" in t:
-        sel.below = ctx.call(params.number, t["below"], f"{section}.below", **_COORD)
+        sel.below = ctx.number(t["below"], f"{section}.below", **COORD)
     if "box" in t:
         b = t["box"]
         if not isinstance(b, list) or len(b) != 2:
             ctx.fail(f"{section}.box", "must be [[x0, y0, z0], [x1, y1, z1]]")
-        lo = _vec3(b[0], f"{section}.box", ctx)
-        hi = _vec3(b[1], f"{section}.box", ctx)
+        lo = ctx.vector(b[0], f"{section}.box", **COORD)
+        hi = ctx.vector(b[1], f"{section}.box", **COORD)
         if any(a > c for a, c in zip(lo, hi, strict=True)):
             ctx.fail(f"{section}.box", "first corner must be the lower one")
         sel.box = (lo, hi)
@@ -267,7 +230,7 @@ def _selector(t: dict, section: str, ctx: _Ctx) -> Selector:
     return sel
 
 
-def _body(bt: dict, sec: str, ctx: _Ctx, base: Path | None) -> BodySpec:
+def _body(bt: dict, sec: str, ctx: Reader, base: Path | None) -> BodySpec:
     if not isinstance(bt, dict):
         ctx.fail(sec, "must be a table")
     values = _section({k: v for k, v in bt.items() if k != "block"}, "bodies", ctx, sec)
@@ -300,7 +263,7 @@ def _own(cls, values: dict, extra: dict) -> dict:
     return {k: v for k, v in values.items() if k in names}
 
 
-def _simulation(sim: dict, scene: Scene, ctx: _Ctx) -> None:
+def _simulation(sim: dict, scene: Scene, ctx: Reader) -> None:
     values = _own(Scene, _section(sim, "simulation", ctx), scene.extra)
     for name, value in values.items():
         setattr(scene, name, value)
@@ -312,7 +275,7 @@ def _simulation(sim: dict, scene: Scene, ctx: _Ctx) -> None:
         )
 
 
-def _effects(eff: dict, ctx: _Ctx, extra: dict) -> Effects:
+def _effects(eff: dict, ctx: Reader, extra: dict) -> Effects:
     sections = ("floor", "volume", "collisions", "pins", "forces")
     e = Effects(**_own(Effects, _section(eff, "effects", ctx, extra=sections), extra))
     if "floor" in eff:
@@ -333,15 +296,15 @@ def _effects(eff: dict, ctx: _Ctx, extra: dict) -> Effects:
     return e
 
 
-def _scripted_force(ft: Any, sec: str, ctx: _Ctx) -> ScriptedForce:
+def _scripted_force(ft: Any, sec: str, ctx: Reader) -> ScriptedForce:
     if not isinstance(ft, dict):
         ctx.fail(sec, "must be a table")
     if "force" not in ft:
         ctx.fail(f"{sec}.force", "missing (the force [N] per particle)")
     sel_keys = {k: v for k, v in ft.items() if k not in ("force", "start", "stop")}
     sel = _selector(sel_keys, sec, ctx)
-    start = ctx.call(params.number, ft.get("start", 0.0), f"{sec}.start", lo=0)
-    stop = ctx.call(params.number, ft["stop"], f"{sec}.stop") if "stop" in ft else math.inf
+    start = ctx.number(ft.get("start", 0.0), f"{sec}.start", lo=0)
+    stop = ctx.number(ft["stop"], f"{sec}.stop") if "stop" in ft else math.inf
     if stop <= start:
         ctx.fail(f"{sec}.stop", f"must be after start ({start:g} s)")
     force = ctx.check("global_force", ft["force"], f"{sec}.force")
@@ -350,8 +313,8 @@ def _scripted_force(ft: Any, sec: str, ctx: _Ctx) -> ScriptedForce:
 
 def parse_scene(data: dict, *, where: str = "scene", base: Path | None = None) -> Scene:
     """Validate a scene dictionary (the parsed TOML); errors name the key."""
-    ctx = _Ctx(where)
-    _take(data, {"name", "simulation", "material", "bodies", "effects", "obstacles"}, ctx, "")
+    ctx = Reader(where)
+    ctx.take(data, {"name", "simulation", "material", "bodies", "effects", "obstacles"}, "")
     scene = Scene(source=None)
     if "name" in data:
         if not isinstance(data["name"], str):
