@@ -377,7 +377,7 @@ def build_model(scene: Scene):
     ModelBuilder` calls (meshes voxelised here, once); returns the builder."""
     import numpy as np
 
-    from softbody_server.geometry.body import build_body
+    from softbody_server.geometry.body import body_options, build_body
     from softbody_server.physics.builder import ModelBuilder
 
     builder = ModelBuilder()
@@ -388,14 +388,7 @@ def build_model(scene: Scene):
             builder.add_block(spec.block, spacing=spacing, neighbours=spec.neighbours,
                               offset=offset, name=f"block{i}")  # fmt: skip
             continue
-        body = build_body(
-            spec.mesh,
-            grid_size=spec.grid_size,
-            resolution=spec.resolution,
-            voxelizer=spec.voxelizer,
-            neighbours=spec.neighbours,
-            embedding=spec.embedding,
-        )
+        body = build_body(spec.mesh, **body_options(spec))
         builder.add_lattice(body.lattice, offset=offset, scale=spec.size,
                             name=Path(spec.mesh).stem, attachment=body.attachment,
                             mesh=body.mesh, source=body)  # fmt: skip

@@ -31,16 +31,9 @@ def register(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from softbody_server.geometry.body import build_body
+    from softbody_server.geometry.body import body_options, build_body
 
-    body = build_body(
-        args.mesh,
-        grid_size=args.grid_size,
-        resolution=args.resolution,
-        voxelizer=args.voxelizer,
-        neighbours=args.neighbours,
-        embedding=args.embedding,
-    )
+    body = build_body(args.mesh, **body_options(args))
     if args.save:
         save_body(body, Path(args.save))
     figures = body.summary()

@@ -103,6 +103,15 @@ def warm_up() -> float:
     return _compile_ms
 
 
+#: the options of :func:`build_body` a scene body and ``softbody build`` both carry
+BODY_OPTIONS = ("grid_size", "resolution", "voxelizer", "neighbours", "embedding")
+
+
+def body_options(obj) -> dict:
+    """:data:`BODY_OPTIONS` read off ``obj`` (a scene ``BodySpec``, parsed CLI arguments)."""
+    return {name: getattr(obj, name) for name in BODY_OPTIONS}
+
+
 def build_body(
     source: str | Path | Mesh,
     *,

@@ -123,6 +123,32 @@ def be_stick_reversed(V, DV, free, F, FR):
 
 
 @njit(inline="always")
+def _cg_update(DV, Pd, R, AP, D, Z, alpha):
+    """One conjugate-gradient update: ``DV += alpha Pd``, ``R -= alpha AP``, ``Z = R / D``;
+    returns ``r.z``. ``prange`` loops: parallel in the parallel solve, serial elsewhere."""
+    P = DV.shape[1]
+    acc = 0.0
+    for p in prange(P):
+        for a in range(3):
+            DV[a, p] += alpha * Pd[a, p]
+            r = R[a, p] - alpha * AP[a, p]
+            R[a, p] = r
+            z = r / D[a, p]
+            Z[a, p] = z
+            acc += r * z
+    return acc
+
+
+@njit(inline="always")
+def _cg_direction(Pd, Z, beta):
+    """The next search direction ``Pd = Z + beta Pd``."""
+    P = Pd.shape[1]
+    for p in prange(P):
+        for a in range(3):
+            Pd[a, p] = Z[a, p] + beta * Pd[a, p]
+
+
+@njit(inline="always")
 def _slot_system(X, V, F, nbr, slot_rest, rest_tab, kscale_tab, use_table, k, b, h, md, D, R):
     """Per spring end, ``(h B + h^2 K) = ca u u^T + ci I``: the Jacobi diagonal ``D`` (from
     ``md``) and the right-hand side ``R = h (f - h K v)``; a ``prange`` loop over particles."""
@@ -277,23 +303,13 @@ def be_solver(parallel: bool):
             if pap <= 0.0:
                 break
             alpha = rz / pap
-            acc = 0.0
-            for p in prange(P):
-                for a in range(3):
-                    DV[a, p] += alpha * Pd[a, p]
-                    r = R[a, p] - alpha * AP[a, p]
-                    R[a, p] = r
-                    z = r / D[a, p]
-                    Z[a, p] = z
-                    acc += r * z
+            acc = _cg_update(DV, Pd, R, AP, D, Z, alpha)
             it += 1
             if acc <= rtol * rtol * rz0 or it >= max_iter:
                 break
             beta = acc / rz
             rz = acc
-            for p in prange(P):
-                for a in range(3):
-                    Pd[a, p] = Z[a, p] + beta * Pd[a, p]
+            _cg_direction(Pd, Z, beta)
         return it
 
     return solve
@@ -442,21 +458,11 @@ def be_solve_springs(X, V, F, springs, rest, kscale, free, k, b, m, h, drag, rto
         if pap <= 0.0:
             break
         alpha = rz / pap
-        acc = 0.0
-        for p in range(P):
-            for a in range(3):
-                DV[a, p] += alpha * Pd[a, p]
-                r = R[a, p] - alpha * AP[a, p]
-                R[a, p] = r
-                z = r / D[a, p]
-                Z[a, p] = z
-                acc += r * z
+        acc = _cg_update(DV, Pd, R, AP, D, Z, alpha)
         it += 1
         if acc <= rtol * rtol * rz0 or it >= max_iter:
             break
         beta = acc / rz
         rz = acc
-        for p in range(P):
-            for a in range(3):
-                Pd[a, p] = Z[a, p] + beta * Pd[a, p]
+        _cg_direction(Pd, Z, beta)
     return it
