@@ -123,6 +123,26 @@ def be_stick_reversed(V, DV, free, F, FR):
 
 
 @njit(inline="always")
+def _cg_start(R, AP, D, Z, Pd, free, FILTER):
+    """The first residual ``R = S (R - A dv0)`` (``AP = A dv0``, filtered here when ``FILTER``),
+    ``Z = Pd = R / D``; returns ``r.z``."""
+    P = R.shape[1]
+    acc = 0.0
+    for p in prange(P):
+        for a in range(3):
+            if FILTER:
+                r = (R[a, p] - AP[a, p] * free[a, p]) * free[a, p]
+            else:
+                r = (R[a, p] - AP[a, p]) * free[a, p]
+            R[a, p] = r
+            z = r / D[a, p]
+            Z[a, p] = z
+            Pd[a, p] = z
+            acc += r * z
+    return acc
+
+
+@njit(inline="always")
 def _cg_update(DV, Pd, R, AP, D, Z, alpha):
     """One conjugate-gradient update: ``DV += alpha Pd``, ``R -= alpha AP``, ``Z = R / D``;
     returns ``r.z``. ``prange`` loops: parallel in the parallel solve, serial elsewhere."""
@@ -149,6 +169,35 @@ def _cg_direction(Pd, Z, beta):
 
 
 @njit(inline="always")
+def _cg_step(DV, Pd, R, AP, D, Z, rz, pap, it, stop, max_iter):
+    """One PCG iteration after the product ``AP = A Pd`` and ``pap = Pd.AP``: the update, then
+    (unless ``r.z <= stop`` or ``max_iter`` is reached) the next direction. Returns
+    ``(r.z, iterations, done)``."""
+    alpha = rz / pap
+    acc = _cg_update(DV, Pd, R, AP, D, Z, alpha)
+    it += 1
+    if acc <= stop or it >= max_iter:
+        return acc, it, True
+    beta = acc / rz
+    _cg_direction(Pd, Z, beta)
+    return acc, it, False
+
+
+@njit(inline="always")
+def _slot_spring(kk, p, k, slot_rest, rest_tab, kscale_tab, use_table):
+    """``(stiffness [N/m], rest length [m])`` of particle ``p``'s spring in slot ``kk``."""
+    if use_table:
+        return k * kscale_tab[kk, p], rest_tab[kk, p]
+    return k, slot_rest[kk]
+
+
+@njit(inline="always")
+def _axis(X, p, j):
+    """``X[:, j] - X[:, p]``."""
+    return X[0, j] - X[0, p], X[1, j] - X[1, p], X[2, j] - X[2, p]
+
+
+@njit(inline="always")
 def _slot_system(X, V, F, nbr, slot_rest, rest_tab, kscale_tab, use_table, k, b, h, md, D, R):
     """Per spring end, ``(h B + h^2 K) = ca u u^T + ci I``: the Jacobi diagonal ``D`` (from
     ``md``) and the right-hand side ``R = h (f - h K v)``; a ``prange`` loop over particles."""
@@ -165,21 +214,14 @@ def _slot_system(X, V, F, nbr, slot_rest, rest_tab, kscale_tab, use_table, k, b,
             j = nbr[kk, p]
             if j == p:
                 continue
-            dx = X[0, j] - X[0, p]
-            dy = X[1, j] - X[1, p]
-            dz = X[2, j] - X[2, p]
+            dx, dy, dz = _axis(X, p, j)
             l = np.sqrt(dx * dx + dy * dy + dz * dz)
             if l <= 0.0:
                 continue
             ux = dx / l
             uy = dy / l
             uz = dz / l
-            if use_table:
-                ks = k * kscale_tab[kk, p]
-                L = rest_tab[kk, p]
-            else:
-                ks = k
-                L = slot_rest[kk]
+            ks, L = _slot_spring(kk, p, k, slot_rest, rest_tab, kscale_tab, use_table)
             alpha = max(0.0, 1.0 - L / l)
             ca = h * b + h * h * ks * (1.0 - alpha)
             ci = h * h * ks * alpha
@@ -216,9 +258,7 @@ def _slot_product(X, Y, nbr, slot_rest, rest_tab, kscale_tab, use_table, free, k
             j = nbr[kk, p]
             if j == p:
                 continue
-            dx = X[0, j] - X[0, p]
-            dy = X[1, j] - X[1, p]
-            dz = X[2, j] - X[2, p]
+            dx, dy, dz = _axis(X, p, j)
             l2 = dx * dx + dy * dy + dz * dz
             if l2 <= 0.0:
                 continue
@@ -226,12 +266,7 @@ def _slot_product(X, Y, nbr, slot_rest, rest_tab, kscale_tab, use_table, free, k
             ux = dx * inv_l
             uy = dy * inv_l
             uz = dz * inv_l
-            if use_table:
-                ks = k * kscale_tab[kk, p]
-                L = rest_tab[kk, p]
-            else:
-                ks = k
-                L = slot_rest[kk]
+            ks, L = _slot_spring(kk, p, k, slot_rest, rest_tab, kscale_tab, use_table)
             alpha = max(0.0, 1.0 - L * inv_l)
             wx = Y[0, p] - Y[0, j]
             wy = Y[1, p] - Y[1, j]
@@ -284,16 +319,7 @@ def be_solver(parallel: bool):
                           md, AP)  # fmt: skip
             if first:
                 first = False
-                acc = 0.0
-                for p in prange(P):
-                    for a in range(3):
-                        r = (R[a, p] - AP[a, p]) * free[a, p]
-                        R[a, p] = r
-                        z = r / D[a, p]
-                        Z[a, p] = z
-                        Pd[a, p] = z
-                        acc += r * z
-                rz = acc
+                rz = _cg_start(R, AP, D, Z, Pd, free, False)  # AP is filtered already
                 if rz <= rtol * rtol * rz0 or rz <= 1e-300:
                     break
                 continue
@@ -302,17 +328,23 @@ def be_solver(parallel: bool):
                 pap += Pd[0, p] * AP[0, p] + Pd[1, p] * AP[1, p] + Pd[2, p] * AP[2, p]
             if pap <= 0.0:
                 break
-            alpha = rz / pap
-            acc = _cg_update(DV, Pd, R, AP, D, Z, alpha)
-            it += 1
-            if acc <= rtol * rtol * rz0 or it >= max_iter:
+            rz, it, done = _cg_step(DV, Pd, R, AP, D, Z, rz, pap, it, rtol * rtol * rz0, max_iter)
+            if done:
                 break
-            beta = acc / rz
-            rz = acc
-            _cg_direction(Pd, Z, beta)
         return it
 
     return solve
+
+
+@njit(inline="always")
+def _scatter(A, i, j, tx, ty, tz):
+    """A spring's term ``t`` into both of its ends: ``A[:, i] += t``, ``A[:, j] -= t``."""
+    A[0, i] += tx
+    A[1, i] += ty
+    A[2, i] += tz
+    A[0, j] -= tx
+    A[1, j] -= ty
+    A[2, j] -= tz
 
 
 @njit(inline="always")
@@ -369,12 +401,7 @@ def _spring_system(X, V, springs, rest, kscale, k, b, h, md, D, KV, U, CA, CI):
         tx = kuw * ux + ka * wx
         ty = kuw * uy + ka * wy
         tz = kuw * uz + ka * wz
-        KV[0, i] += tx
-        KV[1, i] += ty
-        KV[2, i] += tz
-        KV[0, j] -= tx
-        KV[1, j] -= ty
-        KV[2, j] -= tz
+        _scatter(KV, i, j, tx, ty, tz)
 
 
 @njit(inline="always")
@@ -399,12 +426,7 @@ def _spring_product(Y, springs, md, U, CA, CI, AP):
         tx = cu * ux + ci * wx
         ty = cu * uy + ci * wy
         tz = cu * uz + ci * wz
-        AP[0, i] += tx
-        AP[1, i] += ty
-        AP[2, i] += tz
-        AP[0, j] -= tx
-        AP[1, j] -= ty
-        AP[2, j] -= tz
+        _scatter(AP, i, j, tx, ty, tz)
 
 
 @njit(fastmath=True, cache=True, nogil=True, error_model="numpy")
@@ -436,16 +458,7 @@ def be_solve_springs(X, V, F, springs, rest, kscale, free, k, b, m, h, drag, rto
         _spring_product(Y, springs, md, U, CA, CI, AP)
         if first:
             first = False
-            acc = 0.0
-            for p in range(P):
-                for a in range(3):
-                    r = (R[a, p] - AP[a, p] * free[a, p]) * free[a, p]
-                    R[a, p] = r
-                    z = r / D[a, p]
-                    Z[a, p] = z
-                    Pd[a, p] = z
-                    acc += r * z
-            rz = acc
+            rz = _cg_start(R, AP, D, Z, Pd, free, True)
             if rz <= rtol * rtol * rz0 or rz <= 1e-300:
                 break
             continue
@@ -457,12 +470,7 @@ def be_solve_springs(X, V, F, springs, rest, kscale, free, k, b, m, h, drag, rto
                 pap += Pd[a, p] * ap
         if pap <= 0.0:
             break
-        alpha = rz / pap
-        acc = _cg_update(DV, Pd, R, AP, D, Z, alpha)
-        it += 1
-        if acc <= rtol * rtol * rz0 or it >= max_iter:
+        rz, it, done = _cg_step(DV, Pd, R, AP, D, Z, rz, pap, it, rtol * rtol * rz0, max_iter)
+        if done:
             break
-        beta = acc / rz
-        rz = acc
-        _cg_direction(Pd, Z, beta)
     return it
