@@ -397,7 +397,7 @@ def build_model(scene: Scene):
         builder.pin(_select(sel, rest))
     fl = scene.effects.floor
     if fl is not None:
-        builder.set_floor(fl.height, fl.friction, fl.restitution)
+        builder.set_floor(height=fl.height, friction=fl.friction, restitution=fl.restitution)
     if scene.effects.collisions is not None:
         builder.set_collisions(scene.effects.collisions)
     if scene.obstacles:

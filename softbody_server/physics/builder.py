@@ -178,7 +178,7 @@ class ModelBuilder:
         from ``collision_scene.build_obstacles``; a mesh's distance grid is built there, once)."""
         self.obstacles = obstacles
 
-    def set_floor(self, height: float = 0.0, friction: float = 0.5, restitution: float = 0.0):
+    def set_floor(self, *, height: float = 0.0, friction: float = 0.5, restitution: float = 0.0):
         """A ground plane ``y = height`` [m] (Coulomb ``friction``, normal ``restitution``)."""
         self.floor = Floor(float(height), float(friction), float(restitution))
 

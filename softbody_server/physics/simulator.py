@@ -243,7 +243,7 @@ class Simulator(Outputs):
         if self.solver.step(self.state, self._spare, self._arrays, float(h), 1):
             self.state, self._spare = self._spare, self.state
 
-    def set_state(self, positions=None, velocities=None) -> None:
+    def set_state(self, *, positions=None, velocities=None) -> None:
         """Overwrite positions and/or velocities, each ``(P, 3)`` [m], [m/s] (tests, studies);
         the watchdog's last good state follows."""
         P = self.model.particle_count
