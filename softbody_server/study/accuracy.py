@@ -359,6 +359,11 @@ def best_choices(rows, *, tolerance: float = ACCURATE) -> list[dict]:
     return out
 
 
+def _section(title: str, *columns: str) -> list[str]:
+    """A Markdown section heading and the header of its table."""
+    return ["", f"## {title}", "", "| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+
+
 def markdown(rows, grid_rows, *, plan: Plan, h_ref: float) -> str:
     lines = [
         "# Accuracy against cost",
@@ -390,11 +395,10 @@ def markdown(rows, grid_rows, *, plan: Plan, h_ref: float) -> str:
             f"({r['substeps']}) | {r['h_ms']:.3g} | {r['position_error']:.2g} | "
             f"{r['cost_ms_per_s']:.3g} |"
         )
-    lines += ["", "## Frame step 10 ms: implicit against substepping", ""]
-    lines += [
-        "| case | integrator | substeps | error | cost [ms/s] |",
-        "|---|---|---|---|---|",
-    ]
+    lines += _section(
+        "Frame step 10 ms: implicit against substepping",
+        "case", "integrator", "substeps", "error", "cost [ms/s]",
+    )  # fmt: skip
     for r in rows:
         if r["dt_ms"] == 10.0 and (
             r["integrator"] == "implicit-euler" or r["substeps_option"] == "auto"
@@ -404,12 +408,11 @@ def markdown(rows, grid_rows, *, plan: Plan, h_ref: float) -> str:
                 f"| {r['case']} | {r['integrator']} | {r['substeps_option']} ({r['substeps']}) "
                 f"| {status} | {r['cost_ms_per_s']:.3g} |"
             )
-    lines += ["", "## Cantilever: static sag against grid refinement", ""]
-    lines += [
-        "| cells across | particles | integrator | substeps | sag sim [mm] | sag static [mm] "
-        "| beam theory [mm] | cost [ms/s] |",
-        "|---|---|---|---|---|---|---|---|",
-    ]
+    lines += _section(
+        "Cantilever: static sag against grid refinement",
+        "cells across", "particles", "integrator", "substeps", "sag sim [mm]", "sag static [mm]",
+        "beam theory [mm]", "cost [ms/s]",
+    )  # fmt: skip
     for r in grid_rows:
         lines.append(
             f"| {r['cells_across']} | {r['particles']} | {r['integrator']} | {r['substeps']} | "
@@ -430,12 +433,11 @@ def markdown(rows, grid_rows, *, plan: Plan, h_ref: float) -> str:
             "(E = 2.7 k/h, ν = 0.35 for 26 neighbours). Coarse lattices are stiffer than the "
             "continuum: their surface particles miss springs.",
         ]
-    lines += ["", "## Every run", ""]
-    lines += [
-        "| case | integrator | dt [ms] | substeps | h [ms] | status | position error | period err "
-        "| energy drift / gain | static err | cost [ms/s] |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
-    ]
+    lines += _section(
+        "Every run",
+        "case", "integrator", "dt [ms]", "substeps", "h [ms]", "status", "position error",
+        "period err", "energy drift / gain", "static err", "cost [ms/s]",
+    )  # fmt: skip
     for r in rows:
         status = "ok" if r["stable"] else "unstable"
         energy = r["energy_drift"] if r["case"] == "spring" else r["energy_gain"]
