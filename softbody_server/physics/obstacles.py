@@ -272,42 +272,43 @@ class ObstacleSet:
 
 
 @njit(inline="always")
+def _offset(px, py, pz, q, ex, ey, ez, fx, fy, fz):
+    """``o = p - q`` and its dot products with ``e`` and ``f``: ``(ox, oy, oz, o.e, o.f)``."""
+    ox, oy, oz = px - q[0], py - q[1], pz - q[2]
+    return ox, oy, oz, ex * ox + ey * oy + ez * oz, fx * ox + fy * oy + fz * oz
+
+
+@njit(inline="always")
+def _sq_minus(ox, oy, oz, t, ex, ey, ez):
+    """``|o - t e|^2``."""
+    qx, qy, qz = ox - t * ex, oy - t * ey, oz - t * ez
+    return qx * qx + qy * qy + qz * qz
+
+
+@njit(inline="always")
 def _point_triangle(px, py, pz, a, b, c):
     """Squared distance from a point to a triangle (Ericson, Real-Time Collision Detection)."""
     abx, aby, abz = b[0] - a[0], b[1] - a[1], b[2] - a[2]
     acx, acy, acz = c[0] - a[0], c[1] - a[1], c[2] - a[2]
-    apx, apy, apz = px - a[0], py - a[1], pz - a[2]
-    d1 = abx * apx + aby * apy + abz * apz
-    d2 = acx * apx + acy * apy + acz * apz
+    apx, apy, apz, d1, d2 = _offset(px, py, pz, a, abx, aby, abz, acx, acy, acz)
     if d1 <= 0 and d2 <= 0:
         return apx * apx + apy * apy + apz * apz
-    bpx, bpy, bpz = px - b[0], py - b[1], pz - b[2]
-    d3 = abx * bpx + aby * bpy + abz * bpz
-    d4 = acx * bpx + acy * bpy + acz * bpz
+    bpx, bpy, bpz, d3, d4 = _offset(px, py, pz, b, abx, aby, abz, acx, acy, acz)
     if d3 >= 0 and d4 <= d3:
         return bpx * bpx + bpy * bpy + bpz * bpz
     vc = d1 * d4 - d3 * d2
     if vc <= 0 and d1 >= 0 and d3 <= 0:
-        v = d1 / (d1 - d3)
-        qx, qy, qz = apx - v * abx, apy - v * aby, apz - v * abz
-        return qx * qx + qy * qy + qz * qz
-    cpx, cpy, cpz = px - c[0], py - c[1], pz - c[2]
-    d5 = abx * cpx + aby * cpy + abz * cpz
-    d6 = acx * cpx + acy * cpy + acz * cpz
+        return _sq_minus(apx, apy, apz, d1 / (d1 - d3), abx, aby, abz)
+    cpx, cpy, cpz, d5, d6 = _offset(px, py, pz, c, abx, aby, abz, acx, acy, acz)
     if d6 >= 0 and d5 <= d6:
         return cpx * cpx + cpy * cpy + cpz * cpz
     vb = d5 * d2 - d1 * d6
     if vb <= 0 and d2 >= 0 and d6 <= 0:
-        w = d2 / (d2 - d6)
-        qx, qy, qz = apx - w * acx, apy - w * acy, apz - w * acz
-        return qx * qx + qy * qy + qz * qz
+        return _sq_minus(apx, apy, apz, d2 / (d2 - d6), acx, acy, acz)
     va = d3 * d6 - d5 * d4
     if va <= 0 and (d4 - d3) >= 0 and (d5 - d6) >= 0:
         w = (d4 - d3) / ((d4 - d3) + (d5 - d6))
-        qx = bpx - w * (c[0] - b[0])
-        qy = bpy - w * (c[1] - b[1])
-        qz = bpz - w * (c[2] - b[2])
-        return qx * qx + qy * qy + qz * qz
+        return _sq_minus(bpx, bpy, bpz, w, c[0] - b[0], c[1] - b[1], c[2] - b[2])
     denom = 1.0 / (va + vb + vc)
     v = vb * denom
     w = vc * denom
