@@ -29,6 +29,7 @@ import numpy as np
 
 from softbody_server.errors import UserError
 from softbody_server.geometry.lattice import Lattice
+from softbody_server.geometry.mat3 import cofactor_columns
 
 MODES = ("trilinear", "corner")
 
@@ -191,9 +192,8 @@ def _embed_corner(cells, vertex_cell, coords, normals, pos, out_v, out_n):
 def _cofactor_normal(a0, a1, a2, b0, b1, b2, c0, c1, c2, normals, v, out_n):
     """out_n[v] = normalise(cof([a b c]) n): n0 (b x c) + n1 (c x a) + n2 (a x b)."""
     n0, n1, n2 = normals[v, 0], normals[v, 1], normals[v, 2]
-    bc0, bc1, bc2 = b1 * c2 - b2 * c1, b2 * c0 - b0 * c2, b0 * c1 - b1 * c0
-    ca0, ca1, ca2 = c1 * a2 - c2 * a1, c2 * a0 - c0 * a2, c0 * a1 - c1 * a0
-    ab0, ab1, ab2 = a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
+    bc0, bc1, bc2, ca0, ca1, ca2, ab0, ab1, ab2 = cofactor_columns(a0, a1, a2, b0, b1, b2,
+                                                                  c0, c1, c2)  # fmt: skip
     m0 = n0 * bc0 + n1 * ca0 + n2 * ab0
     m1 = n0 * bc1 + n1 * ca1 + n2 * ab1
     m2 = n0 * bc2 + n1 * ca2 + n2 * ab2

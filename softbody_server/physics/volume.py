@@ -36,6 +36,8 @@ import numba
 import numpy as np
 from numba import njit, prange
 
+from softbody_server.geometry.mat3 import cofactor_columns
+
 VOLUME_ALPHA = 2.0  # kappa a / k when the scene's stiffness is 0 (chosen by measurement)
 EIGEN_BOUND = 8.0  # the term's largest eigenvalue: 4 kappa a at rest (exact), x2 margin for stretch
 
@@ -76,15 +78,8 @@ def _cell_gradient(c, X, cells, Minv, coef, S, G):
     f21 = d20 * m[0, 1] + d21 * m[1, 1] + d22 * m[2, 1]
     f22 = d20 * m[0, 2] + d21 * m[1, 2] + d22 * m[2, 2]
     # cofactor matrix C = dJ/dF
-    c00 = f11 * f22 - f12 * f21
-    c01 = f12 * f20 - f10 * f22
-    c02 = f10 * f21 - f11 * f20
-    c10 = f02 * f21 - f01 * f22
-    c11 = f00 * f22 - f02 * f20
-    c12 = f01 * f20 - f00 * f21
-    c20 = f01 * f12 - f02 * f11
-    c21 = f02 * f10 - f00 * f12
-    c22 = f00 * f11 - f01 * f10
+    c00, c10, c20, c01, c11, c21, c02, c12, c22 = cofactor_columns(f00, f10, f20, f01, f11, f21,
+                                                                  f02, f12, f22)  # fmt: skip
     jm1 = f00 * c00 + f01 * c01 + f02 * c02 - S[7, 0]
     g = coef[c] * jm1
     # G = g C M^T: the force on corner i is -G s_i
