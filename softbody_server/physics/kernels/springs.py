@@ -153,6 +153,10 @@ def acceleration_kernel(effects: Effects, dtype_name: str, parallel: bool):
 
     ``kernel(X, V, *topology, frozen, fext, c, scratch, A)`` writes
     ``A (3, P)``; frozen particles get zero acceleration.
+
+    Its sum of the external forces and gravity is written out again in the explicit solvers'
+    fused kernel (``solvers/explicit/kernel.py``) on purpose: an inline helper for it there
+    changed the fused kernel's compiled arithmetic (see that kernel's docstring).
     """
     DAMP, GRAV, GF, LF, _FLOOR, FROZEN, DRAG, _CLAMP, TABLE = effects
     ZERO, ONE, TWO, TINY = _consts(dtype_name)
