@@ -129,15 +129,7 @@ class Simulator(Outputs):
         #: the integrator that runs: ``params.integrator``, or what "auto" chose for this scene
         self.integrator_in_use = auto.choose(p.integrator, p.dt, self.critical_step())
         #: the solver of :attr:`integrator_in_use` (``physics.solvers``), on the current model
-        self.solver = self._solver(self.integrator_in_use)
-
-    def _solver(self, name: str) -> solvers.Solver:
-        solver = self._solvers.get(name)
-        if solver is None:
-            solver = self._solvers[name] = solvers.make(name, self.model)
-        elif solver.model is not self.model:
-            solver.update(self.model)
-        return solver
+        self.solver = solvers.follow(self._solvers, self.integrator_in_use, self.model)
 
     # -- time step ------------------------------------------------------------------------
     def critical_step(self) -> float:

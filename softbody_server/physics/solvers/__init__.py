@@ -29,4 +29,14 @@ def make(name: str, model) -> Solver:
     return REGISTRY[name](model)
 
 
-__all__ = ["REGISTRY", "Solver", "StepArrays", "make"]
+def follow(cache: dict[str, Solver], name: str, model) -> Solver:
+    """The solver ``name`` from ``cache`` (made there on first use), following ``model``."""
+    solver = cache.get(name)
+    if solver is None:
+        solver = cache[name] = make(name, model)
+    elif solver.model is not model:
+        solver.update(model)
+    return solver
+
+
+__all__ = ["REGISTRY", "Solver", "StepArrays", "follow", "make"]
