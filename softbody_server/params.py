@@ -20,9 +20,11 @@ from dataclasses import dataclass
 from typing import Any
 
 from softbody_server.errors import UserError
+from softbody_server.physics.solvers import REGISTRY as _SOLVERS
 
-INTEGRATORS = ("semi-implicit-euler", "verlet", "rk4", "implicit-euler", "vbd")
-IMPLICIT = ("implicit-euler", "vbd")  # unconditionally stable: one step per frame under "auto"
+#: the integrators, from the solver registry (one line there adds one)
+INTEGRATORS = tuple(_SOLVERS)
+IMPLICIT = tuple(n for n, (_, stable) in _SOLVERS.items() if stable)  # one step per frame
 #: what a scene or a viewer may ask for: an integrator, or "auto" (physics/solvers/auto.py)
 INTEGRATOR_CHOICES = (*INTEGRATORS, "auto")
 NEIGHBOURHOODS = (6, 18, 26)

@@ -26,6 +26,7 @@ from softbody_server.physics.kernels.springs import Effects
 from softbody_server.physics.model import Model
 from softbody_server.physics.outputs import STRAIN_RED, Outputs  # noqa: F401
 from softbody_server.physics.solvers import auto
+from softbody_server.physics.solvers.base import Solver
 from softbody_server.physics.state import State
 from softbody_server.physics.timestep import AUTO_SAFETY, lattice_lambda_max  # noqa: F401
 from softbody_server.physics.watchdog import DIVERGED_POSITION, StepStats, WatchdogEvent  # noqa
@@ -62,7 +63,7 @@ class Simulator(Outputs):
         self.body = body
         self._initial = model
         #: integrator name -> its solver (kept across changes: a warm start survives)
-        self._solvers: dict[str, solvers.Solver] = {}
+        self._solvers: dict[str, Solver] = {}
         self.events: list[WatchdogEvent] = []
         self.topology_version = 0
         self._start(State.at_rest(model.rest_positions, model.dtype))
