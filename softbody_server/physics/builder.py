@@ -178,7 +178,7 @@ class ModelBuilder:
         from ``collision_scene.build_obstacles``; a mesh's distance grid is built there, once)."""
         self.obstacles = obstacles
 
-    def set_floor(self, height: float = 0.0, friction: float = 0.5, restitution: float = 0.0):
+    def set_floor(self, *, height: float = 0.0, friction: float = 0.5, restitution: float = 0.0):
         """A ground plane ``y = height`` [m] (Coulomb ``friction``, normal ``restitution``)."""
         self.floor = Floor(float(height), float(friction), float(restitution))
 
@@ -188,21 +188,15 @@ class ModelBuilder:
         bodies = self._bodies
         if not bodies:
             raise UserError("a model needs at least one body")
-        parts, v0 = [], 0
+        parts = []
         p0 = c0 = 0
         springs, cells = [], []
         for b in bodies:
             P, C = b.pos.shape[0], b.cells.shape[0]
             springs.append(b.springs + p0)
             cells.append(b.cells + p0)
-            part = BodyPart(name=b.name, particle_start=p0, particle_count=P, cell_start=c0,
-                            cell_count=C)  # fmt: skip
-            if b.attachment is not None:
-                part.embedding = b.attachment
-                part.vertex_start = v0
-                part.vertex_count = b.mesh_vertices.shape[0]
-                v0 += part.vertex_count
-            parts.append(part)
+            parts.append(BodyPart(name=b.name, particle_start=p0, particle_count=P, cell_start=c0,
+                                  cell_count=C))  # fmt: skip
             p0 += P
             c0 += C
         model = Model(

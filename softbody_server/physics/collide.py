@@ -62,7 +62,7 @@ import numba
 import numpy as np
 from numba import njit, prange
 
-from softbody_server.physics import integrators
+from softbody_server.physics.kernels import threads
 
 RADIUS_FRACTION = 0.4  # default radius / lattice spacing (0.25 lets an offset block sink)
 PARTICLE_CHUNK = 256  # particles a parallel worker takes at a time (dynamic schedule)
@@ -429,7 +429,7 @@ class ContactTerm:
         self.total = np.zeros((3, P), model.dtype)
         self.par = np.zeros(P_COUNT, np.float64)
         self.h = 0.0
-        self.tuner = integrators.ThreadTuner(numba.get_num_threads())
+        self.tuner = threads.ThreadTuner(numba.get_num_threads())
         self.set_coefficients(radius=radius, stiffness=stiffness, damping=damping,
                               friction=friction, mass=mass, bodies=bodies,
                               self_contacts=self_contacts)  # fmt: skip
@@ -509,7 +509,7 @@ class ContactTerm:
         new[2][:] = 0
         args = (n_in, X, V, self.body_of, self.grid, self.geo, self.cid, self.start, self.order,
                 self.sX, self.par, self.anchor_row, *old, *new, f_ext, self.total)  # fmt: skip
-        integrators.run_tuned(self.tuner, parallel, contact_forces_parallel, args, PARTICLE_CHUNK)
+        threads.run_tuned(self.tuner, parallel, contact_forces_parallel, args, PARTICLE_CHUNK)
         self._anchors = [new, old]
         return self.total
 
