@@ -298,6 +298,216 @@ def sweep_kernel(parallel: bool):
     return sweeps
 
 
+@njit(inline="always")
+def _block_forces(X, Xt, Y, run_ptr, runs, bits, slot_rest, rest_tab, kscale_tab, k, bh, inert,
+                  blk, s, n, f, UNIFORM, DAMP):  # fmt: skip
+    """Force and Hessian of ``G`` on the particles ``s .. s + n`` of block ``blk`` (permuted
+    order, ``grid.SweepGrid``) into ``f (9, VB)``: ``f[0:3]`` the force, ``f[3:9]`` the Hessian
+    ``xx, yy, zz, xy, xz, yz``. Per slot, one contiguous loop per run of constant offset (the
+    neighbour at ``p + offset``), lanes without the spring masked: the SIMD path."""
+    for i in range(n):
+        p = np.uintp(s + i)
+        f[0, i] = -inert * (X[0, p] - Y[0, p])
+        f[1, i] = -inert * (X[1, p] - Y[1, p])
+        f[2, i] = -inert * (X[2, p] - Y[2, p])
+        f[3, i] = inert
+        f[4, i] = inert
+        f[5, i] = inert
+        f[6, i] = 0.0
+        f[7, i] = 0.0
+        f[8, i] = 0.0
+    K = slot_rest.shape[0]
+    for kk in range(K):
+        L0 = slot_rest[kk]
+        for r in range(run_ptr[blk * K + kk], run_ptr[blk * K + kk + 1]):
+            i0 = np.int64(runs[r, 0])
+            i1 = i0 + np.int64(runs[r, 1])
+            o = np.int64(runs[r, 2])
+            lo = np.int64(runs[r, 3])
+            hi = np.int64(runs[r, 4])
+            for i in range(i0, i1):
+                q = np.uintp(i)
+                p = np.uintp(s + i)
+                j = np.uintp(s + i + o)
+                dx = X[0, p] - X[0, j]
+                dy = X[1, p] - X[1, j]
+                dz = X[2, p] - X[2, j]
+                l2 = dx * dx + dy * dy + dz * dz
+                has = (bits[p] >> kk) & 1
+                if i < lo or i >= hi or l2 <= 1e-300:
+                    has = 0
+                w = np.float64(has)
+                l = np.sqrt(max(l2, 1e-300))
+                inv = 1.0 / l
+                ux = dx * inv
+                uy = dy * inv
+                uz = dz * inv
+                if UNIFORM:
+                    ks = k
+                    L = L0
+                else:
+                    ks = k * kscale_tab[kk, p]
+                    L = rest_tab[kk, p]
+                fs = -ks * (l - L)
+                if DAMP:
+                    rel = (
+                        (X[0, p] - Xt[0, p] - (X[0, j] - Xt[0, j])) * ux
+                        + (X[1, p] - Xt[1, p] - (X[1, j] - Xt[1, j])) * uy
+                        + (X[2, p] - Xt[2, p] - (X[2, j] - Xt[2, j])) * uz
+                    )
+                    fs -= bh * rel
+                a = ks * max(0.0, 1.0 - L * inv)
+                c = ks - a + bh
+                fs *= w
+                a *= w
+                c *= w
+                f[0, q] += fs * ux
+                f[1, q] += fs * uy
+                f[2, q] += fs * uz
+                f[3, q] += a + c * ux * ux
+                f[4, q] += a + c * uy * uy
+                f[5, q] += a + c * uz * uz
+                f[6, q] += c * ux * uy
+                f[7, q] += c * ux * uz
+                f[8, q] += c * uy * uz
+
+
+@njit(inline="always")
+def _solve_move(p, X, Xt, f, i, FLOOR, floor_y, mu, eps):
+    """The Newton step of particle ``p`` from its force and Hessian ``f[:, i]`` (a 3x3 SPD
+    solve; on the floor y is fixed and friction enters the tangential 2x2 solve); moves
+    ``X[:, p]``, returns the floor's normal force [N]."""
+    fx = f[0, i]
+    fy = f[1, i]
+    fz = f[2, i]
+    hxx = f[3, i]
+    hyy = f[4, i]
+    hzz = f[5, i]
+    hxy = f[6, i]
+    hxz = f[7, i]
+    hyz = f[8, i]
+    xi = X[0, p]
+    yi = X[1, p]
+    zi = X[2, p]
+    c00 = hyy * hzz - hyz * hyz
+    c01 = hxz * hyz - hxy * hzz
+    c02 = hxy * hyz - hxz * hyy
+    det = hxx * c00 + hxy * c01 + hxz * c02
+    c11 = hxx * hzz - hxz * hxz
+    c12 = hxy * hxz - hxx * hyz
+    c22 = hxx * hyy - hxy * hxy
+    inv_det = 1.0 / det
+    sx = (c00 * fx + c01 * fy + c02 * fz) * inv_det
+    sy = (c01 * fx + c11 * fy + c12 * fz) * inv_det
+    sz = (c02 * fx + c12 * fy + c22 * fz) * inv_det
+    lam = 0.0
+    if FLOOR:
+        if yi + sy < floor_y:
+            sy = floor_y - yi
+            bx = fx - hxy * sy
+            bz = fz - hyz * sy
+            d2 = hxx * hzz - hxz * hxz
+            sx = (hzz * bx - hxz * bz) / d2
+            sz = (hxx * bz - hxz * bx) / d2
+            lam = hxy * sx + hyy * sy + hyz * sz - fy
+            if lam > 0.0 and mu > 0.0:
+                ux0 = xi - Xt[0, p]
+                uz0 = zi - Xt[2, p]
+                s = np.sqrt(ux0 * ux0 + uz0 * uz0)
+                if s < eps:
+                    f1s = (2.0 - s / eps) / eps
+                else:
+                    f1s = 1.0 / s
+                cf = mu * lam * f1s
+                bx -= cf * ux0
+                bz -= cf * uz0
+                h00 = hxx + cf
+                h22 = hzz + cf
+                d2 = h00 * h22 - hxz * hxz
+                sx = (h22 * bx - hxz * bz) / d2
+                sz = (h00 * bz - hxz * bx) / d2
+    X[0, p] = xi + sx
+    X[1, p] = yi + sy
+    X[2, p] = zi + sz
+    return lam
+
+
+@functools.cache
+def grid_sweep_kernel(parallel: bool, uniform: bool, damp: bool):
+    """The sweeps on the colour-major layout (``grid.SweepGrid``), SIMD over a colour's
+    particles: ``sweeps(X, Xt, Y, blk_ptr, run_ptr, runs, bits, slot_rest, rest_tab,
+    kscale_tab, active, k, bh, mh2, ch, floor_on, floor_y, mu, eps, iterations, rho, X1, X2,
+    lam, order, group, ngroups, T, C, scratch)``, all positions ``(3, Q)`` in the grid's
+    order; ``scratch (nblocks, 9, VB)``; the other arguments as :func:`sweep_kernel`'s (``order``
+    and ``group`` the active slots and their bodies). Returns the number of particles on the
+    floor. The same iteration as :func:`sweep_kernel`: within a colour the particles are
+    independent, so only each particle's own summation order could differ, and it is kept."""
+    PAR = parallel
+    UNIFORM = uniform
+    DAMP = damp
+
+    @njit(parallel=PAR, fastmath=True, cache=True, nogil=True, error_model="numpy")
+    def sweeps(X, Xt, Y, blk_ptr, run_ptr, runs, bits, slot_rest, rest_tab, kscale_tab, active,
+               k, bh, mh2, ch, floor_on, floor_y, mu, eps, iterations, rho, X1, X2, lam, order,
+               group, ngroups, T, C, scratch):  # fmt: skip
+        _par = (PAR, UNIFORM, DAMP)  # the closure (numba's cache key) differs per variant
+        A = order.shape[0]
+        VBL = scratch.shape[2]
+        inert = mh2 + ch
+        omega = 1.0
+        for it in range(iterations):
+            for c in range(8):
+                for blk in prange(blk_ptr[c], blk_ptr[c + 1]):
+                    s = blk * VBL
+                    f = scratch[blk]
+                    _block_forces(X, Xt, Y, run_ptr, runs, bits, slot_rest, rest_tab,
+                                  kscale_tab, k, bh, inert, blk, s, VBL, f, UNIFORM,
+                                  DAMP)  # fmt: skip
+                    if floor_on:
+                        for i in range(VBL):
+                            p = s + i
+                            if active[p]:
+                                lam[p] = _solve_move(p, X, Xt, f, i, True, floor_y, mu, eps)
+                    else:
+                        for i in range(VBL):
+                            p = s + i
+                            if active[p]:
+                                _solve_move(p, X, Xt, f, i, False, floor_y, mu, eps)
+            if ngroups > 0:
+                _translate(X, Xt, Y, order, group, ngroups, lam, mh2, ch, floor_on, floor_y, mu,
+                           eps, T, C)  # fmt: skip
+            if rho > 0.0:
+                if it == 1:
+                    omega = 2.0 / (2.0 - rho * rho)
+                elif it > 1:
+                    omega = 4.0 / (4.0 - rho * rho * omega)
+                if it >= 1:
+                    for q in prange(A):
+                        p = order[q]
+                        for a in range(3):
+                            x = omega * (X[a, p] - X2[a, p]) + X2[a, p]
+                            X2[a, p] = X1[a, p]
+                            X1[a, p] = x
+                            X[a, p] = x
+                        if floor_on and X[1, p] < floor_y:
+                            X[1, p] = floor_y
+                            X1[1, p] = floor_y
+                else:
+                    for q in prange(A):
+                        p = order[q]
+                        for a in range(3):
+                            X2[a, p] = X1[a, p]
+                            X1[a, p] = X[a, p]
+        n = 0
+        if floor_on:
+            for q in range(A):
+                if lam[order[q]] > 0.0:
+                    n += 1
+        return n
+
+    return sweeps
+
+
 @njit(fastmath=True, cache=True, nogil=True, error_model="numpy")
 def energy_change(Xt, X, springs, rest, kscale, k):
     """``E_spring(X) - E_spring(Xt)`` [J] over ``springs (S, 2)``, ``rest (S,)`` [m],

@@ -26,7 +26,8 @@ import numba
 import numpy as np
 
 from softbody_server.physics.solvers.momentum import rigid_fit
-from softbody_server.physics.solvers.vbd.kernels import energy_change, sweep_kernel
+from softbody_server.physics.solvers.vbd.grid import VB, build_grid
+from softbody_server.physics.solvers.vbd.kernels import energy_change, grid_sweep_kernel
 
 DEFAULT_ITERATIONS = 10
 # Chebyshev acceleration's spectral radius (0 = off): measured on the 8^3 drop at 10 sweeps,
@@ -173,10 +174,6 @@ class VBDSolver:
         P = model.particle_count
         self.model = model
         active = ~model.frozen.astype(bool)
-        self.colour_ptr, self.order = colouring(model.particle_grid, active)
-        self.rowptr, self.col, self.rest, self.kscale = spring_table(
-            P, model.springs, model.rest_length, model.stiffness_scale
-        )
         self.active = active
         # index of the active particles: a slice (views, no copies) when all are active
         self.sel = slice(None) if active.all() else active
@@ -186,18 +183,22 @@ class VBDSolver:
         part_of = np.zeros(P, np.int32)
         for gi, part in enumerate(model.parts):
             part_of[part.particle_start : part.particle_start + part.particle_count] = gi
-        self.group = part_of[self.order]
         self.ngroups = max(len(model.parts), 1)
         self.T = np.zeros((self.ngroups, 8))
-        self.C = np.zeros(self.order.shape[0], np.int64)
+        self.grid = build_grid(model, active, part_of)
+        self.C = np.zeros(max(self.grid.order.shape[0], 1), np.int64)
+        Q = self.grid.size
+        zq = lambda: np.zeros((3, Q))  # noqa: E731
+        self.Xq, self.Xtq, self.Yq, self.X1q, self.X2q = zq(), zq(), zq(), zq(), zq()
+        self.lamq = np.zeros(Q)
+        self.scratch = np.zeros((max(Q // VB, 1), 9, VB))
         self.alive = model.alive.copy()
         self.extent = float(np.ptp(model.rest_positions, axis=0).max()) if P else 0.0
         self.pinned_alive = bool((model.pinned & model.alive).any())
         if getattr(self, "X", None) is None or self.X.shape[1] != P:
             z = lambda: np.zeros((3, P))  # noqa: E731
-            self.X, self.Xt, self.Vt, self.Y, self.X1, self.X2 = z(), z(), z(), z(), z(), z()
+            self.X, self.Xt, self.Vt, self.Y = z(), z(), z(), z()
             self.Vprev = z()
-            self.lam = np.zeros(P)
         self.parallel = P >= PARALLEL_FROM
         self._key = key
         self.rebuild_ms = 1e3 * (time.perf_counter() - t0)
@@ -224,7 +225,14 @@ class VBDSolver:
             finally:
                 numba.set_num_threads(before)
         else:
-            self.last_contacts = sweeps(*args)
+            # the parallel variant on one thread: its code runs faster than the serial
+            # variant's (12^3, 10 sweeps: 1.46 against 1.83 ms)
+            before = numba.get_num_threads()
+            numba.set_num_threads(1)
+            try:
+                self.last_contacts = sweeps(*args)
+            finally:
+                numba.set_num_threads(before)
 
     # -- step -------------------------------------------------------------------------------
 
@@ -276,13 +284,17 @@ class VBDSolver:
                     X[1] = Xt[1] + s * (X[1] - Xt[1])
         if self.inactive is not None:
             X[:, self.inactive] = Xt[:, self.inactive]
+        gr = self.grid
+        np.take(Xt, gr.gather, axis=1, out=self.Xtq)
+        np.take(Y, gr.gather, axis=1, out=self.Yq)
         if self.rho > 0.0:
-            np.copyto(self.X1, X)
-        sweeps = sweep_kernel(self.parallel)
-        args = (X, Xt, Y, self.colour_ptr, self.order, self.rowptr, self.col, self.rest,
-                self.kscale, float(k), float(b) / h, mass / (h * h), drag / h, floor_on, fy, mu,
-                FRICTION_EPS_V * h, self.iterations, self.rho, self.X1, self.X2, self.lam,
-                self.group, 0 if self.pinned_alive else self.ngroups, self.T, self.C)  # fmt: skip
+            np.take(X, gr.gather, axis=1, out=self.X1q)
+        sweeps = grid_sweep_kernel(True, gr.uniform, float(b) > 0.0)
+        args = (self.Xq, self.Xtq, self.Yq, gr.blk_ptr, gr.run_ptr, gr.runs, gr.bits,
+                gr.slot_rest, gr.rest, gr.kscale, gr.active, float(k), float(b) / h,
+                mass / (h * h), drag / h, floor_on, fy, mu, FRICTION_EPS_V * h, self.iterations,
+                self.rho, self.X1q, self.X2q, self.lamq, gr.order, gr.group,
+                0 if self.pinned_alive else self.ngroups, self.T, self.C, self.scratch)  # fmt: skip
         # the energy guard: an unconverged step can create energy (an edge impact of a spinning
         # stiff block, 10 sweeps: 9.8 J from 2.1 J); backward Euler converged cannot, so while
         # the step's total energy exceeds the old one plus the external work, sweep on
@@ -293,7 +305,9 @@ class VBDSolver:
         tol = 1e-6 * (ke0 + load * self.extent) + 1e-12
         self.last_rounds = 0
         for _ in range(MAX_ROUNDS):
+            np.take(X, gr.gather, axis=1, out=self.Xq)
             self._sweep(sweeps, args)
+            X[:, gr.perm[gr.real]] = self.Xq[:, gr.real]
             self.last_rounds += 1
             if self.last_contacts == 0 and not self.pinned_alive and self.any_active:
                 # touching nothing: make the internal forces' net force and torque exactly
