@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 K, MASS, DT, SIZE, OFFSET, MU = 1.0e5, 1.0e-3, 0.01, 0.4, 0.5, 0.8
+RK4_SUBSTEPS = 400  # the rk4 reference's steps per 10 ms frame (25 us: 1/9 of its stable step)
 
 
 def make_sim(n: int, integrator: str, *, k: float = K):
@@ -195,7 +196,10 @@ def accuracy_run(n: int, integrator: str, *, iterations: int = 0, tol: float = 1
     floor sliding at 1 m/s (it lands at 0.1 s and friction stops it at about 0.23 s), then from
     0.4 to 0.7 s a 0.2 N push on each particle of its top layer's back edge (it deforms and
     recovers). No bifurcation (a tipping block would be chaotic). Returns
-    ({t: (P, 3) positions}, wall ms per frame)."""
+    ({t: (P, 3) positions}, wall ms per frame). ``integrator = "rk4"``: the study's reference,
+    RK4 in ``RK4_SUBSTEPS`` compiled steps per frame (``study.reference.rk4_frame``)."""
+    from softbody_server.study.reference import rk4_frame
+
     sim = make_sim(n, integrator)
     if integrator == "implicit-euler":
         sim.set_params(implicit_tolerance=tol, implicit_max_iterations=100000)
@@ -218,19 +222,25 @@ def accuracy_run(n: int, integrator: str, *, iterations: int = 0, tol: float = 1
                 sim.set_local_force(edge, (0.2, 0.0, 0.0))
             if abs(sim.time - 0.7) < 1e-9:
                 sim.clear_local_force()
-            st = sim.step()
+            if integrator == "rk4":
+                rk4_frame(sim, RK4_SUBSTEPS)
+            else:
+                st = sim.step()
+                if st.events:
+                    raise RuntimeError(f"{integrator}: {st.events[0]}")
             frames += 1
-            if st.events:
-                raise RuntimeError(f"{integrator}: {st.events[0]}")
         out[t] = np.asarray(sim.positions, np.float64).copy()
     return out, 1e3 * (time.perf_counter() - t0) / frames
 
 
 def accuracy(n: int, iteration_list, out_dir: Path | None) -> list[dict]:
     """Position error of ``vbd`` against converged backward Euler (``implicit-euler`` at PCG
-    tolerance 1e-10) and against ``vbd`` itself at 1000 iterations, per iteration count."""
+    tolerance 1e-10), against ``vbd`` itself at 1000 iterations and against the study's
+    reference (``rk4`` at 25 us: the true motion, so this error includes backward Euler's own
+    numerical damping at 10 ms), per iteration count."""
     ref, ref_ms = accuracy_run(n, "implicit-euler", tol=1e-10)
     own, _ = accuracy_run(n, "vbd", iterations=1000)
+    true, _ = accuracy_run(n, "rk4")
     rows = []
     for it in iteration_list:
         x, ms = accuracy_run(n, "vbd", iterations=it)
@@ -238,13 +248,18 @@ def accuracy(n: int, iteration_list, out_dir: Path | None) -> list[dict]:
         for t in x:
             r[f"err_be_{t:g}s"] = float(np.sqrt(((x[t] - ref[t]) ** 2).sum(1).mean())) / SIZE
             r[f"err_vbd1000_{t:g}s"] = float(np.sqrt(((x[t] - own[t]) ** 2).sum(1).mean())) / SIZE
+            r[f"err_rk4_{t:g}s"] = float(np.sqrt(((x[t] - true[t]) ** 2).sum(1).mean())) / SIZE
         rows.append(r)
         print(f"vbd {n}^3, {it:>4} iterations: {ms:7.2f} ms/frame; error / size vs BE "
               f"{r['err_be_0.2s']:.2e} (0.2 s) {r['err_be_0.5s']:.2e} (0.5 s) {r['err_be_1s']:.2e} "
               f"(1 s); vs vbd-1000 {r['err_vbd1000_0.2s']:.2e} {r['err_vbd1000_0.5s']:.2e} "
-              f"{r['err_vbd1000_1s']:.2e}", flush=True)  # fmt: skip
+              f"{r['err_vbd1000_1s']:.2e}; vs rk4 {r['err_rk4_0.2s']:.2e} {r['err_rk4_0.5s']:.2e} "
+              f"{r['err_rk4_1s']:.2e}", flush=True)  # fmt: skip
     d = float(np.sqrt(((own[1.0] - ref[1.0]) ** 2).sum(1).mean())) / SIZE
     print(f"vbd-1000 vs BE (tol 1e-10, {ref_ms:.0f} ms/frame) at 1 s: {d:.2e} of the size")
+    for t in (0.2, 1.0):
+        e = float(np.sqrt(((ref[t] - true[t]) ** 2).sum(1).mean())) / SIZE
+        print(f"BE (tol 1e-10) vs rk4 at {t:g} s: {e:.2e} of the size (backward Euler's own error)")
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
         keys = list(rows[0])
@@ -261,7 +276,8 @@ def accuracy(n: int, iteration_list, out_dir: Path | None) -> list[dict]:
         its = [r["iterations"] for r in rows]
         for key, style in (("err_be_0.2s", "o-"), ("err_be_0.5s", "^-"), ("err_be_1s", "s-"),
                            ("err_vbd1000_0.2s", "o:"), ("err_vbd1000_0.5s", "^:"),
-                           ("err_vbd1000_1s", "s:")):  # fmt: skip
+                           ("err_vbd1000_1s", "s:"), ("err_rk4_0.2s", "o--"),
+                           ("err_rk4_1s", "s--")):  # fmt: skip
             ax.loglog(its, [max(r[key], 1e-12) for r in rows], style, label=key)
         ax.set_xlabel("vbd iterations per step")
         ax.set_ylabel("RMS position error / block size")

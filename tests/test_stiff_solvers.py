@@ -228,3 +228,32 @@ def test_auto_picks_the_cheaper_stable_method_and_follows_live_changes():
     scene = load_scene("stiff_block")
     scene.integrator = "auto"
     assert Simulator(scene).integrator_in_use == "vbd"  # 232 explicit substeps there
+
+
+def test_a_cut_refreshes_the_sweep_grid_like_a_full_rebuild():
+    """A cut only masks springs and particles in the sweeps' layout (no rebuild); the refreshed
+    grid equals a fresh one, and a step from it is bit-identical to a fresh solver's."""
+    from softbody_server.physics.solvers.vbd import VBDSolver
+    from softbody_server.physics.solvers.vbd.grid import build_grid
+
+    sim = block_sim("vbd", 6, k=1.0e4, b=0.0, m=1e-3, gravity=(0, -9.81, 0))
+    for _ in range(3):
+        sim.step()
+    solver = sim._arrays.work["vbd"]
+    old_grid = solver.grid
+    sim.cut([0, 7, 100, 101, 215])
+    sim.step()
+    assert solver.grid is old_grid  # refreshed in place, not rebuilt
+    part_of = np.zeros(sim.model.particle_count, np.int32)
+    fresh = build_grid(sim.model, ~sim.model.frozen.astype(bool), part_of)
+    for name in ("bits", "active", "order", "group", "perm"):  # the runs may stay wider
+        np.testing.assert_array_equal(getattr(solver.grid, name), getattr(fresh, name))
+    other = VBDSolver(sim.model)
+    other.Vprev[...] = solver.Vprev
+    outs = []
+    for s in (solver, other):
+        o = sim.state.copy()
+        s.step(sim.state, o, 0.01, k=1.0e4, b=0.0, mass=1e-3, gravity=(0, -9.81, 0),
+               global_force=np.zeros(3), drag=0.0, vmax=0.0, floor=None)  # fmt: skip
+        outs.append(o.x.copy())
+    np.testing.assert_array_equal(outs[0], outs[1])

@@ -18,9 +18,9 @@ multiplier ``lam`` [N] is the normal force, and Coulomb friction is IPC's smooth
 ``u`` over the step, which is a stiff tangential spring below ``eps`` (sticking) and a force of
 magnitude ``mu lam`` above it (sliding).
 
-All arrays float64, ``(3, P)`` struct of arrays like the rest of the physics. Springs are a CSR
-table in both directions: ``rowptr (P+1,) int64``, ``col (E,) int32`` neighbour, ``rest (E,)``
-[m], ``kscale (E,)`` stiffness multiplier.
+All arrays float64, ``(3, Q)`` struct of arrays in the sweeps' own particle order
+(``grid.SweepGrid``: colour-major, padded to whole blocks), where a particle's neighbour in one
+slot is at a constant index offset along a run, so a colour is swept with contiguous SIMD loads.
 """
 
 from __future__ import annotations
@@ -29,104 +29,6 @@ import functools
 
 import numpy as np
 from numba import njit, prange
-
-
-@njit(inline="always")
-def _local_step(p, X, Xt, Y, rowptr, col, rest, kscale, k, bh, inert, FLOOR, floor_y, mu, eps):
-    """One Newton step of particle ``p`` on G; moves ``X[:, p]``, returns the normal force."""
-    xi = X[0, p]
-    yi = X[1, p]
-    zi = X[2, p]
-    ux0 = xi - Xt[0, p]
-    uy0 = yi - Xt[1, p]
-    uz0 = zi - Xt[2, p]
-    # inertia (+ drag): force and Hessian
-    fx = -inert * (xi - Y[0, p])
-    fy = -inert * (yi - Y[1, p])
-    fz = -inert * (zi - Y[2, p])
-    hxx = inert
-    hyy = inert
-    hzz = inert
-    hxy = 0.0
-    hxz = 0.0
-    hyz = 0.0
-    for e in range(rowptr[p], rowptr[p + 1]):
-        j = col[e]
-        dx = xi - X[0, j]
-        dy = yi - X[1, j]
-        dz = zi - X[2, j]
-        l2 = dx * dx + dy * dy + dz * dz
-        if l2 <= 1e-300:
-            continue
-        l = np.sqrt(l2)
-        inv = 1.0 / l
-        ux = dx * inv
-        uy = dy * inv
-        uz = dz * inv
-        ks = k * kscale[e]
-        fs = -ks * (l - rest[e])
-        # backward-Euler damping along the axis: -(b/h) ((dx_i - dx_j).u) u
-        if bh > 0.0:
-            rel = (
-                (ux0 - (X[0, j] - Xt[0, j])) * ux
-                + (uy0 - (X[1, j] - Xt[1, j])) * uy
-                + (uz0 - (X[2, j] - Xt[2, j])) * uz
-            )
-            fs -= bh * rel
-        fx += fs * ux
-        fy += fs * uy
-        fz += fs * uz
-        # spring Hessian k (u u^T + max(0, 1 - L/l) (I - u u^T)) (PSD), damping (b/h) u u^T
-        a = ks * max(0.0, 1.0 - rest[e] * inv)
-        c = ks - a + bh
-        hxx += a + c * ux * ux
-        hyy += a + c * uy * uy
-        hzz += a + c * uz * uz
-        hxy += c * ux * uy
-        hxz += c * ux * uz
-        hyz += c * uy * uz
-    # 3x3 SPD solve (H >= inert I > 0) by the adjugate
-    c00 = hyy * hzz - hyz * hyz
-    c01 = hxz * hyz - hxy * hzz
-    c02 = hxy * hyz - hxz * hyy
-    det = hxx * c00 + hxy * c01 + hxz * c02
-    c11 = hxx * hzz - hxz * hxz
-    c12 = hxy * hxz - hxx * hyz
-    c22 = hxx * hyy - hxy * hxy
-    inv_det = 1.0 / det
-    sx = (c00 * fx + c01 * fy + c02 * fz) * inv_det
-    sy = (c01 * fx + c11 * fy + c12 * fz) * inv_det
-    sz = (c02 * fx + c12 * fy + c22 * fz) * inv_det
-    lam = 0.0
-    if FLOOR:
-        if yi + sy < floor_y:
-            # on the floor: y fixed, tangential 2x2 solve, lam = the floor's push [N]
-            sy = floor_y - yi
-            bx = fx - hxy * sy
-            bz = fz - hyz * sy
-            d2 = hxx * hzz - hxz * hxz
-            sx = (hzz * bx - hxz * bz) / d2
-            sz = (hxx * bz - hxz * bx) / d2
-            lam = hxy * sx + hyy * sy + hyz * sz - fy
-            if lam > 0.0 and mu > 0.0:
-                # IPC friction on u = (x - x_t)_t: grad mu lam f1(s) u/s, Hessian ~ mu lam f1/s
-                s = np.sqrt(ux0 * ux0 + uz0 * uz0)
-                if s < eps:
-                    f1s = (2.0 - s / eps) / eps
-                else:
-                    f1s = 1.0 / s
-                cf = mu * lam * f1s
-                bx -= cf * ux0
-                bz -= cf * uz0
-                h00 = hxx + cf
-                h22 = hzz + cf
-                d2 = h00 * h22 - hxz * hxz
-                sx = (h22 * bx - hxz * bz) / d2
-                sz = (h00 * bz - hxz * bx) / d2
-    X[0, p] = xi + sx
-    X[1, p] = yi + sy
-    X[2, p] = zi + sz
-    return lam
 
 
 @njit(inline="always")
@@ -221,81 +123,6 @@ def _translate(X, Xt, Y, order, group, ngroups, lam, mh2, ch, floor_on, floor_y,
         X[0, p] += T[g, 5]
         X[1, p] += T[g, 6]
         X[2, p] += T[g, 7]
-
-
-@functools.cache
-def sweep_kernel(parallel: bool):
-    """``sweeps(X, Xt, Y, colour_ptr, order, rowptr, col, rest, kscale, k, bh, mh2, ch, floor_on,
-    floor_y, mu, eps, iterations, rho, X1, X2, lam, group, ngroups, T, C)``: ``iterations`` VBD
-    iterations in place on ``X (3, P)`` [m] (the initial guess in, the iterate out).
-
-    ``colour_ptr (9,) int64`` delimits the 8 colours in ``order (A,) int32`` (active particles;
-    the others never move). ``k`` [N/m]; ``bh = b / h`` [N/m]; ``mh2 = m/h^2``, ``ch = c/h``
-    (drag) [N/m]; ``floor_y`` [m], ``mu``, ``eps`` [m] the friction's sticking displacement.
-    ``rho`` in
-    [0, 1): Chebyshev semi-iterative acceleration (Wang 2015) with that spectral radius
-    estimate, 0 = off; ``X1, X2 (3, P)`` its two previous iterates. ``lam (P,)`` receives the
-    floor's normal force [N] (0 off contact). ``group (A,) int32`` the body of each active
-    particle, ``ngroups`` of them (0: no translation step, e.g. with pins), ``T`` its scratch
-    and ``C`` (see :func:`_translate`). Returns the number of particles on the floor.
-    """
-    PAR = parallel
-
-    @njit(parallel=PAR, fastmath=True, cache=True, nogil=True, error_model="numpy")
-    def sweeps(X, Xt, Y, colour_ptr, order, rowptr, col, rest, kscale, k, bh, mh2, ch, floor_on,
-               floor_y, mu, eps, iterations, rho, X1, X2, lam, group, ngroups, T, C):  # fmt: skip
-        _par = PAR  # referenced so that the closure (numba's cache key) differs per variant
-        A = order.shape[0]
-        inert = mh2 + ch
-        omega = 1.0
-        for it in range(iterations):
-            for c in range(8):
-                lo = colour_ptr[c]
-                hi = colour_ptr[c + 1]
-                if floor_on:
-                    for q in prange(lo, hi):
-                        p = order[q]
-                        lam[p] = _local_step(p, X, Xt, Y, rowptr, col, rest, kscale, k, bh,
-                                             inert, True, floor_y, mu, eps)  # fmt: skip
-                else:
-                    for q in prange(lo, hi):
-                        p = order[q]
-                        _local_step(p, X, Xt, Y, rowptr, col, rest, kscale, k, bh, inert,
-                                    False, floor_y, mu, eps)  # fmt: skip
-            if ngroups > 0:
-                _translate(X, Xt, Y, order, group, ngroups, lam, mh2, ch, floor_on, floor_y, mu,
-                           eps, T, C)  # fmt: skip
-            if rho > 0.0:
-                # x <- omega (x - x_{n-2}) + x_{n-2}; omega_1 = 1, omega_2 = 2 / (2 - rho^2), ...
-                if it == 1:
-                    omega = 2.0 / (2.0 - rho * rho)
-                elif it > 1:
-                    omega = 4.0 / (4.0 - rho * rho * omega)
-                if it >= 1:
-                    for q in prange(A):
-                        p = order[q]
-                        for a in range(3):
-                            x = omega * (X[a, p] - X2[a, p]) + X2[a, p]
-                            X2[a, p] = X1[a, p]
-                            X1[a, p] = x
-                            X[a, p] = x
-                        if floor_on and X[1, p] < floor_y:
-                            X[1, p] = floor_y
-                            X1[1, p] = floor_y
-                else:
-                    for q in prange(A):
-                        p = order[q]
-                        for a in range(3):
-                            X2[a, p] = X1[a, p]
-                            X1[a, p] = X[a, p]
-        n = 0
-        if floor_on:
-            for q in range(A):
-                if lam[order[q]] > 0.0:
-                    n += 1
-        return n
-
-    return sweeps
 
 
 @njit(inline="always")
@@ -438,10 +265,19 @@ def grid_sweep_kernel(parallel: bool, uniform: bool, damp: bool):
     particles: ``sweeps(X, Xt, Y, blk_ptr, run_ptr, runs, bits, slot_rest, rest_tab,
     kscale_tab, active, k, bh, mh2, ch, floor_on, floor_y, mu, eps, iterations, rho, X1, X2,
     lam, order, group, ngroups, T, C, scratch)``, all positions ``(3, Q)`` in the grid's
-    order; ``scratch (nblocks, 9, VB)``; the other arguments as :func:`sweep_kernel`'s (``order``
-    and ``group`` the active slots and their bodies). Returns the number of particles on the
-    floor. The same iteration as :func:`sweep_kernel`: within a colour the particles are
-    independent, so only each particle's own summation order could differ, and it is kept."""
+    order; ``scratch (nblocks, 9, VB)``. ``k`` [N/m]; ``bh = b / h`` [N/m]; ``mh2 = m/h^2``,
+    ``ch = c/h`` (drag) [N/m]; ``floor_y`` [m], ``mu``, ``eps`` [m] the friction's sticking
+    displacement. ``rho`` in [0, 1): Chebyshev semi-iterative acceleration (Wang 2015) with that
+    spectral radius estimate, 0 = off; ``X1, X2`` its two previous iterates. ``lam (Q,)``
+    receives the floor's normal force [N] (0 off contact). ``order (A,) int32`` the active slots
+    in colour order, ``group (A,) int32`` their body, ``ngroups`` of them (0: no translation
+    step, e.g. with pins), ``T`` its scratch and ``C`` (see :func:`_translate`). Returns the
+    number of particles on the floor.
+
+    Within a colour the particles are independent (Jacobi inside a colour, Gauss-Seidel across
+    colours), so the order of the slots inside a colour does not change the iteration; each
+    particle's spring sum runs in the order of its neighbours' indices, as a CSR row would.
+    """
     PAR = parallel
     UNIFORM = uniform
     DAMP = damp

@@ -26,7 +26,7 @@ import numba
 import numpy as np
 
 from softbody_server.physics.solvers.momentum import rigid_fit
-from softbody_server.physics.solvers.vbd.grid import VB, build_grid
+from softbody_server.physics.solvers.vbd.grid import VB, build_grid, refresh_grid
 from softbody_server.physics.solvers.vbd.kernels import energy_change, grid_sweep_kernel
 
 DEFAULT_ITERATIONS = 10
@@ -185,15 +185,20 @@ class VBDSolver:
             part_of[part.particle_start : part.particle_start + part.particle_count] = gi
         self.ngroups = max(len(model.parts), 1)
         self.T = np.zeros((self.ngroups, 8))
-        self.grid = build_grid(model, active, part_of)
+        grid = getattr(self, "grid", None)
+        if grid is None or not refresh_grid(grid, model, active, part_of):
+            self.grid = build_grid(model, active, part_of)
         self.C = np.zeros(max(self.grid.order.shape[0], 1), np.int64)
         Q = self.grid.size
-        zq = lambda: np.zeros((3, Q))  # noqa: E731
-        self.Xq, self.Xtq, self.Yq, self.X1q, self.X2q = zq(), zq(), zq(), zq(), zq()
-        self.lamq = np.zeros(Q)
-        self.scratch = np.zeros((max(Q // VB, 1), 9, VB))
+        if getattr(self, "Xq", None) is None or self.Xq.shape[1] != Q:
+            zq = lambda: np.zeros((3, Q))  # noqa: E731
+            self.Xq, self.Xtq, self.Yq, self.X1q, self.X2q = zq(), zq(), zq(), zq(), zq()
+            self.lamq = np.zeros(Q)
+            self.scratch = np.zeros((max(Q // VB, 1), 9, VB))
         self.alive = model.alive.copy()
-        self.extent = float(np.ptp(model.rest_positions, axis=0).max()) if P else 0.0
+        if getattr(self, "_extent_of", None) is not model.rest_positions:
+            self._extent_of = model.rest_positions
+            self.extent = float(np.ptp(model.rest_positions, axis=0).max()) if P else 0.0
         self.pinned_alive = bool((model.pinned & model.alive).any())
         if getattr(self, "X", None) is None or self.X.shape[1] != P:
             z = lambda: np.zeros((3, P))  # noqa: E731
