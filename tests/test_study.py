@@ -98,6 +98,15 @@ def test_bisection_finds_the_theoretical_explicit_limit():
         assert AUTO_SAFETY * r["auto_estimate_ms"] < r["measured_ms"], r
 
 
+def test_vbd_is_stable_up_to_the_frame_cap_far_beyond_the_explicit_limit():
+    """Backward Euler by VBD on the perturbed block: every step of the ladder up to the 10 ms
+    cap stays bounded, for the soft block and for k = 1e6 N/m with 1 g particles."""
+    for k, mass in ((1.0e3, 1.0e-2), (1.0e6, 1.0e-3)):
+        r = stability.implicit_ladder("vbd", 26, stiffness=k, mass=mass, steps=200, n=4)
+        assert r["measured_ms"] == pytest.approx(10.0), r
+        assert r["measured_over_bound"] > (4.0 if k < 1e4 else 500.0), r
+
+
 def test_quick_study_via_the_cli(tmp_path):
     """``softbody study accuracy --quick`` (CI): files written, unstable runs kept, sane errors."""
     t0 = time.perf_counter()

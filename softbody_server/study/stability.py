@@ -110,6 +110,7 @@ def largest_stable_step(
     return {
         "integrator": integrator,
         "neighbours": neighbours,
+        "stiffness": probe.params.stiffness,
         "particles": m.particle_count,
         "springs": m.spring_count,
         "omega_max": omega,
@@ -122,8 +123,58 @@ def largest_stable_step(
     }
 
 
+IMPLICIT_STIFFNESS = (1.0e3, 1.0e5, 1.0e6)  # [N/m] the implicit ladder's blocks (1e3: the
+# explicit block's material; 1e5 and 1e6 with 1 g particles: the stiff_block scene and beyond)
+CAP = 0.01  # [s] the largest frame step a scene may ask for (params.MAX_DT)
+
+
+def implicit_ladder(integrator: str, neighbours: int, *, stiffness: float = 1.0e3,
+                    mass: float = 1.0e-2, steps: int = 400, n: int = 6) -> dict:  # fmt: skip
+    """A backward-Euler integrator (``vbd``) has no stability limit to bisect: it is stepped
+    with ``h`` = 1, 2, 4, ... times the explicit bound 2/ω_max, up to the 10 ms cap, on the
+    same perturbed block (see module doc); ``measured_ms`` is the largest ``h`` of that ladder
+    that stayed stable (the cap when all did), ``measured_over_bound`` how far beyond
+    semi-implicit Euler's limit that is."""
+    probe = block_simulator(neighbours, integrator=integrator, stiffness=stiffness, mass=mass,
+                            n=n)  # fmt: skip
+    m = probe.model
+    omega = theory.omega_max(
+        m.rest_positions, m.springs, m.rest_length, probe.params.stiffness * m.stiffness_scale,
+        mass,
+    )  # fmt: skip
+    bound = theory.stability_bound("semi-implicit-euler", omega)
+    ladder, h = [], bound
+    while h < CAP:
+        ladder.append(h)
+        h *= 2.0
+    ladder.append(CAP)
+    measured, failed = 0.0, None
+    for h in ladder:
+        sim = block_simulator(neighbours, integrator=integrator, stiffness=stiffness, mass=mass,
+                              h=h, n=n)  # fmt: skip
+        if not is_stable(sim, steps=steps):
+            failed = h
+            break
+        measured = h
+    return {
+        "integrator": integrator,
+        "neighbours": neighbours,
+        "stiffness": stiffness,
+        "particles": m.particle_count,
+        "springs": m.spring_count,
+        "omega_max": omega,
+        "bound_ms": float("inf"),
+        "measured_ms": measured * 1e3,
+        "bracket_ms": float("nan") if failed is None else (failed - measured) * 1e3,
+        "measured_over_bound": measured / bound,
+        "auto_estimate_ms": probe.critical_step() * 1e3,
+        "measured_over_auto": measured / probe.critical_step(),
+    }
+
+
 def run_stability(out_dir, *, quick: bool = False, progress: bool = True, log=print) -> dict:
-    """Bisection for every explicit integrator × 6/18/26; writes stability.csv and .md."""
+    """Bisection for every explicit integrator × 6/18/26, and the implicit ladder of ``vbd``
+    (every neighbourhood, then the stiff materials); writes stability.csv and .md."""
     from tqdm import tqdm
 
     from softbody_server.study.accuracy import write_csv
@@ -134,8 +185,18 @@ def run_stability(out_dir, *, quick: bool = False, progress: bool = True, log=pr
     opts = {"steps": 200, "iterations": 7, "n": 4} if quick else {"steps": 400, "iterations": 12}
     combos = [(i, n) for i in EXPLICIT for n in (6, 18, 26)]
     rows = []
-    for integ, nb in tqdm(combos, desc="stability", unit="case", disable=not progress):
+    ladder = [(1.0e3, 1.0e-2, nb) for nb in (6, 18, 26)]
+    ladder += [(k, 1.0e-3, 26) for k in IMPLICIT_STIFFNESS[1:]]
+    total = len(combos) + len(ladder)
+    bar = tqdm(total=total, desc="stability", unit="case", disable=not progress)
+    for integ, nb in combos:
         rows.append(largest_stable_step(integ, nb, **opts))
+        bar.update()
+    n = opts.get("n", 6)
+    for k, mass, nb in ladder:
+        rows.append(implicit_ladder("vbd", nb, stiffness=k, mass=mass, steps=opts["steps"], n=n))
+        bar.update()
+    bar.close()
     csv_path = out / "stability.csv"
     write_csv(csv_path, rows)
     md_path = out / "stability.md"
@@ -161,10 +222,30 @@ def stability_markdown(rows, *, quick: bool, steps: int, iterations: int, n: int
         "| measured / theory | auto estimate [ms] | measured / auto |",
         "|---|---|---|---|---|---|---|---|",
     ]
-    for r in rows:
+    for r in (r for r in rows if math.isfinite(r["bound_ms"])):
         lines.append(
             f"| {r['integrator']} | {r['neighbours']} | {r['omega_max']:.4g} | "
             f"{r['bound_ms']:.4g} | {r['measured_ms']:.4g} | {r['measured_over_bound']:.3f} | "
             f"{r['auto_estimate_ms']:.4g} | {r['measured_over_auto']:.2f} |"
         )
+    implicit = [r for r in rows if not math.isfinite(r["bound_ms"])]
+    if implicit:
+        lines += [
+            "",
+            "## vbd (backward Euler): no limit to bisect",
+            "",
+            "Stepped at 1, 2, 4, ... times semi-implicit Euler's bound 2/ω_max up to the 10 ms",
+            "cap on the same perturbed block (k = 1000 N/m with 10 g; then the stiff materials",
+            "with 1 g particles, 26 neighbours). Largest step of that ladder that stayed stable:",
+            "",
+            "| integrator | neighbours | k [N/m] | ω_max [rad/s] | 2/ω_max [ms] "
+            "| stable up to [ms] | × explicit bound |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for r in implicit:
+            lines.append(
+                f"| {r['integrator']} | {r['neighbours']} | {r['stiffness']:.0e} | "
+                f"{r['omega_max']:.4g} | {2e3 / r['omega_max']:.3g} | {r['measured_ms']:.4g} | "
+                f"{r['measured_over_bound']:.0f} |"
+            )
     return "\n".join(lines) + "\n"
