@@ -176,8 +176,9 @@ SCHEMA: dict[str, Param] = {p.name: p for p in (
           gui=(-20.0, 0.0, 0.1)),
     Param("force_strength", "float", 1.0, "N", 0.0, 1.0e4, live=True,
           help="the viewers' local push/pull per particle"),
-    Param("integrator", "choice", "semi-implicit-euler", choices=INTEGRATOR_CHOICES, live=True,
-          scene="simulation.integrator", help="time integrator"),
+    Param("integrator", "choice", "auto", choices=INTEGRATOR_CHOICES, live=True,
+          scene="simulation.integrator", help='time integrator; "auto": explicit while it needs '
+          "few substeps, else vbd"),
     Param("dt", "float", 0.01, "s", MIN_DT, MAX_DT, live=True, scene="simulation.dt",
           help="frame step (physics runs at 1/dt Hz)"),
     Param("substeps", "substeps", "auto", "", 1, MAX_SUBSTEPS, live=True,

@@ -10,7 +10,7 @@ every value: ``softbody_server.params.SCHEMA``)::
     name = "drop"                      # shown by the viewers; default: the file's stem
 
     [simulation]
-    integrator = "semi-implicit-euler" # | "verlet" | "rk4" | "implicit-euler" | "vbd" | "auto"
+    integrator = "auto"                # or one of params.INTEGRATORS (see the README)
     dt = 0.01                          # frame step [s], 1e-6 <= dt <= 0.01 (physics at 1/dt Hz)
     substeps = "auto"                  # 1..10000, or "auto" (from 2 / omega_max, explicit only)
     duration = 3.0                     # default length of `softbody run` [s]
@@ -160,7 +160,7 @@ class Scene:
     bodies: list[BodySpec] = field(default_factory=lambda: [BodySpec(mesh="bunny")])
     material: Material = field(default_factory=Material)
     effects: Effects = field(default_factory=Effects)
-    integrator: str = "semi-implicit-euler"
+    integrator: str = "auto"  # explicit while cheap enough, vbd for stiff scenes (solvers/auto.py)
     dt: float = 0.01
     substeps: int | str = "auto"
     duration: float = 3.0

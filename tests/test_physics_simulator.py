@@ -90,9 +90,9 @@ def test_watchdog_catches_injected_nan():
 
 
 def test_watchdog_catches_an_explosion():
-    # far beyond the explicit stability limit: substeps fixed at 1
+    # far beyond the explicit stability limit: the explicit integrator, substeps fixed at 1
     sim = Simulator(block_scene(material=Material(stiffness=1e6, damping=0.0, particle_mass=1e-3),
-                                substeps=1))  # fmt: skip
+                                substeps=1, integrator="semi-implicit-euler"))  # fmt: skip
     perturbed(sim)
     for _ in range(200):
         sim.step()

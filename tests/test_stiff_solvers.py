@@ -226,7 +226,7 @@ def test_auto_picks_the_cheaper_stable_method_and_follows_live_changes():
     sim.set_params(particle_mass=10.0)  # heavy particles: soft again
     assert sim.integrator_in_use == "semi-implicit-euler"
     scene = load_scene("stiff_block")
-    scene.integrator = "auto"
+    assert scene.integrator == "auto"  # the bundled scene asks for it
     assert Simulator(scene).integrator_in_use == "vbd"  # 232 explicit substeps there
 
 
