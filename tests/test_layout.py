@@ -145,3 +145,40 @@ def test_runs_equal_the_contiguous_block_path_bit_for_bit():
         out.append(np.asarray(sim.positions).copy())
     assert np.array_equal(out[0], out[1])
     assert not np.array_equal(out[0], Simulator(block_scene(10)).positions)  # it moved
+
+
+_TABLES = ("slot_neighbour", "slot_spring", "slot_rest", "slot_rest_table", "slot_stiffness_table",
+           "slot_offset", "block_mode", "slot_bits", "run_ptr", "runs", "frozen")  # fmt: skip
+
+
+@pytest.mark.parametrize("case", ["bunny", "block", "non-uniform"])
+def test_a_cut_derives_the_same_tables_as_a_rebuild(case):
+    """``Model.without_particles`` patches the old tables instead of rebuilding them: every
+    kernel table (and the uniform flag) equals a full ``rebuild_tables`` of the cut model."""
+    import dataclasses
+
+    from softbody_server.geometry.lattice import block_lattice
+    from softbody_server.physics.builder import ModelBuilder
+
+    if case == "bunny":
+        model = _mesh("bunny", 12, 26).model
+    else:
+        lat = block_lattice((7, 6, 5), spacing=0.05, neighbours=26)
+        rest = lat.rest_length.copy()
+        if case == "non-uniform":
+            rest *= 1.0 + 0.1 * np.random.default_rng(1).random(rest.shape)
+        b = ModelBuilder()
+        b.add_particles(lat.particle_pos, lat.particle_grid, lat.springs, rest, neighbours=26)
+        model = b.finalize("float32")
+    assert model.uniform == (case != "non-uniform")
+    rng = np.random.default_rng(0)
+    for _ in range(4):  # successive cuts, each from the previous model
+        idx = rng.choice(model.particle_count, size=max(1, model.particle_count // 20))
+        model, removed = model.without_particles(idx)
+        assert removed
+        fresh = dataclasses.replace(model)
+        fresh.rebuild_tables()
+        assert fresh.uniform == model.uniform
+        for name in _TABLES:
+            a, b = getattr(model, name), getattr(fresh, name)
+            assert a.dtype == b.dtype and np.array_equal(a, b), name

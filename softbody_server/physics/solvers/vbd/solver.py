@@ -34,7 +34,12 @@ DEFAULT_ITERATIONS = 10
 # rho = 0.9 let the resting block creep and tilt (2 mm), 0.95 made energy (5,000 J)
 CHEBYSHEV_RHO = 0.0
 FRICTION_EPS_V = 1e-3  # [m/s] below this tangential speed on the floor, friction sticks
-PARALLEL_FROM = 3000  # particles: below this one thread (the sweeps are short)
+# particles: below this one thread. A step is 80 parallel loops (8 colours x 10 sweeps), each
+# ending at a barrier; on this shared 2-core machine one probe of two threads at 16^3 took
+# 1,250 ms against 7.5 ms for one thread (load 4; scripts/bench_stiff.py's 1.9 s impact frame),
+# and one thread meets the real-time targets up to 20^3, so two threads are tried only on
+# bodies that one thread cannot step in a frame anyway
+PARALLEL_FROM = 30000
 MAX_ROUNDS = 4  # the energy guard: at most this many times ``iterations`` sweeps per step
 
 
