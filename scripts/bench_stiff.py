@@ -20,6 +20,7 @@ final height [m] (0.4 at rest: a check that the run stayed sane).
     python scripts/bench_stiff.py --out docs/physics                  # the figures
     python scripts/bench_stiff.py --quick                             # smoke test
     python scripts/bench_stiff.py --newton-python /tmp/nvenv/bin/python
+    python scripts/bench_stiff.py --compare OLD_CHECKOUT --integrators vbd --sizes 12 16 20
 """
 
 from __future__ import annotations
@@ -289,6 +290,48 @@ def accuracy(n: int, iteration_list, out_dir: Path | None) -> list[dict]:
     return rows
 
 
+_COMPARE_CHILD = r"""
+import json, sys, time
+import numpy as np
+sys.path.insert(0, sys.argv[1])
+from bench_stiff import make_sim
+out = {}
+for n in map(int, sys.argv[3:]):
+    sim = make_sim(n, sys.argv[2])
+    for _ in range(60):
+        sim.step()
+    ts = []
+    for _ in range(60):
+        t0 = time.perf_counter()
+        sim.step()
+        ts.append(1e3 * (time.perf_counter() - t0))
+    out[n] = (float(np.median(ts)), float(min(ts)))
+print(json.dumps(out))
+"""
+
+
+def compare(old: Path, sizes, integrator: str, rounds: int) -> None:
+    """Old against new code, alternately in separate processes (each with its checkout first on
+    PYTHONPATH, this script's ``make_sim``): median and minimum ms per frame, block resting."""
+    import os
+    import statistics
+
+    here = Path(__file__).resolve().parent
+    res = {"old": [], "new": []}
+    for _ in range(rounds):
+        for tag, tree in (("old", old.resolve()), ("new", here.parent)):
+            cmd = [sys.executable, "-c", _COMPARE_CHILD, str(here), integrator,
+                   *map(str, sizes)]  # fmt: skip
+            env = dict(os.environ, PYTHONPATH=str(tree))
+            out = subprocess.run(cmd, cwd=tree, env=env, capture_output=True, text=True, check=True)
+            res[tag].append(json.loads(out.stdout.strip().splitlines()[-1]))
+    for n in map(str, sizes):
+        mo, mn = (statistics.median(x[n][0] for x in res[t]) for t in ("old", "new"))
+        lo, ln = (min(x[n][1] for x in res[t]) for t in ("old", "new"))
+        print(f"{integrator} {n}^3: median old {mo:.2f} new {mn:.2f} ms ({mo / mn:.2f}x) | "
+              f"min old {lo:.2f} new {ln:.2f} ms ({lo / ln:.2f}x)", flush=True)  # fmt: skip
+
+
 def exponent(rows: list[dict]) -> float:
     if len(rows) < 2:
         return float("nan")
@@ -316,8 +359,15 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--iterations", type=int, nargs="+", default=[1, 2, 3, 5, 7, 10, 15, 20, 30, 50]
     )
+    ap.add_argument("--compare", type=Path, default=None, metavar="OLD",
+                    help="instead: old (a checkout) against this code, alternately")  # fmt: skip
+    ap.add_argument("--rounds", type=int, default=3, help="rounds of --compare")
     ap.add_argument("--newton-worker", type=int, default=None, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
+    if a.compare is not None:
+        for integ in a.integrators:
+            compare(a.compare, a.sizes, integ, a.rounds)
+        return 0
     if a.newton_worker is not None:
         print(json.dumps(newton_worker(a.newton_worker, a.frames, a.warm, a.newton_iterations)))
         return 0
