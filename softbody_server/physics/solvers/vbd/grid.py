@@ -10,10 +10,10 @@ so is the index offset between a particle and its neighbour. On odd edges and ca
 lattices the offset is constant along a sub-grid row; :func:`physics.layout.build_runs` cuts
 every (block, slot) pair into such runs, as it does for the explicit kernels.
 
-Each colour is padded to whole blocks of ``VB`` slots (padding slots have no springs and never
-move), so that a parallel work item never straddles two colours. The permutation is internal
-to the solver: it gathers its float64 iterate into this order before the sweeps and scatters
-it back after them, so nothing outside the sweeps sees it.
+Each colour is padded to whole blocks of ``vb`` slots (:func:`block_size`; padding slots have
+no springs and never move), so that a parallel work item never straddles two colours. The
+permutation is internal to the solver: it gathers its float64 iterate into this order before
+the sweeps and scatters it back after them, so nothing outside the sweeps sees it.
 
 The slots are visited in the lexicographic order of their lattice direction, which (particles
 in lexicographic grid order) is the order of the neighbour's index: a particle's sum runs over
@@ -27,12 +27,19 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from softbody_server.physics.layout import build_runs
+from softbody_server.physics.layout import LANES, build_runs
 
 # particles per work item of a colour sweep (9 accumulators x VB doubles, in L1); measured at
 # 20^3, one thread, ms per 10 sweeps: 32 -> 11.1, 128 -> 7.6, 256 -> 7.1, 512 -> 6.8 (fewer,
 # longer runs); 256 keeps two items per colour from 16^3 up, for two threads
 VB = 256
+
+
+def block_size(counts: np.ndarray) -> int:
+    """Particles per work item: ``VB``, or the largest colour rounded up to whole SIMD vectors
+    when that is smaller (a small body is not padded to 8 x 256: at 8^3 that was 4x the
+    particle loops' work, 0.80 against 0.69 ms per frame)."""
+    return int(min(VB, max(LANES, -(-int(counts.max(initial=1)) // LANES) * LANES)))
 
 
 @dataclass
@@ -65,6 +72,7 @@ class SweepGrid:
     group: np.ndarray
     lex: np.ndarray = None  # the model's slot of each of the grid's slots
     particle_grid: np.ndarray = None  # the model's, for :func:`refresh_grid`
+    vb: int = VB  # particles per work item (:func:`block_size`)
 
     @property
     def size(self) -> int:
@@ -79,14 +87,15 @@ def build_grid(model, active: np.ndarray, part_of: np.ndarray) -> SweepGrid:
     colour = g[:, 0] | (g[:, 1] << 1) | (g[:, 2] << 2) if P else np.zeros(0, np.int64)
     by_colour = np.argsort(colour, kind="stable")
     counts = np.bincount(colour, minlength=8)
-    blocks = (counts + VB - 1) // VB
+    vb = block_size(counts)
+    blocks = (counts + vb - 1) // vb
     blk_ptr = np.zeros(9, np.int64)
     blk_ptr[1:] = np.cumsum(blocks)
-    Q = int(blk_ptr[8]) * VB
+    Q = int(blk_ptr[8]) * vb
     perm = np.full(max(Q, 1), -1, np.int64)
     start = np.concatenate([[0], np.cumsum(counts)])
     for c in range(8):
-        base = int(blk_ptr[c]) * VB
+        base = int(blk_ptr[c]) * vb
         perm[base : base + counts[c]] = by_colour[start[c] : start[c + 1]]
     real = np.nonzero(perm >= 0)[0]
     inv = np.zeros(P, np.int64)
@@ -109,8 +118,8 @@ def build_grid(model, active: np.ndarray, part_of: np.ndarray) -> SweepGrid:
     bits = np.zeros(perm.shape[0], np.uint32)
     for kk in range(K):
         bits |= has[kk].astype(np.uint32) << np.uint32(kk)
-    nblk = perm.shape[0] // VB if Q else 1
-    run_ptr, runs = build_runs(nbr, np.zeros((nblk, K), np.uint8), VB)
+    nblk = perm.shape[0] // vb if Q else 1
+    run_ptr, runs = build_runs(nbr, np.zeros((nblk, K), np.uint8), vb)
 
     # rest lengths and stiffness scales, float64 from the spring list
     rest_q = np.zeros((K, perm.shape[0]))
@@ -135,7 +144,7 @@ def build_grid(model, active: np.ndarray, part_of: np.ndarray) -> SweepGrid:
         scale_q = np.ones((1, 1))
 
     grid = SweepGrid(perm, inv, gather, real, blk_ptr, run_ptr, runs, bits, slot_rest, rest_q,
-                     scale_q, uniform, None, None, None, lex, model.particle_grid)  # fmt: skip
+                     scale_q, uniform, None, None, None, lex, model.particle_grid, vb)  # fmt: skip
     _set_active(grid, active, part_of)
     return grid
 

@@ -26,7 +26,7 @@ import numba
 import numpy as np
 
 from softbody_server.physics.solvers.momentum import rigid_fit
-from softbody_server.physics.solvers.vbd.grid import VB, build_grid, refresh_grid
+from softbody_server.physics.solvers.vbd.grid import build_grid, refresh_grid
 from softbody_server.physics.solvers.vbd.kernels import energy_change, grid_sweep_kernel
 
 DEFAULT_ITERATIONS = 10
@@ -199,7 +199,9 @@ class VBDSolver:
             zq = lambda: np.zeros((3, Q))  # noqa: E731
             self.Xq, self.Xtq, self.Yq, self.X1q, self.X2q = zq(), zq(), zq(), zq(), zq()
             self.lamq = np.zeros(Q)
-            self.scratch = np.zeros((max(Q // VB, 1), 9, VB))
+        vb = int(self.grid.vb)
+        if getattr(self, "scratch", None) is None or self.scratch.shape != (max(Q // vb, 1), 9, vb):
+            self.scratch = np.zeros((max(Q // vb, 1), 9, vb))
         self.alive = model.alive.copy()
         if getattr(self, "_extent_of", None) is not model.rest_positions:
             self._extent_of = model.rest_positions
