@@ -60,10 +60,11 @@ def make_sim(n: int, integrator: str, *, k: float = K):
     return Simulator(scene)
 
 
-def time_ours(n: int, integrator: str, frames: int, warm: int, budget_s: float) -> dict:
+def time_ours(n: int, integrator: str, frames: int, warm: int, budget_s: float,
+              k: float = K) -> dict:  # fmt: skip
     """The drop's first ``warm`` frames (fall and impact; their slowest is ``impact_ms``), then
     up to ``frames`` timed frames of the block resting on the floor (within ``budget_s``)."""
-    sim = make_sim(n, integrator)
+    sim = make_sim(n, integrator, k=k)
     impact = 0.0
     for f in range(warm):
         st = sim.step()
@@ -347,6 +348,7 @@ def main(argv=None) -> int:
         "--integrators", nargs="+", default=["vbd", "semi-implicit-euler", "implicit-euler"]
     )
     ap.add_argument("--frames", type=int, default=40, help="timed frames, resting on the floor")
+    ap.add_argument("--stiffness", type=float, default=K, help="k [N/m] (default 1e5)")
     ap.add_argument("--warm", type=int, default=45, help="untimed frames first (drop, impact)")
     ap.add_argument("--budget", type=float, default=30.0, help="[s] at most per configuration")
     ap.add_argument("--newton-python", default=None, help="interpreter with newton + warp-lang")
@@ -379,7 +381,7 @@ def main(argv=None) -> int:
     rows = []
     for n in a.sizes:
         for integ in a.integrators:
-            r = time_ours(n, integ, a.frames, a.warm, a.budget)
+            r = time_ours(n, integ, a.frames, a.warm, a.budget, a.stiffness)
             rows.append(r)
             print(f"{integ:>20} {n:>2}^3 {r['particles']:>6} particles: {r['ms_median']:8.2f} ms "
                   f"median, impact {r['impact_ms']:.1f} ms ({r['frames']} frames, "
