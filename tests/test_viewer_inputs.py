@@ -264,8 +264,10 @@ def test_a_watchdog_event_reaches_every_viewer_through_the_loop_stats(viewer):
 
     app, loop, client = viewer
     n = len(client.notifications)
-    params = {k: loop.params[k] for k in ("stiffness", "substeps")}
-    loop.send(commands.SetParams({"stiffness": 1e7, "substeps": 1})).result(10)
+    params = {k: loop.params[k] for k in ("stiffness", "substeps", "integrator")}
+    # the explicit integrator (the default "auto" would pick vbd, which is stable there)
+    blow_up = {"stiffness": 1e7, "substeps": 1, "integrator": "semi-implicit-euler"}
+    loop.send(commands.SetParams(blow_up)).result(10)
     wait_for(lambda: loop.stats.paused and loop.stats.events, what="the watchdog")
     wait_for(lambda: any(t == "Watchdog" for t, _ in client.notifications[n:]), what="notice")
     body = next(b for t, b in client.notifications[n:] if t == "Watchdog")
