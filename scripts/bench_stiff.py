@@ -333,6 +333,35 @@ def compare(old: Path, sizes, integrator: str, rounds: int) -> None:
               f"min old {lo:.2f} new {ln:.2f} ms ({lo / ln:.2f}x)", flush=True)  # fmt: skip
 
 
+def time_cuts(n: int, integrator: str, cuts: int = 5) -> None:
+    """A cut (5 particles of the top layer) on the resting block: ms for ``Simulator.cut``
+    (the model's tables and, at the next step, the solver's update) and for the frame after
+    it, against a plain frame; then a live k change."""
+    sim = make_sim(n, integrator)
+    for _ in range(60):
+        sim.step()
+    plain = []
+    for _ in range(10):
+        plain.append(sim.step().wall_ms)
+    x = np.asarray(sim.positions)
+    top = np.nonzero(x[:, 1] > x[:, 1].max() - 1e-6)[0]
+    for i in range(cuts):
+        t0 = time.perf_counter()
+        sim.cut(top[5 * i : 5 * i + 5])
+        t1 = time.perf_counter()
+        sim.step()
+        t2 = time.perf_counter()
+        print(f"{integrator} {n}^3 cut: {1e3 * (t1 - t0):.1f} ms, next frame {1e3 * (t2 - t1):.1f} "
+              f"ms (plain frame {np.median(plain):.1f} ms)", flush=True)  # fmt: skip
+    t0 = time.perf_counter()
+    sim.set_params(stiffness=2.0 * K)
+    t1 = time.perf_counter()
+    sim.step()
+    t2 = time.perf_counter()
+    print(f"{integrator} {n}^3 k change: {1e3 * (t1 - t0):.1f} ms, next frame "
+          f"{1e3 * (t2 - t1):.1f} ms", flush=True)  # fmt: skip
+
+
 def exponent(rows: list[dict]) -> float:
     if len(rows) < 2:
         return float("nan")
@@ -364,8 +393,14 @@ def main(argv=None) -> int:
     ap.add_argument("--compare", type=Path, default=None, metavar="OLD",
                     help="instead: old (a checkout) against this code, alternately")  # fmt: skip
     ap.add_argument("--rounds", type=int, default=3, help="rounds of --compare")
+    ap.add_argument("--cuts", action="store_true", help="instead: time cuts and a k change")
     ap.add_argument("--newton-worker", type=int, default=None, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
+    if a.cuts:
+        for n in a.sizes:
+            for integ in a.integrators:
+                time_cuts(n, integ)
+        return 0
     if a.compare is not None:
         for integ in a.integrators:
             compare(a.compare, a.sizes, integ, a.rounds)
