@@ -20,6 +20,7 @@ final height [m] (0.4 at rest: a check that the run stayed sane).
     python scripts/bench_stiff.py --out docs/physics                  # the figures
     python scripts/bench_stiff.py --quick                             # smoke test
     python scripts/bench_stiff.py --newton-python /tmp/nvenv/bin/python
+    python scripts/bench_stiff.py --compare OLD_CHECKOUT --integrators vbd --sizes 12 16 20
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 K, MASS, DT, SIZE, OFFSET, MU = 1.0e5, 1.0e-3, 0.01, 0.4, 0.5, 0.8
+RK4_SUBSTEPS = 400  # the rk4 reference's steps per 10 ms frame (25 us: 1/9 of its stable step)
 
 
 def make_sim(n: int, integrator: str, *, k: float = K):
@@ -58,10 +60,11 @@ def make_sim(n: int, integrator: str, *, k: float = K):
     return Simulator(scene)
 
 
-def time_ours(n: int, integrator: str, frames: int, warm: int, budget_s: float) -> dict:
+def time_ours(n: int, integrator: str, frames: int, warm: int, budget_s: float,
+              k: float = K) -> dict:  # fmt: skip
     """The drop's first ``warm`` frames (fall and impact; their slowest is ``impact_ms``), then
     up to ``frames`` timed frames of the block resting on the floor (within ``budget_s``)."""
-    sim = make_sim(n, integrator)
+    sim = make_sim(n, integrator, k=k)
     impact = 0.0
     for f in range(warm):
         st = sim.step()
@@ -195,7 +198,10 @@ def accuracy_run(n: int, integrator: str, *, iterations: int = 0, tol: float = 1
     floor sliding at 1 m/s (it lands at 0.1 s and friction stops it at about 0.23 s), then from
     0.4 to 0.7 s a 0.2 N push on each particle of its top layer's back edge (it deforms and
     recovers). No bifurcation (a tipping block would be chaotic). Returns
-    ({t: (P, 3) positions}, wall ms per frame)."""
+    ({t: (P, 3) positions}, wall ms per frame). ``integrator = "rk4"``: the study's reference,
+    RK4 in ``RK4_SUBSTEPS`` compiled steps per frame (``study.reference.rk4_frame``)."""
+    from softbody_server.study.reference import rk4_frame
+
     sim = make_sim(n, integrator)
     if integrator == "implicit-euler":
         sim.set_params(implicit_tolerance=tol, implicit_max_iterations=100000)
@@ -218,19 +224,25 @@ def accuracy_run(n: int, integrator: str, *, iterations: int = 0, tol: float = 1
                 sim.set_local_force(edge, (0.2, 0.0, 0.0))
             if abs(sim.time - 0.7) < 1e-9:
                 sim.clear_local_force()
-            st = sim.step()
+            if integrator == "rk4":
+                rk4_frame(sim, RK4_SUBSTEPS)
+            else:
+                st = sim.step()
+                if st.events:
+                    raise RuntimeError(f"{integrator}: {st.events[0]}")
             frames += 1
-            if st.events:
-                raise RuntimeError(f"{integrator}: {st.events[0]}")
         out[t] = np.asarray(sim.positions, np.float64).copy()
     return out, 1e3 * (time.perf_counter() - t0) / frames
 
 
 def accuracy(n: int, iteration_list, out_dir: Path | None) -> list[dict]:
     """Position error of ``vbd`` against converged backward Euler (``implicit-euler`` at PCG
-    tolerance 1e-10) and against ``vbd`` itself at 1000 iterations, per iteration count."""
+    tolerance 1e-10), against ``vbd`` itself at 1000 iterations and against the study's
+    reference (``rk4`` at 25 us: the true motion, so this error includes backward Euler's own
+    numerical damping at 10 ms), per iteration count."""
     ref, ref_ms = accuracy_run(n, "implicit-euler", tol=1e-10)
     own, _ = accuracy_run(n, "vbd", iterations=1000)
+    true, _ = accuracy_run(n, "rk4")
     rows = []
     for it in iteration_list:
         x, ms = accuracy_run(n, "vbd", iterations=it)
@@ -238,13 +250,18 @@ def accuracy(n: int, iteration_list, out_dir: Path | None) -> list[dict]:
         for t in x:
             r[f"err_be_{t:g}s"] = float(np.sqrt(((x[t] - ref[t]) ** 2).sum(1).mean())) / SIZE
             r[f"err_vbd1000_{t:g}s"] = float(np.sqrt(((x[t] - own[t]) ** 2).sum(1).mean())) / SIZE
+            r[f"err_rk4_{t:g}s"] = float(np.sqrt(((x[t] - true[t]) ** 2).sum(1).mean())) / SIZE
         rows.append(r)
         print(f"vbd {n}^3, {it:>4} iterations: {ms:7.2f} ms/frame; error / size vs BE "
               f"{r['err_be_0.2s']:.2e} (0.2 s) {r['err_be_0.5s']:.2e} (0.5 s) {r['err_be_1s']:.2e} "
               f"(1 s); vs vbd-1000 {r['err_vbd1000_0.2s']:.2e} {r['err_vbd1000_0.5s']:.2e} "
-              f"{r['err_vbd1000_1s']:.2e}", flush=True)  # fmt: skip
+              f"{r['err_vbd1000_1s']:.2e}; vs rk4 {r['err_rk4_0.2s']:.2e} {r['err_rk4_0.5s']:.2e} "
+              f"{r['err_rk4_1s']:.2e}", flush=True)  # fmt: skip
     d = float(np.sqrt(((own[1.0] - ref[1.0]) ** 2).sum(1).mean())) / SIZE
     print(f"vbd-1000 vs BE (tol 1e-10, {ref_ms:.0f} ms/frame) at 1 s: {d:.2e} of the size")
+    for t in (0.2, 1.0):
+        e = float(np.sqrt(((ref[t] - true[t]) ** 2).sum(1).mean())) / SIZE
+        print(f"BE (tol 1e-10) vs rk4 at {t:g} s: {e:.2e} of the size (backward Euler's own error)")
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
         keys = list(rows[0])
@@ -261,7 +278,8 @@ def accuracy(n: int, iteration_list, out_dir: Path | None) -> list[dict]:
         its = [r["iterations"] for r in rows]
         for key, style in (("err_be_0.2s", "o-"), ("err_be_0.5s", "^-"), ("err_be_1s", "s-"),
                            ("err_vbd1000_0.2s", "o:"), ("err_vbd1000_0.5s", "^:"),
-                           ("err_vbd1000_1s", "s:")):  # fmt: skip
+                           ("err_vbd1000_1s", "s:"), ("err_rk4_0.2s", "o--"),
+                           ("err_rk4_1s", "s--")):  # fmt: skip
             ax.loglog(its, [max(r[key], 1e-12) for r in rows], style, label=key)
         ax.set_xlabel("vbd iterations per step")
         ax.set_ylabel("RMS position error / block size")
@@ -271,6 +289,77 @@ def accuracy(n: int, iteration_list, out_dir: Path | None) -> list[dict]:
         fig.tight_layout()
         fig.savefig(out_dir / "stiff_accuracy.png", dpi=120)
     return rows
+
+
+_COMPARE_CHILD = r"""
+import json, sys, time
+import numpy as np
+sys.path.insert(0, sys.argv[1])
+from bench_stiff import make_sim
+out = {}
+for n in map(int, sys.argv[3:]):
+    sim = make_sim(n, sys.argv[2])
+    for _ in range(60):
+        sim.step()
+    ts = []
+    for _ in range(60):
+        t0 = time.perf_counter()
+        sim.step()
+        ts.append(1e3 * (time.perf_counter() - t0))
+    out[n] = (float(np.median(ts)), float(min(ts)))
+print(json.dumps(out))
+"""
+
+
+def compare(old: Path, sizes, integrator: str, rounds: int) -> None:
+    """Old against new code, alternately in separate processes (each with its checkout first on
+    PYTHONPATH, this script's ``make_sim``): median and minimum ms per frame, block resting."""
+    import os
+    import statistics
+
+    here = Path(__file__).resolve().parent
+    res = {"old": [], "new": []}
+    for _ in range(rounds):
+        for tag, tree in (("old", old.resolve()), ("new", here.parent)):
+            cmd = [sys.executable, "-c", _COMPARE_CHILD, str(here), integrator,
+                   *map(str, sizes)]  # fmt: skip
+            env = dict(os.environ, PYTHONPATH=str(tree))
+            out = subprocess.run(cmd, cwd=tree, env=env, capture_output=True, text=True, check=True)
+            res[tag].append(json.loads(out.stdout.strip().splitlines()[-1]))
+    for n in map(str, sizes):
+        mo, mn = (statistics.median(x[n][0] for x in res[t]) for t in ("old", "new"))
+        lo, ln = (min(x[n][1] for x in res[t]) for t in ("old", "new"))
+        print(f"{integrator} {n}^3: median old {mo:.2f} new {mn:.2f} ms ({mo / mn:.2f}x) | "
+              f"min old {lo:.2f} new {ln:.2f} ms ({lo / ln:.2f}x)", flush=True)  # fmt: skip
+
+
+def time_cuts(n: int, integrator: str, cuts: int = 5) -> None:
+    """A cut (5 particles of the top layer) on the resting block: ms for ``Simulator.cut``
+    (the model's tables and, at the next step, the solver's update) and for the frame after
+    it, against a plain frame; then a live k change."""
+    sim = make_sim(n, integrator)
+    for _ in range(60):
+        sim.step()
+    plain = []
+    for _ in range(10):
+        plain.append(sim.step().wall_ms)
+    x = np.asarray(sim.positions)
+    top = np.nonzero(x[:, 1] > x[:, 1].max() - 1e-6)[0]
+    for i in range(cuts):
+        t0 = time.perf_counter()
+        sim.cut(top[5 * i : 5 * i + 5])
+        t1 = time.perf_counter()
+        sim.step()
+        t2 = time.perf_counter()
+        print(f"{integrator} {n}^3 cut: {1e3 * (t1 - t0):.1f} ms, next frame {1e3 * (t2 - t1):.1f} "
+              f"ms (plain frame {np.median(plain):.1f} ms)", flush=True)  # fmt: skip
+    t0 = time.perf_counter()
+    sim.set_params(stiffness=2.0 * K)
+    t1 = time.perf_counter()
+    sim.step()
+    t2 = time.perf_counter()
+    print(f"{integrator} {n}^3 k change: {1e3 * (t1 - t0):.1f} ms, next frame "
+          f"{1e3 * (t2 - t1):.1f} ms", flush=True)  # fmt: skip
 
 
 def exponent(rows: list[dict]) -> float:
@@ -288,6 +377,7 @@ def main(argv=None) -> int:
         "--integrators", nargs="+", default=["vbd", "semi-implicit-euler", "implicit-euler"]
     )
     ap.add_argument("--frames", type=int, default=40, help="timed frames, resting on the floor")
+    ap.add_argument("--stiffness", type=float, default=K, help="k [N/m] (default 1e5)")
     ap.add_argument("--warm", type=int, default=45, help="untimed frames first (drop, impact)")
     ap.add_argument("--budget", type=float, default=30.0, help="[s] at most per configuration")
     ap.add_argument("--newton-python", default=None, help="interpreter with newton + warp-lang")
@@ -300,8 +390,21 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--iterations", type=int, nargs="+", default=[1, 2, 3, 5, 7, 10, 15, 20, 30, 50]
     )
+    ap.add_argument("--compare", type=Path, default=None, metavar="OLD",
+                    help="instead: old (a checkout) against this code, alternately")  # fmt: skip
+    ap.add_argument("--rounds", type=int, default=3, help="rounds of --compare")
+    ap.add_argument("--cuts", action="store_true", help="instead: time cuts and a k change")
     ap.add_argument("--newton-worker", type=int, default=None, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
+    if a.cuts:
+        for n in a.sizes:
+            for integ in a.integrators:
+                time_cuts(n, integ)
+        return 0
+    if a.compare is not None:
+        for integ in a.integrators:
+            compare(a.compare, a.sizes, integ, a.rounds)
+        return 0
     if a.newton_worker is not None:
         print(json.dumps(newton_worker(a.newton_worker, a.frames, a.warm, a.newton_iterations)))
         return 0
@@ -313,7 +416,7 @@ def main(argv=None) -> int:
     rows = []
     for n in a.sizes:
         for integ in a.integrators:
-            r = time_ours(n, integ, a.frames, a.warm, a.budget)
+            r = time_ours(n, integ, a.frames, a.warm, a.budget, a.stiffness)
             rows.append(r)
             print(f"{integ:>20} {n:>2}^3 {r['particles']:>6} particles: {r['ms_median']:8.2f} ms "
                   f"median, impact {r['impact_ms']:.1f} ms ({r['frames']} frames, "
