@@ -227,7 +227,7 @@ class ViewerApp(ForcePanel, ClickTools, SceneStreamer):
         panel.build_model(self.source, sources, resolution)
         panel.build_texture(list(self.textures), self.texture_name, self.texture_repeat)
         panel.build_view(RENDER_MODES, self.render_mode)
-        panel.build_physics(params, integrators, self.loop.stats.paused)
+        panel.build_physics(params, integrators, self.loop.stats.paused, self.body_strength())
         panel.build_interaction(float(getattr(self.loop.topology, "cell_size", 0.0) or 0.0))
         panel.build_stats()
         for name, handle in vars(panel).items():  # the controls, as app.gui_* (tests, scripts)
@@ -235,6 +235,7 @@ class ViewerApp(ForcePanel, ClickTools, SceneStreamer):
                 setattr(self, name, handle)
         self._wire_physics()
         self._wire_forces()
+        self._set_body_strength()  # the simulation's force_strength follows the slider
         on = panel.on
         for handle, what in (
             (panel.gui_grid, "grid size"),
@@ -345,6 +346,7 @@ class ViewerApp(ForcePanel, ClickTools, SceneStreamer):
             self.source = str(source)
             self.built_resolution = grid
             panel.set_quietly(self.gui_integrator, str(self.loop.params["integrator"]))
+            self._set_body_strength(client)  # the new body's default strength and range
             with self._lock:
                 self._palette = None
                 self._needs_rebuild = True

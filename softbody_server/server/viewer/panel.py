@@ -185,12 +185,22 @@ class Panel:
             self.gui_show_mesh = gui.add_checkbox("Mesh with lattice", initial_value=True)
 
     def build_physics(
-        self, params: Mapping[str, Any], integrators: Sequence[str], paused: bool
+        self,
+        params: Mapping[str, Any],
+        integrators: Sequence[str],
+        paused: bool,
+        strength: float | None = None,
     ) -> None:
+        """``strength``: the push/pull strength set from the body [N per particle]
+        (:func:`~.picking.push_strength`; ``None``: the parameter's value)."""
         gui = self.gui
-        k, b, m, s = (float(params[n]) for n in
-                      ("stiffness", "damping", "particle_mass", "force_strength"))  # fmt: skip
+        k, b, m = (float(params[n]) for n in ("stiffness", "damping", "particle_mass"))
+        s = float(params["force_strength"] if strength is None else strength)
         with gui.add_folder("Physics"):
+            gui.add_markdown(
+                "*Shared: these parameters act on the one simulation every viewer sees. "
+                "The View and Texture folders and the camera are this browser's own.*"
+            )
             self.gui_neighbours = gui.add_dropdown(
                 "Neighbourhood", NEIGHBOURHOODS, initial_value=str(int(params["neighbours"]))
             )
@@ -202,8 +212,11 @@ class Panel:
                 "Gravity y [m/s²]", **gui_slider("gravity", float(np.asarray(params["gravity"])[1]))
             )
             self.gui_strength = gui.add_slider(
-                "Force strength [N]", **gui_slider("force_strength", s)
-            )
+                "Force strength [N/particle]", **strength_slider(s),
+                hint="a click's push or pull on each picked particle, along the view direction; "
+                     "the default and the range are set from the body (its weight, stiffness "
+                     "and cell size)",
+            )  # fmt: skip
             self.gui_integrator = gui.add_dropdown(
                 "Integrator", tuple(integrators), initial_value=str(params["integrator"])
             )
@@ -253,6 +266,17 @@ class Panel:
                 title="step time and energy",
                 aspect=1.6,
             )
+
+
+def strength_slider(strength: float) -> dict:
+    """Slider kwargs for the push strength [N per particle]: 0 to ten times the body's default
+    ``strength`` (so the range follows the body), in steps of a fiftieth of it."""
+    from softbody_server.server.viewer.picking import nice
+
+    s = max(float(strength), 1e-6)
+    hi = nice(10 * s)
+    step = nice(hi / 500)
+    return {"min": 0.0, "max": hi, "step": step, "initial_value": min(s, hi)}
 
 
 def stats_markdown(s, st) -> str:
