@@ -21,7 +21,7 @@ A session (details message by message in ``docs/protocol.md``)::
                                           ← Welcome(protocol, params, ...)
                                           ← Topology(version=1, ...)
                                           ← Frame(seq, ...)   at min(rate, server rate) Hz
-    LocalForce / ClearLocalForce /
+    LocalForce / Grab / ClearLocalForce /
     GlobalForce / Cut / SetParams /
     Reload / Subscribe / Ping       →
                                           ← Topology(version=2, ...) after a cut/reload
@@ -218,6 +218,18 @@ class LocalForce(Message):
 
 
 @dataclass
+class Grab(Message):
+    """Pull the particles ``indices`` ``(n,) int32`` towards ``target`` [m] by a damped spring
+    (a mouse drag; ``runtime.commands.Grab`` says which spring); replaces the local force. Sent
+    once per drawn frame while the drag lasts, then ``ClearLocalForce``."""
+
+    type: ClassVar[str] = "grab"
+    sender: ClassVar[str] = "client"
+    indices: np.ndarray = _array("<i4", (None,))
+    target: tuple = _scalar("vec3")
+
+
+@dataclass
 class ClearLocalForce(Message):
     """Remove the local force (key released)."""
 
@@ -392,6 +404,7 @@ MESSAGES: dict[str, type[Message]] = {
         Hello,
         Subscribe,
         LocalForce,
+        Grab,
         ClearLocalForce,
         GlobalForce,
         Cut,

@@ -116,7 +116,8 @@ def test_browser_connects_pushes_changes_params_and_switches_mode(server):
             # Within 45° of the ray (the floor under the body blocks part of its downward slope).
             assert along > 0.005 and along > across, (moved, d)
 
-            # Dragging on the body holds the push until the button is released.
+            # Dragging on the body grabs it: a spring to the point under the cursor, until the
+            # button is released.
             loop.send(commands.Reset()).result(10)
             wait_for(lambda: loop.at_rest, timeout=60, what="the body to settle again")
             first_pick = app.last_pick
@@ -128,8 +129,15 @@ def test_browser_connects_pushes_changes_params_and_switches_mode(server):
                 time.sleep(0.03)
             wait_for(lambda: "start" in app.drag_phases, what="the drag to start")
             assert app.last_pick is not first_pick and len(app.last_pick[1]) > 0
+            assert app.last_pick[0] == "grab"
+
+            def held() -> int:
+                return loop.submit(lambda sim: sim.control.local_idx.size).result(5)
+
+            wait_for(lambda: held() > 0, what="the grab spring on the server")
             page.mouse.up()
             wait_for(lambda: app.drag_phases[-1:] == ["end"], what="the drag to end")
+            wait_for(lambda: app._grab is None and held() == 0, what="the grab to be released")
 
             # The render-mode dropdown switches what the scene shows.
             page.get_by_label("Render mode").first.click()

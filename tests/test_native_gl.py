@@ -126,6 +126,41 @@ def test_f_pushes_along_the_view_direction_and_h_cuts_on_the_server(client, serv
     assert not np.isin(client.renderer._alive_indices, cut).any()
 
 
+def test_right_drag_grabs_particles_and_pulls_them_to_the_cursor(client, server):
+    import glfw
+
+    loop, _ = server
+    client.set_mode("particles")
+    assert _draw_until(client, lambda a: a.source.frame.particle_stress is not None)
+    i, xy = _pick_target(client)
+    client.controls.pick_size = 12.0
+    client.on_cursor(client.window, *xy)
+    before = _server_positions(loop)
+    client.on_mouse_button(client.window, glfw.MOUSE_BUTTON_RIGHT, glfw.PRESS, 0)
+    assert client.grabbed is not None
+    idx, depth = client.grabbed
+    assert i in idx
+    # The cursor's point at the grabbed depth is the grabbed particles' centre, on screen.
+    centre = client.source.frame.positions[idx].mean(axis=0)
+    on_screen = client.camera.project(np.array([client.cursor_point(depth), centre]), *client.size)
+    np.testing.assert_allclose(on_screen[0], on_screen[1], atol=6.0)  # half the pick square
+    client.on_cursor(client.window, xy[0], xy[1] - 40)  # drag up by 40 pixels
+    target = client.cursor_point(depth)
+    assert target[1] > centre[1]
+    _draw_until(client, lambda a: False, timeout=1.5)  # one Grab message per drawn frame
+    held = loop.submit(lambda sim: sim.control.local_idx.copy()).result(5)
+    np.testing.assert_array_equal(np.sort(held), np.sort(idx))
+    moved = (_server_positions(loop) - before)[idx].mean(axis=0)
+    pull = target - centre
+    assert moved @ pull > 0.3 * (pull @ pull), (moved, pull)  # towards the cursor
+    client.on_mouse_button(client.window, glfw.MOUSE_BUTTON_RIGHT, glfw.RELEASE, 0)
+    assert client.grabbed is None
+    end = time.perf_counter() + 5
+    while loop.submit(lambda sim: sim.control.local_idx.size).result(5):
+        assert time.perf_counter() < end, "the grab was never released on the server"
+        time.sleep(0.02)
+
+
 @pytest.mark.parametrize(
     ("token", "version", "reason"),
     [("wrong", None, "wrong or missing token"), (TOKEN, 99, "protocol version 99")],

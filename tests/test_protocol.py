@@ -36,6 +36,7 @@ def test_every_message_round_trips():
         p.Hello(protocol=p.PROTOCOL_VERSION, token="s3cret", rate=30.0, outputs=("mesh",)),
         p.Subscribe(rate=10.0, outputs=("positions", "spring_stress")),
         p.LocalForce(indices=np.array([4, 1]), direction=(0.0, 0.0, -1.0), strength=2.5),
+        p.Grab(indices=np.array([4, 1]), target=(0.5, 1.0, -0.25)),
         p.ClearLocalForce(),
         p.GlobalForce(force=(0.0, -1.0, 0.0)),
         p.Cut(indices=np.array([], np.int32)),

@@ -10,6 +10,8 @@ arrows                  turn the global force direction (left/right: in the XZ p
                         up/down: in the YZ plane); E switches that global force on/off
 + / -                   force strength ×1.25 / ÷1.25 [N]
 W / S, A / D            camera forwards / backwards, left / right; mouse drag orbits, scroll zooms
+right-drag              grab the particles under the cursor and drag them (a damped spring to
+                        the point under the cursor, at the grabbed depth); released on mouse-up
 1 2 3 4                 render mode: particles, cubes, springs, mesh
 K / L                   spring stiffness ÷1.25 / ×1.25 (a live parameter change)
 N                       spring neighbourhood 6 → 18 → 26 → 6
@@ -112,6 +114,7 @@ class ClientApp:
         self.held: set[str] = set()
         self.drag_from: tuple[float, float] | None = None
         self.picked = np.zeros(0, np.int32)
+        self.grabbed: tuple[np.ndarray, float] | None = None  # (indices, depth [m]) while held
         self.frame_count = 0
         self.draw_ms: list[float] = []
         self.last_notice = ""
@@ -187,6 +190,47 @@ class ClientApp:
         picked = self.pick()
         if len(picked):
             self.source.cut(picked)
+
+    # -- grab and drag (right mouse button) ----------------------------------------------
+    def cursor_point(self, depth: float) -> np.ndarray:
+        """The point under the cursor at ``depth`` [m] along the view direction from the eye
+        (on the camera-facing plane at that depth)."""
+        w, h = self.size
+        x, y = self._cursor_pixels()
+        cam = self.camera
+        inverse = np.linalg.inv(cam.projection(w / max(h, 1)) @ cam.view())
+        ndc = np.array([2.0 * x / max(w, 1) - 1.0, 1.0 - 2.0 * y / max(h, 1)])
+        ends = [inverse @ np.array([ndc[0], ndc[1], z, 1.0]) for z in (-1.0, 1.0)]
+        near, far = (e[:3] / e[3] for e in ends)
+        ray = far - near
+        eye, view = cam.eye, cam.view_direction
+        t = (depth - (near - eye) @ view) / max(float(ray @ view), 1e-12)
+        return near + t * ray
+
+    def start_grab(self) -> np.ndarray:
+        """Grab the particles under the cursor (mouse press); returns them."""
+        picked = self.pick()
+        frame = self.source.frame
+        if len(picked) == 0 or frame is None:
+            self.grabbed = None
+            return picked
+        centre = np.asarray(frame.positions, np.float64)[picked].mean(axis=0)
+        depth = float((centre - self.camera.eye) @ self.camera.view_direction)
+        self.grabbed = (np.asarray(picked, np.int32), depth)
+        self.drag_grab()
+        return picked
+
+    def drag_grab(self) -> None:
+        """Once per drawn frame while grabbing: the spring's target follows the cursor."""
+        if self.grabbed is not None:
+            indices, depth = self.grabbed
+            self.source.grab(indices, self.cursor_point(depth))
+
+    def end_grab(self) -> None:
+        """Mouse-up: let go."""
+        if self.grabbed is not None:
+            self.grabbed = None
+            self.source.clear_local_force()
 
     def update_global_force(self) -> None:
         c = self.controls
@@ -284,6 +328,8 @@ class ClientApp:
         glfw = _glfw()
         if button == glfw.MOUSE_BUTTON_LEFT:
             self.drag_from = self.cursor if action == glfw.PRESS else None
+        elif button == glfw.MOUSE_BUTTON_RIGHT:
+            self.start_grab() if action == glfw.PRESS else self.end_grab()
 
     def on_scroll(self, window, dx, dy) -> None:  # noqa: ARG002
         self.camera.move(forward=0.1 * dy * self.camera.distance, right=0.0)
@@ -302,6 +348,7 @@ class ClientApp:
         glfw = _glfw()
         glfw.poll_events()
         self._move_camera(dt)
+        self.drag_grab()
         self.source.poll()
         topology = self.source.topology
         if topology is not None and topology.version != self._topology_version:

@@ -3,8 +3,9 @@
 Every source exposes the same small surface to :class:`~softbody_server.client.app.ClientApp`:
 ``topology`` (a :class:`~softbody_server.protocol.Topology`), ``frame`` (the latest
 :class:`~softbody_server.protocol.Frame`), ``poll()`` to take what arrived, the commands
-(``local_force``, ``clear_local_force``, ``global_force``, ``cut``, ``set_params``, ``reload``,
-``toggle_pause``), ``subscribe(outputs=...)``, ``notices`` and ``closed``/``close_reason``.
+(``local_force``, ``grab``, ``clear_local_force``, ``global_force``, ``cut``, ``set_params``,
+``reload``, ``toggle_pause``), ``subscribe(outputs=...)``, ``notices`` and
+``closed``/``close_reason``.
 """
 
 from __future__ import annotations
@@ -52,6 +53,12 @@ class Source:
                 direction=tuple(float(v) for v in direction),
                 strength=float(strength),
             )
+        )
+
+    def grab(self, indices: np.ndarray, target: np.ndarray) -> None:
+        """Pull ``indices`` towards ``target`` [m] by the grab spring (once per frame)."""
+        self.send(
+            p.Grab(indices=np.asarray(indices, np.int32), target=tuple(float(v) for v in target))
         )
 
     def clear_local_force(self) -> None:

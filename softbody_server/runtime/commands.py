@@ -55,6 +55,71 @@ class ClearLocalForce:
     pass
 
 
+GRAB_OMEGA_DT = 0.7
+"""The grab spring's stiffness: ``k = m_g (GRAB_OMEGA_DT / dt)^2`` with ``m_g`` the grabbed
+particles' mass (70 rad/s on them at 100 Hz). The force is held over each frame (a zero-order
+hold: an explicit feedback loop), so ``w dt`` must stay well below 1 on the mass it acts on."""
+
+GRAB_FORCE_LIMIT = 10.0
+"""A grab's force on each particle is at most this many times ``force_strength`` (the top of
+the strength slider): a cursor dragged far away pulls hard, never without bound."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Grab:
+    """A damped spring pulling the particles ``indices`` towards ``target (3,)`` [m], like
+    MuJoCo's mouse perturbation: the force ``k (target - c) - b v`` is shared evenly as their
+    local force (replacing the previous one); ``c`` is their centre, ``k`` is from
+    :data:`GRAB_OMEGA_DT`, ``v`` is the velocity at ``c`` of the body's rigid motion (its
+    momentum and angular momentum) and ``b = 2 sqrt(k M)`` with ``M`` the body's mass: the
+    body as a whole follows critically damped; its own springs damp its deformation. (Damping
+    the grabbed particles' own velocity, sampled once a frame, aliases their fast local
+    vibration: tried, it shook them at 9 m/s.) The force is computed from the state when the
+    command runs, so a viewer sends one per frame while the drag lasts, and
+    :class:`ClearLocalForce` on release. Result: the force on each particle [N]."""
+
+    indices: np.ndarray
+    target: np.ndarray
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "indices", _indices(self.indices))
+        target = _vector(self.target)
+        if target.shape != (3,) or not np.isfinite(target).all():
+            raise UserError("grab: the target must be a finite point (x, y, z)")
+        object.__setattr__(self, "target", target)
+
+
+def _rigid_velocity_at(x: np.ndarray, v: np.ndarray, point: np.ndarray) -> np.ndarray:
+    """The velocity at ``point`` of the rigid motion (translation + rotation) with the same
+    momentum and angular momentum as the particles ``x``, ``v`` (equal masses)."""
+    x, v = x.astype(np.float64), v.astype(np.float64)
+    com, v_com = x.mean(axis=0), v.mean(axis=0)
+    r = x - com
+    momentum = np.cross(r, v - v_com).sum(axis=0)
+    inertia = np.eye(3) * np.einsum("ij,ij->", r, r) - r.T @ r
+    try:
+        omega = np.linalg.solve(inertia, momentum)
+    except np.linalg.LinAlgError:  # one particle or a line of them: no rotation to damp
+        omega = np.zeros(3)
+    return v_com + np.cross(omega, point - com)
+
+
+def grab_force(sim: Simulated, indices: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """The force per particle [N] of :class:`Grab` on ``sim`` now (see there)."""
+    positions, velocities = np.asarray(sim.positions), np.asarray(sim.velocities)
+    alive = np.asarray(sim.alive)
+    p = sim.params
+    m = float(p.particle_mass)
+    k = m * len(indices) * (GRAB_OMEGA_DT / float(p.dt)) ** 2
+    body_mass = m * max(int(np.count_nonzero(alive)), 1)
+    centre = positions[indices].astype(np.float64).mean(axis=0)
+    v_rigid = _rigid_velocity_at(positions[alive], velocities[alive], centre)
+    per = (k * (target - centre) - 2.0 * np.sqrt(k * body_mass) * v_rigid) / len(indices)
+    limit = GRAB_FORCE_LIMIT * float(getattr(p, "force_strength", 1.0))
+    norm = float(np.linalg.norm(per))
+    return per * (limit / norm) if norm > limit else per
+
+
 @dataclasses.dataclass(frozen=True)
 class SetGlobalForce:
     """Force ``force (3,)`` [N] on every particle (replaces the previous global force)."""
@@ -115,7 +180,8 @@ class Reload:
 
 
 Command = (
-    SetParams | SetLocalForce | ClearLocalForce | SetGlobalForce | Cut | SetPaused | TogglePause
+    SetParams | SetLocalForce | Grab | ClearLocalForce | SetGlobalForce | Cut | SetPaused
+    | TogglePause
     | StepOnce | Reset | ReadParams | Refresh | Reload
 )  # fmt: skip
 
@@ -127,6 +193,16 @@ def apply(command: Command, sim: Simulated) -> Any:
             return sim.set_params(**changes)
         case SetLocalForce(indices, force):
             return sim.set_local_force(indices, force)
+        case Grab(indices, target):
+            alive = np.asarray(sim.alive)
+            if len(indices) == 0 or indices.max() >= len(alive) or indices.min() < 0:
+                raise UserError("grab: particle index out of range")
+            indices = indices[alive[indices]]
+            if len(indices) == 0:
+                return sim.clear_local_force()  # the grabbed particles were cut away
+            force = grab_force(sim, indices, target)
+            sim.set_local_force(indices, force)
+            return force
         case ClearLocalForce():
             return sim.clear_local_force()
         case SetGlobalForce(force):
@@ -174,6 +250,8 @@ def from_message(message: protocol.Message) -> Command | None:
     match message:
         case protocol.LocalForce(indices=indices, direction=direction, strength=strength):
             return local_force(indices, direction, strength)
+        case protocol.Grab(indices=indices, target=target):
+            return Grab(indices, target)
         case protocol.ClearLocalForce():
             return ClearLocalForce()
         case protocol.GlobalForce(force=force):

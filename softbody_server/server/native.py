@@ -454,11 +454,12 @@ class _Session:
             self.sent_index = -1  # resend the current state with the new outputs
             if self.frame is not None:
                 self.new_frame.set()
-        elif isinstance(msg, (p.LocalForce, p.Cut)) and not self._indices_ok(msg.indices):
+        elif isinstance(msg, (p.LocalForce, p.Grab, p.Cut)) and not self._indices_ok(msg.indices):
             return
         elif isinstance(msg, p.Cut) and len(msg.indices) == 0:
             return
-        elif isinstance(msg, (p.LocalForce, p.ClearLocalForce, p.GlobalForce, p.Cut, p.SetParams)):
+        elif isinstance(msg, (p.LocalForce, p.Grab, p.ClearLocalForce, p.GlobalForce, p.Cut,
+                              p.SetParams)):  # fmt: skip
             try:
                 command = commands.from_message(msg)
             except UserError as exc:

@@ -276,18 +276,93 @@ class ClickTools:
             lambda: self.apply_ray(event.ray_origin, event.ray_direction, client=event.client),
         )
 
-    def _on_node_drag(self, event) -> None:
-        """Drag on the body: push/pull along the view ray through the grab point while it lasts."""
+    async def _on_node_drag(self, event) -> None:
+        """Drag on the body: grab the particles under the press and pull them towards the
+        point under the cursor (:meth:`grab`, :meth:`move_grab`) until the button is released.
+
+        ``async`` (with no ``await``): viser then runs the phases in order on its event loop
+        (its thread pool may run a sync callback's ``update`` or ``end`` before ``start``)."""
         self.panel.run(event.client, "drag", lambda: self._drag(event))
 
     def _drag(self, event) -> None:
         self.drag_phases.append(event.phase)
         if event.phase == "end":
+            self.end_grab()
+            return
+        if self.panel.value(self.gui_tool) == "cut":
+            return
+        # viser: start_position is the grab point on the body, end_position the pointer on the
+        # camera-facing plane through it (both in world coordinates).
+        target = np.asarray(event.end_position, np.float64)
+        if event.phase == "start":
+            self.grab(event.start_position, target, client=event.client)
+        else:
+            self.move_grab(target)
+
+    # ------------------------------------------------------------------------ grab and drag
+    _grab: _GrabDriver | None = None
+
+    def grab(self, point, target=None, *, client=None) -> np.ndarray:
+        """Grab the particles within the pick radius of the alive particle nearest to
+        ``point`` (if within 2 cells) and pull them towards ``target`` (default: ``point``) by
+        the damped spring of :class:`~softbody_server.runtime.commands.Grab`, re-applied every
+        frame until :meth:`end_grab`. Returns the grabbed indices (empty: nothing grabbed)."""
+        self.end_grab(clear=False)
+        latest = self._latest_positions()
+        indices, hit = np.zeros(0, np.int64), None
+        if latest is not None:
+            radius = float(self.panel.value(self.gui_radius))
+            indices, hit = nearest_selection(
+                *latest, point, hit_radius=self._hit_radius(), radius=radius
+            )
+        self.last_pick = ("grab", indices, hit, np.zeros(3))
+        if hit is None or len(indices) == 0:
+            return indices
+        target = np.asarray(point if target is None else target, np.float64)
+        self._click_token += 1  # a pending click release must not end the grab
+        period = float(self.loop.params.get("dt", 0.01))
+        driver = _GrabDriver(self.loop, indices, target, period, self._report, client)
+        self._grab = driver
+        driver.start()
+        return indices
+
+    def move_grab(self, target) -> None:
+        """Move the current grab's target point [m] (the cursor moved)."""
+        if self._grab is not None:
+            self._grab.target = np.asarray(target, np.float64)
+
+    def end_grab(self, *, clear: bool = True) -> None:
+        """Let go: the grab's spring ends (mouse-up)."""
+        driver, self._grab = self._grab, None
+        if driver is not None:
+            driver.stop()
+            clear = True
+        if clear:
             self.release()
-            return
-        tool = self.panel.value(self.gui_tool)
-        if event.phase != "start" or tool == "cut":
-            return
-        eye = np.asarray(event.client.camera.position, np.float64)
-        hit = np.asarray(event.start_position, np.float64)
-        self.apply_at(hit, hit - eye, tool=tool, client=event.client, hold=math.inf)
+
+
+class _GrabDriver(threading.Thread):
+    """Sends :class:`~softbody_server.runtime.commands.Grab` once per frame period while a drag
+    lasts (the spring's force is computed from the state each time); never more than one
+    waiting in the loop's queue."""
+
+    def __init__(self, loop, indices, target, period: float, report, client) -> None:
+        super().__init__(name="softbody-grab", daemon=True)
+        self.loop, self.indices, self.target = loop, indices, target
+        self.period, self.report, self.client = max(period, 1e-3), report, client
+        self.sent = 0
+        self._stopped = threading.Event()
+        self._pending = None
+
+    def run(self) -> None:
+        while not self._stopped.is_set():
+            if self._pending is None or self._pending.done():
+                self._pending = self.report(
+                    self.loop.send(commands.Grab(self.indices, self.target)), self.client, "grab"
+                )
+                self.sent += 1
+            self._stopped.wait(self.period)
+
+    def stop(self) -> None:
+        self._stopped.set()
+        self.join(1.0)
