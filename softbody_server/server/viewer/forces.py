@@ -11,7 +11,18 @@ from softbody_server.runtime import commands
 from softbody_server.server.viewer.picking import direction_from_angles
 
 PULSE_SECONDS = 0.35
-"""A pulse (G / X / Y, or its button) lasts this long [s]; key repeat keeps extending it."""
+"""A pulse (G / X / Y, or its button) lasts this long [s] after its latest trigger."""
+
+HOLD_HZ = 10.0
+"""A held button re-arms its pulse this often (viser's ``on_hold``): every 0.1 s, well before
+the 0.35 s pulse runs out, so the force has no gap while the button is down."""
+
+KEY_FIRST_SECONDS = 0.7
+"""A key's first press lasts this long [s]: a held key re-arms its pulse on every key repeat
+(about 30 a second), but the first repeat comes only after the system's repeat delay (X11's
+default 660 ms, Windows' 500 ms), longer than a pulse; this covers it, so holding a key is
+continuous too. Browsers send no key-release events to viser, so a pulse always ends by
+expiring."""
 
 
 class ForcePanel:
@@ -24,10 +35,14 @@ class ForcePanel:
     def _wire_forces(self) -> None:
         panel = self.panel
         self._pulses = {}
+        self.force_commands = {}  # kind -> viser command (its hotkey)
         for cmd, key in (("global", "G"), ("press", "X"), ("lift", "Y")):
             handle = panel.gui.add_command(f"Force: {cmd}", hotkey=key)
+            self.force_commands[cmd] = handle
             handle.on_trigger(
-                lambda event, cmd=cmd: panel.run(event.client, "force", lambda: self._pulse(cmd))
+                lambda event, cmd=cmd: panel.run(
+                    event.client, "force", lambda: self._pulse(cmd, first=KEY_FIRST_SECONDS)
+                )
             )
         for handle, kind in (
             (panel.gui_pulse, "global"),
@@ -35,6 +50,12 @@ class ForcePanel:
             (panel.gui_lift, "lift"),
         ):
             panel.on(handle, lambda client, value, kind=kind: self._pulse(kind), what="force")
+            handle.on_hold(
+                lambda event, kind=kind: panel.run(
+                    event.client, "force", lambda: self._pulse(kind)
+                ),
+                callback_hz=HOLD_HZ,
+            )
         for handle in (panel.gui_global, panel.gui_xz, panel.gui_yz):
             panel.on(handle, lambda client, value: self._apply_global_force(client), what="force")
 
@@ -59,8 +80,9 @@ class ForcePanel:
         force = commands.SetGlobalForce(self._total_global_force())
         self._report(self.loop.send(force), client, "force")
 
-    def _pulse(self, kind: str) -> None:
-        """A force that lasts :data:`PULSE_SECONDS`; key repeat keeps extending it (≈ hold)."""
+    def _pulse(self, kind: str, *, first: float = PULSE_SECONDS) -> None:
+        """A force that lasts :data:`PULSE_SECONDS` after its latest trigger (``first`` [s]
+        when no pulse of this kind is on: a key's first press)."""
         s = self._force_strength()
         if kind == "global":
             vec = s * self._direction()
@@ -68,17 +90,33 @@ class ForcePanel:
             vec = np.array([0.0, -s, 0.0])
         else:
             vec = np.array([0.0, s, 0.0])
+        now = time.monotonic()
         with self._lock:
-            self._pulses[kind] = (vec, time.monotonic() + PULSE_SECONDS)
-            if self._pulse_timer is not None:
-                self._pulse_timer.cancel()
-            self._pulse_timer = threading.Timer(PULSE_SECONDS + 0.02, self._expire_pulses)
+            current = self._pulses.get(kind)
+            running = current is not None and current[1] > now
+            until = now + (PULSE_SECONDS if running else max(first, PULSE_SECONDS))
+            if running:
+                until = max(until, current[1])
+            unchanged = running and np.array_equal(current[0], vec)
+            self._pulses[kind] = (vec, until)
+            self._arm_expiry()
+        if not unchanged:  # a re-armed pulse: its force is on already
+            self._apply_global_force()
+
+    def _arm_expiry(self) -> None:
+        """(Under the lock) a timer for the earliest pulse end."""
+        if self._pulse_timer is not None:
+            self._pulse_timer.cancel()
+            self._pulse_timer = None
+        if self._pulses:
+            wait = min(until for _, until in self._pulses.values()) - time.monotonic()
+            self._pulse_timer = threading.Timer(max(wait, 0.0) + 0.005, self._expire_pulses)
             self._pulse_timer.daemon = True
             self._pulse_timer.start()
-        self._apply_global_force()
 
     def _expire_pulses(self) -> None:
         now = time.monotonic()
         with self._lock:
             self._pulses = {k: v for k, v in self._pulses.items() if v[1] > now}
+            self._arm_expiry()
         self._apply_global_force()
