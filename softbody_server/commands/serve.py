@@ -93,6 +93,38 @@ def _limits(args, simulator, say) -> ClientLimits:
     return ClientLimits(**values)
 
 
+COMPILE_NOTE_AFTER = 1.0
+"""[s] A warm-up still running after this is compiling (numba's cache was empty): say so."""
+
+
+def compile_kernels(simulator, app, say) -> float:
+    """Warm the kernels up (:func:`~softbody_server.runtime.builder.warm_up`: compiled on the
+    first run, loaded from numba's cache later). A warm-up that takes longer than
+    :data:`COMPILE_NOTE_AFTER` prints "compiling kernels (first run only)" and shows it on the
+    page, then its duration. Returns the seconds taken."""
+    import threading
+
+    from softbody_server.runtime.builder import warm_up
+
+    text = "compiling kernels (first run only)"
+    shown = threading.Event()
+
+    def note() -> None:
+        shown.set()
+        say(f"softbody: {text} ...", flush=True)
+        app.set_status(f"⏳ {text} …")
+
+    timer = threading.Timer(COMPILE_NOTE_AFTER, note)
+    timer.daemon = True
+    timer.start()
+    seconds = warm_up(simulator)
+    timer.cancel()
+    if shown.is_set() or seconds > COMPILE_NOTE_AFTER:
+        say(f"softbody: {text}: {seconds:.1f} s; later starts load them from the cache")
+        app.set_status(f"{text}: {seconds:.1f} s")
+    return seconds
+
+
 def reachability(host: str, port: int) -> list[str]:
     """Lines telling the user where the viewer can be opened from."""
     if is_loopback(host):
@@ -188,7 +220,7 @@ def run(args) -> int:
         datefmt="%H:%M:%S",
     )
     logging.getLogger("websockets").setLevel(logging.WARNING)
-    from softbody_server.runtime.builder import default_builder, warm_up
+    from softbody_server.runtime.builder import default_builder
     from softbody_server.runtime.loop import SimulationLoop
     from softbody_server.server.native import check_bind
     from softbody_server.server.viewer import RENDER_MODES, ViewerApp
@@ -215,7 +247,6 @@ def run(args) -> int:
         resolution=args.resolution,
         neighbours=args.neighbours,
     )
-    warm_up(simulator)
     limits = _limits(args, simulator, say)
     loop = SimulationLoop(
         simulator, rate=args.rate, stream_hz=args.stream_hz, log_every=args.log_every,
@@ -234,6 +265,7 @@ def run(args) -> int:
     except OSError as exc:
         reason = exc.strerror or exc
         raise UserError(f"cannot listen on {args.host}:{args.port}: {reason}") from None
+    compile_kernels(simulator, app, say)  # the page is up meanwhile and says so
     loop.start()
     endpoint = _start_native(args, loop, token, default_builder, app, say)
     if app.port != args.port and args.port != 0:

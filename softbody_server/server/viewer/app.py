@@ -98,6 +98,7 @@ class ViewerApp(ForcePanel, ClickTools, SceneStreamer):
         self._watchdog_seen = 0
         self.stream = StreamStats()
         self.events: list[str] = []  # notifications shown (tests read it)
+        self.status = ""  # the status line (set_status)
         self.last_pick: tuple | None = None  # (tool, indices, hit, ray direction)
         self.drag_phases: list[str] = []
 
@@ -212,6 +213,13 @@ class ViewerApp(ForcePanel, ClickTools, SceneStreamer):
             self.subscription.outputs = wanted
             self._needs_rebuild = True
 
+    def set_status(self, text: str) -> None:
+        """Show ``text`` (markdown) above the panel's folders in every browser, e.g. "compiling
+        kernels (first run only)"; an empty text hides it."""
+        self.status = text
+        self.gui_status.content = text
+        self.gui_status.visible = bool(text)
+
     def _refresh(self) -> None:
         self.loop.send(commands.Refresh())  # wake the stream if the body was at rest
 
@@ -224,6 +232,7 @@ class ViewerApp(ForcePanel, ClickTools, SceneStreamer):
         integrators = list(INTEGRATOR_CHOICES)
         if str(params["integrator"]) not in integrators:
             integrators.insert(0, str(params["integrator"]))
+        panel.build_status()
         panel.build_model(self.source, sources, resolution)
         panel.build_texture(list(self.textures), self.texture_name, self.texture_repeat)
         panel.build_view(RENDER_MODES, self.render_mode)

@@ -154,6 +154,11 @@ class Panel:
             self._local.quiet = False
 
     # ----------------------------------------------------------------------- the folders
+    def build_status(self) -> None:
+        """A line above the folders for what the server is doing at start (hidden when empty):
+        ``ViewerApp.set_status``."""
+        self.gui_status = self.gui.add_markdown("", visible=False)
+
     def build_model(self, source: str, sources: Sequence[str], resolution: int) -> None:
         gui = self.gui
         with gui.add_folder("Model"):
