@@ -17,7 +17,7 @@ HOLD_HZ = 10.0
 """A held button re-arms its pulse this often (viser's ``on_hold``): every 0.1 s, well before
 the 0.35 s pulse runs out, so the force has no gap while the button is down."""
 
-KEY_FIRST_SECONDS = 0.7
+KEY_FIRST_SECONDS = 0.8
 """A key's first press lasts this long [s]: a held key re-arms its pulse on every key repeat
 (about 30 a second), but the first repeat comes only after the system's repeat delay (X11's
 default 660 ms, Windows' 500 ms), longer than a pulse; this covers it, so holding a key is
