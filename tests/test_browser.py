@@ -142,7 +142,7 @@ def test_browser_connects_pushes_changes_params_and_switches_mode(server):
             # The render-mode dropdown switches what the scene shows.
             page.get_by_label("Render mode").first.click()
             page.get_by_role("option", name="particles").click()
-            wait_for(lambda: app.render_mode == "particles", what="render mode on the server")
+            wait_for(lambda: app.view().mode == "particles", what="render mode on the server")
             wait_for(lambda: "/body/particles" in app.node_names(), what="the particle node")
             assert "particle_stress" in app.subscription.outputs
         finally:

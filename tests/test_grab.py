@@ -85,8 +85,9 @@ def test_grab_message_round_trips_and_maps_to_the_command():
     np.testing.assert_allclose(command.target, [0.1, 0.2, 0.3])
 
 
-def _drag_message(phase: str, start, end) -> dict:
-    """The ``SceneNodeDragMessage`` viser's browser client sends for a left-button drag."""
+def _drag_message(phase: str, start, end, owner: str) -> dict:
+    """The ``SceneNodeDragMessage`` viser's browser client sends for a left-button drag on a
+    node of the scene ``owner`` (a client id: the nodes are that browser's own)."""
     return {
         "type": "SceneNodeDragMessage",
         "phase": phase,
@@ -98,7 +99,7 @@ def _drag_message(phase: str, start, end) -> dict:
         "end_screen_pos": (320.0, 200.0),
         "button": "left",
         "modifier": None,
-        "owner": "",
+        "owner": owner,
     }
 
 
@@ -111,15 +112,18 @@ def test_a_browser_drag_grabs_the_body_and_mouse_up_lets_go():
             wait_for(lambda: "/body/mesh/0" in app.node_names(), what="the mesh node")
             wait_for(lambda: loop.at_rest, timeout=30, what="the body to settle")
             before = positions(loop)
+            owner = str(next(iter(app.server.get_clients())))
             top = int(np.argmax(before[:, 1]))
             grab_point = before[top]
             target = grab_point + [0.0, 0.4, 0.0]
-            client.send(_drag_message("start", grab_point, grab_point))
+            client.send(_drag_message("start", grab_point, grab_point, owner))
             wait_for(lambda: app._grab is not None, what="the grab to start")
             idx = app._grab.indices
             assert top in idx and len(idx) > 1
             for i in range(1, 6):  # the pointer moves up (viser throttles updates to ~20 Hz)
-                client.send(_drag_message("update", grab_point, grab_point + [0, 0.08 * i, 0]))
+                client.send(
+                    _drag_message("update", grab_point, grab_point + [0, 0.08 * i, 0], owner)
+                )
                 time.sleep(0.05)
             np.testing.assert_allclose(app._grab.target, target, atol=1e-6)
 
@@ -130,7 +134,7 @@ def test_a_browser_drag_grabs_the_body_and_mouse_up_lets_go():
             assert app._grab.sent >= 5  # re-sent every frame, computed from the state each time
             held = loop.submit(lambda sim: sim.control.local_idx.copy()).result(5)
             np.testing.assert_array_equal(np.sort(held), np.sort(idx))
-            client.send(_drag_message("end", grab_point, target))
+            client.send(_drag_message("end", grab_point, target, owner))
             wait_for(lambda: app._grab is None, what="the grab to end")
             wait_for(
                 lambda: loop.submit(lambda sim: sim.control.local_idx.size).result(5) == 0,

@@ -57,16 +57,17 @@ def test_a_path_for_the_model_or_texture_dropdown_is_refused_and_never_opened(
     np.save(volume, np.zeros((4, 4, 4, 3), np.uint8))
     opened.clear()
     sim, version = loop.simulator, loop.topology.version
-    model, texture = app.gui_model.value, app.gui_texture.value
+    view = app.view()  # the raw client's own View and Texture controls
+    model, texture = app.gui_model.value, view.gui_texture.value
     n = len(client.notifications)
     client.set_value(app.gui_model, str(mesh))
     client.set_value(app.gui_model, str(scene))
-    client.set_value(app.gui_texture, str(volume))
+    client.set_value(view.gui_texture, str(volume))
     notes = client.notified(n + 3)[n:]
     time.sleep(0.3)
     assert opened == []  # not even opened: the value is checked against the choices first
     assert loop.simulator is sim and loop.topology.version == version
-    assert app.gui_model.value == model and app.gui_texture.value == texture  # put back
+    assert app.gui_model.value == model and view.gui_texture.value == texture  # put back
     assert all("rejected" in title and "not one of the choices" in body for title, body in notes)
     assert not any("leak" in body or "first_key" in body for _, body in notes)
     assert "Traceback" not in capfd.readouterr().err
@@ -87,7 +88,8 @@ def test_a_path_for_the_model_or_texture_dropdown_is_refused_and_never_opened(
 )
 def test_out_of_range_or_unknown_values_are_refused_with_a_notice(viewer, control, value, capfd):
     app, loop, client = viewer
-    handle = getattr(app, control)
+    # a shared control, or one of the browser's own (render mode, texture)
+    handle = getattr(app, control) if hasattr(app, control) else getattr(app.view(), control)
     before = handle.value
     params = dict(loop.params)
     n = len(client.notifications)

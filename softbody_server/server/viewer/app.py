@@ -30,10 +30,11 @@ from softbody_server.runtime.frames import Frame, Topology
 from softbody_server.runtime.loop import SimulationLoop
 from softbody_server.server.viewer import uploads
 from softbody_server.server.viewer.forces import ForcePanel
-from softbody_server.server.viewer.nodes import RENDER_MODES, BodyNodes, outputs_for
+from softbody_server.server.viewer.nodes import RENDER_MODES, outputs_for
 from softbody_server.server.viewer.panel import Panel
 from softbody_server.server.viewer.picking import ClickTools
 from softbody_server.server.viewer.stream import SceneStreamer, StreamStats
+from softbody_server.server.viewer.views import TextureCache, View
 
 log = logging.getLogger("softbody.server")
 
@@ -80,16 +81,15 @@ class ViewerApp(ForcePanel, ClickTools, SceneStreamer):
         self.source = str(source)
         self.meshes = bundled_meshes()
         self.textures = bundled_textures()
+        # The view a browser starts with (each browser then has its own: views.View).
         self.render_mode = render_mode
         self.show_mesh_with_lattice = True
         self.texture_repeat = float(texture_repeat)
         self.texture_name = texture
         self._volume = self._load_texture(texture)
         self._lock = threading.RLock()  # guards scene nodes + the fields below
-        self._palette: np.ndarray | None = None
-        self._palette_mesh: tuple | None = None  # (key, PaletteMesh)
-        self._colours: tuple | None = None  # (key, (V, 3) uint8)
-        self._needs_rebuild = True
+        self.views: dict[int, View] = {}  # client id -> its view
+        self.texture_cache = TextureCache()
         self._frame: Frame | None = None
         self._applied_time = -1.0
         self._stop = threading.Event()
@@ -105,7 +105,6 @@ class ViewerApp(ForcePanel, ClickTools, SceneStreamer):
         self.server = viser.ViserServer(host=host, port=port, label="softbody", verbose=verbose)
         self.server.scene.set_up_direction("+y")
         self._set_camera_and_floor(loop.topology)
-        self.nodes = BodyNodes(self.server.scene, self._on_node_drag, self._mesh_parts)
         self.panel = Panel(self.server.gui, self._notify)
         self.panel.install(self.server, self._notify_id)
         self.upload_guard = uploads.UploadGuard(
@@ -118,8 +117,8 @@ class ViewerApp(ForcePanel, ClickTools, SceneStreamer):
         self.built_resolution = int(resolution)  # the grid the running body was built with
         self.subscription = loop.subscribe(set())
         self.server.scene.on_click()(self._on_scene_click)
-        self.server.on_client_connect(lambda client: self._update_outputs())
-        self.server.on_client_disconnect(lambda client: self._update_outputs())
+        self.server.on_client_connect(self._add_view)
+        self.server.on_client_disconnect(self._remove_view)
         self._update_outputs()
         self._thread = threading.Thread(target=self._stream, name="softbody-viser", daemon=True)
         self._thread.start()
@@ -202,16 +201,75 @@ class ViewerApp(ForcePanel, ClickTools, SceneStreamer):
         return future
 
     def _update_outputs(self) -> None:
+        """Subscribe to what the browsers' views need together (nothing without browsers)."""
         with self._lock:
-            wanted = set()
-            if self.server.get_clients():
-                wanted = outputs_for(
-                    self.render_mode,
-                    self.loop.topology,
-                    mesh_with_lattice=self.show_mesh_with_lattice,
+            wanted: set[str] = set()
+            for view in self.views.values():
+                wanted |= outputs_for(
+                    view.mode, self.loop.topology, mesh_with_lattice=view.mesh_with_lattice
                 )
             self.subscription.outputs = wanted
-            self._needs_rebuild = True
+
+    # ------------------------------------------------------------------- per-browser views
+    def _add_view(self, client) -> None:
+        """A browser connected: its own view (scene nodes, View and Texture controls), starting
+        from the defaults."""
+        try:
+            with self._lock:
+                view = View(client, client.scene, mode=self.render_mode,
+                            mesh_with_lattice=self.show_mesh_with_lattice,
+                            texture_name=self.texture_name, volume=self._volume,
+                            repeat=self.texture_repeat, on_drag=self._on_node_drag,
+                            cache=self.texture_cache)  # fmt: skip
+                self._build_view_gui(view)
+                self.views[client.client_id] = view
+            self._update_outputs()
+            self._refresh()
+        except Exception:  # a browser that left while we built its view
+            log.warning("could not set up a view for client %s", client.client_id, exc_info=True)
+
+    def _remove_view(self, client) -> None:
+        with self._lock:
+            view = self.views.pop(client.client_id, None)
+        if view is not None:
+            for handle in view.controls:
+                self.panel.forget(handle)
+        self._update_outputs()
+
+    def _build_view_gui(self, view: View) -> None:
+        """This browser's View and Texture folders (``client.gui``: only it sees them), above
+        the shared ones."""
+        panel, client = self.panel, view.client
+        order = panel.gui_model_folder.order
+        panel.build_view(RENDER_MODES, view.mode, gui=client.gui, into=view, order=order - 0.2,
+                         mesh_with_lattice=view.mesh_with_lattice)  # fmt: skip
+        panel.build_texture(list(self.textures), view.texture_name, view.repeat,
+                            gui=client.gui, into=view, order=order - 0.1)  # fmt: skip
+        on = panel.on
+        on(view.gui_mode, lambda c, v: self.set_render_mode(v, c), what="render mode")
+        on(view.gui_show_mesh, lambda c, v: self._set_show_mesh(v, c), what="mesh with lattice")
+        on(view.gui_texture, lambda c, v: self.set_texture(v, c), what="texture")
+        on(
+            view.gui_texture_upload,
+            lambda c, v: self._upload_texture(v.name, v.content, c),
+            what="Texture",
+        )
+        on(view.gui_repeat, lambda c, v: self._set_repeat(v, c), what="texture repeat")
+        view.controls = [view.gui_mode, view.gui_show_mesh, view.gui_texture,
+                         view.gui_texture_upload, view.gui_repeat]  # fmt: skip
+
+    def _views_of(self, client) -> list[View]:
+        """The view of ``client`` (``None``: every browser's, and the default for new ones)."""
+        if client is None:
+            return list(self.views.values())
+        view = self.views.get(client.client_id)
+        return [] if view is None else [view]
+
+    def view(self, client=None) -> View | None:
+        """``client``'s view (``None``: the only browser's, or the first one's)."""
+        if client is not None:
+            return self.views.get(getattr(client, "client_id", client))
+        return next(iter(self.views.values()), None)
 
     def set_status(self, text: str) -> None:
         """Show ``text`` (markdown) above the panel's folders in every browser, e.g. "compiling
@@ -234,8 +292,6 @@ class ViewerApp(ForcePanel, ClickTools, SceneStreamer):
             integrators.insert(0, str(params["integrator"]))
         panel.build_status()
         panel.build_model(self.source, sources, resolution)
-        panel.build_texture(list(self.textures), self.texture_name, self.texture_repeat)
-        panel.build_view(RENDER_MODES, self.render_mode)
         panel.build_physics(params, integrators, self.loop.stats.paused, self.body_strength())
         panel.build_interaction(float(getattr(self.loop.topology, "cell_size", 0.0) or 0.0))
         panel.build_stats()
@@ -255,15 +311,6 @@ class ViewerApp(ForcePanel, ClickTools, SceneStreamer):
         on(panel.gui_reload, lambda c, v: self.reload(self.source, c), what="reload")
         on(panel.gui_model, lambda c, v: self.reload(v, c), what="model")
         on(panel.gui_upload, lambda c, v: self._upload_mesh(v.name, v.content, c), what="Upload")
-        on(panel.gui_texture, lambda c, v: self.set_texture(v, c), what="texture")
-        on(
-            panel.gui_texture_upload,
-            lambda c, v: self._upload_texture(v.name, v.content, c),
-            what="Texture",
-        )
-        on(panel.gui_repeat, lambda c, v: self._set_repeat(v), what="texture repeat")
-        on(panel.gui_mode, lambda c, v: self.set_render_mode(v), what="render mode")
-        on(panel.gui_show_mesh, lambda c, v: self._set_show_mesh(v), what="mesh with lattice")
 
     def _wire_physics(self) -> None:
         panel = self.panel
@@ -289,39 +336,56 @@ class ViewerApp(ForcePanel, ClickTools, SceneStreamer):
         panel.on(panel.gui_reset, send(lambda v: commands.Reset(), "reset"), what="reset")
 
     # ------------------------------------------------------------------------ GUI actions
-    def set_render_mode(self, mode: str) -> None:
+    def set_render_mode(self, mode: str, client=None) -> None:
+        """``client``'s render mode (``None``: every browser's, and the default)."""
         if mode not in RENDER_MODES:
             raise UserError(f"render mode {mode!r}: choose one of {', '.join(RENDER_MODES)}")
         with self._lock:
-            self.render_mode = mode
-        self.panel.set_quietly(self.gui_mode, mode)  # other browsers see it too
+            if client is None:
+                self.render_mode = mode
+            for view in self._views_of(client):
+                view.mode = mode
+                view.needs_rebuild = True
+                self.panel.set_quietly(view.gui_mode, mode)
         self._update_outputs()
         self._refresh()
 
-    def _set_show_mesh(self, show: bool) -> None:
+    def _set_show_mesh(self, show: bool, client=None) -> None:
         with self._lock:
-            self.show_mesh_with_lattice = bool(show)
+            if client is None:
+                self.show_mesh_with_lattice = bool(show)
+            for view in self._views_of(client):
+                view.mesh_with_lattice = bool(show)
+                view.needs_rebuild = True
+                self.panel.set_quietly(view.gui_show_mesh, bool(show))
         self._update_outputs()
         self._refresh()
 
     def set_texture(self, name_or_path, client=None) -> None:
+        """``client``'s texture (``None``: every browser's, and the default)."""
         try:
             volume = self._load_texture(name_or_path)
         except UserError as exc:
             self._notify(client, "Texture rejected", str(exc))
             return
+        self._use_texture(str(name_or_path), volume, client)
+
+    def _use_texture(self, name: str, volume: np.ndarray, client) -> None:
         with self._lock:
-            self._volume = volume
-            self.texture_name = str(name_or_path)
-            self._palette = None
-            self._needs_rebuild = True
+            if client is None:
+                self._volume, self.texture_name = volume, name
+            for view in self._views_of(client):
+                view.volume, view.texture_name = volume, name
+                view.needs_rebuild = True
         self._refresh()
 
-    def _set_repeat(self, repeat: float) -> None:
+    def _set_repeat(self, repeat: float, client=None) -> None:
         with self._lock:
-            self.texture_repeat = float(repeat)
-            self._palette = None
-            self._needs_rebuild = True
+            if client is None:
+                self.texture_repeat = float(repeat)
+            for view in self._views_of(client):
+                view.repeat = float(repeat)
+                view.needs_rebuild = True
         self._refresh()
 
     def reload(self, source: str, client=None, *, upload: tuple | None = None):
@@ -357,8 +421,9 @@ class ViewerApp(ForcePanel, ClickTools, SceneStreamer):
             panel.set_quietly(self.gui_integrator, str(self.loop.params["integrator"]))
             self._set_body_strength(client)  # the new body's default strength and range
             with self._lock:
-                self._palette = None
-                self._needs_rebuild = True
+                self.texture_cache.new_body()  # its own palettes
+                for view in self.views.values():
+                    view.needs_rebuild = True
             self._update_outputs()
 
         future = self.loop.send(commands.Reload(build))
@@ -420,9 +485,4 @@ class ViewerApp(ForcePanel, ClickTools, SceneStreamer):
             raise UserError(uploads.public(str(exc), path, base)) from None
         finally:
             uploads.discard(path)
-        with self._lock:
-            self._volume = volume
-            self.texture_name = base
-            self._palette = None
-            self._needs_rebuild = True
-        self._refresh()
+        self._use_texture(base, volume, client)

@@ -128,6 +128,11 @@ class Panel:
         self._accepted[id(handle)] = value
         action(client, value)
 
+    def forget(self, handle) -> None:
+        """Drop a control that went with its browser (a view's)."""
+        self._controls.pop(handle._impl.uuid, None)
+        self._accepted.pop(id(handle), None)
+
     def value(self, handle) -> Any:
         """The control's last accepted value (what the server acts on)."""
         return self._accepted.get(id(handle), handle.value)
@@ -161,7 +166,8 @@ class Panel:
 
     def build_model(self, source: str, sources: Sequence[str], resolution: int) -> None:
         gui = self.gui
-        with gui.add_folder("Model"):
+        self.gui_model_folder = gui.add_folder("Model")
+        with self.gui_model_folder:
             self.gui_model = gui.add_dropdown("Mesh / scene", sources, initial_value=source)
             self.gui_upload = gui.add_upload_button("Upload mesh")
             self.gui_grid = gui.add_slider(
@@ -171,23 +177,32 @@ class Panel:
             )
             self.gui_reload = gui.add_button("Reload model")
 
-    def build_texture(self, textures: Sequence[str], texture: str, repeat: float) -> None:
-        gui = self.gui
-        with gui.add_folder("Texture"):
+    def build_texture(self, textures: Sequence[str], texture: str, repeat: float, *, gui=None,
+                      into=None, order: float | None = None) -> None:  # fmt: skip
+        """The Texture folder in ``gui`` (a browser's own ``client.gui``), its controls set as
+        ``gui_*`` attributes of ``into`` (a :class:`~.views.View`; default: this panel)."""
+        gui, into = gui or self.gui, into or self
+        with gui.add_folder("Texture (this browser)", order=order):
             tex = list(textures) or [texture]
-            self.gui_texture = gui.add_dropdown(
+            into.gui_texture = gui.add_dropdown(
                 "Volume", tex, initial_value=texture if texture in tex else tex[0]
             )
-            self.gui_texture_upload = gui.add_upload_button("Load .npy volume")
-            self.gui_repeat = gui.add_slider(
+            into.gui_texture_upload = gui.add_upload_button("Load .npy volume")
+            into.gui_repeat = gui.add_slider(
                 "Repeat", min=0.5, max=8.0, step=0.5, initial_value=repeat
             )
 
-    def build_view(self, modes: Sequence[str], mode: str) -> None:
-        gui = self.gui
-        with gui.add_folder("View"):
-            self.gui_mode = gui.add_dropdown("Render mode", tuple(modes), initial_value=mode)
-            self.gui_show_mesh = gui.add_checkbox("Mesh with lattice", initial_value=True)
+    def build_view(self, modes: Sequence[str], mode: str, *, gui=None, into=None,
+                   order: float | None = None, mesh_with_lattice: bool = True) -> None:  # fmt: skip
+        """The View folder (render mode, mesh with lattice): like :meth:`build_texture`."""
+        gui, into = gui or self.gui, into or self
+        with gui.add_folder("View (this browser)", order=order):
+            into.gui_mode = gui.add_dropdown("Render mode", tuple(modes), initial_value=mode)
+            into.gui_show_mesh = gui.add_checkbox(
+                "Mesh with lattice", initial_value=bool(mesh_with_lattice),
+                hint="the mesh drawn translucent over the lattice modes",
+            )  # fmt: skip
+            gui.add_markdown("*Render mode, texture and camera are this browser's own.*")
 
     def build_physics(
         self,

@@ -8,8 +8,7 @@ import time
 
 import numpy as np
 
-from softbody_server.runtime.frames import Frame, Topology
-from softbody_server.server.viewer.palette import PaletteMesh, make_palette, split_by_palette
+from softbody_server.runtime.frames import Frame
 from softbody_server.server.viewer.panel import stats_markdown
 
 log = logging.getLogger("softbody.server")
@@ -37,7 +36,7 @@ class StreamStats:
 
 class SceneStreamer:
     """Mixed into :class:`~softbody_server.server.viewer.app.ViewerApp`: needs its ``server``,
-    ``loop``, ``subscription``, ``nodes``, ``panel`` and the view fields under ``_lock``."""
+    ``loop``, ``subscription``, ``views``, ``panel`` and ``_lock``."""
 
     def _stream(self) -> None:
         window_start = time.perf_counter()
@@ -106,52 +105,30 @@ class SceneStreamer:
             handle.max = fit
 
     def _apply_frame(self, frame: Frame) -> int:
-        """Write one frame into the scene (atomically); returns the array bytes handed over."""
+        """Write one frame into every browser's view (each atomically: its own scene nodes,
+        :mod:`.views`); returns the array bytes handed over for one browser (the largest)."""
         with self._lock:
-            topo = frame.topology
-            if self._needs_rebuild or self.nodes.version != topo.version:
-                self.nodes.remove()
-                self._needs_rebuild = True
-                with self.server.atomic():
-                    self.nodes.rebuild(
-                        frame, self.render_mode, mesh_with_lattice=self.show_mesh_with_lattice
-                    )
-                self._needs_rebuild = False
-                sent = (frame.positions, frame.mesh_vertices, frame.particle_stress)
-                nbytes = sum(getattr(a, "nbytes", 0) for a in sent)
-            else:
-                with self.server.atomic():
-                    nbytes = self.nodes.update(frame)
+            nbytes = 0
+            for view in list(self.views.values()):
+                atomic = view.client.atomic if view.client is not None else self.server.atomic
+                try:
+                    nbytes = max(nbytes, view.apply(frame, atomic))
+                except Exception:  # e.g. a frame taken before a new mode's outputs: retry
+                    log.warning("could not apply a frame to a view", exc_info=True)
+                    self._refresh()  # another frame, even at rest
             self._applied_time = frame.sim_time
             return nbytes
 
-    def _mesh_parts(self, topo: Topology) -> PaletteMesh:
-        if self._palette is None:
-            self._palette = make_palette(self._vertex_colours(topo), topo.faces)
-        key = (topo.version, id(self._palette))
-        if self._palette_mesh is None or self._palette_mesh[0] != key:
-            parts = split_by_palette(self._vertex_colours(topo), topo.faces, self._palette)
-            self._palette_mesh = (key, parts)
-        return self._palette_mesh[1]
+    def node_names(self, client=None) -> list[str]:
+        """Names of the body's scene nodes a browser is shown (default: the first browser)."""
+        return [h.name for h in self.body_nodes(client)]
 
-    def _vertex_colours(self, topo: Topology) -> np.ndarray:
-        from softbody_server.textures import sample_trilinear
-
-        key = (topo.version, self.texture_name, self.texture_repeat, id(self._volume))
-        if self._colours is None or self._colours[0] != key:
-            colours = sample_trilinear(self._volume, topo.rest_vertices * self.texture_repeat)
-            self._colours = (key, colours)
-        return self._colours[1]
-
-    def node_names(self) -> list[str]:
-        """Names of the body's scene nodes currently shown."""
+    def body_nodes(self, client=None) -> list:
+        """The body's viser scene node handles a browser is shown (default: the first browser;
+        tests read their arrays)."""
         with self._lock:
-            return [h.name for h in self.nodes.handles()]
-
-    def body_nodes(self) -> list:
-        """The body's viser scene node handles currently shown (tests read their arrays)."""
-        with self._lock:
-            return self.nodes.handles()
+            view = self.view(client)
+            return view.nodes.handles() if view is not None else []
 
     def applied_time(self) -> float:
         """Simulated time [s] of the last frame written into the scene (-1: none yet)."""

@@ -1,0 +1,114 @@
+"""Each browser's own view of the one shared body: render mode, texture, "mesh with lattice".
+
+A :class:`View` belongs to one viser client: its scene nodes live in that client's scene
+(``client.scene``: sent to that browser only) and its View and Texture controls in that client's
+GUI (``client.gui``), so one browser switching to springs or to the wood texture changes nothing
+in another. The camera is each browser's own already (viser). What is shared stays on the
+server's GUI: the model, the physics parameters, the forces.
+
+The colours a texture gives the mesh (sampled once per topology) and its palette split are
+cached per (topology, texture, repeat), so browsers with the same texture share one computation.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from collections.abc import Callable
+
+import numpy as np
+
+from softbody_server.runtime.frames import Frame, Topology
+from softbody_server.server.viewer.nodes import BodyNodes
+from softbody_server.server.viewer.palette import PaletteMesh, make_palette, split_by_palette
+
+CACHE_SIZE = 8
+"""(topology, texture, repeat) palette splits kept (a few textures in use at once)."""
+
+
+class TextureCache:
+    """Vertex colours per (topology, texture), one palette per (body, texture) (kept across
+    cuts, as the mesh keeps its colours), and the palette split per topology."""
+
+    def __init__(self) -> None:
+        self.body = 0  # bumped by new_body(): a reload gets new palettes
+        self._colours: OrderedDict = OrderedDict()
+        self._palettes: OrderedDict = OrderedDict()
+        self._parts: OrderedDict = OrderedDict()
+
+    def new_body(self) -> None:
+        self.body += 1
+
+    @staticmethod
+    def _get(table: OrderedDict, key, make):
+        value = table.get(key)
+        if value is None:
+            value = table[key] = make()
+            while len(table) > CACHE_SIZE:
+                table.popitem(last=False)
+        table.move_to_end(key)
+        return value
+
+    def parts(self, topo: Topology, name: str, volume: np.ndarray, repeat: float) -> PaletteMesh:
+        from softbody_server.textures import sample_trilinear
+
+        texture = (name, float(repeat), id(volume))
+
+        def sample():
+            return sample_trilinear(volume, topo.rest_vertices * repeat)
+
+        colours = self._get(self._colours, (topo.version, *texture), sample)
+        palette = self._get(
+            self._palettes, (self.body, *texture), lambda: make_palette(colours, topo.faces)
+        )
+        return self._get(
+            self._parts,
+            (topo.version, id(palette)),
+            lambda: split_by_palette(colours, topo.faces, palette),
+        )
+
+
+class View:
+    """One browser's view: what it shows, its scene nodes, and whether they need rebuilding.
+
+    Args:
+        client: the viser ``ClientHandle`` (``None``: the server's shared scene, for scripts
+            and benchmarks without browsers).
+        scene: where its nodes go (``client.scene``).
+        on_drag: the node drag callback (grab and drag).
+        cache: the shared :class:`TextureCache`.
+    """
+
+    def __init__(self, client, scene, *, mode: str, mesh_with_lattice: bool, texture_name: str,
+                 volume: np.ndarray, repeat: float, on_drag: Callable,
+                 cache: TextureCache) -> None:  # fmt: skip
+        self.client = client
+        self.mode = mode
+        self.mesh_with_lattice = bool(mesh_with_lattice)
+        self.texture_name = texture_name
+        self.volume = volume
+        self.repeat = float(repeat)
+        self.cache = cache
+        self.nodes = BodyNodes(scene, on_drag, self.mesh_parts)
+        self.needs_rebuild = True
+        self.controls: list = []  # its GUI controls (the panel's gate forgets them with it)
+
+    def mesh_parts(self, topo: Topology) -> PaletteMesh:
+        return self.cache.parts(topo, self.texture_name, self.volume, self.repeat)
+
+    def apply(self, frame: Frame, atomic) -> int:
+        """Write ``frame`` into this view's nodes inside ``atomic()``; returns the array bytes
+        handed to viser."""
+        topo = frame.topology
+        if self.needs_rebuild or self.nodes.version != topo.version:
+            self.nodes.remove()
+            self.needs_rebuild = True
+            with atomic():
+                self.nodes.rebuild(frame, self.mode, mesh_with_lattice=self.mesh_with_lattice)
+            self.needs_rebuild = False
+            sent = (frame.positions, frame.mesh_vertices, frame.particle_stress)
+            return sum(getattr(a, "nbytes", 0) for a in sent)
+        with atomic():
+            return self.nodes.update(frame)
+
+    def remove(self) -> None:
+        self.nodes.remove()

@@ -1,0 +1,109 @@
+"""Each browser's view is its own: two real viser clients (websockets speaking viser's protocol,
+as a browser does) on one viewer; one switches its render mode and texture, the other's stays.
+Physics parameters stay shared: one browser's change reaches the simulation and the other
+browser's slider."""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+
+from live import viewer_server, wait_for
+from test_server_app import CAMERA
+
+
+class Browser:
+    """A viser client in its own thread that records every message it is sent."""
+
+    def __init__(self, port: int) -> None:
+        self.port, self.messages = port, []
+        self.ready, self._stop = threading.Event(), False
+        self._thread = threading.Thread(target=lambda: asyncio.run(self._main()), daemon=True)
+        self._thread.start()
+        assert self.ready.wait(20), "client did not connect"
+
+    async def _main(self) -> None:
+        import msgspec
+        import viser
+        import websockets
+        import zstandard
+
+        dctx = zstandard.ZstdDecompressor()
+        self._aloop = asyncio.get_running_loop()
+        protocol = [f"viser-v{viser.__version__}"]
+        url = f"ws://127.0.0.1:{self.port}"
+        async with websockets.connect(url, max_size=None, subprotocols=protocol) as ws:
+            self._ws = ws
+            await ws.send(msgspec.msgpack.encode(CAMERA))
+            self.ready.set()
+            while not self._stop:
+                try:
+                    raw = await asyncio.wait_for(ws.recv(), 0.2)
+                except TimeoutError:
+                    continue
+                n, c = int.from_bytes(raw[:8], "little"), int.from_bytes(raw[8:16], "little")
+                batch = msgspec.msgpack.decode(dctx.decompress(raw[16 : 16 + c], max_output_size=n))
+                self.messages.extend(batch["messages"])
+
+    def node_names(self) -> set[str]:
+        return {str(m.get("name")) for m in list(self.messages) if "name" in m}
+
+    def set_value(self, handle, value) -> None:
+        import msgspec
+
+        message = {"type": "GuiUpdateMessage", "uuid": handle._impl.uuid,
+                   "updates": {"value": value}}  # fmt: skip
+        asyncio.run_coroutine_threadsafe(
+            self._ws.send(msgspec.msgpack.encode(message)), self._aloop
+        ).result(5)
+
+    def updates_of(self, handle) -> list:
+        uuid = handle._impl.uuid
+        return [m["updates"] for m in list(self.messages)
+                if m.get("type") == "GuiUpdateMessage" and m.get("uuid") == uuid]  # fmt: skip
+
+    def close(self) -> None:
+        self._stop = True
+        self._thread.join(5)
+
+
+def test_one_browsers_render_mode_and_texture_do_not_change_anothers():
+    with viewer_server() as (app, loop):
+        a = Browser(app.port)
+        wait_for(lambda: len(app.views) == 1, what="the first view")
+        a_id = next(iter(app.views))
+        b = Browser(app.port)
+        wait_for(lambda: len(app.views) == 2, what="the second view")
+        b_id = next(i for i in app.views if i != a_id)
+        va, vb = app.views[a_id], app.views[b_id]
+        try:
+            for c in (a_id, b_id):
+                wait_for(lambda c=c: "/body/mesh/0" in app.node_names(c), what="mesh nodes")
+            # Browser A switches to particles and the wood texture with its own controls.
+            a.set_value(va.gui_mode, "particles")
+            a.set_value(va.gui_texture, "wood")
+            wait_for(lambda: "/body/particles" in app.node_names(a_id), what="A's particles")
+            wait_for(lambda: va.texture_name == "wood", what="A's texture")
+            # B is untouched: its mode, texture, nodes and controls, and it was sent no
+            # particle node at all.
+            assert vb.mode == "mesh" and vb.texture_name == app.texture_name != "wood"
+            assert "/body/particles" not in app.node_names(b_id)
+            assert vb.gui_mode.value == "mesh" and vb.gui_texture.value != "wood"
+            wait_for(lambda: "/body/particles" in a.node_names(), what="A sent its particles")
+            assert "/body/particles" not in b.node_names()
+            # The subscription carries what both need (A: particle stress, B: the mesh).
+            assert {"particle_stress", "mesh"} <= app.subscription.outputs
+            # A shared physics parameter: A's change reaches the simulation and B's slider.
+            k = float(app.gui_k.value) * 0.5
+            a.set_value(app.gui_k, k)
+            wait_for(lambda: loop.simulator.params.stiffness == k, what="the stiffness")
+            wait_for(lambda: any(u.get("value") == k for u in b.updates_of(app.gui_k)),
+                     what="B's stiffness slider")  # fmt: skip
+            # A leaves: its view goes, B's stays; outputs follow B alone.
+            a.close()
+            wait_for(lambda: a_id not in app.views, what="A's view removed")
+            wait_for(lambda: "particle_stress" not in app.subscription.outputs, what="outputs")
+            assert b_id in app.views and vb.mode == "mesh"
+        finally:
+            a.close()
+            b.close()
