@@ -87,7 +87,7 @@ def test_grab_message_round_trips_and_maps_to_the_command():
 
 def _drag_message(phase: str, start, end, owner: str) -> dict:
     """The ``SceneNodeDragMessage`` viser's browser client sends for a left-button drag on a
-    node of the scene ``owner`` (a client id: the nodes are that browser's own)."""
+    node of the scene ``owner`` ("": the server's; a client id: that browser's own)."""
     return {
         "type": "SceneNodeDragMessage",
         "phase": phase,
@@ -112,7 +112,8 @@ def test_a_browser_drag_grabs_the_body_and_mouse_up_lets_go():
             wait_for(lambda: "/body/mesh/0" in app.node_names(), what="the mesh node")
             wait_for(lambda: loop.at_rest, timeout=30, what="the body to settle")
             before = positions(loop)
-            owner = str(next(iter(app.server.get_clients())))
+            # the scope of the nodes the browser sees: the server's (one view shared by all)
+            owner = "" if not app.view().shown else str(next(iter(app.server.get_clients())))
             top = int(np.argmax(before[:, 1]))
             grab_point = before[top]
             target = grab_point + [0.0, 0.4, 0.0]

@@ -48,14 +48,15 @@ class Browser:
     def node_names(self) -> set[str]:
         return {str(m.get("name")) for m in list(self.messages) if "name" in m}
 
-    def set_value(self, handle, value) -> None:
+    def send(self, message: dict) -> None:
         import msgspec
 
-        message = {"type": "GuiUpdateMessage", "uuid": handle._impl.uuid,
-                   "updates": {"value": value}}  # fmt: skip
-        asyncio.run_coroutine_threadsafe(
-            self._ws.send(msgspec.msgpack.encode(message)), self._aloop
-        ).result(5)
+        data = msgspec.msgpack.encode(message)
+        asyncio.run_coroutine_threadsafe(self._ws.send(data), self._aloop).result(5)
+
+    def set_value(self, handle, value) -> None:
+        self.send({"type": "GuiUpdateMessage", "uuid": handle._impl.uuid,
+                   "updates": {"value": value}})  # fmt: skip
 
     def updates_of(self, handle) -> list:
         uuid = handle._impl.uuid
@@ -93,17 +94,33 @@ def test_one_browsers_render_mode_and_texture_do_not_change_anothers():
             assert "/body/particles" not in b.node_names()
             # The subscription carries what both need (A: particle stress, B: the mesh).
             assert {"particle_stress", "mesh"} <= app.subscription.outputs
+            # The browsers' views differ, so each has its own nodes: a drag on B's own mesh
+            # (its scope: B's client id) grabs the body.
+            from test_grab import _drag_message
+
+            assert va.shown and vb.shown and not app.shared_view.shown
+            point = vb.nodes.handles()[0].vertices[0]
+            b.send(_drag_message("start", point, point, str(b_id)))
+            wait_for(lambda: app._grab is not None, what="B's grab")
+            b.send(_drag_message("end", point, point, str(b_id)))
+            wait_for(lambda: app._grab is None, what="B's grab released")
             # A shared physics parameter: A's change reaches the simulation and B's slider.
             k = float(app.gui_k.value) * 0.5
             a.set_value(app.gui_k, k)
             wait_for(lambda: loop.simulator.params.stiffness == k, what="the stiffness")
             wait_for(lambda: any(u.get("value") == k for u in b.updates_of(app.gui_k)),
                      what="B's stiffness slider")  # fmt: skip
+            # A goes back to the mesh and B's texture: both show the same again, so one set of
+            # nodes is broadcast to both (viser serialises it once).
+            a.set_value(va.gui_mode, "mesh")
+            a.set_value(va.gui_texture, vb.texture_name)
+            wait_for(lambda: app.shared_view.shown and not va.shown and not vb.shown,
+                     what="the shared nodes")  # fmt: skip
             # A leaves: its view goes, B's stays; outputs follow B alone.
             a.close()
             wait_for(lambda: a_id not in app.views, what="A's view removed")
-            wait_for(lambda: "particle_stress" not in app.subscription.outputs, what="outputs")
             assert b_id in app.views and vb.mode == "mesh"
+            assert "/body/mesh/0" in app.node_names(b_id)
         finally:
             a.close()
             b.close()

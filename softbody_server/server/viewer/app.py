@@ -104,6 +104,12 @@ class ViewerApp(ForcePanel, ClickTools, SceneStreamer):
 
         self.server = viser.ViserServer(host=host, port=port, label="softbody", verbose=verbose)
         self.server.scene.set_up_direction("+y")
+        # the nodes every browser is sent while they all show the same (views.View)
+        self.shared_view = View(None, self.server.scene, mode=self.render_mode,
+                                mesh_with_lattice=self.show_mesh_with_lattice,
+                                texture_name=self.texture_name, volume=self._volume,
+                                repeat=self.texture_repeat, on_drag=self._on_node_drag,
+                                cache=self.texture_cache)  # fmt: skip
         self._set_camera_and_floor(loop.topology)
         self.panel = Panel(self.server.gui, self._notify)
         self.panel.install(self.server, self._notify_id)
@@ -160,8 +166,18 @@ class ViewerApp(ForcePanel, ClickTools, SceneStreamer):
 
     # ---------------------------------------------------------------------------- helpers
     def _load_texture(self, name_or_path) -> np.ndarray:
+        """The volume of a bundled texture name (one array per name, shared by the views that
+        use it, so their nodes can be too) or of a ``.npy`` file."""
         from softbody_server.textures import load_texture
 
+        bundled = getattr(self, "_bundled_volumes", None)
+        if bundled is None:
+            bundled = self._bundled_volumes = {}
+        key = str(name_or_path)
+        if key in self.textures:
+            if key not in bundled:
+                bundled[key] = load_texture(name_or_path)
+            return bundled[key]
         return load_texture(name_or_path)
 
     def _notify(self, client, title: str, body: str, *, error: bool = True) -> None:
@@ -223,6 +239,7 @@ class ViewerApp(ForcePanel, ClickTools, SceneStreamer):
                             cache=self.texture_cache)  # fmt: skip
                 self._build_view_gui(view)
                 self.views[client.client_id] = view
+                self.shared_view.needs_rebuild = True  # as before views: rebuilt on a connect
             self._update_outputs()
             self._refresh()
         except Exception:  # a browser that left while we built its view
@@ -231,6 +248,7 @@ class ViewerApp(ForcePanel, ClickTools, SceneStreamer):
     def _remove_view(self, client) -> None:
         with self._lock:
             view = self.views.pop(client.client_id, None)
+            self.shared_view.needs_rebuild = True
         if view is not None:
             for handle in view.controls:
                 self.panel.forget(handle)
@@ -422,7 +440,7 @@ class ViewerApp(ForcePanel, ClickTools, SceneStreamer):
             self._set_body_strength(client)  # the new body's default strength and range
             with self._lock:
                 self.texture_cache.new_body()  # its own palettes
-                for view in self.views.values():
+                for view in (self.shared_view, *self.views.values()):
                     view.needs_rebuild = True
             self._update_outputs()
 

@@ -105,11 +105,20 @@ class SceneStreamer:
             handle.max = fit
 
     def _apply_frame(self, frame: Frame) -> int:
-        """Write one frame into every browser's view (each atomically: its own scene nodes,
-        :mod:`.views`); returns the array bytes handed over for one browser (the largest)."""
+        """Write one frame into the browsers' views (each atomically; :mod:`.views`): one
+        broadcast set of nodes while they all show the same, else each browser's own. Returns
+        the array bytes handed over for one browser (the largest)."""
         with self._lock:
+            views = list(self.views.values())
+            shared = len({v.key for v in views}) <= 1
+            targets = [self.shared_view] if shared else views
+            for view in views if shared else [self.shared_view]:
+                if view.shown:
+                    view.remove()
+            if shared and views:
+                self.shared_view.show_like(views[0])
             nbytes = 0
-            for view in list(self.views.values()):
+            for view in targets:
                 atomic = view.client.atomic if view.client is not None else self.server.atomic
                 try:
                     nbytes = max(nbytes, view.apply(frame, atomic))
@@ -128,7 +137,9 @@ class SceneStreamer:
         tests read their arrays)."""
         with self._lock:
             view = self.view(client)
-            return view.nodes.handles() if view is not None else []
+            if view is None or not view.shown:
+                view = self.shared_view  # every browser shows the same: the broadcast nodes
+            return view.nodes.handles()
 
     def applied_time(self) -> float:
         """Simulated time [s] of the last frame written into the scene (-1: none yet)."""

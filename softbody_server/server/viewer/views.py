@@ -1,13 +1,16 @@
 """Each browser's own view of the one shared body: render mode, texture, "mesh with lattice".
 
-A :class:`View` belongs to one viser client: its scene nodes live in that client's scene
-(``client.scene``: sent to that browser only) and its View and Texture controls in that client's
-GUI (``client.gui``), so one browser switching to springs or to the wood texture changes nothing
-in another. The camera is each browser's own already (viser). What is shared stays on the
-server's GUI: the model, the physics parameters, the forces.
+A :class:`View` belongs to one viser client: its View and Texture controls live in that
+client's GUI (``client.gui``), so one browser switching to springs or to the wood texture
+changes nothing in another. While every browser shows the same, one set of nodes in the
+server's scene is broadcast to all (viser serialises each update once: the cost of one view);
+once they differ, each browser gets its own nodes in its own scene (``client.scene``: sent to
+that browser only), at the cost of one serialisation per browser. The camera is each browser's
+own already (viser). What is shared stays on the server's GUI: the model, the physics
+parameters, the forces.
 
 The colours a texture gives the mesh (sampled once per topology) and its palette split are
-cached per (topology, texture, repeat), so browsers with the same texture share one computation.
+cached, so browsers with the same texture share one computation.
 """
 
 from __future__ import annotations
@@ -92,6 +95,26 @@ class View:
         self.needs_rebuild = True
         self.controls: list = []  # its GUI controls (the panel's gate forgets them with it)
 
+    @property
+    def key(self) -> tuple:
+        """What this view shows: views with equal keys can share one set of nodes."""
+        return (self.mode, self.mesh_with_lattice, self.texture_name, self.repeat, id(self.volume))
+
+    def show_like(self, other: View) -> None:
+        """Show what ``other`` shows (the shared view following the browsers' common one)."""
+        if other.key != self.key:
+            self.mode, self.mesh_with_lattice = other.mode, other.mesh_with_lattice
+            self.texture_name, self.volume, self.repeat = (
+                other.texture_name,
+                other.volume,
+                other.repeat,
+            )
+            self.needs_rebuild = True
+
+    @property
+    def shown(self) -> bool:
+        return bool(self.nodes.shown)
+
     def mesh_parts(self, topo: Topology) -> PaletteMesh:
         return self.cache.parts(topo, self.texture_name, self.volume, self.repeat)
 
@@ -111,4 +134,6 @@ class View:
             return self.nodes.update(frame)
 
     def remove(self) -> None:
+        """Remove its nodes (they are made again when it is next applied)."""
         self.nodes.remove()
+        self.needs_rebuild = True
