@@ -139,6 +139,25 @@ def test_browser_connects_pushes_changes_params_and_switches_mode(server):
             wait_for(lambda: app.drag_phases[-1:] == ["end"], what="the drag to end")
             wait_for(lambda: app._grab is None and held() == 0, what="the grab to be released")
 
+            # Holding "Press down" pushes without a gap: the page re-sends viser's hold message
+            # ten times a second, each re-arming the 0.35 s pulse.
+            def press() -> float:
+                return loop.submit(lambda sim: float(sim.control.global_force[1])).result(5)
+
+            button = page.locator(f'[id="{app.gui_press._impl.uuid}"]')
+            button.scroll_into_view_if_needed()
+            bb = button.bounding_box()
+            page.mouse.move(bb["x"] + bb["width"] / 2, bb["y"] + bb["height"] / 2)
+            page.mouse.down()
+            t0, samples = time.monotonic(), []
+            while time.monotonic() < t0 + 1.5:
+                samples.append((time.monotonic() - t0, press()))
+                time.sleep(0.01)
+            page.mouse.up()
+            on = [f for t, f in samples if t > 0.3]  # after the first message arrived
+            assert len(on) > 50 and all(f < 0 for f in on), samples
+            wait_for(lambda: press() == 0, timeout=5, what="the press to end after release")
+
             # The render-mode dropdown switches what the scene shows.
             page.get_by_label("Render mode").first.click()
             page.get_by_role("option", name="particles").click()
