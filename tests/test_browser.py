@@ -116,7 +116,8 @@ def test_browser_connects_pushes_changes_params_and_switches_mode(server):
             # Within 45° of the ray (the floor under the body blocks part of its downward slope).
             assert along > 0.005 and along > across, (moved, d)
 
-            # Dragging on the body holds the push until the button is released.
+            # Dragging on the body grabs it: a spring to the point under the cursor, until the
+            # button is released.
             loop.send(commands.Reset()).result(10)
             wait_for(lambda: loop.at_rest, timeout=60, what="the body to settle again")
             first_pick = app.last_pick
@@ -128,13 +129,39 @@ def test_browser_connects_pushes_changes_params_and_switches_mode(server):
                 time.sleep(0.03)
             wait_for(lambda: "start" in app.drag_phases, what="the drag to start")
             assert app.last_pick is not first_pick and len(app.last_pick[1]) > 0
+            assert app.last_pick[0] == "grab"
+
+            def held() -> int:
+                return loop.submit(lambda sim: sim.control.local_idx.size).result(5)
+
+            wait_for(lambda: held() > 0, what="the grab spring on the server")
             page.mouse.up()
             wait_for(lambda: app.drag_phases[-1:] == ["end"], what="the drag to end")
+            wait_for(lambda: app._grab is None and held() == 0, what="the grab to be released")
+
+            # Holding "Press down" pushes without a gap: the page re-sends viser's hold message
+            # ten times a second, each re-arming the 0.35 s pulse.
+            def press() -> float:
+                return loop.submit(lambda sim: float(sim.control.global_force[1])).result(5)
+
+            button = page.locator(f'[id="{app.gui_press._impl.uuid}"]')
+            button.scroll_into_view_if_needed()
+            bb = button.bounding_box()
+            page.mouse.move(bb["x"] + bb["width"] / 2, bb["y"] + bb["height"] / 2)
+            page.mouse.down()
+            t0, samples = time.monotonic(), []
+            while time.monotonic() < t0 + 1.5:
+                samples.append((time.monotonic() - t0, press()))
+                time.sleep(0.01)
+            page.mouse.up()
+            on = [f for t, f in samples if t > 0.3]  # after the first message arrived
+            assert len(on) > 50 and all(f < 0 for f in on), samples
+            wait_for(lambda: press() == 0, timeout=5, what="the press to end after release")
 
             # The render-mode dropdown switches what the scene shows.
             page.get_by_label("Render mode").first.click()
             page.get_by_role("option", name="particles").click()
-            wait_for(lambda: app.render_mode == "particles", what="render mode on the server")
+            wait_for(lambda: app.view().mode == "particles", what="render mode on the server")
             wait_for(lambda: "/body/particles" in app.node_names(), what="the particle node")
             assert "particle_stress" in app.subscription.outputs
         finally:

@@ -129,6 +129,11 @@ class Panel:
         self._accepted[id(handle)] = value
         action(client, value)
 
+    def forget(self, handle) -> None:
+        """Drop a control that went with its browser (a view's)."""
+        self._controls.pop(handle._impl.uuid, None)
+        self._accepted.pop(id(handle), None)
+
     def value(self, handle) -> Any:
         """The control's last accepted value (what the server acts on)."""
         return self._accepted.get(id(handle), handle.value)
@@ -155,9 +160,15 @@ class Panel:
             self._local.quiet = False
 
     # ----------------------------------------------------------------------- the folders
+    def build_status(self) -> None:
+        """A line above the folders for what the server is doing at start (hidden when empty):
+        ``ViewerApp.set_status``."""
+        self.gui_status = self.gui.add_markdown("", visible=False)
+
     def build_model(self, source: str, sources: Sequence[str], resolution: int) -> None:
         gui = self.gui
-        with gui.add_folder("Model"):
+        self.gui_model_folder = gui.add_folder("Model")
+        with self.gui_model_folder:
             self.gui_model = gui.add_dropdown("Mesh / scene", sources, initial_value=source)
             self.gui_upload = gui.add_upload_button("Upload mesh")
             self.gui_grid = gui.add_slider(
@@ -167,31 +178,50 @@ class Panel:
             )
             self.gui_reload = gui.add_button("Reload model")
 
-    def build_texture(self, textures: Sequence[str], texture: str, repeat: float) -> None:
-        gui = self.gui
-        with gui.add_folder("Texture"):
+    def build_texture(self, textures: Sequence[str], texture: str, repeat: float, *, gui=None,
+                      into=None, order: float | None = None) -> None:  # fmt: skip
+        """The Texture folder in ``gui`` (a browser's own ``client.gui``), its controls set as
+        ``gui_*`` attributes of ``into`` (a :class:`~.views.View`; default: this panel)."""
+        gui, into = gui or self.gui, into or self
+        with gui.add_folder("Texture (this browser)", order=order):
             tex = list(textures) or [texture]
-            self.gui_texture = gui.add_dropdown(
+            into.gui_texture = gui.add_dropdown(
                 "Volume", tex, initial_value=texture if texture in tex else tex[0]
             )
-            self.gui_texture_upload = gui.add_upload_button("Load .npy volume")
-            self.gui_repeat = gui.add_slider(
+            into.gui_texture_upload = gui.add_upload_button("Load .npy volume")
+            into.gui_repeat = gui.add_slider(
                 "Repeat", min=0.5, max=8.0, step=0.5, initial_value=repeat
             )
 
-    def build_view(self, modes: Sequence[str], mode: str) -> None:
-        gui = self.gui
-        with gui.add_folder("View"):
-            self.gui_mode = gui.add_dropdown("Render mode", tuple(modes), initial_value=mode)
-            self.gui_show_mesh = gui.add_checkbox("Mesh with lattice", initial_value=True)
+    def build_view(self, modes: Sequence[str], mode: str, *, gui=None, into=None,
+                   order: float | None = None, mesh_with_lattice: bool = True) -> None:  # fmt: skip
+        """The View folder (render mode, mesh with lattice): like :meth:`build_texture`."""
+        gui, into = gui or self.gui, into or self
+        with gui.add_folder("View (this browser)", order=order):
+            into.gui_mode = gui.add_dropdown("Render mode", tuple(modes), initial_value=mode)
+            into.gui_show_mesh = gui.add_checkbox(
+                "Mesh with lattice", initial_value=bool(mesh_with_lattice),
+                hint="the mesh drawn translucent over the lattice modes",
+            )  # fmt: skip
+            gui.add_markdown("*Render mode, texture and camera are this browser's own.*")
 
     def build_physics(
-        self, params: Mapping[str, Any], integrators: Sequence[str], paused: bool
+        self,
+        params: Mapping[str, Any],
+        integrators: Sequence[str],
+        paused: bool,
+        strength: float | None = None,
     ) -> None:
+        """``strength``: the push/pull strength set from the body [N per particle]
+        (:func:`~.picking.push_strength`; ``None``: the parameter's value)."""
         gui = self.gui
-        k, b, m, s = (float(params[n]) for n in
-                      ("stiffness", "damping", "particle_mass", "force_strength"))  # fmt: skip
+        k, b, m = (float(params[n]) for n in ("stiffness", "damping", "particle_mass"))
+        s = float(params["force_strength"] if strength is None else strength)
         with gui.add_folder("Physics"):
+            gui.add_markdown(
+                "*Shared: these parameters act on the one simulation every viewer sees. "
+                "The View and Texture folders and the camera are this browser's own.*"
+            )
             self.gui_neighbours = gui.add_dropdown(
                 "Neighbourhood", NEIGHBOURHOODS, initial_value=str(int(params["neighbours"]))
             )
@@ -203,8 +233,11 @@ class Panel:
                 "Gravity y [m/s²]", **gui_slider("gravity", float(np.asarray(params["gravity"])[1]))
             )
             self.gui_strength = gui.add_slider(
-                "Force strength [N]", **gui_slider("force_strength", s)
-            )
+                "Force strength [N/particle]", **strength_slider(s),
+                hint="a click's push or pull on each picked particle, along the view direction; "
+                     "the default and the range are set from the body (its weight, stiffness "
+                     "and cell size)",
+            )  # fmt: skip
             self.gui_integrator = gui.add_dropdown(
                 "Integrator", tuple(integrators), initial_value=str(params["integrator"])
             )
@@ -258,6 +291,17 @@ class Panel:
 
             self.gui_record = gui.add_button(RECORD_LABEL)  # a .viser file of what all see
             attach_record_button(self, self._server, self.gui_record)
+
+
+def strength_slider(strength: float) -> dict:
+    """Slider kwargs for the push strength [N per particle]: 0 to ten times the body's default
+    ``strength`` (so the range follows the body), in steps of a fiftieth of it."""
+    from softbody_server.server.viewer.picking import nice
+
+    s = max(float(strength), 1e-6)
+    hi = nice(10 * s)
+    step = nice(hi / 500)
+    return {"min": 0.0, "max": hi, "step": step, "initial_value": min(s, hi)}
 
 
 def stats_markdown(s, st) -> str:
