@@ -8,7 +8,7 @@ import time
 
 import numpy as np
 
-from softbody_server.runtime.frames import Frame
+from softbody_server.runtime.frames import Frame, Topology
 from softbody_server.server.viewer.panel import stats_markdown
 
 log = logging.getLogger("softbody.server")
