@@ -1,18 +1,10 @@
 """The native-client wire protocol: one module, used by both ends, versioned.
 
-Every message is one binary WebSocket message laid out as::
-
-    offset 0   uint32 little-endian  header_length  (bytes of UTF-8 JSON that follow)
-    offset 4   header: JSON object   {"type": "<name>", <scalar fields>..., "_arrays": [...]}
-    ...        zero padding to a multiple of 4 bytes
-    ...        array payloads, in the order of "_arrays", each padded to a multiple of 4 bytes
-
-``"_arrays"`` lists ``[name, dtype, shape]`` for every array field that is present; dtypes are
-little-endian ``"<f4"`` (float32), ``"<i4"`` (int32) or ``"|u1"`` (uint8). Arrays never travel as
-JSON lists. :func:`encode` and :func:`decode` are the only ways in and out; :func:`decode` checks
+Every message is one binary WebSocket message: a JSON header with the scalar fields, then the
+arrays as raw little-endian bytes (the framing, :func:`encode` and :func:`decode`:
+:mod:`softbody_server.protocol_codec`). Arrays never travel as JSON lists. :func:`decode` checks
 the framing, the message type, every field's type, every array's dtype and shape against the
-message class's declaration, and raises :class:`ProtocolError` on anything else. Decoded arrays
-are read-only views into the received bytes (no copy).
+message class's declaration, and raises :class:`ProtocolError` on anything else.
 
 A session (details message by message in ``docs/protocol.md``)::
 
@@ -38,16 +30,25 @@ change to a message; mismatched ends then refuse each other at ``Hello`` with a 
 
 from __future__ import annotations
 
-import dataclasses
-import json
-import math
-import struct
-from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
-PROTOCOL_VERSION = 1
+from softbody_server import protocol_codec as _codec
+from softbody_server.protocol_codec import (  # noqa: F401 - part of this module's interface
+    INT_LIMIT,
+    MAX_DICT_LIST,
+    MAX_HEADER,
+    ProtocolError,
+    array,
+    scalar,
+)
+
+#: Version 2: frames carry particle data only; the topology carries the mesh's attachment to
+#: the lattice and the client embeds the mesh itself (version 1 sent the embedded mesh in
+#: every frame).
+PROTOCOL_VERSION = 2
 
 #: Default TCP port of the native-client endpoint (``softbody serve --native-port``).
 DEFAULT_PORT = 8765
@@ -56,8 +57,6 @@ DEFAULT_PORT = 8765
 MAX_CLIENT_MESSAGE = 8 * 1024 * 1024
 #: Largest message a client accepts from a server [bytes] (topology of big meshes).
 MAX_SERVER_MESSAGE = 512 * 1024 * 1024
-#: Largest JSON header [bytes]; the header holds only scalars, the arrays follow it.
-MAX_HEADER = 64 * 1024
 #: Seconds a new connection has to send its ``Hello``.
 HELLO_TIMEOUT = 5.0
 #: Highest frame rate a client may ask for [Hz].
@@ -77,93 +76,7 @@ CLOSE_SERVER_ERROR = 4500
 #: Outputs a client may subscribe to (``Hello.outputs`` / ``Subscribe.outputs``).
 OUTPUTS = ("positions", "particle_stress", "spring_stress", "mesh")
 
-#: Integers in a header are 64-bit signed; a larger one (it would also overflow a float field)
-#: makes the message malformed.
-INT_LIMIT = 2**63
-#: A ``dict`` field's values are scalars or flat lists of at most this many scalars.
-MAX_DICT_LIST = 64
-
-_DTYPES = {"<f4": np.dtype("<f4"), "<i4": np.dtype("<i4"), "|u1": np.dtype("|u1")}
-_HEADER_LEN = struct.Struct("<I")
-
-
-class ProtocolError(ValueError):
-    """A message that does not follow this protocol (framing, type, field or array)."""
-
-
-# ----------------------------------------------------------------------------------- fields
-def _array(dtype: str, shape: tuple, *, optional: bool = False) -> Any:
-    """Declare an array field: ``dtype`` in ``_DTYPES``, ``shape`` with ``None`` for any size."""
-    meta = {"array": (dtype, shape), "optional": optional}
-    if optional:
-        return field(default=None, metadata=meta)
-    return field(metadata=meta)
-
-
-def _scalar(kind: str, default: Any = dataclasses.MISSING) -> Any:
-    """Declare a JSON field of ``kind``: int, float, str, bool, vec3, dict, outputs, opt_str,
-    opt_int."""
-    if default is dataclasses.MISSING:
-        return field(metadata={"kind": kind})
-    if isinstance(default, (list, dict, tuple)):
-        return field(default_factory=lambda d=default: type(d)(d), metadata={"kind": kind})
-    return field(default=default, metadata={"kind": kind})
-
-
-def _check_scalar(name: str, kind: str, value: Any) -> Any:
-    """Validate (and normalise) one JSON field; raises :class:`ProtocolError`."""
-    if kind == "int":
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ProtocolError(f"field {name!r} must be an integer")
-        return value
-    if kind == "opt_int":
-        return None if value is None else _check_scalar(name, "int", value)
-    if kind == "float":
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ProtocolError(f"field {name!r} must be a number")
-        if not math.isfinite(value):
-            raise ProtocolError(f"field {name!r} must be finite")
-        return float(value)
-    if kind == "str":
-        if not isinstance(value, str):
-            raise ProtocolError(f"field {name!r} must be a string")
-        return value
-    if kind == "opt_str":
-        return None if value is None else _check_scalar(name, "str", value)
-    if kind == "bool":
-        if not isinstance(value, bool):
-            raise ProtocolError(f"field {name!r} must be true or false")
-        return value
-    if kind == "vec3":
-        if not isinstance(value, (list, tuple)) or len(value) != 3:
-            raise ProtocolError(f"field {name!r} must be a list of 3 numbers")
-        return tuple(_check_scalar(name, "float", v) for v in value)
-    if kind == "dict":
-        if not isinstance(value, dict) or not all(isinstance(k, str) for k in value):
-            raise ProtocolError(f"field {name!r} must be an object with string keys")
-        for key, v in value.items():
-            if isinstance(v, list) and len(v) <= MAX_DICT_LIST:
-                if all(_is_json_scalar(x) for x in v):
-                    continue
-            elif _is_json_scalar(v):
-                continue
-            raise ProtocolError(
-                f"field {name!r}: value of {key[:40]!r} must be a scalar or a flat list of at "
-                f"most {MAX_DICT_LIST} scalars"
-            )
-        return dict(value)
-    if kind == "outputs":
-        if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
-            raise ProtocolError(f"field {name!r} must be a list of strings")
-        unknown = [v for v in value if v not in OUTPUTS]
-        if unknown:
-            raise ProtocolError(f"field {name!r}: unknown output {unknown[0]!r}")
-        return tuple(value)
-    raise AssertionError(kind)  # a bug in a declaration, not in a message
-
-
-def _is_json_scalar(value: Any) -> bool:
-    return value is None or isinstance(value, (str, int, float))  # bool is an int
+_codec.OUTPUTS = OUTPUTS
 
 
 # ---------------------------------------------------------------------------------- messages
@@ -186,11 +99,11 @@ class Hello(Message):
 
     type: ClassVar[str] = "hello"
     sender: ClassVar[str] = "client"
-    protocol: int = _scalar("int")
-    token: str = _scalar("str", "")
-    rate: float = _scalar("float", 60.0)
-    outputs: tuple = _scalar("outputs", ("positions", "particle_stress"))
-    client: str = _scalar("str", "")
+    protocol: int = scalar("int")
+    token: str = scalar("str", "")
+    rate: float = scalar("float", 60.0)
+    outputs: tuple = scalar("outputs", ("positions", "particle_stress"))
+    client: str = scalar("str", "")
 
 
 @dataclass
@@ -200,8 +113,8 @@ class Subscribe(Message):
 
     type: ClassVar[str] = "subscribe"
     sender: ClassVar[str] = "client"
-    rate: float = _scalar("float", 60.0)
-    outputs: tuple = _scalar("outputs", ("positions", "particle_stress"))
+    rate: float = scalar("float", 60.0)
+    outputs: tuple = scalar("outputs", ("positions", "particle_stress"))
 
 
 @dataclass
@@ -212,9 +125,9 @@ class LocalForce(Message):
 
     type: ClassVar[str] = "local_force"
     sender: ClassVar[str] = "client"
-    indices: np.ndarray = _array("<i4", (None,))
-    direction: tuple = _scalar("vec3")
-    strength: float = _scalar("float")
+    indices: np.ndarray = array("<i4", (None,))
+    direction: tuple = scalar("vec3")
+    strength: float = scalar("float")
 
 
 @dataclass
@@ -232,7 +145,7 @@ class GlobalForce(Message):
 
     type: ClassVar[str] = "global_force"
     sender: ClassVar[str] = "client"
-    force: tuple = _scalar("vec3")
+    force: tuple = scalar("vec3")
 
 
 @dataclass
@@ -242,7 +155,7 @@ class Cut(Message):
 
     type: ClassVar[str] = "cut"
     sender: ClassVar[str] = "client"
-    indices: np.ndarray = _array("<i4", (None,))
+    indices: np.ndarray = array("<i4", (None,))
 
 
 @dataclass
@@ -253,7 +166,7 @@ class SetParams(Message):
 
     type: ClassVar[str] = "set_params"
     sender: ClassVar[str] = "client"
-    changes: dict = _scalar("dict")
+    changes: dict = scalar("dict")
 
 
 @dataclass
@@ -264,8 +177,8 @@ class Reload(Message):
 
     type: ClassVar[str] = "reload"
     sender: ClassVar[str] = "client"
-    source: str | None = _scalar("opt_str", None)
-    resolution: int | None = _scalar("opt_int", None)
+    source: str | None = scalar("opt_str", None)
+    resolution: int | None = scalar("opt_int", None)
 
 
 @dataclass
@@ -274,8 +187,8 @@ class Ping(Message):
 
     type: ClassVar[str] = "ping"
     sender: ClassVar[str] = "client"
-    id: int = _scalar("int", 0)
-    client_time: float = _scalar("float", 0.0)
+    id: int = scalar("int", 0)
+    client_time: float = scalar("float", 0.0)
 
 
 # server → client ---------------------------------------------------------------------------
@@ -287,12 +200,12 @@ class Welcome(Message):
 
     type: ClassVar[str] = "welcome"
     sender: ClassVar[str] = "server"
-    protocol: int = _scalar("int")
-    server: str = _scalar("str", "")
-    rate: float = _scalar("float", 100.0)
-    params: dict = _scalar("dict", {})
-    textures: dict = _scalar("dict", {})
-    source: str = _scalar("str", "")
+    protocol: int = scalar("int")
+    server: str = scalar("str", "")
+    rate: float = scalar("float", 100.0)
+    params: dict = scalar("dict", {})
+    textures: dict = scalar("dict", {})
+    source: str = scalar("str", "")
 
 
 @dataclass
@@ -307,18 +220,28 @@ class Topology(Message):
       order
     - ``mesh_rest (V,3) float32`` [m] undeformed mesh vertices = 3D texture coordinates
     - ``faces (F,3) int32`` visible mesh triangles (indices into the mesh vertices)
+    - the mesh's attachment to the lattice (version 2; the client embeds the mesh from a
+      frame's ``positions``, see ``softbody_server.runtime.attachment``): ``embedding``
+      "trilinear" or "corner" ("" without a mesh), ``mesh_corners (V,8) int32`` the particles
+      at the 8 corners of each vertex's cell, ``mesh_coords (V,3) float32`` its local
+      coordinates in the cell (cell edges from corner 0), ``mesh_normals_rest (V,3) float32``
+      its rest unit normal
     """
 
     type: ClassVar[str] = "topology"
     sender: ClassVar[str] = "server"
-    version: int = _scalar("int")
-    rest_positions: np.ndarray = _array("<f4", (None, 3))
-    alive: np.ndarray = _array("|u1", (None,))
-    cells: np.ndarray = _array("<i4", (None, 8))
-    springs: np.ndarray = _array("<i4", (None, 2))
-    mesh_rest: np.ndarray = _array("<f4", (None, 3))
-    faces: np.ndarray = _array("<i4", (None, 3))
-    cell_size: float = _scalar("float", 0.0)
+    version: int = scalar("int")
+    rest_positions: np.ndarray = array("<f4", (None, 3))
+    alive: np.ndarray = array("|u1", (None,))
+    cells: np.ndarray = array("<i4", (None, 8))
+    springs: np.ndarray = array("<i4", (None, 2))
+    mesh_rest: np.ndarray = array("<f4", (None, 3))
+    faces: np.ndarray = array("<i4", (None, 3))
+    cell_size: float = scalar("float", 0.0)
+    embedding: str = scalar("str", "")
+    mesh_corners: np.ndarray | None = array("<i4", (None, 8), optional=True)
+    mesh_coords: np.ndarray | None = array("<f4", (None, 3), optional=True)
+    mesh_normals_rest: np.ndarray | None = array("<f4", (None, 3), optional=True)
 
     def check(self) -> None:
         """Cross-array consistency (sizes and index ranges); raises :class:`ProtocolError`."""
@@ -332,6 +255,24 @@ class Topology(Message):
         ):
             if idx.size and (idx.min() < 0 or idx.max() >= n):
                 raise ProtocolError(f"topology: {name} index out of range")
+        self._check_attachment(p)
+
+    def _check_attachment(self, p: int) -> None:
+        given = [
+            a is not None for a in (self.mesh_corners, self.mesh_coords, self.mesh_normals_rest)
+        ]
+        if not any(given):
+            return
+        if not all(given) or self.embedding not in ("trilinear", "corner"):
+            raise ProtocolError("topology: an attachment needs its embedding and all 3 arrays")
+        v = len(self.mesh_rest)
+        if not len(self.mesh_corners) == len(self.mesh_coords) == len(self.mesh_normals_rest) == v:
+            raise ProtocolError("topology: the attachment's arrays and mesh_rest differ in length")
+        c = self.mesh_corners
+        if c.size and (c.min() < 0 or c.max() >= p):
+            raise ProtocolError("topology: mesh_corners index out of range")
+        if not np.isfinite(self.mesh_coords).all():
+            raise ProtocolError("topology: mesh_coords must be finite")
 
 
 @dataclass
@@ -339,27 +280,25 @@ class Frame(Message):
     """One published simulation state. ``seq`` counts the server's steps, ``time`` [s] is the
     simulated time, ``topology_version`` the topology it belongs to (a client drops frames
     whose version differs from its topology's). Only the outputs the client subscribed to are
-    present:
+    present (a client that subscribes to ``mesh`` gets ``positions`` and embeds the mesh itself
+    from the topology's attachment; version 1 sent the mesh's vertices and normals here):
 
     - ``positions (P,3) float32`` [m]
     - ``particle_stress (P,) float32`` (0 at rest, 1 = very red)
     - ``spring_stress (S,) float32`` in the topology's spring order
-    - ``mesh_vertices (V,3) float32`` [m] and ``mesh_normals (V,3) float32`` (unit)
     """
 
     type: ClassVar[str] = "frame"
     sender: ClassVar[str] = "server"
-    seq: int = _scalar("int")
-    time: float = _scalar("float")
-    topology_version: int = _scalar("int")
-    paused: bool = _scalar("bool", False)
-    step_ms: float = _scalar("float", 0.0)
-    last_command: int = _scalar("int", 0)
-    positions: np.ndarray | None = _array("<f4", (None, 3), optional=True)
-    particle_stress: np.ndarray | None = _array("<f4", (None,), optional=True)
-    spring_stress: np.ndarray | None = _array("<f4", (None,), optional=True)
-    mesh_vertices: np.ndarray | None = _array("<f4", (None, 3), optional=True)
-    mesh_normals: np.ndarray | None = _array("<f4", (None, 3), optional=True)
+    seq: int = scalar("int")
+    time: float = scalar("float")
+    topology_version: int = scalar("int")
+    paused: bool = scalar("bool", False)
+    step_ms: float = scalar("float", 0.0)
+    last_command: int = scalar("int", 0)
+    positions: np.ndarray | None = array("<f4", (None, 3), optional=True)
+    particle_stress: np.ndarray | None = array("<f4", (None,), optional=True)
+    spring_stress: np.ndarray | None = array("<f4", (None,), optional=True)
 
 
 @dataclass
@@ -369,8 +308,8 @@ class Notice(Message):
 
     type: ClassVar[str] = "notice"
     sender: ClassVar[str] = "server"
-    level: str = _scalar("str", "info")
-    message: str = _scalar("str", "")
+    level: str = scalar("str", "info")
+    message: str = scalar("str", "")
 
 
 @dataclass
@@ -380,10 +319,10 @@ class Pong(Message):
 
     type: ClassVar[str] = "pong"
     sender: ClassVar[str] = "server"
-    id: int = _scalar("int", 0)
-    client_time: float = _scalar("float", 0.0)
-    server_time: float = _scalar("float", 0.0)
-    seq: int = _scalar("int", 0)
+    id: int = scalar("int", 0)
+    client_time: float = scalar("float", 0.0)
+    server_time: float = scalar("float", 0.0)
+    seq: int = scalar("int", 0)
 
 
 MESSAGES: dict[str, type[Message]] = {
@@ -407,172 +346,16 @@ MESSAGES: dict[str, type[Message]] = {
 }
 
 
-# ------------------------------------------------------------------------------ encode/decode
-def _pad(n: int) -> int:
-    return (-n) % 4
-
-
 def encode(message: Message) -> bytes:
-    """Serialise ``message`` to one binary WebSocket payload (layout in the module docstring).
-
-    Arrays are converted to the declared dtype (so float64 positions may be passed); a shape
-    that does not match the declaration raises :class:`ProtocolError`.
+    """Serialise ``message`` to one binary WebSocket payload (layout in
+    :mod:`~softbody_server.protocol_codec`). Arrays are converted to the declared dtype (so
+    float64 positions may be passed); a shape that does not match raises :class:`ProtocolError`.
     """
-    header: dict[str, Any] = {"type": message.type}
-    arrays: list[np.ndarray] = []
-    specs: list[list] = []
-    for f in dataclasses.fields(message):
-        value = getattr(message, f.name)
-        if "array" in f.metadata:
-            if value is None:
-                if not f.metadata["optional"]:
-                    raise ProtocolError(f"{message.type}: array {f.name!r} is required")
-                continue
-            dtype, shape = f.metadata["array"]
-            arr = np.ascontiguousarray(value, dtype=_DTYPES[dtype])
-            _check_shape(message.type, f.name, arr.shape, shape)
-            arrays.append(arr)
-            specs.append([f.name, dtype, list(arr.shape)])
-        else:
-            value = _check_scalar(f.name, f.metadata["kind"], value)
-            header[f.name] = list(value) if isinstance(value, tuple) else value
-    header["_arrays"] = specs
-    head = json.dumps(header, separators=(",", ":"), allow_nan=False).encode()
-    if len(head) > MAX_HEADER:
-        raise ProtocolError(f"{message.type}: header of {len(head)} bytes is too big")
-    parts = [_HEADER_LEN.pack(len(head)), head, b"\0" * _pad(len(head))]
-    for arr in arrays:
-        parts.append(arr.tobytes())
-        parts.append(b"\0" * _pad(arr.nbytes))
-    return b"".join(parts)
-
-
-def _check_shape(mtype: str, name: str, got: tuple, want: tuple) -> None:
-    if len(got) != len(want) or any(
-        w is not None and g != w for g, w in zip(got, want, strict=True)
-    ):
-        want_s = "(" + ",".join("n" if w is None else str(w) for w in want) + ")"
-        raise ProtocolError(f"{mtype}: array {name!r} has shape {tuple(got)}, expected {want_s}")
-
-
-def _parse_int(text: str) -> int:
-    # a digit count first: int() of a huge literal is slow (and limited to 4300 digits)
-    if len(text) > 20 or not -INT_LIMIT <= (value := int(text)) < INT_LIMIT:
-        shown = text if len(text) <= 24 else text[:21] + "..."
-        raise ProtocolError(f"integer {shown} is out of the 64-bit range")
-    return value
-
-
-def _parse_float(text: str) -> float:
-    value = float(text)
-    if not math.isfinite(value):
-        shown = text if len(text) <= 24 else text[:21] + "..."
-        raise ProtocolError(f"number {shown} is not finite (out of the float range)")
-    return value
-
-
-def _parse_constant(name: str) -> float:
-    raise ProtocolError(f"{name} is not a finite number (nor valid JSON)")
-
-
-def _parse_header(raw: bytes) -> Any:
-    """The JSON header; every failure (not UTF-8 or JSON, too deep, a number out of range) is a
-    :class:`ProtocolError`."""
-    try:
-        return json.loads(
-            raw.decode("utf-8"),
-            parse_int=_parse_int,
-            parse_float=_parse_float,
-            parse_constant=_parse_constant,
-        )
-    except ProtocolError:
-        raise
-    except RecursionError:
-        raise ProtocolError("header is nested too deeply") from None
-    except (UnicodeDecodeError, ValueError) as exc:
-        raise ProtocolError(f"header is not valid JSON ({exc.__class__.__name__})") from None
+    return _codec.encode(message)
 
 
 def decode(data: bytes | bytearray | memoryview, *, sender: str | None = None) -> Message:
     """Parse one payload made by :func:`encode`; raises :class:`ProtocolError` on anything that
     does not follow the protocol. ``sender`` ("client"/"server") restricts the message types
     accepted (a server decodes with ``sender="client"``)."""
-    if isinstance(data, str):
-        raise ProtocolError("text message; this protocol uses binary messages")
-    try:
-        buf = memoryview(data).cast("B")
-    except TypeError:
-        raise ProtocolError(f"a message is bytes, not {type(data).__name__}") from None
-    if len(buf) < 4:
-        raise ProtocolError("message shorter than its 4-byte header length")
-    (head_len,) = _HEADER_LEN.unpack_from(buf, 0)
-    if head_len > MAX_HEADER or 4 + head_len > len(buf):
-        raise ProtocolError(f"header length {head_len} is invalid for a {len(buf)}-byte message")
-    header = _parse_header(bytes(buf[4 : 4 + head_len]))
-    if not isinstance(header, dict):
-        raise ProtocolError("header is not a JSON object")
-    mtype = header.pop("type", None)
-    cls = MESSAGES.get(mtype) if isinstance(mtype, str) else None
-    if cls is None:
-        shown = mtype[:40] if isinstance(mtype, str) else type(mtype).__name__
-        raise ProtocolError(f"unknown message type {shown!r}")
-    if sender is not None and cls.sender != sender:
-        raise ProtocolError(f"message {mtype!r} is not sent by a {sender}")
-    specs = header.pop("_arrays", [])
-    if not isinstance(specs, list):
-        raise ProtocolError("'_arrays' must be a list")
-
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    kwargs: dict[str, Any] = {}
-    for name, value in header.items():
-        f = fields.get(name)
-        if f is None or "array" in f.metadata:
-            raise ProtocolError(f"{mtype}: unknown field {name[:40]!r}")
-        kwargs[name] = _check_scalar(name, f.metadata["kind"], value)
-
-    offset = 4 + head_len + _pad(head_len)
-    for spec in specs:
-        if (
-            not isinstance(spec, list)
-            or len(spec) != 3
-            or not isinstance(spec[0], str)
-            or not isinstance(spec[2], list)
-            or not all(isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in spec[2])
-        ):
-            raise ProtocolError(f"{mtype}: malformed array entry in '_arrays'")
-        name, dtype, shape = spec
-        f = fields.get(name)
-        if f is None or "array" not in f.metadata:
-            raise ProtocolError(f"{mtype}: unknown array {name[:40]!r}")
-        if name in kwargs:
-            raise ProtocolError(f"{mtype}: array {name!r} given twice")
-        want_dtype, want_shape = f.metadata["array"]
-        if dtype != want_dtype:
-            shown = dtype[:20] if isinstance(dtype, str) else type(dtype).__name__
-            raise ProtocolError(
-                f"{mtype}: array {name!r} has dtype {shown!r}, expected {want_dtype!r}"
-            )
-        _check_shape(mtype, name, tuple(shape), want_shape)
-        count = math.prod(shape)
-        nbytes = count * _DTYPES[dtype].itemsize
-        if offset + nbytes > len(buf):
-            raise ProtocolError(f"{mtype}: array {name!r} runs past the end of the message")
-        arr = np.frombuffer(buf, dtype=_DTYPES[dtype], count=count, offset=offset)
-        kwargs[name] = arr.reshape(shape)
-        offset += nbytes + _pad(nbytes)
-    if offset != len(buf):
-        raise ProtocolError(f"{mtype}: payload is {len(buf)} bytes, its arrays need {offset}")
-
-    missing = [
-        name
-        for name, f in fields.items()
-        if name not in kwargs
-        and f.default is dataclasses.MISSING
-        and f.default_factory is dataclasses.MISSING
-    ]
-    if missing:
-        raise ProtocolError(f"{mtype}: missing field {missing[0]!r}")
-    message = cls(**kwargs)
-    if isinstance(message, Topology):
-        message.check()
-    return message
+    return _codec.decode(data, MESSAGES, sender=sender)

@@ -65,6 +65,10 @@ def test_session_receives_welcome_topology_and_frames(server):
         assert frame.positions.dtype == np.float32 and frame.positions.shape == (n, 3)
         assert frame.spring_stress.shape == (len(topo.springs),)
         assert frame.mesh_vertices.shape == topo.mesh_rest.shape
+        # protocol 2: the frame on the wire has particle data only; the mesh came with the
+        # topology's attachment and was embedded by the client
+        assert not hasattr(frame.frame, "mesh_vertices")
+        assert topo.mesh_corners.shape == (len(topo.mesh_rest), 8)
         np.testing.assert_allclose(frame.positions, _sim_positions(loop), atol=1e-4)
         # at rest without gravity: the frame shows the rest shape (offset by the scene)
         shift = frame.positions - topo.rest_positions
@@ -114,6 +118,14 @@ def _rejected(endpoint, payloads, *, hello_first=False):
             False,
             p.CLOSE_WRONG_VERSION,
             "protocol version",
+        ),
+        (
+            "version 1 client",
+            [p.encode(p.Hello(protocol=1, token=TOKEN))],
+            False,
+            p.CLOSE_WRONG_VERSION,
+            "protocol version 1 is too old: this server speaks 2 (frames carry positions only); "
+            "upgrade the client",
         ),
         ("garbage", [b"\x00\x01garbage\xff" * 10], False, p.CLOSE_MALFORMED, "malformed"),
         ("text", ['{"type": "hello"}'], False, p.CLOSE_MALFORMED, "binary"),

@@ -5,6 +5,10 @@ Every source exposes the same small surface to :class:`~softbody_server.client.a
 :class:`~softbody_server.protocol.Frame`), ``poll()`` to take what arrived, the commands
 (``local_force``, ``clear_local_force``, ``global_force``, ``cut``, ``set_params``, ``reload``,
 ``toggle_pause``), ``subscribe(outputs=...)``, ``notices`` and ``closed``/``close_reason``.
+
+Frames carry particle positions (protocol version 2); when the client shows the mesh, the
+source embeds it here from the topology's attachment (:class:`MeshFrame`, numpy, once per frame
+drawn), so ``frame.mesh_vertices`` / ``frame.mesh_normals`` are what the renderer reads.
 """
 
 from __future__ import annotations
@@ -12,11 +16,40 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
+from dataclasses import dataclass
 
 import numpy as np
 
 from softbody_server import protocol as p
 from softbody_server.errors import UserError
+from softbody_server.runtime.attachment import Attachment, Embedder
+
+
+@dataclass
+class MeshFrame:
+    """A received :class:`~softbody_server.protocol.Frame` with the mesh embedded client-side
+    (every other attribute is the frame's)."""
+
+    frame: p.Frame
+    mesh_vertices: np.ndarray | None = None
+    mesh_normals: np.ndarray | None = None
+
+    def __getattr__(self, name: str):
+        return getattr(self.frame, name)
+
+
+def embedder_for(topology: p.Topology | None) -> Embedder | None:
+    """The numpy embedder of a topology's attachment (``None``: no mesh or no attachment)."""
+    if topology is None or topology.mesh_corners is None or not len(topology.mesh_corners):
+        return None
+    return Embedder(
+        Attachment(
+            mode=topology.embedding,
+            corners=topology.mesh_corners,
+            coords=topology.mesh_coords,
+            normals=topology.mesh_normals_rest,
+        )
+    )
 
 
 class Source:
@@ -33,9 +66,29 @@ class Source:
         self.rate = 60.0
         #: the live parameters as last known (from Welcome / the local simulator, then as set)
         self.params: dict = {}
+        self._embedder: tuple[p.Topology, Embedder | None] | None = None
+        #: milliseconds the last client-side embedding took
+        self.embed_ms = 0.0
 
     def poll(self) -> None:
         """Take what arrived since the last call (called once per drawn frame)."""
+
+    def _with_mesh(self, frame: p.Frame) -> MeshFrame:
+        """``frame`` with the mesh embedded from its positions, when the mesh is shown."""
+        topology = self.topology
+        if "mesh" not in self.outputs or frame.positions is None or topology is None:
+            return MeshFrame(frame)
+        if frame.topology_version != topology.version:
+            return MeshFrame(frame)
+        if self._embedder is None or self._embedder[0] is not topology:
+            self._embedder = (topology, embedder_for(topology))
+        embedder = self._embedder[1]
+        if embedder is None or len(frame.positions) != len(topology.rest_positions):
+            return MeshFrame(frame)
+        t0 = time.perf_counter()
+        vertices, normals = embedder(frame.positions)
+        self.embed_ms = 1e3 * (time.perf_counter() - t0)
+        return MeshFrame(frame, vertices, normals)
 
     def subscribe(self, *, outputs: tuple[str, ...], rate: float | None = None) -> None:
         self.outputs = tuple(outputs)
@@ -78,7 +131,8 @@ class Source:
 
 
 class StaticSource(Source):
-    """A fixed topology and frame (pictures of synthetic data, renderer tests)."""
+    """A fixed topology and frame (pictures of synthetic data, renderer tests); the frame is a
+    :class:`MeshFrame` when it has a mesh (``synthetic.block_body``)."""
 
     def __init__(self, topology: p.Topology, frame: p.Frame) -> None:
         super().__init__()
@@ -193,8 +247,9 @@ class RemoteSource(Source):
             if self._pending_topology is not None:
                 self.topology, self._pending_topology = self._pending_topology, None
                 self.frame = None
-            if self._pending_frame is not None:
-                self.frame, self._pending_frame = self._pending_frame, None
+            frame, self._pending_frame = self._pending_frame, None
+        if frame is not None:
+            self.frame = self._with_mesh(frame)
 
     def wait_for(self, predicate, timeout: float = 10.0) -> bool:
         """Poll until ``predicate(self)`` is true (tests, benchmarks); False on timeout."""
@@ -257,7 +312,7 @@ class LocalSource(Source):
         self._loop_frame = None
 
     def _loop_outputs(self) -> set[str]:
-        return set(self.outputs) | {"positions"}
+        return (set(self.outputs) - {"mesh"}) | {"positions"}  # the mesh is embedded here
 
     def poll(self) -> None:
         from softbody_server.runtime.wire import frame_message, topology_message
@@ -268,7 +323,7 @@ class LocalSource(Source):
         self._loop_frame = frame
         if self.topology is None or self.topology.version != int(frame.topology.version):
             self.topology = topology_message(frame.topology)
-        self.frame = frame_message(frame, self.outputs)
+        self.frame = self._with_mesh(frame_message(frame, self.outputs))
 
     def subscribe(self, *, outputs: tuple[str, ...], rate: float | None = None) -> None:
         super().subscribe(outputs=outputs, rate=rate)

@@ -12,7 +12,8 @@ import math
 
 import numpy as np
 
-from softbody_server.server import protocol as p
+from softbody_server import protocol as p
+from softbody_server.client.sources import MeshFrame
 
 
 def block_lattice_arrays(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -50,9 +51,9 @@ def sphere_mesh(vertex_count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return vertices.astype(np.float32), normals.astype(np.float32), faces.astype(np.int32)
 
 
-def block_body(n: int = 8, *, mesh_vertices: int = 2000) -> tuple[p.Topology, p.Frame]:
+def block_body(n: int = 8, *, mesh_vertices: int = 2000) -> tuple[p.Topology, MeshFrame]:
     """Topology and an undeformed frame (all outputs, stress rising along x) of a synthetic
-    body."""
+    body; the sphere mesh comes with the frame (it is not attached to the lattice)."""
     positions, cells, springs = block_lattice_arrays(n)
     vertices, normals, faces = sphere_mesh(mesh_vertices)
     topology = p.Topology(
@@ -72,7 +73,5 @@ def block_body(n: int = 8, *, mesh_vertices: int = 2000) -> tuple[p.Topology, p.
         positions=positions.copy(),
         particle_stress=positions[:, 0].copy(),
         spring_stress=positions[springs, 0].mean(axis=1).astype(np.float32),
-        mesh_vertices=vertices.copy(),
-        mesh_normals=normals.copy(),
     )
-    return topology, frame
+    return topology, MeshFrame(frame, vertices.copy(), normals.copy())

@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from softbody_server.runtime.attachment import Attachment, of_parts
 from softbody_server.runtime.contract import Simulated
 
 OUTPUTS = frozenset({"positions", "particle_stress", "spring_stress", "mesh", "energy"})
@@ -53,6 +54,10 @@ class Topology:
             needs once per topology: the native protocol's ``Topology.rest_positions``).
         cell_size: lattice spacing [m].
         particle_count, spring_count, vertex_count: sizes (alive particles, springs, vertices).
+        attachment: how the mesh follows the particles
+            (:class:`~softbody_server.runtime.attachment.Attachment`; ``None`` without a mesh):
+            what a viewer that embeds the mesh itself needs (native protocol 2, the browser's
+            skinned mesh).
     """
 
     version: int
@@ -66,6 +71,7 @@ class Topology:
     particle_count: int
     spring_count: int
     vertex_count: int
+    attachment: Attachment | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -228,6 +234,7 @@ def topology_of(simulator: Simulated, version: int) -> Topology:
     rest = simulator.rest_vertices
     rest_positions = np.asarray(model.rest_positions, dtype=np.float32).reshape(-1, 3)
     cell_size = float(model.cell_size or 0.0)
+    parts = embedded_parts(simulator)
     return Topology(
         version=version,
         springs=_frozen(springs),
@@ -240,4 +247,5 @@ def topology_of(simulator: Simulated, version: int) -> Topology:
         particle_count=int(alive.sum()),
         spring_count=len(springs),
         vertex_count=len(rest),
+        attachment=of_parts(parts, len(rest)) if parts else None,
     )

@@ -9,7 +9,9 @@ from softbody_server.runtime.frames import Frame, Topology
 
 
 def topology_message(topology: Topology) -> p.Topology:
-    """The protocol's :class:`~protocol.Topology` for a loop :class:`~loop.Topology`."""
+    """The protocol's :class:`~protocol.Topology` for a loop :class:`~loop.Topology`, with the
+    mesh's attachment (the client embeds the mesh from the frames' positions)."""
+    att = topology.attachment
     return p.Topology(
         version=int(topology.version),
         rest_positions=topology.rest_positions,
@@ -19,22 +21,24 @@ def topology_message(topology: Topology) -> p.Topology:
         mesh_rest=topology.rest_vertices,
         faces=topology.faces,
         cell_size=float(topology.cell_size),
+        embedding=att.mode if att is not None else "",
+        mesh_corners=att.corners if att is not None else None,
+        mesh_coords=att.coords if att is not None else None,
+        mesh_normals_rest=att.normals if att is not None else None,
     )
 
 
 def frame_message(frame: Frame, outputs) -> p.Frame:
     """The protocol's :class:`~protocol.Frame` for a loop :class:`~loop.Frame`, carrying only
-    ``outputs`` (protocol names)."""
-    mesh = "mesh" in outputs
+    ``outputs`` (protocol names; ``mesh`` means the positions: the client embeds the mesh)."""
+    positions = "positions" in outputs or "mesh" in outputs
     return p.Frame(
         seq=int(frame.index),
         time=float(frame.sim_time),
         topology_version=int(frame.topology.version),
         paused=bool(frame.stats.paused),
         step_ms=float(frame.stats.step_ms),
-        positions=frame.positions if "positions" in outputs else None,
+        positions=frame.positions if positions else None,
         particle_stress=frame.particle_stress if "particle_stress" in outputs else None,
         spring_stress=frame.spring_stress if "spring_stress" in outputs else None,
-        mesh_vertices=frame.mesh_vertices if mesh else None,
-        mesh_normals=frame.mesh_normals if mesh else None,
     )

@@ -295,11 +295,7 @@ class NativeEndpoint:
         if not isinstance(hello, p.Hello):
             raise _Closing(p.CLOSE_MALFORMED, f"first message must be 'hello', not {hello.type!r}")
         if hello.protocol != p.PROTOCOL_VERSION:
-            raise _Closing(
-                p.CLOSE_WRONG_VERSION,
-                f"protocol version {hello.protocol} not supported (server speaks "
-                f"{p.PROTOCOL_VERSION})",
-            )
+            raise _Closing(p.CLOSE_WRONG_VERSION, _version_reason(hello.protocol))
         if not hmac.compare_digest(hello.token.encode(), self.token.encode()):
             reason = "wrong or missing token" if self.token else "this server expects no token"
             raise _Closing(p.CLOSE_UNAUTHENTICATED, reason)
@@ -330,6 +326,16 @@ class NativeEndpoint:
         return builder(source or self.source, **options)
 
 
+def _version_reason(version: int) -> str:
+    """The close reason for a client of another protocol version (at most 120 bytes)."""
+    if version < p.PROTOCOL_VERSION:
+        return (
+            f"protocol version {version} is too old: this server speaks {p.PROTOCOL_VERSION} "
+            "(frames carry positions only); upgrade the client"
+        )
+    return f"protocol version {version} not supported (server speaks {p.PROTOCOL_VERSION})"
+
+
 def _check_rate(rate: float) -> None:
     if not 0 < rate <= p.MAX_RATE:
         raise _Closing(p.CLOSE_MALFORMED, f"rate must be in (0, {p.MAX_RATE:g}] Hz, got {rate:g}")
@@ -352,7 +358,8 @@ class _Session:
         self.subscription = endpoint.loop.subscribe(self._loop_outputs(), callback=self._on_frame)
 
     def _loop_outputs(self) -> set[str]:
-        return set(self.outputs) | {"positions"}  # positions: sizes and the topology check
+        # positions: sizes, the topology check, and the client embeds the mesh from them
+        return (set(self.outputs) - {"mesh"}) | {"positions"}
 
     def _on_frame(self, frame) -> None:
         """Simulation thread: hand the frame to the event loop, nothing else."""
