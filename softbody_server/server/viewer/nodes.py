@@ -15,6 +15,7 @@ import numpy as np
 
 from softbody_server.runtime.frames import Frame, Topology
 from softbody_server.server.viewer.palette import PaletteMesh
+from softbody_server.server.viewer.skinned import SkinnedMeshNodes
 from softbody_server.viz import cell_stress, cube_instances, stress_colours
 
 CUBE_SCALE = 0.85
@@ -100,6 +101,11 @@ class MeshNodes(RenderNodes):
             handle.vertices = v
             nbytes += v.nbytes
         return nbytes
+
+
+MESH_STREAMS: dict[str, type[RenderNodes]] = {"skinned": SkinnedMeshNodes, "plain": MeshNodes}
+"""How the browser mesh is streamed: ``skinned`` (default: one bone per particle, the browser
+embeds; :mod:`.skinned`) or ``plain`` (every vertex position in every frame)."""
 
 
 class ParticleNodes(RenderNodes):
@@ -231,10 +237,18 @@ def outputs_for(mode: str, topology: Topology | None, *, mesh_with_lattice: bool
 class BodyNodes:
     """The nodes of the current view: the (translucent) mesh and one lattice mode."""
 
-    def __init__(self, scene, on_drag: Callable, parts: Callable[[Topology], PaletteMesh]):
+    def __init__(
+        self,
+        scene,
+        on_drag: Callable,
+        parts: Callable[[Topology], PaletteMesh],
+        *,
+        mesh_stream: str = "skinned",
+    ):
         self.scene = scene
         self.on_drag = on_drag
         self.parts = parts
+        self.mesh_stream = mesh_stream
         self.shown: list[RenderNodes] = []
         self.version = -1
 
@@ -244,7 +258,10 @@ class BodyNodes:
         mode = effective_mode(mode, frame.topology)
         if mode == "mesh" or mesh_with_lattice:
             opacity = None if mode == "mesh" else 0.35
-            self.shown.append(MeshNodes(self.scene, self.on_drag, self.parts, opacity=opacity))
+            mesh = MESH_STREAMS[self.mesh_stream]
+            if frame.topology.attachment is None:
+                mesh = MeshNodes  # the skinned mesh needs the attachment
+            self.shown.append(mesh(self.scene, self.on_drag, self.parts, opacity=opacity))
         if mode in LATTICE_MODES:
             self.shown.append(LATTICE_MODES[mode](self.scene, self.on_drag))
         for nodes in self.shown:

@@ -1,0 +1,248 @@
+"""The browser mesh as skinned meshes: the browser embeds the mesh, each frame moves the bones.
+
+Sending every vertex of every frame costs 12 bytes per vertex per palette part (354 KB per frame
+for the default bunny). Here each palette part (:mod:`.palette`) is one viser skinned mesh whose
+bones are the lattice particles its vertices use, with 4 weights per vertex: the vertex's
+barycentric coordinates in the Kuhn tetrahedron of its cell
+(:func:`~softbody_server.runtime.attachment.tet_weights`; exact for any affine deformation of a
+cell). Bones only translate (identity rotations) inside the part's scene node, whose pose
+``(R, t)`` is the body's rigid motion since the last key frame (a least-squares fit of the
+particles, :func:`rigid_fit`), so three.js shows, for every vertex,
+
+    v = R (v_key + sum_k w_k (b_k - b_k,key)) + t
+
+where ``b`` are the bone positions sent (in the node's frame) and ``v_key``, ``b_key`` the bind
+pose of the last *key frame*. A frame sends the node poses (2 messages per part) and one
+``SetBonePositionMessage`` per bone that moved more than a quarter of the tolerance since it was
+last sent (every moved bone when that is not enough): a body that swings or rotates sends few
+bones. Positions are rounded to a power of two (:func:`quantum`, 1/4096 of the body's size or
+finer), so the messages' float64 numbers carry few mantissa bits and compress well in viser's
+zstd framing.
+
+The server computes exactly what the browser will show (the formula above, from the quantised
+bones) and compares it with the full-precision mesh (the physics's trilinear embedding): when a
+vertex would be off by more than :data:`KEY_TOLERANCE` of the body's size, or a normal by more
+than :data:`NORMAL_TOLERANCE_DEG` (bones that only translate keep the key frame's normals), the
+frame is a key frame: the parts' vertices are re-sent as the new bind pose (with the bones' bind
+positions), as a plain mesh node would send them. So what the user sees stays within the
+tolerance of the full mesh, and a body that moves rigidly or deforms smoothly costs only its
+bones.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable
+
+import numpy as np
+
+from softbody_server.runtime.attachment import tet_weights
+from softbody_server.runtime.frames import Frame, Topology
+
+log = logging.getLogger("softbody.server")
+
+#: Largest distance between a vertex as shown and the full-precision mesh, as a fraction of the
+#: body's size (the longest side of its rest bounding box), before a key frame.
+KEY_TOLERANCE = 8e-4
+#: Largest angle [degrees] between a normal as shown (the key frame's) and the full mesh's.
+NORMAL_TOLERANCE_DEG = 20.0
+#: Bone positions are rounded to 2^-k of the body's size with this k (or finer).
+QUANTUM_BITS = 12
+
+
+def rigid_fit(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(R (3, 3), t (3,))`` minimising ``sum |R a_i + t - b_i|^2`` (Kabsch; a proper
+    rotation)."""
+    ca, cb = a.mean(axis=0), b.mean(axis=0)
+    u, _, vt = np.linalg.svd((a - ca).T @ (b - cb))
+    d = np.sign(np.linalg.det(vt.T @ u.T)) or 1.0
+    r = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+    return r, cb - r @ ca
+
+
+def _wxyz(r: np.ndarray) -> tuple[float, float, float, float]:
+    from viser import transforms
+
+    return tuple(float(x) for x in transforms.SO3.from_matrix(r).wxyz)
+
+
+def quantum(size: float) -> float:
+    """The power of two bone positions are rounded to: at most ``size / 2**QUANTUM_BITS``."""
+    return 2.0 ** math.floor(math.log2(max(size, 1e-9) / 2**QUANTUM_BITS))
+
+
+class SkinnedMeshNodes:
+    """The deformed mesh as one skinned mesh per palette colour (see the module docstring);
+    same interface as :class:`~softbody_server.server.viewer.nodes.RenderNodes`."""
+
+    outputs = frozenset({"positions", "mesh"})
+
+    def __init__(self, scene, on_drag, parts: Callable, *, opacity) -> None:
+        self.scene = scene
+        self.on_drag = on_drag
+        self._parts_of = parts
+        self.opacity = opacity
+        self.handles: list = []
+        self.key_frames = 0
+        #: key frames for positions (the bones alone off by more than the tolerance), normals
+        self.key_causes = {"positions": 0, "normals": 0}
+        self.bone_messages = 0
+        #: [m] the worst distance of a vertex shown through its bones from the full mesh
+        self.max_error = 0.0
+        self._queue = getattr(scene, "_queue_scene_message", None)
+
+    # ------------------------------------------------------------------------------ create
+    def create(self, frame: Frame) -> None:
+        topo: Topology = frame.topology
+        if frame.mesh_vertices is None or not len(topo.faces) or topo.attachment is None:
+            return
+        rest = np.asarray(topo.rest_vertices, np.float64)
+        self.size = float(np.ptp(rest, axis=0).max()) if len(rest) else 1.0
+        self.q = quantum(self.size)
+        self.tolerance = KEY_TOLERANCE * self.size
+        self.min_cos = math.cos(math.radians(NORMAL_TOLERANCE_DEG))
+        self.particles, w = tet_weights(topo.attachment)
+        self.w = w.astype(np.float64)
+        self.alive = np.asarray(topo.alive, bool)
+        self.delta = 0.25 * self.tolerance
+        parts = self._parts_of(topo)
+        bones_q = self._quantised(frame.positions)
+        self._key(frame, bones_q)
+        self.bones, self.local = [], []
+        identity = np.array([1.0, 0.0, 0.0, 0.0])
+        for i, (ids, faces) in enumerate(zip(parts.vertex_ids, parts.faces, strict=True)):
+            part_particles = self.particles[ids]
+            bones = np.unique(part_particles)
+            local = np.searchsorted(bones, part_particles)
+            # viser takes the 4 largest of a dense (V, B) weight matrix: the others are -inf so
+            # that a negative weight (a vertex outside its cell) is among the 4 it keeps
+            dense = np.full((len(ids), len(bones)), -np.inf, np.float32)
+            np.put_along_axis(dense, local, w[ids], axis=1)
+            handle = self.scene.add_mesh_skinned(
+                f"/body/mesh/{i}",
+                self.key_vertices[ids].astype(np.float32),
+                faces,
+                bone_wxyzs=np.tile(identity, (len(bones), 1)),
+                bone_positions=bones_q[bones],
+                skin_weights=dense,
+                color=tuple(int(c) for c in parts.palette[i]),
+                opacity=self.opacity,
+                flat_shading=False,
+                cast_shadow=False,
+                receive_shadow=False,
+            )
+            handle.on_drag(self.on_drag)
+            self.handles.append(handle)
+            self.bones.append(bones)
+            self.local.append(local)
+        self.part_ids = parts.vertex_ids
+
+    def _quantised(self, positions: np.ndarray) -> np.ndarray:
+        return np.rint(np.asarray(positions, np.float64) / self.q) * self.q
+
+    def _key(self, frame: Frame, bones_q: np.ndarray) -> None:
+        """A new bind pose: the full mesh and the bones where they are, node pose identity."""
+        self.key_vertices = np.asarray(frame.mesh_vertices, np.float64)
+        self.key_normals = np.asarray(frame.mesh_normals, np.float64)
+        self.key_bones = bones_q
+        self.key_world = np.asarray(frame.positions, np.float64)[self.alive]
+        self.sent = bones_q.copy()
+        self.pose = (np.eye(3), np.zeros(3))
+
+    # ------------------------------------------------------------------------------ update
+    def shown_vertices(self, bones: np.ndarray | None = None, pose=None) -> np.ndarray:
+        """``(V, 3) float64``: the vertices the browser shows for bone positions ``bones`` and
+        node pose ``pose = (R, t)`` (default: those last sent)."""
+        b = self.sent if bones is None else bones
+        r, t = self.pose if pose is None else pose
+        d = (b - self.key_bones)[self.particles]  # (V, 4, 3)
+        return (self.key_vertices + np.einsum("vk,vkd->vd", self.w, d)) @ r.T + t
+
+    def _error(self, frame: Frame, bones: np.ndarray, pose) -> float:
+        """The worst distance [m] of a vertex as shown from the full-precision mesh."""
+        off = self.shown_vertices(bones, pose) - np.asarray(frame.mesh_vertices, np.float64)
+        return math.sqrt(np.einsum("vd,vd->v", off, off).max(initial=0.0))
+
+    def _bones_for(self, frame: Frame) -> tuple[np.ndarray | None, tuple]:
+        """The bone positions to show ``frame`` within the tolerances (``None``: a key frame
+        is needed) and the node pose."""
+        p = np.asarray(frame.positions, np.float64)
+        r, t = rigid_fit(self.key_world, p[self.alive])
+        local = self._quantised((p - t) @ r)  # R^T (p - t), in the node's frame
+        far = np.einsum("pd,pd->p", local - self.sent, local - self.sent) > self.delta**2
+        bones = np.where(far[:, None], local, self.sent)
+        error = self._error(frame, bones, (r, t))
+        if error > self.tolerance:  # the small moves add up somewhere: send every moved bone
+            bones = local
+            error = self._error(frame, bones, (r, t))
+        if error > self.tolerance:
+            self.key_causes["positions"] += 1
+            return None, (r, t)
+        normals = np.asarray(frame.mesh_normals, np.float64)
+        if np.einsum("vd,vd->v", self.key_normals @ r.T, normals).min(initial=1.0) < self.min_cos:
+            self.key_causes["normals"] += 1
+            return None, (r, t)
+        self.max_error = max(self.max_error, error)
+        return bones, (r, t)
+
+    def update(self, frame: Frame) -> int:
+        if not self.handles or frame.positions is None or frame.mesh_vertices is None:
+            return 0
+        bones, pose = self._bones_for(frame)
+        nbytes = 0
+        if bones is None:
+            bones_q = self._quantised(frame.positions)
+            self._key(frame, bones_q)
+            self.key_frames += 1
+            for handle, ids, part in zip(self.handles, self.part_ids, self.bones, strict=True):
+                vertices = self.key_vertices[ids].astype(np.float32)
+                handle.vertices = vertices
+                handle.bone_positions = bones_q[part].astype(np.float32)
+                nbytes += vertices.nbytes + 12 * len(part)
+            changed = np.ones(len(bones_q), bool)  # every pose = the new bind pose
+            bones = bones_q
+        else:
+            changed = (bones != self.sent).any(axis=1)
+            self.sent, self.pose = bones, pose
+        self._send_pose()
+        nbytes += self._send_bones(bones, changed)
+        return nbytes
+
+    def _send_pose(self) -> None:
+        r, t = self.pose
+        wxyz, position = _wxyz(r), tuple(float(x) for x in t)
+        for handle in self.handles:
+            handle.wxyz = wxyz
+            handle.position = position
+
+    def _send_bones(self, bones_q: np.ndarray, changed: np.ndarray) -> int:
+        """One ``SetBonePositionMessage`` per changed bone of every part; returns the bytes of
+        their numbers (3 float64 each, before viser's compression)."""
+        from viser._messages import SetBonePositionMessage
+
+        count = 0
+        for handle, bones in zip(self.handles, self.bones, strict=True):
+            moved = np.flatnonzero(changed[bones])
+            if not len(moved):
+                continue
+            values = bones_q[bones[moved]].tolist()
+            if self._queue is not None:  # viser's own queue: 3 us a bone, its setter 25 us
+                name, handles = handle.name, handle.bones
+                for k, value in zip(moved.tolist(), values, strict=True):
+                    self._queue(SetBonePositionMessage(name, k, tuple(value)))
+                    handles[k]._impl.position[:] = value  # the handle shows what was sent
+            else:
+                for k, value in zip(moved.tolist(), values, strict=True):
+                    handle.bones[k].position = value
+            count += len(moved)
+        self.bone_messages += count
+        return 24 * count
+
+    def remove(self) -> None:
+        for handle in self.handles:
+            try:
+                handle.remove()
+            except Exception:  # a node viser already dropped (server stopping): nothing to undo
+                log.warning("could not remove scene node %s", handle.name, exc_info=True)
+        self.handles = []
