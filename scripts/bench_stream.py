@@ -55,7 +55,7 @@ async def _client(url: str, seconds: float, out: dict) -> None:
     from bench_server import CAMERA_MESSAGE
 
     dctx = zstandard.ZstdDecompressor()
-    wire, bones, part0, first = 0, 0, 0, None
+    wire, bones, poses, vertex_updates, first = 0, 0, 0, 0, None
     protocols = [f"viser-v{viser.__version__}"]
     connect = websockets.connect(
         url, subprotocols=protocols, max_size=None, compression=None, open_timeout=30
@@ -86,11 +86,13 @@ async def _client(url: str, seconds: float, out: dict) -> None:
                 break
             wire += len(raw)
             bones += sum(m["type"] == "SetBonePositionMessage" for m in body)
-            # a frame: part 0's vertices (plain) or its node pose (skinned: every frame)
-            part0 += sum(m["name"] == "/body/mesh/0" and (m["type"] == "SetPositionMessage" or (
-                m["type"] == "SceneNodeUpdateMessage" and "vertices" in m.get("updates", {})))
-                for m in body)  # fmt: skip
-    out.update(seconds=seconds, wire_bytes=wire, bone_messages=bones, part0_updates=part0)
+            # a frame: part 0's node pose (skinned: every frame) or its vertices (plain)
+            part0 = [m for m in body if m["name"] == "/body/mesh/0"]
+            poses += sum(m["type"] == "SetPositionMessage" for m in part0)
+            updates = [m.get("updates", {}) for m in part0 if m["type"] == "SceneNodeUpdateMessage"]
+            vertex_updates += sum("vertices" in u for u in updates)
+    out.update(seconds=seconds, wire_bytes=wire, bone_messages=bones,
+               part0_updates=poses or vertex_updates, key_updates=vertex_updates)  # fmt: skip
 
 
 def run_clients(url: str, count: int, seconds: float) -> list[dict]:
@@ -115,6 +117,7 @@ def _viewer_run(option: str, args) -> dict:
     sim = default_builder("bunny", resolution=args.resolution)
     warm_up(sim)
     skinned.QUANTUM_BITS = 40 if option == "skinned-f64" else args.quantum_bits
+    skinned.BONE_BUDGET = args.bone_budget
     loop = SimulationLoop(sim, log_every=0)
     app = ViewerApp(loop, port=0, source="bunny", resolution=args.resolution)
     app.nodes.mesh_stream = "plain" if option == "plain" else "skinned"
@@ -135,7 +138,7 @@ def _viewer_run(option: str, args) -> dict:
         if args.poke and t - last_poke > 1.0:
             last_poke = t
             top = loop.submit(lambda s: np.argsort(-np.asarray(s.positions)[:, 1])[:8]).result(5)
-            loop.send(commands.local_force(top, np.array([0.0, -1.0, 0.0]), 10.0))
+            loop.send(commands.local_force(top, np.array([0.0, -1.0, 0.0]), args.poke_strength))
         elif args.poke and t - last_poke > 0.3:
             loop.send(commands.ClearLocalForce())
         if not samples and t > 3.0:
@@ -246,7 +249,9 @@ def main() -> int:
     ap.add_argument("--clients", type=int, default=1)
     ap.add_argument("--resolution", type=int, default=10)
     ap.add_argument("--quantum-bits", type=int, default=12)
+    ap.add_argument("--bone-budget", type=int, default=600, help="skinned.BONE_BUDGET")
     ap.add_argument("--poke", action="store_true", help="also push the top down every second")
+    ap.add_argument("--poke-strength", type=float, default=10.0, help="[N] per pushed particle")
     ap.add_argument("--csv", default=None)
     ap.add_argument("--client-only", nargs=3, help=argparse.SUPPRESS)
     args = ap.parse_args()

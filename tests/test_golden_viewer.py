@@ -4,7 +4,9 @@ A real viewer (viser, a raw client connected so it streams) on a paused 5-cell c
 click through the viewer's own pick-and-command path, held for 10 single steps, released for
 5, then a cut click and 5 more steps. Every frame's float32 arrays (positions, stresses, the
 embedded mesh) and the topology after each step are compared with ``np.array_equal`` to
-``tests/golden/viewer_click.npz``, recorded before the server/runtime restructuring.
+``tests/golden/viewer_click.npz``, recorded before the server/runtime restructuring; re-recorded
+when the browser mesh became skinned meshes (issue 14: the mesh nodes' arrays are a bind pose,
+bone poses and a node pose instead of every vertex; the frames themselves did not change).
 
 Re-record (only when a change of results is intended and explained):
 ``SOFTBODY_RECORD_GOLDEN=1 python -m pytest tests/test_golden_viewer.py``.
@@ -54,16 +56,20 @@ def _next_frame(sub, after: float):
 
 
 NODE_PROPS = ("vertices", "faces", "color", "opacity", "points", "colors", "point_size",
-              "batched_positions", "batched_scales", "batched_colors", "batched_wxyzs")  # fmt: skip
+              "batched_positions", "batched_scales", "batched_colors", "batched_wxyzs",
+              "skin_indices", "skin_weights", "bone_positions", "wxyz", "position")  # fmt: skip
 
 
 def _node_arrays(app) -> dict[str, np.ndarray]:
-    """What the viewer handed to viser: every body node's array properties, by node name."""
+    """What the viewer handed to viser: every body node's array properties (a skinned mesh's
+    bind pose, weights, bone poses and node pose too), by node name."""
     out = {}
     for handle in app.body_nodes():
         for prop in NODE_PROPS:
             if hasattr(handle, prop) and getattr(handle, prop) is not None:
                 out[f"{handle.name}:{prop}"] = np.asarray(getattr(handle, prop))
+        if getattr(handle, "bones", None):
+            out[f"{handle.name}:bones"] = np.array([b.position for b in handle.bones])
     return out
 
 

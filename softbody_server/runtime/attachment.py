@@ -141,3 +141,61 @@ def tet_embed(particles: np.ndarray, w: np.ndarray, positions: np.ndarray) -> np
     """The vertices a skinned mesh shows: ``sum_k w_k x_{particles_k}`` ``(V, 3) float64``."""
     x = np.asarray(positions, np.float64)[particles]
     return np.einsum("vk,vkd->vd", np.asarray(w, np.float64), x)
+
+
+def refined_weights(attachment: Attachment) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A finer 4-weight embedding: each cell split into 24 tetrahedra (its centre, a face's
+    centre and an edge of that face), so the piecewise-linear map matches the trilinear one at
+    the corners, the face centres and the cell centre (about 4 times closer than
+    :func:`tet_weights` between them; exact for affine deformations).
+
+    Returns ``(groups (Q, 8) int32, points (V, 4) int32, weights (V, 4) float32)``: point ``q``
+    is the mean of the particles ``groups[q]`` (1, 4 or 8 of them, padded with -1; the trilinear
+    map's value at a corner, a face centre or the cell centre, see :func:`point_positions`), and
+    vertex ``v`` is ``sum_k weights[v, k] point[points[v, k]]``. The corner embedding mode is
+    affine per cell already: its points are its 4 corner particles."""
+    corners = np.asarray(attachment.corners)
+    n = len(corners)
+    if attachment.mode == "corner":
+        particles, w = tet_weights(attachment)
+        rows = np.full((n, 4, 8), -1, np.int64)
+        rows[..., 0] = particles
+    else:
+        u = np.asarray(attachment.coords, np.float64) - 0.5
+        au = np.abs(u)
+        a = np.argmax(au, axis=1)
+        other = np.array([[1, 2], [0, 2], [0, 1]])[a]  # the face's two axes
+        oa = np.take_along_axis(au, other, axis=1)
+        pick = np.argmax(oa, axis=1)
+        b = np.take_along_axis(other, pick[:, None], axis=1)[:, 0]  # towards the edge
+        c = np.take_along_axis(other, 1 - pick[:, None], axis=1)[:, 0]  # along the edge
+        rows_n = np.arange(n)
+        ua, ub, uc = u[rows_n, a], u[rows_n, b], u[rows_n, c]
+        side_a = (ua >= 0).astype(np.int64) << a
+        side_b = (ub >= 0).astype(np.int64) << b
+        bit_c = np.int64(1) << c
+        aub = np.abs(ub)
+        w = np.stack([1.0 - 2.0 * np.abs(ua), 2.0 * (np.abs(ua) - aub), aub - uc, aub + uc], 1)
+        bits = np.arange(8)
+        on_face = ((bits[None, :] >> a[:, None]) & 1) == (ua[:, None] >= 0)  # (V, 8)
+        face = np.where(on_face, corners, -1)
+        rows = np.full((n, 4, 8), -1, np.int64)
+        rows[:, 0] = corners  # the cell centre: all 8
+        rows[:, 1] = face  # the face centre: its 4 corners
+        rows[:, 2, 0] = corners[rows_n, side_a + side_b]
+        rows[:, 3, 0] = corners[rows_n, side_a + side_b + bit_c]
+    rows = np.sort(rows.reshape(-1, 8), axis=1)[:, ::-1]  # ids first, -1 padding last
+    groups, inverse = np.unique(rows, axis=0, return_inverse=True)
+    return (
+        groups.astype(np.int32),
+        inverse.reshape(n, 4).astype(np.int32),
+        np.asarray(w, np.float32),
+    )
+
+
+def point_positions(groups: np.ndarray, positions: np.ndarray) -> np.ndarray:
+    """``(Q, 3) float64``: each point's position, the mean of its group's particles."""
+    x = np.asarray(positions, np.float64)
+    valid = groups >= 0
+    total = np.einsum("qk,qkd->qd", valid.astype(np.float64), x[np.where(valid, groups, 0)])
+    return total / valid.sum(axis=1, keepdims=True)

@@ -2,11 +2,14 @@
 
 Sending every vertex of every frame costs 12 bytes per vertex per palette part (354 KB per frame
 for the default bunny). Here each palette part (:mod:`.palette`) is one viser skinned mesh whose
-bones are the lattice particles its vertices use, with 4 weights per vertex: the vertex's
-barycentric coordinates in the Kuhn tetrahedron of its cell
-(:func:`~softbody_server.runtime.attachment.tet_weights`; exact for any affine deformation of a
-cell). Bones only translate (identity rotations) inside the part's scene node, whose pose
-``(R, t)`` is the body's rigid motion since the last key frame (a least-squares fit of the
+bones are the points its vertices use, with 4 weights per vertex: each cell split into 24
+tetrahedra (corners, face centres, cell centre: the points are those of the trilinear map,
+means of 1, 4 or 8 particles; :func:`~softbody_server.runtime.attachment.refined_weights`),
+the vertex's barycentric coordinates in its tetrahedron. That is exact for any affine
+deformation of a cell and about 4 times closer to the trilinear map than a split into 6
+tetrahedra on the corners alone (0.08 % against 0.32 % of the body size in a hard push).
+Bones only translate (identity rotations) inside the part's scene node, whose pose
+``(R, t)`` is the body's rigid motion since the nodes were made (a least-squares fit of the
 particles, :func:`rigid_fit`), so three.js shows, for every vertex,
 
     v = R (v_key + sum_k w_k (b_k - b_k,key)) + t
@@ -23,10 +26,12 @@ The server computes exactly what the browser will show (the formula above, from 
 bones) and compares it with the full-precision mesh (the physics's trilinear embedding): when a
 vertex would be off by more than :data:`KEY_TOLERANCE` of the body's size, or a normal by more
 than :data:`NORMAL_TOLERANCE_DEG` (bones that only translate keep the key frame's normals), the
-frame is a key frame: the parts' vertices are re-sent as the new bind pose (with the bones' bind
-positions), as a plain mesh node would send them. So what the user sees stays within the
-tolerance of the full mesh, and a body that moves rigidly or deforms smoothly costs only its
-bones.
+frame is a key frame, and so is one whose bones would take more than :data:`BONE_BUDGET`
+messages: the parts' vertices are re-sent as the new bind pose with the bones' bind positions
+where the browser's bones already are (binary arrays only, no bone message: the bytes of a
+plain frame for little CPU), each bone keeping its offset from its point until the next key.
+So what the user sees stays within the tolerance of the full mesh,
+and a body that moves rigidly or deforms smoothly costs only its node poses and a few bones.
 """
 
 from __future__ import annotations
@@ -37,7 +42,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from softbody_server.runtime.attachment import tet_weights
+from softbody_server.runtime.attachment import point_positions, refined_weights
 from softbody_server.runtime.frames import Frame, Topology
 
 log = logging.getLogger("softbody.server")
@@ -47,6 +52,9 @@ log = logging.getLogger("softbody.server")
 KEY_TOLERANCE = 8e-4
 #: Largest angle [degrees] between a normal as shown (the key frame's) and the full mesh's.
 NORMAL_TOLERANCE_DEG = 20.0
+#: Bone messages one frame may take (each costs the server ~3 us to queue and ~5 us per browser
+#: to send); a frame that needs more is a key frame (binary arrays: bytes, not CPU).
+BONE_BUDGET = 600
 #: Bone positions are rounded to 2^-k of the body's size with this k (or finer).
 QUANTUM_BITS = 12
 
@@ -86,7 +94,7 @@ class SkinnedMeshNodes:
         self.handles: list = []
         self.key_frames = 0
         #: key frames for positions (the bones alone off by more than the tolerance), normals
-        self.key_causes = {"positions": 0, "normals": 0}
+        self.key_causes = {"positions": 0, "budget": 0, "normals": 0}
         self.bone_messages = 0
         #: [m] the worst distance of a vertex shown through its bones from the full mesh
         self.max_error = 0.0
@@ -102,13 +110,16 @@ class SkinnedMeshNodes:
         self.q = quantum(self.size)
         self.tolerance = KEY_TOLERANCE * self.size
         self.min_cos = math.cos(math.radians(NORMAL_TOLERANCE_DEG))
-        self.particles, w = tet_weights(topo.attachment)
+        self.groups, self.particles, w = refined_weights(topo.attachment)
         self.w = w.astype(np.float64)
         self.alive = np.asarray(topo.alive, bool)
         self.delta = 0.25 * self.tolerance
         parts = self._parts_of(topo)
-        bones_q = self._quantised(frame.positions)
-        self._key(frame, bones_q)
+        self.sent = self._quantised(point_positions(self.groups, frame.positions))
+        self.pose = (np.eye(3), np.zeros(3))
+        self.reference = np.asarray(frame.positions, np.float64)[self.alive]
+        self._key(frame, self.sent)  # offsets 0
+        bones_q = self.sent
         self.bones, self.local = [], []
         identity = np.array([1.0, 0.0, 0.0, 0.0])
         for i, (ids, faces) in enumerate(zip(parts.vertex_ids, parts.faces, strict=True)):
@@ -137,18 +148,23 @@ class SkinnedMeshNodes:
             self.bones.append(bones)
             self.local.append(local)
         self.part_ids = parts.vertex_ids
+        self.multiplicity = np.zeros(len(self.groups), np.int64)  # parts using each point
+        for bones in self.bones:
+            self.multiplicity[bones] += 1
 
     def _quantised(self, positions: np.ndarray) -> np.ndarray:
         return np.rint(np.asarray(positions, np.float64) / self.q) * self.q
 
-    def _key(self, frame: Frame, bones_q: np.ndarray) -> None:
-        """A new bind pose: the full mesh and the bones where they are, node pose identity."""
-        self.key_vertices = np.asarray(frame.mesh_vertices, np.float64)
-        self.key_normals = np.asarray(frame.mesh_normals, np.float64)
-        self.key_bones = bones_q
-        self.key_world = np.asarray(frame.positions, np.float64)[self.alive]
-        self.sent = bones_q.copy()
-        self.pose = (np.eye(3), np.zeros(3))
+    def _key(self, frame: Frame, true: np.ndarray) -> None:
+        """A new bind pose in the node's frame: the bones where the browser has them (no bone
+        message), the vertices that make the shown mesh the full-precision one
+        (``R^T (v - t)``), and each bone's offset from its point (``true``), which later
+        targets keep so that a stale bone's offset never shows."""
+        r, t = self.pose
+        self.key_vertices = (np.asarray(frame.mesh_vertices, np.float64) - t) @ r
+        self.key_normals = np.asarray(frame.mesh_normals, np.float64) @ r
+        self.key_bones = self.sent.copy()
+        self.offset = self.sent - true
 
     # ------------------------------------------------------------------------------ update
     def shown_vertices(self, bones: np.ndarray | None = None, pose=None) -> np.ndarray:
@@ -164,50 +180,54 @@ class SkinnedMeshNodes:
         off = self.shown_vertices(bones, pose) - np.asarray(frame.mesh_vertices, np.float64)
         return math.sqrt(np.einsum("vd,vd->v", off, off).max(initial=0.0))
 
-    def _bones_for(self, frame: Frame) -> tuple[np.ndarray | None, tuple]:
-        """The bone positions to show ``frame`` within the tolerances (``None``: a key frame
-        is needed) and the node pose."""
+    def _bones_for(self, frame: Frame) -> tuple[np.ndarray | None, np.ndarray, tuple]:
+        """``(bones, true, pose)``: the node pose, the points where they are in the node's
+        frame (``true``), and the bone positions to send; ``bones`` is ``None`` when the frame
+        must be a key frame (the bones cannot show it within the tolerances, or only in more
+        than :data:`BONE_BUDGET` messages)."""
         p = np.asarray(frame.positions, np.float64)
-        r, t = rigid_fit(self.key_world, p[self.alive])
-        local = self._quantised((p - t) @ r)  # R^T (p - t), in the node's frame
-        far = np.einsum("pd,pd->p", local - self.sent, local - self.sent) > self.delta**2
-        bones = np.where(far[:, None], local, self.sent)
+        r, t = rigid_fit(self.reference, p[self.alive])
+        points = point_positions(self.groups, p)
+        true = self._quantised((points - t) @ r)  # R^T (x - t), in the node's frame
+        target = true + self.offset
+        far = np.einsum("pd,pd->p", target - self.sent, target - self.sent) > self.delta**2
+        bones = np.where(far[:, None], target, self.sent)
         error = self._error(frame, bones, (r, t))
         if error > self.tolerance:  # the small moves add up somewhere: send every moved bone
-            bones = local
+            bones = target
             error = self._error(frame, bones, (r, t))
         if error > self.tolerance:
             self.key_causes["positions"] += 1
-            return None, (r, t)
+            return None, true, (r, t)
+        if int(self.multiplicity[(bones != self.sent).any(axis=1)].sum()) > BONE_BUDGET:
+            self.key_causes["budget"] += 1
+            return None, true, (r, t)
         normals = np.asarray(frame.mesh_normals, np.float64)
         if np.einsum("vd,vd->v", self.key_normals @ r.T, normals).min(initial=1.0) < self.min_cos:
             self.key_causes["normals"] += 1
-            return None, (r, t)
+            return None, true, (r, t)
         self.max_error = max(self.max_error, error)
-        return bones, (r, t)
+        return bones, true, (r, t)
 
     def update(self, frame: Frame) -> int:
         if not self.handles or frame.positions is None or frame.mesh_vertices is None:
             return 0
-        bones, pose = self._bones_for(frame)
-        nbytes = 0
-        if bones is None:
-            bones_q = self._quantised(frame.positions)
-            self._key(frame, bones_q)
+        bones, true, self.pose = self._bones_for(frame)
+        if bones is None:  # binary arrays only: the bytes of a plain frame, little CPU
+            self._key(frame, true)
             self.key_frames += 1
+            nbytes = 0
             for handle, ids, part in zip(self.handles, self.part_ids, self.bones, strict=True):
                 vertices = self.key_vertices[ids].astype(np.float32)
                 handle.vertices = vertices
-                handle.bone_positions = bones_q[part].astype(np.float32)
+                handle.bone_positions = self.key_bones[part].astype(np.float32)
                 nbytes += vertices.nbytes + 12 * len(part)
-            changed = np.ones(len(bones_q), bool)  # every pose = the new bind pose
-            bones = bones_q
-        else:
-            changed = (bones != self.sent).any(axis=1)
-            self.sent, self.pose = bones, pose
+            self._send_pose()
+            return nbytes
+        changed = (bones != self.sent).any(axis=1)
+        self.sent = bones
         self._send_pose()
-        nbytes += self._send_bones(bones, changed)
-        return nbytes
+        return self._send_bones(bones, changed)
 
     def _send_pose(self) -> None:
         r, t = self.pose
