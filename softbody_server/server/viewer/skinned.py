@@ -230,11 +230,20 @@ class SkinnedMeshNodes:
         return self._send_bones(bones, changed)
 
     def _send_pose(self) -> None:
+        """Every part's node pose, sent in every frame even when unchanged (the setters skip
+        unchanged values): a browser's frame clock, and 2 small messages per part."""
+        from viser._messages import SetOrientationMessage, SetPositionMessage
+
         r, t = self.pose
         wxyz, position = _wxyz(r), tuple(float(x) for x in t)
         for handle in self.handles:
-            handle.wxyz = wxyz
-            handle.position = position
+            if self._queue is None:
+                handle.wxyz, handle.position = wxyz, position
+                continue
+            self._queue(SetOrientationMessage(handle.name, wxyz))
+            self._queue(SetPositionMessage(handle.name, position))
+            handle._impl.wxyz[:] = wxyz  # the handle shows what was sent
+            handle._impl.position[:] = position
 
     def _send_bones(self, bones_q: np.ndarray, changed: np.ndarray) -> int:
         """One ``SetBonePositionMessage`` per changed bone of every part; returns the bytes of
