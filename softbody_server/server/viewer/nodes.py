@@ -9,6 +9,7 @@ the translucent mesh with a lattice mode) and rebuilds on a new topology.
 from __future__ import annotations
 
 import logging
+import os
 from collections.abc import Callable
 
 import numpy as np
@@ -104,8 +105,12 @@ class MeshNodes(RenderNodes):
 
 
 MESH_STREAMS: dict[str, type[RenderNodes]] = {"skinned": SkinnedMeshNodes, "plain": MeshNodes}
-"""How the browser mesh is streamed: ``skinned`` (default: one bone per particle, the browser
-embeds; :mod:`.skinned`) or ``plain`` (every vertex position in every frame)."""
+"""How the browser mesh is streamed: ``skinned`` (default: bones, the browser embeds;
+:mod:`.skinned`) or ``plain`` (every vertex position in every frame)."""
+#: The default of :class:`BodyNodes` (``$SOFTBODY_MESH_STREAM`` overrides it: benchmarks).
+MESH_STREAM = os.environ.get("SOFTBODY_MESH_STREAM", "skinned")
+if MESH_STREAM not in MESH_STREAMS:
+    MESH_STREAM = "skinned"
 
 
 class ParticleNodes(RenderNodes):
@@ -243,12 +248,12 @@ class BodyNodes:
         on_drag: Callable,
         parts: Callable[[Topology], PaletteMesh],
         *,
-        mesh_stream: str = "skinned",
+        mesh_stream: str | None = None,
     ):
         self.scene = scene
         self.on_drag = on_drag
         self.parts = parts
-        self.mesh_stream = mesh_stream
+        self.mesh_stream = mesh_stream or MESH_STREAM
         self.shown: list[RenderNodes] = []
         self.version = -1
 

@@ -1,0 +1,340 @@
+"""A browser and a native client watching ``softbody serve`` over a real thin link.
+
+The link: a network namespace with a veth pair, both ends limited with ``tc qdisc ... tbf rate
+20mbit``, and 20 ms each way added by a small delaying TCP proxy on this side (this kernel has no
+``netem``). The server (``python -m softbody_server serve``, the default bunny) runs inside the
+namespace; a real chromium (Debian's ``/usr/bin/chromium`` through playwright) and the native
+client (``RemoteSource``) connect through the proxies. All traffic stays between the namespace
+and this machine; everything made is removed afterwards, also on failure. Needs root.
+
+Measured: the frames per second the browser receives while a native client swings the body
+around, the bytes per frame of both, and the time from a click on the resting body to the first
+frame the browser receives after it (the loop sends nothing at rest, so that frame shows the
+push), as a median over several clicks. ``--loopback`` runs the same without the namespace,
+shaping or delay.
+
+    sudo python scripts/bench_thin_link.py                 # 20 Mbit/s, 20 ms each way
+    sudo python scripts/bench_thin_link.py --loopback
+    python scripts/bench_thin_link.py --rate 5mbit --delay-ms 50 --clicks 9
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import json
+import os
+import statistics
+import subprocess
+import sys
+import threading
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+TOKEN = "thin-link-token"
+CHROMIUM = "/usr/bin/chromium"
+#: [N] per particle for the clicks (the GUI slider's maximum; the default 1 N dents the default
+#: bunny by 0.2 %, which the stream shows only once it passes the bones' threshold)
+PUSH_N = 10.0
+#: bone messages in one websocket message that count as the body changing shape
+PUSH_BONES = 20
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--use-angle=swiftshader",
+                 "--enable-unsafe-swiftshader", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync", "--no-first-run"]  # fmt: skip
+
+
+def _ip(*args: str, check: bool = True) -> None:
+    subprocess.run(["ip", *args], check=check, capture_output=True, timeout=20)
+
+
+@contextlib.contextmanager
+def thin_link(rate: str = "20mbit"):
+    """``(namespace, server_address)``: a namespace joined to this one by a veth pair, both
+    directions shaped to ``rate``; removed on exit (also after a failure)."""
+    tag = os.getpid() % 100000
+    ns, host_if, ns_if = f"sbthin{tag}", f"sbh{tag}", f"sbn{tag}"
+    subnet = f"10.{200 + tag % 50}.{tag % 250}"
+    shape = ["root", "tbf", "rate", rate, "burst", "32kbit", "latency", "50ms"]
+    try:
+        _ip("netns", "add", ns)
+        _ip("link", "add", host_if, "type", "veth", "peer", "name", ns_if)
+        _ip("link", "set", ns_if, "netns", ns)
+        _ip("addr", "add", f"{subnet}.1/24", "dev", host_if)
+        _ip("link", "set", host_if, "up")
+        _ip("netns", "exec", ns, "ip", "addr", "add", f"{subnet}.2/24", "dev", ns_if)
+        _ip("netns", "exec", ns, "ip", "link", "set", ns_if, "up")
+        _ip("netns", "exec", ns, "ip", "link", "set", "lo", "up")
+        subprocess.run(["tc", "qdisc", "add", "dev", host_if, *shape], check=True, timeout=20)
+        _ip("netns", "exec", ns, "tc", "qdisc", "add", "dev", ns_if, *shape)
+        yield ns, f"{subnet}.2"
+    finally:
+        _ip("link", "del", host_if, check=False)  # removes both ends of the pair
+        _ip("netns", "del", ns, check=False)
+
+
+def leftovers() -> list[str]:
+    """Namespaces and links this module made that still exist (should be none)."""
+    tag = os.getpid() % 100000
+    names = subprocess.run(["ip", "-o", "link"], capture_output=True, text=True).stdout
+    spaces = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
+    return [n for n in (f"sbthin{tag}", f"sbh{tag}") if n in names or n in spaces]
+
+
+class DelayProxy:
+    """A TCP proxy on 127.0.0.1 that forwards to ``target`` and delays every chunk by
+    ``delay`` seconds in each direction (in order; nothing is dropped)."""
+
+    def __init__(self, target: tuple[str, int], delay: float) -> None:
+        self.target, self.delay = target, delay
+        self.port = 0
+        self._ready = threading.Event()
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+        self._ready.wait(10)
+
+    def _run(self) -> None:
+        self._loop = asyncio.new_event_loop()
+        self._loop.run_until_complete(self._serve())
+
+    async def _serve(self) -> None:
+        self._stop = asyncio.Event()
+        server = await asyncio.start_server(self._handle, "127.0.0.1", 0)
+        self.port = server.sockets[0].getsockname()[1]
+        self._ready.set()
+        async with server:
+            await self._stop.wait()
+
+    async def _pump(self, reader, writer) -> None:
+        queue: asyncio.Queue = asyncio.Queue()
+
+        async def read():
+            while data := await reader.read(65536):
+                await queue.put((time.perf_counter() + self.delay, data))
+            await queue.put((0.0, b""))
+
+        async def write():
+            while True:
+                due, data = await queue.get()
+                if not data:
+                    break
+                await asyncio.sleep(max(0.0, due - time.perf_counter()))
+                writer.write(data)
+                await writer.drain()
+            writer.close()
+
+        with contextlib.suppress(OSError, ConnectionError):
+            await asyncio.gather(read(), write())
+
+    async def _handle(self, reader, writer) -> None:
+        try:
+            up_reader, up_writer = await asyncio.open_connection(*self.target)
+        except OSError:
+            writer.close()
+            return
+        await asyncio.gather(self._pump(reader, up_writer), self._pump(up_reader, writer))
+
+    def close(self) -> None:
+        if self._loop is not None:
+            self._loop.call_soon_threadsafe(self._stop.set)
+        self._thread.join(5)
+
+
+@contextlib.contextmanager
+def server_process(namespace: str | None, host: str, *, http_port=8080, native_port=8765):
+    """``softbody serve`` (default bunny) in ``namespace`` (``None``: here); stopped on exit."""
+    command = [sys.executable, "-m", "softbody_server", "serve", "--host", host,
+               "--port", str(http_port), "--native-port", str(native_port), "--token", TOKEN,
+               "--quiet"]  # fmt: skip
+    if namespace is not None:
+        command = ["ip", "netns", "exec", namespace, *command]
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    proc = subprocess.Popen(command, cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)  # fmt: skip
+    try:
+        yield proc
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+
+
+def wait_http(url: str, proc, timeout: float = 120.0) -> None:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if proc.poll() is not None:
+            raise RuntimeError(f"the server exited: {proc.stderr.read()[-2000:]}")
+        try:
+            with urllib.request.urlopen(url, timeout=2) as r:
+                if r.status == 200:
+                    return
+        except OSError:
+            time.sleep(0.5)
+    raise RuntimeError(f"no answer from {url} within {timeout:g} s")
+
+
+class BrowserFrames:
+    """Body frames the page's viser websocket receives: (arrival time, bytes) each; a frame is
+    a websocket message that moves part 0 of the body (its node pose goes out in every frame).
+    ``deforming``: arrival times of those that change the shape visibly: a key frame (vertices)
+    or at least :data:`PUSH_BONES` bones (a body at rest or moving rigidly sends only node
+    poses; settling sends a bone now and then)."""
+
+    def __init__(self) -> None:
+        import zstandard
+
+        self._dctx = zstandard.ZstdDecompressor()
+        self.frames: list[tuple[float, int]] = []
+        self.deforming: list[float] = []
+
+    def attach(self, page) -> None:
+        page.on("websocket", lambda ws: ws.on("framereceived", self._received))
+
+    def _received(self, payload) -> None:
+        import msgspec
+
+        now = time.perf_counter()
+        if isinstance(payload, str):
+            return
+        n, c = int.from_bytes(payload[:8], "little"), int.from_bytes(payload[8:16], "little")
+        try:
+            batch = msgspec.msgpack.decode(
+                self._dctx.decompress(payload[16 : 16 + c], max_output_size=n)
+            )
+        except Exception:  # noqa: BLE001 - not a viser frame
+            return
+        body = [m for m in batch["messages"] if str(m.get("name", "")).startswith("/body/mesh/")]
+        if any(m["name"] == "/body/mesh/0" for m in body):
+            self.frames.append((now, len(payload)))
+        bones = sum(m.get("type") == "SetBonePositionMessage" for m in body)
+        if bones >= PUSH_BONES or any(m.get("type") == "SceneNodeUpdateMessage" for m in body):
+            self.deforming.append(now)
+
+    def since(self, t: float) -> list[tuple[float, int]]:
+        return [f for f in self.frames if f[0] > t]
+
+
+def connect_native(address: str, timeout: float = 60.0):
+    """A native client (``RemoteSource``, showing the mesh) once the endpoint answers."""
+    from softbody_server.client.sources import RemoteSource
+    from softbody_server.errors import UserError
+
+    end = time.monotonic() + timeout
+    while True:
+        try:
+            return RemoteSource(address, token=TOKEN, outputs=("positions", "mesh"), timeout=30)
+        except UserError:
+            if time.monotonic() > end:
+                raise
+            time.sleep(1.0)
+
+
+def measure(page, frames: BrowserFrames, source, *, seconds: float, clicks: int) -> dict:
+    """The click latency: from a click on the body (in the middle of the view, where it
+    starts), whose shape has not changed for 0.5 s, to the first frame that changes its shape;
+    then the browser's frame rate while the native client swings the body around."""
+    box = page.locator("canvas").first.bounding_box()
+    out: dict = {}
+    source.set_params(force_strength=PUSH_N)  # the slider's maximum: a dent the stream shows
+    latencies = []
+    for _ in range(clicks):
+        end = time.perf_counter() + 60.0
+        while time.perf_counter() < end:  # the shape settled: no change for 0.5 s
+            page.wait_for_timeout(50)
+            last = frames.deforming[-1] if frames.deforming else 0.0
+            if time.perf_counter() - last > 0.5:
+                break
+        else:
+            raise AssertionError("the body's shape kept changing for 60 s")
+        t_click = time.perf_counter()
+        page.mouse.click(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+        while time.perf_counter() - t_click < 5.0 and frames.deforming[-1] <= t_click:
+            page.wait_for_timeout(5)
+        after = [t for t in frames.deforming if t > t_click]
+        if not after:
+            raise AssertionError("no frame changed the shape within 5 s of a click on the body")
+        latencies.append(1e3 * (after[0] - t_click))
+    source.set_params(force_strength=1.0)
+    strength = 0.3
+    t0 = time.perf_counter()
+    native0 = (source.frames_received, source.bytes_received)
+    while time.perf_counter() - t0 < seconds + 2.0:
+        angle = 2.0 * np.pi * (time.perf_counter() - t0) / 1.5
+        source.global_force(strength * np.array([np.cos(angle), 0.6, np.sin(angle)]))
+        page.wait_for_timeout(100)
+    span = [f for f in frames.since(t0 + 2.0) if f[0] < t0 + 2.0 + seconds]
+    native = (source.frames_received - native0[0], source.bytes_received - native0[1])
+    source.global_force(np.zeros(3))
+    out["browser_fps"] = len(span) / seconds
+    out["browser_kb_per_frame"] = sum(b for _, b in span) / max(len(span), 1) / 1e3
+    out["native_fps"] = native[0] / (seconds + 2.0)
+    out["native_kb_per_frame"] = native[1] / max(native[0], 1) / 1e3
+    out["click_to_frame_ms"] = latencies
+    out["click_to_frame_ms_median"] = statistics.median(latencies) if latencies else None
+    return out
+
+
+def run(*, loopback: bool, rate: str, delay_ms: float, seconds: float, clicks: int) -> dict:
+    from playwright.sync_api import sync_playwright
+
+    link = contextlib.nullcontext((None, "127.0.0.1")) if loopback else thin_link(rate)
+    with link as (namespace, host):
+        base = 20000 + 2 * (os.getpid() % 5000)
+        http_port, native_port = (base, base + 1) if loopback else (8080, 8765)
+        with server_process(namespace, host, http_port=http_port, native_port=native_port) as proc:
+            delay = 0.0 if loopback else delay_ms / 1e3
+            proxies = [DelayProxy((host, http_port), delay), DelayProxy((host, native_port), delay)]
+            try:
+                wait_http(f"http://127.0.0.1:{proxies[0].port}/", proc)
+                source = connect_native(f"127.0.0.1:{proxies[1].port}")
+                try:
+                    with sync_playwright() as pw:
+                        browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+                        try:
+                            page = browser.new_page(viewport={"width": 900, "height": 600})
+                            frames = BrowserFrames()
+                            frames.attach(page)
+                            page.goto(f"http://127.0.0.1:{proxies[0].port}/", timeout=90_000)
+                            page.locator("canvas").first.wait_for(timeout=60_000)
+                            end = time.perf_counter() + 60
+                            while not frames.frames and time.perf_counter() < end:
+                                page.wait_for_timeout(200)
+                            out = measure(page, frames, source, seconds=seconds, clicks=clicks)
+                        finally:
+                            browser.close()
+                finally:
+                    source.close()
+            finally:
+                for proxy in proxies:
+                    proxy.close()
+    out.update(link="loopback" if loopback else f"{rate}, {delay_ms:g} ms each way",
+               mesh_stream=os.environ.get("SOFTBODY_MESH_STREAM", "skinned"))  # fmt: skip
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--loopback", action="store_true")
+    ap.add_argument("--rate", default="20mbit")
+    ap.add_argument("--delay-ms", type=float, default=20.0)
+    ap.add_argument("--seconds", type=float, default=8.0)
+    ap.add_argument("--clicks", type=int, default=7, help="0 with --mesh-stream plain")
+    ap.add_argument("--mesh-stream", choices=("skinned", "plain"), default="skinned")
+    args = ap.parse_args()
+    os.environ["SOFTBODY_MESH_STREAM"] = args.mesh_stream  # the server process reads it
+    out = run(loopback=args.loopback, rate=args.rate, delay_ms=args.delay_ms,
+              seconds=args.seconds, clicks=args.clicks)  # fmt: skip
+    print(json.dumps(out, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
