@@ -194,6 +194,9 @@ class BrowserFrames:
         self._dctx = zstandard.ZstdDecompressor()
         self.frames: list[tuple[float, int]] = []
         self.deforming: list[float] = []
+        #: arrival - send time [s] of each frame (viser stamps a window with the server's
+        #: perf_counter: the same monotonic clock in every namespace of this machine)
+        self.latency: list[tuple[float, float]] = []
 
     def attach(self, page) -> None:
         page.on("websocket", lambda ws: ws.on("framereceived", self._received))
@@ -214,9 +217,13 @@ class BrowserFrames:
         body = [m for m in batch["messages"] if str(m.get("name", "")).startswith("/body/mesh/")]
         if any(m["name"] == "/body/mesh/0" for m in body):
             self.frames.append((now, len(payload)))
+            self.latency.append((now, now - float(batch.get("timestampSec", now))))
         bones = sum(m.get("type") == "SetBonePositionMessage" for m in body)
         if bones >= PUSH_BONES or any(m.get("type") == "SceneNodeUpdateMessage" for m in body):
             self.deforming.append(now)
+
+    def deforming_since(self, t: float) -> bool:
+        return bool(self.deforming) and self.deforming[-1] > t
 
     def since(self, t: float) -> list[tuple[float, int]]:
         return [f for f in self.frames if f[0] > t]
@@ -256,7 +263,7 @@ def measure(page, frames: BrowserFrames, source, *, seconds: float, clicks: int)
             raise AssertionError("the body's shape kept changing for 60 s")
         t_click = time.perf_counter()
         page.mouse.click(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
-        while time.perf_counter() - t_click < 5.0 and frames.deforming[-1] <= t_click:
+        while time.perf_counter() - t_click < 5.0 and not frames.deforming_since(t_click):
             page.wait_for_timeout(5)
         after = [t for t in frames.deforming if t > t_click]
         if not after:
@@ -273,6 +280,10 @@ def measure(page, frames: BrowserFrames, source, *, seconds: float, clicks: int)
     span = [f for f in frames.since(t0 + 2.0) if f[0] < t0 + 2.0 + seconds]
     native = (source.frames_received - native0[0], source.bytes_received - native0[1])
     source.global_force(np.zeros(3))
+    lag = [dt for t, dt in frames.latency if t0 + 2.0 < t < t0 + 2.0 + seconds]
+    third = max(len(lag) // 3, 1)
+    out["browser_latency_ms_first_third"] = 1e3 * statistics.median(lag[:third]) if lag else None
+    out["browser_latency_ms_last_third"] = 1e3 * statistics.median(lag[-third:]) if lag else None
     out["browser_fps"] = len(span) / seconds
     out["browser_kb_per_frame"] = sum(b for _, b in span) / max(len(span), 1) / 1e3
     out["native_fps"] = native[0] / (seconds + 2.0)

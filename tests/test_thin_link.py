@@ -53,6 +53,9 @@ def test_browser_and_native_client_over_a_thin_link():
     assert out["browser_fps"] >= MIN_BROWSER_FPS, out
     assert out["click_to_frame_ms_median"] <= MAX_CLICK_MS, out
     assert min(out["click_to_frame_ms"]) >= 40.0, out  # 2 x 20 ms of delay: it is really there
+    # no growing latency: frames are dropped, not queued (the kernel holds little unsent)
+    assert out["browser_latency_ms_last_third"] < 500.0, out
+    assert out["browser_latency_ms_last_third"] < 2 * out["browser_latency_ms_first_third"] + 100
     # the link is far from full: what the browser gets is what it can take (frames dropped)
     assert out["browser_fps"] * out["browser_kb_per_frame"] * 8e3 < 20e6, out
     assert out["native_fps"] >= MIN_NATIVE_FPS, out

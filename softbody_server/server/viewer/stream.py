@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import socket
 import time
 
 import numpy as np
@@ -20,6 +21,11 @@ log = logging.getLogger("softbody.server")
 GRID_BUDGET_MS = 5.0
 #: the fitted maximum stays within these (the schema's resolution range goes to 1000)
 GRID_LIMITS = (12, 64)
+#: [bytes] unsent data the kernel may hold for one browser's socket (``TCP_NOTSENT_LOWAT``):
+#: beyond it viser's sender waits, and newer frames replace the ones it has not sent, so a
+#: browser on a slow link skips frames instead of seeing them later and later
+NOTSENT_LOWAT = 32 * 1024
+_TCP_NOTSENT_LOWAT = getattr(socket, "TCP_NOTSENT_LOWAT", 25)  # Linux's number
 
 
 @dataclasses.dataclass
@@ -66,10 +72,28 @@ class SceneStreamer:
                     clients=len(self.server.get_clients()),
                 )
                 window_start, frames, cpu, payload = now, 0, [], []
+                self._limit_unsent()
                 try:
                     self._update_stats_gui()
                 except Exception:
                     log.exception("could not update the stats panel")
+
+    def _limit_unsent(self) -> None:
+        """Cap the kernel's unsent bytes on every browser's socket (:data:`NOTSENT_LOWAT`):
+        without it a slow link queues megabytes (seconds of frames) in the kernel."""
+        tuned = self.__dict__.setdefault("_tuned_sockets", set())
+        live = getattr(getattr(self.server, "_websock_server", None), "_live_connections", {})
+        for client_id, connection in list(live.items()):
+            if client_id in tuned:
+                continue
+            tuned.add(client_id)
+            sock = connection.transport.get_extra_info("socket") if connection.transport else None
+            if sock is None or sock.family not in (socket.AF_INET, socket.AF_INET6):
+                continue
+            try:
+                sock.setsockopt(socket.IPPROTO_TCP, _TCP_NOTSENT_LOWAT, NOTSENT_LOWAT)
+            except OSError:  # not Linux: the kernel's own buffering
+                log.debug("TCP_NOTSENT_LOWAT not available", exc_info=True)
 
     def _update_stats_gui(self) -> None:
         s = self.loop.stats
