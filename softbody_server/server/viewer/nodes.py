@@ -273,6 +273,12 @@ class BodyNodes:
             nodes.create(frame)
         self.version = frame.topology.version
 
+    def prepare(self, frame: Frame) -> None:
+        """What may be computed before viser's ``atomic()`` block (see ``update``)."""
+        for nodes in self.shown:
+            if hasattr(nodes, "prepare"):
+                nodes.prepare(frame)
+
     def update(self, frame: Frame) -> int:
         return sum(nodes.update(frame) for nodes in self.shown)
 

@@ -209,10 +209,23 @@ class SkinnedMeshNodes:
         self.max_error = max(self.max_error, error)
         return bones, true, (r, t)
 
+    def prepare(self, frame: Frame) -> None:
+        """The numpy part of :meth:`update` (the bones to send, a key frame or not), done
+        outside viser's ``atomic()`` block: while that block is open viser sends nobody
+        anything."""
+        self._prepared = None
+        if self.handles and frame.positions is not None and frame.mesh_vertices is not None:
+            self._prepared = (frame, *self._bones_for(frame))
+
     def update(self, frame: Frame) -> int:
-        if not self.handles or frame.positions is None or frame.mesh_vertices is None:
+        prepared = getattr(self, "_prepared", None)
+        if prepared is None or prepared[0] is not frame:
+            self.prepare(frame)
+            prepared = self._prepared
+        self._prepared = None
+        if prepared is None:
             return 0
-        bones, true, self.pose = self._bones_for(frame)
+        _, bones, true, self.pose = prepared
         if bones is None:  # binary arrays only: the bytes of a plain frame, little CPU
             self._key(frame, true)
             self.key_frames += 1

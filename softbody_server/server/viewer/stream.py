@@ -144,6 +144,7 @@ class SceneStreamer:
                 sent = (frame.positions, frame.mesh_vertices, frame.particle_stress)
                 nbytes = sum(getattr(a, "nbytes", 0) for a in sent)
             else:
+                self.nodes.prepare(frame)  # numpy first: viser sends nothing inside atomic()
                 with self.server.atomic():
                     nbytes = self.nodes.update(frame)
             self._applied_time = frame.sim_time
