@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from softbody_server.runtime.attachment import Attachment, of_parts
 from softbody_server.runtime.contract import Simulated
 
 OUTPUTS = frozenset({"positions", "particle_stress", "spring_stress", "mesh", "energy"})
@@ -63,6 +64,10 @@ class Topology:
         obstacle_vertices / obstacle_faces / obstacle_owner: the obstacles' surfaces at t = 0
             (``(N, 3) float32`` [m], ``(M, 3) int32``, ``(N,) int32`` the obstacle of each
             vertex; empty without ``[[obstacles]]``); a frame's ``obstacle_offsets`` moves them.
+        attachment: how the mesh follows the particles
+            (:class:`~softbody_server.runtime.attachment.Attachment`; ``None`` without a mesh):
+            what a viewer that embeds the mesh itself needs (native protocol 2, the browser's
+            skinned mesh).
     """
 
     version: int
@@ -80,6 +85,7 @@ class Topology:
     obstacle_vertices: np.ndarray = dataclasses.field(default_factory=lambda: _EMPTY3F)
     obstacle_faces: np.ndarray = dataclasses.field(default_factory=lambda: _EMPTY3I)
     obstacle_owner: np.ndarray = dataclasses.field(default_factory=lambda: _EMPTY1I)
+    attachment: Attachment | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -251,6 +257,7 @@ def topology_of(simulator: Simulated, version: int) -> Topology:
     if model.obstacles is not None:
         v, f, owner = model.obstacles.surface()
         extra = {"obstacle_vertices": v, "obstacle_faces": f, "obstacle_owner": owner}
+    parts = embedded_parts(simulator)
     return Topology(
         version=version,
         springs=_frozen(springs),
@@ -265,6 +272,7 @@ def topology_of(simulator: Simulated, version: int) -> Topology:
         vertex_count=len(rest),
         body_particles=bodies,
         **extra,
+        attachment=of_parts(parts, len(rest)) if parts else None,
     )
 
 

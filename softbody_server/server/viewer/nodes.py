@@ -9,12 +9,14 @@ the translucent mesh with a lattice mode) and rebuilds on a new topology.
 from __future__ import annotations
 
 import logging
+import os
 from collections.abc import Callable
 
 import numpy as np
 
 from softbody_server.runtime.frames import Frame, Topology
 from softbody_server.server.viewer.palette import PaletteMesh
+from softbody_server.server.viewer.skinned import SkinnedMeshNodes
 from softbody_server.viz import cell_stress, cube_instances, stress_colours
 
 CUBE_SCALE = 0.85
@@ -100,6 +102,15 @@ class MeshNodes(RenderNodes):
             handle.vertices = v
             nbytes += v.nbytes
         return nbytes
+
+
+MESH_STREAMS: dict[str, type[RenderNodes]] = {"skinned": SkinnedMeshNodes, "plain": MeshNodes}
+"""How the browser mesh is streamed: ``skinned`` (default: bones, the browser embeds;
+:mod:`.skinned`) or ``plain`` (every vertex position in every frame)."""
+#: The default of :class:`BodyNodes` (``$SOFTBODY_MESH_STREAM`` overrides it: benchmarks).
+MESH_STREAM = os.environ.get("SOFTBODY_MESH_STREAM", "skinned")
+if MESH_STREAM not in MESH_STREAMS:
+    MESH_STREAM = "skinned"
 
 
 class ParticleNodes(RenderNodes):
@@ -231,10 +242,18 @@ def outputs_for(mode: str, topology: Topology | None, *, mesh_with_lattice: bool
 class BodyNodes:
     """The nodes of the current view: the (translucent) mesh and one lattice mode."""
 
-    def __init__(self, scene, on_drag: Callable, parts: Callable[[Topology], PaletteMesh]):
+    def __init__(
+        self,
+        scene,
+        on_drag: Callable,
+        parts: Callable[[Topology], PaletteMesh],
+        *,
+        mesh_stream: str | None = None,
+    ):
         self.scene = scene
         self.on_drag = on_drag
         self.parts = parts
+        self.mesh_stream = mesh_stream or MESH_STREAM
         self.shown: list[RenderNodes] = []
         self.version = -1
 
@@ -244,12 +263,21 @@ class BodyNodes:
         mode = effective_mode(mode, frame.topology)
         if mode == "mesh" or mesh_with_lattice:
             opacity = None if mode == "mesh" else 0.35
-            self.shown.append(MeshNodes(self.scene, self.on_drag, self.parts, opacity=opacity))
+            mesh = MESH_STREAMS[self.mesh_stream]
+            if frame.topology.attachment is None:
+                mesh = MeshNodes  # the skinned mesh needs the attachment
+            self.shown.append(mesh(self.scene, self.on_drag, self.parts, opacity=opacity))
         if mode in LATTICE_MODES:
             self.shown.append(LATTICE_MODES[mode](self.scene, self.on_drag))
         for nodes in self.shown:
             nodes.create(frame)
         self.version = frame.topology.version
+
+    def prepare(self, frame: Frame) -> None:
+        """What may be computed before viser's ``atomic()`` block (see ``update``)."""
+        for nodes in self.shown:
+            if hasattr(nodes, "prepare"):
+                nodes.prepare(frame)
 
     def update(self, frame: Frame) -> int:
         return sum(nodes.update(frame) for nodes in self.shown)

@@ -130,6 +130,7 @@ class View:
             self.needs_rebuild = False
             sent = (frame.positions, frame.mesh_vertices, frame.particle_stress)
             return sum(getattr(a, "nbytes", 0) for a in sent)
+        self.nodes.prepare(frame)  # numpy first: viser sends nothing inside atomic()
         with atomic():
             return self.nodes.update(frame)
 
