@@ -38,7 +38,7 @@ def deformed(request):
 def test_numpy_embedding_matches_the_kernel(deformed):
     sim = deformed
     att = A.of_parts(embedded_parts(sim), len(sim.rest_vertices))
-    assert att.mode == sim.model.parts[0].embedding.mode
+    assert att.mode == sim.skin.parts[0].embedding.mode
     vertices, normals = A.Embedder(att)(sim.positions)
     want_v, want_n = sim.mesh_vertices()
     assert np.abs(vertices - want_v).max() < 2e-6
