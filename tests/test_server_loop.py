@@ -41,6 +41,7 @@ class StandInSimulator:
             cell_alive=np.ones(1, bool),
             cell_size=0.5,
             rest_positions=np.zeros((p, 3)),
+            parts=[],
             obstacles=None,
         )
         self.skin = types.SimpleNamespace(parts=[])

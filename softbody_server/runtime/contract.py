@@ -29,6 +29,7 @@ class Model(Protocol):
     cell_alive: np.ndarray  # (C,) bool
     cell_size: float  # [m]
     rest_positions: np.ndarray  # (P, 3) [m]
+    parts: Sequence[Any]  # the bodies' particle ranges (particle_start, particle_count)
     obstacles: Any  # physics.obstacles.ObstacleSet (surface(), offsets(t)) or None
 
 
