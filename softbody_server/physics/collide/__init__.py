@@ -1,0 +1,110 @@
+"""Particle contacts between bodies and within a body (``[effects.collisions]``, issue 10).
+
+Every live particle is a sphere of the contact ``radius`` r; two particles closer than the
+contact distance ``d = 2 r`` repel with the penalty force
+
+    f_n = max(k_c (d - |x_p - x_q|) - c_n w_n, 0) n,   n = (x_p - x_q) / |x_p - x_q|,
+
+(``w_n`` the normal relative velocity, ``c_n`` the material's damping b: dissipative only, and the
+clamp at 0 never pulls), plus Coulomb friction by a persistent tangential anchor per contact pair
+(the spring-and-slider of Cundall & Strack 1979): the pair keeps the relative position
+``a = r - s`` where its tangential spring is relaxed; at each force evaluation
+
+    s = P_t (r - a)  limited to |s| <= mu f_n / k_t  (the anchor slides along with the cone),
+    f_t = -k_t s - c_n w_t  limited to |f_t| <= mu f_n,
+
+with ``P_t`` the projection onto the contact plane and ``k_t = k_c`` (the pair's stiffness
+matrix stays k_c I, so the explicit stability bound is unchanged). A new contact starts with
+s = 0. Below the cone the spring holds the pair still (no creep: a block on a 20 deg incline of
+another body moves under 0.1 mm/s); on it the friction is exactly mu f_n (sliding at
+g (sin - mu cos)). Anchors live per particle, ``ANCHORS`` slots of (partner, a), written only by
+that particle, in two buffers (read the last, write the next, swap): race-free and
+allocation-free; both sides of a pair compute exactly negated s, so the third law still holds
+to rounding. Anchors are cleared on a reset, a change of the contact coefficients and a cut.
+Friction and damping only dissipate, the anchor's slide and the loss of an anchor only lose its
+spring energy; the
+elastic parts ``1/2 k_c (d - r)^2`` and ``1/2 k_t |s|^2`` per pair are counted in
+:meth:`ContactTerm.energy`, so contacts create no energy (the hard-case rule).
+
+Which pairs: surface particles (:func:`surface_particles`) of different bodies when ``bodies``,
+of one body when ``self``, except lattice neighbours (same body, integer grid coordinates within
+1 on every axis); dead and interior particles never collide. Particles are numbered body by
+body in ``[[bodies]]`` order (:meth:`Model.from_lattices`); ``body_of`` maps a particle to its
+body.
+
+Broad phase: a uniform grid, rebuilt at every force evaluation by a counting sort (the
+equivalent of Teschner et al. 2003's spatial hash without hashing): the grid covers the bounding
+box of the particles that can collide now, with cells of edge ``d`` (coarser only when the box
+would need more than ``8 P`` cells), numbered x fastest, so the three cells of a row around a
+particle are one contiguous range of the sorted particles (9 ranges instead of 27 hashed cells,
+no hash collisions to filter; measured on the ``pile`` scene: 170 -> see the README). Every pair
+within ``d`` lies in the 27 cells around a particle's cell; rows farther than ``d`` are skipped.
+Which particles enter the grid: surface particles only, and without self contacts only those
+inside another body's bounding box grown by ``d`` (for two stacked bodies: the contact layer).
+The forces are GATHERED: each particle sums its own contacts (every pair is evaluated from both
+sides, with exactly negated differences), so the parallel loop has no races and Newton's third
+law holds to rounding. All arrays are allocated when the term is built (no allocation in the
+step).
+
+Defaults: ``radius = 0`` -> ``RADIUS_FRACTION`` a (a = the smallest lattice spacing). The issue
+proposed a / 4 (d = a / 2); but a particle centred over another lattice's square cell face is
+a / sqrt(2) = 0.71 a from the face's four corners, so with d = a / 2 an offset block sinks into
+the one below (measured: tests/test_collisions.py::test_default_radius_closes_face_gaps).
+``RADIUS_FRACTION = 0.4`` (d = 0.8 a) closes the gaps. ``stiffness = 0`` -> k_c = the spring
+stiffness k; the explicit step's stability bound adds :attr:`ContactTerm.eigen_bound`.
+
+The package: :mod:`.slots` (the parameter and grid slot numbers), :mod:`.grid` (the broad phase),
+:mod:`.contact` (the pair response, the anchors and the pair count), :mod:`.term`
+(:class:`ContactTerm`, :func:`surface_particles`, :func:`default_radius`).
+"""
+
+from softbody_server.physics.collide.contact import contact_forces_parallel, contact_pairs
+from softbody_server.physics.collide.grid import build_grid
+from softbody_server.physics.collide.slots import (
+    ANCHORS,
+    CONTACTS,
+    G_COUNT,
+    G_E,
+    G_LO,
+    G_N,
+    P_BODIES,
+    P_C,
+    P_COUNT,
+    P_D,
+    P_H,
+    P_K,
+    P_KT,
+    P_M,
+    P_MU,
+    P_SELF,
+    PARTICLE_CHUNK,
+    RADIUS_FRACTION,
+)
+from softbody_server.physics.collide.term import ContactTerm, default_radius, surface_particles
+
+__all__ = [
+    "ANCHORS",
+    "CONTACTS",
+    "G_COUNT",
+    "G_E",
+    "G_LO",
+    "G_N",
+    "PARTICLE_CHUNK",
+    "P_BODIES",
+    "P_C",
+    "P_COUNT",
+    "P_D",
+    "P_H",
+    "P_K",
+    "P_KT",
+    "P_M",
+    "P_MU",
+    "P_SELF",
+    "RADIUS_FRACTION",
+    "ContactTerm",
+    "build_grid",
+    "contact_forces_parallel",
+    "contact_pairs",
+    "default_radius",
+    "surface_particles",
+]

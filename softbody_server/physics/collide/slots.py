@@ -1,0 +1,13 @@
+"""Slot numbers and sizes shared by the contact kernels and :class:`ContactTerm`."""
+
+RADIUS_FRACTION = 0.4  # default radius / lattice spacing (0.25 lets an offset block sink)
+PARTICLE_CHUNK = 256  # particles a parallel worker takes at a time (dynamic schedule)
+CONTACTS = 4  # contacts a particle has at most against an undeformed lattice within d = 0.8 a
+
+# parameter vector slots
+P_D, P_K, P_C, P_MU, P_M, P_H, P_BODIES, P_SELF, P_KT = range(9)
+P_COUNT = 9
+ANCHORS = 16  # tangential anchors a particle keeps (contacts beyond get damping friction only)
+# grid geometry slots (written by build_grid): lower corner, cell edge, cells per axis
+G_LO, G_E, G_N = 0, 3, 4
+G_COUNT = 7
