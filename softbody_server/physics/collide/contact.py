@@ -34,6 +34,52 @@ def _skip(p, q, body, grid, bodies, selfc):
 
 
 @njit(inline="always")
+def _friction(q, row_a, n_old, n_new, rx, ry, rz, nxv, nyv, nzv, wx, wy, wz, wn, fn, mu, kt, cn,
+              aq, ar, bq, br):  # fmt: skip
+    """The pair's tangential force (gx, gy, gz) from its anchor in ``aq, ar`` (the last
+    buffer's row ``row_a``, ``n_old`` used), the anchor kept in ``bq, br`` (slot ``n_new``,
+    when one is free); returns the force and the new slot count."""
+    # the pair's anchor (stored relative position r - s), if it has one
+    sx = sy = sz = 0.0
+    for k in range(n_old):
+        if aq[row_a, k] == q:
+            sx = rx - ar[row_a, k, 0]
+            sy = ry - ar[row_a, k, 1]
+            sz = rz - ar[row_a, k, 2]
+            sn = sx * nxv + sy * nyv + sz * nzv
+            sx -= sn * nxv
+            sy -= sn * nyv
+            sz -= sn * nzv
+            sm = math.sqrt(sx * sx + sy * sy + sz * sz)
+            smax = mu * fn / kt
+            if sm > smax:  # slide: the anchor follows to the cone
+                sc = smax / sm
+                sx *= sc
+                sy *= sc
+                sz *= sc
+            break
+    if n_new < ANCHORS:
+        bq[row_a, n_new] = q
+        br[row_a, n_new, 0] = rx - sx
+        br[row_a, n_new, 1] = ry - sy
+        br[row_a, n_new, 2] = rz - sz
+        n_new += 1
+    tx = wx - wn * nxv
+    ty = wy - wn * nyv
+    tz = wz - wn * nzv
+    gx = -kt * sx - cn * tx
+    gy = -kt * sy - cn * ty
+    gz = -kt * sz - cn * tz
+    gm = math.sqrt(gx * gx + gy * gy + gz * gz)
+    if gm > mu * fn:
+        sc = mu * fn / gm
+        gx *= sc
+        gy *= sc
+        gz *= sc
+    return gx, gy, gz, n_new
+
+
+@njit(inline="always")
 def _gather(p, X, V, body, grid, geo, cid, start, order, sX, par, arow, aq, ar, an, bq, br, bn,
             F_ext, F):  # fmt: skip
     fx = F_ext[0, p]
@@ -105,43 +151,9 @@ def _gather(p, X, V, body, grid, geo, cid, start, order, sX, par, arow, aq, ar, 
                     fy += fn * nyv
                     fz += fn * nzv
                     if mu > 0.0 and row_a >= 0:
-                        # the pair's anchor (stored relative position r - s), if it has one
-                        sx = sy = sz = 0.0
-                        for k in range(n_old):
-                            if aq[row_a, k] == q:
-                                sx = rx - ar[row_a, k, 0]
-                                sy = ry - ar[row_a, k, 1]
-                                sz = rz - ar[row_a, k, 2]
-                                sn = sx * nxv + sy * nyv + sz * nzv
-                                sx -= sn * nxv
-                                sy -= sn * nyv
-                                sz -= sn * nzv
-                                sm = math.sqrt(sx * sx + sy * sy + sz * sz)
-                                smax = mu * fn / kt
-                                if sm > smax:  # slide: the anchor follows to the cone
-                                    sc = smax / sm
-                                    sx *= sc
-                                    sy *= sc
-                                    sz *= sc
-                                break
-                        if n_new < ANCHORS:
-                            bq[row_a, n_new] = q
-                            br[row_a, n_new, 0] = rx - sx
-                            br[row_a, n_new, 1] = ry - sy
-                            br[row_a, n_new, 2] = rz - sz
-                            n_new += 1
-                        tx = wx - wn * nxv
-                        ty = wy - wn * nyv
-                        tz = wz - wn * nzv
-                        gx = -kt * sx - cn * tx
-                        gy = -kt * sy - cn * ty
-                        gz = -kt * sz - cn * tz
-                        gm = math.sqrt(gx * gx + gy * gy + gz * gz)
-                        if gm > mu * fn:
-                            sc = mu * fn / gm
-                            gx *= sc
-                            gy *= sc
-                            gz *= sc
+                        gx, gy, gz, n_new = _friction(q, row_a, n_old, n_new, rx, ry, rz, nxv,
+                                                      nyv, nzv, wx, wy, wz, wn, fn, mu, kt, cn,
+                                                      aq, ar, bq, br)  # fmt: skip
                         fx += gx
                         fy += gy
                         fz += gz
