@@ -53,53 +53,19 @@ the one below (measured: tests/test_collisions.py::test_default_radius_closes_fa
 ``RADIUS_FRACTION = 0.4`` (d = 0.8 a) closes the gaps. ``stiffness = 0`` -> k_c = the spring
 stiffness k; the explicit step's stability bound adds :attr:`ContactTerm.eigen_bound`.
 
-The package: :mod:`.slots` (the parameter and grid slot numbers), :mod:`.grid` (the broad phase),
-:mod:`.contact` (the pair response, the anchors and the pair count), :mod:`.term`
-(:class:`ContactTerm`, :func:`surface_particles`, :func:`default_radius`).
+The package: :mod:`.slots` (the parameter and grid slot numbers; import them from there),
+:mod:`.grid` (the broad phase), :mod:`.contact` (the pair response, the anchors and the pair
+count), :mod:`.term` (:class:`ContactTerm`, :func:`surface_particles`, :func:`default_radius`).
 """
 
 from softbody_server.physics.collide.contact import contact_forces_parallel, contact_pairs
 from softbody_server.physics.collide.grid import build_grid
-from softbody_server.physics.collide.slots import (
-    ANCHORS,
-    CONTACTS,
-    G_COUNT,
-    G_E,
-    G_LO,
-    G_N,
-    P_BODIES,
-    P_C,
-    P_COUNT,
-    P_D,
-    P_H,
-    P_K,
-    P_KT,
-    P_M,
-    P_MU,
-    P_SELF,
-    PARTICLE_CHUNK,
-    RADIUS_FRACTION,
-)
+from softbody_server.physics.collide.slots import ANCHORS, CONTACTS, RADIUS_FRACTION
 from softbody_server.physics.collide.term import ContactTerm, default_radius, surface_particles
 
 __all__ = [
     "ANCHORS",
     "CONTACTS",
-    "G_COUNT",
-    "G_E",
-    "G_LO",
-    "G_N",
-    "PARTICLE_CHUNK",
-    "P_BODIES",
-    "P_C",
-    "P_COUNT",
-    "P_D",
-    "P_H",
-    "P_K",
-    "P_KT",
-    "P_M",
-    "P_MU",
-    "P_SELF",
     "RADIUS_FRACTION",
     "ContactTerm",
     "build_grid",
