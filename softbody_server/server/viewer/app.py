@@ -39,10 +39,8 @@ from softbody_server.server.viewer.views import TextureCache, View
 
 log = logging.getLogger("softbody.server")
 
-MAX_UPLOAD_FACES = 300_000
 
-
-class ViewerApp(ForcePanel, ClickTools, SceneStreamer):
+class ViewerApp(ForcePanel, ClickTools, SceneStreamer, uploads.UploadActions):
     """The viser GUI for one :class:`SimulationLoop`.
 
     Args:
@@ -461,48 +459,3 @@ class ViewerApp(ForcePanel, ClickTools, SceneStreamer):
             "force_strength": float(value(self.gui_strength)),
             "integrator": str(value(self.gui_integrator)),
         }
-
-    def upload_mesh(self, name: str, content: bytes, client=None) -> None:
-        """A mesh file from a browser: checked here (name, size, parsed once, face count), so a
-        bad file never reaches the simulation thread; then loaded. Its temporary file is
-        deleted when refused, or when a later body replaces it. A refusal is a notification."""
-        self.panel.run(client, "Upload", lambda: self._upload_mesh(name, content, client))
-
-    def _upload_mesh(self, name: str, content: bytes, client) -> None:
-        from softbody_server.assets import MESH_SUFFIXES
-        from softbody_server.geometry.mesh import load_mesh
-
-        base = uploads.check_name(name)
-        if Path(base).suffix.lower() not in MESH_SUFFIXES:
-            raise UserError(f"{base}: unsupported mesh type (use {', '.join(MESH_SUFFIXES)})")
-        base, path = uploads.save_upload(base, content, limit=uploads.MAX_UPLOAD_BYTES)
-        try:
-            mesh = load_mesh(path)
-            if len(mesh.faces) > MAX_UPLOAD_FACES:
-                raise UserError(
-                    f"{base}: {len(mesh.faces)} faces exceeds the {MAX_UPLOAD_FACES} face limit"
-                )
-        except UserError as exc:
-            uploads.discard(path)
-            raise UserError(uploads.public(str(exc), path, base)) from None
-        except BaseException:
-            uploads.discard(path)
-            raise
-        self.reload(str(path), client, upload=(base, path))
-
-    def upload_texture(self, name: str, content: bytes, client=None) -> None:
-        """A ``.npy`` volume texture from a browser; its temporary file goes once loaded."""
-        self.panel.run(client, "Texture", lambda: self._upload_texture(name, content, client))
-
-    def _upload_texture(self, name: str, content: bytes, client) -> None:
-        base = uploads.check_name(name)
-        if not base.lower().endswith(".npy"):
-            raise UserError(f"{base}: expected a .npy file")
-        base, path = uploads.save_upload(base, content, limit=uploads.MAX_UPLOAD_BYTES)
-        try:
-            volume = self._load_texture(path)
-        except UserError as exc:
-            raise UserError(uploads.public(str(exc), path, base)) from None
-        finally:
-            uploads.discard(path)
-        self._use_texture(base, volume, client)

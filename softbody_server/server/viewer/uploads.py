@@ -139,3 +139,57 @@ class UploadGuard:
                         transfer,
                         f"unfinished uploads hold more than the {self.limit / 2**20:g} MiB limit",
                     )
+
+
+#: the largest mesh a browser may upload
+MAX_UPLOAD_FACES = 300_000
+
+
+class UploadActions:
+    """The viewer's upload handlers (a mixin of :class:`~.app.ViewerApp`: it uses the app's
+    ``panel``, ``reload``, ``_load_texture`` and ``_use_texture``)."""
+
+    def upload_mesh(self, name: str, content: bytes, client=None) -> None:
+        """A mesh file from a browser: checked here (name, size, parsed once, face count), so a
+        bad file never reaches the simulation thread; then loaded. Its temporary file is
+        deleted when refused, or when a later body replaces it. A refusal is a notification."""
+        self.panel.run(client, "Upload", lambda: self._upload_mesh(name, content, client))
+
+    def _upload_mesh(self, name: str, content: bytes, client) -> None:
+        from softbody_server.assets import MESH_SUFFIXES
+        from softbody_server.geometry.mesh import load_mesh
+
+        base = check_name(name)
+        if Path(base).suffix.lower() not in MESH_SUFFIXES:
+            raise UserError(f"{base}: unsupported mesh type (use {', '.join(MESH_SUFFIXES)})")
+        base, path = save_upload(base, content, limit=MAX_UPLOAD_BYTES)
+        try:
+            mesh = load_mesh(path)
+            if len(mesh.faces) > MAX_UPLOAD_FACES:
+                raise UserError(
+                    f"{base}: {len(mesh.faces)} faces exceeds the {MAX_UPLOAD_FACES} face limit"
+                )
+        except UserError as exc:
+            discard(path)
+            raise UserError(public(str(exc), path, base)) from None
+        except BaseException:
+            discard(path)
+            raise
+        self.reload(str(path), client, upload=(base, path))
+
+    def upload_texture(self, name: str, content: bytes, client=None) -> None:
+        """A ``.npy`` volume texture from a browser; its temporary file goes once loaded."""
+        self.panel.run(client, "Texture", lambda: self._upload_texture(name, content, client))
+
+    def _upload_texture(self, name: str, content: bytes, client) -> None:
+        base = check_name(name)
+        if not base.lower().endswith(".npy"):
+            raise UserError(f"{base}: expected a .npy file")
+        base, path = save_upload(base, content, limit=MAX_UPLOAD_BYTES)
+        try:
+            volume = self._load_texture(path)
+        except UserError as exc:
+            raise UserError(public(str(exc), path, base)) from None
+        finally:
+            discard(path)
+        self._use_texture(base, volume, client)
