@@ -144,7 +144,10 @@ class Recorder:
             self._server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
         self._server.scene.set_up_direction("+y")
         self._serializer = self._server.get_scene_serializer()
-        self._nodes = BodyNodes(self._server.scene, lambda event: None, self._mesh_parts)
+        # the plain mesh stream: a recording holds every vertex of every frame (exact, no bones)
+        self._nodes = BodyNodes(
+            self._server.scene, lambda event: None, self._mesh_parts, mesh_stream="plain"
+        )
         self._parts = None
         self._topology = None
         self._topology_key = None

@@ -298,8 +298,13 @@ def test_the_viewers_record_button_downloads_a_recording_of_the_moving_body(tmp_
     path.write_bytes(data)
     rec = read_recording(path)
     assert 1.5 < rec["durationSeconds"] < 5.0
-    updates = [t for t, m in rec["messages"] if m["type"] == "SceneNodeUpdateMessage"]
-    meshes = [m["name"] for t, m in rec["messages"] if m["type"] == "MeshMessage" and t == 0]
+    # the live viewer streams the skinned mesh (bones + node pose; issue 14): the recording
+    # holds what the browsers were sent, so the body's moves are bone and pose updates too
+    moves = {"SceneNodeUpdateMessage", "SetBonePositionMessage", "SetPositionMessage",
+             "SetOrientationMessage"}  # fmt: skip
+    updates = [t for t, m in rec["messages"] if m["type"] in moves]
+    body = ("MeshMessage", "SkinnedMeshMessage")
+    meshes = [m["name"] for t, m in rec["messages"] if m["type"] in body and t == 0]
     assert meshes, "the recording starts with the body as it was"
     # the push streamed frames into it after the first 0.5 s at rest (t = 0: the scene's state
     # when recording began), as the frames were sent
