@@ -155,7 +155,8 @@ def test_browser_connects_pushes_changes_params_and_switches_mode(server):
                 time.sleep(0.01)
             page.mouse.up()
             on = [f for t, f in samples if t > 0.3]  # after the first message arrived
-            assert len(on) > 50 and all(f < 0 for f in on), samples
+            gaps = [(round(t, 3), f) for t, f in samples if t > 0.3 and f >= 0]
+            assert len(on) > 50 and not gaps, (gaps, len(on))
             wait_for(lambda: press() == 0, timeout=5, what="the press to end after release")
 
             # The render-mode dropdown switches what the scene shows.
