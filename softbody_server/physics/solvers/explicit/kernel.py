@@ -32,6 +32,35 @@ from softbody_server.physics.kernels.springs import (
 )
 
 
+def _noalias() -> dict:
+    """``njit`` options that declare the kernel's array arguments non-aliasing (LLVM
+    ``noalias``), or none where this numba cannot say it.
+
+    Without it LLVM must assume that a store into the force accumulators may change ``X`` or
+    ``V``, so it versions every vectorised loop with a run-time overlap test: about 180
+    instructions (36 pointer comparisons, with spills) before each loop. On a full block that is
+    paid once per (block, slot); on a mesh body it is paid before every constant-offset run
+    (:mod:`physics.layout`: 12-38 particles each), and it was most of the gap between a mesh and
+    a block: splitting a 24^3 block's loops into runs of W particles cost a fixed 32 ns per run
+    (``scripts/bench_runs.py``). The fused step's contract already forbids aliasing (its outputs
+    must not alias its inputs; the inputs are only read, the scratch is its own), so the
+    attribute states what the caller guarantees. numba has the flag (parfors set it on their
+    gufuncs when they prove no aliasing) but does not expose it as an ``njit`` option in 0.68:
+    it is registered here once.
+    """
+    try:
+        from numba.core import cpu, options
+
+        if not hasattr(cpu.CPUTargetOptions, "noalias"):
+            cpu.CPUTargetOptions.noalias = options._mapping("noalias")
+    except (ImportError, AttributeError):  # pragma: no cover - another numba
+        return {}
+    return {"noalias": True}
+
+
+NOALIAS = _noalias()
+
+
 @functools.cache
 def explicit_step_kernel(scheme: str, effects: Effects, dtype_name: str, parallel: bool):
     """A compiled fused step (forces + update) for ``scheme`` in ``{"euler", "verlet"}``.
@@ -63,7 +92,7 @@ def explicit_step_kernel(scheme: str, effects: Effects, dtype_name: str, paralle
 
     FT = np.dtype(dtype_name).type
 
-    @njit(parallel=PAR, fastmath=True, cache=True, nogil=True, error_model="numpy")
+    @njit(parallel=PAR, fastmath=True, cache=True, nogil=True, error_model="numpy", **NOALIAS)
     def kernel(
         XA, VA, XpA, run_ptr, runs, off, mode, bits, slot_rest, rest_tab, kscale_tab, frozen, fext,
         c, scratch, XB, VB, XpB, nsub,
