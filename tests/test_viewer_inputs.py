@@ -290,3 +290,26 @@ def test_the_default_pick_radius_covers_a_cell_and_a_half(viewer):
     cell = float(loop.topology.cell_size)
     assert app.gui_radius.value >= 1.5 * cell - 1e-9
     assert pick_radius(0.2) == 0.3 and pick_radius(0.01) == 0.08
+
+
+def test_every_live_parameter_has_a_browser_control_made_from_the_schema(viewer):
+    """Issue 9: a live schema entry needs no GUI code: the panel lists some by hand and makes
+    a control for every other one (kinds float, int, bool, choice) from the schema's range."""
+    from softbody_server.params import LIVE, SCHEMA
+    from softbody_server.server.viewer.panel import HAND_LISTED
+
+    app, loop, client = viewer
+    more = app.panel.gui_more
+    for name in LIVE:
+        if SCHEMA[name].kind in ("float", "int", "bool", "choice"):
+            assert name in HAND_LISTED or name in more, name
+    assert {"drag", "dt", "volume_stiffness", "implicit_max_iterations"} <= set(more)
+    assert SCHEMA["drag"].lo <= more["drag"].min < more["drag"].max <= SCHEMA["drag"].hi
+    client.set_value(more["drag"], 0.25)
+    wait_for(lambda: loop.params["drag"] == 0.25, what="drag from a schema-made slider")
+    client.set_value(more["implicit_max_iterations"], 77)
+    wait_for(lambda: loop.params["implicit_max_iterations"] == 77, what="an int parameter")
+    n = len(client.notifications)
+    client.set_value(more["drag"], -1.0)  # outside the schema's range: refused, kept
+    title, _ = client.notified(n + 1)[n]
+    assert "drag" in title and loop.params["drag"] == 0.25

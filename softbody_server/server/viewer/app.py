@@ -347,6 +347,15 @@ class ViewerApp(ForcePanel, ClickTools, SceneStreamer, uploads.UploadActions):
         ):
             make = lambda v, n=name, c=convert: commands.SetParams({n: c(v)})  # noqa: E731
             panel.on(handle, send(make, name), what=name)
+        from softbody_server.params import SCHEMA
+
+        for name, handle in panel.gui_more.items():  # the schema-made controls
+            p = SCHEMA[name]
+            convert = {"float": float, "int": int, "bool": bool}.get(p.kind)
+            if convert is None:  # a choice: the type of its choices
+                convert = type(p.choices[0])
+            make = lambda v, n=name, c=convert: commands.SetParams({n: c(v)})  # noqa: E731
+            panel.on(handle, send(make, name), what=name)
         gravity = lambda v: commands.SetParams({"gravity": np.array([0.0, float(v), 0.0])})  # noqa: E731
         panel.on(panel.gui_gravity, send(gravity, "gravity"), what="gravity")
         panel.on(panel.gui_pause, send(commands.SetPaused, "pause"), what="pause")

@@ -22,8 +22,14 @@ from typing import Any
 import numpy as np
 
 from softbody_server.errors import UserError
-from softbody_server.params import gui_slider
+from softbody_server.params import LIVE, SCHEMA, gui_slider
 
+#: the live parameters the Physics folder lists by hand (own labels, ranges, conversions); every
+#: other live parameter gets a control from the schema (:meth:`Panel.build_more`)
+HAND_LISTED = frozenset(
+    ("stiffness", "damping", "particle_mass", "gravity", "force_strength", "integrator",
+     "neighbours", "volume")
+)  # fmt: skip
 log = logging.getLogger("softbody.server")
 
 TOOLS = ("push", "pull", "cut")
@@ -246,9 +252,34 @@ class Panel:
                 hint="each cell resists volume change and inversion, so a body pushed through "
                      "itself or folded flat comes back (the scene's [effects.volume])",
             )  # fmt: skip
+            self.build_more(params)
             self.gui_pause = gui.add_checkbox("Pause", initial_value=bool(paused))
             self.gui_step = gui.add_button("Single step")
             self.gui_reset = gui.add_button("Reset")
+
+    def build_more(self, params: Mapping[str, Any]) -> None:
+        """One control per live schema parameter that the folder above does not list by hand
+        (:data:`HAND_LISTED`), made from the schema (range, unit, help): a new live
+        ``params.Param`` entry appears here with no other change. ``gui_more``: name -> handle."""
+        self.gui_more: dict[str, Any] = {}
+        gui = self.gui
+        with gui.add_folder("More parameters", expand_by_default=False):
+            for name in LIVE:
+                p = SCHEMA[name]
+                if name in HAND_LISTED or p.kind not in ("float", "int", "bool", "choice"):
+                    continue  # vec3 / substeps: listed by hand, or native panel / scene only
+                label = f"{name.replace('_', ' ')} [{p.unit}]" if p.unit else name.replace("_", " ")
+                current = params.get(name, p.default)
+                if p.kind == "bool":
+                    handle = gui.add_checkbox(label, initial_value=bool(current), hint=p.help)
+                elif p.kind == "choice":
+                    choices = tuple(str(c) for c in p.choices)
+                    handle = gui.add_dropdown(
+                        label, choices, initial_value=str(current), hint=p.help
+                    )
+                else:
+                    handle = gui.add_slider(label, **gui_slider(name, current), hint=p.help)
+                self.gui_more[name] = handle
 
     def build_interaction(self, cell_size: float = 0.0) -> None:
         gui = self.gui
