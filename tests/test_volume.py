@@ -200,3 +200,51 @@ def test_without_the_section_there_is_no_term(tmp_path):
     assert not sim.volume_enabled and sim.energy()["volume"] == 0.0
     sim.set_volume(True)
     assert sim.volume_enabled
+
+
+@pytest.mark.parametrize("integrator", ["implicit-euler", "vbd"])
+def test_energy_rule_and_momentum_with_the_term_in_the_solve(tmp_path, integrator):
+    """The implicit solvers carry the term inside their solve: on a free, undamped, strained
+    body with random velocities they only dissipate (backward Euler), and the rigid fit of a
+    body touching nothing keeps its momentum to round-off. That round-off is a random walk over
+    the 8000 substeps (one fit each; measured 3e-10 of ``scale`` before the term entered the
+    implicit solve, 9e-10 after; vbd 1e-10), so the bound is 1e-8 of ``scale`` here."""
+    sim = block(tmp_path, integrator, damping=0.0)
+    sim.set_params(substeps=80)
+    rng = np.random.default_rng(7)
+    x = np.asarray(sim.model.rest_positions, np.float64)
+    x = x + 0.01 * rng.standard_normal(x.shape)
+    v = 0.3 * rng.standard_normal(x.shape)
+    v -= v.mean(axis=0)
+    sim.set_state(positions=x, velocities=v)
+    m = sim.params.particle_mass
+    e0 = sim.energy()
+    assert e0["volume"] > 0.01 * e0["total"]
+    p0 = m * v.sum(axis=0)
+    for _ in range(100):
+        sim.step()
+        assert sim.energy()["total"] <= e0["total"] * (1 + 1e-9)
+    p1 = m * np.asarray(sim.velocities, np.float64).sum(axis=0)
+    assert np.abs(p1 - p0).max() <= 1e-8 * m * np.abs(v).sum()
+
+
+@pytest.mark.parametrize("integrator", ["implicit-euler", "vbd"])
+def test_a_stiff_volume_term_is_treated_implicitly(tmp_path, integrator):
+    """kappa = 1e5 Pa (10x the default 2 k / a) on the mirrored block, dt = 10 ms, one
+    substep. With the term as an explicit force (before it entered the solves) implicit-euler
+    tripped the watchdog on the first frame and vbd on the third (energy 4.7e23 J from 1.3e4 J;
+    at the default kappa vbd's energy rose 20 % above its start). With its force and
+    Gauss-Newton Hessian in the solve both recover, and the energy never exceeds its start."""
+    sim = block(tmp_path, integrator)
+    sim.set_params(substeps=1, volume_stiffness=1e5)
+    x = np.asarray(sim.model.rest_positions, np.float64).copy()
+    centre = x[:, 1].mean()
+    x[:, 1] = 2 * centre - x[:, 1]  # every cell inverted
+    sim.set_state(positions=x, velocities=np.zeros_like(x))
+    e0 = sim.energy()["total"]
+    assert e0 > 1e3  # the inverted cells hold the energy (kappa V0 / 2 per cell)
+    for _ in range(300):
+        sim.step()
+        assert not sim.paused
+        assert sim.energy()["total"] <= e0 * (1 + 1e-9)
+    assert shape_error(sim) <= 0.02

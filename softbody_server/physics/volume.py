@@ -25,7 +25,15 @@ explicit step's stability limit adds to the springs' bound.
 
 The kernel runs in two race-free passes: each live cell's gradient matrix ``G_c`` (9 numbers),
 then each particle gathers ``-G_c s_k`` from the (at most 8) cells of which it is corner ``k``,
-adding the external forces on the way (the fused step reads the sum as its external force).
+adding the external forces on the way. The cells are filed under their corner-0 particle and
+walked in runs whose corners sit at constant index offsets (``_layout``), so the cell pass reads
+positions along the particle order with no index table. The explicit solvers run both passes
+inside their fused step (``solvers.explicit.kernel``): the cell pass as one parallel loop, the
+gather in the block loop where the step adds the external forces. ``rk4`` calls
+:meth:`VolumeTerm.with_external` in every stage. The implicit solvers treat the term inside
+their solve, with the Gauss-Newton Hessian ``kappa V0 g g^T`` of each cell (``g = dJ/dx``,
+:func:`volume_jacobians`; the dropped ``kappa V0 (J - 1) d^2J/dx^2`` is indefinite): in the
+``implicit-euler`` PCG matrix, and in each ``vbd`` particle's 3x3 Newton step.
 """
 
 from __future__ import annotations
@@ -37,6 +45,9 @@ import numpy as np
 from numba import njit, prange
 
 VOLUME_ALPHA = 2.0  # kappa a / k when the scene's stiffness is 0 (chosen by measurement)
+ROW = 256  # cells per row of the cell table (a parallel work item)
+GATHER_BLOCK = 256  # particles per work item of the parallel gather
+RUN_GAP = 256  # particles without a cell a run may cross (they cost a cell each)
 EIGEN_BOUND = 8.0  # the term's largest eigenvalue: 4 kappa a at rest (exact), x2 margin for stretch
 
 
@@ -101,43 +112,133 @@ def _cell_gradient(c, X, cells, Minv, coef, S, G):
 
 
 @njit(inline="always")
-def _gather(p, particle_cells, S, G, F_ext, F):
-    """``F[:, p] = F_ext[:, p] - sum over the live cells of p of G_c s_k`` (p is corner k)."""
-    fx = F_ext[0, p]
-    fy = F_ext[1, p]
-    fz = F_ext[2, p]
-    for k in range(8):
-        c = particle_cells[p, k]
-        if c < 0:
-            continue
-        sx = S[k, 0]
-        sy = S[k, 1]
-        sz = S[k, 2]
-        fx -= G[c, 0] * sx + G[c, 1] * sy + G[c, 2] * sz
-        fy -= G[c, 3] * sx + G[c, 4] * sy + G[c, 5] * sz
-        fz -= G[c, 6] * sx + G[c, 7] * sy + G[c, 8] * sz
-    F[0, p] = fx
-    F[1, p] = fy
-    F[2, p] = fz
+def _cell_row(X, rows, offs, MT, coefP, G, r, ONE):
+    """Row ``r`` of the cell table: the gradient matrices of cells whose corner 0 is particle
+    ``base .. base + length`` (one run: all share the corner offsets ``offs[run]``; particles
+    without a cell inside it have ``coefP = 0`` and get ``G = 0``) into ``G[:, p0 + 1]``.
+    Corner loads are ``X[:, p0 + offset]``: contiguous along the run, no index table."""
+    base = rows[r, 0]
+    L = rows[r, 1]
+    ro = rows[r, 2]
+    o1 = offs[ro, 1]
+    o2 = offs[ro, 2]
+    o3 = offs[ro, 3]
+    o4 = offs[ro, 4]
+    o5 = offs[ro, 5]
+    o6 = offs[ro, 6]
+    o7 = offs[ro, 7]
+    for i in range(L):
+        c = np.uintp(base + i)
+        p1 = np.uintp(base + i + o1)
+        p2 = np.uintp(base + i + o2)
+        p3 = np.uintp(base + i + o3)
+        p4 = np.uintp(base + i + o4)
+        p5 = np.uintp(base + i + o5)
+        p6 = np.uintp(base + i + o6)
+        p7 = np.uintp(base + i + o7)
+        # D_s = sum_i x_i s_i^T with the corner signs written out (i = dx + 2 dy + 4 dz)
+        a0, a1, a2, a3 = X[0, c], X[0, p1], X[0, p2], X[0, p3]
+        a4, a5, a6, a7 = X[0, p4], X[0, p5], X[0, p6], X[0, p7]
+        d00 = (a1 - a0) + (a3 - a2) + (a5 - a4) + (a7 - a6)
+        d01 = (a2 - a0) + (a3 - a1) + (a6 - a4) + (a7 - a5)
+        d02 = (a4 - a0) + (a5 - a1) + (a6 - a2) + (a7 - a3)
+        a0, a1, a2, a3 = X[1, c], X[1, p1], X[1, p2], X[1, p3]
+        a4, a5, a6, a7 = X[1, p4], X[1, p5], X[1, p6], X[1, p7]
+        d10 = (a1 - a0) + (a3 - a2) + (a5 - a4) + (a7 - a6)
+        d11 = (a2 - a0) + (a3 - a1) + (a6 - a4) + (a7 - a5)
+        d12 = (a4 - a0) + (a5 - a1) + (a6 - a2) + (a7 - a3)
+        a0, a1, a2, a3 = X[2, c], X[2, p1], X[2, p2], X[2, p3]
+        a4, a5, a6, a7 = X[2, p4], X[2, p5], X[2, p6], X[2, p7]
+        d20 = (a1 - a0) + (a3 - a2) + (a5 - a4) + (a7 - a6)
+        d21 = (a2 - a0) + (a3 - a1) + (a6 - a4) + (a7 - a5)
+        d22 = (a4 - a0) + (a5 - a1) + (a6 - a2) + (a7 - a3)
+        m00, m01, m02 = MT[0, c], MT[1, c], MT[2, c]
+        m10, m11, m12 = MT[3, c], MT[4, c], MT[5, c]
+        m20, m21, m22 = MT[6, c], MT[7, c], MT[8, c]
+        f00 = d00 * m00 + d01 * m10 + d02 * m20
+        f01 = d00 * m01 + d01 * m11 + d02 * m21
+        f02 = d00 * m02 + d01 * m12 + d02 * m22
+        f10 = d10 * m00 + d11 * m10 + d12 * m20
+        f11 = d10 * m01 + d11 * m11 + d12 * m21
+        f12 = d10 * m02 + d11 * m12 + d12 * m22
+        f20 = d20 * m00 + d21 * m10 + d22 * m20
+        f21 = d20 * m01 + d21 * m11 + d22 * m21
+        f22 = d20 * m02 + d21 * m12 + d22 * m22
+        c00 = f11 * f22 - f12 * f21
+        c01 = f12 * f20 - f10 * f22
+        c02 = f10 * f21 - f11 * f20
+        c10 = f02 * f21 - f01 * f22
+        c11 = f00 * f22 - f02 * f20
+        c12 = f01 * f20 - f00 * f21
+        c20 = f01 * f12 - f02 * f11
+        c21 = f02 * f10 - f00 * f12
+        c22 = f00 * f11 - f01 * f10
+        g = coefP[c] * (f00 * c00 + f01 * c01 + f02 * c02 - ONE)
+        q = np.uintp(base + i + 1)
+        G[0, q] = g * (c00 * m00 + c01 * m01 + c02 * m02)
+        G[1, q] = g * (c00 * m10 + c01 * m11 + c02 * m12)
+        G[2, q] = g * (c00 * m20 + c01 * m21 + c02 * m22)
+        G[3, q] = g * (c10 * m00 + c11 * m01 + c12 * m02)
+        G[4, q] = g * (c10 * m10 + c11 * m11 + c12 * m12)
+        G[5, q] = g * (c10 * m20 + c11 * m21 + c12 * m22)
+        G[6, q] = g * (c20 * m00 + c21 * m01 + c22 * m02)
+        G[7, q] = g * (c20 * m10 + c21 * m11 + c22 * m12)
+        G[8, q] = g * (c20 * m20 + c21 * m21 + c22 * m22)
 
 
-@njit(cache=True, nogil=True, fastmath=True)
-def volume_forces_serial(X, cells, live, Minv, coef, S, G, particle_cells, F_ext, F):
-    """``F = F_ext + volume forces at X`` (one thread): per-cell gradients, then a per-particle
-    gather over the particle's (at most 8) cells; no scatter, so no races."""
-    for q in range(live.shape[0]):
-        _cell_gradient(live[q], X, cells, Minv, coef, S, G)
-    for p in range(X.shape[1]):
-        _gather(p, particle_cells, S, G, F_ext, F)
+@njit(inline="always")
+def _gather_block(pcT, G, fext, s, n, out, LF, ZERO):
+    """``out[:, i] = fext[:, s + i] - sum_k G_{c_k} s_k`` for the particles ``s .. s + n`` of a
+    block (``fext`` only when ``LF``): ``pcT[k, p]`` is the ``G`` column of the cell of which
+    ``p`` is corner ``k`` (0: none, a column of zeros); the corner signs written out."""
+    for i in range(n):
+        p = np.uintp(s + i)
+        q0 = np.uintp(pcT[0, p])
+        q1 = np.uintp(pcT[1, p])
+        q2 = np.uintp(pcT[2, p])
+        q3 = np.uintp(pcT[3, p])
+        q4 = np.uintp(pcT[4, p])
+        q5 = np.uintp(pcT[5, p])
+        q6 = np.uintp(pcT[6, p])
+        q7 = np.uintp(pcT[7, p])
+        for a in range(3):
+            r = 3 * a
+            gx = (G[r, q1] - G[r, q0]) + (G[r, q3] - G[r, q2]) + (G[r, q5] - G[r, q4]) + (
+                G[r, q7] - G[r, q6])  # fmt: skip
+            r += 1
+            gy = (G[r, q2] - G[r, q0]) + (G[r, q3] - G[r, q1]) + (G[r, q6] - G[r, q4]) + (
+                G[r, q7] - G[r, q5])  # fmt: skip
+            r += 1
+            gz = (G[r, q4] - G[r, q0]) + (G[r, q5] - G[r, q1]) + (G[r, q6] - G[r, q2]) + (
+                G[r, q7] - G[r, q3])  # fmt: skip
+            base = fext[a, p] if LF else ZERO
+            out[a, i] = base - (gx + gy + gz)
 
 
-@njit(cache=True, nogil=True, fastmath=True, parallel=True)
-def volume_forces_parallel(X, cells, live, Minv, coef, S, G, particle_cells, F_ext, F):
-    """As :func:`volume_forces_serial`, both passes as parallel loops."""
-    for q in prange(live.shape[0]):
-        _cell_gradient(live[q], X, cells, Minv, coef, S, G)
-    for p in prange(X.shape[1]):
-        _gather(p, particle_cells, S, G, F_ext, F)
+@njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
+def volume_forces_serial(X, rows, offs, MT, coefP, S, G, pcT, F_ext, F):
+    """``F = F_ext + volume forces at X`` (one thread): the cell rows' gradients, then a
+    per-particle gather over the particle's (at most 8) cells; no scatter, so no races.
+    ``S (8, 3)`` the corner signs in the model dtype (its ``S[7, 0] = 1`` keeps float32 models
+    in float32 arithmetic)."""
+    ONE = S[7, 0]
+    for r in range(rows.shape[0]):
+        _cell_row(X, rows, offs, MT, coefP, G, r, ONE)
+    _gather_block(pcT, G, F_ext, 0, X.shape[1], F, True, ONE - ONE)
+
+
+@njit(cache=True, nogil=True, fastmath=True, error_model="numpy", parallel=True)
+def volume_forces_parallel(X, rows, offs, MT, coefP, S, G, pcT, F_ext, F):
+    """As :func:`volume_forces_serial`, both passes as parallel loops (rows; blocks of
+    ``GATHER_BLOCK`` particles)."""
+    ONE = S[7, 0]
+    for r in prange(rows.shape[0]):
+        _cell_row(X, rows, offs, MT, coefP, G, r, ONE)
+    P = X.shape[1]
+    for b in prange((P + GATHER_BLOCK - 1) // GATHER_BLOCK):
+        s = b * GATHER_BLOCK
+        n = min(GATHER_BLOCK, P - s)
+        _gather_block(pcT, G, F_ext, s, n, F[:, s:], True, ONE - ONE)
 
 
 @njit(cache=True, nogil=True)
@@ -163,9 +264,22 @@ class VolumeTerm:
     signs: np.ndarray  # (8, 3) corner signs (model dtype)
     kappa_a_max: float  # [N/m] max kappa a, for the stability bound
     key: tuple  # what it was built from (assemble reuses it while that stays)
-    gradients: np.ndarray  # (C, 9) scratch (model dtype)
+    gradients: np.ndarray  # (C, 9) scratch of the energy (model dtype)
     total: np.ndarray  # (3, P) external + volume forces (model dtype)
+    # the step's layout (see _cell_row / _gather_block): cells by corner-0 particle p0
+    rows: np.ndarray = None  # (R, 3) int64 (first p0, count, run) of the cell table
+    offs: np.ndarray = None  # (runs, 8) int64 corner offsets of each run (offs[:, 0] = 0)
+    MT: np.ndarray = None  # (9, P) D_m^-1 of the cell with corner 0 at p (row-major; 0: none)
+    coefP: np.ndarray = None  # (P,) kappa V0 of that cell [J] (0: none)
+    G: np.ndarray = None  # (9, P + 1) gradient matrices, column p0 + 1 (column 0 stays 0)
+    pcT: np.ndarray = None  # (8, P) int32: G column of the cell of which p is corner k, or 0
     tuner: object = None  # kernels.threads.ThreadTuner of the parallel kernel (made on first use)
+
+    @property
+    def step_arrays(self) -> tuple:
+        """``(rows, offs, MT, coefP, S, G, pcT)``: what the compiled passes read (the fused
+        explicit step takes them as they are)."""
+        return (self.rows, self.offs, self.MT, self.coefP, self.signs, self.G, self.pcT)
 
     @property
     def eigen_bound(self) -> float:
@@ -178,8 +292,7 @@ class VolumeTerm:
     def with_external(self, X, V, f_ext, parallel: bool) -> np.ndarray:
         """``f_ext + volume forces at X`` in :attr:`total` (returned); ``V`` unused (the force
         term interface of :attr:`solvers.base.StepArrays.terms`)."""
-        args = (X, self.cells, self.live, self.Minv, self.coef, self.signs, self.gradients,
-                self.particle_cells, f_ext, self.total)  # fmt: skip
+        args = (X, *self.step_arrays, f_ext, self.total)
         if not parallel:
             volume_forces_serial(*args)
             return self.total
@@ -226,7 +339,14 @@ def build_volume_term(model, stiffness: float, spring_stiffness: float) -> Volum
     for k in range(8):
         particle_cells[cells[idx, k], k] = idx
     dtype = model.dtype
+    rows, offs, MT, coefP, pcT = _layout(cells, idx, minv, coef, P)
     return VolumeTerm(
+        rows=rows,
+        offs=offs,
+        MT=np.ascontiguousarray(MT, dtype),
+        coefP=np.ascontiguousarray(coefP, dtype),
+        G=np.zeros((9, P + 1), dtype),
+        pcT=pcT,
         cells=cells,
         live=idx.astype(np.int64),
         particle_cells=particle_cells,
@@ -238,6 +358,39 @@ def build_volume_term(model, stiffness: float, spring_stiffness: float) -> Volum
         gradients=np.zeros((C, 9), dtype),
         total=np.zeros((3, P), dtype),
     )
+
+
+def _layout(cells, idx, minv, coef, P):
+    """The step's tables for the live cells ``idx``: each cell filed under its corner-0
+    particle ``p0``; *runs* of consecutive ``p0`` whose corners share one offset vector
+    (a grid row, a whole block lattice in grid order), crossing up to ``RUN_GAP`` particles
+    without a cell (computed with zero coefficient, so a block is one run), cut into rows of
+    ``ROW`` cells for the parallel loop."""
+    MT = np.zeros((9, P))
+    coefP = np.zeros(P)
+    pcT = np.zeros((8, P), np.int32)
+    if idx.size == 0:
+        return np.zeros((0, 3), np.int64), np.zeros((1, 8), np.int64), MT, coefP, pcT
+    c = cells[idx].astype(np.int64)
+    p0 = c[:, 0]
+    order = np.argsort(p0, kind="stable")
+    c, p0, idx = c[order], p0[order], idx[order]
+    O = c - p0[:, None]
+    MT[:, p0] = minv[idx].reshape(-1, 9).T
+    coefP[p0] = coef[idx]
+    for k in range(8):
+        pcT[k, c[:, k]] = p0 + 1
+    # a run breaks where the offsets change or the gap exceeds RUN_GAP; the holes between two
+    # cells of one run read corners p + o, in range because both cells' corners are
+    brk = np.ones(p0.shape[0], bool)
+    brk[1:] = (O[1:] != O[:-1]).any(axis=1) | (p0[1:] - p0[:-1] - 1 > RUN_GAP)
+    starts = np.flatnonzero(brk)
+    ends = np.append(starts[1:], p0.shape[0]) - 1  # last cell of each run
+    offs = O[starts]
+    rows = [(s, min(ROW, int(p0[e]) + 1 - s), i)
+            for i, (f, e) in enumerate(zip(starts, ends, strict=True))
+            for s in range(int(p0[f]), int(p0[e]) + 1, ROW)]  # fmt: skip
+    return np.array(rows, np.int64).reshape(-1, 3), offs, MT, coefP, pcT
 
 
 def _largest_edge(model) -> float:
@@ -264,3 +417,42 @@ def volume_stiffness_bound(model, params) -> float:
     if params.volume_stiffness > 0:
         return EIGEN_BOUND * float(params.volume_stiffness) * _largest_edge(model)
     return EIGEN_BOUND * VOLUME_ALPHA * float(params.stiffness)
+
+
+@njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
+def volume_jacobians(X, cells, live, Minv, coef, S, w, Gv, W, JM1):
+    """Per live cell ``q`` (``c = live[q]``): ``Gv[q, k] = dJ/dx_k`` (8, 3), the gradient of the
+    cell's volume ratio ``J`` with respect to its corner ``k``; ``W[q] = w coef[c]`` (``w`` a
+    scalar, ``h^2`` in the implicit solve) and ``JM1[q] = J - 1``. ``W g g^T`` is then the
+    Gauss-Newton Hessian of ``w E_c`` (``E_c = coef (J - 1)^2 / 2``; the dropped term
+    ``coef (J - 1) d^2J/dx^2`` is indefinite) and ``-coef (J - 1) g`` its force. Float64."""
+    G1 = np.empty((1, 9))
+    one = np.ones(1)
+    for q in range(live.shape[0]):
+        c = live[q]
+        # J - 1 from _cell_gradient at a unit coefficient (its G1 = (J - 1) dJ/dD_s cannot be
+        # divided by J - 1 at rest: dJ/dD_s is rebuilt from D_s below)
+        JM1[q] = _cell_gradient(0, X, cells[c : c + 1], Minv[c : c + 1], one, S, G1)
+        W[q] = w * coef[c]
+        m = Minv[c]
+        d = np.zeros((3, 3))
+        for i in range(8):
+            p = cells[c, i]
+            for a in range(3):
+                for b in range(3):
+                    d[a, b] += X[a, p] * S[i, b]
+        f = d @ m
+        cof = np.empty((3, 3))
+        cof[0, 0] = f[1, 1] * f[2, 2] - f[1, 2] * f[2, 1]
+        cof[0, 1] = f[1, 2] * f[2, 0] - f[1, 0] * f[2, 2]
+        cof[0, 2] = f[1, 0] * f[2, 1] - f[1, 1] * f[2, 0]
+        cof[1, 0] = f[0, 2] * f[2, 1] - f[0, 1] * f[2, 2]
+        cof[1, 1] = f[0, 0] * f[2, 2] - f[0, 2] * f[2, 0]
+        cof[1, 2] = f[0, 1] * f[2, 0] - f[0, 0] * f[2, 1]
+        cof[2, 0] = f[0, 1] * f[1, 2] - f[0, 2] * f[1, 1]
+        cof[2, 1] = f[0, 2] * f[1, 0] - f[0, 0] * f[1, 2]
+        cof[2, 2] = f[0, 0] * f[1, 1] - f[0, 1] * f[1, 0]
+        cm = cof @ m.T  # dJ/dD_s; dJ/dx_k = cm s_k
+        for k in range(8):
+            for a in range(3):
+                Gv[q, k, a] = cm[a, 0] * S[k, 0] + cm[a, 1] * S[k, 1] + cm[a, 2] * S[k, 2]

@@ -30,37 +30,47 @@ from softbody_server.physics.kernels.springs import (
     _block_springs,
     _consts,
 )
+from softbody_server.physics.volume import _cell_row, _gather_block
 
 
 @functools.cache
-def explicit_step_kernel(scheme: str, effects: Effects, dtype_name: str, parallel: bool):
+def explicit_step_kernel(scheme: str, effects: Effects, dtype_name: str, parallel: bool,
+                         volume: bool = False):  # fmt: skip
     """A compiled fused step (forces + update) for ``scheme`` in ``{"euler", "verlet"}``.
 
     Signature of the returned kernel::
 
         kernel(X, V, Xp, run_ptr, runs, off, mode, bits, slot_rest, rest_tab, kscale_tab, frozen,
-               fext, c, scratch, Xo, Vo, Xpo, nsub)
+               fext, c, scratch, Xo, Vo, Xpo, nsub, vrows, voffs, vMT, vcoef, vS, vG, vpcT, vscr)
 
     ``X, V, Xp (3, P)`` [m, m/s, m] in; ``Xo, Vo, Xpo (3, P)`` out (must not alias the inputs);
     the topology ``run_ptr .. kscale_tab`` is :attr:`Model.topology` (see ``_SPRING_LOOP_DOC``):
     ``slot_rest (K,)`` [m]; ``rest_tab, kscale_tab (K, P)`` used only when ``effects.table``;
     ``frozen (P,) uint8``; ``fext (3, P)`` [N]; ``c (C_COUNT,)`` coefficients;
     ``scratch (nblocks, 3, BLOCK)`` force accumulators.
+
+    ``volume``: the inversion-recovery term (``physics.volume``) is part of the step: every
+    substep first computes the cells' gradient matrices (one parallel loop over the cell rows),
+    then each block gathers its particles' volume forces, together with ``fext``, into
+    ``vscr (nblocks, 3, BLOCK)`` where the update adds the external force; ``vrows .. vpcT``
+    are :attr:`VolumeTerm.step_arrays`. Without it those arguments are unused (any arrays).
     """
     DAMP, GRAV, GF, LF, FLOOR, FROZEN, DRAG, CLAMP, TABLE = effects
     VERLET = scheme == "verlet"
     ZERO, ONE, TWO, TINY = _consts(dtype_name)
     BL = BLOCK
     PAR = parallel
+    VOL = volume
 
     FT = np.dtype(dtype_name).type
 
     @njit(parallel=PAR, fastmath=True, cache=True, nogil=True, error_model="numpy")
     def kernel(
         XA, VA, XpA, run_ptr, runs, off, mode, bits, slot_rest, rest_tab, kscale_tab, frozen, fext,
-        c, scratch, XB, VB, XpB, nsub,
+        c, scratch, XB, VB, XpB, nsub, vrows, voffs, vMT, vcoef, vS, vG, vpcT, vscr,
     ):  # fmt: skip
         _par = PAR  # referenced so that the closure (numba's cache key) differs per variant
+        _vol = VOL
         P = XA.shape[1]
         k = c[C_K]
         b = c[C_B]
@@ -73,6 +83,11 @@ def explicit_step_kernel(scheme: str, effects: Effects, dtype_name: str, paralle
                 X, V, Xp, Xo, Vo, Xpo = XA, VA, XpA, XB, VB, XpB
             else:
                 X, V, Xp, Xo, Vo, Xpo = XB, VB, XpB, XA, VA, XpA
+            if VOL:
+                # the cells' gradient matrices at this substep's positions (race-free: each
+                # row writes its own cells' columns); the blocks below only read them
+                for r in prange(vrows.shape[0]):
+                    _cell_row(X, vrows, voffs, vMT, vcoef, vG, r, ONE)
             for blk in prange(nblk):
                 s = blk * BL
                 n = min(BL, P - s)
@@ -81,6 +96,10 @@ def explicit_step_kernel(scheme: str, effects: Effects, dtype_name: str, paralle
                 _block_springs(X, V, run_ptr, runs, off, mode, bits, slot_rest, rest_tab,
                                kscale_tab, k, b, blk, s, n, f, TABLE, DAMP, FT, ZERO, ONE,
                                TINY)  # fmt: skip
+                if VOL:
+                    vf = vscr[blk]
+                    # external + volume forces of the block's particles (a gather, no scatter)
+                    _gather_block(vpcT, vG, fext, s, n, vf, LF, ZERO)
                 for i in range(n):
                     p = np.uintp(s + i)
                     if FROZEN:
@@ -94,7 +113,11 @@ def explicit_step_kernel(scheme: str, effects: Effects, dtype_name: str, paralle
                     fx = f[0, i]
                     fy = f[1, i]
                     fz = f[2, i]
-                    if LF:
+                    if VOL:
+                        fx += vf[0, i]
+                        fy += vf[1, i]
+                        fz += vf[2, i]
+                    elif LF:
                         fx += fext[0, p]
                         fy += fext[1, p]
                         fz += fext[2, p]

@@ -284,13 +284,19 @@ def be_solver(parallel: bool):
 
 @njit(fastmath=True, cache=True, nogil=True, error_model="numpy")
 def be_solve_springs(X, V, F, springs, rest, kscale, free, k, b, m, h, drag, rtol, max_iter,
-                     DV, D, R, Z, Pd, AP, U, CA, CI):  # fmt: skip
+                     DV, D, R, Z, Pd, AP, U, CA, CI, vcells, Gv, W):  # fmt: skip
     """Serial backward-Euler PCG over the spring list (each spring once, scattered to both ends).
 
     Same system, filter and convergence rule as :func:`be_solver`, but the spring axes ``U (S, 3)``
     and coefficients ``CA, CI (S,)`` are evaluated once per solve, so a product costs ~20 flops
     per spring instead of a square root and a division per spring end (4x faster at 13^3).
     ``springs (S, 2) int32``, ``rest (S,)`` [m], ``kscale (S,)``; other arguments as there.
+
+    The volume term (``[effects.volume]``) is part of the matrix: per cell ``q`` with corners
+    ``vcells[q] (8,)``, ``Gv[q] (8, 3)`` = dJ/dx and ``W[q] = h^2 kappa V0``
+    (``physics.volume.volume_jacobians``), ``A += W g g^T`` (Gauss-Newton), in the diagonal,
+    the right-hand side's ``- h^2 K v`` and every product. ``F`` already holds its force.
+    Empty arrays (no term): the loops are empty, the arithmetic is unchanged.
     """
     P = X.shape[1]
     S = springs.shape[0]
@@ -349,6 +355,20 @@ def be_solve_springs(X, V, F, springs, rest, kscale, free, k, b, m, h, drag, rto
         AP[0, j] -= tx
         AP[1, j] -= ty
         AP[2, j] -= tz
+    for q in range(vcells.shape[0]):
+        gv = 0.0
+        for kk in range(8):
+            p = vcells[q, kk]
+            for a in range(3):
+                g = Gv[q, kk, a]
+                D[a, p] += W[q] * g * g
+                gv += g * V[a, p]
+        # h^2 K_vol v, folded into the spring term's h K v accumulator (R = h (F - h AP))
+        t = W[q] * gv / (h * h)
+        for kk in range(8):
+            p = vcells[q, kk]
+            for a in range(3):
+                AP[a, p] += t * Gv[q, kk, a]
     rb = 0.0
     for p in range(P):
         for a in range(3):
@@ -384,6 +404,16 @@ def be_solve_springs(X, V, F, springs, rest, kscale, free, k, b, m, h, drag, rto
             AP[0, j] -= tx
             AP[1, j] -= ty
             AP[2, j] -= tz
+        for q in range(vcells.shape[0]):
+            gy = 0.0
+            for kk in range(8):
+                p = vcells[q, kk]
+                gy += Gv[q, kk, 0] * Y[0, p] + Gv[q, kk, 1] * Y[1, p] + Gv[q, kk, 2] * Y[2, p]
+            t = W[q] * gy
+            for kk in range(8):
+                p = vcells[q, kk]
+                for a in range(3):
+                    AP[a, p] += t * Gv[q, kk, a]
         if first:
             first = False
             acc = 0.0

@@ -1,6 +1,11 @@
 """``implicit-euler``: backward Euler, one Newton step solved by matrix-free Jacobi-preconditioned
 conjugate gradients (Baraff & Witkin 1998); stable at dt = 10 ms with k = 1e5 N/m, m = 1 g.
 
+The volume term (``[effects.volume]``) is inside the solve: its Gauss-Newton Hessian
+``kappa V0 g g^T`` per cell (``g = dJ/dx``) is part of the matrix, its force of the right-hand
+side, so its stiffness is treated implicitly like the springs' (the serial per-spring PCG
+carries it; with the term on, that PCG is used whatever the thread count).
+
 Per step: constraints (pins, floor contacts) filter the system (:mod:`.kernels`), the PCG solves
 ``(M + h B + h² K) dv = h (f + h K v)`` from a warm start (the previous step's dv), particles the
 step would carry through the floor become constraints and the system is solved again, Coulomb
@@ -18,6 +23,7 @@ from softbody_server.physics.kernels.threads import CHUNK
 from softbody_server.physics.solvers.base import Solver, StepArrays, acceleration, post
 from softbody_server.physics.solvers.implicit_euler import kernels as be
 from softbody_server.physics.state import State
+from softbody_server.physics.volume import volume_jacobians
 
 NEWTON_MAX = 4  # extra Newton iterations of the implicit step (only when the first is poor)
 NEWTON_TOL = 1e-2  # velocity residual, relative to the step's velocity change
@@ -155,7 +161,8 @@ class ImplicitEuler(Solver):
         k = float(a.c[kn.C_K])
         rtol = float(a.implicit_rtol)
         max_iter = int(a.implicit_max_iterations)
-        if a.parallel and numba.get_num_threads() >= IMPLICIT_PARALLEL_THREADS:
+        vol = a.volume
+        if vol is None and a.parallel and numba.get_num_threads() >= IMPLICIT_PARALLEL_THREADS:
             par = be.be_solver(True)
             topo = (m.slot_neighbour, m.slot_rest.astype(np.float64),
                     m.slot_rest_table.astype(np.float64),
@@ -171,13 +178,34 @@ class ImplicitEuler(Solver):
         if self.spring_tables is None or self.spring_tables[0].shape[0] != S:
             self.spring_tables = (np.zeros((S, 3)), np.zeros(S), np.zeros(S))
         U, CA, CI = self.spring_tables
+        vt = self._volume_tables(vol)
 
         def solve(X, V, F, free, mass, h, b, drag, DV, D, R, Z, Pd, AP):
+            if vol is not None:
+                # the volume term's Gauss-Newton Hessian at X (the solve's linearisation point)
+                volume_jacobians(X, vol.cells, vol.live, vt[3], vt[4], vt[5], h * h, vt[1],
+                                 vt[2], vt[6])  # fmt: skip
             return be.be_solve_springs(X, V, F, m.springs, m.rest_length, m.stiffness_scale,
                                        free, k, b, mass, h, drag, rtol, max_iter, DV, D, R, Z,
-                                       Pd, AP, U, CA, CI)  # fmt: skip
+                                       Pd, AP, U, CA, CI, vt[0], vt[1], vt[2])  # fmt: skip
 
         return solve
+
+    def _volume_tables(self, vol) -> tuple:
+        """``(cells (L, 8), Gv (L, 8, 3), W (L,), Minv, coef, signs, JM1)`` float64 tables of the
+        volume term's live cells for :func:`be_solve_springs` (empty without the term)."""
+        key = id(vol)
+        if getattr(self, "_vol_key", None) != key:
+            self._vol_key = key
+            if vol is None:
+                self._vol = (np.zeros((0, 8), np.int32), np.zeros((0, 8, 3)), np.zeros(0))
+            else:
+                L = vol.live.shape[0]
+                self._vol = (np.ascontiguousarray(vol.cells[vol.live]), np.zeros((L, 8, 3)),
+                             np.zeros(L), vol.Minv.astype(np.float64),
+                             vol.coef.astype(np.float64), vol.signs.astype(np.float64),
+                             np.zeros(L))  # fmt: skip
+        return self._vol
 
     def _newton(self, a, s, x0, v, free, mass, h, b, drag, solve) -> None:
         """Further Newton iterations on ``g(v) = M (v - v0) - h f(x0 + h v, v) = 0`` while the

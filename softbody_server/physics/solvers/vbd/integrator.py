@@ -7,7 +7,7 @@ import copy
 import numpy as np
 
 from softbody_server.physics.kernels import springs as kn
-from softbody_server.physics.solvers.base import Solver, StepArrays, project_obstacles, with_terms
+from softbody_server.physics.solvers.base import Solver, StepArrays, project_obstacles
 from softbody_server.physics.solvers.vbd.solver import VBDSolver
 from softbody_server.physics.state import State
 
@@ -32,9 +32,15 @@ class VBD(Solver):
             solver.update(a.model)
         c = a.c
         e = a.effects
-        if a.terms:  # the force terms (volume, contacts) at the step's start, as external forces
+        vol = a.volume  # inside the solve (its energy in the minimised potential)
+        others = tuple(t for t in a.terms if t is not vol)
+        if others:  # the other force terms (contacts) at the step's start, as external forces
             s = copy.copy(s)
-            s.f_ext = with_terms(a, s.x, s.v, s.f_ext, h)
+            f = s.f_ext
+            for t in others:
+                t.h = h
+                f = t.with_external(s.x, s.v, f, a.parallel)
+            s.f_ext = f
         solver.step(
             s, o, h,
             k=float(c[kn.C_K]),
@@ -47,6 +53,7 @@ class VBD(Solver):
             drag=float(c[kn.C_DRAG]) if e.drag else 0.0,
             vmax=float(a.vmax) if e.clamp else 0.0,
             floor=(a.floor[0], a.floor[1]) if a.floor is not None else None,
+            volume=vol,
         )  # fmt: skip
         self.last_iterations = solver.iterations
         project_obstacles(a, o, h, False)

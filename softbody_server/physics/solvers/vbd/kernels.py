@@ -32,8 +32,81 @@ from numba import njit, prange
 
 
 @njit(inline="always")
-def _local_step(p, X, Xt, Y, rowptr, col, rest, kscale, k, bh, inert, FLOOR, floor_y, mu, eps):
-    """One Newton step of particle ``p`` on G; moves ``X[:, p]``, returns the normal force."""
+def _volume_local(p, X, vpc, vcells, vMinv, vcoef, vS):
+    """The volume term's (``physics.volume``) force on particle ``p`` and its Gauss-Newton
+    Hessian block, from the (at most 8) cells of which ``p`` is corner ``k``: per cell
+    ``-kappa V0 (J - 1) g`` and ``kappa V0 g g^T``, ``g = dJ/dx_p``. A cell's 8 corners have 8
+    different coordinate parities, so within one colour only ``p`` moves: race-free."""
+    fx = fy = fz = hxx = hyy = hzz = hxy = hxz = hyz = 0.0
+    for kk in range(8):
+        c = vpc[p, kk]
+        if c < 0:
+            continue
+        d00 = d01 = d02 = d10 = d11 = d12 = d20 = d21 = d22 = 0.0
+        for i in range(8):
+            q = vcells[c, i]
+            x0 = X[0, q]
+            x1 = X[1, q]
+            x2 = X[2, q]
+            sx = vS[i, 0]
+            sy = vS[i, 1]
+            sz = vS[i, 2]
+            d00 += x0 * sx
+            d01 += x0 * sy
+            d02 += x0 * sz
+            d10 += x1 * sx
+            d11 += x1 * sy
+            d12 += x1 * sz
+            d20 += x2 * sx
+            d21 += x2 * sy
+            d22 += x2 * sz
+        m = vMinv[c]
+        # F = D_s M
+        f00 = d00 * m[0, 0] + d01 * m[1, 0] + d02 * m[2, 0]
+        f01 = d00 * m[0, 1] + d01 * m[1, 1] + d02 * m[2, 1]
+        f02 = d00 * m[0, 2] + d01 * m[1, 2] + d02 * m[2, 2]
+        f10 = d10 * m[0, 0] + d11 * m[1, 0] + d12 * m[2, 0]
+        f11 = d10 * m[0, 1] + d11 * m[1, 1] + d12 * m[2, 1]
+        f12 = d10 * m[0, 2] + d11 * m[1, 2] + d12 * m[2, 2]
+        f20 = d20 * m[0, 0] + d21 * m[1, 0] + d22 * m[2, 0]
+        f21 = d20 * m[0, 1] + d21 * m[1, 1] + d22 * m[2, 1]
+        f22 = d20 * m[0, 2] + d21 * m[1, 2] + d22 * m[2, 2]
+        # cofactor matrix C = dJ/dF
+        c00 = f11 * f22 - f12 * f21
+        c01 = f12 * f20 - f10 * f22
+        c02 = f10 * f21 - f11 * f20
+        c10 = f02 * f21 - f01 * f22
+        c11 = f00 * f22 - f02 * f20
+        c12 = f01 * f20 - f00 * f21
+        c20 = f01 * f12 - f02 * f11
+        c21 = f02 * f10 - f00 * f12
+        c22 = f00 * f11 - f01 * f10
+        jm1 = f00 * c00 + f01 * c01 + f02 * c02 - 1.0
+        # g = dJ/dx_p = C M^T s_k: w = M^T s_k, g = C w
+        w0 = m[0, 0] * vS[kk, 0] + m[1, 0] * vS[kk, 1] + m[2, 0] * vS[kk, 2]
+        w1 = m[0, 1] * vS[kk, 0] + m[1, 1] * vS[kk, 1] + m[2, 1] * vS[kk, 2]
+        w2 = m[0, 2] * vS[kk, 0] + m[1, 2] * vS[kk, 1] + m[2, 2] * vS[kk, 2]
+        gx = c00 * w0 + c01 * w1 + c02 * w2
+        gy = c10 * w0 + c11 * w1 + c12 * w2
+        gz = c20 * w0 + c21 * w1 + c22 * w2
+        co = vcoef[c]
+        fx -= co * jm1 * gx
+        fy -= co * jm1 * gy
+        fz -= co * jm1 * gz
+        hxx += co * gx * gx
+        hyy += co * gy * gy
+        hzz += co * gz * gz
+        hxy += co * gx * gy
+        hxz += co * gx * gz
+        hyz += co * gy * gz
+    return fx, fy, fz, hxx, hyy, hzz, hxy, hxz, hyz
+
+
+@njit(inline="always")
+def _local_step(p, X, Xt, Y, rowptr, col, rest, kscale, k, bh, inert, FLOOR, floor_y, mu, eps,
+                VOL, vpc, vcells, vMinv, vcoef, vS):  # fmt: skip
+    """One Newton step of particle ``p`` on G; moves ``X[:, p]``, returns the normal force.
+    ``VOL``: the volume term is part of G (:func:`_volume_local`)."""
     xi = X[0, p]
     yi = X[1, p]
     zi = X[2, p]
@@ -85,6 +158,18 @@ def _local_step(p, X, Xt, Y, rowptr, col, rest, kscale, k, bh, inert, FLOOR, flo
         hxy += c * ux * uy
         hxz += c * ux * uz
         hyz += c * uy * uz
+    if VOL:
+        vfx, vfy, vfz, vxx, vyy, vzz, vxy, vxz, vyz = _volume_local(p, X, vpc, vcells, vMinv,
+                                                                     vcoef, vS)  # fmt: skip
+        fx += vfx
+        fy += vfy
+        fz += vfz
+        hxx += vxx
+        hyy += vyy
+        hzz += vzz
+        hxy += vxy
+        hxz += vxz
+        hyz += vyz
     # 3x3 SPD solve (H >= inert I > 0) by the adjugate
     c00 = hyy * hzz - hyz * hyz
     c01 = hxz * hyz - hxy * hzz
@@ -237,13 +322,17 @@ def sweep_kernel(parallel: bool):
     estimate, 0 = off; ``X1, X2 (3, P)`` its two previous iterates. ``lam (P,)`` receives the
     floor's normal force [N] (0 off contact). ``group (A,) int32`` the body of each active
     particle, ``ngroups`` of them (0: no translation step, e.g. with pins), ``T`` its scratch
-    and ``C`` (see :func:`_translate`). Returns the number of particles on the floor.
+    and ``C`` (see :func:`_translate`). ``vol_on``: the volume term is in G, with ``vpc (P, 8)``
+    the cell of which a particle is corner ``k`` (or -1), ``vcells (C, 8)``, ``vMinv (C, 3, 3)``,
+    ``vcoef (C,)``, ``vS (8, 3)`` float64 (``physics.volume.VolumeTerm``; placeholders when
+    off). Returns the number of particles on the floor.
     """
     PAR = parallel
 
     @njit(parallel=PAR, fastmath=True, cache=True, nogil=True, error_model="numpy")
     def sweeps(X, Xt, Y, colour_ptr, order, rowptr, col, rest, kscale, k, bh, mh2, ch, floor_on,
-               floor_y, mu, eps, iterations, rho, X1, X2, lam, group, ngroups, T, C):  # fmt: skip
+               floor_y, mu, eps, iterations, rho, X1, X2, lam, group, ngroups, T, C, vol_on, vpc,
+               vcells, vMinv, vcoef, vS):  # fmt: skip
         _par = PAR  # referenced so that the closure (numba's cache key) differs per variant
         A = order.shape[0]
         inert = mh2 + ch
@@ -256,12 +345,14 @@ def sweep_kernel(parallel: bool):
                     for q in prange(lo, hi):
                         p = order[q]
                         lam[p] = _local_step(p, X, Xt, Y, rowptr, col, rest, kscale, k, bh,
-                                             inert, True, floor_y, mu, eps)  # fmt: skip
+                                             inert, True, floor_y, mu, eps, vol_on, vpc, vcells,
+                                             vMinv, vcoef, vS)  # fmt: skip
                 else:
                     for q in prange(lo, hi):
                         p = order[q]
                         _local_step(p, X, Xt, Y, rowptr, col, rest, kscale, k, bh, inert,
-                                    False, floor_y, mu, eps)  # fmt: skip
+                                    False, floor_y, mu, eps, vol_on, vpc, vcells, vMinv, vcoef,
+                                    vS)  # fmt: skip
             if ngroups > 0:
                 _translate(X, Xt, Y, order, group, ngroups, lam, mh2, ch, floor_on, floor_y, mu,
                            eps, T, C)  # fmt: skip

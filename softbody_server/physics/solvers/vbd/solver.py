@@ -203,13 +203,30 @@ class VBDSolver:
         self.rebuild_ms = 1e3 * (time.perf_counter() - t0)
         return True
 
+    def _volume_args(self, vol) -> tuple:
+        """The sweep kernel's volume arguments (float64 copies, made once per term)."""
+        if vol is None:
+            if getattr(self, "_no_vol", None) is None:
+                self._no_vol = (False, np.full((1, 8), -1, np.int32), np.zeros((1, 8), np.int32),
+                                np.zeros((1, 3, 3)), np.zeros(1), np.zeros((8, 3)))  # fmt: skip
+            return self._no_vol
+        if getattr(self, "_vol_key", None) is not vol:
+            self._vol_key = vol
+            self._vol = (True, vol.particle_cells, vol.cells, vol.Minv.astype(np.float64),
+                         vol.coef.astype(np.float64), vol.signs.astype(np.float64))  # fmt: skip
+        return self._vol
+
     def _gain(self, X, Xt, act, h, mass, ke0, e_ext, k) -> tuple[float, float]:
         """(energy made by the step [J], its kinetic energy [J]) with ``v = (x - x_t) / h``:
-        kinetic + spring change minus the external forces' work (gravity included)."""
+        kinetic + spring (+ volume) change minus the external forces' work (gravity
+        included)."""
         m = self.model
         d = X[:, act] - Xt[:, act]
         ke = 0.5 * mass / (h * h) * float((d * d).sum())
         spring = energy_change(Xt, X, m.springs, m.rest_length, m.stiffness_scale, k)
+        vol = getattr(self, "_vol_now", None)
+        if vol is not None:
+            spring += vol.energy(X) - vol.energy(Xt)
         return ke - ke0 + spring - float((e_ext[:, act] * d).sum()), ke
 
     def _sweep(self, sweeps, args) -> None:
@@ -229,7 +246,8 @@ class VBDSolver:
     # -- step -------------------------------------------------------------------------------
 
     def step(self, state_in, state_out, h: float, *, k: float, b: float, mass: float,
-             gravity, global_force, drag: float, vmax: float, floor) -> None:  # fmt: skip
+             gravity, global_force, drag: float, vmax: float, floor,
+             volume=None) -> None:  # fmt: skip
         """One backward-Euler step of ``h`` [s] from ``state_in`` into ``state_out``.
 
         ``k`` [N/m], ``b`` [N s/m] spring damping, ``mass`` [kg] per particle, ``gravity`` (3,)
@@ -282,7 +300,9 @@ class VBDSolver:
         args = (X, Xt, Y, self.colour_ptr, self.order, self.rowptr, self.col, self.rest,
                 self.kscale, float(k), float(b) / h, mass / (h * h), drag / h, floor_on, fy, mu,
                 FRICTION_EPS_V * h, self.iterations, self.rho, self.X1, self.X2, self.lam,
-                self.group, 0 if self.pinned_alive else self.ngroups, self.T, self.C)  # fmt: skip
+                self.group, 0 if self.pinned_alive else self.ngroups, self.T, self.C,
+                *self._volume_args(volume))  # fmt: skip
+        self._vol_now = volume
         # the energy guard: an unconverged step can create energy (an edge impact of a spinning
         # stiff block, 10 sweeps: 9.8 J from 2.1 J); backward Euler converged cannot, so while
         # the step's total energy exceeds the old one plus the external work, sweep on
