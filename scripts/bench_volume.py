@@ -1,9 +1,14 @@
 """Cost of the inversion-recovery volume term: one substep with and without ``[effects.volume]``.
 
-    python scripts/bench_volume.py [--sizes 13 47] [--repeats 200]
+    python scripts/bench_volume.py [--sizes 13 47] [--repeats 200] [--frames 0]
 
 Full n^3 blocks, 26 neighbours, semi-implicit Euler, damping + gravity + floor, float32; the
-two variants are measured alternately in one run (medians of per-substep wall time).
+two variants are measured alternately in one run (medians of per-substep wall time). With
+``--frames N`` also N whole frames each (``Simulator.step``: the explicit step fuses the volume
+term, so a frame is one launch of all its substeps), alternately: the median and the 10th
+percentile of the frame times (a shared machine often preempts a millisecond frame: the low
+percentile is the undisturbed cost). For old-vs-new comparisons run it in both checkouts
+alternately (ratios, not times: the machine's load changes between runs).
 """
 
 from __future__ import annotations
@@ -50,6 +55,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=[13, 47])
     ap.add_argument("--repeats", type=int, default=200)
+    ap.add_argument("--frames", type=int, default=0)
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         for n in args.sizes:
@@ -67,6 +73,17 @@ def main() -> None:
                 f"({on / off:.2f}x); substeps per frame {subs[False]} -> {subs[True]}; "
                 f"frame cost ratio {on * subs[True] / (off * subs[False]):.2f}x"
             )
+            if args.frames:
+                ft = {False: [], True: []}
+                for _ in range(args.frames):
+                    for v, sim in sims.items():
+                        t0 = time.perf_counter()
+                        sim.step()
+                        ft[v].append(time.perf_counter() - t0)
+                for label, q in (("median", 50), ("10th percentile", 10)):
+                    f_off, f_on = (1e3 * float(np.percentile(ft[v], q)) for v in (False, True))
+                    print(f"{n}^3: frame {label} {f_off:.3f} ms without, {f_on:.3f} ms with "
+                          f"({f_on / f_off:.2f}x)")  # fmt: skip
 
 
 if __name__ == "__main__":
