@@ -1,9 +1,10 @@
 """Cost of the inversion-recovery volume term: one substep with and without ``[effects.volume]``.
 
-    python scripts/bench_volume.py [--sizes 13 47] [--repeats 200] [--frames 0]
+    python scripts/bench_volume.py [--sizes 13 47] [--repeats 200] [--frames 0] [--integrator I]
 
-Full n^3 blocks, 26 neighbours, semi-implicit Euler, damping + gravity + floor, float32; the
-two variants are measured alternately in one run (medians of per-substep wall time). With
+Full n^3 blocks, 26 neighbours, semi-implicit Euler (or ``--integrator``), damping + gravity +
+floor, float32; the two variants are measured alternately in one run (medians of per-substep
+wall time). With
 ``--frames N`` also N whole frames each (``Simulator.step``: the explicit step fuses the volume
 term, so a frame is one launch of all its substeps), alternately: the median and the 10th
 percentile of the frame times (a shared machine often preempts a millisecond frame: the low
@@ -25,7 +26,7 @@ from softbody_server.scene import load_scene
 
 SCENE = """
 [simulation]
-integrator = "semi-implicit-euler"
+integrator = "{integrator}"
 [material]
 stiffness = 500.0
 damping = 0.5
@@ -42,9 +43,10 @@ height = 0.0
 """
 
 
-def make(n: int, volume: bool, folder: Path) -> Simulator:
+def make(n: int, volume: bool, folder: Path, integrator: str = "semi-implicit-euler") -> Simulator:
     path = folder / f"b{n}{int(volume)}.toml"
-    text = SCENE.format(n=n, size=0.1 * (n - 1), volume="[effects.volume]" if volume else "")
+    vol = "[effects.volume]" if volume else ""
+    text = SCENE.format(n=n, size=0.1 * (n - 1), volume=vol, integrator=integrator)
     path.write_text(text)
     sim = Simulator(load_scene(path))
     sim.step(2)  # compile / load
@@ -56,10 +58,11 @@ def main() -> None:
     ap.add_argument("--sizes", type=int, nargs="+", default=[13, 47])
     ap.add_argument("--repeats", type=int, default=200)
     ap.add_argument("--frames", type=int, default=0)
+    ap.add_argument("--integrator", default="semi-implicit-euler")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         for n in args.sizes:
-            sims = {v: make(n, v, Path(tmp)) for v in (False, True)}
+            sims = {v: make(n, v, Path(tmp), args.integrator) for v in (False, True)}
             times = {False: [], True: []}
             for _ in range(args.repeats):
                 for v, sim in sims.items():
