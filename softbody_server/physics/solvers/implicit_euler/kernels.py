@@ -405,6 +405,41 @@ def _spring_system(X, V, springs, rest, kscale, k, b, h, md, D, KV, U, CA, CI):
 
 
 @njit(inline="always")
+def _volume_system(V, vcells, Gv, W, h, D, KV):
+    """The volume term's Gauss-Newton block ``W g g^T`` per cell: its diagonal into ``D`` and
+    ``h^2 K_vol v`` folded into the spring term's ``h K v`` accumulator ``KV`` (R = h (F - h KV)).
+    """
+    for q in range(vcells.shape[0]):
+        gv = 0.0
+        for kk in range(8):
+            p = vcells[q, kk]
+            for a in range(3):
+                g = Gv[q, kk, a]
+                D[a, p] += W[q] * g * g
+                gv += g * V[a, p]
+        t = W[q] * gv / (h * h)
+        for kk in range(8):
+            p = vcells[q, kk]
+            for a in range(3):
+                KV[a, p] += t * Gv[q, kk, a]
+
+
+@njit(inline="always")
+def _volume_product(Y, vcells, Gv, W, AP):
+    """``AP += sum_q W[q] g_q (g_q . Y)``: the volume term's part of ``A Y``."""
+    for q in range(vcells.shape[0]):
+        gy = 0.0
+        for kk in range(8):
+            p = vcells[q, kk]
+            gy += Gv[q, kk, 0] * Y[0, p] + Gv[q, kk, 1] * Y[1, p] + Gv[q, kk, 2] * Y[2, p]
+        t = W[q] * gy
+        for kk in range(8):
+            p = vcells[q, kk]
+            for a in range(3):
+                AP[a, p] += t * Gv[q, kk, a]
+
+
+@njit(inline="always")
 def _spring_product(Y, springs, md, U, CA, CI, AP):
     """``AP = A Y`` (unfiltered) from the per-spring axes and coefficients."""
     P = Y.shape[1]
@@ -431,7 +466,7 @@ def _spring_product(Y, springs, md, U, CA, CI, AP):
 
 @njit(fastmath=True, cache=True, nogil=True, error_model="numpy")
 def be_solve_springs(X, V, F, springs, rest, kscale, free, k, b, m, h, drag, rtol, max_iter,
-                     DV, D, R, Z, Pd, AP, U, CA, CI):  # fmt: skip
+                     DV, D, R, Z, Pd, AP, U, CA, CI, vcells, Gv, W):  # fmt: skip
     """Serial backward-Euler PCG over the spring list (each spring once, scattered to both ends).
 
     Same system, filter and convergence rule as :func:`be_solver`, but the spring axes ``U (S, 3)``
@@ -439,10 +474,18 @@ def be_solve_springs(X, V, F, springs, rest, kscale, free, k, b, m, h, drag, rto
     product (:func:`_spring_product`) costs ~20 flops per spring instead of a square root and a
     division per spring end (4x faster at 13^3).
     ``springs (S, 2) int32``, ``rest (S,)`` [m], ``kscale (S,)``; other arguments as there.
+
+    The volume term (``[effects.volume]``) is part of the matrix: per cell ``q`` with corners
+    ``vcells[q] (8,)``, ``Gv[q] (8, 3)`` = dJ/dx and ``W[q] = h^2 kappa V0``
+    (``physics.volume.volume_jacobians``), ``A += W g g^T`` (Gauss-Newton), in the diagonal,
+    the right-hand side's ``- h^2 K v`` and every product (:func:`_volume_system`,
+    :func:`_volume_product`). ``F`` already holds its force.
+    Empty arrays (no term): the loops are empty, the arithmetic is unchanged.
     """
     P = X.shape[1]
     md = m + h * drag
     _spring_system(X, V, springs, rest, kscale, k, b, h, md, D, AP, U, CA, CI)
+    _volume_system(V, vcells, Gv, W, h, D, AP)
     rb = 0.0
     for p in range(P):
         for a in range(3):
@@ -456,6 +499,7 @@ def be_solve_springs(X, V, F, springs, rest, kscale, free, k, b, m, h, drag, rto
     while True:
         Y = DV if first else Pd
         _spring_product(Y, springs, md, U, CA, CI, AP)
+        _volume_product(Y, vcells, Gv, W, AP)
         if first:
             first = False
             rz = _cg_start(R, AP, D, Z, Pd, free, True)

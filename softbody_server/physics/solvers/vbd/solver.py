@@ -216,13 +216,38 @@ class VBDSolver:
         self.rebuild_ms = 1e3 * (time.perf_counter() - t0)
         return True
 
+    def _volume_args(self, vol) -> tuple:
+        """``(on, vpc, vcells, vMinv, vcoef, vS)``: the sweep kernel's volume arguments in the
+        grid's order (``grid.SweepGrid``): ``vpc (Q, 8)`` the cells of each slot (padding: -1),
+        ``vcells (C, 8)`` the corners as slots; float64 copies, made once per term and grid."""
+        if vol is None:
+            if getattr(self, "_no_vol", None) is None:
+                self._no_vol = (False, np.full((1, 8), -1, np.int32), np.zeros((1, 8), np.int32),
+                                np.zeros((1, 3, 3)), np.zeros(1), np.zeros((8, 3)))  # fmt: skip
+            return self._no_vol
+        gr = self.grid
+        key = (vol, gr.perm)
+        cached = getattr(self, "_vol_key", None)
+        if cached is None or cached[0] is not vol or cached[1] is not gr.perm:
+            self._vol_key = key
+            vpc = np.full((gr.size, 8), -1, np.int32)
+            vpc[gr.real] = vol.particle_cells[gr.perm[gr.real]]
+            vcells = gr.inv[vol.cells].astype(np.int32)
+            self._vol = (True, vpc, vcells, vol.Minv.astype(np.float64),
+                         vol.coef.astype(np.float64), vol.signs.astype(np.float64))  # fmt: skip
+        return self._vol
+
     def _gain(self, X, Xt, act, h, mass, ke0, e_ext, k) -> tuple[float, float]:
         """(energy made by the step [J], its kinetic energy [J]) with ``v = (x - x_t) / h``:
-        kinetic + spring change minus the external forces' work (gravity included)."""
+        kinetic + spring (+ volume) change minus the external forces' work (gravity
+        included)."""
         m = self.model
         d = X[:, act] - Xt[:, act]
         ke = 0.5 * mass / (h * h) * float((d * d).sum())
         spring = energy_change(Xt, X, m.springs, m.rest_length, m.stiffness_scale, k)
+        vol = getattr(self, "_vol_now", None)
+        if vol is not None:
+            spring += vol.energy(X) - vol.energy(Xt)
         return ke - ke0 + spring - float((e_ext[:, act] * d).sum()), ke
 
     def _sweep(self, sweeps, args) -> None:
@@ -249,13 +274,16 @@ class VBDSolver:
     # -- step -------------------------------------------------------------------------------
 
     def step(self, state_in, state_out, h: float, *, k: float, b: float, mass: float,
-             gravity, global_force, drag: float, vmax: float, floor) -> None:  # fmt: skip
+             gravity, global_force, drag: float, vmax: float, floor,
+             volume=None) -> None:  # fmt: skip
         """One backward-Euler step of ``h`` [s] from ``state_in`` into ``state_out``.
 
         ``k`` [N/m], ``b`` [N s/m] spring damping, ``mass`` [kg] per particle, ``gravity`` (3,)
         [m/s^2], ``global_force`` (3,) [N] per particle (``state_in.f_ext`` adds the local
         forces), ``drag`` [N s/m], ``vmax`` [m/s] (0 = no clamp), ``floor`` ``(height [m],
         friction)`` or None. Frozen particles keep their position and get zero velocity.
+        ``volume``: the volume term (``physics.volume.VolumeTerm``) in the minimised potential
+        (its force and Hessian in each particle's Newton step), or None.
         """
         self.update(self.model)
         X, Xt, Y = self.X, self.Xt, self.Y
@@ -270,12 +298,15 @@ class VBDSolver:
         np.take(Y, gr.gather, axis=1, out=self.Yq)
         if self.rho > 0.0:
             np.take(X, gr.gather, axis=1, out=self.X1q)
-        sweeps = grid_sweep_kernel(True, gr.uniform, float(b) > 0.0)
+        vargs = self._volume_args(volume)
+        sweeps = grid_sweep_kernel(True, gr.uniform, float(b) > 0.0, vargs[0])
         args = (self.Xq, self.Xtq, self.Yq, gr.blk_ptr, gr.run_ptr, gr.runs, gr.bits,
                 gr.slot_rest, gr.rest, gr.kscale, gr.active, float(k), float(b) / h,
                 mass / (h * h), drag / h, floor_on, fy, mu, FRICTION_EPS_V * h, self.iterations,
                 self.rho, self.X1q, self.X2q, self.lamq, gr.order, gr.group,
-                0 if self.pinned_alive else self.ngroups, self.T, self.C, self.scratch)  # fmt: skip
+                0 if self.pinned_alive else self.ngroups, self.T, self.C, self.scratch,
+                *vargs[1:])  # fmt: skip
+        self._vol_now = volume
         # the energy guard: an unconverged step can create energy (an edge impact of a spinning
         # stiff block, 10 sweeps: 9.8 J from 2.1 J); backward Euler converged cannot, so while
         # the step's total energy exceeds the old one plus the external work, sweep on
