@@ -239,7 +239,7 @@ def test_a_cut_refreshes_the_sweep_grid_like_a_full_rebuild():
     sim = block_sim("vbd", 6, k=1.0e4, b=0.0, m=1e-3, gravity=(0, -9.81, 0))
     for _ in range(3):
         sim.step()
-    solver = sim._arrays.work["vbd"]
+    solver = sim.solver.vbd  # the VBDSolver inside the simulator's vbd solver
     old_grid = solver.grid
     sim.cut([0, 7, 100, 101, 215])
     sim.step()
