@@ -32,6 +32,77 @@ from numba import njit, prange
 
 
 @njit(inline="always")
+def _volume_local(p, X, vpc, vcells, vMinv, vcoef, vS):
+    """The volume term's (``physics.volume``) force on particle ``p`` and its Gauss-Newton
+    Hessian block, from the (at most 8) cells of which ``p`` is corner ``k``: per cell
+    ``-kappa V0 (J - 1) g`` and ``kappa V0 g g^T``, ``g = dJ/dx_p``. A cell's 8 corners have 8
+    different coordinate parities, so within one colour only ``p`` moves: race-free."""
+    fx = fy = fz = hxx = hyy = hzz = hxy = hxz = hyz = 0.0
+    for kk in range(8):
+        c = vpc[p, kk]
+        if c < 0:
+            continue
+        d00 = d01 = d02 = d10 = d11 = d12 = d20 = d21 = d22 = 0.0
+        for i in range(8):
+            q = vcells[c, i]
+            x0 = X[0, q]
+            x1 = X[1, q]
+            x2 = X[2, q]
+            sx = vS[i, 0]
+            sy = vS[i, 1]
+            sz = vS[i, 2]
+            d00 += x0 * sx
+            d01 += x0 * sy
+            d02 += x0 * sz
+            d10 += x1 * sx
+            d11 += x1 * sy
+            d12 += x1 * sz
+            d20 += x2 * sx
+            d21 += x2 * sy
+            d22 += x2 * sz
+        m = vMinv[c]
+        # F = D_s M
+        f00 = d00 * m[0, 0] + d01 * m[1, 0] + d02 * m[2, 0]
+        f01 = d00 * m[0, 1] + d01 * m[1, 1] + d02 * m[2, 1]
+        f02 = d00 * m[0, 2] + d01 * m[1, 2] + d02 * m[2, 2]
+        f10 = d10 * m[0, 0] + d11 * m[1, 0] + d12 * m[2, 0]
+        f11 = d10 * m[0, 1] + d11 * m[1, 1] + d12 * m[2, 1]
+        f12 = d10 * m[0, 2] + d11 * m[1, 2] + d12 * m[2, 2]
+        f20 = d20 * m[0, 0] + d21 * m[1, 0] + d22 * m[2, 0]
+        f21 = d20 * m[0, 1] + d21 * m[1, 1] + d22 * m[2, 1]
+        f22 = d20 * m[0, 2] + d21 * m[1, 2] + d22 * m[2, 2]
+        # cofactor matrix C = dJ/dF
+        c00 = f11 * f22 - f12 * f21
+        c01 = f12 * f20 - f10 * f22
+        c02 = f10 * f21 - f11 * f20
+        c10 = f02 * f21 - f01 * f22
+        c11 = f00 * f22 - f02 * f20
+        c12 = f01 * f20 - f00 * f21
+        c20 = f01 * f12 - f02 * f11
+        c21 = f02 * f10 - f00 * f12
+        c22 = f00 * f11 - f01 * f10
+        jm1 = f00 * c00 + f01 * c01 + f02 * c02 - 1.0
+        # g = dJ/dx_p = C M^T s_k: w = M^T s_k, g = C w
+        w0 = m[0, 0] * vS[kk, 0] + m[1, 0] * vS[kk, 1] + m[2, 0] * vS[kk, 2]
+        w1 = m[0, 1] * vS[kk, 0] + m[1, 1] * vS[kk, 1] + m[2, 1] * vS[kk, 2]
+        w2 = m[0, 2] * vS[kk, 0] + m[1, 2] * vS[kk, 1] + m[2, 2] * vS[kk, 2]
+        gx = c00 * w0 + c01 * w1 + c02 * w2
+        gy = c10 * w0 + c11 * w1 + c12 * w2
+        gz = c20 * w0 + c21 * w1 + c22 * w2
+        co = vcoef[c]
+        fx -= co * jm1 * gx
+        fy -= co * jm1 * gy
+        fz -= co * jm1 * gz
+        hxx += co * gx * gx
+        hyy += co * gy * gy
+        hzz += co * gz * gz
+        hxy += co * gx * gy
+        hxz += co * gx * gz
+        hyz += co * gy * gz
+    return fx, fy, fz, hxx, hyy, hzz, hxy, hxz, hyz
+
+
+@njit(inline="always")
 def _translate(X, Xt, Y, order, group, ngroups, lam, mh2, ch, floor_on, floor_y, mu, eps, T, C):
     """The coarse correction: each group's (body's) active particles moved by the translation
     that minimises G over translations (exactly: springs and damping do not change, the
@@ -259,20 +330,48 @@ def _solve_move(p, X, Xt, f, i, FLOOR, floor_y, mu, eps):
     return lam
 
 
+@njit(inline="always")
+def _block_volume(X, active, s, n, f, vpc, vcells, vMinv, vcoef, vS):
+    """The volume term's force and Hessian (:func:`_volume_local`) of the active particles
+    ``s .. s + n`` added to ``f (9, VB)`` (layout as :func:`_block_forces`)."""
+    for i in range(n):
+        p = s + i
+        if not active[p]:
+            continue
+        vfx, vfy, vfz, vxx, vyy, vzz, vxy, vxz, vyz = _volume_local(p, X, vpc, vcells, vMinv,
+                                                                     vcoef, vS)  # fmt: skip
+        f[0, i] += vfx
+        f[1, i] += vfy
+        f[2, i] += vfz
+        f[3, i] += vxx
+        f[4, i] += vyy
+        f[5, i] += vzz
+        f[6, i] += vxy
+        f[7, i] += vxz
+        f[8, i] += vyz
+
+
 @functools.cache
-def grid_sweep_kernel(parallel: bool, uniform: bool, damp: bool):
-    """The sweeps on the colour-major layout (``grid.SweepGrid``), SIMD over a colour's
-    particles: ``sweeps(X, Xt, Y, blk_ptr, run_ptr, runs, bits, slot_rest, rest_tab,
-    kscale_tab, active, k, bh, mh2, ch, floor_on, floor_y, mu, eps, iterations, rho, X1, X2,
-    lam, order, group, ngroups, T, C, scratch)``, all positions ``(3, Q)`` in the grid's
-    order; ``scratch (nblocks, 9, VB)``. ``k`` [N/m]; ``bh = b / h`` [N/m]; ``mh2 = m/h^2``,
-    ``ch = c/h`` (drag) [N/m]; ``floor_y`` [m], ``mu``, ``eps`` [m] the friction's sticking
-    displacement. ``rho`` in [0, 1): Chebyshev semi-iterative acceleration (Wang 2015) with that
-    spectral radius estimate, 0 = off; ``X1, X2`` its two previous iterates. ``lam (Q,)``
-    receives the floor's normal force [N] (0 off contact). ``order (A,) int32`` the active slots
-    in colour order, ``group (A,) int32`` their body, ``ngroups`` of them (0: no translation
-    step, e.g. with pins), ``T`` its scratch and ``C`` (see :func:`_translate`). Returns the
-    number of particles on the floor.
+def grid_sweep_kernel(parallel: bool, uniform: bool, damp: bool, volume: bool = False):
+    """The sweeps on the colour-major layout (``grid.SweepGrid``), SIMD over a colour's particles:
+    ``sweeps(X, Xt, Y, blk_ptr, run_ptr, runs, bits, slot_rest, rest_tab, kscale_tab, active, k, bh,
+    mh2, ch, floor_on, floor_y, mu, eps, iterations, rho, X1, X2, lam, order, group, ngroups, T, C,
+    scratch, vpc, vcells, vMinv, vcoef, vS)``, all positions ``(3, Q)`` in the grid's order;
+    ``scratch (nblocks, 9, VB)``. ``k`` [N/m]; ``bh = b / h`` [N/m]; ``mh2 = m/h^2``, ``ch = c/h``
+    (drag) [N/m]; ``floor_y`` [m], ``mu``, ``eps`` [m] the friction's sticking displacement. ``rho``
+    in [0, 1): Chebyshev semi-iterative acceleration (Wang 2015) with that spectral radius estimate,
+    0 = off; ``X1, X2`` its two previous iterates. ``lam (Q,)`` receives the floor's normal force
+    [N] (0 off contact). ``order (A,) int32`` the active slots in colour order, ``group (A,) int32``
+    their body, ``ngroups`` of them (0: no translation step, e.g. with pins), ``T`` its scratch and
+    ``C`` (see :func:`_translate`). Returns the number of particles on the floor.
+
+    ``volume``: the volume term (``physics.volume``) is in G (compile-time, so that the
+    kernel without it is unchanged): after the block's spring forces, each particle's cells add
+    their force and Gauss-Newton Hessian (:func:`_volume_local`), with ``vpc (Q, 8) int32`` the
+    cell of which the slot is corner ``k`` (or -1; padding slots: -1), ``vcells (C, 8) int32``
+    each cell's corners as slots of the grid's order, ``vMinv (C, 3, 3)``, ``vcoef (C,)``,
+    ``vS (8, 3)`` float64 (``physics.volume.VolumeTerm``; placeholders when off). A cell's 8
+    corners are of 8 different colours, so within a colour only the particle itself moves.
 
     Within a colour the particles are independent (Jacobi inside a colour, Gauss-Seidel across
     colours), so the order of the slots inside a colour does not change the iteration; each
@@ -281,12 +380,13 @@ def grid_sweep_kernel(parallel: bool, uniform: bool, damp: bool):
     PAR = parallel
     UNIFORM = uniform
     DAMP = damp
+    VOL = volume
 
     @njit(parallel=PAR, fastmath=True, cache=True, nogil=True, error_model="numpy")
     def sweeps(X, Xt, Y, blk_ptr, run_ptr, runs, bits, slot_rest, rest_tab, kscale_tab, active,
                k, bh, mh2, ch, floor_on, floor_y, mu, eps, iterations, rho, X1, X2, lam, order,
-               group, ngroups, T, C, scratch):  # fmt: skip
-        _par = (PAR, UNIFORM, DAMP)  # the closure (numba's cache key) differs per variant
+               group, ngroups, T, C, scratch, vpc, vcells, vMinv, vcoef, vS):  # fmt: skip
+        _par = (PAR, UNIFORM, DAMP, VOL)  # the closure (numba's cache key) differs per variant
         A = order.shape[0]
         VBL = scratch.shape[2]
         inert = mh2 + ch
@@ -299,6 +399,8 @@ def grid_sweep_kernel(parallel: bool, uniform: bool, damp: bool):
                     _block_forces(X, Xt, Y, run_ptr, runs, bits, slot_rest, rest_tab,
                                   kscale_tab, k, bh, inert, blk, s, VBL, f, UNIFORM,
                                   DAMP)  # fmt: skip
+                    if VOL:
+                        _block_volume(X, active, s, VBL, f, vpc, vcells, vMinv, vcoef, vS)
                     if floor_on:
                         for i in range(VBL):
                             p = s + i
