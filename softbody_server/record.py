@@ -186,25 +186,6 @@ class Recorder:
             mesh=LazyMesh.of(sim),
         )
 
-    def _frame_camera(self, topology) -> None:
-        rest = np.asarray(topology.rest_positions, np.float64)
-        if len(rest):
-            lo, hi = rest.min(axis=0), rest.max(axis=0)
-            centre, extent = (lo + hi) / 2, float(max((hi - lo).max(), 0.1))
-        else:
-            centre, extent = np.array([0.5, 0.5, 0.5]), 1.0
-        self._server.initial_camera.look_at = tuple(centre - [0.0, 0.1 * extent, 0.0])
-        self._server.initial_camera.position = tuple(centre + [0.0, 0.5 * extent, 1.9 * extent])
-        self._server.scene.add_grid(
-            "/floor",
-            width=4.0 * extent,
-            height=4.0 * extent,
-            plane="xz",
-            cell_size=0.25 * extent,
-            section_size=extent,
-            position=(float(centre[0]), 0.0, float(centre[2])),
-        )
-
     def capture(self, sim, *, force: bool = False) -> bool:
         """Record the simulator's current state if a frame is due (every ``1/fps`` simulated
         seconds; ``force``: now). Returns whether it recorded."""
@@ -215,7 +196,9 @@ class Recorder:
             return False
         frame = self._frame(sim)
         if not self._framed:
-            self._frame_camera(frame.topology)
+            from softbody_server.server.viewer.nodes import frame_body
+
+            frame_body(self._server, frame.topology)
             self._framed = True
         if self._last_time is not None:
             self._serializer.insert_sleep(max(t - self._last_time, 0.0))

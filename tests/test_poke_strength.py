@@ -74,7 +74,7 @@ def test_a_default_click_visibly_moves_the_default_bunny_and_it_springs_back():
     strength = push_strength(particle_count=sim.model.particle_count,
                              particle_mass=p.particle_mass, gravity=p.gravity,
                              stiffness=p.stiffness, cell_size=a, size=size)  # fmt: skip
-    # The viewer's default camera (ViewerApp._set_camera_and_floor) and its centre ray.
+    # The viewer's default camera (server.viewer.nodes.frame_body) and its centre ray.
     centre = (lo + hi) / 2
     eye = centre + [0.0, 0.5 * size, 1.9 * size]
     d = (centre - [0.0, 0.1 * size, 0.0]) - eye

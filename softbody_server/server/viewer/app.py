@@ -26,11 +26,11 @@ import numpy as np
 from softbody_server.errors import UserError
 from softbody_server.runtime import commands
 from softbody_server.runtime.builder import default_builder
-from softbody_server.runtime.frames import Frame, Topology
+from softbody_server.runtime.frames import Frame
 from softbody_server.runtime.loop import SimulationLoop
 from softbody_server.server.viewer import uploads
 from softbody_server.server.viewer.forces import ForcePanel
-from softbody_server.server.viewer.nodes import RENDER_MODES, outputs_for
+from softbody_server.server.viewer.nodes import RENDER_MODES, frame_body, outputs_for
 from softbody_server.server.viewer.obstacles import ObstacleNodes
 from softbody_server.server.viewer.panel import Panel
 from softbody_server.server.viewer.picking import ClickTools
@@ -109,7 +109,7 @@ class ViewerApp(ForcePanel, ClickTools, SceneStreamer, uploads.UploadActions):
                                 texture_name=self.texture_name, volume=self._volume,
                                 repeat=self.texture_repeat, on_drag=self._on_node_drag,
                                 cache=self.texture_cache)  # fmt: skip
-        self._set_camera_and_floor(loop.topology)
+        frame_body(self.server, loop.topology)
         self.obstacle_nodes = ObstacleNodes(self.server.scene)  # shared by every browser
         self.panel = Panel(self.server.gui, self._notify)
         self.panel.install(self.server, self._notify_id)
@@ -144,25 +144,6 @@ class ViewerApp(ForcePanel, ClickTools, SceneStreamer, uploads.UploadActions):
         self._thread.join(2.0)
         self.server.stop()
         uploads.discard(self._upload)
-
-    def _set_camera_and_floor(self, topology: Topology) -> None:
-        rest = np.asarray(topology.rest_positions, np.float64)
-        if len(rest):
-            lo, hi = rest.min(axis=0), rest.max(axis=0)
-            centre, extent = (lo + hi) / 2, float(max((hi - lo).max(), 0.1))
-        else:
-            centre, extent = np.array([0.5, 0.5, 0.5]), 1.0
-        self.server.initial_camera.look_at = tuple(centre - [0.0, 0.1 * extent, 0.0])
-        self.server.initial_camera.position = tuple(centre + [0.0, 0.5 * extent, 1.9 * extent])
-        self.server.scene.add_grid(
-            "/floor",
-            width=4.0 * extent,
-            height=4.0 * extent,
-            plane="xz",
-            cell_size=0.25 * extent,
-            section_size=extent,
-            position=(float(centre[0]), 0.0, float(centre[2])),
-        )
 
     # ---------------------------------------------------------------------------- helpers
     def _load_texture(self, name_or_path) -> np.ndarray:

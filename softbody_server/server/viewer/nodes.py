@@ -15,7 +15,7 @@ from collections.abc import Callable
 import numpy as np
 
 from softbody_server.runtime.frames import Frame, Topology
-from softbody_server.server.viewer.palette import PaletteMesh
+from softbody_server.server.viewer.palette import PaletteMesh, part_style
 from softbody_server.server.viewer.skinned import SkinnedMeshNodes
 from softbody_server.viz import cell_stress, cube_instances, stress_colours
 
@@ -84,11 +84,7 @@ class MeshNodes(RenderNodes):
                 f"/body/mesh/{i}",
                 frame.mesh_vertices[ids],
                 faces,
-                color=tuple(int(c) for c in parts.palette[i]),
-                opacity=self.opacity,
-                flat_shading=False,
-                cast_shadow=False,
-                receive_shadow=False,
+                **part_style(parts.palette[i], self.opacity),
             )
             handle.on_drag(self.on_drag)
             self.handles.append(handle)
@@ -237,6 +233,28 @@ def outputs_for(mode: str, topology: Topology | None, *, mesh_with_lattice: bool
     if mode != "mesh" and mesh_with_lattice:
         wanted |= {"mesh"}
     return wanted | {"energy"}
+
+
+def frame_body(server, topology: Topology) -> None:
+    """Aim ``server``'s initial camera at the body's rest box and lay a floor grid under it,
+    sized to the body (the browser viewer and recordings frame a body alike)."""
+    rest = np.asarray(topology.rest_positions, np.float64)
+    if len(rest):
+        lo, hi = rest.min(axis=0), rest.max(axis=0)
+        centre, extent = (lo + hi) / 2, float(max((hi - lo).max(), 0.1))
+    else:
+        centre, extent = np.array([0.5, 0.5, 0.5]), 1.0
+    server.initial_camera.look_at = tuple(centre - [0.0, 0.1 * extent, 0.0])
+    server.initial_camera.position = tuple(centre + [0.0, 0.5 * extent, 1.9 * extent])
+    server.scene.add_grid(
+        "/floor",
+        width=4.0 * extent,
+        height=4.0 * extent,
+        plane="xz",
+        cell_size=0.25 * extent,
+        section_size=extent,
+        position=(float(centre[0]), 0.0, float(centre[2])),
+    )
 
 
 class BodyNodes:

@@ -98,3 +98,15 @@ def split_by_palette(
 def _vote(vertex_label: np.ndarray, faces: np.ndarray) -> np.ndarray:
     a, b, c = (vertex_label[faces[:, i]] for i in range(3))
     return np.where(b == c, b, a)
+
+
+def part_style(colour: np.ndarray, opacity: float) -> dict:
+    """The viser mesh options of one palette part of the body mesh (plain or skinned): its
+    palette colour, the view's opacity, smooth shading, no shadows."""
+    return {
+        "color": tuple(int(c) for c in colour),
+        "opacity": opacity,
+        "flat_shading": False,
+        "cast_shadow": False,
+        "receive_shadow": False,
+    }

@@ -44,6 +44,7 @@ import numpy as np
 
 from softbody_server.runtime.attachment import point_positions, refined_weights
 from softbody_server.runtime.frames import Frame, Topology
+from softbody_server.server.viewer.palette import part_style
 
 log = logging.getLogger("softbody.server")
 
@@ -137,11 +138,7 @@ class SkinnedMeshNodes:
                 bone_wxyzs=np.tile(identity, (len(bones), 1)),
                 bone_positions=bones_q[bones],
                 skin_weights=dense,
-                color=tuple(int(c) for c in parts.palette[i]),
-                opacity=self.opacity,
-                flat_shading=False,
-                cast_shadow=False,
-                receive_shadow=False,
+                **part_style(parts.palette[i], self.opacity),
             )
             handle.on_drag(self.on_drag)
             self.handles.append(handle)
