@@ -234,9 +234,7 @@ class Renderer:
         self._colours.upload(stress_colours(stress, len(positions), dtype=np.float32))
         GL.glPointSize(self.point_size)
         with _arrays(vertices=self._positions, colours=self._colours):
-            GL.glBindBuffer(GL.GL_ELEMENT_ARRAY_BUFFER, self._alive_index.id)
-            GL.glDrawElements(GL.GL_POINTS, self._alive_index.count, GL.GL_UNSIGNED_INT, None)
-            GL.glBindBuffer(GL.GL_ELEMENT_ARRAY_BUFFER, 0)
+            _draw_indexed(GL.GL_POINTS, self._alive_index)
 
     def _draw_cubes(self, positions: np.ndarray, stress: np.ndarray | None) -> None:
         cells = np.asarray(self.topology.cells)
@@ -251,17 +249,13 @@ class Renderer:
         GL.glEnable(GL.GL_POLYGON_OFFSET_FILL)
         GL.glPolygonOffset(1.0, 1.0)
         with _arrays(vertices=self._cube_vertices, colours=self._cube_colours):
-            GL.glBindBuffer(GL.GL_ELEMENT_ARRAY_BUFFER, self._cube_quads.id)
-            GL.glDrawElements(GL.GL_QUADS, self._cube_quads.count, GL.GL_UNSIGNED_INT, None)
+            _draw_indexed(GL.GL_QUADS, self._cube_quads)
         GL.glDisable(GL.GL_POLYGON_OFFSET_FILL)
         if len(cells) > self.cube_outline_limit:
-            GL.glBindBuffer(GL.GL_ELEMENT_ARRAY_BUFFER, 0)
             return
         with _arrays(vertices=self._cube_vertices):
             GL.glColor3f(0.55, 0.55, 0.6)
-            GL.glBindBuffer(GL.GL_ELEMENT_ARRAY_BUFFER, self._cube_edges.id)
-            GL.glDrawElements(GL.GL_LINES, self._cube_edges.count, GL.GL_UNSIGNED_INT, None)
-        GL.glBindBuffer(GL.GL_ELEMENT_ARRAY_BUFFER, 0)
+            _draw_indexed(GL.GL_LINES, self._cube_edges)
 
     def _draw_springs(self, positions: np.ndarray, stress: np.ndarray | None) -> None:
         springs = np.asarray(self.topology.springs)
@@ -279,13 +273,7 @@ class Renderer:
         self._mesh_normals.upload(np.asarray(frame.mesh_normals, np.float32))
         if self._mesh_vertices.count != self._mesh_texcoords.count:
             return  # a frame of another mesh (reload in flight)
-        # headlight: a directional light fixed in eye space, above and behind the viewer
-        GL.glPushMatrix()
-        GL.glLoadIdentity()
-        GL.glLightfv(GL.GL_LIGHT0, GL.GL_POSITION, (0.3, 0.6, 1.0, 0.0))
-        GL.glPopMatrix()
-        GL.glEnable(GL.GL_LIGHTING)
-        GL.glEnable(GL.GL_LIGHT0)
+        _headlight()
         textured = self.has_texture
         if textured:
             GL.glEnable(GL.GL_TEXTURE_3D)
@@ -304,9 +292,7 @@ class Renderer:
             normals=self._mesh_normals,
             texcoords=self._mesh_texcoords if textured else None,
         ):
-            GL.glBindBuffer(GL.GL_ELEMENT_ARRAY_BUFFER, self._mesh_faces.id)
-            GL.glDrawElements(GL.GL_TRIANGLES, self._mesh_faces.count, GL.GL_UNSIGNED_INT, None)
-            GL.glBindBuffer(GL.GL_ELEMENT_ARRAY_BUFFER, 0)
+            _draw_indexed(GL.GL_TRIANGLES, self._mesh_faces)
         if program:
             GL.glUseProgram(0)
         if textured:
@@ -404,6 +390,25 @@ _RAW_LOAD_NAME = _raw("glLoadName")
 _RAW_DRAW_ARRAYS = _raw("glDrawArrays")
 
 
+def _draw_indexed(mode: int, index: _Buffer) -> None:
+    """Draw the client arrays enabled by :class:`_arrays` through the element buffer ``index``
+    (``uint32`` indices), leaving no element buffer bound."""
+    GL.glBindBuffer(GL.GL_ELEMENT_ARRAY_BUFFER, index.id)
+    GL.glDrawElements(mode, index.count, GL.GL_UNSIGNED_INT, None)
+    GL.glBindBuffer(GL.GL_ELEMENT_ARRAY_BUFFER, 0)
+
+
+def _headlight() -> None:
+    """Light on: a directional light fixed in eye space, above and behind the viewer (set
+    with an identity modelview, so the camera carries it)."""
+    GL.glPushMatrix()
+    GL.glLoadIdentity()
+    GL.glLightfv(GL.GL_LIGHT0, GL.GL_POSITION, (0.3, 0.6, 1.0, 0.0))
+    GL.glPopMatrix()
+    GL.glEnable(GL.GL_LIGHTING)
+    GL.glEnable(GL.GL_LIGHT0)
+
+
 class _arrays:  # noqa: N801 - used as a context manager, reads like a statement
     """Enable the client states for the given VBOs and point GL at them; undo on exit."""
 
@@ -472,12 +477,7 @@ class _ObstacleDrawing:
                 moved += offsets[self._owner]
             self._vertices.upload(moved)
             self._offsets = offsets.copy()
-        GL.glPushMatrix()
-        GL.glLoadIdentity()
-        GL.glLightfv(GL.GL_LIGHT0, GL.GL_POSITION, (0.3, 0.6, 1.0, 0.0))
-        GL.glPopMatrix()
-        GL.glEnable(GL.GL_LIGHTING)
-        GL.glEnable(GL.GL_LIGHT0)
+        _headlight()
         GL.glEnable(GL.GL_COLOR_MATERIAL)
         GL.glColorMaterial(GL.GL_FRONT_AND_BACK, GL.GL_AMBIENT_AND_DIFFUSE)
         GL.glColor3f(*OBSTACLE_COLOUR)
