@@ -8,7 +8,6 @@ the translucent mesh with a lattice mode) and rebuilds on a new topology.
 
 from __future__ import annotations
 
-import logging
 import os
 from collections.abc import Callable
 
@@ -16,13 +15,13 @@ import numpy as np
 
 from softbody_server.runtime.frames import Frame, Topology
 from softbody_server.server.viewer.palette import PaletteMesh, part_style
+from softbody_server.server.viewer.render_nodes import RenderNodes
 from softbody_server.server.viewer.skinned import SkinnedMeshNodes
 from softbody_server.viz import cell_stress, cube_instances, stress_colours
 
 CUBE_SCALE = 0.85
 """Each cell's box is drawn this fraction of its size (gaps show the lattice)."""
 
-log = logging.getLogger("softbody.server")
 
 _BOX_VERTICES = np.array(
     [[x, y, z] for z in (-0.5, 0.5) for y in (-0.5, 0.5) for x in (-0.5, 0.5)], np.float32
@@ -35,31 +34,6 @@ _BOX_FACES = np.array(
     ],
     np.uint32,
 )  # fmt: skip
-
-
-class RenderNodes:
-    """Base: the scene nodes of one render mode."""
-
-    outputs: frozenset[str] = frozenset()
-
-    def __init__(self, scene, on_drag: Callable) -> None:
-        self.scene = scene
-        self.on_drag = on_drag
-        self.handles: list = []
-
-    def create(self, frame: Frame) -> None:
-        raise NotImplementedError
-
-    def update(self, frame: Frame) -> int:
-        raise NotImplementedError
-
-    def remove(self) -> None:
-        for handle in self.handles:
-            try:
-                handle.remove()
-            except Exception:  # a node viser already dropped (server stopping): nothing to undo
-                log.warning("could not remove scene node %s", handle.name, exc_info=True)
-        self.handles = []
 
 
 class MeshNodes(RenderNodes):

@@ -36,7 +36,6 @@ and a body that moves rigidly or deforms smoothly costs only its node poses and 
 
 from __future__ import annotations
 
-import logging
 import math
 from collections.abc import Callable
 
@@ -45,8 +44,7 @@ import numpy as np
 from softbody_server.runtime.attachment import point_positions, refined_weights
 from softbody_server.runtime.frames import Frame, Topology
 from softbody_server.server.viewer.palette import part_style
-
-log = logging.getLogger("softbody.server")
+from softbody_server.server.viewer.render_nodes import RenderNodes
 
 #: Largest distance between a vertex as shown and the full-precision mesh, as a fraction of the
 #: body's size (the longest side of its rest bounding box), before a key frame.
@@ -81,18 +79,15 @@ def quantum(size: float) -> float:
     return 2.0 ** math.floor(math.log2(max(size, 1e-9) / 2**QUANTUM_BITS))
 
 
-class SkinnedMeshNodes:
-    """The deformed mesh as one skinned mesh per palette colour (see the module docstring);
-    same interface as :class:`~softbody_server.server.viewer.nodes.RenderNodes`."""
+class SkinnedMeshNodes(RenderNodes):
+    """The deformed mesh as one skinned mesh per palette colour (see the module docstring)."""
 
     outputs = frozenset({"positions", "mesh"})
 
     def __init__(self, scene, on_drag, parts: Callable, *, opacity) -> None:
-        self.scene = scene
-        self.on_drag = on_drag
+        super().__init__(scene, on_drag)
         self._parts_of = parts
         self.opacity = opacity
-        self.handles: list = []
         self.key_frames = 0
         #: key frames for positions (the bones alone off by more than the tolerance), normals
         self.key_causes = {"positions": 0, "budget": 0, "normals": 0}
@@ -277,11 +272,3 @@ class SkinnedMeshNodes:
             count += len(moved)
         self.bone_messages += count
         return 24 * count
-
-    def remove(self) -> None:
-        for handle in self.handles:
-            try:
-                handle.remove()
-            except Exception:  # a node viser already dropped (server stopping): nothing to undo
-                log.warning("could not remove scene node %s", handle.name, exc_info=True)
-        self.handles = []
