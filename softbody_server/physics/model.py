@@ -172,16 +172,26 @@ class Model:
             rest_tab[slot_ji, j] = self.rest_length
             scale_tab[slot_ij, i] = self.stiffness_scale
             scale_tab[slot_ji, j] = self.stiffness_scale
-        # uniform path: every spring in slot k has the same rest length and scale 1
-        slot_rest = np.zeros(K, np.float64)
+        present = spr >= 0
+        slots = ((rest_tab[kk, has], scale_tab[kk, has]) for kk, has in enumerate(present))
+        if not self._set_slots(dirs, nbr, spr, slots):
+            self.slot_rest_table = rest_tab.astype(self.dtype)
+            self.slot_stiffness_table = scale_tab.astype(self.dtype)
+        self.refresh_frozen()
+
+    def _set_slots(self, dirs, nbr: np.ndarray, spr: np.ndarray, slots) -> bool:
+        """Store the slot tables (``dirs`` directions, ``nbr`` neighbours, ``spr`` springs) and
+        each slot's mean rest length; ``slots`` gives, per slot, the rest lengths and stiffness
+        scales of its springs. The uniform path holds when every spring in a slot has the same
+        rest length and scale 1: then the per-particle tables are 1x1 placeholders; otherwise
+        the caller fills them. Returns whether the body is uniform."""
+        slot_rest = np.zeros(len(nbr), np.float64)
         uniform = True
-        for kk in range(K):
-            has = spr[kk] >= 0
-            if not has.any():
+        for kk, (r, scale) in enumerate(slots):
+            if not len(r):
                 continue
-            r = rest_tab[kk, has]
             slot_rest[kk] = r.mean()
-            if np.ptp(r) > 1e-9 * max(r.mean(), 1e-12) or np.any(scale_tab[kk, has] != 1.0):
+            if np.ptp(r) > 1e-9 * max(r.mean(), 1e-12) or np.any(scale != 1.0):
                 uniform = False
         self._contiguity(nbr)
         self.slot_directions = dirs
@@ -192,10 +202,7 @@ class Model:
         if uniform:
             self.slot_rest_table = np.zeros((1, 1), self.dtype)
             self.slot_stiffness_table = np.zeros((1, 1), self.dtype)
-        else:
-            self.slot_rest_table = rest_tab.astype(self.dtype)
-            self.slot_stiffness_table = scale_tab.astype(self.dtype)
-        self.refresh_frozen()
+        return uniform
 
     def _contiguity(self, nbr: np.ndarray) -> None:
         """Per slot the dominant index offset ``j - p``, per (block, slot) whether every spring
@@ -318,36 +325,17 @@ class Model:
         them), in a fraction of its time (20^3 block: about 5 against 40 ms), so that a cut
         does not stall a frame."""
         spr_old = old.slot_spring
-        K = spr_old.shape[0]
         newid = (np.cumsum(keep) - 1).astype(np.int32)
         nbr = np.empty_like(old.slot_neighbour)
         spr = np.empty_like(spr_old)
         _drop_springs(old.slot_neighbour, spr_old, keep, newid, nbr, spr)
         kept = spr >= 0
-        slot_rest = np.zeros(K, np.float64)
-        uniform = True
-        for kk in range(K):
-            has = kept[kk]
-            if not has.any():
-                continue
-            sid = spr[kk, has]
-            r = self.rest_length[sid]
-            slot_rest[kk] = r.mean()
-            if np.ptp(r) > 1e-9 * max(r.mean(), 1e-12) or np.any(self.stiffness_scale[sid] != 1.0):
-                uniform = False
-        self._contiguity(nbr)
-        self.slot_directions = old.slot_directions
-        self.slot_neighbour = nbr
-        self.slot_spring = spr
-        self.slot_rest = slot_rest.astype(self.dtype)
-        self.uniform = uniform
-        if uniform:
-            self.slot_rest_table = np.zeros((1, 1), self.dtype)
-            self.slot_stiffness_table = np.zeros((1, 1), self.dtype)
-        elif old.uniform:  # cannot happen (losing springs keeps a slot uniform): rebuild
-            self.rebuild_tables()
-            return
-        else:
+        sids = (spr[kk, has] for kk, has in enumerate(kept))
+        slots = ((self.rest_length[sid], self.stiffness_scale[sid]) for sid in sids)
+        if not self._set_slots(old.slot_directions, nbr, spr, slots):
+            if old.uniform:  # cannot happen (losing springs keeps a slot uniform): rebuild
+                self.rebuild_tables()
+                return
             zero = np.zeros((), self.dtype)
             one = np.ones((), self.dtype)
             self.slot_rest_table = np.where(kept, old.slot_rest_table, zero)
