@@ -8,21 +8,20 @@ the translucent mesh with a lattice mode) and rebuilds on a new topology.
 
 from __future__ import annotations
 
-import logging
 import os
 from collections.abc import Callable
 
 import numpy as np
 
 from softbody_server.runtime.frames import Frame, Topology
-from softbody_server.server.viewer.palette import PaletteMesh
+from softbody_server.server.viewer.palette import PaletteMesh, part_style
+from softbody_server.server.viewer.render_nodes import RenderNodes
 from softbody_server.server.viewer.skinned import SkinnedMeshNodes
 from softbody_server.viz import cell_stress, cube_instances, stress_colours
 
 CUBE_SCALE = 0.85
 """Each cell's box is drawn this fraction of its size (gaps show the lattice)."""
 
-log = logging.getLogger("softbody.server")
 
 _BOX_VERTICES = np.array(
     [[x, y, z] for z in (-0.5, 0.5) for y in (-0.5, 0.5) for x in (-0.5, 0.5)], np.float32
@@ -35,31 +34,6 @@ _BOX_FACES = np.array(
     ],
     np.uint32,
 )  # fmt: skip
-
-
-class RenderNodes:
-    """Base: the scene nodes of one render mode."""
-
-    outputs: frozenset[str] = frozenset()
-
-    def __init__(self, scene, on_drag: Callable) -> None:
-        self.scene = scene
-        self.on_drag = on_drag
-        self.handles: list = []
-
-    def create(self, frame: Frame) -> None:
-        raise NotImplementedError
-
-    def update(self, frame: Frame) -> int:
-        raise NotImplementedError
-
-    def remove(self) -> None:
-        for handle in self.handles:
-            try:
-                handle.remove()
-            except Exception:  # a node viser already dropped (server stopping): nothing to undo
-                log.warning("could not remove scene node %s", handle.name, exc_info=True)
-        self.handles = []
 
 
 class MeshNodes(RenderNodes):
@@ -84,11 +58,7 @@ class MeshNodes(RenderNodes):
                 f"/body/mesh/{i}",
                 frame.mesh_vertices[ids],
                 faces,
-                color=tuple(int(c) for c in parts.palette[i]),
-                opacity=self.opacity,
-                flat_shading=False,
-                cast_shadow=False,
-                receive_shadow=False,
+                **part_style(parts.palette[i], self.opacity),
             )
             handle.on_drag(self.on_drag)
             self.handles.append(handle)
@@ -237,6 +207,28 @@ def outputs_for(mode: str, topology: Topology | None, *, mesh_with_lattice: bool
     if mode != "mesh" and mesh_with_lattice:
         wanted |= {"mesh"}
     return wanted | {"energy"}
+
+
+def frame_body(server, topology: Topology) -> None:
+    """Aim ``server``'s initial camera at the body's rest box and lay a floor grid under it,
+    sized to the body (the browser viewer and recordings frame a body alike)."""
+    rest = np.asarray(topology.rest_positions, np.float64)
+    if len(rest):
+        lo, hi = rest.min(axis=0), rest.max(axis=0)
+        centre, extent = (lo + hi) / 2, float(max((hi - lo).max(), 0.1))
+    else:
+        centre, extent = np.array([0.5, 0.5, 0.5]), 1.0
+    server.initial_camera.look_at = tuple(centre - [0.0, 0.1 * extent, 0.0])
+    server.initial_camera.position = tuple(centre + [0.0, 0.5 * extent, 1.9 * extent])
+    server.scene.add_grid(
+        "/floor",
+        width=4.0 * extent,
+        height=4.0 * extent,
+        plane="xz",
+        cell_size=0.25 * extent,
+        section_size=extent,
+        position=(float(centre[0]), 0.0, float(centre[2])),
+    )
 
 
 class BodyNodes:
