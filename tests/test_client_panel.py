@@ -135,7 +135,9 @@ def test_a_slider_and_a_checkbox_change_the_servers_parameters(client, server):
     _click(client, x0 + 4, (y0 + y1) / 2, to=(x1 - 4, (y0 + y1) / 2))
     sent = float(client.source.params["stiffness"])
     assert sent > 5 * before, (before, sent)
-    wait_for(lambda: float(loop.params["stiffness"]) == pytest.approx(sent), 5, "stiffness")
+    # up to 60 s: on a fresh checkout the new k makes `auto` switch to vbd, whose kernels
+    # compile on first use (numba, tens of seconds); the value itself is checked exactly
+    wait_for(lambda: float(loop.params["stiffness"]) == pytest.approx(sent), 60, "stiffness")
     assert loop.submit(lambda sim: sim.params.stiffness).result(5) == pytest.approx(sent)
     # the checkbox: inversion recovery switched on the server, and back
     was = bool(loop.params["volume"])
