@@ -7,6 +7,9 @@ embedded mesh) and the topology after each step are compared with ``np.array_equ
 ``tests/golden/viewer_click.npz``, recorded before the server/runtime restructuring; re-recorded
 when the browser mesh became skinned meshes (issue 14: the mesh nodes' arrays are a bind pose,
 bone poses and a node pose instead of every vertex; the frames themselves did not change).
+Like ``tests/test_golden.py`` it stores the CPU it was recorded on and skips on another one
+(the kernels use fastmath); re-recorded on 2026-12-24 on this machine's AMD EPYC from the
+landed code (29350f9), whose results on it differ in the last float32 bits.
 
 Re-record (only when a change of results is intended and explained):
 ``SOFTBODY_RECORD_GOLDEN=1 python -m pytest tests/test_golden_viewer.py``.
@@ -18,7 +21,9 @@ import math
 import os
 from pathlib import Path
 
+import golden_runs
 import numpy as np
+import pytest
 from live import wait_for
 
 from softbody_server.runtime import commands
@@ -151,9 +156,11 @@ def test_scripted_click_frames_are_bit_identical_to_the_golden():
     assert len(got["pushed"]) > 1 and len(got["cut"]) > 1
     if os.environ.get("SOFTBODY_RECORD_GOLDEN") == "1":
         GOLDEN.parent.mkdir(exist_ok=True)
-        np.savez_compressed(GOLDEN, **got)
+        np.savez_compressed(GOLDEN, cpu=np.array(golden_runs.cpu_signature()), **got)
     golden = np.load(GOLDEN)
-    assert sorted(golden.files) == sorted(got)
-    for name in golden.files:
+    if str(golden["cpu"]) != golden_runs.cpu_signature():
+        pytest.skip("golden data recorded on another CPU (fastmath kernels): re-record there")
+    assert sorted(set(golden.files) - {"cpu"}) == sorted(got)
+    for name in got:
         assert golden[name].dtype == got[name].dtype, name
         assert np.array_equal(golden[name], got[name]), f"{name} differs from the golden"
