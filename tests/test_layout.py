@@ -1,8 +1,11 @@
 """The constant-offset runs of ``physics.layout``: they cover every spring exactly once, read only
-particle indices, and the kernels that use them give bit-identical results to a neighbour-table
-gather and to the contiguous block path."""
+particle indices, and the kernels that use them agree with a neighbour-table gather and with the
+contiguous block path to float32 rounding (bit for bit where the CPU's vector and scalar 1/sqrt
+agree)."""
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 import pytest
@@ -106,10 +109,27 @@ def _gather_forces(X, V, nbr, slot_rest, k, b, F):
         F[2, p] = fz
 
 
+def _term_scale(X, V, nbr, slot_rest, k, b):
+    """Per component, the sum over the particle's springs of |term| + k |d| [N] (float64):
+    the magnitude that float32 rounding of the force sum scales with."""
+    X = X.astype(np.float64)
+    V = V.astype(np.float64)
+    S = np.zeros_like(X)
+    own = np.arange(X.shape[1])
+    for kk in range(nbr.shape[0]):
+        j = nbr[kk]
+        d = X[:, j] - X
+        length = np.sqrt(np.maximum((d * d).sum(0), 1e-30))
+        fs = k * (1 - slot_rest[kk] / length) + b * ((V[:, j] - V) * d).sum(0) / length**2
+        fs[j == own] = 0.0
+        S += np.abs(fs * d) + k * np.abs(d)
+    return S
+
+
 @pytest.mark.parametrize("parallel", [False, True])
 @pytest.mark.parametrize("neighbours", [6, 18, 26])
 @pytest.mark.parametrize("mesh", ["bunny", "sphere", "torus"])
-def test_run_forces_equal_a_gather_bit_for_bit(mesh, neighbours, parallel):
+def test_run_forces_equal_a_gather_to_rounding(mesh, neighbours, parallel):
     sim = _mesh(mesh, 14, neighbours)
     m, s = sim.model, sim.state
     rng = np.random.default_rng(3)
@@ -122,10 +142,17 @@ def test_run_forces_equal_a_gather_bit_for_bit(mesh, neighbours, parallel):
     ker(X, V, *m.topology, m.frozen, s.f_ext, c, sim._arrays.scratch, A)
     F = np.empty_like(X)
     _gather_forces(X, V, m.slot_neighbour, m.slot_rest, c[kn.C_K], c[kn.C_B], F)
-    assert np.array_equal(A, F)
+    # Bit for bit on the Intel Rocket Lake this was written on; in general fastmath lets LLVM
+    # compute the vectorised loops' 1/sqrt (an estimate plus a Newton step) and contractions
+    # differently from the scalar gather's: on a Zen 5 EPYC 2724 of 3123 components differ, by
+    # at most 0.59 eps * S, where S is the sum of the terms' magnitudes (the float32 rounding
+    # scale of the sum). A wrong neighbour or a lost spring is off by a whole term.
+    S = _term_scale(X, V, m.slot_neighbour, m.slot_rest, float(c[kn.C_K]), float(c[kn.C_B]))
+    eps = np.finfo(np.float32).eps
+    assert np.all(np.abs(A.astype(np.float64) - F) <= 4 * eps * S)
 
 
-def test_runs_equal_the_contiguous_block_path_bit_for_bit():
+def test_runs_equal_the_contiguous_block_path_to_rounding():
     """A full block stepped once on its contiguous path and once with every (block, slot) pair
     forced onto runs: the same positions after 30 frames with damping, gravity, floor, pins."""
     from softbody_server.physics.benchmark import block_scene
@@ -134,7 +161,9 @@ def test_runs_equal_the_contiguous_block_path_bit_for_bit():
     out = []
     for force_runs in (False, True):
         eff = Effects(gravity=(0, -9.81, 0), floor=Floor(height=0.55), pins=[Selector(above=1.3)])
-        sim = Simulator(block_scene(10, effects=eff))
+        # 10 substeps: the explicit step is stable (one substep of 10 ms at k = 500 N/m, 10 g
+        # blows the block up, and a diverging run cannot be compared but bit for bit)
+        sim = Simulator(dataclasses.replace(block_scene(10, effects=eff), substeps=10))
         if force_runs:
             m = sim.model
             m.block_mode[...] = 0
@@ -143,8 +172,13 @@ def test_runs_equal_the_contiguous_block_path_bit_for_bit():
         sim.set_local_force(np.arange(0, sim.model.particle_count, 9), [0.2, 0.0, 0.1])
         sim.step(30)
         out.append(np.asarray(sim.positions).copy())
-    assert np.array_equal(out[0], out[1])
-    assert not np.array_equal(out[0], Simulator(block_scene(10)).positions)  # it moved
+    # bit for bit on the Rocket Lake; in general (see above) the two loops may round differently:
+    # after 300 substeps the Zen 5 EPYC measured 6.0e-7 m (4 ulps of the 1.4 m coordinate); the
+    # bound is 32 ulps, while a wrong offset moves particles by centimetres
+    scale = float(np.abs(out[0]).max())
+    assert np.abs(out[0] - out[1]).max() <= 32 * np.finfo(np.float32).eps * scale
+    rest = Simulator(block_scene(10)).positions
+    assert np.abs(out[0] - rest).max() > 0.01  # it moved
 
 
 _TABLES = ("slot_neighbour", "slot_spring", "slot_rest", "slot_rest_table", "slot_stiffness_table",
