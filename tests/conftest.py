@@ -15,6 +15,17 @@ import pytest
 
 SHARED_MESHES = Path(__file__).resolve().parent.parent.parent / "shared" / "meshes"
 REQUIRE_ALL = os.environ.get("SOFTBODY_REQUIRE_ALL") == "1"
+CHROMIUM_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
+"""Debian's chromium, headless, drawing WebGL in software (swiftshader), with nothing online."""
 
 
 def missing_tool(reason: str) -> None:
@@ -40,6 +51,16 @@ def require_xvfb() -> str:
     if path is None:
         missing_tool("Xvfb is not installed")
     return path
+
+
+@pytest.fixture(scope="module")
+def display():
+    """A virtual X display (Xvfb + Mesa) for the module's native-client tests; its name."""
+    require_xvfb()
+    from softbody_server.client.xvfb import virtual_display
+
+    with virtual_display() as name:
+        yield name
 
 
 @pytest.fixture(scope="session")

@@ -13,24 +13,12 @@ import time
 import live
 import numpy as np
 import pytest
-from conftest import require_chromium
+from conftest import CHROMIUM_ARGS, require_chromium
 from live import positions, viewer_server
 
 from softbody_server.runtime import commands
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
-
-CHROMIUM_ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--use-angle=swiftshader",
-    "--enable-unsafe-swiftshader",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
-
 
 wait_for = functools.partial(live.wait_for, timeout=30.0)  # software WebGL is slow
 

@@ -5,26 +5,16 @@ change the server's parameters through the protocol."""
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import require_xvfb
-from live import native_server, wait_for
+from live import draw_until as _draw_until
+from live import native_client, native_server, wait_for
 
 pytestmark = pytest.mark.gl
 
 TOKEN = "panel-test-token"
-
-
-@pytest.fixture(scope="module")
-def display():
-    require_xvfb()
-    from softbody_server.client.xvfb import virtual_display
-
-    with virtual_display() as name:
-        yield name
 
 
 @pytest.fixture(scope="module")
@@ -35,30 +25,15 @@ def server():
 
 @pytest.fixture
 def client(display, server):  # noqa: ARG001 - needs the display
-    from softbody_server.client.app import ClientApp
-    from softbody_server.client.sources import RemoteSource
-
-    _, endpoint = server
-    source = RemoteSource(f"127.0.0.1:{endpoint.port}", token=TOKEN)
-    app = ClientApp(source, mode="mesh", texture="checker", width=900, height=700, panel=True)
-    yield app
-    app.close()
+    with native_client(server[1], TOKEN, mode="mesh", texture="checker", width=900, height=700,
+                       panel=True) as app:  # fmt: skip
+        yield app
 
 
 def _frames(app, n=3):
     for _ in range(n):
         app.step()
         app.present()
-
-
-def _draw_until(app, predicate, timeout=20.0):
-    end = time.perf_counter() + timeout
-    while time.perf_counter() < end:
-        if app.step() and predicate(app):
-            return True
-        app.present()
-        time.sleep(0.01)
-    return False
 
 
 def _click(app, x, y, *, to=None):
@@ -247,8 +222,6 @@ def test_f1_hides_and_shows_the_panel_and_keys_still_reach_the_client(client):
 
 
 def test_a_refused_change_shows_the_servers_value_again(display):  # noqa: ARG001
-    from softbody_server.client.app import ClientApp
-    from softbody_server.client.sources import RemoteSource
     from softbody_server.physics.simulator import Simulator
     from softbody_server.runtime.loop import ClientLimits, SimulationLoop
     from softbody_server.server.native import NativeEndpoint
@@ -257,19 +230,15 @@ def test_a_refused_change_shows_the_servers_value_again(display):  # noqa: ARG00
     loop = SimulationLoop(sim, log_every=0, limits=ClientLimits(max_substeps=10)).start()
     endpoint = NativeEndpoint(loop, port=0, token=TOKEN, source="cube")
     endpoint.start()
-    app = None
     try:
-        source = RemoteSource(f"127.0.0.1:{endpoint.port}", token=TOKEN)
-        app = ClientApp(source, mode="mesh", width=900, height=700, panel=True)
-        assert _draw_until(app, lambda a: a.source.frame is not None)
-        before = app.source.params["substeps"]
-        app.panel.send("substeps", 50)  # what the substeps slider sends
-        assert app.source.params["substeps"] == 50
-        assert _draw_until(app, lambda a: a.source.params["substeps"] == before, 10)
-        assert "over this server's limit of 10" in app.last_notice
-        assert loop.params["substeps"] == before
+        with native_client(endpoint, TOKEN, mode="mesh", width=900, height=700, panel=True) as app:
+            assert _draw_until(app, lambda a: a.source.frame is not None)
+            before = app.source.params["substeps"]
+            app.panel.send("substeps", 50)  # what the substeps slider sends
+            assert app.source.params["substeps"] == 50
+            assert _draw_until(app, lambda a: a.source.params["substeps"] == before, 10)
+            assert "over this server's limit of 10" in app.last_notice
+            assert loop.params["substeps"] == before
     finally:
-        if app is not None:
-            app.close()
         endpoint.stop()
         loop.stop()

@@ -7,66 +7,29 @@ protocol (as in ``test_server_app``), recording what the server sends it.
 
 from __future__ import annotations
 
-import asyncio
-import threading
 from contextlib import contextmanager
 
 import numpy as np
 import pytest
-from live import positions, wait_for
+from live import CAMERA, ViserClient, native_client, positions, viewer_server, wait_for
 
 from softbody_server.runtime import commands
 
-CAMERA = {
-    "type": "ViewerCameraMessage",
-    "wxyz": (1.0, 0.0, 0.0, 0.0),
-    "position": (0.0, 1.0, 3.0),
-    "fov": 1.0,
-    "near": 0.01,
-    "far": 100.0,
-    "image_height": 480,
-    "image_width": 640,
-    "look_at": (0.0, 0.5, 0.0),
-    "up_direction": (0.0, 1.0, 0.0),
-}
 
+class Recorder(ViserClient):
+    """A viser client (:class:`live.ViserClient`) that keeps every scene message naming an
+    obstacle node."""
 
-class Recorder:
-    """A viser client that keeps every scene message naming an obstacle node."""
+    camera = {**CAMERA, "position": (0.0, 1.0, 3.0), "look_at": (0.0, 0.5, 0.0)}
 
     def __init__(self, port: int):
-        self.port = port
         self.obstacle_messages: list[dict] = []
-        self.ready = threading.Event()
-        self._stop = False
-        self._thread = threading.Thread(target=lambda: asyncio.run(self._main()), daemon=True)
-        self._thread.start()
-        assert self.ready.wait(20), "client did not connect"
+        super().__init__(port)
 
-    async def _main(self):
-        import msgspec
-        import viser
-        import websockets
-        import zstandard
-
-        dctx = zstandard.ZstdDecompressor()
-        async with websockets.connect(
-            f"ws://127.0.0.1:{self.port}",
-            subprotocols=[f"viser-v{viser.__version__}"],
-            max_size=None,
-        ) as ws:
-            await ws.send(msgspec.msgpack.encode(CAMERA))
-            self.ready.set()
-            while not self._stop:
-                try:
-                    raw = await asyncio.wait_for(ws.recv(), 0.2)
-                except TimeoutError:
-                    continue
-                n, c = int.from_bytes(raw[:8], "little"), int.from_bytes(raw[8:16], "little")
-                batch = msgspec.msgpack.decode(dctx.decompress(raw[16 : 16 + c], max_output_size=n))
-                for m in batch["messages"]:
-                    if str(m.get("name", "")).startswith("/obstacles/"):
-                        self.obstacle_messages.append(m)
+    def on_messages(self, messages: list[dict]) -> None:
+        for m in messages:
+            if str(m.get("name", "")).startswith("/obstacles/"):
+                self.obstacle_messages.append(m)
 
     def positions_sent(self, name: str) -> list[tuple]:
         """Every position the server sent for node ``name`` (creation and updates)."""
@@ -81,29 +44,15 @@ class Recorder:
                 out.append(tuple(props["position"]))
         return out
 
-    def close(self):
-        self._stop = True
-        self._thread.join(5)
-
 
 @contextmanager
 def scene_viewer(name: str):
-    from softbody_server.runtime.builder import default_builder, warm_up
-    from softbody_server.runtime.loop import SimulationLoop
-    from softbody_server.server.viewer import ViewerApp
-
-    sim = default_builder(name)
-    warm_up(sim)
-    loop = SimulationLoop(sim, log_every=0)
-    app = ViewerApp(loop, port=0, source=f"{name}.toml", resolution=8, texture="checker")
-    loop.start()
-    client = Recorder(app.port)
-    try:
-        yield app, loop, client
-    finally:
-        client.close()
-        app.stop()
-        loop.stop()
+    with viewer_server(f"{name}.toml", resolution=8) as (app, loop):
+        client = Recorder(app.port)
+        try:
+            yield app, loop, client
+        finally:
+            client.close()
 
 
 def test_press_box_is_drawn_and_moves_with_the_frames():
@@ -197,15 +146,9 @@ def test_every_body_of_the_pile_is_picked_pushed_pulled_and_cut(tool):
 
 # ------------------------------------------------------------------ the native client
 @pytest.mark.gl
-def test_native_client_draws_the_press_moving_down():
+def test_native_client_draws_the_press_moving_down(display):  # noqa: ARG001 - needs the display
     """The press over the native protocol: the topology carries the box's surface, the frames
     its offset; the client's screenshots show the box (its slate blue) and it lower later."""
-    from conftest import require_xvfb
-
-    require_xvfb()
-    from softbody_server.client.app import ClientApp
-    from softbody_server.client.sources import RemoteSource
-    from softbody_server.client.xvfb import virtual_display
     from softbody_server.runtime.builder import default_builder, warm_up
     from softbody_server.runtime.loop import SimulationLoop
     from softbody_server.server.native import NativeEndpoint
@@ -215,15 +158,9 @@ def test_native_client_draws_the_press_moving_down():
     loop = SimulationLoop(sim, log_every=0)
     endpoint = NativeEndpoint(loop, port=0, token="t", source="press.toml")
     endpoint.start()
-    with virtual_display():
-        app = ClientApp(
-            RemoteSource(f"127.0.0.1:{endpoint.port}", token="t"),
-            mode="particles",
-            width=320,
-            height=240,
-        )
-        try:
-            loop.start()
+    try:
+        with native_client(endpoint, "t", mode="particles", width=320, height=240) as app:
+            loop.start()  # once the client is connected: it sees the frames from t = 0
 
             def shot_at(t: float):
                 for _ in range(3000):
@@ -250,7 +187,6 @@ def test_native_client_draws_the_press_moving_down():
                 frame1.obstacle_offsets[0], [0.0, -0.25 * (frame1.time - 0.5), 0.0], atol=0.01
             )
             assert low1 > low0 + 5  # drawn lower: the box came down 0.25 m
-        finally:
-            app.close()
-            endpoint.stop()
-            loop.stop()
+    finally:
+        endpoint.stop()
+        loop.stop()

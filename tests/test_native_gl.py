@@ -3,27 +3,17 @@ started here, the glfw + PyOpenGL client connected to it under Xvfb + Mesa llvmp
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
-from conftest import require_xvfb
-from live import native_server
+from live import draw_until as _draw_until
+from live import native_client, native_server, wait_for
+from live import positions as _server_positions
 
 from softbody_server.errors import UserError
 
 pytestmark = pytest.mark.gl
 
 TOKEN = "gl-test-token"
-
-
-@pytest.fixture(scope="module")
-def display():
-    require_xvfb()
-    from softbody_server.client.xvfb import virtual_display
-
-    with virtual_display() as name:
-        yield name
 
 
 @pytest.fixture(scope="module")
@@ -34,28 +24,9 @@ def server():
 
 @pytest.fixture
 def client(display, server):  # noqa: ARG001 - needs the display
-    from softbody_server.client.app import ClientApp
-    from softbody_server.client.sources import RemoteSource
-
-    _, endpoint = server
-    source = RemoteSource(f"127.0.0.1:{endpoint.port}", token=TOKEN)
-    app = ClientApp(source, mode="mesh", texture="checker", width=320, height=240)
-    yield app
-    app.close()
-
-
-def _draw_until(app, predicate, timeout=20.0):
-    end = time.perf_counter() + timeout
-    while time.perf_counter() < end:
-        if app.step() and predicate(app):
-            return True
-        app.present()
-        time.sleep(0.01)
-    return False
-
-
-def _server_positions(loop) -> np.ndarray:
-    return loop.submit(lambda sim: np.array(sim.positions)).result(5)
+    with native_client(server[1], TOKEN, mode="mesh", texture="checker", width=320,
+                       height=240) as app:  # fmt: skip
+        yield app
 
 
 def test_client_renders_the_servers_body_with_texture_colours(client):
@@ -117,10 +88,10 @@ def test_f_pushes_along_the_view_direction_and_h_cuts_on_the_server(client, serv
     client.on_key(client.window, glfw.KEY_H, 0, glfw.RELEASE, 0)
     cut = client.picked.copy()
     assert len(cut)
-    end = time.perf_counter() + 5
-    while loop.submit(lambda sim: np.array(sim.alive)[cut].any()).result(5):
-        assert time.perf_counter() < end, "the cut never reached the server"
-        time.sleep(0.02)
+    wait_for(
+        lambda: not loop.submit(lambda sim: np.array(sim.alive)[cut].any()).result(30),
+        what="the cut to reach the server",
+    )
     assert _draw_until(client, lambda a: a.source.topology.version != version, 5)
     assert not client.source.topology.alive[cut].any()
     assert not np.isin(client.renderer._alive_indices, cut).any()
@@ -155,10 +126,10 @@ def test_right_drag_grabs_particles_and_pulls_them_to_the_cursor(client, server)
     assert moved @ pull > 0.3 * (pull @ pull), (moved, pull)  # towards the cursor
     client.on_mouse_button(client.window, glfw.MOUSE_BUTTON_RIGHT, glfw.RELEASE, 0)
     assert client.grabbed is None
-    end = time.perf_counter() + 5
-    while loop.submit(lambda sim: sim.control.local_idx.size).result(5):
-        assert time.perf_counter() < end, "the grab was never released on the server"
-        time.sleep(0.02)
+    wait_for(
+        lambda: not loop.submit(lambda sim: sim.control.local_idx.size).result(30),
+        what="the grab to be released on the server",
+    )
 
 
 @pytest.mark.parametrize(
@@ -175,8 +146,7 @@ def test_client_refused_with_the_servers_reason_while_the_server_steps(
     kw = {} if version is None else {"protocol_version": version}
     with pytest.raises(UserError, match=reason):
         RemoteSource(f"127.0.0.1:{endpoint.port}", token=token, **kw)
-    time.sleep(0.1)
-    assert loop._steps > steps
+    wait_for(lambda: loop._steps > steps, what="the server stepping on")
 
 
 def test_cli_screenshot_from_a_server_and_in_local_mode(display, server, tmp_path):  # noqa: ARG001

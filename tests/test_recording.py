@@ -12,20 +12,10 @@ import time
 
 import numpy as np
 import pytest
-from conftest import require_chromium
+from conftest import CHROMIUM_ARGS, require_chromium
+from live import ViserClient, wait_for
 
 from softbody_server.cli import main
-
-CHROMIUM_ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--use-angle=swiftshader",
-    "--enable-unsafe-swiftshader",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
 
 
 @pytest.mark.parametrize(
@@ -117,13 +107,6 @@ def _checker_rows(page) -> tuple[float, float]:
     return float(body.mean()), float(np.argwhere(body)[:, 0].mean())
 
 
-def _wait(predicate, timeout, what):
-    end = time.monotonic() + timeout
-    while not predicate():
-        assert time.monotonic() < end, f"timed out waiting for {what}"
-        time.sleep(0.2)
-
-
 def _settled(page, timeout: float = 60.0) -> tuple[float, float]:
     """:func:`_checker_rows` once two shots 0.5 s apart agree (a loaded machine draws the
     scrubbed frame late)."""
@@ -147,7 +130,7 @@ def _play_and_scrub(browser, url: str) -> None:
     clock = page.locator('input[inputmode="decimal"]').first
     clock.wait_for(timeout=60_000)
     first = clock.input_value()
-    _wait(lambda: clock.input_value() != first, 60, "the playback clock")
+    wait_for(lambda: clock.input_value() != first, 60, "the playback clock", interval=0.2)
     # pause (space over the view), then scrub: the sphere falls 0.6 m and lands
     page.mouse.click(700, 300)
     page.keyboard.press("Space")
@@ -182,77 +165,25 @@ def test_chromium_plays_the_recording_from_a_static_server_and_the_body_moves(
             browser.close()
 
 
-class _Browser:
-    """A websocket client speaking viser's protocol (what a browser sends first is its camera:
-    that makes it a client), in its own thread; keeps the files the server sends it."""
-
-    CAMERA = {
-        "type": "ViewerCameraMessage",
-        "wxyz": (1.0, 0.0, 0.0, 0.0),
-        "position": (0.5, 0.9, 2.4),
-        "fov": 1.0,
-        "near": 0.01,
-        "far": 100.0,
-        "image_height": 480,
-        "image_width": 640,
-        "look_at": (0.5, 0.4, 0.5),
-        "up_direction": (0.0, 1.0, 0.0),
-    }
+class _Browser(ViserClient):
+    """A viser client (:class:`live.ViserClient`) that keeps the files the server sends it."""
 
     def __init__(self, port: int):
-        import asyncio
-
-        self.port = port
         self.starts: dict[str, dict] = {}
         self.parts: dict[str, dict[int, bytes]] = {}
-        self.ready = threading.Event()
-        self._stop = False
-        self._thread = threading.Thread(target=lambda: asyncio.run(self._main()), daemon=True)
-        self._thread.start()
-        assert self.ready.wait(20), "the client did not connect"
+        super().__init__(port)
 
-    async def _main(self):
-        import asyncio
-
-        import msgspec
-        import viser
-        import websockets
-        import zstandard
-
-        dctx = zstandard.ZstdDecompressor()
-        self._aloop = asyncio.get_running_loop()
-        async with websockets.connect(
-            f"ws://127.0.0.1:{self.port}",
-            subprotocols=[f"viser-v{viser.__version__}"],
-            max_size=None,
-        ) as ws:
-            self._ws = ws
-            await ws.send(msgspec.msgpack.encode(self.CAMERA))
-            self.ready.set()
-            while not self._stop:
-                try:
-                    raw = await asyncio.wait_for(ws.recv(), 0.2)
-                except TimeoutError:
-                    continue
-                n, c = int.from_bytes(raw[:8], "little"), int.from_bytes(raw[8:16], "little")
-                batch = msgspec.msgpack.decode(dctx.decompress(raw[16 : 16 + c], max_output_size=n))
-                for m in batch["messages"]:
-                    if m.get("type") == "FileTransferStartDownload":
-                        self.starts[m["transfer_uuid"]] = m
-                    elif m.get("type") == "FileTransferPart":
-                        content = m["content"]
-                        assert isinstance(content, bytes), type(content)  # sent inline
-                        self.parts.setdefault(m["transfer_uuid"], {})[m["part_index"]] = content
+    def on_messages(self, messages: list[dict]) -> None:
+        for m in messages:
+            if m.get("type") == "FileTransferStartDownload":
+                self.starts[m["transfer_uuid"]] = m
+            elif m.get("type") == "FileTransferPart":
+                content = m["content"]
+                assert isinstance(content, bytes), type(content)  # sent inline
+                self.parts.setdefault(m["transfer_uuid"], {})[m["part_index"]] = content
 
     def click(self, handle) -> None:
-        import asyncio
-
-        import msgspec
-
-        message = {"type": "GuiUpdateMessage", "uuid": handle._impl.uuid, "updates": {}}
-        message["updates"]["value"] = True
-        data = msgspec.msgpack.encode(message)
-        asyncio.run_coroutine_threadsafe(self._ws.send(data), self._aloop).result(5)
+        self.set_value(handle, True)
 
     def files(self) -> dict[str, bytes]:
         out = {}
@@ -262,14 +193,10 @@ class _Browser:
                 out[start["filename"]] = b"".join(bytes(parts[i]) for i in range(len(parts)))
         return out
 
-    def close(self):
-        self._stop = True
-        self._thread.join(5)
-
 
 @pytest.mark.slow
 def test_the_viewers_record_button_downloads_a_recording_of_the_moving_body(tmp_path):
-    from live import viewer_server, wait_for
+    from live import viewer_server
 
     from softbody_server.record import RECORD_LABEL, STOP_LABEL, read_recording
     from softbody_server.runtime import commands

@@ -6,13 +6,17 @@ viser's protocol (what a browser sends first is its camera; that makes it a clie
 
 from __future__ import annotations
 
-import asyncio
-import threading
 import time
 
 import numpy as np
 import pytest
-from live import positions, viewer_server, wait_for
+from live import (
+    CAMERA,
+    RawClient,  # noqa: F401 - other tests and scripts import it from here
+    positions,
+    served_viewer,
+    wait_for,
+)
 
 from softbody_server.assets import bundled_meshes
 from softbody_server.errors import UserError
@@ -84,85 +88,6 @@ def test_cube_instances_of_a_unit_cell():
 
 
 # ------------------------------------------------------------------ app with a real server
-CAMERA = {
-    "type": "ViewerCameraMessage",
-    "wxyz": (1.0, 0.0, 0.0, 0.0),
-    "position": (0.5, 0.9, 2.4),
-    "fov": 1.0,
-    "near": 0.01,
-    "far": 100.0,
-    "image_height": 480,
-    "image_width": 640,
-    "look_at": (0.5, 0.4, 0.5),
-    "up_direction": (0.0, 1.0, 0.0),
-}
-
-
-class RawClient:
-    """A websocket client speaking viser's protocol, in its own thread; counts body frames,
-    records the notifications it is shown, and sends any message (as a modified browser)."""
-
-    def __init__(self, port: int):
-        self.port = port
-        self.frames = 0
-        self.notifications: list[tuple[str, str]] = []
-        self.ready = threading.Event()
-        self._stop = False
-        self._thread = threading.Thread(target=lambda: asyncio.run(self._main()), daemon=True)
-        self._thread.start()
-        assert self.ready.wait(20), "raw client did not connect"
-
-    async def _main(self):
-        import msgspec
-        import viser
-        import websockets
-        import zstandard
-
-        dctx = zstandard.ZstdDecompressor()
-        self._aloop = asyncio.get_running_loop()
-        async with websockets.connect(
-            f"ws://127.0.0.1:{self.port}",
-            subprotocols=[f"viser-v{viser.__version__}"],
-            max_size=None,
-        ) as ws:
-            self._ws = ws
-            await ws.send(msgspec.msgpack.encode(CAMERA))
-            self.ready.set()
-            while not self._stop:
-                try:
-                    raw = await asyncio.wait_for(ws.recv(), 0.2)
-                except TimeoutError:
-                    continue
-                n, c = int.from_bytes(raw[:8], "little"), int.from_bytes(raw[8:16], "little")
-                batch = msgspec.msgpack.decode(dctx.decompress(raw[16 : 16 + c], max_output_size=n))
-                if any(str(m.get("name", "")).startswith("/body/") for m in batch["messages"]):
-                    self.frames += 1
-                for m in batch["messages"]:
-                    if m.get("type") == "NotificationShowMessage":
-                        self.notifications.append((m["props"]["title"], m["props"]["body"]))
-
-    def send(self, message: dict) -> None:
-        import msgspec
-
-        data = msgspec.msgpack.encode(message)
-        asyncio.run_coroutine_threadsafe(self._ws.send(data), self._aloop).result(5)
-
-    def set_value(self, handle, value) -> None:
-        """What a browser sends when a control changes (any value, unchecked)."""
-        message = {"type": "GuiUpdateMessage", "uuid": handle._impl.uuid, "updates": {}}
-        message["updates"]["value"] = value
-        self.send(message)
-
-    def notified(self, n: int, timeout: float = 10.0) -> list[tuple[str, str]]:
-        """Wait for the ``n``-th notification; returns all so far."""
-        wait_for(lambda: len(self.notifications) >= n, timeout, what=f"notification {n}")
-        return list(self.notifications)
-
-    def close(self):
-        self._stop = True
-        self._thread.join(5)
-
-
 def stalled_client(port: int):
     """A viser client that reports its camera and then never reads: its TCP window fills up."""
     import os
@@ -193,11 +118,8 @@ def stalled_client(port: int):
 
 @pytest.fixture(scope="module")
 def served():
-    with viewer_server() as (app, loop):
-        client = RawClient(app.port)
-        wait_for(lambda: app.node_names(), what="body nodes")
+    with served_viewer() as (app, loop, client):
         yield app, loop, client
-        client.close()
 
 
 @pytest.mark.parametrize(
