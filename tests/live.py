@@ -8,6 +8,7 @@ softbody_server is imported lazily so a test that never starts the viewer does n
 from __future__ import annotations
 
 import asyncio
+import os
 import threading
 import time
 from contextlib import contextmanager
@@ -183,7 +184,7 @@ def native_client(endpoint, token: str, **options):
         app.close()
 
 
-def draw_until(app, predicate, timeout: float = 20.0) -> bool:
+def draw_until(app, predicate, timeout: float = 60.0) -> bool:
     """Step and draw the native client until ``predicate(app)`` holds after a new frame; False
     when ``timeout`` seconds pass first."""
     end = time.perf_counter() + timeout
@@ -203,6 +204,21 @@ def wait_for(predicate, timeout=20.0, what="condition", interval=0.05):
             return
         time.sleep(interval)
     raise AssertionError(f"timed out waiting for {what}")
+
+
+def cpu_wait(pid: int | None = None, thread: int | None = None) -> float:
+    """Seconds the thread ``thread`` (a native thread id; None: the main one) of process ``pid``
+    (None: this one) has spent runnable but waiting for a CPU: the second field of Linux's
+    ``schedstat``, readable while the process is a zombie too. This is the time a loaded machine
+    withheld the CPU, which the program could not use; 0.0 where the kernel does not say, so a
+    bound that leaves it out stays the strict one."""
+    pid = os.getpid() if pid is None else pid
+    path = f"/proc/{pid}/schedstat" if thread is None else f"/proc/{pid}/task/{thread}/schedstat"
+    try:
+        with open(path) as f:
+            return int(f.read().split()[1]) * 1e-9
+    except (OSError, IndexError, ValueError):
+        return 0.0
 
 
 def positions(loop) -> np.ndarray:

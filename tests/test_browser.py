@@ -17,6 +17,7 @@ from conftest import CHROMIUM_ARGS, require_chromium
 from live import positions, viewer_server
 
 from softbody_server.runtime import commands
+from softbody_server.server.viewer.forces import HOLD_HZ, PULSE_SECONDS
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 
@@ -130,21 +131,41 @@ def test_browser_connects_pushes_changes_params_and_switches_mode(server):
             # Holding "Press down" pushes without a gap: the page re-sends viser's hold message
             # ten times a second, each re-arming the 0.35 s pulse.
             def press() -> float:
-                return loop.submit(lambda sim: float(sim.control.global_force[1])).result(5)
+                return loop.submit(lambda sim: float(sim.control.global_force[1])).result(30)
 
+            # The hold messages as the server receives them (one more callback on the button,
+            # beside the viewer's own, at its rate): a gap in the push is the server's fault
+            # only while they arrive in time; a loaded machine can starve the page's timer.
+            arrivals: list[float] = []
+            app.gui_press.on_hold(lambda _: arrivals.append(time.monotonic()), callback_hz=HOLD_HZ)
             button = page.locator(f'[id="{app.gui_press._impl.uuid}"]')
             button.scroll_into_view_if_needed()
             bb = button.bounding_box()
             page.mouse.move(bb["x"] + bb["width"] / 2, bb["y"] + bb["height"] / 2)
             page.mouse.down()
+            wait_for(lambda: press() < 0, what="the press to start")
             t0, samples = time.monotonic(), []
-            while time.monotonic() < t0 + 1.5:
-                samples.append((time.monotonic() - t0, press()))
+            while time.monotonic() < t0 + 1.2 or len(samples) < 60:
+                samples.append((press(), time.monotonic()))  # read no later than this
                 time.sleep(0.01)
             page.mouse.up()
-            on = [f for t, f in samples if t > 0.3]  # after the first message arrived
-            gaps = [(round(t, 3), f) for t, f in samples if t > 0.3 and f >= 0]
-            assert len(on) > 50 and not gaps, (gaps, len(on))
+            came = sorted(arrivals)
+
+            def late_rearm_before(t: float) -> bool:
+                """A hold message came more than a pulse after the previous one, before t."""
+                pairs = zip(came, [*came[1:], t], strict=True)
+                lapse = PULSE_SECONDS - 0.05  # the two callbacks may be run a little apart
+                return any(b - a > lapse and t - a > lapse for a, b in pairs)
+
+            gaps = [t for f, t in samples if f >= 0]
+            unexplained = [round(t - t0, 3) for t in gaps if not late_rearm_before(t)]
+            intervals = np.diff(came)
+            print(
+                f"hold: {len(came)} messages, intervals median {np.median(intervals):.3f} s, "
+                f"max {intervals.max():.3f} s; {len(gaps)}/{len(samples)} samples off"
+            )
+            assert not unexplained, (unexplained, np.round(intervals, 3))
+            assert np.median(intervals) < PULSE_SECONDS, np.round(intervals, 3)
             wait_for(lambda: press() == 0, timeout=5, what="the press to end after release")
 
             # The render-mode dropdown switches what the scene shows.

@@ -113,18 +113,19 @@ def test_a_slider_and_a_checkbox_change_the_servers_parameters(client, server):
     # up to 60 s: on a fresh checkout the new k makes `auto` switch to vbd, whose kernels
     # compile on first use (numba, tens of seconds); the value itself is checked exactly
     wait_for(lambda: float(loop.params["stiffness"]) == pytest.approx(sent), 60, "stiffness")
-    assert loop.submit(lambda sim: sim.params.stiffness).result(5) == pytest.approx(sent)
-    # the checkbox: inversion recovery switched on the server, and back
+    assert loop.submit(lambda sim: sim.params.stiffness).result(60) == pytest.approx(sent)
+    # the checkbox: inversion recovery switched on the server, and back (60 s again: the
+    # volume term's kernels for the integrator in use also compile on first use)
     was = bool(loop.params["volume"])
     x0, y0, x1, y1 = _scroll_to(client, "volume")
     _click(client, x0 + 6, (y0 + y1) / 2)
-    wait_for(lambda: bool(loop.params["volume"]) is not was, 5, "volume switched")
+    wait_for(lambda: bool(loop.params["volume"]) is not was, 60, "volume switched")
     assert client.source.params["volume"] is not was
     _click(client, x0 + 6, (y0 + y1) / 2)
-    wait_for(lambda: bool(loop.params["volume"]) is was, 5, "volume back")
+    wait_for(lambda: bool(loop.params["volume"]) is was, 60, "volume back")
     # put the stiffness back (the module's server is shared)
     client.source.set_params(stiffness=before)
-    wait_for(lambda: float(loop.params["stiffness"]) == pytest.approx(before), 5, "reset")
+    wait_for(lambda: float(loop.params["stiffness"]) == pytest.approx(before), 60, "reset")
 
 
 def test_the_panel_takes_its_mouse_events_and_the_view_keeps_its_own(client):

@@ -279,8 +279,10 @@ def test_lazy_mesh_matches_the_simulators_own_embedding(served):
         assert embedded_parts(sim)  # the mesh is embedded off the simulation thread
         return LazyMesh.of(sim), sim.mesh_vertices()
 
-    lazy, (vertices, normals) = loop.submit(both).result(5)
-    loop.send(commands.SetGlobalForce(np.zeros(3))).result(5)
+    # generous: the command waits for a step boundary, and a loaded machine, or a kernel the
+    # earlier tests' settings compile on first use, can hold the loop for seconds
+    lazy, (vertices, normals) = loop.submit(both).result(60)
+    loop.send(commands.SetGlobalForce(np.zeros(3))).result(60)
     v, n = lazy.get()  # embedded here, on the test's thread
     assert not v.flags.writeable and v.dtype == np.float32
     np.testing.assert_allclose(v, vertices, atol=1e-6)

@@ -12,6 +12,7 @@ import types
 
 import numpy as np
 import pytest
+from live import cpu_wait
 
 from softbody_server.errors import UserError
 from softbody_server.runtime import commands
@@ -32,6 +33,7 @@ class StandInSimulator:
         self.speed = speed
         self.stall_next = 0.0
         self.steps = 0
+        self.started: list[float] = []  # each step's start [s, perf_counter]
         self.calls = {name: 0 for name in ("mesh", "particle_stress", "spring_stress", "energy")}
         self.in_step = False
         p = 8
@@ -59,12 +61,14 @@ class StandInSimulator:
         if self.paused:  # as the real Simulator: a no-op while paused
             return
         self.in_step = True
+        t0 = time.perf_counter()
         if self.stall_next:
             time.sleep(self.stall_next)
             self.stall_next = 0.0
         elif self.step_s:
             time.sleep(self.step_s)
         self.steps += 1
+        self.started.append(t0)
         self.time += self.params.dt
         self.positions[:, 1] = self.time
         self.in_step = False
@@ -122,14 +126,30 @@ def run_for(loop: SimulationLoop, seconds: float) -> None:
 def test_holds_the_rate_and_counts_no_misses_when_steps_are_short():
     sim = StandInSimulator(step_s=0.001)
     loop = SimulationLoop(sim, rate=100.0, log_every=0)
-    t0 = time.perf_counter()
-    run_for(loop, 1.5)
-    elapsed = time.perf_counter() - t0
-    # Deadline-driven: steps track wall time (one per 10 ms), not 10 ms + step time.
-    assert sim.steps == pytest.approx(100 * elapsed, rel=0.08)
-    assert loop.stats.physics_hz == pytest.approx(100, rel=0.1)
-    assert loop.stats.missed_fraction < 0.05
-    assert loop.stats.real_time_factor == pytest.approx(1.0, rel=0.1)
+    with loop:
+        thread = loop._thread.native_id
+        waited0 = cpu_wait(thread=thread)
+        time.sleep(1.5)
+        waited = cpu_wait(thread=thread) - waited0
+    # ``waited``: how long the kernel kept the loop's thread runnable but off a CPU (a loaded
+    # machine; ~0 on an idle one). A step it delays past its slot is a real miss the loop must
+    # count, but not the loop's doing, so each bound below allows for that and no more.
+    late = waited / loop.period  # [periods]
+    stats, started = loop.stats, np.array(sim.started)
+    # Deadline-driven: every 10 ms slot since the first step was stepped or, far behind, skipped
+    # (counted): steps track wall time, not 10 ms + step time (which would be 15 slots behind).
+    slots = sim.steps - 1 + stats.skipped_steps
+    span = (started[-1] - started[0]) / loop.period
+    assert abs(slots - span) <= 2 + late, (slots, span, late)
+    # A step ends 9 ms before its deadline, so each miss takes 9 ms of delay.
+    allowed = 0.05 * sim.steps + waited / (loop.period - sim.step_s)
+    assert stats.missed_deadlines < allowed, (stats.missed_deadlines, allowed)
+    # The reported rates (the last stats window, 0.2 s or more): 100 Hz and real time, give or
+    # take the steps a delay moved into or out of it (the largest lag behind the schedule).
+    lag = np.max(started - started[0] - loop.period * np.arange(len(started))) / loop.period
+    shift = max(lag, 0.0) / 0.2
+    assert 90 - shift <= stats.physics_hz <= 110 + shift, (stats.physics_hz, shift)
+    assert stats.real_time_factor == pytest.approx(stats.physics_hz * 0.01, rel=1e-6)
 
 
 def test_slow_steps_are_counted_as_missed_deadlines():

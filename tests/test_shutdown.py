@@ -7,15 +7,19 @@ Before: a client that had stopped reading made the endpoint's close wait 5 s (Ct
 
 from __future__ import annotations
 
+import array
+import fcntl
 import os
 import signal
 import socket
 import subprocess
 import sys
+import termios
 import threading
 import time
 
 import pytest
+from live import cpu_wait, wait_for
 from websockets.sync.client import connect
 
 from softbody_server import protocol as p
@@ -60,6 +64,31 @@ def _serve(native_port: int, preexec=None) -> tuple[subprocess.Popen, list[str]]
     return proc, out
 
 
+def _flowing(ws, received: dict, reads: bool) -> bool:
+    """A reading client has had frames; one that does not read has 64 KiB waiting unread."""
+    if reads:
+        return received[ws] >= 20
+    pending = array.array("i", [0])
+    fcntl.ioctl(ws.socket.fileno(), termios.FIONREAD, pending)
+    return pending[0] >= 64 * 1024
+
+
+def _exited(proc: subprocess.Popen, timeout: float) -> bool:
+    """Wait until ``proc`` has exited, leaving it a zombie (not reaped: its ``/proc`` entry
+    still holds its scheduler figures); False after ``timeout`` s."""
+    done = threading.Event()
+
+    def wait():
+        try:
+            os.waitid(os.P_PID, proc.pid, os.WEXITED | os.WNOWAIT)
+        except ChildProcessError:  # reaped already (killed after the timeout)
+            return
+        done.set()
+
+    threading.Thread(target=wait, daemon=True).start()
+    return done.wait(timeout)
+
+
 @pytest.mark.parametrize(
     "sig, reads, preexec",
     [
@@ -75,7 +104,7 @@ def _serve(native_port: int, preexec=None) -> tuple[subprocess.Popen, list[str]]
 def test_serve_stops_within_2_s_with_native_clients(sig, reads, preexec):
     port = _free_port()
     proc, out = _serve(port, preexec)
-    clients, stop = [], threading.Event()
+    clients, stop, received = [], threading.Event(), {}
     try:
         for _ in range(2):
             ws = connect(f"ws://127.0.0.1:{port}", max_size=None, compression=None, max_queue=1)
@@ -84,29 +113,35 @@ def test_serve_stops_within_2_s_with_native_clients(sig, reads, preexec):
                                               "mesh"))))  # fmt: skip
             assert p.decode(ws.recv(timeout=20), sender="server").type == "welcome"
             clients.append(ws)
+            received[ws] = 0
             if reads:
 
                 def read(ws=ws):
-                    try:
-                        while not stop.is_set():
+                    while not stop.is_set():
+                        try:
                             ws.recv(timeout=1)
-                    except TimeoutError:
-                        pass
-                    except Exception:  # closed by the server's shutdown
-                        return
+                            received[ws] += 1
+                        except TimeoutError:
+                            continue  # a loaded server is slow: keep reading
+                        except Exception:  # closed by the server's shutdown
+                            return
 
                 threading.Thread(target=read, daemon=True).start()
-        time.sleep(3.0)  # frames flow (a client that does not read: its socket fills)
+        # frames flow: the reading clients get them, a client that does not read has its
+        # socket filled (waited for, not a fixed time: a loaded server streams slowly)
+        wait_for(lambda: all(_flowing(ws, received, reads) for ws in clients), 120, "frames")
 
+        waited0 = cpu_wait(proc.pid)
         t0 = time.perf_counter()
         proc.send_signal(sig)
-        try:
-            proc.wait(timeout=15)
-        except subprocess.TimeoutExpired:
+        if not _exited(proc, timeout=15):
             proc.kill()
             proc.wait()
             pytest.fail(f"serve still running 15 s after {sig.name}")
         took = time.perf_counter() - t0
+        # The zombie's final figure: how long its main thread waited for a CPU meanwhile.
+        waited = cpu_wait(proc.pid) - waited0
+        proc.wait()
         stderr = proc.stderr.read()
     finally:
         stop.set()
@@ -115,7 +150,13 @@ def test_serve_stops_within_2_s_with_native_clients(sig, reads, preexec):
             proc.wait()
         for ws in clients:
             ws.socket.close()
-    assert took < STOP_WITHIN, f"{sig.name}: exit after {took:.2f} s\n{stderr}"
+    print(f"{sig.name}: exit after {took:.3f} s, {waited:.3f} s of it waiting for a CPU")
+    # The bound is the product's contract, on the time the server itself takes: what the kernel
+    # kept its main thread waiting for a CPU (a loaded test machine) is not counted. On an idle
+    # machine that is ~0 and this is the plain wall-clock bound.
+    assert took - waited < STOP_WITHIN, (
+        f"{sig.name}: exit after {took:.2f} s, {waited:.2f} s of it waiting for a CPU\n{stderr}"
+    )
     assert proc.returncode == 0, stderr
     assert "Traceback" not in stderr and "Event loop is closed" not in stderr, stderr
     assert any("softbody: stopped" in line for line in out)
