@@ -12,7 +12,7 @@ import types
 
 import numpy as np
 import pytest
-from live import cpu_wait
+from live import cpu_wait, wait_for
 
 from softbody_server.errors import UserError
 from softbody_server.runtime import commands
@@ -199,9 +199,8 @@ def test_command_errors_fail_their_future_but_not_the_loop():
             loop.submit(lambda s: 1 / 0).result(timeout=5)
         steps = sim.steps
         assert loop.send(commands.SetParams({"dt": 0.005})).result(timeout=5) is None
-        time.sleep(0.2)
+        wait_for(lambda: sim.steps > steps, 10, "steps after the errors")
         assert loop.running
-        assert sim.steps > steps
     assert sim.params.dt == 0.005
 
 
@@ -237,9 +236,14 @@ def test_stream_rate_is_a_fraction_of_the_physics_rate():
     frames = []
     with loop:
         sub = loop.subscribe({"positions"}, callback=frames.append)
+        steps0 = sim.steps
         time.sleep(1.2)
         sub.close()
-    assert len(frames) == pytest.approx(60, rel=0.15)
+        steps = sim.steps - steps0
+    # Every second step (100 Hz / 50 Hz) is published, however many steps a loaded machine let
+    # it take (the rate itself is the rate test's).
+    assert steps > 20
+    assert len(frames) == pytest.approx(steps / 2, abs=2)
     assert all(b.index > a.index for a, b in zip(frames, frames[1:], strict=False))
 
 
@@ -249,16 +253,13 @@ def test_rest_stops_frames_and_a_command_resumes_them():
     frames = []
     with loop:
         loop.subscribe({"positions"}, callback=frames.append)
-        time.sleep(0.6)
-        assert loop.at_rest
+        wait_for(lambda: loop.at_rest, 10, "rest")
         n = len(frames)
         time.sleep(0.3)
         assert len(frames) <= n + 1  # at most the final "at rest" frame
         sim.speed = 1.0
-        loop.send(commands.SetParams({"dt": 0.01})).result(timeout=2)
-        time.sleep(0.3)
-        assert not loop.at_rest
-        assert len(frames) >= n + 10
+        loop.send(commands.SetParams({"dt": 0.01})).result(timeout=10)
+        wait_for(lambda: not loop.at_rest and len(frames) >= n + 10, 10, "frames again")
 
 
 def test_paused_loop_does_not_step_and_single_step_advances_one():
@@ -272,9 +273,8 @@ def test_paused_loop_does_not_step_and_single_step_advances_one():
         assert sim.steps == n
         loop.send(commands.StepOnce()).result(timeout=2)
         assert sim.steps == n + 1
-        loop.send(commands.SetPaused(False)).result(timeout=2)
-        time.sleep(0.2)
-        assert sim.steps > n + 5
+        loop.send(commands.SetPaused(False)).result(timeout=10)
+        wait_for(lambda: sim.steps > n + 5, 10, "steps again")
 
 
 def test_replace_simulator_failure_keeps_the_current_body():
@@ -289,9 +289,9 @@ def test_replace_simulator_failure_keeps_the_current_body():
             loop.send(commands.Reload(broken)).result(timeout=2)
         assert loop.simulator is sim
         other = StandInSimulator()
-        loop.send(commands.Reload(lambda: other)).result(timeout=2)
-        time.sleep(0.1)
-        assert loop.simulator is other and other.steps > 0
+        loop.send(commands.Reload(lambda: other)).result(timeout=10)
+        wait_for(lambda: other.steps > 0, 10, "the new simulator stepping")
+        assert loop.simulator is other
         assert loop.topology.version >= 1_000_000
 
 
