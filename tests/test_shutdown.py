@@ -73,9 +73,11 @@ def _flowing(ws, received: dict, reads: bool) -> bool:
     return pending[0] >= 64 * 1024
 
 
-def _exited(proc: subprocess.Popen, timeout: float) -> bool:
+def _exited(proc: subprocess.Popen, timeout: float) -> float | None:
     """Wait until ``proc`` has exited, leaving it a zombie (not reaped: its ``/proc`` entry
-    still holds its scheduler figures); False after ``timeout`` s."""
+    still holds its scheduler figures); the ``perf_counter`` time it was seen to exit, or None
+    after ``timeout`` s."""
+    seen: list[float] = []
     done = threading.Event()
 
     def wait():
@@ -83,10 +85,11 @@ def _exited(proc: subprocess.Popen, timeout: float) -> bool:
             os.waitid(os.P_PID, proc.pid, os.WEXITED | os.WNOWAIT)
         except ChildProcessError:  # reaped already (killed after the timeout)
             return
+        seen.append(time.perf_counter())
         done.set()
 
     threading.Thread(target=wait, daemon=True).start()
-    return done.wait(timeout)
+    return seen[0] if done.wait(timeout) else None
 
 
 @pytest.mark.parametrize(
@@ -134,11 +137,12 @@ def test_serve_stops_within_2_s_with_native_clients(sig, reads, preexec):
         waited0 = cpu_wait(proc.pid)
         t0 = time.perf_counter()
         proc.send_signal(sig)
-        if not _exited(proc, timeout=15):
+        exited = _exited(proc, timeout=15)
+        if exited is None:
             proc.kill()
             proc.wait()
             pytest.fail(f"serve still running 15 s after {sig.name}")
-        took = time.perf_counter() - t0
+        took = exited - t0
         # The zombie's final figure: how long its main thread waited for a CPU meanwhile.
         waited = cpu_wait(proc.pid) - waited0
         proc.wait()
