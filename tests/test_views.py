@@ -5,67 +5,26 @@ browser's slider."""
 
 from __future__ import annotations
 
-import asyncio
-import threading
-
-from live import viewer_server, wait_for
-from test_server_app import CAMERA
+from live import ViserClient, viewer_server, wait_for
 
 
-class Browser:
-    """A viser client in its own thread that records every message it is sent."""
+class Browser(ViserClient):
+    """A viser client (:class:`live.ViserClient`) that records every message it is sent."""
 
     def __init__(self, port: int) -> None:
-        self.port, self.messages = port, []
-        self.ready, self._stop = threading.Event(), False
-        self._thread = threading.Thread(target=lambda: asyncio.run(self._main()), daemon=True)
-        self._thread.start()
-        assert self.ready.wait(20), "client did not connect"
+        self.messages = []
+        super().__init__(port)
 
-    async def _main(self) -> None:
-        import msgspec
-        import viser
-        import websockets
-        import zstandard
-
-        dctx = zstandard.ZstdDecompressor()
-        self._aloop = asyncio.get_running_loop()
-        protocol = [f"viser-v{viser.__version__}"]
-        url = f"ws://127.0.0.1:{self.port}"
-        async with websockets.connect(url, max_size=None, subprotocols=protocol) as ws:
-            self._ws = ws
-            await ws.send(msgspec.msgpack.encode(CAMERA))
-            self.ready.set()
-            while not self._stop:
-                try:
-                    raw = await asyncio.wait_for(ws.recv(), 0.2)
-                except TimeoutError:
-                    continue
-                n, c = int.from_bytes(raw[:8], "little"), int.from_bytes(raw[8:16], "little")
-                batch = msgspec.msgpack.decode(dctx.decompress(raw[16 : 16 + c], max_output_size=n))
-                self.messages.extend(batch["messages"])
+    def on_messages(self, messages: list[dict]) -> None:
+        self.messages.extend(messages)
 
     def node_names(self) -> set[str]:
         return {str(m.get("name")) for m in list(self.messages) if "name" in m}
-
-    def send(self, message: dict) -> None:
-        import msgspec
-
-        data = msgspec.msgpack.encode(message)
-        asyncio.run_coroutine_threadsafe(self._ws.send(data), self._aloop).result(5)
-
-    def set_value(self, handle, value) -> None:
-        self.send({"type": "GuiUpdateMessage", "uuid": handle._impl.uuid,
-                   "updates": {"value": value}})  # fmt: skip
 
     def updates_of(self, handle) -> list:
         uuid = handle._impl.uuid
         return [m["updates"] for m in list(self.messages)
                 if m.get("type") == "GuiUpdateMessage" and m.get("uuid") == uuid]  # fmt: skip
-
-    def close(self) -> None:
-        self._stop = True
-        self._thread.join(5)
 
 
 def test_one_browsers_render_mode_and_texture_do_not_change_anothers():
