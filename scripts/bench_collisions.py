@@ -1,13 +1,17 @@
 """Cost of collisions (issue 10): contacts between bodies, and a 100k-face mesh obstacle.
 
-    python scripts/bench_collisions.py [--repeats 40] [--csv out.csv] [--only two,bodies,mesh]
+    python scripts/bench_collisions.py [--repeats 40] [--csv out.csv] [--only two,bodies,drop,mesh]
 
 1. Two 22^3 blocks (10,648 particles each, spacing 0.05 m), the upper resting on the lower:
    the wall time of one substep (forces + update) and of one frame (dt = 10 ms, "auto"
    substeps) with and without ``[effects.collisions]``.
 2. 1, 4 and 16 blocks of 10^3 particles side by side and stacked, in contact: per substep with
    and without ``[effects.collisions]``.
-3. A static mesh obstacle of ~100k faces (a UV sphere): the signed distance grid's build time at
+3. ``drop``: 16 blocks of 10^3 dropped in four columns onto each other and the floor (falls,
+   impacts, settling: the pair list is rebuilt as the particles move), 150 frames: the mean
+   substep time with and without ``[effects.collisions]``, both sims taking the substeps the
+   colliding one needs, alternated frame by frame.
+4. A static mesh obstacle of ~100k faces (a UV sphere): the signed distance grid's build time at
    load, and the per-substep cost of the projection with a 10^3 block on it.
 
 semi-implicit Euler, float32, damping + gravity + floor, ``--threads`` fixed. The variants of
@@ -90,6 +94,19 @@ def stack_bodies(count: int, n: int, a: float) -> str:
     return "".join(out)
 
 
+def drop_bodies(count: int, n: int, a: float) -> str:
+    """``count`` n^3 blocks in columns of 4 (two by two), 1.5 block sizes apart vertically,
+    every other level shifted 0.3 a (they land on the pockets' flanks)."""
+    size = a * (n - 1)
+    out = []
+    for i in range(count):
+        col, level = divmod(i, 4)
+        x = (col % 2) * (size + 0.8 * a) + 0.3 * a * (level % 2)
+        z = (col // 2) * (size + 0.8 * a)
+        out.append(block(n, a, (x, 0.2 + 1.5 * size * level, z)))
+    return "".join(out)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=40)
@@ -98,8 +115,8 @@ def main() -> None:
                     help="numba threads, fixed (default 1: on a shared machine a two-thread step "
                     "waits for a descheduled thread, and the tuner's choice would differ between "
                     "the variants)")  # fmt: skip
-    ap.add_argument("--only", default="two,bodies,mesh",
-                    help="cases to run, comma separated (two, bodies, mesh)")  # fmt: skip
+    ap.add_argument("--only", default="two,bodies,drop,mesh",
+                    help="cases to run, comma separated (two, bodies, drop, mesh)")  # fmt: skip
     ap.add_argument("--clock", choices=("wall", "cpu"), default="wall",
                     help="wall: perf_counter; cpu: this thread's CPU time (on a loaded machine "
                     "it leaves out the time waited descheduled; needs --threads 1)")  # fmt: skip
@@ -150,7 +167,32 @@ def main() -> None:
                       f"{sub[False] * 1e3:.3f} ms  with {sub[True] * 1e3:.3f} ms  ratio "
                       f"{sub[True] / sub[False]:.2f}")  # fmt: skip
                 rows.append([f"bodies_{count}", P, sub[False], sub[True], "", ""])
-        # 3. a 100k-face mesh obstacle
+        # 3. 16 bodies dropped onto each other
+        if "drop" in only:
+            col = "[effects.collisions]\n"
+            bodies = drop_bodies(16, 10, 0.1)
+            sims = {c: make(folder, f"drop{c}", HEAD + bodies + (col if c else ""))
+                    for c in (False, True)}  # fmt: skip
+            total = {False: 0.0, True: 0.0}
+            count = 0
+            for _ in range(150):
+                n = sims[True].substep_count()
+                h = sims[True].params.dt / n
+                for c, sim in sims.items():
+                    t0 = CLOCK()
+                    for _ in range(n):
+                        sim.substep(h)
+                    total[c] += CLOCK() - t0
+                count += n
+            term = sims[True]._arrays.terms[0]
+            builds = getattr(term, "builds", None)  # the pair list's rebuilds (None: no list)
+            print(f"drop 16 bodies ({sims[True].model.particle_count} particles, {count} "
+                  f"substeps, pair list builds {builds}): substep without "
+                  f"{total[False] / count * 1e3:.3f} ms  with {total[True] / count * 1e3:.3f} ms"
+                  f"  ratio {total[True] / total[False]:.2f}")  # fmt: skip
+            rows.append(["drop_16", sims[True].model.particle_count, total[False] / count,
+                         total[True] / count, builds, ""])  # fmt: skip
+        # 4. a 100k-face mesh obstacle
         if "mesh" in only:
             import trimesh
 

@@ -17,9 +17,10 @@ with ``P_t`` the projection onto the contact plane and ``k_t = k_c`` (the pair's
 matrix stays k_c I, so the explicit stability bound is unchanged). A new contact starts with
 s = 0. Below the cone the spring holds the pair still (no creep: a block on a 20 deg incline of
 another body moves under 0.1 mm/s); on it the friction is exactly mu f_n (sliding at
-g (sin - mu cos)). Anchors live per particle, ``ANCHORS`` slots of (partner, a), written only by
-that particle, in two buffers (read the last, write the next, swap): race-free and
-allocation-free; both sides of a pair compute exactly negated s, so the third law still holds
+g (sin - mu cos)). Each pair's anchor lives in its slot of the pair list (below), one per side,
+written only by that side's particle: race-free, every contact has one (no per-particle limit;
+until the pair list an anchor table of 16 slots per particle gave contacts beyond the 16th
+damping-only friction), and both sides compute exactly negated s, so the third law still holds
 to rounding. Anchors are cleared on a reset, a change of the contact coefficients and a cut.
 Friction and damping only dissipate, the anchor's slide and the loss of an anchor only lose its
 spring energy; the
@@ -32,19 +33,24 @@ of one body when ``self``, except lattice neighbours (same body, integer grid co
 body in ``[[bodies]]`` order (:meth:`Model.from_lattices`); ``body_of`` maps a particle to its
 body.
 
-Broad phase: a uniform grid, rebuilt at every force evaluation by a counting sort (the
-equivalent of Teschner et al. 2003's spatial hash without hashing): the grid covers the bounding
-box of the particles that can collide now, with cells of edge ``d`` (coarser only when the box
-would need more than ``8 P`` cells), numbered x fastest, so the three cells of a row around a
-particle are one contiguous range of the sorted particles (9 ranges instead of 27 hashed cells,
-no hash collisions to filter; measured on the ``pile`` scene: 170 -> see the README). Every pair
-within ``d`` lies in the 27 cells around a particle's cell; rows farther than ``d`` are skipped.
-Which particles enter the grid: surface particles only, and without self contacts only those
-inside another body's bounding box grown by ``d`` (for two stacked bodies: the contact layer).
-The forces are GATHERED: each particle sums its own contacts (every pair is evaluated from both
-sides, with exactly negated differences), so the parallel loop has no races and Newton's third
-law holds to rounding. All arrays are allocated when the term is built (no allocation in the
-step).
+Broad phase: a pair list with a skin (a Verlet list, :mod:`.pairlist`), built from a uniform
+grid (a counting sort, the equivalent of Teschner et al. 2003's spatial hash without hashing):
+at a build every pair closer than the reach ``d (1 + SKIN)`` is listed, and the list is kept
+until some colliding particle has moved more than half the skin since (checked at every force
+evaluation, one pass over the surface particles): until then every pair closer than d is in it
+(each side moved at most half the skin), so no contact is missed
+(tests/test_collision_pairlist.py: the forces equal the brute force's at every evaluation of a
+falling pile). The grid covers the bounding box of the particles that can collide, with cells
+of edge ``reach`` (coarser only when the box would need more than ``8 P`` cells), numbered x
+fastest, so the three cells of a row around a particle are one contiguous range of the sorted
+particles (9 ranges instead of 27 hashed cells, no hash collisions to filter); rows out of
+reach are skipped. Which particles enter the grid: surface particles only, and without self
+contacts only those inside another body's bounding box grown by the reach (for two stacked
+bodies: the contact layer). The forces are GATHERED: each particle sums its own list slots
+(every pair is evaluated from both sides, with exactly negated differences), so the parallel
+loop has no races and Newton's third law holds to rounding. The list's slots are allocated when
+the term is built and grown only when a build needs more than any before (amortised; every
+other array is allocated once).
 
 Defaults: ``radius = 0`` -> ``RADIUS_FRACTION`` a (a = the smallest lattice spacing). The issue
 proposed a / 4 (d = a / 2); but a particle centred over another lattice's square cell face is
@@ -54,19 +60,20 @@ the one below (measured: tests/test_collisions.py::test_default_radius_closes_fa
 stiffness k; the explicit step's stability bound adds :attr:`ContactTerm.eigen_bound`.
 
 The package: :mod:`.slots` (the parameter and grid slot numbers; import them from there),
-:mod:`.grid` (the broad phase), :mod:`.contact` (the pair response, the anchors and the pair
-count), :mod:`.term` (:class:`ContactTerm`, :func:`surface_particles`, :func:`default_radius`).
+:mod:`.grid` (the broad phase's grid), :mod:`.pairlist` (the pair list and its skin check),
+:mod:`.contact` (the pair response, the anchors and the pair count), :mod:`.term`
+(:class:`ContactTerm`, :func:`surface_particles`, :func:`default_radius`).
 """
 
 from softbody_server.physics.collide.contact import contact_forces_parallel, contact_pairs
 from softbody_server.physics.collide.grid import build_grid
-from softbody_server.physics.collide.slots import ANCHORS, CONTACTS, RADIUS_FRACTION
+from softbody_server.physics.collide.slots import CONTACTS, RADIUS_FRACTION, SKIN
 from softbody_server.physics.collide.term import ContactTerm, default_radius, surface_particles
 
 __all__ = [
-    "ANCHORS",
     "CONTACTS",
     "RADIUS_FRACTION",
+    "SKIN",
     "ContactTerm",
     "build_grid",
     "contact_forces_parallel",

@@ -76,9 +76,9 @@ def _mark(X, surf, body, boxes, near, selfc, d, cid):
 
 
 @njit(inline="always")
-def _sort(X, surf, geo, cid, start, cursor, order, sX):
-    """The counting sort into the grid ``geo`` describes: ``cid``, ``start``, ``order``, ``sX``
-    (``cursor`` scratch) for the particles marked ``cid >= 0``."""
+def _sort(X, surf, body, geo, cid, start, cursor, order, sX, sB):
+    """The counting sort into the grid ``geo`` describes: ``cid``, ``start``, ``order``, ``sX``,
+    ``sB`` (``cursor`` scratch) for the particles marked ``cid >= 0``."""
     lo0 = geo[G_LO]
     lo1 = geo[G_LO + 1]
     lo2 = geo[G_LO + 2]
@@ -113,12 +113,13 @@ def _sort(X, surf, geo, cid, start, cursor, order, sX):
             sX[0, k] = X[0, p]
             sX[1, k] = X[1, p]
             sX[2, k] = X[2, p]
+            sB[k] = body[p]
             cursor[c] = k + 1
 
 
 @njit(cache=True, nogil=True)
 def build_grid(X, surf, body, boxes, near, selfc, d, capacity, geo, cid, start, cursor, order,
-               sX):  # fmt: skip
+               sX, sB):  # fmt: skip
     """Counting sort of the colliding particles into a dense grid over their bounding box.
 
     ``surf`` lists the particles that may collide (the surface). One collides now when it is
@@ -131,7 +132,8 @@ def build_grid(X, surf, body, boxes, near, selfc, d, capacity, geo, cid, start, 
     ``order[start[c]:start[c + 1]]``, and the three cells of a row around a particle are one
     contiguous range. ``cid[p]`` is p's cell, -1 when it does not collide (set for ``surf``
     only: the others stay -1); ``geo`` the grid's corner, edge and shape; ``sX`` the positions
-    in sorted order. Returns the number of particles in the grid (``order[:n]``)."""
+    and ``sB`` the bodies in sorted order. Returns the number of particles in the grid
+    (``order[:n]``)."""
     if not selfc:
         _body_boxes(X, surf, body, boxes, near, d)
     n_in, lo0, lo1, lo2, hi0, hi1, hi2 = _mark(X, surf, body, boxes, near, selfc, d, cid)
@@ -153,5 +155,5 @@ def build_grid(X, surf, body, boxes, near, selfc, d, capacity, geo, cid, start, 
     geo[G_N] = nx
     geo[G_N + 1] = ny
     geo[G_N + 2] = nz
-    _sort(X, surf, geo, cid, start, cursor, order, sX)
+    _sort(X, surf, body, geo, cid, start, cursor, order, sX, sB)
     return n_in

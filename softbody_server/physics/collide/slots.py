@@ -7,7 +7,11 @@ CONTACTS = 4  # contacts a particle has at most against an undeformed lattice wi
 # parameter vector slots
 P_D, P_K, P_C, P_MU, P_M, P_H, P_BODIES, P_SELF, P_KT = range(9)
 P_COUNT = 9
-ANCHORS = 16  # tangential anchors a particle keeps (contacts beyond get damping friction only)
+# the pair list (a Verlet list): pairs within d (1 + SKIN) at a build; rebuilt when a particle
+# moved HALF_SKIN_MARGIN x half the skin (a margin for rounding below the exact bound of half)
+SKIN = 0.5
+HALF_SKIN_MARGIN = 0.98
+SLOTS = 8  # list slots per colliding particle allocated at first (grown when a build needs more)
 # grid geometry slots (written by build_grid): lower corner, cell edge, cells per axis
 G_LO, G_E, G_N = 0, 3, 4
 G_COUNT = 7

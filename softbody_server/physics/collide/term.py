@@ -8,10 +8,11 @@ import numpy as np
 
 from softbody_server.physics.collide.contact import contact_forces_parallel, contact_pairs
 from softbody_server.physics.collide.grid import build_grid
+from softbody_server.physics.collide.pairlist import build_list, moved_beyond
 from softbody_server.physics.collide.slots import (
-    ANCHORS,
     CONTACTS,
     G_COUNT,
+    HALF_SKIN_MARGIN,
     P_BODIES,
     P_C,
     P_COUNT,
@@ -24,6 +25,8 @@ from softbody_server.physics.collide.slots import (
     P_SELF,
     PARTICLE_CHUNK,
     RADIUS_FRACTION,
+    SKIN,
+    SLOTS,
 )
 from softbody_server.physics.kernels import threads
 
@@ -55,9 +58,12 @@ class ContactTerm:
         self.cursor = np.zeros(self.capacity, np.int32)
         self.order = np.zeros(max(P, 1), np.int32)
         self.sX = np.zeros((3, max(P, 1)), model.dtype)
+        self.sB = np.zeros(max(P, 1), np.int32)  # the bodies in sorted order
         self.total = np.zeros((3, P), model.dtype)
         self.par = np.zeros(P_COUNT, np.float64)
         self.h = 0.0
+        self.skin = SKIN  # the pair list's skin, a fraction of the contact distance
+        self.builds = 0  # pair list builds so far (diagnostics)
         self.tuner = threads.ThreadTuner(numba.get_num_threads())
         self.set_coefficients(radius=radius, stiffness=stiffness, damping=damping,
                               friction=friction, mass=mass, bodies=bodies,
@@ -78,18 +84,27 @@ class ContactTerm:
         self.anchor_row = np.full(len(self._surface), -1, np.int64)
         self.anchor_row[rows] = np.arange(len(rows))
         R = max(len(rows), 1)
-        # two buffers: a force evaluation reads one and writes the other (then they swap)
-        dtype = self.model.dtype  # float32 models keep float32 anchors (half the memory)
-        self._anchors = [
-            (np.zeros((R, ANCHORS), np.int32), np.zeros((R, ANCHORS, 3), dtype),
-             np.zeros(R, np.int32))
-            for _ in range(2)
-        ]  # fmt: skip
+        self.Xb = np.zeros((3, R), self.model.dtype)  # the positions at the list's build
+        # two pair lists: the current one, and the one a rebuild writes (carrying the anchors)
+        self._lists = [self._new_list(R, SLOTS * R) for _ in range(2)]
+        self.stale = True
+
+    def _new_list(self, rows: int, slots: int) -> tuple:
+        """An empty pair list: row starts, partners, anchor flags and anchors (float32 models
+        keep float32 anchors: half the memory)."""
+        return (np.zeros(rows + 1, np.int32), np.zeros(rows, np.int32), np.zeros(slots, np.int32),
+                np.zeros(slots, np.uint8), np.zeros((slots, 3), self.model.dtype))  # fmt: skip
+
+    @property
+    def _anchors(self) -> list:
+        """The current list's (partners, anchors, flags) first, then the other's (tests)."""
+        return [(nbr, ar, act) for _, _, nbr, act, ar in self._lists]
 
     def clear_anchors(self) -> None:
         """Forget every tangential anchor (a restart of the simulator, a coefficient change)."""
-        for _, _, count in self._anchors:
-            count[:] = 0
+        for _, _, _, act, _ in self._lists:
+            act[:] = 0
+        self.stale = True  # a fresh list: a replay after a reset sums in the same order
 
     def set_coefficients(self, *, radius, stiffness, damping, friction, mass, bodies,
                          self_contacts) -> None:  # fmt: skip
@@ -123,24 +138,55 @@ class ContactTerm:
         """Bound [N s/m] on the term's damping per particle (as :attr:`eigen_bound`)."""
         return 2.0 * CONTACTS * self.damping
 
-    def _build(self, X) -> int:
+    @property
+    def reach(self) -> float:
+        """[m] the pair list's reach: the contact distance plus the skin."""
+        return self.distance * (1.0 + self.skin)
+
+    def _build(self, X, reach: float) -> int:
         return build_grid(X, self.surface_index, self.body_of, self.boxes, self.near,
-                          self.par[P_SELF] != 0, self.distance, self.capacity, self.geo, self.cid,
-                          self.start, self.cursor, self.order, self.sX)  # fmt: skip
+                          self.par[P_SELF] != 0, reach, self.capacity, self.geo, self.cid,
+                          self.start, self.cursor, self.order, self.sX, self.sB)  # fmt: skip
+
+    def _rebuild(self, X, parallel: bool) -> None:
+        """A new pair list at X, the anchors carried over; grows the slots when a build needs
+        more than ever before (the only allocation, amortised)."""
+        reach = self.reach
+        n_in = self._build(X, reach)
+        cur, new = self._lists
+        while True:
+            args = (n_in, X, self.surface_index, self.anchor_row, self.body_of, self.grid,
+                    self.geo, self.cid, self.start, self.order, self.sX, self.sB, reach,
+                    self.par[P_BODIES] != 0, self.par[P_SELF] != 0, *new, *cur,
+                    self.Xb)  # fmt: skip
+            total = self._run(build_list, args, parallel, 0)
+            if total >= 0:
+                break
+            new = self._new_list(len(self.Xb[0]), 2 * -total)
+        self._lists = [new, cur]
+        self.builds += 1
+        self.stale = False
 
     def with_external(self, X, V, f_ext, parallel: bool) -> np.ndarray:
-        """``f_ext + contact forces at (X, V)`` in :attr:`total` (returned). ``parallel``: on
-        the thread count a :class:`ThreadTuner` picks from measured times, else one thread."""
+        """``f_ext + contact forces at (X, V)`` in :attr:`total` (returned). The pair list is
+        rebuilt first when a particle moved more than half the skin since its build.
+        ``parallel``: on the thread count a :class:`ThreadTuner` picks from measured times,
+        else one thread."""
         self.par[P_H] = self.h
-        n_in = self._build(X)
-        old, new = self._anchors
+        half = 0.5 * (self.reach - self.distance) * HALF_SKIN_MARGIN
+        if self.stale or moved_beyond(X, self.surface_index, self.Xb, half * half):
+            self._rebuild(X, parallel)
         np.copyto(self.total, f_ext)
-        new[2][:] = 0
-        args = (n_in, X, V, self.body_of, self.grid, self.geo, self.cid, self.start, self.order,
-                self.sX, self.par, self.anchor_row, *old, *new, f_ext, self.total)  # fmt: skip
-        threads.run_tuned(self.tuner, parallel, contact_forces_parallel, args, PARTICLE_CHUNK)
-        self._anchors = [new, old]
+        args = (self.surface_index, X, V, self.par, *self._lists[0], f_ext, self.total)
+        self._run(contact_forces_parallel, args, parallel)
         return self.total
+
+    def _run(self, kernel, args, parallel: bool, steps: int = 1):
+        """A parallel kernel through the tuner; on a one-thread process straight (the tuner's
+        thread and chunk settings cost ~10 us a call, 5 % of a 16,000-particle substep)."""
+        if numba.get_num_threads() == 1:
+            return kernel(*args)
+        return threads.run_tuned(self.tuner, parallel, kernel, args, PARTICLE_CHUNK, steps)
 
     def forces(self, X, V) -> np.ndarray:
         """``(3, P)`` contact forces at (X, V) (a new array; tests and diagnostics)."""
@@ -148,10 +194,10 @@ class ContactTerm:
 
     def pairs(self, X) -> tuple[int, float]:
         """(number of pairs in contact, their elastic energy [J]) at X."""
-        self._build(X)
+        self._build(X, self.distance)
         e = np.zeros(1)
         n = contact_pairs(X, self.body_of, self.grid, self.geo, self.cid, self.start, self.order,
-                          self.par, self.anchor_row, *self._anchors[0], e)  # fmt: skip
+                          self.par, self.anchor_row, *self._lists[0], e)  # fmt: skip
         return int(n), float(e[0])
 
     def energy(self, X) -> float:

@@ -69,7 +69,7 @@ ADAPTIVE_THREADS = True  # False: always numba.get_num_threads() (``softbody ben
 def run_tuned(tuner: ThreadTuner, parallel: bool, kernel, args, chunk: int, steps: int = 1):
     """``kernel(*args)`` (a parallel kernel) on one thread, or on the thread count ``tuner``
     picks from measured times, with dynamic chunks of ``chunk``; the time per step (the call
-    ran ``steps`` of them; 0: not recorded) goes back to the tuner."""
+    ran ``steps`` of them; 0: not recorded) goes back to the tuner. Returns the kernel's value."""
     before = numba.get_num_threads()
     if not parallel:
         threads = 1
@@ -81,8 +81,9 @@ def run_tuned(tuner: ThreadTuner, parallel: bool, kernel, args, chunk: int, step
     try:
         t0 = time.perf_counter()
         with numba.parallel_chunksize(chunk):
-            kernel(*args)
+            out = kernel(*args)
         if parallel and ADAPTIVE_THREADS and steps > 0:
             tuner.record(threads, (time.perf_counter() - t0) / steps)
+        return out
     finally:
         numba.set_num_threads(before)

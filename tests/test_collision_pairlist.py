@@ -1,0 +1,71 @@
+"""The contact term's pair list with a skin (issue 10): kept between force evaluations, it misses
+no contact.
+
+The reference is the O(P^2) brute force of tests/test_collisions.py (the module's formula with
+its own anchors, no grid, no list), evaluated at every force evaluation of a real run.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from test_collisions import COLLIDE, FLOOR, block, brute_force, make
+
+from softbody_server.physics.collide import SKIN
+
+
+def _anchors_of(term) -> dict:
+    """The term's tangential anchors as the brute force keeps them: ``{(p, q): anchor}``."""
+    rs, cnt, nbr, act, ar = term._lists[0]
+    out = {}
+    for i, p in enumerate(term.surface_index):
+        for k in range(rs[i], rs[i] + cnt[i]):
+            if act[k]:
+                out[(int(p), int(nbr[k]))] = np.array(ar[k], np.float64)
+    return out
+
+
+def _checked_run(sim, term, substeps: int, h: float) -> dict:
+    """Run ``substeps`` substeps of ``h``; at every evaluation of the contact term compare its
+    forces with the brute force's (each with its own anchors). Returns counts and the worst
+    relative difference."""
+    anchors = _anchors_of(term)
+    seen = {"evaluations": 0, "contacts": 0, "worst": 0.0}
+    builds = term.builds
+    inner = term.with_external
+
+    def checked(X, V, f_ext, parallel):
+        ref = brute_force(sim, term, X, V, anchors)
+        got = inner(X, V, f_ext, parallel) - f_ext
+        scale = max(np.abs(ref).max(), 1e-300)
+        seen["worst"] = max(seen["worst"], float(np.abs(got - ref).max() / scale))
+        seen["evaluations"] += 1
+        seen["contacts"] += int((np.abs(ref).sum(axis=0) > 0).sum())
+        return f_ext + got
+
+    term.with_external = checked
+    try:
+        for _ in range(substeps):
+            sim.substep(h)
+    finally:
+        del term.with_external
+    seen["builds"] = term.builds - builds
+    return seen
+
+
+@pytest.mark.parametrize(("integrator", "substeps"), [("semi-implicit-euler", 160), ("rk4", 50)])
+def test_skin_list_misses_no_contact_in_a_falling_pile(integrator, substeps):
+    """Four blocks dropped onto each other and the floor, checked from the first impacts on
+    (0.15 s) through the bounces: the forces from the kept list equal the brute force's to
+    rounding at every evaluation (the anchors of the first evaluation after a rebuild carried
+    over too), while the list is rebuilt at only a fraction of them (the skin bound holds)."""
+    bodies = "".join(block(3, 0.2, (0.05 * (i % 2), 0.3 * i, 0.05 * (i % 2))) for i in range(4))
+    sim = make(integrator, bodies, FLOOR + COLLIDE)
+    term = next(t for t in sim._arrays.terms if t.kind == "contacts")
+    assert term.skin == SKIN > 0
+    sim.step(15)
+    h = sim.params.dt / sim.substep_count()
+    seen = _checked_run(sim, term, substeps, h)
+    assert seen["contacts"] > 10 * seen["evaluations"]  # the pile is in contact throughout
+    assert seen["worst"] < 1e-9
+    assert 0 < seen["builds"] < seen["evaluations"] / 4
