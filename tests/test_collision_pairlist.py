@@ -1,5 +1,5 @@
 """The contact term's pair list with a skin (issue 10): kept between force evaluations, it misses
-no contact.
+no contact, and every contact keeps its own friction anchor (no per-particle limit).
 
 The reference is the O(P^2) brute force of tests/test_collisions.py (the module's formula with
 its own anchors, no grid, no list), evaluated at every force evaluation of a real run.
@@ -69,3 +69,30 @@ def test_skin_list_misses_no_contact_in_a_falling_pile(integrator, substeps):
     assert seen["contacts"] > 10 * seen["evaluations"]  # the pile is in contact throughout
     assert seen["worst"] < 1e-9
     assert 0 < seen["builds"] < seen["evaluations"] / 4
+
+
+def test_more_than_sixteen_contacts_each_keep_an_anchor():
+    """A contact radius of 1.5 lattice spacings (d = 3 a): a particle of the upper block touches
+    about 30 of the lower's. Every one of its contacts keeps its tangential anchor: the forces
+    of a second evaluation (which reads the first's anchors: stick and slide) equal the brute
+    force's, whose anchors have no per-particle limit; the forces sum to zero (third law)."""
+    extra = "[effects.collisions]\nradius = 0.15\n"
+    sim = make("semi-implicit-euler", block(5, 0.4, (0, 0, 0)) + block(5, 0.4, (0.03, 0.3, 0.02)),
+               extra)  # fmt: skip
+    term = next(t for t in sim._arrays.terms if t.kind == "contacts")
+    term.h = 0.001
+    X = sim.state.x.copy()
+    rng = np.random.default_rng(3)
+    V = rng.normal(0, 0.2, X.shape)
+    anchors = {}
+    got = term.forces(X, V)
+    ref = brute_force(sim, term, X, V, anchors)
+    np.testing.assert_allclose(got, ref, rtol=1e-9, atol=1e-9)
+    per_particle = np.bincount([p for p, _ in anchors], minlength=X.shape[1])
+    assert per_particle.max() > 16  # the case an anchor table of 16 slots per particle dropped
+    # a tangential move below and beyond the cone: the anchors' springs act on every contact
+    X2 = X + rng.normal(0, 0.01, X.shape)
+    got = term.forces(X2, V)
+    ref = brute_force(sim, term, X2, V, anchors)
+    np.testing.assert_allclose(got, ref, rtol=1e-9, atol=1e-9)
+    assert np.abs(got.sum(axis=1)).max() < 1e-9 * np.abs(got).sum()
