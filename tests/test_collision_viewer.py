@@ -195,11 +195,35 @@ def test_every_body_of_the_pile_is_picked_pushed_pulled_and_cut(tool):
             assert np.abs(moved[p1:]).max(initial=0.0) < 1e-3
 
 
+def test_a_click_through_an_obstacle_does_not_pick_the_body_behind_it():
+    """The drape scene at rest (gravity off): the sheet lies above the sphere. A ray from
+    below through the sphere's centre hits the sphere first and picks nothing; the same ray
+    beside the sphere, and a ray from above through the centre, pick the sheet. The pure
+    function agrees: the first hit is the drawn sphere's lower side (0.1 m up)."""
+    from softbody_server.server.viewer.picking import ray_obstacles
+
+    with scene_viewer("drape") as (app, loop, client):
+        loop.send(commands.SetParams({"gravity": np.zeros(3)})).result(10)
+        loop.send(commands.Reset()).result(10)
+        wait_for(lambda: app._frame is not None and app._frame.positions is not None)
+        topo = app._frame.topology
+        t = ray_obstacles(topo.obstacle_vertices, topo.obstacle_faces, [0, -1, 0], [0, 2, 0])
+        assert t == pytest.approx(1.1, abs=0.01)  # tessellated: the vertices at r = 0.3
+        app.gui_radius.value = 0.1
+        assert len(app.apply_ray([0.0, -1.0, 0.0], [0.0, 1.0, 0.0], tool="cut")) == 0
+        assert app.last_pick[2] is None
+        beside = app.apply_ray([0.45, -1.0, 0.0], [0.0, 1.0, 0.0], tool="push")
+        assert len(beside) > 0
+        above = app.apply_ray([0.0, 3.0, 0.0], [0.0, -1.0, 0.0], tool="push")
+        assert len(above) > 0 and np.asarray(app.last_pick[2])[1] > 0.75
+        app.release()
+
+
 # ------------------------------------------------------------------ the native client
-@pytest.mark.gl
-def test_native_client_draws_the_press_moving_down():
-    """The press over the native protocol: the topology carries the box's surface, the frames
-    its offset; the client's screenshots show the box (its slate blue) and it lower later."""
+@contextmanager
+def native_client(name: str):
+    """A bundled scene's real simulator behind the native endpoint, and a native client on a
+    virtual display (320 x 240, particles); the loop started."""
     from conftest import require_xvfb
 
     require_xvfb()
@@ -210,47 +234,87 @@ def test_native_client_draws_the_press_moving_down():
     from softbody_server.runtime.loop import SimulationLoop
     from softbody_server.server.native import NativeEndpoint
 
-    sim = default_builder("press")
+    sim = default_builder(name)
     warm_up(sim)
     loop = SimulationLoop(sim, log_every=0)
-    endpoint = NativeEndpoint(loop, port=0, token="t", source="press.toml")
+    endpoint = NativeEndpoint(loop, port=0, token="t", source=f"{name}.toml")
     endpoint.start()
     with virtual_display():
-        app = ClientApp(
-            RemoteSource(f"127.0.0.1:{endpoint.port}", token="t"),
-            mode="particles",
-            width=320,
-            height=240,
-        )
+        app = ClientApp(RemoteSource(f"127.0.0.1:{endpoint.port}", token="t"), mode="particles",
+                        width=320, height=240)  # fmt: skip
         try:
             loop.start()
-
-            def shot_at(t: float):
-                for _ in range(3000):
-                    app.step()  # takes the newest frame and draws it
-                    frame = app.source.frame
-                    if frame is not None and frame.time >= t:
-                        break
-                    app.present()
-                else:
-                    raise AssertionError(f"the client never drew t = {t}")
-                topo = app.source.topology
-                assert topo.obstacle_vertices is not None and len(topo.obstacle_faces) == 12
-                img = app.screenshot().astype(int)
-                r, g, b = img[..., 0], img[..., 1], img[..., 2]
-                box = (b - r > 40) & (b - g > 10) & (b > 80)  # slate blue, lit or shaded
-                assert box.sum() > 200, box.sum()
-                rows = np.flatnonzero(box.any(axis=1))
-                return frame, rows.max()  # the box's lowest row on screen
-
-            frame0, low0 = shot_at(0.3)  # before the press starts (0.5 s)
-            np.testing.assert_allclose(frame0.obstacle_offsets, 0.0)
-            frame1, low1 = shot_at(1.5)
-            np.testing.assert_allclose(
-                frame1.obstacle_offsets[0], [0.0, -0.25 * (frame1.time - 0.5), 0.0], atol=0.01
-            )
-            assert low1 > low0 + 5  # drawn lower: the box came down 0.25 m
+            yield app, loop
         finally:
             app.close()
             endpoint.stop()
             loop.stop()
+
+
+@pytest.mark.gl
+def test_native_client_draws_the_press_moving_down():
+    """The press over the native protocol: the topology carries the box's surface, the frames
+    its offset; the client's screenshots show the box (its slate blue) and it lower later."""
+    with native_client("press") as (app, loop):
+
+        def shot_at(t: float):
+            for _ in range(3000):
+                app.step()  # takes the newest frame and draws it
+                frame = app.source.frame
+                if frame is not None and frame.time >= t:
+                    break
+                app.present()
+            else:
+                raise AssertionError(f"the client never drew t = {t}")
+            topo = app.source.topology
+            assert topo.obstacle_vertices is not None and len(topo.obstacle_faces) == 12
+            img = app.screenshot().astype(int)
+            r, g, b = img[..., 0], img[..., 1], img[..., 2]
+            box = (b - r > 40) & (b - g > 10) & (b > 80)  # slate blue, lit or shaded
+            assert box.sum() > 200, box.sum()
+            rows = np.flatnonzero(box.any(axis=1))
+            return frame, rows.max()  # the box's lowest row on screen
+
+        frame0, low0 = shot_at(0.3)  # before the press starts (0.5 s)
+        np.testing.assert_allclose(frame0.obstacle_offsets, 0.0)
+        frame1, low1 = shot_at(1.5)
+        np.testing.assert_allclose(
+            frame1.obstacle_offsets[0], [0.0, -0.25 * (frame1.time - 0.5), 0.0], atol=0.01
+        )
+        assert low1 > low0 + 5  # drawn lower: the box came down 0.25 m
+
+
+@pytest.mark.gl
+def test_native_pick_through_the_sphere_selects_nothing_behind_it():
+    """The drape scene at rest (gravity off) in the native client, seen from below: at the
+    sphere's centre the pick rectangle covers sheet particles (projected), but they lie behind
+    the sphere and none is picked; beside the sphere the sheet is picked."""
+    import math
+
+    with native_client("drape") as (app, loop):
+        loop.send(commands.SetParams({"gravity": np.zeros(3)})).result(10)
+        loop.send(commands.Reset()).result(10)
+        for _ in range(3000):
+            if app.step() and len(app.source.topology.obstacle_faces):
+                break
+            app.present()
+        cam = app.camera
+        cam.target = np.array([0.0, 0.4, 0.0])
+        cam.pitch, cam.yaw, cam.distance = math.radians(-80.0), 0.0, 2.5
+        app.step()  # drawn from below: the renderer has the sphere where the frame has it
+        w, h = app.view_size
+        x = np.asarray(app.source.frame.positions, np.float64)
+        sheet = np.flatnonzero(np.asarray(app.source.topology.alive, bool))
+
+        def pick_at(point):
+            px, py = cam.project(np.asarray([point], np.float64), w, h)[0]
+            xy = cam.project(x[sheet], w, h)
+            under = np.all(np.abs(xy - (px, py)) <= 8.0, axis=1).sum()
+            return app.renderer.pick(px, py, x, cam, w, h, size=(16.0, 16.0)), under
+
+        behind, under = pick_at([0.0, 0.83, 0.0])
+        assert under > 0  # sheet particles are under the cursor...
+        assert len(behind) == 0  # ...but the sphere hides them
+        beside, under = pick_at([0.5, 0.83, 0.0])
+        assert under > 0 and len(beside) > 0
+        assert np.all(x[beside, 1] > 0.75)

@@ -29,6 +29,7 @@ from OpenGL import GL, GLU
 
 from softbody_server import protocol
 from softbody_server.client.camera import Camera
+from softbody_server.geometry.rays import hidden
 from softbody_server.viz import stress_colours
 
 MODES = ("particles", "cubes", "springs", "mesh")
@@ -368,7 +369,12 @@ class Renderer:
             return np.zeros(0, np.int32)
         names = np.fromiter((h.names[-1] for h in hits), np.int64, len(hits))
         depth = np.fromiter((h.near for h in hits), np.float64, len(hits))
-        return names[np.argsort(depth, kind="stable")].astype(np.int32)
+        names = names[np.argsort(depth, kind="stable")]
+        # particles behind an obstacle are not picked (selection mode has no depth test)
+        ob = self._obstacles  # as last drawn
+        names = names[~hidden(ob._corners, eye=camera.eye, points=np.asarray(positions)[names],
+                              owner=ob._owner, offsets=ob._offsets)]  # fmt: skip
+        return names.astype(np.int32)
 
     # --------------------------------------------------------------------------- screenshots
     def read_pixels(self, width: int, height: int) -> np.ndarray:

@@ -11,6 +11,7 @@ import threading
 
 import numpy as np
 
+from softbody_server.geometry.rays import first_hit
 from softbody_server.runtime import commands
 
 CLICK_FORCE_SECONDS = 0.3
@@ -93,17 +94,20 @@ def pick_particles(
     *,
     hit_radius: float,
     radius: float,
+    blocked: float = math.inf,
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """Particles near the first hit of a ray, like the thesis's rectangle around the cursor.
 
-    The first hit is, among the alive particles within ``hit_radius`` [m] of the ray, the one
-    closest to the ray in the layer nearest the camera (half a ``hit_radius`` deep); the
-    selection is every alive particle within ``radius`` [m] of it.
+    The first hit is, among the alive particles within ``hit_radius`` [m] of the ray and in
+    front of ``blocked``, the one closest to the ray in the layer nearest the camera (half a
+    ``hit_radius`` deep); the selection is every alive particle within ``radius`` [m] of it.
 
     Args:
         positions: ``(P, 3)`` particle positions [m].
         alive: ``(P,) bool``.
         origin, direction: the ray (world frame; direction need not be unit).
+        blocked: [m] the distance along the ray of its first obstacle hit
+            (:func:`ray_obstacles`): particles behind it are hidden.
     Returns:
         ``(indices (n,) int64, hit point (3,) or None)``; empty when the ray misses.
     """
@@ -115,7 +119,7 @@ def pick_particles(
     rel = np.asarray(positions, np.float64) - np.asarray(origin, np.float64)
     t = rel @ d
     dist2 = np.einsum("ij,ij->i", rel, rel) - t * t
-    ok = alive & (t > 0) & (dist2 <= hit_radius * hit_radius)
+    ok = alive & (t > 0) & (t < blocked) & (dist2 <= hit_radius * hit_radius)
     if not ok.any():
         return np.zeros(0, np.int64), None
     candidates = np.flatnonzero(ok)
@@ -125,6 +129,13 @@ def pick_particles(
     hit = np.asarray(positions[first], np.float64)
     near = alive & (np.sum((positions - hit) ** 2, axis=1) <= radius * radius)
     return np.flatnonzero(near), hit
+
+
+def ray_obstacles(vertices, faces, origin, direction) -> float:
+    """[m] the distance along a ray (``direction`` need not be unit) to its first hit of the
+    triangles ``vertices (N, 3)``, ``faces (M, 3)`` (the obstacles as drawn); inf when it
+    misses them (:func:`geometry.rays.first_hit`)."""
+    return first_hit(vertices, faces, origin, direction)
 
 
 def direction_from_angles(xz_deg: float, yz_deg: float) -> np.ndarray:
@@ -200,8 +211,20 @@ class ClickTools:
         cell = topo.cell_size if topo is not None and topo.cell_size > 0 else 0.05
         return max(cell, 1e-3)
 
+    def _obstacle_hit(self, origin, direction) -> float:
+        """[m] along the ray to the first obstacle as the frames draw it (inf: none)."""
+        frame = self._frame or self.subscription.latest()
+        topo = frame.topology if frame is not None else None
+        if topo is None or len(topo.obstacle_faces) == 0:
+            return math.inf
+        verts = np.asarray(topo.obstacle_vertices, np.float64)
+        if frame.obstacle_offsets is not None:
+            verts = verts + np.asarray(frame.obstacle_offsets, np.float64)[topo.obstacle_owner]
+        return ray_obstacles(verts, topo.obstacle_faces, origin, direction)
+
     def pick(self, origin, direction) -> tuple[np.ndarray, np.ndarray | None]:
-        """Particles a ray selects (first hit + the GUI's pick radius)."""
+        """Particles a ray selects (first hit in front of the obstacles + the GUI's pick
+        radius)."""
         latest = self._latest_positions()
         if latest is None:
             return np.zeros(0, np.int64), None
@@ -213,6 +236,7 @@ class ClickTools:
             direction,
             hit_radius=self._hit_radius(),
             radius=float(self.panel.value(self.gui_radius)),
+            blocked=self._obstacle_hit(origin, direction),
         )
 
     def apply_ray(self, origin, direction, *, tool: str | None = None, client=None, hold=None):
