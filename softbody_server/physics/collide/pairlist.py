@@ -104,9 +104,10 @@ def _row(p, fill, X, body, grid, geo, cid, start, order, sX, sB, reach2, bodies,
 def build_list(n_in, X, surf, arow, body, grid, geo, cid, start, order, sX, sB, reach, bodies,
                selfc, rs, cnt, nbr, act, ar, ors, ocnt, onbr, oact, oar, Xb):  # fmt: skip
     """The pair list of the ``n_in`` particles in the (built) grid: row i's partners in
-    ``nbr[rs[i]:rs[i] + cnt[i]]`` (``rs`` from an upper bound, the particles in the grid rows
-    within reach: one pass over the pairs), with the anchors ``act, ar`` carried over from the
-    previous list ``ors, ocnt, onbr, oact, oar`` (same rows), and ``Xb`` the build positions.
+    ``nbr[rs[i]:rs[i] + cnt[i]]`` (filled from row starts of an upper bound, the particles in
+    the grid rows within reach: one pass over the pairs; then compacted), with the anchors
+    ``act, ar`` carried over from the previous list ``ors, ocnt, onbr, oact, oar`` (same rows),
+    and ``Xb`` the build positions.
     Returns the slots used, or minus the slots the bound needs when ``nbr`` is too short
     (nothing written then but ``rs``)."""
     R = surf.shape[0]
@@ -146,9 +147,21 @@ def build_list(n_in, X, surf, arow, body, grid, geo, cid, start, order, sX, sB, 
                         ar[k, 1] = oar[jj, 1]
                         ar[k, 2] = oar[jj, 2]
                     break
+    # compact the rows (in place, left to right: a row only moves down): the gather then
+    # streams through a few contiguous slots instead of one cache line per row
     used = 0
-    for i in prange(R):
+    for i in range(R):
+        b = rs[i]
+        rs[i] = used
+        for k in range(cnt[i]):
+            nbr[used + k] = nbr[b + k]
+            act[used + k] = act[b + k]
+            ar[used + k, 0] = ar[b + k, 0]
+            ar[used + k, 1] = ar[b + k, 1]
+            ar[used + k, 2] = ar[b + k, 2]
         used += cnt[i]
+    rs[R] = used
+    for i in prange(R):
         p = surf[i]
         Xb[0, i] = X[0, p]
         Xb[1, i] = X[1, p]
