@@ -11,11 +11,15 @@
    impacts, settling: the pair list is rebuilt as the particles move), 150 frames: the mean
    substep time with and without ``[effects.collisions]``, both sims taking the substeps the
    colliding one needs, alternated frame by frame.
-4. A static mesh obstacle of ~100k faces (a UV sphere): the signed distance grid's build time at
-   load, and the per-substep cost of the projection with a 10^3 block on it.
+4. A static mesh obstacle of at least 100k faces (a 224 x 224 UV sphere: 198,912 faces): the
+   signed distance grid's build time at load, and the per-substep cost of the projection with
+   a 10^3 block on it.
 
 semi-implicit Euler, float32, damping + gravity + floor, ``--threads`` fixed. The variants of
-each case are measured alternately in one run; medians of per-call wall times.
+each case are measured alternately in one run; medians of per-call times (``--clock``), the
+``drop`` case a mean over its run. The contact term's pair list (a skin, rebuilt only when a
+particle moved half of it) makes resting contact cheaper than moving contact: ``bodies`` and
+``two`` measure bodies at rest in contact, ``drop`` moving ones.
 """
 
 from __future__ import annotations
