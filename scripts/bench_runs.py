@@ -45,7 +45,8 @@ def time_step(sim: Simulator, topology: tuple, repeat: int) -> float:
     ker = explicit_step_kernel("euler", a.effects, m.dtype.name, a.parallel)
     X, V, Xp = s.x.copy(), s.v.copy(), s.x_prev.copy()
     Xo, Vo, Xpo = X.copy(), V.copy(), Xp.copy()
-    args = (X, V, Xp, *topology, m.frozen, s.f_ext, a.c, a.scratch, Xo, Vo, Xpo, 2)
+    va = sim.solver._volume_args(a)  # placeholders: a block scene has no volume term
+    args = (X, V, Xp, *topology, m.frozen, s.f_ext, a.c, a.scratch, Xo, Vo, Xpo, 2, *va)
     ker(*args)
     best = np.inf
     for _ in range(repeat):
