@@ -157,7 +157,15 @@ def acceleration_kernel(effects: Effects, dtype_name: str, parallel: bool):
     Its sum of the external forces and gravity is written out again in the explicit solvers'
     fused kernel (``solvers/explicit/kernel.py``) on purpose: an inline helper for it there
     changed the fused kernel's compiled arithmetic (see that kernel's docstring).
+
+    Its array arguments are declared non-aliasing (``NOALIAS``, see the fused kernel's
+    ``_noalias``): every caller passes an output ``A`` and a ``scratch`` of its own, and the other
+    arrays are only read. Without it LLVM versions the spring loops with a run-time overlap test,
+    which a mesh body pays before each of its constant-offset runs.
     """
+    # imported here, not at the top: the fused kernel's module imports this one
+    from softbody_server.physics.solvers.explicit.kernel import NOALIAS
+
     DAMP, GRAV, GF, LF, _FLOOR, FROZEN, DRAG, _CLAMP, TABLE = effects
     ZERO, ONE, TWO, TINY = _consts(dtype_name)
     BL = BLOCK
@@ -165,7 +173,7 @@ def acceleration_kernel(effects: Effects, dtype_name: str, parallel: bool):
 
     FT = np.dtype(dtype_name).type
 
-    @njit(parallel=PAR, fastmath=True, cache=True, nogil=True, error_model="numpy")
+    @njit(parallel=PAR, fastmath=True, cache=True, nogil=True, error_model="numpy", **NOALIAS)
     def kernel(
         X, V, run_ptr, runs, off, mode, bits, slot_rest, rest_tab, kscale_tab, frozen, fext, c,
         scratch, A,
