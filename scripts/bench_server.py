@@ -1,7 +1,9 @@
 """Server benchmark: N browsers' worth of viser protocol clients watching a 30k-vertex body.
 
 Checks the issue's targets: physics holds 100 Hz with < 1 % missed deadlines while every client
-receives >= 30 frames/s; reports the server's CPU time per frame and the bytes per frame.
+receives >= 30 frames/s; reports the server's CPU time per frame and the bytes per frame, and
+the grid slider's maximum the viewer fitted from the measured step time (``grid_slider_max``:
+rerun with ``--resolution`` at it to check that the slider's largest grid holds real time).
 
 The clients are raw websocket clients speaking viser's wire protocol (the same bytes a browser
 gets: zstd-compressed msgpack + raw array buffers); they run in a separate process so their CPU
@@ -271,6 +273,7 @@ def main() -> int:
             samples["published1"] = loop._published
             step_ms = loop.stats.step_ms
             stream_cpu_ms = app.stream.cpu_ms
+            grid_max = int(app.gui_grid.max)  # fitted from the measured step (issue 15)
     clients = json.loads(proc.stdout.read())
     app.stop()
     loop.stop()
@@ -295,6 +298,7 @@ def main() -> int:
         "physics_hz": steps / wall,
         "missed_fraction": missed / max(steps, 1),
         "step_ms_median": step_ms,
+        "grid_slider_max": grid_max,
         "frames_published_per_s": published / wall,
         "server_cpu_ms_per_frame": 1e3 * cpu / published if published else None,
         "frame_compute_ms": loop.stats.frame_ms,

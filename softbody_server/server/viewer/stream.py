@@ -27,6 +27,22 @@ NOTSENT_LOWAT = 32 * 1024
 _TCP_NOTSENT_LOWAT = getattr(socket, "TCP_NOTSENT_LOWAT", 25)  # Linux's number
 
 
+def grid_cap(resolution: int, step_ms: float, budget_ms: float = GRID_BUDGET_MS,
+             limits: tuple[int, int] = GRID_LIMITS) -> int:  # fmt: skip
+    """The largest grid predicted to step within ``budget_ms`` [ms], from a body at
+    ``resolution`` that measured ``step_ms`` [ms] per frame (issue 15).
+
+    A lattice body's springs grow as the cube of its grid and the auto substep count does not
+    depend on the grid (it follows the material), so a frame costs about ``c r^3`` and the cap is
+    ``r (budget / step)^(1/3)``, rounded down. Counting all of the measured time, the fixed
+    per-frame part too, as per-spring cost makes the prediction upward pessimistic. The result
+    stays within ``limits`` and never goes below ``resolution`` (the slider must contain the
+    running grid)."""
+    lo, hi = limits
+    fit = int(resolution * (budget_ms / step_ms) ** (1.0 / 3.0) + 1e-9)
+    return max(min(fit, hi), int(resolution), lo)
+
+
 @dataclasses.dataclass
 class StreamStats:
     """What the streamer thread measured over its last window."""
@@ -121,19 +137,19 @@ class SceneStreamer:
                 self.gui_plot.data = (h[:, 0], h[:, 1], h[:, 2])
 
     def _fit_grid_slider(self, s) -> None:
-        """The grid slider's maximum from the measured cost (issue 15): the step time of the
-        running body (``s.step_ms``, a median) grows with its particle count, about as the cube
-        of the grid, so the largest grid predicted to step within :data:`GRID_BUDGET_MS` is
-        ``r (budget / step)^(1/3)``. Kept within the schema's range and never below the running
-        grid; the server refuses values above it like any out-of-range value."""
+        """The grid slider's maximum from the measured cost (:func:`grid_cap` of the running
+        body's median step time ``s.step_ms``), refitted with every stats window while the body
+        moves (a paused or resting body is not stepped, so it measures nothing). The server
+        refuses values above it like any out-of-range value; a grid already chosen above a
+        lower new maximum is brought down to it (it is applied only by Reload)."""
         r = int(getattr(self, "built_resolution", 0) or 0)
         if s.paused or s.at_rest or s.step_ms <= 0 or r <= 0:
             return
-        lo, hi = GRID_LIMITS
-        fit = int(r * (GRID_BUDGET_MS / s.step_ms) ** (1.0 / 3.0))
-        fit = max(min(fit, hi), r, lo)
+        fit = grid_cap(r, s.step_ms)
         handle = self.gui_grid
         if abs(fit - handle.max) >= 2:  # not on every wobble of the median
+            if handle.value > fit:
+                self.panel.set_quietly(handle, fit)
             handle.max = fit
 
     def _apply_frame(self, frame: Frame) -> int:
