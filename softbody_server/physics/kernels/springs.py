@@ -80,7 +80,9 @@ kernel's compile-time constants, so the disabled branches fold away.
 @njit(inline="always")
 def _block_springs(X, V, run_ptr, runs, off, mode, bits, slot_rest, rest_tab, kscale_tab, k, b,
                    blk, s, n, f, TABLE, DAMP, FT, ZERO, ONE, TINY):  # fmt: skip
-    """The spring (+ damping) forces of block ``blk`` (particles ``s .. s + n``) into ``f``.
+    """The spring (+ damping) forces of block ``blk`` (particles ``s .. s + n``) into ``f``, a
+    C-contiguous ``(3, BLOCK)`` block of the kernels' scratch (its rows are read at fixed
+    distances from row 0, see below).
 
     The lane arithmetic is written out twice, in the block loop and in the run loop: an inlined
     helper function for it stops LLVM vectorising either loop."""
@@ -88,6 +90,12 @@ def _block_springs(X, V, run_ptr, runs, off, mode, bits, slot_rest, rest_tab, ks
         f[0, i] = ZERO
         f[1, i] = ZERO
         f[2, i] = ZERO
+    # In the spring loops the three force rows are addressed from row 0, as f[0, q + a BLOCK] (f is
+    # a C-contiguous (3, BLOCK) block of the scratch): their distances are then compile-time
+    # constants and LLVM proves that the three store streams never overlap, instead of testing
+    # it at run time before every run (f[a, q]'s row stride is a run-time value).
+    B1 = np.uintp(BLOCK)
+    B2 = np.uintp(2 * BLOCK)
     K = slot_rest.shape[0]
     for kk in range(K):
         L0 = slot_rest[kk]
@@ -111,9 +119,10 @@ def _block_springs(X, V, run_ptr, runs, off, mode, bits, slot_rest, rest_tab, ks
                     dvz = V[2, j] - V[2, p]
                     fs += b * (dvx * dx + dvy * dy + dvz * dz) * inv_l * inv_l
                 fs *= FT((bits[p] >> kk) & 1)
-                f[0, i] += fs * dx
-                f[1, i] += fs * dy
-                f[2, i] += fs * dz
+                q = np.uintp(i)
+                f[0, q] += fs * dx
+                f[0, q + B1] += fs * dy
+                f[0, q + B2] += fs * dz
             continue
         for r in range(run_ptr[blk * K + kk], run_ptr[blk * K + kk + 1]):
             i0 = np.int64(runs[r, 0])
@@ -143,8 +152,8 @@ def _block_springs(X, V, run_ptr, runs, off, mode, bits, slot_rest, rest_tab, ks
                     has = 0
                 fs *= FT(has)
                 f[0, q] += fs * dx
-                f[1, q] += fs * dy
-                f[2, q] += fs * dz
+                f[0, q + B1] += fs * dy
+                f[0, q + B2] += fs * dz
 
 
 @functools.cache
