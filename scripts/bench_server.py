@@ -33,18 +33,10 @@ from pathlib import Path
 import numpy as np
 
 # --------------------------------------------------------------------------- client process
-CAMERA_MESSAGE = {
-    "type": "ViewerCameraMessage",
-    "wxyz": (1.0, 0.0, 0.0, 0.0),
-    "position": (0.5, 0.9, 2.4),
-    "fov": 1.0,
-    "near": 0.01,
-    "far": 100.0,
-    "image_height": 720,
-    "image_width": 1280,
-    "look_at": (0.5, 0.4, 0.5),
-    "up_direction": (0.0, 1.0, 0.0),
-}
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+from live import CAMERA  # noqa: E402 - the camera message the tests' clients send
+
+CAMERA_MESSAGE = {**CAMERA, "image_height": 720, "image_width": 1280}
 
 
 async def _client(url: str, seconds: float, prefix: str, out: dict) -> None:
