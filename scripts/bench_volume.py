@@ -1,28 +1,36 @@
 """Cost of the inversion-recovery volume term: one substep with and without ``[effects.volume]``.
 
     python scripts/bench_volume.py [--sizes 13 47] [--repeats 200] [--frames 0] [--integrator I]
+                                   [--clock wall|cpu] [--old CHECKOUT --rounds 3]
 
 Full n^3 blocks, 26 neighbours, semi-implicit Euler (or ``--integrator``), damping + gravity +
 floor, float32; the two variants are measured alternately in one run (medians of per-substep
-wall time). With
-``--frames N`` also N whole frames each (``Simulator.step``: the explicit step fuses the volume
-term, so a frame is one launch of all its substeps), alternately: the median and the 10th
-percentile of the frame times (a shared machine often preempts a millisecond frame: the low
-percentile is the undisturbed cost). For old-vs-new comparisons run it in both checkouts
-alternately (ratios, not times: the machine's load changes between runs).
+times). With ``--frames N`` also N whole frames each (``Simulator.step``: the explicit step fuses
+the volume term, so a frame is one launch of all its substeps), alternately: the median and the
+10th percentile of the frame times (a shared machine often preempts a millisecond frame: the
+low percentile is the undisturbed cost). ``--clock cpu`` times with the process's CPU time
+(``time.process_time``: immune to preemption on a loaded machine, and with several threads the
+sum of their work), ``wall`` with ``time.perf_counter``.
+
+``--old CHECKOUT`` compares code versions: every round runs this script once on the old
+checkout's package and once on this one's (separate processes, alternately, so both see the same
+load) and prints, per size, each version's with/without ratios (median over the rounds) and the
+old/new ratio of the with-term times.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
-
-from softbody_server.physics.simulator import Simulator
-from softbody_server.scene import load_scene
 
 SCENE = """
 [simulation]
@@ -41,9 +49,13 @@ gravity = [0.0, -9.81, 0.0]
 height = 0.0
 {volume}
 """
+HERE = Path(__file__).resolve().parent.parent
 
 
-def make(n: int, volume: bool, folder: Path, integrator: str = "semi-implicit-euler") -> Simulator:
+def make(n: int, volume: bool, folder: Path, integrator: str = "semi-implicit-euler"):
+    from softbody_server.physics.simulator import Simulator
+    from softbody_server.scene import load_scene
+
     path = folder / f"b{n}{int(volume)}.toml"
     vol = "[effects.volume]" if volume else ""
     text = SCENE.format(n=n, size=0.1 * (n - 1), volume=vol, integrator=integrator)
@@ -53,40 +65,87 @@ def make(n: int, volume: bool, folder: Path, integrator: str = "semi-implicit-eu
     return sim
 
 
+def measure(n: int, args) -> dict:
+    """Per-substep and per-frame times [ms] without and with the term, alternately."""
+    clock = time.process_time if args.clock == "cpu" else time.perf_counter
+    with tempfile.TemporaryDirectory() as tmp:
+        sims = {v: make(n, v, Path(tmp), args.integrator) for v in (False, True)}
+        times = {False: [], True: []}
+        for _ in range(args.repeats):
+            for v, sim in sims.items():
+                t0 = clock()
+                sim.substep()
+                times[v].append(clock() - t0)
+        out = {"n": n, "subs": [sims[v].substep_count() for v in (False, True)]}
+        out["substep"] = [1e3 * float(np.median(times[v])) for v in (False, True)]
+        if args.frames:
+            ft = {False: [], True: []}
+            for _ in range(args.frames):
+                for v, sim in sims.items():
+                    t0 = clock()
+                    sim.step()
+                    ft[v].append(clock() - t0)
+            for label, q in (("frame", 50), ("frame_p10", 10)):
+                out[label] = [1e3 * float(np.percentile(ft[v], q)) for v in (False, True)]
+    return out
+
+
+def report(r: dict) -> None:
+    n, (off, on), (s0, s1) = r["n"], r["substep"], r["subs"]
+    print(f"{n}^3: substep {off:.4f} ms without, {on:.4f} ms with the volume term "
+          f"({on / off:.2f}x); substeps per frame {s0} -> {s1}; "
+          f"frame cost ratio {on * s1 / (off * s0):.2f}x")  # fmt: skip
+    for key, label in (("frame", "median"), ("frame_p10", "10th percentile")):
+        if key in r:
+            f0, f1 = r[key]
+            print(f"{n}^3: frame {label} {f0:.3f} ms without, {f1:.3f} ms with ({f1 / f0:.2f}x)")
+
+
+def compare(args, rest: list[str]) -> None:
+    """Old against new, alternately in separate processes (see the module doc)."""
+    res: dict = {"old": [], "new": []}
+    for rnd in range(args.rounds):
+        for tag, tree in (("old", args.old.resolve()), ("new", HERE)):
+            env = dict(os.environ, PYTHONPATH=str(tree))
+            cmd = [sys.executable, str(Path(__file__).resolve()), *rest, "--json"]
+            out = subprocess.run(cmd, env=env, cwd=tree, capture_output=True, text=True,
+                                 check=True)  # fmt: skip
+            rows = [json.loads(line) for line in out.stdout.splitlines() if line.startswith("{")]
+            res[tag].append(rows)
+            load = os.getloadavg()[0]
+            for r in rows:
+                print(f"round {rnd + 1} {tag} (load {load:.1f}): ", end="")
+                report(r)
+    keys = [k for k in ("substep", "frame", "frame_p10") if k in res["new"][0][0]]
+    for i, n in enumerate(args.sizes):
+        for k in keys:
+            ratio = {t: statistics.median(r[i][k][1] / r[i][k][0] for r in res[t]) for t in res}
+            pairs = zip(res["old"], res["new"], strict=True)
+            speed = statistics.median(o[i][k][1] / w[i][k][1] for o, w in pairs)
+            print(f"{n}^3 {k}: with/without old {ratio['old']:.2f}x, new {ratio['new']:.2f}x; "
+                  f"with-term time old/new {speed:.2f}x")  # fmt: skip
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=[13, 47])
     ap.add_argument("--repeats", type=int, default=200)
     ap.add_argument("--frames", type=int, default=0)
     ap.add_argument("--integrator", default="semi-implicit-euler")
+    ap.add_argument("--clock", choices=("wall", "cpu"), default="wall")
+    ap.add_argument("--old", type=Path, help="a checkout of the old code: compare alternately")
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--json", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
-    with tempfile.TemporaryDirectory() as tmp:
-        for n in args.sizes:
-            sims = {v: make(n, v, Path(tmp), args.integrator) for v in (False, True)}
-            times = {False: [], True: []}
-            for _ in range(args.repeats):
-                for v, sim in sims.items():
-                    t0 = time.perf_counter()
-                    sim.substep()
-                    times[v].append(time.perf_counter() - t0)
-            off, on = (1e3 * float(np.median(times[v])) for v in (False, True))
-            subs = {v: s.substep_count() for v, s in sims.items()}
-            print(
-                f"{n}^3: substep {off:.3f} ms without, {on:.3f} ms with the volume term "
-                f"({on / off:.2f}x); substeps per frame {subs[False]} -> {subs[True]}; "
-                f"frame cost ratio {on * subs[True] / (off * subs[False]):.2f}x"
-            )
-            if args.frames:
-                ft = {False: [], True: []}
-                for _ in range(args.frames):
-                    for v, sim in sims.items():
-                        t0 = time.perf_counter()
-                        sim.step()
-                        ft[v].append(time.perf_counter() - t0)
-                for label, q in (("median", 50), ("10th percentile", 10)):
-                    f_off, f_on = (1e3 * float(np.percentile(ft[v], q)) for v in (False, True))
-                    print(f"{n}^3: frame {label} {f_off:.3f} ms without, {f_on:.3f} ms with "
-                          f"({f_on / f_off:.2f}x)")  # fmt: skip
+    if args.old is not None:
+        rest = [a for a in sys.argv[1:]]
+        i = rest.index("--old")
+        del rest[i : i + 2]
+        compare(args, rest)
+        return
+    for n in args.sizes:
+        r = measure(n, args)
+        print(json.dumps(r)) if args.json else report(r)
 
 
 if __name__ == "__main__":

@@ -195,6 +195,54 @@ def test_the_term_is_zero_at_rest_and_gives_the_cell_gradient(tmp_path):
     assert VOLUME_ALPHA > 0
 
 
+@pytest.mark.parametrize("precision", ["float32", "float64"])
+def test_the_compiled_forces_match_a_direct_sum_on_a_cut_mesh(precision):
+    """The compiled passes (cell runs, gather segments at constant column offsets) give each
+    particle the sum over its cells of ``-kappa V0 (J - 1) cof(F) D_m^-T s_k``, computed here
+    directly with numpy, on a carved mesh lattice (irregular rows) with a cut through it, in
+    both passes (serial and parallel) and inside the fused explicit step (a substep from rest
+    with and without the term differs by ``h f / m``)."""
+    from softbody_server.scene import default_scene
+
+    scene = default_scene("bunny", resolution=16).with_changes(
+        precision=precision, integrator="semi-implicit-euler"
+    )
+    sim = Simulator(scene)
+    P = sim.model.particle_count
+    sim.cut(np.arange(P // 3, P // 3 + 40))
+    term = build_volume_term(sim.model, 0.0, sim.params.stiffness)
+    rest = np.asarray(sim.model.rest_positions, np.float64)
+    x = rest + 0.01 * np.random.default_rng(5).standard_normal(rest.shape)
+    cells, live = term.cells, term.live
+    S, Minv = term.signs.astype(np.float64), term.Minv.astype(np.float64)
+    F = np.einsum("cia,ib,cbd->cad", x[cells[live]], S, Minv[live])
+    cof = np.linalg.det(F)[:, None, None] * np.linalg.inv(F).transpose(0, 2, 1)
+    G = (
+        (term.coef[live] * (np.linalg.det(F) - 1))[:, None, None]
+        * cof
+        @ Minv[live].transpose(0, 2, 1)
+    )
+    want = np.zeros((P, 3))
+    np.add.at(want, cells[live].reshape(-1), -np.einsum("cab,kb->cka", G, S).reshape(-1, 3))
+    xs = np.ascontiguousarray(x.T, term.total.dtype)
+    zero = np.zeros_like(term.total)
+    tol = dict(rtol=0, atol=(1e-4 if precision == "float32" else 1e-10) * np.abs(want).max())
+    for parallel in (False, True):
+        got = term.with_external(xs, None, zero, parallel)
+        np.testing.assert_allclose(got.T, want, **tol)
+    assert term.gseg.shape[0] > term.gptr.shape[0] - 1  # the mesh needs several segments
+    # the fused step: one semi-implicit Euler substep from rest, with and without the term
+    h = 1e-4
+    dv = []
+    for on in (True, False):
+        sim.set_volume(on)
+        sim.set_state(positions=x, velocities=np.zeros_like(x))
+        sim.substep(h)
+        dv.append(np.array(sim.velocities, np.float64))
+    force = (dv[0] - dv[1]) * sim.params.particle_mass / h
+    np.testing.assert_allclose(force, want, rtol=0, atol=10 * tol["atol"])
+
+
 def test_without_the_section_there_is_no_term(tmp_path):
     sim = block(tmp_path, "semi-implicit-euler", volume=False)
     assert not sim.volume_enabled and sim.energy()["volume"] == 0.0

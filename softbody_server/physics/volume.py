@@ -26,8 +26,11 @@ explicit step's stability limit adds to the springs' bound.
 The kernel runs in two race-free passes: each live cell's gradient matrix ``G_c`` (9 numbers),
 then each particle gathers ``-G_c s_k`` from the (at most 8) cells of which it is corner ``k``,
 adding the external forces on the way. The cells are filed under their corner-0 particle and
-walked in runs whose corners sit at constant index offsets (``_layout``), so the cell pass reads
-positions along the particle order with no index table. The explicit solvers run both passes
+walked in runs whose corners sit at constant index offsets, so the cell pass reads positions
+along the particle order with no index table; the gather reads each particle's cells at column
+offsets that are constant along segments of particles, so its 72 loads per particle are SIMD
+loads too (``physics.volume_layout``). Both passes are compiled with non-aliasing arrays: LLVM
+leaves them scalar otherwise. The explicit solvers run both passes
 inside their fused step (``solvers.explicit.kernel``): the cell pass as one parallel loop, the
 gather in the block loop where the step adds the external forces. ``rk4`` calls
 :meth:`VolumeTerm.with_external` in every stage. The implicit solvers treat the term inside
@@ -38,6 +41,7 @@ their solve, with the Gauss-Newton Hessian ``kappa V0 g g^T`` of each cell (``g 
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numba
@@ -45,11 +49,10 @@ import numpy as np
 from numba import njit, prange
 
 from softbody_server.geometry.mat3 import cofactor_columns
+from softbody_server.physics.kernels.springs import BLOCK as GATHER_BLOCK
+from softbody_server.physics.volume_layout import cell_layout, gather_layout
 
 VOLUME_ALPHA = 2.0  # kappa a / k when the scene's stiffness is 0 (chosen by measurement)
-ROW = 256  # cells per row of the cell table (a parallel work item)
-GATHER_BLOCK = 256  # particles per work item of the parallel gather
-RUN_GAP = 256  # particles without a cell a run may cross (they cost a cell each)
 EIGEN_BOUND = 8.0  # the term's largest eigenvalue: 4 kappa a at rest (exact), x2 margin for stretch
 
 
@@ -110,11 +113,13 @@ def _cell_gradient(c, X, cells, Minv, coef, S, G):
 def _cell_row(X, rows, offs, MT, coefP, G, r, ONE):
     """Row ``r`` of the cell table: the gradient matrices of cells whose corner 0 is particle
     ``base .. base + length`` (one run: all share the corner offsets ``offs[run]``; particles
-    without a cell inside it have ``coefP = 0`` and get ``G = 0``) into ``G[:, p0 + 1]``.
+    without a cell inside it have ``coefP = 0`` and get ``G = 0``) into ``G[:, col + i]``
+    (``col = rows[r, 3]``, the column of ``base``: ``p0 + PAD``, see ``volume_layout``).
     Corner loads are ``X[:, p0 + offset]``: contiguous along the run, no index table."""
     base = rows[r, 0]
     L = rows[r, 1]
     ro = rows[r, 2]
+    col = rows[r, 3]
     o1 = offs[ro, 1]
     o2 = offs[ro, 2]
     o3 = offs[ro, 3]
@@ -169,7 +174,7 @@ def _cell_row(X, rows, offs, MT, coefP, G, r, ONE):
         c21 = f02 * f10 - f00 * f12
         c22 = f00 * f11 - f01 * f10
         g = coefP[c] * (f00 * c00 + f01 * c01 + f02 * c02 - ONE)
-        q = np.uintp(base + i + 1)
+        q = np.uintp(col + i)
         G[0, q] = g * (c00 * m00 + c01 * m01 + c02 * m02)
         G[1, q] = g * (c00 * m10 + c01 * m11 + c02 * m12)
         G[2, q] = g * (c00 * m20 + c01 * m21 + c02 * m22)
@@ -182,58 +187,70 @@ def _cell_row(X, rows, offs, MT, coefP, G, r, ONE):
 
 
 @njit(inline="always")
-def _gather_block(pcT, G, fext, s, n, out, LF, ZERO):
-    """``out[:, i] = fext[:, s + i] - sum_k G_{c_k} s_k`` for the particles ``s .. s + n`` of a
-    block (``fext`` only when ``LF``): ``pcT[k, p]`` is the ``G`` column of the cell of which
-    ``p`` is corner ``k`` (0: none, a column of zeros); the corner signs written out."""
-    for i in range(n):
-        p = np.uintp(s + i)
-        q0 = np.uintp(pcT[0, p])
-        q1 = np.uintp(pcT[1, p])
-        q2 = np.uintp(pcT[2, p])
-        q3 = np.uintp(pcT[3, p])
-        q4 = np.uintp(pcT[4, p])
-        q5 = np.uintp(pcT[5, p])
-        q6 = np.uintp(pcT[6, p])
-        q7 = np.uintp(pcT[7, p])
-        for a in range(3):
-            r = 3 * a
-            gx = (G[r, q1] - G[r, q0]) + (G[r, q3] - G[r, q2]) + (G[r, q5] - G[r, q4]) + (
-                G[r, q7] - G[r, q6])  # fmt: skip
-            r += 1
-            gy = (G[r, q2] - G[r, q0]) + (G[r, q3] - G[r, q1]) + (G[r, q6] - G[r, q4]) + (
-                G[r, q7] - G[r, q5])  # fmt: skip
-            r += 1
-            gz = (G[r, q4] - G[r, q0]) + (G[r, q5] - G[r, q1]) + (G[r, q6] - G[r, q2]) + (
-                G[r, q7] - G[r, q3])  # fmt: skip
-            base = fext[a, p] if LF else ZERO
-            out[a, i] = base - (gx + gy + gz)
+def _gather_block(gptr, gseg, G, fext, blk, s, out, so, LF, ZERO):
+    """``out[:, so + i] = fext[:, s + i] - sum_k G_{c_k} s_k`` for the particles of block
+    ``blk`` (from particle ``s``; ``fext`` only when ``LF``), segment by segment: rows
+    ``gptr[blk] .. gptr[blk + 1]`` of ``gseg``, each (first ``i``, count, ``o_0 .. o_7``), where
+    the ``G`` column of the cell of which ``p`` is corner ``k`` is ``p + o_k`` (a zero column
+    where there is none). The 72 loads per particle are thus contiguous along a segment: SIMD
+    loads, not gathers (a block lattice is one segment per block). The corner signs are written
+    out."""
+    for g in range(gptr[blk], gptr[blk + 1]):
+        i0 = gseg[g, 0]
+        i1 = i0 + gseg[g, 1]
+        o0, o1, o2, o3 = gseg[g, 2], gseg[g, 3], gseg[g, 4], gseg[g, 5]
+        o4, o5, o6, o7 = gseg[g, 6], gseg[g, 7], gseg[g, 8], gseg[g, 9]
+        for i in range(i0, i1):
+            p = np.uintp(s + i)
+            q0 = np.uintp(s + i + o0)
+            q1 = np.uintp(s + i + o1)
+            q2 = np.uintp(s + i + o2)
+            q3 = np.uintp(s + i + o3)
+            q4 = np.uintp(s + i + o4)
+            q5 = np.uintp(s + i + o5)
+            q6 = np.uintp(s + i + o6)
+            q7 = np.uintp(s + i + o7)
+            for a in range(3):
+                r = 3 * a
+                gx = (G[r, q1] - G[r, q0]) + (G[r, q3] - G[r, q2]) + (G[r, q5] - G[r, q4]) + (
+                    G[r, q7] - G[r, q6])  # fmt: skip
+                r += 1
+                gy = (G[r, q2] - G[r, q0]) + (G[r, q3] - G[r, q1]) + (G[r, q6] - G[r, q4]) + (
+                    G[r, q7] - G[r, q5])  # fmt: skip
+                r += 1
+                gz = (G[r, q4] - G[r, q0]) + (G[r, q5] - G[r, q1]) + (G[r, q6] - G[r, q2]) + (
+                    G[r, q7] - G[r, q3])  # fmt: skip
+                base = fext[a, p] if LF else ZERO
+                # an unsigned index: a signed one gets numba's wraparound, which blocks SIMD
+                out[a, np.uintp(so + i)] = base - (gx + gy + gz)
 
 
-@njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
-def volume_forces_serial(X, rows, offs, MT, coefP, S, G, pcT, F_ext, F):
-    """``F = F_ext + volume forces at X`` (one thread): the cell rows' gradients, then a
-    per-particle gather over the particle's (at most 8) cells; no scatter, so no races.
-    ``S (8, 3)`` the corner signs in the model dtype (its ``S[7, 0] = 1`` keeps float32 models
-    in float32 arithmetic)."""
-    ONE = S[7, 0]
-    for r in range(rows.shape[0]):
-        _cell_row(X, rows, offs, MT, coefP, G, r, ONE)
-    _gather_block(pcT, G, F_ext, 0, X.shape[1], F, True, ONE - ONE)
+@functools.cache
+def volume_forces_kernel(parallel: bool):
+    """The compiled ``kernel(X, rows, offs, MT, coefP, S, G, gptr, gseg, F_ext, F)``: ``F =
+    F_ext + volume forces at X``: the cell rows' gradients, then a per-particle gather over the
+    particle's (at most 8) cells; no scatter, so no races. ``parallel``: both passes as
+    parallel loops (rows; blocks of ``GATHER_BLOCK`` particles). ``S (8, 3)`` the corner signs
+    in the model dtype (its ``S[7, 0] = 1`` keeps float32 models in float32 arithmetic).
 
+    The arrays are declared non-aliasing, as in the fused explicit step (its ``NOALIAS``):
+    without it LLVM versions the loops with overlap tests and the gather stays scalar (measured
+    9x slower at 13^3)."""
+    from softbody_server.physics.solvers.explicit.kernel import NOALIAS
 
-@njit(cache=True, nogil=True, fastmath=True, error_model="numpy", parallel=True)
-def volume_forces_parallel(X, rows, offs, MT, coefP, S, G, pcT, F_ext, F):
-    """As :func:`volume_forces_serial`, both passes as parallel loops (rows; blocks of
-    ``GATHER_BLOCK`` particles)."""
-    ONE = S[7, 0]
-    for r in prange(rows.shape[0]):
-        _cell_row(X, rows, offs, MT, coefP, G, r, ONE)
-    P = X.shape[1]
-    for b in prange((P + GATHER_BLOCK - 1) // GATHER_BLOCK):
-        s = b * GATHER_BLOCK
-        n = min(GATHER_BLOCK, P - s)
-        _gather_block(pcT, G, F_ext, s, n, F[:, s:], True, ONE - ONE)
+    PAR = parallel
+
+    @njit(cache=True, nogil=True, fastmath=True, error_model="numpy", parallel=PAR, **NOALIAS)
+    def kernel(X, rows, offs, MT, coefP, S, G, gptr, gseg, F_ext, F):
+        _par = PAR  # referenced so that the closure (numba's cache key) differs per variant
+        ONE = S[7, 0]
+        for r in prange(rows.shape[0]):
+            _cell_row(X, rows, offs, MT, coefP, G, r, ONE)
+        for b in prange(gptr.shape[0] - 1):
+            s = b * GATHER_BLOCK
+            _gather_block(gptr, gseg, G, F_ext, b, s, F, s, True, ONE - ONE)
+
+    return kernel
 
 
 @njit(cache=True, nogil=True)
@@ -262,19 +279,21 @@ class VolumeTerm:
     gradients: np.ndarray  # (C, 9) scratch of the energy (model dtype)
     total: np.ndarray  # (3, P) external + volume forces (model dtype)
     # the step's layout (see _cell_row / _gather_block): cells by corner-0 particle p0
-    rows: np.ndarray = None  # (R, 3) int64 (first p0, count, run) of the cell table
+    rows: np.ndarray = None  # (R, 4) int64 (first p0, count, run, its G column) of the cells
     offs: np.ndarray = None  # (runs, 8) int64 corner offsets of each run (offs[:, 0] = 0)
     MT: np.ndarray = None  # (9, P) D_m^-1 of the cell with corner 0 at p (row-major; 0: none)
     coefP: np.ndarray = None  # (P,) kappa V0 of that cell [J] (0: none)
-    G: np.ndarray = None  # (9, P + 1) gradient matrices, column p0 + 1 (column 0 stays 0)
-    pcT: np.ndarray = None  # (8, P) int32: G column of the cell of which p is corner k, or 0
+    G: np.ndarray = None  # (9, PAD + P + BLOCK) gradient matrices, cell p0 at column PAD + p0
+    gptr: np.ndarray = None  # (nblocks + 1,) int64: each gather block's rows of gseg
+    gseg: np.ndarray = None  # (S, 10) int64 gather segments (first i, count, column offsets)
     tuner: object = None  # kernels.threads.ThreadTuner of the parallel kernel (made on first use)
 
     @property
     def step_arrays(self) -> tuple:
-        """``(rows, offs, MT, coefP, S, G, pcT)``: what the compiled passes read (the fused
-        explicit step takes them as they are)."""
-        return (self.rows, self.offs, self.MT, self.coefP, self.signs, self.G, self.pcT)
+        """``(rows, offs, MT, coefP, S, G, gptr, gseg)``: what the compiled passes read (the
+        fused explicit step takes them as they are)."""
+        return (self.rows, self.offs, self.MT, self.coefP, self.signs, self.G, self.gptr,
+                self.gseg)  # fmt: skip
 
     @property
     def eigen_bound(self) -> float:
@@ -289,14 +308,14 @@ class VolumeTerm:
         term interface of :attr:`solvers.base.StepArrays.terms`)."""
         args = (X, *self.step_arrays, f_ext, self.total)
         if not parallel:
-            volume_forces_serial(*args)
+            volume_forces_kernel(False)(*args)
             return self.total
         from softbody_server.physics.kernels import threads
 
         if self.tuner is None:
             self.tuner = threads.ThreadTuner(numba.get_num_threads())
         # a loaded machine stalls a two-thread sweep at its barrier: the tuner falls back
-        threads.run_tuned(self.tuner, True, volume_forces_parallel, args, 256)
+        threads.run_tuned(self.tuner, True, volume_forces_kernel(True), args, 256)
         return self.total
 
     def forces(self, X) -> np.ndarray:
@@ -306,6 +325,14 @@ class VolumeTerm:
     def energy(self, X) -> float:
         g = np.empty_like(self.gradients)
         return float(volume_energy(X, self.cells, self.live, self.Minv, self.coef, self.signs, g))
+
+
+def placeholder_step_arrays(dtype) -> tuple:
+    """Small arrays of the types of :attr:`VolumeTerm.step_arrays`, for a compiled step
+    without the term (which never reads them)."""
+    z = np.zeros((1, 1), dtype)
+    zi = np.zeros((1, 4), np.int64)
+    return (zi, zi, z, z[0], z, z, np.zeros(1, np.int64), zi)
 
 
 def build_volume_term(model, stiffness: float, spring_stiffness: float) -> VolumeTerm:
@@ -334,14 +361,16 @@ def build_volume_term(model, stiffness: float, spring_stiffness: float) -> Volum
     for k in range(8):
         particle_cells[cells[idx, k], k] = idx
     dtype = model.dtype
-    rows, offs, MT, coefP, pcT = _layout(cells, idx, minv, coef, P)
+    rows, offs, MT, coefP, pcT, pad = cell_layout(cells, idx, minv, coef, P)
+    gptr, gseg = gather_layout(pcT, pad, GATHER_BLOCK)
     return VolumeTerm(
         rows=rows,
         offs=offs,
         MT=np.ascontiguousarray(MT, dtype),
         coefP=np.ascontiguousarray(coefP, dtype),
-        G=np.zeros((9, P + 1), dtype),
-        pcT=pcT,
+        G=np.zeros((9, pad + P + GATHER_BLOCK), dtype),
+        gptr=gptr,
+        gseg=gseg,
         cells=cells,
         live=idx.astype(np.int64),
         particle_cells=particle_cells,
@@ -353,39 +382,6 @@ def build_volume_term(model, stiffness: float, spring_stiffness: float) -> Volum
         gradients=np.zeros((C, 9), dtype),
         total=np.zeros((3, P), dtype),
     )
-
-
-def _layout(cells, idx, minv, coef, P):
-    """The step's tables for the live cells ``idx``: each cell filed under its corner-0
-    particle ``p0``; *runs* of consecutive ``p0`` whose corners share one offset vector
-    (a grid row, a whole block lattice in grid order), crossing up to ``RUN_GAP`` particles
-    without a cell (computed with zero coefficient, so a block is one run), cut into rows of
-    ``ROW`` cells for the parallel loop."""
-    MT = np.zeros((9, P))
-    coefP = np.zeros(P)
-    pcT = np.zeros((8, P), np.int32)
-    if idx.size == 0:
-        return np.zeros((0, 3), np.int64), np.zeros((1, 8), np.int64), MT, coefP, pcT
-    c = cells[idx].astype(np.int64)
-    p0 = c[:, 0]
-    order = np.argsort(p0, kind="stable")
-    c, p0, idx = c[order], p0[order], idx[order]
-    O = c - p0[:, None]
-    MT[:, p0] = minv[idx].reshape(-1, 9).T
-    coefP[p0] = coef[idx]
-    for k in range(8):
-        pcT[k, c[:, k]] = p0 + 1
-    # a run breaks where the offsets change or the gap exceeds RUN_GAP; the holes between two
-    # cells of one run read corners p + o, in range because both cells' corners are
-    brk = np.ones(p0.shape[0], bool)
-    brk[1:] = (O[1:] != O[:-1]).any(axis=1) | (p0[1:] - p0[:-1] - 1 > RUN_GAP)
-    starts = np.flatnonzero(brk)
-    ends = np.append(starts[1:], p0.shape[0]) - 1  # last cell of each run
-    offs = O[starts]
-    rows = [(s, min(ROW, int(p0[e]) + 1 - s), i)
-            for i, (f, e) in enumerate(zip(starts, ends, strict=True))
-            for s in range(int(p0[f]), int(p0[e]) + 1, ROW)]  # fmt: skip
-    return np.array(rows, np.int64).reshape(-1, 3), offs, MT, coefP, pcT
 
 
 def _largest_edge(model) -> float:

@@ -70,7 +70,8 @@ def explicit_step_kernel(scheme: str, effects: Effects, dtype_name: str, paralle
     Signature of the returned kernel::
 
         kernel(X, V, Xp, run_ptr, runs, off, mode, bits, slot_rest, rest_tab, kscale_tab, frozen,
-               fext, c, scratch, Xo, Vo, Xpo, nsub, vrows, voffs, vMT, vcoef, vS, vG, vpcT, vscr)
+               fext, c, scratch, Xo, Vo, Xpo, nsub, vrows, voffs, vMT, vcoef, vS, vG, vgptr, vgseg,
+               vscr)
 
     ``X, V, Xp (3, P)`` [m, m/s, m] in; ``Xo, Vo, Xpo (3, P)`` out (must not alias the inputs);
     the topology ``run_ptr .. kscale_tab`` is :attr:`Model.topology` (see ``_SPRING_LOOP_DOC``):
@@ -81,7 +82,7 @@ def explicit_step_kernel(scheme: str, effects: Effects, dtype_name: str, paralle
     ``volume``: the inversion-recovery term (``physics.volume``) is part of the step: every
     substep first computes the cells' gradient matrices (one parallel loop over the cell rows),
     then each block gathers its particles' volume forces, together with ``fext``, into
-    ``vscr (nblocks, 3, BLOCK)`` where the update adds the external force; ``vrows .. vpcT``
+    ``vscr (nblocks, 3, BLOCK)`` where the update adds the external force; ``vrows .. vgseg``
     are :attr:`VolumeTerm.step_arrays`. Without it those arguments are unused (any arrays).
 
     Why the per-particle update below is one 110-line loop and not helpers: moving any part of
@@ -104,7 +105,7 @@ def explicit_step_kernel(scheme: str, effects: Effects, dtype_name: str, paralle
     @njit(parallel=PAR, fastmath=True, cache=True, nogil=True, error_model="numpy", **NOALIAS)
     def kernel(
         XA, VA, XpA, run_ptr, runs, off, mode, bits, slot_rest, rest_tab, kscale_tab, frozen, fext,
-        c, scratch, XB, VB, XpB, nsub, vrows, voffs, vMT, vcoef, vS, vG, vpcT, vscr,
+        c, scratch, XB, VB, XpB, nsub, vrows, voffs, vMT, vcoef, vS, vG, vgptr, vgseg, vscr,
     ):  # fmt: skip
         _par = PAR  # referenced so that the closure (numba's cache key) differs per variant
         _vol = VOL
@@ -136,7 +137,7 @@ def explicit_step_kernel(scheme: str, effects: Effects, dtype_name: str, paralle
                 if VOL:
                     vf = vscr[blk]
                     # external + volume forces of the block's particles (a gather, no scatter)
-                    _gather_block(vpcT, vG, fext, s, n, vf, LF, ZERO)
+                    _gather_block(vgptr, vgseg, vG, fext, blk, s, vf, 0, LF, ZERO)
                 for i in range(n):
                     p = np.uintp(s + i)
                     if FROZEN:

@@ -18,6 +18,7 @@ from softbody_server.physics.kernels.threads import CHUNK, ThreadTuner, run_tune
 from softbody_server.physics.solvers.base import Solver, StepArrays, project_obstacles
 from softbody_server.physics.solvers.explicit.kernel import explicit_step_kernel
 from softbody_server.physics.state import State
+from softbody_server.physics.volume import placeholder_step_arrays
 
 
 class FusedSolver(Solver):
@@ -43,10 +44,7 @@ class FusedSolver(Solver):
         vol = a.volume
         if vol is None:
             if self._no_volume is None or self._no_volume[2].dtype != a.scratch.dtype:
-                z = np.zeros((1, 1), a.scratch.dtype)
-                zi = np.zeros((1, 3), np.int64)
-                self._no_volume = (zi, zi, z, z[0], z, z, np.zeros((1, 1), np.int32),
-                                   a.scratch[:1])  # fmt: skip
+                self._no_volume = (*placeholder_step_arrays(a.scratch.dtype), a.scratch[:1])
             return self._no_volume
         vs = self._vscratch
         if vs is None or vs.shape != a.scratch.shape or vs.dtype != a.scratch.dtype:
