@@ -57,12 +57,15 @@ EIGEN_BOUND = 8.0  # the term's largest eigenvalue: 4 kappa a at rest (exact), x
 
 
 @njit(inline="always")
-def _cell_gradient(c, X, cells, Minv, coef, S, G):
-    """``G[c] = kappa V0 (J - 1) cof(F) D_m^-T`` (row-major 3x3) for cell ``c``; returns
-    ``(J - 1)`` so that the energy is ``coef[c] (J - 1)^2 / 2``. ``S (8, 3)``: corner signs in
-    the state dtype (keeps float32 models in float32 arithmetic)."""
-    zero = S[0, 0] - S[0, 0]
-    d00 = d01 = d02 = d10 = d11 = d12 = d20 = d21 = d22 = zero
+def cell_cofactor(c, X, cells, Minv, S, ZERO, ONE):
+    """``(J - 1, C)`` of cell ``c`` at ``X``: ``F = D_s D_m^-1`` (``D_s = sum_i x_i s_i^T``
+    over the corners ``cells[c]``, ``Minv[c] = D_m^-1``), ``J = det F`` and its cofactor matrix
+    ``C = dJ/dF`` as ``c00, c01, c02, c10, .., c22`` (row-major). The per-cell arithmetic of
+    the energy, the implicit solvers' Jacobians and ``vbd``'s local step, written once.
+    ``S (8, 3)``: corner signs, ``ZERO`` and ``ONE`` in the arithmetic's dtype (a caller's
+    literal or loaded value: fastmath folds and contracts the two differently, so each caller
+    keeps what its arithmetic had)."""
+    d00 = d01 = d02 = d10 = d11 = d12 = d20 = d21 = d22 = ZERO
     for i in range(8):
         p = cells[c, i]
         sx = S[i, 0]
@@ -94,7 +97,19 @@ def _cell_gradient(c, X, cells, Minv, coef, S, G):
     # cofactor matrix C = dJ/dF
     c00, c10, c20, c01, c11, c21, c02, c12, c22 = cofactor_columns(f00, f10, f20, f01, f11, f21,
                                                                   f02, f12, f22)  # fmt: skip
-    jm1 = f00 * c00 + f01 * c01 + f02 * c02 - S[7, 0]
+    jm1 = f00 * c00 + f01 * c01 + f02 * c02 - ONE
+    return jm1, c00, c01, c02, c10, c11, c12, c20, c21, c22
+
+
+@njit(inline="always")
+def _cell_gradient(c, X, cells, Minv, coef, S, G):
+    """``G[c] = kappa V0 (J - 1) cof(F) D_m^-T`` (row-major 3x3) for cell ``c``; returns
+    ``(J - 1)`` so that the energy is ``coef[c] (J - 1)^2 / 2``. ``S (8, 3)``: corner signs in
+    the state dtype (keeps float32 models in float32 arithmetic)."""
+    jm1, c00, c01, c02, c10, c11, c12, c20, c21, c22 = cell_cofactor(
+        c, X, cells, Minv, S, S[0, 0] - S[0, 0], S[7, 0]
+    )
+    m = Minv[c]
     g = coef[c] * jm1
     # G = g C M^T: the force on corner i is -G s_i
     G[c, 0] = g * (c00 * m[0, 0] + c01 * m[0, 1] + c02 * m[0, 2])

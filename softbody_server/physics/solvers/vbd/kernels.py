@@ -30,6 +30,8 @@ import functools
 import numpy as np
 from numba import njit, prange
 
+from softbody_server.physics.volume import cell_cofactor
+
 
 @njit(inline="always")
 def _volume_local(p, X, vpc, vcells, vMinv, vcoef, vS):
@@ -42,46 +44,10 @@ def _volume_local(p, X, vpc, vcells, vMinv, vcoef, vS):
         c = vpc[p, kk]
         if c < 0:
             continue
-        d00 = d01 = d02 = d10 = d11 = d12 = d20 = d21 = d22 = 0.0
-        for i in range(8):
-            q = vcells[c, i]
-            x0 = X[0, q]
-            x1 = X[1, q]
-            x2 = X[2, q]
-            sx = vS[i, 0]
-            sy = vS[i, 1]
-            sz = vS[i, 2]
-            d00 += x0 * sx
-            d01 += x0 * sy
-            d02 += x0 * sz
-            d10 += x1 * sx
-            d11 += x1 * sy
-            d12 += x1 * sz
-            d20 += x2 * sx
-            d21 += x2 * sy
-            d22 += x2 * sz
         m = vMinv[c]
-        # F = D_s M
-        f00 = d00 * m[0, 0] + d01 * m[1, 0] + d02 * m[2, 0]
-        f01 = d00 * m[0, 1] + d01 * m[1, 1] + d02 * m[2, 1]
-        f02 = d00 * m[0, 2] + d01 * m[1, 2] + d02 * m[2, 2]
-        f10 = d10 * m[0, 0] + d11 * m[1, 0] + d12 * m[2, 0]
-        f11 = d10 * m[0, 1] + d11 * m[1, 1] + d12 * m[2, 1]
-        f12 = d10 * m[0, 2] + d11 * m[1, 2] + d12 * m[2, 2]
-        f20 = d20 * m[0, 0] + d21 * m[1, 0] + d22 * m[2, 0]
-        f21 = d20 * m[0, 1] + d21 * m[1, 1] + d22 * m[2, 1]
-        f22 = d20 * m[0, 2] + d21 * m[1, 2] + d22 * m[2, 2]
-        # cofactor matrix C = dJ/dF
-        c00 = f11 * f22 - f12 * f21
-        c01 = f12 * f20 - f10 * f22
-        c02 = f10 * f21 - f11 * f20
-        c10 = f02 * f21 - f01 * f22
-        c11 = f00 * f22 - f02 * f20
-        c12 = f01 * f20 - f00 * f21
-        c20 = f01 * f12 - f02 * f11
-        c21 = f02 * f10 - f00 * f12
-        c22 = f00 * f11 - f01 * f10
-        jm1 = f00 * c00 + f01 * c01 + f02 * c02 - 1.0
+        jm1, c00, c01, c02, c10, c11, c12, c20, c21, c22 = cell_cofactor(
+            c, X, vcells, vMinv, vS, 0.0, 1.0
+        )
         # g = dJ/dx_p = C M^T s_k: w = M^T s_k, g = C w
         w0 = m[0, 0] * vS[kk, 0] + m[1, 0] * vS[kk, 1] + m[2, 0] * vS[kk, 2]
         w1 = m[0, 1] * vS[kk, 0] + m[1, 1] * vS[kk, 1] + m[2, 1] * vS[kk, 2]
