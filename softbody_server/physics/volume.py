@@ -23,14 +23,16 @@ spring stiffness ``k`` and the cell edge ``a``. Its largest eigenvalue contribut
 at most ``12 kappa a`` per particle (Gershgorin over the 8 cells of a particle), which the
 explicit step's stability limit adds to the springs' bound.
 
-The kernel runs in two race-free passes: each live cell's gradient matrix ``G_c`` (9 numbers),
-then each particle gathers ``-G_c s_k`` from the (at most 8) cells of which it is corner ``k``,
-adding the external forces on the way. The cells are filed under their corner-0 particle and
-walked in runs whose corners sit at constant index offsets, so the cell pass reads positions
-along the particle order with no index table; the gather reads each particle's cells at column
-offsets that are constant along segments of particles, so its 72 loads per particle are SIMD
-loads too (``physics.volume_layout``). Both passes are compiled with non-aliasing arrays: LLVM
-leaves them scalar otherwise. The explicit solvers run both passes
+The kernel runs in two race-free passes: each live cell's gradient matrix ``G_c``, stored as
+its products ``w_j = G_c s_j`` with the corner signs ``j = 0 .. 3`` (12 numbers; ``s_{7-j} =
+-s_j``), then each particle gathers ``-G_c s_k`` from the (at most 8) cells of which it is
+corner ``k`` (24 loads, against 72 for the 9 matrix entries: measured 1.36x -> 1.27x the spring
+substep at 13^3), adding the external forces on the way. The cells are filed under their
+corner-0 particle and walked in runs whose corners sit at constant index offsets, so the cell
+pass reads positions along the particle order with no index table; the gather reads each
+particle's cells at column offsets that are constant along segments of particles, so its loads
+are SIMD loads too (``physics.volume_layout``). Both passes are compiled with non-aliasing
+arrays: LLVM leaves them scalar otherwise. The explicit solvers run both passes
 inside their fused step (``solvers.explicit.kernel``): the cell pass as one parallel loop, the
 gather in the block loop where the step adds the external forces. ``rk4`` calls
 :meth:`VolumeTerm.with_external` in every stage. The implicit solvers treat the term inside
@@ -126,7 +128,8 @@ def _cell_gradient(c, X, cells, Minv, coef, S, G):
 
 @njit(inline="always")
 def _cell_row(X, rows, offs, MT, coefP, G, r, ONE):
-    """Row ``r`` of the cell table: the gradient matrices of cells whose corner 0 is particle
+    """Row ``r`` of the cell table: the gradient matrices (as ``w_0 .. w_3``,
+    :func:`_corner_products`) of cells whose corner 0 is particle
     ``base .. base + length`` (one run: all share the corner offsets ``offs[run]``; particles
     without a cell inside it have ``coefP = 0`` and get ``G = 0``) into ``G[:, col + i]``
     (``col = rows[r, 3]``, the column of ``base``: ``p0 + PAD``, see ``volume_layout``).
@@ -190,26 +193,41 @@ def _cell_row(X, rows, offs, MT, coefP, G, r, ONE):
         c22 = f00 * f11 - f01 * f10
         g = coefP[c] * (f00 * c00 + f01 * c01 + f02 * c02 - ONE)
         q = np.uintp(col + i)
-        G[0, q] = g * (c00 * m00 + c01 * m01 + c02 * m02)
-        G[1, q] = g * (c00 * m10 + c01 * m11 + c02 * m12)
-        G[2, q] = g * (c00 * m20 + c01 * m21 + c02 * m22)
-        G[3, q] = g * (c10 * m00 + c11 * m01 + c12 * m02)
-        G[4, q] = g * (c10 * m10 + c11 * m11 + c12 * m12)
-        G[5, q] = g * (c10 * m20 + c11 * m21 + c12 * m22)
-        G[6, q] = g * (c20 * m00 + c21 * m01 + c22 * m02)
-        G[7, q] = g * (c20 * m10 + c21 * m11 + c22 * m12)
-        G[8, q] = g * (c20 * m20 + c21 * m21 + c22 * m22)
+        # row a of g C M^T, then its products with the corner signs s_0 .. s_3
+        _corner_products(G, q, 0, g * (c00 * m00 + c01 * m01 + c02 * m02),
+                         g * (c00 * m10 + c01 * m11 + c02 * m12),
+                         g * (c00 * m20 + c01 * m21 + c02 * m22))  # fmt: skip
+        _corner_products(G, q, 1, g * (c10 * m00 + c11 * m01 + c12 * m02),
+                         g * (c10 * m10 + c11 * m11 + c12 * m12),
+                         g * (c10 * m20 + c11 * m21 + c12 * m22))  # fmt: skip
+        _corner_products(G, q, 2, g * (c20 * m00 + c21 * m01 + c22 * m02),
+                         g * (c20 * m10 + c21 * m11 + c22 * m12),
+                         g * (c20 * m20 + c21 * m21 + c22 * m22))  # fmt: skip
+
+
+@njit(inline="always")
+def _corner_products(G, q, a, A, B, C):
+    """Component ``a`` of ``w_j = G_c s_j`` for the corners ``j = 0 .. 3`` of the cell in
+    column ``q``, from row ``a`` of its gradient matrix ``(A, B, C)``: ``s_0 = (-, -, -)``,
+    ``s_1 = (+, -, -)``, ``s_2 = (-, +, -)``, ``s_3 = (+, +, -)`` (``s_{7-j} = -s_j``, so the
+    four are the whole cell's corner forces up to sign)."""
+    u = A + B
+    v = A - B
+    G[a, q] = -u - C
+    G[3 + a, q] = v - C
+    G[6 + a, q] = -v - C
+    G[9 + a, q] = u - C
 
 
 @njit(inline="always")
 def _gather_block(gptr, gseg, G, fext, blk, s, out, so, LF, ZERO):
-    """``out[:, so + i] = fext[:, s + i] - sum_k G_{c_k} s_k`` for the particles of block
+    """``out[:, so + i] = fext[:, s + i] - sum_k G_{c_k} s_k`` (from ``w_0 .. w_3``, 24 loads)
+    for the particles of block
     ``blk`` (from particle ``s``; ``fext`` only when ``LF``), segment by segment: rows
     ``gptr[blk] .. gptr[blk + 1]`` of ``gseg``, each (first ``i``, count, ``o_0 .. o_7``), where
     the ``G`` column of the cell of which ``p`` is corner ``k`` is ``p + o_k`` (a zero column
-    where there is none). The 72 loads per particle are thus contiguous along a segment: SIMD
-    loads, not gathers (a block lattice is one segment per block). The corner signs are written
-    out."""
+    where there is none). The loads are thus contiguous along a segment: SIMD loads, not
+    gathers (a block lattice is one segment per block)."""
     for g in range(gptr[blk], gptr[blk + 1]):
         i0 = gseg[g, 0]
         i1 = i0 + gseg[g, 1]
@@ -226,18 +244,12 @@ def _gather_block(gptr, gseg, G, fext, blk, s, out, so, LF, ZERO):
             q6 = np.uintp(s + i + o6)
             q7 = np.uintp(s + i + o7)
             for a in range(3):
-                r = 3 * a
-                gx = (G[r, q1] - G[r, q0]) + (G[r, q3] - G[r, q2]) + (G[r, q5] - G[r, q4]) + (
-                    G[r, q7] - G[r, q6])  # fmt: skip
-                r += 1
-                gy = (G[r, q2] - G[r, q0]) + (G[r, q3] - G[r, q1]) + (G[r, q6] - G[r, q4]) + (
-                    G[r, q7] - G[r, q5])  # fmt: skip
-                r += 1
-                gz = (G[r, q4] - G[r, q0]) + (G[r, q5] - G[r, q1]) + (G[r, q6] - G[r, q2]) + (
-                    G[r, q7] - G[r, q3])  # fmt: skip
+                # sum_k (G_{c_k} s_k)_a with G s_{7-j} = -G s_j = -w_j (``_corner_products``)
+                w = (G[a, q0] - G[a, q7]) + (G[3 + a, q1] - G[3 + a, q6]) + (
+                    G[6 + a, q2] - G[6 + a, q5]) + (G[9 + a, q3] - G[9 + a, q4])  # fmt: skip
                 base = fext[a, p] if LF else ZERO
                 # an unsigned index: a signed one gets numba's wraparound, which blocks SIMD
-                out[a, np.uintp(so + i)] = base - (gx + gy + gz)
+                out[a, np.uintp(so + i)] = base - w
 
 
 @functools.cache
@@ -298,7 +310,7 @@ class VolumeTerm:
     offs: np.ndarray = None  # (runs, 8) int64 corner offsets of each run (offs[:, 0] = 0)
     MT: np.ndarray = None  # (9, P) D_m^-1 of the cell with corner 0 at p (row-major; 0: none)
     coefP: np.ndarray = None  # (P,) kappa V0 of that cell [J] (0: none)
-    G: np.ndarray = None  # (9, PAD + P + BLOCK) gradient matrices, cell p0 at column PAD + p0
+    G: np.ndarray = None  # (12, PAD + P + BLOCK) w_0..w_3 of cell p0 at column PAD + p0
     gptr: np.ndarray = None  # (nblocks + 1,) int64: each gather block's rows of gseg
     gseg: np.ndarray = None  # (S, 10) int64 gather segments (first i, count, column offsets)
     tuner: object = None  # kernels.threads.ThreadTuner of the parallel kernel (made on first use)
@@ -383,7 +395,7 @@ def build_volume_term(model, stiffness: float, spring_stiffness: float) -> Volum
         offs=offs,
         MT=np.ascontiguousarray(MT, dtype),
         coefP=np.ascontiguousarray(coefP, dtype),
-        G=np.zeros((9, pad + P + GATHER_BLOCK), dtype),
+        G=np.zeros((12, pad + P + GATHER_BLOCK), dtype),
         gptr=gptr,
         gseg=gseg,
         cells=cells,
