@@ -8,9 +8,12 @@ client (``RemoteSource``) connect through the proxies. All traffic stays between
 and this machine; everything made is removed afterwards, also on failure. Needs root.
 
 Measured: the frames per second the browser receives while a native client swings the body
-around, the bytes per frame of both, and the time from a click on the resting body to the first
-frame the browser receives after it (the loop sends nothing at rest, so that frame shows the
-push), as a median over several clicks. ``--loopback`` runs the same without the namespace,
+around, the bytes per frame of both, and the time from a click on the settled body (with the
+push strength the server sets from the body, the page's own slider) to the first frame after
+which the mesh the page holds shows the dent: the bench rebuilds the skinned mesh parts from the
+websocket messages as three.js skins them; the body is still (no vertex moved 0.2 % of its size
+for 0.5 s) before each click, and the push shows when a vertex moved 0.5 % of the body's size.
+Median over several clicks. ``--loopback`` runs the same without the namespace,
 shaping or delay.
 
     sudo python scripts/bench_thin_link.py                 # 20 Mbit/s, 20 ms each way
@@ -24,6 +27,7 @@ import argparse
 import asyncio
 import contextlib
 import json
+import math
 import os
 import statistics
 import subprocess
@@ -38,11 +42,12 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 TOKEN = "thin-link-token"
 CHROMIUM = "/usr/bin/chromium"
-#: [N] per particle for the clicks (the GUI slider's maximum; the default 1 N dents the default
-#: bunny by 0.2 %, which the stream shows only once it passes the bones' threshold)
-PUSH_N = 10.0
-#: bone messages in one websocket message that count as the body changing shape
-PUSH_BONES = 20
+#: a frame shows a click's push when a vertex of the mesh the page shows moved this fraction of
+#: the body's size since the click (about 1.5 pixels of the bunny in the bench's view) ...
+PUSH_SHOWN = 0.005
+#: ... after it stayed within this fraction for 0.5 s before the click (key frames re-send
+#: the mesh within 0.08 %, :data:`~softbody_server.server.viewer.skinned.KEY_TOLERANCE`)
+STILL = 0.002
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--use-angle=swiftshader",
                  "--enable-unsafe-swiftshader", "--disable-background-networking",
                  "--disable-component-update", "--disable-sync", "--no-first-run"]  # fmt: skip
@@ -181,22 +186,63 @@ def wait_http(url: str, proc, timeout: float = 120.0) -> None:
     raise RuntimeError(f"no answer from {url} within {timeout:g} s")
 
 
+def _buffers(payload: bytes, c: int, lengths) -> list[np.ndarray]:
+    """The raw binary buffers after a viser frame's compressed msgpack (8-byte aligned)."""
+    out, offset = [], 16 + c
+    for n in lengths:
+        offset += (8 - offset % 8) % 8
+        out.append(memoryview(payload)[offset : offset + n])
+        offset += n
+    return out
+
+
+def _array(value, buffers):
+    if isinstance(value, dict) and "__binary_index" in value:
+        return np.frombuffer(buffers[value["__binary_index"]], np.dtype(value["dtype"]))
+    return np.asarray(value)
+
+
+class _Part:
+    """What the browser holds for one skinned mesh part (three.js's skinning inputs)."""
+
+    def __init__(self, props, buffers) -> None:
+        self.vertices = _array(props["vertices"], buffers).reshape(-1, 3).astype(np.float64)
+        self.index = _array(props["skin_indices"], buffers).reshape(-1, 4).astype(np.int64)
+        self.weights = _array(props["skin_weights"], buffers).reshape(-1, 4).astype(np.float64)
+        self.bind = _array(props["bone_positions"], buffers).reshape(-1, 3).astype(np.float64)
+        self.bones = self.bind.copy()
+        self.wxyz, self.position = np.array([1.0, 0, 0, 0]), np.zeros(3)
+
+    def shown(self) -> np.ndarray:
+        from viser import transforms
+
+        local = self.vertices + np.einsum(
+            "vk,vkd->vd", self.weights, (self.bones - self.bind)[self.index]
+        )
+        r = transforms.SO3(self.wxyz).as_matrix()
+        return local @ r.T + self.position
+
+
 class BrowserFrames:
     """Body frames the page's viser websocket receives: (arrival time, bytes) each; a frame is
     a websocket message that moves part 0 of the body (its node pose goes out in every frame).
-    ``deforming``: arrival times of those that change the shape visibly: a key frame (vertices)
-    or at least :data:`PUSH_BONES` bones (a body at rest or moving rigidly sends only node
-    poses; settling sends a bone now and then)."""
+    The body's skinned mesh parts are rebuilt from the messages (bind vertices, weights, bone
+    and node poses, as three.js skins them), so :meth:`shown` is the mesh the page shows after
+    the frames received so far; ``shown_log`` keeps ``(arrival time, shown mesh)`` while
+    :attr:`recording` is set (the click measurement: the first frame whose shown mesh moved
+    where the push is)."""
 
     def __init__(self) -> None:
         import zstandard
 
         self._dctx = zstandard.ZstdDecompressor()
         self.frames: list[tuple[float, int]] = []
-        self.deforming: list[float] = []
         #: arrival - send time [s] of each frame (viser stamps a window with the server's
         #: perf_counter: the same monotonic clock in every namespace of this machine)
         self.latency: list[tuple[float, float]] = []
+        self.parts: dict[str, _Part] = {}
+        self.recording = False
+        self.shown_log: list[tuple[float, np.ndarray]] = []
 
     def attach(self, page) -> None:
         page.on("websocket", lambda ws: ws.on("framereceived", self._received))
@@ -214,16 +260,44 @@ class BrowserFrames:
             )
         except Exception:  # noqa: BLE001 - not a viser frame
             return
+        buffers = _buffers(payload, c, batch.get("binaryBufferLengths", ()))
         body = [m for m in batch["messages"] if str(m.get("name", "")).startswith("/body/mesh/")]
+        for m in body:
+            self._apply(m, buffers)
         if any(m["name"] == "/body/mesh/0" for m in body):
             self.frames.append((now, len(payload)))
             self.latency.append((now, now - float(batch.get("timestampSec", now))))
-        bones = sum(m.get("type") == "SetBonePositionMessage" for m in body)
-        if bones >= PUSH_BONES or any(m.get("type") == "SceneNodeUpdateMessage" for m in body):
-            self.deforming.append(now)
+            if self.recording:
+                self.shown_log.append((now, self.shown()))
 
-    def deforming_since(self, t: float) -> bool:
-        return bool(self.deforming) and self.deforming[-1] > t
+    def _apply(self, m: dict, buffers) -> None:
+        kind, name = m.get("type"), m["name"]
+        if kind == "SkinnedMeshMessage":
+            self.parts[name] = _Part(m["props"], buffers)
+            return
+        part = self.parts.get(name)
+        if part is None:
+            return
+        if kind == "SetBonePositionMessage":
+            part.bones[m["bone_index"]] = m["position"]
+        elif kind == "SetPositionMessage":
+            part.position = np.asarray(m["position"], np.float64)
+        elif kind == "SetOrientationMessage":
+            part.wxyz = np.asarray(m["wxyz"], np.float64)
+        elif kind == "SceneNodeUpdateMessage":  # a key frame: new bind pose
+            u = m["updates"]
+            if "vertices" in u:
+                part.vertices = _array(u["vertices"], buffers).reshape(-1, 3).astype(float)
+            if "bone_positions" in u:
+                part.bind = _array(u["bone_positions"], buffers).reshape(-1, 3).astype(float)
+                part.bones = part.bind.copy()
+        elif kind == "RemoveSceneNodeMessage":
+            self.parts.pop(name, None)
+
+    def shown(self) -> np.ndarray:
+        """``(N, 3)``: every part's vertices as the page shows them (parts in name order)."""
+        parts = [self.parts[k] for k in sorted(self.parts)]
+        return np.concatenate([p.shown() for p in parts]) if parts else np.zeros((0, 3))
 
     def since(self, t: float) -> list[tuple[float, int]]:
         return [f for f in self.frames if f[0] > t]
@@ -244,32 +318,61 @@ def connect_native(address: str, timeout: float = 60.0):
             time.sleep(1.0)
 
 
+def moved(shown: np.ndarray, ref: np.ndarray) -> float:
+    """[m] the largest distance of a vertex of ``shown`` from where ``ref`` had it (inf when
+    the parts changed)."""
+    if not len(shown) or len(shown) != len(ref):
+        return math.inf
+    return float(np.sqrt(np.einsum("vd,vd->v", shown - ref, shown - ref).max()))
+
+
+def settle(page, frames: BrowserFrames, size: float, timeout: float = 60.0) -> None:
+    """Wait until the mesh the page shows stays within :data:`STILL` of the body's size for
+    0.5 s (the last click's motion is over: no settling message can pass for a push)."""
+    end = time.perf_counter() + timeout
+    ref, since = frames.shown(), time.perf_counter()
+    while time.perf_counter() < end:
+        page.wait_for_timeout(100)
+        now = frames.shown()
+        if moved(now, ref) > STILL * size:
+            ref, since = now, time.perf_counter()
+        elif time.perf_counter() - since > 0.5:
+            return
+    raise AssertionError(f"the body kept moving for {timeout:g} s")
+
+
 def measure(page, frames: BrowserFrames, source, *, seconds: float, clicks: int) -> dict:
     """The click latency: from a click on the body (in the middle of the view, where it
-    starts), whose shape has not changed for 0.5 s, to the first frame that changes its shape;
-    then the browser's frame rate while the native client swings the body around."""
+    starts), with the body-set push strength (the page's own slider, as a user clicks it),
+    once it is still (:func:`settle`), to the first frame the page receives after which its
+    shown mesh moved :data:`PUSH_SHOWN` of the body's size; then the browser's frame rate
+    while the native client swings the body around."""
     box = page.locator("canvas").first.bounding_box()
     out: dict = {}
-    source.set_params(force_strength=PUSH_N)  # the slider's maximum: a dent the stream shows
-    latencies = []
+    latencies, dents = [], []
     for _ in range(clicks):
-        end = time.perf_counter() + 60.0
-        while time.perf_counter() < end:  # the shape settled: no change for 0.5 s
-            page.wait_for_timeout(50)
-            last = frames.deforming[-1] if frames.deforming else 0.0
-            if time.perf_counter() - last > 0.5:
-                break
-        else:
-            raise AssertionError("the body's shape kept changing for 60 s")
+        shown = frames.shown()
+        size = float(np.ptp(shown, axis=0).max()) if len(shown) else 1.0
+        settle(page, frames, size)
+        ref = frames.shown()
+        frames.shown_log, frames.recording = [], True
         t_click = time.perf_counter()
         page.mouse.click(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
-        while time.perf_counter() - t_click < 5.0 and not frames.deforming_since(t_click):
+        hit, checked = None, 0
+        while hit is None and time.perf_counter() - t_click < 5.0:
             page.wait_for_timeout(5)
-        after = [t for t in frames.deforming if t > t_click]
-        if not after:
-            raise AssertionError("no frame changed the shape within 5 s of a click on the body")
-        latencies.append(1e3 * (after[0] - t_click))
-    source.set_params(force_strength=1.0)
+            log = frames.shown_log
+            for t, mesh in log[checked:]:
+                if moved(mesh, ref) != math.inf and moved(mesh, ref) >= PUSH_SHOWN * size:
+                    hit = t
+                    break
+            checked = len(log)
+        frames.recording = False
+        if hit is None:
+            raise AssertionError("no frame showed the push within 5 s of a click on the body")
+        latencies.append(1e3 * (hit - t_click))
+        dents.append(max(moved(m, ref) for _, m in frames.shown_log if len(m) == len(ref)) / size)
+    out["click_patch_moved_peak_percent"] = [round(100 * d, 2) for d in dents]
     strength = 0.3
     t0 = time.perf_counter()
     native0 = (source.frames_received, source.bytes_received)
@@ -316,7 +419,9 @@ def run(*, loopback: bool, rate: str, delay_ms: float, seconds: float, clicks: i
                             page.goto(f"http://127.0.0.1:{proxies[0].port}/", timeout=90_000)
                             page.locator("canvas").first.wait_for(timeout=60_000)
                             end = time.perf_counter() + 60
-                            while not frames.frames and time.perf_counter() < end:
+                            while (
+                                not (frames.frames and frames.parts) and time.perf_counter() < end
+                            ):
                                 page.wait_for_timeout(200)
                             out = measure(page, frames, source, seconds=seconds, clicks=clicks)
                         finally:

@@ -85,13 +85,13 @@ def test_grab_message_round_trips_and_maps_to_the_command():
     np.testing.assert_allclose(command.target, [0.1, 0.2, 0.3])
 
 
-def _drag_message(phase: str, start, end, owner: str) -> dict:
-    """The ``SceneNodeDragMessage`` viser's browser client sends for a left-button drag on a
-    node of the scene ``owner`` ("": the server's; a client id: that browser's own)."""
+def _drag_message(phase: str, start, end, owner: str, name: str) -> dict:
+    """The ``SceneNodeDragMessage`` viser's browser client sends for a left-button drag on the
+    node ``name`` of the scene ``owner`` ("": the server's; a client id: that browser's own)."""
     return {
         "type": "SceneNodeDragMessage",
         "phase": phase,
-        "name": "/body/mesh/0",
+        "name": name,
         "instance_index": None,
         "start_position": tuple(float(v) for v in start),
         "start_screen_pos": (320.0, 240.0),
@@ -110,6 +110,7 @@ def test_a_browser_drag_grabs_the_body_and_mouse_up_lets_go():
         client = RawClient(app.port)
         try:
             wait_for(lambda: "/body/mesh/0" in app.node_names(), what="the mesh node")
+            name = app.drag_node_names()[0]  # the skinned mesh's hull (grab_hull)
             wait_for(lambda: loop.at_rest, timeout=30, what="the body to settle")
             before = positions(loop)
             # the scope of the nodes the browser sees: the server's (one view shared by all)
@@ -117,13 +118,13 @@ def test_a_browser_drag_grabs_the_body_and_mouse_up_lets_go():
             top = int(np.argmax(before[:, 1]))
             grab_point = before[top]
             target = grab_point + [0.0, 0.4, 0.0]
-            client.send(_drag_message("start", grab_point, grab_point, owner))
+            client.send(_drag_message("start", grab_point, grab_point, owner, name))
             wait_for(lambda: app._grab is not None, what="the grab to start")
             idx = app._grab.indices
             assert top in idx and len(idx) > 1
             for i in range(1, 6):  # the pointer moves up (viser throttles updates to ~20 Hz)
                 client.send(
-                    _drag_message("update", grab_point, grab_point + [0, 0.08 * i, 0], owner)
+                    _drag_message("update", grab_point, grab_point + [0, 0.08 * i, 0], owner, name)
                 )
                 time.sleep(0.05)
             np.testing.assert_allclose(app._grab.target, target, atol=1e-6)
@@ -135,7 +136,7 @@ def test_a_browser_drag_grabs_the_body_and_mouse_up_lets_go():
             assert app._grab.sent >= 5  # re-sent every frame, computed from the state each time
             held = loop.submit(lambda sim: sim.control.local_idx.copy()).result(5)
             np.testing.assert_array_equal(np.sort(held), np.sort(idx))
-            client.send(_drag_message("end", grab_point, target, owner))
+            client.send(_drag_message("end", grab_point, target, owner, name))
             wait_for(lambda: app._grab is None, what="the grab to end")
             wait_for(
                 lambda: loop.submit(lambda sim: sim.control.local_idx.size).result(5) == 0,

@@ -100,9 +100,10 @@ def test_one_browsers_render_mode_and_texture_do_not_change_anothers():
 
             assert va.shown and vb.shown and not app.shared_view.shown
             point = vb.nodes.handles()[0].vertices[0]
-            b.send(_drag_message("start", point, point, str(b_id)))
+            name = app.drag_node_names(b_id)[0]  # B's draggable node (the mesh's hull)
+            b.send(_drag_message("start", point, point, str(b_id), name))
             wait_for(lambda: app._grab is not None, what="B's grab")
-            b.send(_drag_message("end", point, point, str(b_id)))
+            b.send(_drag_message("end", point, point, str(b_id), name))
             wait_for(lambda: app._grab is None, what="B's grab released")
             # A shared physics parameter: A's change reaches the simulation and B's slider.
             k = float(app.gui_k.value) * 0.5

@@ -43,6 +43,7 @@ import numpy as np
 
 from softbody_server.runtime.attachment import point_positions, refined_weights
 from softbody_server.runtime.frames import Frame, Topology
+from softbody_server.server.viewer.grab_hull import GrabHull
 from softbody_server.server.viewer.palette import part_style
 from softbody_server.server.viewer.render_nodes import RenderNodes
 
@@ -135,11 +136,12 @@ class SkinnedMeshNodes(RenderNodes):
                 skin_weights=dense,
                 **part_style(parts.palette[i], self.opacity),
             )
-            handle.on_drag(self.on_drag)
-            self.handles.append(handle)
+            self.handles.append(handle)  # not draggable: the hull is (:mod:`.grab_hull`)
             self.bones.append(bones)
             self.local.append(local)
         self.part_ids = parts.vertex_ids
+        self.hull = GrabHull(self.scene, self.on_drag, topo.cells, self.alive,
+                             frame.positions, topo.cell_size)  # fmt: skip
         self.multiplicity = np.zeros(len(self.groups), np.int64)  # parts using each point
         for bones in self.bones:
             self.multiplicity[bones] += 1
@@ -218,6 +220,8 @@ class SkinnedMeshNodes(RenderNodes):
         if prepared is None:
             return 0
         _, bones, true, self.pose = prepared
+        r, t = self.pose
+        self.hull.update((np.asarray(frame.positions, np.float64) - t) @ r, self._queue)
         if bones is None:  # binary arrays only: the bytes of a plain frame, little CPU
             self._key(frame, true)
             self.key_frames += 1
@@ -241,7 +245,7 @@ class SkinnedMeshNodes(RenderNodes):
 
         r, t = self.pose
         wxyz, position = _wxyz(r), tuple(float(x) for x in t)
-        for handle in self.handles:
+        for handle in self.handles + self.hull.all_handles()[:1]:
             if self._queue is None:
                 handle.wxyz, handle.position = wxyz, position
                 continue
@@ -249,6 +253,17 @@ class SkinnedMeshNodes(RenderNodes):
             self._queue(SetPositionMessage(handle.name, position))
             handle._impl.wxyz[:] = wxyz  # the handle shows what was sent
             handle._impl.position[:] = position
+
+    @property
+    def drag_handles(self) -> list:
+        hull = getattr(self, "hull", None)
+        return hull.handles if hull is not None else []
+
+    def remove(self) -> None:
+        hull = getattr(self, "hull", None)
+        if hull is not None:
+            hull.remove()
+        super().remove()
 
     def _send_bones(self, bones_q: np.ndarray, changed: np.ndarray) -> int:
         """One ``SetBonePositionMessage`` per changed bone of every part; returns the bytes of

@@ -177,6 +177,15 @@ class SceneStreamer:
                 view = self.shared_view  # every browser shows the same: the broadcast nodes
             return view.nodes.handles()
 
+    def drag_node_names(self, client=None) -> list[str]:
+        """Names of the body's nodes a browser can drag (its drag messages name one)."""
+        with self._lock:
+            view = self.view(client)
+            if view is None or not view.shown:
+                view = self.shared_view
+            shown = view.nodes.shown  # the skinned mesh's hull, or the nodes themselves
+            return [h.name for n in shown for h in getattr(n, "drag_handles", n.handles)]
+
     def applied_time(self) -> float:
         """Simulated time [s] of the last frame written into the scene (-1: none yet)."""
         return self._applied_time
