@@ -12,11 +12,13 @@ A session (details message by message in ``docs/protocol.md``)::
     Hello(protocol, token, rate, outputs) →
                                           ← Welcome(protocol, params, ...)
                                           ← Topology(version=1, ...)
+                                          ← Params(params, push_strength, push_max)
                                           ← Frame(seq, ...)   at min(rate, server rate) Hz
     LocalForce / Grab / ClearLocalForce /
     GlobalForce / Cut / SetParams /
     Reload / Subscribe / Ping       →
                                           ← Topology(version=2, ...) after a cut/reload
+                                          ← Params(...) after any viewer changed one
                                           ← Notice(level, message)   a rejected command
                                           ← Pong(...)
 
@@ -47,7 +49,7 @@ from softbody_server.protocol_codec import (  # noqa: F401 - part of this module
 
 #: Version 2: frames carry particle data only; the topology carries the mesh's attachment to
 #: the lattice and the client embeds the mesh itself (version 1 sent the embedded mesh in
-#: every frame).
+#: every frame); the server sends :class:`Params` when a live parameter changes.
 PROTOCOL_VERSION = 2
 
 #: Default TCP port of the native-client endpoint (``softbody serve --native-port``).
@@ -332,6 +334,22 @@ class Frame(Message):
 
 
 @dataclass
+class Params(Message):
+    """The live parameters (``params``, as in :class:`Welcome`), sent before the first frame
+    and again whenever one changes, whoever changed it (a browser's panel, another native
+    client, this one), so every viewer's panel shows the shared values. ``push_strength``
+    [N per particle]: the push/pull strength the server sets from the current body (its
+    mass, stiffness and cell size; the browser's default), ``push_max`` the top of the
+    strength slider's range (ten times it, as the browser's); 0 when the server has none."""
+
+    type: ClassVar[str] = "params"
+    sender: ClassVar[str] = "server"
+    params: dict = scalar("dict", {})
+    push_strength: float = scalar("float", 0.0)
+    push_max: float = scalar("float", 0.0)
+
+
+@dataclass
 class Notice(Message):
     """Something for the user: ``level`` "info" or "error" (a rejected command, a watchdog
     event), ``message`` one line."""
@@ -371,6 +389,7 @@ MESSAGES: dict[str, type[Message]] = {
         Welcome,
         Topology,
         Frame,
+        Params,
         Notice,
         Pong,
     )

@@ -46,6 +46,11 @@ def test_every_message_round_trips():
         p.Welcome(protocol=1, server="0.1.0", params={"dt": 0.01}, textures={"marble": 64}),
         topo,
         p.Frame(seq=9, time=0.09, topology_version=3, positions=topo.rest_positions),
+        p.Params(
+            params={"stiffness": 800.0, "gravity": [0.0, -9.81, 0.0]},
+            push_strength=2.1,
+            push_max=21.0,
+        ),  # fmt: skip
         p.Notice(level="error", message="stiffness must be positive"),
         p.Pong(id=7, client_time=12.5, server_time=1.0, seq=9),
     ]

@@ -52,8 +52,9 @@ def _glfw():
 
 @dataclass
 class Controls:
-    """What the user has set with keys: force strength [N], global force direction (unit),
-    whether it is on, the picking rectangle [pixels]."""
+    """What the user has set with keys: force strength [N per particle: the server's shared
+    ``force_strength`` once known, see :meth:`ClientApp.set_strength`], global force direction
+    (unit), whether it is on, the picking rectangle [pixels]."""
 
     strength: float = 2.0
     global_direction: np.ndarray = field(default_factory=lambda: np.array([0.0, -1.0, 0.0]))
@@ -124,6 +125,8 @@ class ClientApp(MouseTools):
         self._framed = False
         self._last_title = 0.0
         self._textures: dict[str, np.ndarray | None] = {"none": None}
+        self._shared_strength = None
+        self._follow_strength()
         self.set_texture(texture)
         glfw.set_key_callback(self.window, self.on_key)
         glfw.set_cursor_pos_callback(self.window, self.on_cursor)
@@ -183,6 +186,20 @@ class ClientApp(MouseTools):
         else:
             self.source.global_force(np.zeros(3))
 
+    def _follow_strength(self) -> None:
+        """The push strength is the shared ``force_strength`` (the browser's strength slider
+        too; the server sets it from the body): take a change made by any viewer."""
+        shared = self.source.params.get("force_strength")
+        if shared is not None and shared != self._shared_strength:
+            self._shared_strength = shared
+            self.controls.strength = float(shared)
+
+    def set_strength(self, value: float) -> None:
+        """Push/pull strength [N per particle], for every viewer (``SetParams``)."""
+        self.controls.strength = self._shared_strength = float(value)
+        self.source.set_params(force_strength=float(value))
+        self.update_global_force()
+
     def _turn_global(self, d_xz: float, d_yz: float) -> None:
         c = self.controls
         c.angle_xz += d_xz
@@ -227,8 +244,7 @@ class ClientApp(MouseTools):
         elif name in ("up", "down"):
             self._turn_global(0.0, 0.1 if name == "up" else -0.1)
         elif name in ("+", "-"):
-            c.strength *= 1.25 if name == "+" else 1 / 1.25
-            self.update_global_force()
+            self.set_strength(c.strength * (1.25 if name == "+" else 1 / 1.25))
         elif name in ("[", "]"):
             c.pick_size = float(np.clip(c.pick_size * (1.25 if name == "]" else 0.8), 2, 400))
         elif name in MODE_KEYS and first:
@@ -291,6 +307,7 @@ class ClientApp(MouseTools):
         self._move_camera(dt)
         self.drag_grab()
         self.source.poll()
+        self._follow_strength()
         topology = self.source.topology
         if topology is not None and topology.version != self._topology_version:
             self.renderer.set_topology(topology)

@@ -275,13 +275,20 @@ class Panel:
         app = self.app
         c = app.controls
         imgui.separator_text("Forces")
-        changed, c.strength = imgui.slider_float(
-            "push [N]", c.strength, 0.0, max(20.0, c.strength), "%.2f"
+        source = app.source
+        top = source.push_max if source.push_max > 0 else 20.0  # the browser's range
+        changed, value = imgui.slider_float(
+            "push [N/particle]", c.strength, 0.0, max(top, c.strength), "%.3g"
         )
         self._remember("strength")
-        imgui.set_item_tooltip("per picked particle, along the view direction (keys F / G)")
+        default = f"; the body's default {source.push_strength:.3g}" if source.push_max else ""
+        imgui.set_item_tooltip(
+            "per picked particle, along the view direction (keys F / G); shared with every "
+            f"viewer (force_strength){default}"
+        )
         if changed:
-            app.update_global_force()
+            self._before["force_strength"] = source.params.get("force_strength")
+            app.set_strength(value)
         _, c.pick_size = imgui.slider_float("pick [px]", c.pick_size, 2.0, 400.0, "%.0f")
         imgui.set_item_tooltip("the picking rectangle around the cursor (keys [ / ])")
         changed, c.global_on = imgui.checkbox("global force (E)", c.global_on)
@@ -340,7 +347,7 @@ class Panel:
         imgui.separator_text("Parameters (shared)")
         imgui.text_wrapped("Every viewer of this server sees these.")
         for name in schema.LIVE:
-            if name not in source.params:
+            if name not in source.params or name == "force_strength":  # under Forces
                 continue
             value = source.params[name]
             p = schema.SCHEMA[name]

@@ -65,14 +65,26 @@ class Source:
         self.close_reason = ""
         self.outputs: tuple[str, ...] = ("positions", "particle_stress")
         self.rate = 60.0
-        #: the live parameters as last known (from Welcome / the local simulator, then as set)
+        #: the live parameters as last known (from Welcome / the local simulator, then as set,
+        #: and as the server's ``Params`` messages say: changes by any viewer)
         self.params: dict = {}
+        #: [N per particle] the push strength the server set from the body and the top of its
+        #: slider (``Params.push_strength`` / ``push_max``; 0: not known)
+        self.push_strength = 0.0
+        self.push_max = 0.0
+        #: ``Params`` messages taken (tests wait on it)
+        self.params_received = 0
         self._embedder: tuple[p.Topology, Embedder | None] | None = None
         #: milliseconds the last client-side embedding took
         self.embed_ms = 0.0
 
     def poll(self) -> None:
         """Take what arrived since the last call (called once per drawn frame)."""
+
+    def _take_params(self, message: p.Params) -> None:
+        self.params = dict(message.params)
+        self.push_strength, self.push_max = message.push_strength, message.push_max
+        self.params_received += 1
 
     def _with_mesh(self, frame: p.Frame) -> MeshFrame:
         """``frame`` with the mesh embedded from its positions, when the mesh is shown."""
@@ -234,6 +246,8 @@ class RemoteSource(Source):
                     elif isinstance(message, p.Topology):
                         self._pending_topology = message
                         self._pending_frame = None
+                    elif isinstance(message, p.Params):
+                        self._take_params(message)
                     elif isinstance(message, p.Notice):
                         self.notices.append(message.message)
                     elif isinstance(message, p.Pong):
@@ -317,19 +331,29 @@ class LocalSource(Source):
         self._sub = self.loop.subscribe(self._loop_outputs())
         self.params = dict(self.loop.params)
         self._loop_frame = None
+        from softbody_server.runtime.wire import params_message
+
+        strength = params_message(self.loop.topology, self.loop.params).push_strength
+        if strength > 0:  # the push the browser viewer gives this body by default
+            self.set_params(force_strength=strength)
 
     def _loop_outputs(self) -> set[str]:
         return (set(self.outputs) - {"mesh"}) | {"positions"}  # the mesh is embedded here
 
     def poll(self) -> None:
-        from softbody_server.runtime.wire import frame_message, topology_message
+        from softbody_server.runtime.wire import frame_message, params_message, topology_message
 
         frame = self._sub.latest()
         if frame is None or frame is self._loop_frame:
             return
         self._loop_frame = frame
-        if self.topology is None or self.topology.version != int(frame.topology.version):
+        version = int(frame.topology.version)
+        if self.topology is None or self.topology.version != version:
             self.topology = topology_message(frame.topology)
+        key = (version, dict(frame.params))
+        if key != getattr(self, "_params_key", None):  # as the endpoint sends them
+            self._params_key = key
+            self._take_params(params_message(frame.topology, frame.params))
         self.frame = self._with_mesh(frame_message(frame, self.outputs))
 
     def subscribe(self, *, outputs: tuple[str, ...], rate: float | None = None) -> None:

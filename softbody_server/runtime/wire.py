@@ -51,3 +51,33 @@ def frame_message(frame: Frame, outputs) -> p.Frame:
         spring_stress=frame.spring_stress if "spring_stress" in outputs else None,
         obstacle_offsets=frame.obstacle_offsets,
     )
+
+
+def body_push_strength(topology: Topology | None, params) -> float:
+    """The push/pull strength [N per particle] the browser viewer sets from the body
+    (:func:`~softbody_server.server.viewer.picking.push_strength` of its particles, mass,
+    stiffness and cell size; 0 without a body)."""
+    from softbody_server.server.viewer.picking import push_strength
+
+    rest = np.asarray(topology.rest_positions, np.float64) if topology is not None else ()
+    if not len(rest):
+        return 0.0
+    return push_strength(
+        particle_count=int(topology.particle_count),
+        particle_mass=float(params["particle_mass"]),
+        gravity=params["gravity"],
+        stiffness=float(params["stiffness"]),
+        cell_size=float(topology.cell_size),
+        size=float(np.ptp(rest, axis=0).max()),
+    )
+
+
+def params_message(topology: Topology | None, params) -> p.Params:
+    """The protocol's :class:`~protocol.Params` for the loop's live ``params``, with the push
+    strength set from the body (:func:`body_push_strength`) and the top of the browser's
+    strength slider."""
+    from softbody_server.server.viewer.panel import strength_slider
+
+    strength = body_push_strength(topology, params)
+    top = strength_slider(strength)["max"] if strength > 0 else 0.0
+    return p.Params(params=dict(params), push_strength=float(strength), push_max=float(top))

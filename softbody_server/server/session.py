@@ -14,7 +14,7 @@ import numpy as np
 from softbody_server import protocol as p
 from softbody_server.errors import UserError
 from softbody_server.runtime import commands
-from softbody_server.runtime.wire import topology_message
+from softbody_server.runtime.wire import params_message, topology_message
 
 if TYPE_CHECKING:
     from softbody_server.server.native import NativeEndpoint
@@ -48,6 +48,7 @@ class Session:
         self.frame = None
         self.sent_version: int | None = None
         self.sent_index = -1
+        self.sent_params: tuple | None = None  # (topology version, params) last sent
         self.particle_count = 0
         self.subscription = endpoint.loop.subscribe(self._loop_outputs(), callback=self._on_frame)
 
@@ -122,12 +123,22 @@ class Session:
                 await self.send(topology_message(frame.topology))
                 self.sent_version = version
                 self.particle_count = len(frame.topology.alive)
+            await self._send_params(frame)
             data = self.endpoint.encoded_frame(frame, self.outputs)
             await self.send(data)
             self.sent_index = frame.index
             self.endpoint.stats.frames_sent += 1
             self.endpoint.stats.bytes_sent += len(data)
             last = time.perf_counter()
+
+    async def _send_params(self, frame) -> None:
+        """A :class:`~protocol.Params` before the first frame and whenever the live parameters
+        (or the body, which sets the push strength) changed: any command publishes a frame
+        with the loop's new snapshot, also at rest or paused."""
+        key = (int(frame.topology.version), dict(frame.params))
+        if key != self.sent_params:
+            await self.send(params_message(frame.topology, frame.params))
+            self.sent_params = key
 
     async def _command(self, data) -> None:
         try:

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -100,6 +101,7 @@ class ViewerApp(ForcePanel, ClickTools, SceneStreamer, uploads.UploadActions):
         self.status = ""  # the status line (set_status)
         self.last_pick: tuple | None = None  # (tool, indices, hit, ray direction)
         self.drag_phases: list[str] = []
+        self.param_touched: dict[str, float] = {}  # parameter -> when this GUI last changed it
 
         self.server = viser.ViserServer(host=host, port=port, label="softbody", verbose=verbose)
         self.server.scene.set_up_direction("+y")
@@ -120,6 +122,7 @@ class ViewerApp(ForcePanel, ClickTools, SceneStreamer, uploads.UploadActions):
         if self.source not in sources:
             sources.insert(0, self.source)
         self._build_gui(sources, resolution)
+        self._seen_params = dict(loop.params)  # what the controls show (_follow_params)
         self.built_resolution = int(resolution)  # the grid the running body was built with
         self.subscription = loop.subscribe(set())
         self.server.scene.on_click()(self._on_scene_click)
@@ -315,7 +318,11 @@ class ViewerApp(ForcePanel, ClickTools, SceneStreamer, uploads.UploadActions):
         panel = self.panel
 
         def send(make, what):
-            return lambda client, value: self._report(self.loop.send(make(value)), client, what)
+            def action(client, value):
+                self.param_touched[what] = time.monotonic()  # _follow_params leaves it be
+                self._report(self.loop.send(make(value)), client, what)
+
+            return action
 
         for handle, name, convert in (
             (panel.gui_k, "stiffness", float),

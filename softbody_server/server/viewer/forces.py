@@ -60,7 +60,11 @@ class ForcePanel:
             panel.on(handle, lambda client, value: self._apply_global_force(client), what="force")
 
     def _force_strength(self) -> float:
-        return float(self.panel.value(self.panel.gui_strength))
+        """The shared ``force_strength`` [N per particle]: the strength slider's, or what a
+        native client set (every viewer pushes with the same)."""
+        return float(
+            self.loop.params.get("force_strength", self.panel.value(self.panel.gui_strength))
+        )
 
     def _direction(self) -> np.ndarray:
         value = self.panel.value

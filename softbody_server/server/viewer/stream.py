@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import socket
 import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -24,6 +26,8 @@ GRID_LIMITS = (12, 64)
 #: beyond it viser's sender waits, and newer frames replace the ones it has not sent, so a
 #: browser on a slow link skips frames instead of seeing them later and later
 NOTSENT_LOWAT = 32 * 1024
+#: [s] a parameter this GUI changed lately is not overwritten by :meth:`_follow_params`
+FOLLOW_QUIET = 1.0
 _TCP_NOTSENT_LOWAT = getattr(socket, "TCP_NOTSENT_LOWAT", 25)  # Linux's number
 
 
@@ -111,6 +115,7 @@ class SceneStreamer:
             self._notify(None, "Watchdog", f"{event} (simulation paused; press Reset)")
         self._watchdog_seen = len(events)
         self.panel.set_quietly(self.gui_pause, s.paused)
+        self._follow_params()
         self._fit_grid_slider(s)
         self.gui_stats.content = stats_markdown(s, self.stream) + body_rows(self.loop.topology)
         history = self.loop.history()[-300:]
@@ -119,6 +124,42 @@ class SceneStreamer:
             h = h[np.isfinite(h[:, 2])]
             if len(h) >= 2:
                 self.gui_plot.data = (h[:, 0], h[:, 1], h[:, 2])
+
+    def _shared_controls(self) -> list[tuple[str, object, Callable]]:
+        """``(parameter, control, parameter value -> control value)`` of the Physics folder."""
+        same = lambda v: v  # noqa: E731
+        rows = [
+            ("stiffness", self.gui_k, float),
+            ("damping", self.gui_b, float),
+            ("particle_mass", self.gui_mass, float),
+            ("force_strength", self.gui_strength, float),
+            ("gravity", self.gui_gravity, lambda g: float(np.asarray(g)[1])),
+            ("neighbours", self.gui_neighbours, lambda n: str(int(n))),
+            ("integrator", self.gui_integrator, str),
+            ("volume", self.gui_volume, bool),
+        ]
+        for name, handle in self.panel.gui_more.items():
+            kind = type(handle.value)
+            rows.append((name, handle, kind if kind in (bool, str, int, float) else same))
+        return rows
+
+    def _follow_params(self) -> None:
+        """Show in the shared Physics controls what another viewer changed (a native client's
+        panel or keys, a script): each control whose parameter changed since the last look,
+        unless this GUI changed it within :data:`FOLLOW_QUIET` s (a slider being dragged here
+        is not pulled back to a value it sent a moment ago)."""
+        params = dict(self.loop.params)
+        seen, self._seen_params = self._seen_params, params
+        now = time.monotonic()
+        for name, handle, shown in self._shared_controls():
+            if name not in params or params[name] == seen.get(name):
+                continue
+            if now - self.param_touched.get(name, -math.inf) < FOLLOW_QUIET:
+                continue
+            value = shown(params[name])
+            if isinstance(value, float) and getattr(handle, "max", None) is not None:
+                handle.max = max(handle.max, value)  # a value set elsewhere beyond the range
+            self.panel.set_quietly(handle, value)
 
     def _fit_grid_slider(self, s) -> None:
         """The grid slider's maximum from the measured cost (issue 15): the step time of the
