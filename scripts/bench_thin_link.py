@@ -11,9 +11,11 @@ Measured: the frames per second the browser receives while a native client swing
 around, the bytes per frame of both, and the time from a click on the settled body (with the
 push strength the server sets from the body, the page's own slider) to the first frame after
 which the mesh the page holds shows the dent: the bench rebuilds the skinned mesh parts from the
-websocket messages as three.js skins them; the body is still (no vertex moved 0.2 % of its size
-for 0.5 s) before each click, and the push shows when a vertex moved 0.5 % of the body's size.
-Median over several clicks. ``--loopback`` runs the same without the namespace,
+websocket messages as three.js skins them; the body is still (no vertex moved 0.05 % of its size
+for 0.5 s) before each click, and the push shows when a vertex moved 0.1 % of the body's size
+(``click_to_frame_ms``: the push reached the page) and is visible at 0.5 %
+(``click_to_visible_ms``: about 1.5 pixels; physics-bound for a weak push). Medians over
+several clicks. ``--loopback`` runs the same without the namespace,
 shaping or delay.
 
     sudo python scripts/bench_thin_link.py                 # 20 Mbit/s, 20 ms each way
@@ -43,11 +45,16 @@ ROOT = Path(__file__).resolve().parent.parent
 TOKEN = "thin-link-token"
 CHROMIUM = "/usr/bin/chromium"
 #: a frame shows a click's push when a vertex of the mesh the page shows moved this fraction of
-#: the body's size since the click (about 1.5 pixels of the bunny in the bench's view) ...
-PUSH_SHOWN = 0.005
-#: ... after it stayed within this fraction for 0.5 s before the click (key frames re-send
-#: the mesh within 0.08 %, :data:`~softbody_server.server.viewer.skinned.KEY_TOLERANCE`)
-STILL = 0.002
+#: the body's size since the click (above the stream's 0.08 % tolerance: the push reached the
+#: page, :data:`~softbody_server.server.viewer.skinned.KEY_TOLERANCE`) ...
+PUSH_SHOWN = 0.001
+#: ... and is visible at this fraction (about 1.5 pixels of the bunny in the bench's view; how
+#: soon depends on the push strength and the body, not only on the stream) ...
+PUSH_VISIBLE = 0.005
+#: ... after the shown mesh stayed within this fraction for 0.5 s before the click
+STILL = 0.0005
+#: [s] the frames after a click that are looked at
+CLICK_WINDOW = 3.0
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--use-angle=swiftshader",
                  "--enable-unsafe-swiftshader", "--disable-background-networking",
                  "--disable-component-update", "--disable-sync", "--no-first-run"]  # fmt: skip
@@ -229,8 +236,8 @@ class BrowserFrames:
     The body's skinned mesh parts are rebuilt from the messages (bind vertices, weights, bone
     and node poses, as three.js skins them), so :meth:`shown` is the mesh the page shows after
     the frames received so far; ``shown_log`` keeps ``(arrival time, shown mesh)`` while
-    :attr:`recording` is set (the click measurement: the first frame whose shown mesh moved
-    where the push is)."""
+    :attr:`record_from` is set (the click measurement: the first frame whose shown mesh moved).
+    The event handler only stamps and keeps the bytes; :meth:`process` decodes them later."""
 
     def __init__(self) -> None:
         import zstandard
@@ -241,34 +248,44 @@ class BrowserFrames:
         #: perf_counter: the same monotonic clock in every namespace of this machine)
         self.latency: list[tuple[float, float]] = []
         self.parts: dict[str, _Part] = {}
-        self.recording = False
+        #: frames arriving after this time [s] (``None``: none) go to ``shown_log``
+        self.record_from: float | None = None
         self.shown_log: list[tuple[float, np.ndarray]] = []
+        self._raw: list[tuple[float, bytes]] = []
 
     def attach(self, page) -> None:
         page.on("websocket", lambda ws: ws.on("framereceived", self._received))
 
     def _received(self, payload) -> None:
+        """Only the arrival time and the bytes: decoding here would delay the next events'
+        time stamps on a loaded machine (see :meth:`process`)."""
+        if not isinstance(payload, str):
+            self._raw.append((time.perf_counter(), payload))
+
+    def process(self) -> None:
+        """Decode the messages received so far, in order."""
         import msgspec
 
-        now = time.perf_counter()
-        if isinstance(payload, str):
-            return
-        n, c = int.from_bytes(payload[:8], "little"), int.from_bytes(payload[8:16], "little")
-        try:
-            batch = msgspec.msgpack.decode(
-                self._dctx.decompress(payload[16 : 16 + c], max_output_size=n)
-            )
-        except Exception:  # noqa: BLE001 - not a viser frame
-            return
-        buffers = _buffers(payload, c, batch.get("binaryBufferLengths", ()))
-        body = [m for m in batch["messages"] if str(m.get("name", "")).startswith("/body/mesh/")]
-        for m in body:
-            self._apply(m, buffers)
-        if any(m["name"] == "/body/mesh/0" for m in body):
-            self.frames.append((now, len(payload)))
-            self.latency.append((now, now - float(batch.get("timestampSec", now))))
-            if self.recording:
-                self.shown_log.append((now, self.shown()))
+        raw, self._raw = self._raw, []
+        for now, payload in raw:
+            n, c = int.from_bytes(payload[:8], "little"), int.from_bytes(payload[8:16], "little")
+            try:
+                batch = msgspec.msgpack.decode(
+                    self._dctx.decompress(payload[16 : 16 + c], max_output_size=n)
+                )
+            except Exception:  # noqa: BLE001 - not a viser frame
+                continue
+            buffers = _buffers(payload, c, batch.get("binaryBufferLengths", ()))
+            body = [
+                m for m in batch["messages"] if str(m.get("name", "")).startswith("/body/mesh/")
+            ]
+            for m in body:
+                self._apply(m, buffers)
+            if any(m["name"] == "/body/mesh/0" for m in body):
+                self.frames.append((now, len(payload)))
+                self.latency.append((now, now - float(batch.get("timestampSec", now))))
+                if self.record_from is not None and now >= self.record_from:
+                    self.shown_log.append((now, self.shown(process=False)))
 
     def _apply(self, m: dict, buffers) -> None:
         kind, name = m.get("type"), m["name"]
@@ -294,12 +311,15 @@ class BrowserFrames:
         elif kind == "RemoveSceneNodeMessage":
             self.parts.pop(name, None)
 
-    def shown(self) -> np.ndarray:
+    def shown(self, *, process: bool = True) -> np.ndarray:
         """``(N, 3)``: every part's vertices as the page shows them (parts in name order)."""
+        if process:
+            self.process()
         parts = [self.parts[k] for k in sorted(self.parts)]
         return np.concatenate([p.shown() for p in parts]) if parts else np.zeros((0, 3))
 
     def since(self, t: float) -> list[tuple[float, int]]:
+        self.process()
         return [f for f in self.frames if f[0] > t]
 
 
@@ -328,15 +348,18 @@ def moved(shown: np.ndarray, ref: np.ndarray) -> float:
 
 def settle(page, frames: BrowserFrames, size: float, timeout: float = 60.0) -> None:
     """Wait until the mesh the page shows stays within :data:`STILL` of the body's size for
-    0.5 s (the last click's motion is over: no settling message can pass for a push)."""
+    0.5 s, or no frame came for 0.5 s (the loop streams nothing at rest): the last click's
+    motion is over, so no settling message can pass for a push."""
     end = time.perf_counter() + timeout
     ref, since = frames.shown(), time.perf_counter()
     while time.perf_counter() < end:
         page.wait_for_timeout(100)
-        now = frames.shown()
+        now, t = frames.shown(), time.perf_counter()  # shown(): decodes what came
+        if frames.frames and t - frames.frames[-1][0] > 0.5 and moved(now, ref) < math.inf:
+            return  # the loop stopped streaming: the body is at rest
         if moved(now, ref) > STILL * size:
-            ref, since = now, time.perf_counter()
-        elif time.perf_counter() - since > 0.5:
+            ref, since = now, t
+        elif t - since > 0.5:
             return
     raise AssertionError(f"the body kept moving for {timeout:g} s")
 
@@ -345,34 +368,33 @@ def measure(page, frames: BrowserFrames, source, *, seconds: float, clicks: int)
     """The click latency: from a click on the body (in the middle of the view, where it
     starts), with the body-set push strength (the page's own slider, as a user clicks it),
     once it is still (:func:`settle`), to the first frame the page receives after which its
-    shown mesh moved :data:`PUSH_SHOWN` of the body's size; then the browser's frame rate
-    while the native client swings the body around."""
+    shown mesh moved :data:`PUSH_SHOWN` (and :data:`PUSH_VISIBLE`) of the body's size; then
+    the browser's frame rate while the native client swings the body around."""
     box = page.locator("canvas").first.bounding_box()
     out: dict = {}
-    latencies, dents = [], []
+    latencies, visible, dents = [], [], []
     for _ in range(clicks):
         shown = frames.shown()
         size = float(np.ptp(shown, axis=0).max()) if len(shown) else 1.0
         settle(page, frames, size)
         ref = frames.shown()
-        frames.shown_log, frames.recording = [], True
         t_click = time.perf_counter()
+        frames.shown_log, frames.record_from = [], t_click
         page.mouse.click(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
-        hit, checked = None, 0
-        while hit is None and time.perf_counter() - t_click < 5.0:
-            page.wait_for_timeout(5)
-            log = frames.shown_log
-            for t, mesh in log[checked:]:
-                if moved(mesh, ref) != math.inf and moved(mesh, ref) >= PUSH_SHOWN * size:
-                    hit = t
-                    break
-            checked = len(log)
-        frames.recording = False
-        if hit is None:
-            raise AssertionError("no frame showed the push within 5 s of a click on the body")
-        latencies.append(1e3 * (hit - t_click))
-        dents.append(max(moved(m, ref) for _, m in frames.shown_log if len(m) == len(ref)) / size)
+        page.wait_for_timeout(CLICK_WINDOW * 1e3)
+        frames.process()
+        frames.record_from = None
+        log = [(t, moved(m, ref) / size) for t, m in frames.shown_log if len(m) == len(ref)]
+        first = next((t for t, d in log if d >= PUSH_SHOWN), None)
+        if first is None:
+            raise AssertionError(f"no frame showed the push within {CLICK_WINDOW:g} s of a click")
+        latencies.append(1e3 * (first - t_click))
+        seen = next((t for t, d in log if d >= PUSH_VISIBLE), None)
+        visible.append(1e3 * (seen - t_click) if seen is not None else math.inf)
+        dents.append(max(d for _, d in log))
     out["click_patch_moved_peak_percent"] = [round(100 * d, 2) for d in dents]
+    out["click_to_visible_ms"] = visible
+    out["click_to_visible_ms_median"] = statistics.median(visible)
     strength = 0.3
     t0 = time.perf_counter()
     native0 = (source.frames_received, source.bytes_received)
@@ -383,6 +405,7 @@ def measure(page, frames: BrowserFrames, source, *, seconds: float, clicks: int)
     span = [f for f in frames.since(t0 + 2.0) if f[0] < t0 + 2.0 + seconds]
     native = (source.frames_received - native0[0], source.bytes_received - native0[1])
     source.global_force(np.zeros(3))
+    frames.process()
     lag = [dt for t, dt in frames.latency if t0 + 2.0 < t < t0 + 2.0 + seconds]
     third = max(len(lag) // 3, 1)
     out["browser_latency_ms_first_third"] = 1e3 * statistics.median(lag[:third]) if lag else None
@@ -419,9 +442,9 @@ def run(*, loopback: bool, rate: str, delay_ms: float, seconds: float, clicks: i
                             page.goto(f"http://127.0.0.1:{proxies[0].port}/", timeout=90_000)
                             page.locator("canvas").first.wait_for(timeout=60_000)
                             end = time.perf_counter() + 60
-                            while (
-                                not (frames.frames and frames.parts) and time.perf_counter() < end
-                            ):
+                            while not (frames.since(0.0) and frames.parts):
+                                if time.perf_counter() > end:
+                                    break
                                 page.wait_for_timeout(200)
                             out = measure(page, frames, source, seconds=seconds, clicks=clicks)
                         finally:
