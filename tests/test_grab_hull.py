@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from test_skinned_stream import _frame, bunny  # noqa: F401, F811 - the fixture
 
 pytestmark = pytest.mark.slow
 
@@ -31,54 +32,37 @@ def test_the_hull_of_a_block_is_its_surface():
     assert len(hull_faces(cells, alive)) == len(tris)  # 3 faces gone, 3 inner ones shown
 
 
-def test_only_the_hull_is_draggable_and_it_follows_the_body():
+def test_only_the_hull_is_draggable_and_it_follows_the_body(bunny):  # noqa: F811
     import viser
 
     from softbody_server.runtime import commands
-    from softbody_server.runtime.builder import default_builder
-    from softbody_server.runtime.frames import Frame, LazyMesh, LoopStats, topology_of
     from softbody_server.server.viewer import skinned
-    from softbody_server.server.viewer.palette import make_palette, split_by_palette
-    from softbody_server.textures import load_texture, sample_trilinear
 
-    sim = default_builder("bunny", resolution=10)
-    topo = topology_of(sim, 1)
-    colours = sample_trilinear(load_texture("marble"), topo.rest_vertices)
-    parts = split_by_palette(colours, topo.faces, make_palette(colours, topo.faces))
-    server = viser.ViserServer(port=0, verbose=False)
-    try:
-
-        def frame(i):
-            return Frame(index=i, sim_time=float(sim.time), wall_time=0.0, topology=topo,
-                         stats=LoopStats(), positions=np.asarray(sim.positions, np.float32),
-                         mesh=LazyMesh.of(sim))  # fmt: skip
-
-        nodes = skinned.SkinnedMeshNodes(
-            server.scene, lambda e: None, lambda t: parts, opacity=None
-        )
-        nodes.create(frame(0))
-        assert all(not h._impl.drag_cb for h in nodes.handles)  # no raycast on the parts
-        hull = nodes.hull
-        assert nodes.drag_handles == hull.handles and all(h._impl.drag_cb for h in hull.handles)
-        hull_tris = sum(len(h.faces) for h in hull.handles)
-        assert 0 < hull_tris <= len(topo.faces) / 20  # 676 against 34,148 on the bunny
-        corners = np.vstack([h.vertices for h in hull.handles])  # it encloses the mesh
-        assert np.all(corners.min(0) <= topo.rest_vertices.min(0) + 1e-6)
-        assert np.all(corners.max(0) >= topo.rest_vertices.max(0) - 1e-6)
-        sim.set_params(gravity=(0.0, 0.0, 0.0))
-        commands.apply(commands.SetGlobalForce(np.array([0.0, 3.0, 0.0])), sim)  # lift it
-        for i in range(1, 40):
-            sim.step()
-            nodes.prepare(frame(i))
-            nodes.update(frame(i))
-        # what the browser shows of the hull: its bones in the node's frame, the frame's pose
-        r = viser.transforms.SO3(np.asarray(hull.frame.wxyz, np.float64)).as_matrix()
-        t = np.asarray(hull.frame.position, np.float64)
-        p = np.asarray(sim.positions, np.float64)
-        for h, ids in zip(hull.handles, hull.bones, strict=True):
-            bones = np.array([b.position for b in h.bones], np.float64)
-            shown = bones @ r.T + t
-            assert np.abs(shown - p[ids]).max() <= hull.step + 1e-5
-        assert float(np.ptp(p, axis=0).max()) > 0 and t[1] > 0.01  # the pose carried the lift
-    finally:
-        server.stop()
+    sim, topo, parts, server = bunny
+    sim.reset()
+    nodes = skinned.SkinnedMeshNodes(server.scene, lambda e: None, lambda t: parts, opacity=None)
+    nodes.create(_frame(sim, topo, 0))
+    assert all(not h._impl.drag_cb for h in nodes.handles)  # no raycast on the parts
+    hull = nodes.hull
+    assert nodes.drag_handles == hull.handles and all(h._impl.drag_cb for h in hull.handles)
+    hull_tris = sum(len(h.faces) for h in hull.handles)
+    assert 0 < hull_tris <= len(topo.faces) / 20  # 676 against 34,148 on the bunny
+    corners = np.vstack([h.vertices for h in hull.handles])  # it encloses the mesh
+    assert np.all(corners.min(0) <= topo.rest_vertices.min(0) + 1e-6)
+    assert np.all(corners.max(0) >= topo.rest_vertices.max(0) - 1e-6)
+    sim.set_params(gravity=(0.0, 0.0, 0.0))
+    commands.apply(commands.SetGlobalForce(np.array([0.0, 3.0, 0.0])), sim)  # lift it
+    for i in range(1, 40):
+        sim.step()
+        f = _frame(sim, topo, i)
+        nodes.prepare(f)
+        nodes.update(f)
+    # what the browser shows of the hull: its bones in the node's frame, the frame's pose
+    r = viser.transforms.SO3(np.asarray(hull.frame.wxyz, np.float64)).as_matrix()
+    t = np.asarray(hull.frame.position, np.float64)
+    p = np.asarray(sim.positions, np.float64)
+    for h, ids in zip(hull.handles, hull.bones, strict=True):
+        bones = np.array([b.position for b in h.bones], np.float64)
+        shown = bones @ r.T + t
+        assert np.abs(shown - p[ids]).max() <= hull.step + 1e-5
+    assert t[1] > 0.01  # the node pose carried the lift
