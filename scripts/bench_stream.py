@@ -112,15 +112,15 @@ def _viewer_run(option: str, args) -> dict:
     from softbody_server.runtime import commands
     from softbody_server.runtime.builder import default_builder, warm_up
     from softbody_server.runtime.loop import SimulationLoop
-    from softbody_server.server.viewer import ViewerApp, skinned
+    from softbody_server.server.viewer import ViewerApp, nodes, skinned
 
     sim = default_builder("bunny", resolution=args.resolution)
     warm_up(sim)
     skinned.QUANTUM_BITS = 40 if option == "skinned-f64" else args.quantum_bits
     skinned.BONE_BUDGET = args.bone_budget
     loop = SimulationLoop(sim, log_every=0)
+    nodes.MESH_STREAM = "plain" if option == "plain" else "skinned"  # every view's BodyNodes
     app = ViewerApp(loop, port=0, source="bunny", resolution=args.resolution)
-    app.nodes.mesh_stream = "plain" if option == "plain" else "skinned"
     loop.start()
     proc = subprocess.Popen(
         [sys.executable, __file__, "--client-only",
@@ -148,7 +148,7 @@ def _viewer_run(option: str, args) -> dict:
             samples["streamer_ms"] = app.stream.cpu_ms
         time.sleep(0.1)
     clients = json.loads(proc.stdout.read())
-    mesh_nodes = [n for n in app.nodes.shown if hasattr(n, "key_frames")]
+    mesh_nodes = [n for n in app.shared_view.nodes.shown if hasattr(n, "key_frames")]
     app.stop()
     loop.stop()
     published = samples["pub1"] - samples["pub0"]
