@@ -11,7 +11,7 @@ Measured: the frames per second the browser receives while a native client swing
 around, the bytes per frame of both, and the time from a click on the settled body (with the
 push strength the server sets from the body, the page's own slider) to the first frame after
 which the mesh the page holds shows the dent: the bench rebuilds the skinned mesh parts from the
-websocket messages as three.js skins them; the body is still (no vertex moved 0.05 % of its size
+websocket messages as three.js skins them; the body is still (no vertex moved 0.1 % of its size
 for 0.5 s) before each click, and the push shows when a vertex moved 0.1 % of the body's size
 (``click_to_frame_ms``: the push reached the page) and is visible at 0.5 %
 (``click_to_visible_ms``: about 1.5 pixels; physics-bound for a weak push). Medians over
@@ -51,8 +51,9 @@ PUSH_SHOWN = 0.001
 #: ... and is visible at this fraction (about 1.5 pixels of the bunny in the bench's view; how
 #: soon depends on the push strength and the body, not only on the stream) ...
 PUSH_VISIBLE = 0.005
-#: ... after the shown mesh stayed within this fraction for 0.5 s before the click
-STILL = 0.0005
+#: ... after the shown mesh stayed within this fraction for 0.5 s before the click (a body
+#: flung by an earlier click can creep at about the loop's rest speed, 1 mm/s, for a minute)
+STILL = 0.001
 #: [s] the frames after a click that are looked at
 CLICK_WINDOW = 3.0
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--use-angle=swiftshader",
