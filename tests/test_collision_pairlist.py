@@ -96,3 +96,23 @@ def test_more_than_sixteen_contacts_each_keep_an_anchor():
     ref = brute_force(sim, term, X2, V, anchors)
     np.testing.assert_allclose(got, ref, rtol=1e-9, atol=1e-9)
     assert np.abs(got.sum(axis=1)).max() < 1e-9 * np.abs(got).sum()
+
+
+def test_bodies_falling_side_by_side_keep_their_list():
+    """Two blocks side by side in contact range, falling freely together (no floor) for 0.3 s:
+    each moves far beyond the skin, but not relative to the other, so the list of the first
+    evaluation is kept (the skin bounds the bodies' relative displacement, not each particle's);
+    its forces still equal the brute force's at every evaluation."""
+    sim = make("semi-implicit-euler", block(3, 0.2, (0, 0.5, 0)) + block(3, 0.2, (0.28, 0.5, 0)),
+               COLLIDE)  # fmt: skip
+    term = next(t for t in sim._arrays.terms if t.kind == "contacts")
+    sim.step(1)
+    h = sim.params.dt / sim.substep_count()
+    n = int(round(0.3 / h))
+    x0 = sim.state.x.copy()
+    seen = _checked_run(sim, term, n, h)
+    fall = float(np.min(x0[1] - sim.state.x[1]))
+    assert fall > 10 * (term.reach - term.distance)  # 0.44 m: 11 skins
+    assert term._lists[0][1].sum() > 0  # the list holds the pairs across the gap
+    assert seen["builds"] == 0
+    assert seen["worst"] < 1e-9

@@ -36,9 +36,12 @@ body.
 Broad phase: a pair list with a skin (a Verlet list, :mod:`.pairlist`), built from a uniform
 grid (a counting sort, the equivalent of Teschner et al. 2003's spatial hash without hashing):
 at a build every pair closer than the reach ``d (1 + SKIN)`` is listed, and the list is kept
-until some colliding particle has moved more than half the skin since (checked at every force
-evaluation, one pass over the surface particles): until then every pair closer than d is in it
-(each side moved at most half the skin), so no contact is missed
+while no two bodies have moved relative to each other by more than the skin since (bounded per
+pair of bodies from each body's displacements: the distance of their centres plus each one's
+spread; bodies whose boxes were farther apart than the reach may move by their gap less d;
+checked at every force evaluation, two passes over the surface particles): until then every
+pair closer than d is in it, so no contact is missed (bodies falling side by side keep their
+list)
 (tests/test_collision_pairlist.py: the forces equal the brute force's at every evaluation of a
 falling pile). The grid covers the bounding box of the particles that can collide, with cells
 of edge ``reach`` (coarser only when the box would need more than ``8 P`` cells), numbered x

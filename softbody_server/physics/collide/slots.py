@@ -7,8 +7,8 @@ CONTACTS = 4  # contacts a particle has at most against an undeformed lattice wi
 # parameter vector slots
 P_D, P_K, P_C, P_MU, P_M, P_H, P_BODIES, P_SELF, P_KT = range(9)
 P_COUNT = 9
-# the pair list (a Verlet list): pairs within d (1 + SKIN) at a build; rebuilt when a particle
-# moved HALF_SKIN_MARGIN x half the skin (a margin for rounding below the exact bound of half)
+# the pair list (a Verlet list): pairs within d (1 + SKIN) at a build; rebuilt when two bodies
+# may have moved relative to each other by HALF_SKIN_MARGIN x the skin (a margin for rounding)
 SKIN = 0.5
 HALF_SKIN_MARGIN = 0.98
 SLOTS = 8  # list slots per colliding particle allocated at first (grown when a build needs more)

@@ -8,11 +8,10 @@ import numpy as np
 
 from softbody_server.physics.collide.contact import contact_forces_parallel, contact_pairs
 from softbody_server.physics.collide.grid import build_grid
-from softbody_server.physics.collide.pairlist import build_list, moved_beyond
+from softbody_server.physics.collide.pairlist import allowance, build_list, moved_beyond
 from softbody_server.physics.collide.slots import (
     CONTACTS,
     G_COUNT,
-    HALF_SKIN_MARGIN,
     P_BODIES,
     P_C,
     P_COUNT,
@@ -46,6 +45,8 @@ class ContactTerm:
         self.body_of = body
         self.boxes = np.zeros((max(len(model.parts), 1), 6))
         self.near = np.zeros((len(self.boxes), len(self.boxes)), np.bool_)
+        self.dbox = np.zeros_like(self.boxes)  # scratch of the skin check
+        self.allow = np.zeros((len(self.boxes), len(self.boxes)))  # its bounds (at a build)
         self.grid = np.ascontiguousarray(model.particle_grid, np.int32)
         self.cid = np.full(P, -1, np.int32)
         self.surface = surface_particles(model)  # also (re)allocates the anchors
@@ -83,6 +84,8 @@ class ContactTerm:
         self.cid[:] = -1
         self.anchor_row = np.full(len(self._surface), -1, np.int64)
         self.anchor_row[rows] = np.arange(len(rows))
+        # each body's rows (the surface in particle order: body by body)
+        self.body_rows = np.searchsorted(self.body_of[rows], np.arange(len(self.boxes) + 1))
         R = max(len(rows), 1)
         self.Xb = np.zeros((3, R), self.model.dtype)  # the positions at the list's build
         # two pair lists: the current one, and the one a rebuild writes (carrying the anchors)
@@ -164,17 +167,20 @@ class ContactTerm:
                 break
             new = self._new_list(len(self.Xb[0]), 2 * -total)
         self._lists = [new, cur]
+        allowance(X, self.surface_index, self.body_of, self.dbox, self.distance,
+                  self.reach - self.distance, self.allow)  # fmt: skip
         self.builds += 1
         self.stale = False
 
     def with_external(self, X, V, f_ext, parallel: bool) -> np.ndarray:
         """``f_ext + contact forces at (X, V)`` in :attr:`total` (returned). The pair list is
-        rebuilt first when a particle moved more than half the skin since its build.
+        rebuilt first when two bodies may have moved relative to each other by more than the
+        skin since its build (:func:`moved_beyond`).
         ``parallel``: on the thread count a :class:`ThreadTuner` picks from measured times,
         else one thread."""
         self.par[P_H] = self.h
-        half = 0.5 * (self.reach - self.distance) * HALF_SKIN_MARGIN
-        if self.stale or moved_beyond(X, self.surface_index, self.Xb, half * half):
+        if self.stale or moved_beyond(X, self.surface_index, self.body_rows, self.Xb, self.dbox,
+                                      self.allow, self.par[P_SELF] != 0):  # fmt: skip
             self._rebuild(X, parallel)
         np.copyto(self.total, f_ext)
         args = (self.surface_index, X, V, self.par, *self._lists[0], f_ext, self.total)
