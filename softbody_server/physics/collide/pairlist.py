@@ -23,11 +23,12 @@ import numpy as np
 from numba import njit, prange
 
 from softbody_server.physics.collide.contact import _skip
+from softbody_server.physics.collide.grid import _body_boxes
 from softbody_server.physics.collide.slots import G_E, G_LO, G_N, HALF_SKIN_MARGIN
 
 
 @njit(cache=True, nogil=True)
-def moved_beyond(X, surf, body_rows, Xb, dbox, allow, selfc):
+def moved_beyond(X, surf, body_rows, Xb, dbox, allow, selfc, half2):
     """True when the list may miss a contact at X: some pair of bodies (A, B) moved relative to
     each other by more than ``allow[A, B]`` since the build (``Xb``: the positions then, by
     surface index; body b's rows ``body_rows[b]:body_rows[b + 1]``), or a colliding particle is
@@ -35,7 +36,18 @@ def moved_beyond(X, surf, body_rows, Xb, dbox, allow, selfc):
     build lie in a ball around the centre c of their box (``dbox (B, 6)`` scratch) of radius m
     (the largest distance from c), so a pair's relative displacement is at most
     ``m_A + m_B + |c_A - c_B|`` (bodies falling together move little relative to each other:
-    the list is kept). A body with itself (A = B) counts only with self contacts (``selfc``)."""
+    the list is kept). A body with itself (A = B) counts only with self contacts (``selfc``).
+    Checked first: whether every particle moved at most ``sqrt(half2)``, half the skin (that
+    holds the bound as well, in one pass)."""
+    for i in range(surf.shape[0]):  # first the plain bound: no particle moved half the skin
+        p = surf[i]
+        u0 = X[0, p] - Xb[0, i]
+        u1 = X[1, p] - Xb[1, i]
+        u2 = X[2, p] - Xb[2, i]
+        if not (u0 * u0 + u1 * u1 + u2 * u2 <= half2):
+            break
+    else:
+        return False  # (bodies at rest: one pass)
     B = dbox.shape[0]
     for b in range(B):  # body b's rows in registers (particles are numbered body by body)
         lo0 = lo1 = lo2 = np.inf
@@ -84,22 +96,14 @@ def moved_beyond(X, surf, body_rows, Xb, dbox, allow, selfc):
 
 
 @njit(cache=True, nogil=True)
-def allowance(X, surf, body, dbox, distance, skin, allow):
+def allowance(X, surf, body, dbox, near, distance, skin, allow):
     """``allow[A, B]``, the relative displacement of bodies A and B that keeps a list built at X
     exact: the skin (a pair now closer than d was closer than d + skin, so it is listed), or,
     for bodies whose colliding particles' boxes are g > d + skin apart, g - d (no pair of them
-    can have come within d). Both times ``HALF_SKIN_MARGIN`` (rounding)."""
+    can have come within d). Both times ``HALF_SKIN_MARGIN`` (rounding). ``dbox (B, 6)``,
+    ``near (B, B)``: scratch."""
     B = dbox.shape[0]
-    for b in range(B):
-        for a in range(3):
-            dbox[b, a] = np.inf
-            dbox[b, 3 + a] = -np.inf
-    for i in range(surf.shape[0]):
-        p = surf[i]
-        b = body[p]
-        for a in range(3):
-            dbox[b, a] = min(dbox[b, a], X[a, p])
-            dbox[b, 3 + a] = max(dbox[b, 3 + a], X[a, p])
+    _body_boxes(X, surf, body, dbox, near, 0.0)
     for b in range(B):
         for c in range(B):
             g2 = 0.0

@@ -12,6 +12,7 @@ from softbody_server.physics.collide.pairlist import allowance, build_list, move
 from softbody_server.physics.collide.slots import (
     CONTACTS,
     G_COUNT,
+    HALF_SKIN_MARGIN,
     P_BODIES,
     P_C,
     P_COUNT,
@@ -167,7 +168,7 @@ class ContactTerm:
                 break
             new = self._new_list(len(self.Xb[0]), 2 * -total)
         self._lists = [new, cur]
-        allowance(X, self.surface_index, self.body_of, self.dbox, self.distance,
+        allowance(X, self.surface_index, self.body_of, self.dbox, self.near, self.distance,
                   self.reach - self.distance, self.allow)  # fmt: skip
         self.builds += 1
         self.stale = False
@@ -179,8 +180,9 @@ class ContactTerm:
         ``parallel``: on the thread count a :class:`ThreadTuner` picks from measured times,
         else one thread."""
         self.par[P_H] = self.h
+        half = 0.5 * (self.reach - self.distance) * HALF_SKIN_MARGIN
         if self.stale or moved_beyond(X, self.surface_index, self.body_rows, self.Xb, self.dbox,
-                                      self.allow, self.par[P_SELF] != 0):  # fmt: skip
+                                      self.allow, self.par[P_SELF] != 0, half * half):  # fmt: skip
             self._rebuild(X, parallel)
         np.copyto(self.total, f_ext)
         args = (self.surface_index, X, V, self.par, *self._lists[0], f_ext, self.total)
