@@ -170,19 +170,15 @@ class ClickTools:
     last_pick: tuple | None = None  # (tool, indices, hit, ray direction)
 
     def body_strength(self) -> float:
-        """The push strength set from the current body (:func:`push_strength`) [N/particle]."""
+        """The push strength set from the current body (:func:`push_strength`, through
+        :func:`runtime.wire.body_push_strength`, which the native clients get) [N/particle];
+        the simulation's ``force_strength`` without a body."""
+        from softbody_server.runtime.wire import body_push_strength
+
         topo, params = self.loop.topology, self.loop.params
-        rest = np.asarray(topo.rest_positions, np.float64) if topo is not None else np.zeros(0)
-        if topo is None or len(rest) == 0:
+        if topo is None or len(topo.rest_positions) == 0:
             return float(params["force_strength"])
-        return push_strength(
-            particle_count=int(topo.particle_count),
-            particle_mass=float(params["particle_mass"]),
-            gravity=params["gravity"],
-            stiffness=float(params["stiffness"]),
-            cell_size=float(topo.cell_size),
-            size=float(np.ptp(rest, axis=0).max()),
-        )
+        return body_push_strength(topo, params)
 
     def _set_body_strength(self, client=None) -> None:
         """Strength slider and the simulation's ``force_strength`` from the current body: its
