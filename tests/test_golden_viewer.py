@@ -78,6 +78,13 @@ def _node_arrays(app) -> dict[str, np.ndarray]:
     return out
 
 
+def _views_built(app, mode: str) -> bool:
+    """Every view the browsers are shown is in ``mode`` and built (no rebuild pending)."""
+    with app._lock:
+        shown = [v for v in (app.shared_view, *app.views.values()) if v.shown]
+        return bool(shown) and all(v.mode == mode and not v.needs_rebuild for v in shown)
+
+
 def _render_modes(app, loop, sub, t: float) -> dict[str, np.ndarray]:
     """Each render mode's nodes: as created from the current frame, then as updated by a step."""
     out = {}
@@ -85,6 +92,11 @@ def _render_modes(app, loop, sub, t: float) -> dict[str, np.ndarray]:
                        ("cubes", "/body/cubes"), ("mesh", "/body/mesh/0")]:  # fmt: skip
         app.set_render_mode(mode)
         wait_for(lambda node=node: node in app.node_names(), what=f"{node} node")
+        # The new mode's outputs mark the paused loop dirty: it publishes the current state
+        # again within its 0.1 s wake, and the views are rebuilt from it. Wait for that, or the
+        # step below may come first (then the rebuild is from the stepped frame: another bind
+        # pose for the skinned mesh, which made this golden fail about one run in five).
+        wait_for(lambda mode=mode: _views_built(app, mode), what=f"the views rebuilt as {mode}")
         for stage in ("created", "updated"):
             if stage == "updated":
                 loop.send(commands.StepOnce()).result(10)
@@ -138,7 +150,10 @@ def record_click() -> dict[str, np.ndarray]:
             frame = _next_frame(sub, t)
             t = frame.sim_time
             frames.append(_frame_arrays(frame))
-        wait_for(lambda t=t: app.applied_time() >= t, what="the frame applied")
+            # every frame applied in turn: the skinned stream's key frames depend on which
+            # frames it was shown (a slow streamer that skipped one, e.g. while a kernel
+            # compiled on a fresh cache, sent another bind pose and failed the golden)
+            wait_for(lambda t=t: app.applied_time() >= t, what="the frame applied")
         out.update(_render_modes(app, loop, sub, t))
         sub.close()
     finally:
