@@ -53,21 +53,25 @@ def critical_step(model, params) -> float:
     return 4.0 / (gamma + math.sqrt(gamma * gamma + 4.0 * omega2))
 
 
-def contact_bounds(model, params) -> tuple[float, float]:
+def contact_bounds(model, params, material: bool = False) -> tuple[float, float]:
     """``(stiffness [N/m], damping [N s/m])`` the contact term adds per particle (Gershgorin
-    over ``collide.CONTACTS`` contacts, each ``2 k_c`` on a row); ``(0, 0)`` without it."""
+    over ``collide.CONTACTS`` contacts, each ``2 k_c`` on a row); ``(0, 0)`` without it.
+    ``material``: as if ``k_c`` were the material's stiffness (the default ``k_c``)."""
     col = model.collisions
     if col is None:
         return 0.0, 0.0
     from softbody_server.physics.collide import CONTACTS
 
-    kc = col.stiffness or params.stiffness
+    kc = params.stiffness if material else (col.stiffness or params.stiffness)
     return 2.0 * CONTACTS * kc, 2.0 * CONTACTS * params.damping
 
 
-# implicit-euler with contacts: substep <= this x 2 / omega_contact (0.9 lets an offset block
-# tip off the one below: tests/test_collisions.py::test_two_blocks_stack_at_rest)
+# the backward-Euler solvers with contacts: substep <= this x 2 / omega_contact (0.9 lets an
+# offset block tip off the one below: tests/test_collisions.py::test_two_blocks_stack_at_rest)
 IMPLICIT_CONTACT = 0.5
+#: the implicit solvers that put the contact term's stiffness into their solve
+#: (solvers/implicit_euler/pairs.py): omega_contact from k_c at most the material's stiffness
+CONTACTS_IN_SOLVE = ("implicit-euler",)
 CFL = 0.5  # a particle moves at most this fraction of the contact length per substep
 
 
@@ -86,8 +90,14 @@ def contact_substeps(model, params, arrays, *, max_speed, pushing: bool,
     is the current largest speed [m/s] (``max_speed()``, asked only when there are contacts)
     plus what gravity and the push strength add over a frame,
     plus the obstacles' speed; a substep moves at most ``CFL`` of the contact length.
-    The backward-Euler solvers treat contacts explicitly, so they also keep the contact term's
-    explicit stability limit. 1 without contacts and obstacles."""
+    vbd treats the contacts explicitly, so it also keeps the contact term's explicit stability
+    limit (``IMPLICIT_CONTACT`` of it). implicit-euler has their stiffness in its solve
+    (:data:`CONTACTS_IN_SOLVE`): stable at any substep (a stack at one substep of 10 ms with
+    k_c = 50 k: tests/test_implicit_contacts.py), so a contact stiffer than the material costs
+    no substeps; the same bound with k_c capped at the material's stiffness k is kept as the
+    contacts' time resolution, which friction over a bumpy body needs (a block sliding down a
+    particle plate at one substep of 10 ms: 4.8 instead of 2.5 m/s^2, its bump impacts too
+    inelastic). 1 without contacts and obstacles."""
     L = contact_length(arrays)
     if not math.isfinite(L):
         return 1
@@ -101,6 +111,8 @@ def contact_substeps(model, params, arrays, *, max_speed, pushing: bool,
     n = math.ceil(vmax * p.dt / (CFL * L) - 1e-9)
     if integrator in IMPLICIT:
         k = contact_bounds(model, p)[0]
+        if integrator in CONTACTS_IN_SOLVE:
+            k = min(k, contact_bounds(model, p, material=True)[0])
         if k > 0:
             n = max(n, math.ceil(p.dt * math.sqrt(k / p.particle_mass) / (2 * IMPLICIT_CONTACT)))
     return int(min(MAX_SUBSTEPS, max(1, n)))

@@ -34,9 +34,13 @@ def _skip(p, q, body, grid, bodies, selfc):
 def _friction(k, act, ar, rx, ry, rz, nxv, nyv, nzv, wx, wy, wz, wn, fn, mu, kt, cn):
     """The pair's tangential force (gx, gy, gz) from its anchor in list slot ``k`` (``act[k]``:
     it has one, ``ar[k]``: the relative position r - s where its spring is relaxed); the
-    anchor the pair keeps is written back to the slot."""
+    anchor the pair keeps is written back to the slot, ``act[k]`` = 2 when the pair sticks
+    (neither limit clamped the force: its tangential stiffness is ``k_t``, which the
+    implicit-euler solve puts into its matrix), 1 when it slides."""
     sx = sy = sz = 0.0
+    stick = 1
     if act[k]:
+        stick = 2
         sx = rx - ar[k, 0]
         sy = ry - ar[k, 1]
         sz = rz - ar[k, 2]
@@ -47,11 +51,11 @@ def _friction(k, act, ar, rx, ry, rz, nxv, nyv, nzv, wx, wy, wz, wn, fn, mu, kt,
         sm = math.sqrt(sx * sx + sy * sy + sz * sz)
         smax = mu * fn / kt
         if sm > smax:  # slide: the anchor follows to the cone
+            stick = 1
             sc = smax / sm
             sx *= sc
             sy *= sc
             sz *= sc
-    act[k] = 1
     ar[k, 0] = rx - sx
     ar[k, 1] = ry - sy
     ar[k, 2] = rz - sz
@@ -63,10 +67,12 @@ def _friction(k, act, ar, rx, ry, rz, nxv, nyv, nzv, wx, wy, wz, wn, fn, mu, kt,
     gz = -kt * sz - cn * tz
     gm = math.sqrt(gx * gx + gy * gy + gz * gz)
     if gm > mu * fn:
+        stick = 1
         sc = mu * fn / gm
         gx *= sc
         gy *= sc
         gz *= sc
+    act[k] = stick
     return gx, gy, gz
 
 

@@ -15,6 +15,7 @@ from softbody_server.physics.solvers.implicit_euler.contact import (  # noqa: F4
     be_new_contacts,
     be_stick_reversed,
 )
+from softbody_server.physics.solvers.implicit_euler.pairs import _contact_product, _contact_system
 
 # ---------------------------------------------------------------------------------------------
 # Backward Euler (Baraff & Witkin 1998), matrix-free preconditioned conjugate gradients.
@@ -189,24 +190,27 @@ def be_solver(parallel: bool):
     """The backward-Euler PCG solve, one compiled function (serial or parallel loops inline).
 
     ``solve(X, V, F, nbr, slot_rest, rest_tab, kscale_tab, use_table, free, k, b, m, h, drag,
-    rtol, max_iter, DV, D, R, Z, Pd, AP) -> iterations``, all float64:
+    rtol, max_iter, DV, D, R, Z, Pd, AP, csurf, crs, ccnt, cnbr, NC, CC) -> iterations``, all
+    float64:
     ``X, V (3, P)`` [m, m/s]; ``F (3, P)`` forces at (x, v) [N]; ``free (3, P)`` the filter
     (1 free, 0 constrained: that entry of ``DV`` keeps its initial value); ``DV (3, P)`` initial
     guess in, velocity change [m/s] out; ``D, R, Z, Pd, AP (3, P)`` work. The matrix is never
     stored: each product (:func:`_slot_product`) re-evaluates the spring axes from ``X`` (no
     (K, P) tables). Converged when ``r.z <= rtol^2 b.D^-1.b`` (preconditioned residual relative
     to the right-hand side, so a good initial guess converges in fewer iterations, possibly none).
+    ``csurf .. CC``: the body-body contacts' tables (:mod:`.pairs`; empty without them).
     """
     PAR = parallel
 
     @njit(parallel=PAR, fastmath=True, cache=True, nogil=True, error_model="numpy")
     def solve(X, V, F, nbr, slot_rest, rest_tab, kscale_tab, use_table, free, k, b, m, h, drag,
-              rtol, max_iter, DV, D, R, Z, Pd, AP):  # fmt: skip
+              rtol, max_iter, DV, D, R, Z, Pd, AP, csurf, crs, ccnt, cnbr, NC, CC):  # fmt: skip
         _par = PAR  # referenced so that the closure (numba's cache key) differs per variant
         P = X.shape[1]
         md = m + h * drag
         # 1. the Jacobi diagonal D and the right-hand side R = h (f - h K v)
         _slot_system(X, V, F, nbr, slot_rest, rest_tab, kscale_tab, use_table, k, b, h, md, D, R)
+        _contact_system(V, csurf, crs, ccnt, cnbr, NC, CC, -h * h, D, R)
         rb = 0.0
         for p in prange(P):
             for a in range(3):
@@ -220,6 +224,7 @@ def be_solver(parallel: bool):
             Y = DV if first else Pd
             _slot_product(X, Y, nbr, slot_rest, rest_tab, kscale_tab, use_table, free, k, b, h,
                           md, AP)  # fmt: skip
+            _contact_product(Y, csurf, crs, ccnt, cnbr, NC, CC, free, AP)
             if first:
                 first = False
                 rz = _cg_start(R, AP, D, Z, Pd, free, False)  # AP is filtered already
@@ -369,7 +374,8 @@ def _spring_product(Y, springs, md, U, CA, CI, AP):
 
 @njit(fastmath=True, cache=True, nogil=True, error_model="numpy")
 def be_solve_springs(X, V, F, springs, rest, kscale, free, k, b, m, h, drag, rtol, max_iter,
-                     DV, D, R, Z, Pd, AP, U, CA, CI, vcells, Gv, W):  # fmt: skip
+                     DV, D, R, Z, Pd, AP, U, CA, CI, vcells, Gv, W, csurf, crs, ccnt, cnbr, NC,
+                     CC):  # fmt: skip
     """Serial backward-Euler PCG over the spring list (each spring once, scattered to both ends).
 
     Same system, filter and convergence rule as :func:`be_solver`, but the spring axes ``U (S, 3)``
@@ -383,12 +389,14 @@ def be_solve_springs(X, V, F, springs, rest, kscale, free, k, b, m, h, drag, rto
     (``physics.volume.volume_jacobians``), ``A += W g g^T`` (Gauss-Newton), in the diagonal,
     the right-hand side's ``- h^2 K v`` and every product (:func:`_volume_system`,
     :func:`_volume_product`). ``F`` already holds its force.
+    The body-body contacts likewise (``csurf, crs, ccnt, cnbr, NC, CC``: :mod:`.pairs`).
     Empty arrays (no term): the loops are empty, the arithmetic is unchanged.
     """
     P = X.shape[1]
     md = m + h * drag
     _spring_system(X, V, springs, rest, kscale, k, b, h, md, D, AP, U, CA, CI)
     _volume_system(V, vcells, Gv, W, h, D, AP)
+    _contact_system(V, csurf, crs, ccnt, cnbr, NC, CC, 1.0, D, AP)
     rb = 0.0
     for p in range(P):
         for a in range(3):
@@ -403,6 +411,7 @@ def be_solve_springs(X, V, F, springs, rest, kscale, free, k, b, m, h, drag, rto
         Y = DV if first else Pd
         _spring_product(Y, springs, md, U, CA, CI, AP)
         _volume_product(Y, vcells, Gv, W, AP)
+        _contact_product(Y, csurf, crs, ccnt, cnbr, NC, CC, free, AP)
         if first:
             first = False
             rz = _cg_start(R, AP, D, Z, Pd, free, True)

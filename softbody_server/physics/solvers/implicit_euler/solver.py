@@ -4,7 +4,11 @@ conjugate gradients (Baraff & Witkin 1998); stable at dt = 10 ms with k = 1e5 N/
 The volume term (``[effects.volume]``) is inside the solve: its Gauss-Newton Hessian
 ``kappa V0 g g^T`` per cell (``g = dJ/dx``) is part of the matrix, its force of the right-hand
 side, so its stiffness is treated implicitly like the springs' (the serial per-spring PCG
-carries it; with the term on, that PCG is used whatever the thread count).
+carries it; with the term on, that PCG is used whatever the thread count). So are the
+body-body contacts (``[effects.collisions]``) stiffer than the material: their penalty's
+Gauss-Newton block ``k_c n n^T`` (and a sticking anchor's ``k_t (I - n n^T)``) per pair in
+contact, gathered per particle from the pair list, with an active set on the end-of-step
+force (:mod:`.pairs`), so their stiffness costs no substeps.
 
 Per step: constraints (pins, floor contacts) filter the system (:mod:`.kernels`), the PCG solves
 ``(M + h B + h² K) dv = h (f + h K v)`` from a warm start (the previous step's dv), particles the
@@ -22,6 +26,7 @@ from softbody_server.physics.kernels import springs as kn
 from softbody_server.physics.kernels.threads import CHUNK
 from softbody_server.physics.solvers.base import Solver, StepArrays, acceleration, post
 from softbody_server.physics.solvers.implicit_euler import kernels as be
+from softbody_server.physics.solvers.implicit_euler.pairs import ContactTables, in_solve
 from softbody_server.physics.state import State
 from softbody_server.physics.volume import volume_jacobians
 
@@ -50,6 +55,7 @@ class ImplicitEuler(Solver):
         self.prev: np.ndarray | None = None  # (3, P) warm start [m/s]
         self.spring_tables: tuple | None = None  # U (S, 3), CA (S,), CI (S,) of the serial PCG
         self.newton_dtype = None  # dtype of the Newton iterations' state-dtype arrays (None: none)
+        self.contacts = ContactTables()  # the body-body contacts' part of the matrix
 
     def _scratch(self, x: np.ndarray) -> None:
         P = x.shape[1]
@@ -79,6 +85,7 @@ class ImplicitEuler(Solver):
         np.copyto(v64, s.v)
         # forces at (x, v) [N]: the acceleration kernel times m (gravity enters as m g)
         acceleration(a, s.x, s.v, s.f_ext, acc)
+        self._contact_tables(a, s.x, s.v, h)
         mass = 1.0 / float(a.c[kn.C_INV_M])
         np.multiply(acc, mass, out=f64)
         fl = a.floor
@@ -101,14 +108,18 @@ class ImplicitEuler(Solver):
         solve = self._solve_fn(a)
         args = (x64, v64, f64, free, mass, float(h), b, drag, dv, D, R, Z, Pd, AP)
         self.last_iterations = solve(*args)
-        if fl is not None:
-            # particles the step would carry through the floor become constraints that land
-            # them exactly on it (v+_y = (floor - y) / h), and the system is solved again (warm
-            # start): the springs respond implicitly instead of a projection injecting energy
-            for _ in range(3):
-                if be.be_new_contacts(x64, v64, dv, free, float(h), float(fl[0]), vn) == 0:
-                    break
-                self.last_iterations += solve(*args)
+        # particles the step would carry through the floor become constraints that land them
+        # exactly on it (v+_y = (floor - y) / h), and body-body pairs enter or leave the matrix
+        # as their end-of-step force would push or pull (pairs.contact_active_set); the system
+        # is solved again (warm start): the springs respond implicitly instead of a projection
+        # injecting energy
+        for _ in range(3):
+            changed = self.contacts.active_set(v64, dv, f64)
+            if fl is not None:
+                changed += be.be_new_contacts(x64, v64, dv, free, float(h), float(fl[0]), vn)
+            if changed == 0:
+                break
+            self.last_iterations += solve(*args)
         fr = self.friction
         fr.fill(0.0)
         if fl is not None and mu > 0:
@@ -125,6 +136,15 @@ class ImplicitEuler(Solver):
         o.v[...] = v64
         o.x[...] = x64 + h * v64
         post(a, o)
+
+    def _contact_tables(self, a: StepArrays, x, v, h: float) -> None:
+        """The contacts' matrix coefficients at the (x, v) the forces were just evaluated at,
+        for contacts stiffer than the material (:func:`.pairs.in_solve`)."""
+        term = next((t for t in a.terms if t.kind == "contacts"), None)
+        if term is not None and in_solve(term.stiffness, float(a.c[kn.C_K])):
+            self.contacts.update(term, x, v, h)
+        elif self.contacts.args[0].shape[0]:
+            self.contacts = ContactTables()
 
     def _conserve_momentum(self, a: StepArrays, s: State, x64, v64, free, mass, h) -> None:
         """A body touching nothing (no pin, no contact: every live entry free): replace the step
@@ -171,7 +191,7 @@ class ImplicitEuler(Solver):
             def solve(X, V, F, free, mass, h, b, drag, DV, D, R, Z, Pd, AP):
                 with numba.parallel_chunksize(CHUNK):
                     return par(X, V, F, *topo, free, k, b, mass, h, drag, rtol, max_iter,
-                               DV, D, R, Z, Pd, AP)  # fmt: skip
+                               DV, D, R, Z, Pd, AP, *self.contacts.args)  # fmt: skip
 
             return solve
         S = m.spring_count
@@ -187,7 +207,8 @@ class ImplicitEuler(Solver):
                                  vt[2], vt[6])  # fmt: skip
             return be.be_solve_springs(X, V, F, m.springs, m.rest_length, m.stiffness_scale,
                                        free, k, b, mass, h, drag, rtol, max_iter, DV, D, R, Z,
-                                       Pd, AP, U, CA, CI, vt[0], vt[1], vt[2])  # fmt: skip
+                                       Pd, AP, U, CA, CI, vt[0], vt[1], vt[2],
+                                       *self.contacts.args)  # fmt: skip
 
         return solve
 
@@ -231,6 +252,7 @@ class ImplicitEuler(Solver):
             xt[...] = xk
             vt[...] = v
             acceleration(a, xt, vt, s.f_ext, acc)
+            self._contact_tables(a, xt, vt, h)
             # F' = f(x_k, v_k) - M (v_k - v0) / h on free entries: then A delta = h F'
             np.multiply(acc, mass, out=fres)
             fres += self.friction  # the floor's friction force stays part of the step
