@@ -143,3 +143,22 @@ def test_contact_matrix_is_symmetric_positive_semidefinite_with_its_diagonal():
     pairs._contact_product(Y, surf, rs, cnt, nbr, NC, single, free, AP)
     np.testing.assert_allclose(AP[:, p], CC[k, pairs.C_CA] * n, rtol=1e-12)
     assert not AP[:, q].any()  # gathered: the partner's row holds the other side
+
+
+def test_parallel_slot_table_pcg_carries_the_contacts(monkeypatch):
+    """The parallel slot-table PCG (taken on many threads) has the same contact terms: the stiff
+    stack dropped for 40 frames ends where the serial PCG's does (within 1e-4 m: two PCGs at
+    tolerance 1e-3), then stays stacked without creating energy."""
+    ref = stiff_stack()
+    ref.step(40)
+    monkeypatch.setattr(solver, "IMPLICIT_PARALLEL_THREADS", 1)
+    sim = stiff_stack()
+    sim._arrays.parallel = True
+    sim.step(40)
+    assert sim._arrays.parallel
+    x = np.asarray(sim.positions, np.float64)
+    assert np.abs(x - np.asarray(ref.positions, np.float64)).max() < 1e-4
+    out = drop(sim)
+    assert out is not None
+    worst, closest, top = out
+    assert worst <= 0.0 and closest >= D / 2 and abs(top - 0.8) <= 0.05 * 0.8
