@@ -353,16 +353,24 @@ def settle(page, frames: BrowserFrames, size: float, timeout: float = 60.0) -> N
     motion is over, so no settling message can pass for a push."""
     end = time.perf_counter() + timeout
     ref, since = frames.shown(), time.perf_counter()
+    largest = 0.0
     while time.perf_counter() < end:
         page.wait_for_timeout(100)
         now, t = frames.shown(), time.perf_counter()  # shown(): decodes what came
         if frames.frames and t - frames.frames[-1][0] > 0.5 and moved(now, ref) < math.inf:
             return  # the loop stopped streaming: the body is at rest
-        if moved(now, ref) > STILL * size:
+        step = moved(now, ref)
+        if step > STILL * size:
+            largest = max(largest, step) if step < math.inf else largest
             ref, since = now, t
         elif t - since > 0.5:
             return
-    raise AssertionError(f"the body kept moving for {timeout:g} s")
+    if not frames.parts:
+        raise AssertionError(f"the page showed no body for {timeout:g} s")
+    raise AssertionError(
+        f"the body kept moving for {timeout:g} s ({len(frames.frames)} frames, "
+        f"{len(frames.parts)} parts, largest move {1e3 * largest:.2f} mm in 0.1 s)"
+    )
 
 
 def measure(page, frames: BrowserFrames, source, *, seconds: float, clicks: int) -> dict:
