@@ -16,6 +16,12 @@ time is not counted as the server's. A frame = one websocket window that updates
 "server_cpu_ms_per_frame" is the whole server process's CPU time (physics, frame snapshots,
 the viewer's streamer thread, viser's serialisation and sending to every client) divided by the
 frames published. Exit status 0 when the targets are met, 1 when not.
+
+Under a shared machine's load the raw missed deadlines say little, so it also reports the
+simulation thread's slot budget (:mod:`softbody_server.runtime.budget`): the misses its CPU wait
+explains and the others (``missed_unexplained``: the server's own), each phase's wall / run /
+CPU wait / blocked (GIL) time per slot, and every server thread's CPU per frame (physics,
+streamer = frame encode, viser_loop = viser's serialisation and sending to every client).
 """
 
 from __future__ import annotations
@@ -69,9 +75,10 @@ async def _client(url: str, seconds: float, prefix: str, out: dict) -> None:
             n_comp = int.from_bytes(raw[8:16], "little")
             inner = dctx.decompress(raw[16 : 16 + n_comp], max_output_size=n_inner)
             batch = msgspec.msgpack.decode(inner)
+            # the body's updates: vertices (plain), bones and node poses (skinned: every frame
+            # sends each part's pose), not the GUI's
             is_frame = any(
-                m.get("type") == "SceneNodeUpdateMessage"
-                and str(m.get("name", "")).startswith(prefix)
+                m.get("type") != "GuiUpdateMessage" and str(m.get("name", "")).startswith(prefix)
                 for m in batch["messages"]
             )
             now = time.perf_counter()
@@ -211,6 +218,7 @@ def main() -> int:
 
     from softbody_server.physics.simulator import Simulator
     from softbody_server.runtime import commands
+    from softbody_server.runtime.budget import SERVER_ROLES, window_figures, window_start
     from softbody_server.runtime.builder import warm_up
     from softbody_server.runtime.loop import SimulationLoop
     from softbody_server.server.viewer import ViewerApp
@@ -255,6 +263,7 @@ def main() -> int:
             samples["missed0"] = loop._missed
             samples["frames0"] = app.stream.frames
             samples["published0"] = loop._published
+            samples["budget0"] = window_start(loop.budget)
         time.sleep(0.1)
         if sampled and "t1" not in samples and t > 3.0 + args.seconds:
             samples["t1"] = time.perf_counter()
@@ -263,6 +272,12 @@ def main() -> int:
             samples["missed1"] = loop._missed
             samples["frames1"] = app.stream.frames
             samples["published1"] = loop._published
+            samples["budget"] = window_figures(
+                loop.budget,
+                samples["budget0"],
+                samples["published1"] - samples["published0"],
+                {**SERVER_ROLES, app.server._websock_server._server_thread.name: "viser_loop"},
+            )
             step_ms = loop.stats.step_ms
             stream_cpu_ms = app.stream.cpu_ms
             grid_max = int(app.gui_grid.max)  # fitted from the measured step (issue 15)
@@ -303,6 +318,7 @@ def main() -> int:
         "cpu_count": os.cpu_count(),
         "load_average_1min": os.getloadavg()[0],
         **{f"mesh_node_{k}": v for k, v in comparison.items()},
+        **samples["budget"],
     }
     ok = (
         result["missed_fraction"] < 0.01

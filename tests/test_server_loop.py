@@ -339,3 +339,75 @@ def test_protocol_messages_map_onto_the_same_commands_the_viewer_sends():
     assert sim.paused and sim.steps == 1
     with pytest.raises(TypeError):
         commands.apply(commands.Reload(lambda: sim), sim)  # the loop swaps simulators itself
+
+
+# ------------------------------------------------------------------ the slot budget (issue 10/15)
+def test_budget_carries_an_explained_lateness_into_the_catch_up_steps():
+    from softbody_server.runtime.budget import SlotBudget
+
+    b = SlotBudget()
+    b._slot_wait = 0.025  # a 25 ms wait for the CPU ...
+    assert b.end_slot(0.024)  # ... explains a 24 ms late step
+    assert b.end_slot(0.016)  # the catch-up steps start late because of it: explained too
+    assert b.end_slot(0.008)
+    assert b.end_slot(-0.001)  # caught up: nothing carried
+    b._slot_wait = 0.001
+    assert not b.end_slot(0.004)  # 3 ms of the server's own
+    assert not b.end_slot(0.002)  # its catch-up step: the server's too, but no new lateness
+    assert (b.missed, b.explained) == (5, 3)
+    assert b.unexplained_late_s == pytest.approx(0.003)
+
+
+def test_budget_counts_a_slow_step_as_the_servers_own_miss():
+    """A step that sleeps 15 ms (longer than the slot, using no CPU) misses every deadline, and
+    the budget says it was not CPU wait: blocked or waiting, not running."""
+    sim = StandInSimulator(step_s=0.015)
+    loop = SimulationLoop(sim, rate=100.0, log_every=0, max_lag=1000)
+    run_for(loop, 1.0)
+    b = loop.budget.snapshot()
+    assert b["missed"] >= sim.steps - 2
+    assert b["missed_explained_by_cpu_wait"] + b["missed_unexplained"] == b["missed"]
+    assert b["missed_unexplained"] >= 1
+    assert b["step_blocked_s"] + b["step_wait_s"] >= 0.95 * 0.015 * sim.steps
+    assert b["step_run_s"] < 0.5 * b["step_wall_s"]
+    assert loop.stats.missed_unexplained == b["missed_unexplained"]
+
+
+def test_budget_explains_misses_from_a_cpu_shared_with_busy_processes():
+    """The loop's thread pinned to one CPU with two busy processes: a 4 ms step of real work
+    takes about three times as long and misses, and the budget finds the CPU wait behind it."""
+    import os
+    import subprocess
+    import sys
+
+    if not hasattr(os, "sched_setaffinity") or not os.path.exists("/proc/self/schedstat"):
+        pytest.skip("needs Linux's affinity and schedstat")
+    cpu = min(os.sched_getaffinity(0))
+
+    class Busy(StandInSimulator):
+        def step(self):
+            end = time.thread_time() + 0.004  # CPU time: 4 ms of work however long it waits
+            while time.thread_time() < end:
+                pass
+            super().step()
+
+    spin = f"import os\nos.sched_setaffinity(0, {{{cpu}}})\nwhile True: pass"
+    busy = [subprocess.Popen([sys.executable, "-c", spin]) for _ in range(2)]
+    try:
+        sim = Busy()
+        loop = SimulationLoop(sim, rate=100.0, log_every=0, max_lag=1000)
+        with loop:
+            os.sched_setaffinity(loop._thread.native_id, {cpu})
+            time.sleep(0.3)
+            b0 = loop.budget.snapshot()
+            time.sleep(1.5)
+            b1 = loop.budget.snapshot()
+    finally:
+        for p in busy:
+            p.kill()
+            p.wait()
+    missed = b1["missed"] - b0["missed"]
+    explained = b1["missed_explained_by_cpu_wait"] - b0["missed_explained_by_cpu_wait"]
+    assert missed >= 20, (missed, b1)
+    assert explained >= 0.8 * missed, (explained, missed)
+    assert b1["step_wait_s"] - b0["step_wait_s"] > b1["step_run_s"] - b0["step_run_s"]

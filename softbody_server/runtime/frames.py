@@ -109,6 +109,9 @@ class LoopStats:
     """``missed_deadlines / steps`` since start."""
     missed_recent: float = 0.0
     """Fraction of the steps in the last window that missed their deadline."""
+    missed_unexplained: int = 0
+    """Missed deadlines the simulation thread's CPU wait does not explain (the server's own;
+    :mod:`~softbody_server.runtime.budget`)."""
     skipped_steps: int = 0
     stalls: int = 0
     steps: int = 0
@@ -133,7 +136,8 @@ class LoopStats:
             f"particles={self.particles} springs={self.springs} vertices={self.vertices} "
             f"step={self.step_ms:.2f}ms (max {self.step_ms_max:.2f}) "
             f"physics={self.physics_hz:.1f}/{self.target_hz:.0f}Hz "
-            f"missed={self.missed_deadlines} ({100 * self.missed_fraction:.2f}%) "
+            f"missed={self.missed_deadlines} ({100 * self.missed_fraction:.2f}%, "
+            f"{self.missed_unexplained} not CPU wait) "
             f"skipped={self.skipped_steps} stream={self.stream_fps:.1f}fps "
             f"rtf={self.real_time_factor:.2f} watchdog={self.watchdog_events}"
             f"{' at-rest' if self.at_rest else ''}{' paused' if self.paused else ''}"

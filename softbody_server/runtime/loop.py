@@ -28,7 +28,6 @@ This module must not import viser or websockets: it is shared by every endpoint.
 from __future__ import annotations
 
 import collections
-import dataclasses
 import logging
 import queue
 import sys
@@ -43,6 +42,7 @@ import numpy as np
 
 from softbody_server.errors import UserError
 from softbody_server.runtime import commands
+from softbody_server.runtime.budget import SlotBudget
 from softbody_server.runtime.contract import Simulated, params_of
 from softbody_server.runtime.frames import (  # noqa: F401 - re-exported: the loop's outputs
     OUTPUTS,
@@ -56,6 +56,7 @@ from softbody_server.runtime.frames import (  # noqa: F401 - re-exported: the lo
     topology_of,
 )
 from softbody_server.runtime.limits import ClientLimits
+from softbody_server.runtime.stats import StatsWindow
 from softbody_server.runtime.subscriptions import Subscription
 
 log = logging.getLogger("softbody.server")
@@ -78,7 +79,7 @@ def _failed(exc: BaseException) -> Future:
     return future
 
 
-class SimulationLoop:
+class SimulationLoop(StatsWindow):
     """Steps one simulator at a fixed wall-clock rate on its own thread.
 
     Args:
@@ -162,6 +163,8 @@ class SimulationLoop:
         self._win_frame_ms: list[float] = []
         self._last_log = 0.0
         self._history: collections.deque = collections.deque(maxlen=600)
+        #: each slot's phases split into run / CPU wait / blocked, misses by cause
+        self.budget = SlotBudget()
 
     # ----------------------------------------------------------------- viewer side (any thread)
     def submit(self, fn: Callable[[Any], Any]) -> Future:
@@ -281,15 +284,19 @@ class SimulationLoop:
     def _run(self) -> None:
         now = time.perf_counter()
         self._win_start = self._last_log = now
+        budget = self.budget
+        budget.start(now)
         deadline = now + self.period
         since_publish = 0
         while not self._stop.is_set():
             t0 = time.perf_counter()
             had_commands = self._drain_commands()
+            budget.mark("commands", time.perf_counter())
             if time.perf_counter() - t0 > 2 * self.period:
                 # A long command (a reload, a neighbourhood rebuild): restart the schedule.
                 self._stalls += 1
                 deadline = time.perf_counter() + self.period
+                budget.rebase()
             sim = self.simulator
             if had_commands:
                 self._end_rest()
@@ -305,17 +312,23 @@ class SimulationLoop:
                 self._wake_event.wait(0.1)
                 self._wake_event.clear()
                 deadline = time.perf_counter() + self.period
+                budget.mark("sleep", time.perf_counter())
+                budget.rebase()
                 continue
 
+            workers = budget.worker_mark()
             self._step(sim)
+            budget.mark("step", time.perf_counter(), workers)
             since_publish += 1
             if since_publish >= self.publish_every:
                 since_publish = 0
                 self._check_rest(sim)
                 if not self.at_rest or self._dirty:
                     self._publish(sim)
+                budget.mark("publish", time.perf_counter())
 
             now = time.perf_counter()
+            budget.end_slot(now - deadline)
             if now > deadline:
                 self._missed += 1
                 if now - deadline > self.max_lag * self.period:
@@ -323,20 +336,24 @@ class SimulationLoop:
                     self._skipped += lost
                     deadline += lost * self.period
             self._update_stats(now)
-            self._sleep_until(deadline)
+            budget.mark("other", time.perf_counter())
+            asleep = self._sleep_until(deadline)
+            budget.mark("sleep", time.perf_counter(), asleep=asleep)
             deadline += self.period
         self._update_stats(time.perf_counter(), force=True)
 
     def _version(self) -> int:
         return self._version_base + int(self.simulator.topology_version)
 
-    def _sleep_until(self, deadline: float) -> None:
+    def _sleep_until(self, deadline: float) -> float:
+        """Sleep, then spin, until ``deadline``; returns the time it meant to sleep [s]."""
         remaining = deadline - time.perf_counter() - self.spin_s
         if remaining > 0:
             # A command wakes us early only to be queued; it is applied at the deadline anyway.
             time.sleep(remaining)
         while time.perf_counter() < deadline:
             pass
+        return max(remaining, 0.0)
 
     def _drain_commands(self) -> bool:
         ran = False
@@ -444,56 +461,3 @@ class SimulationLoop:
         self._win_published += 1
         for s in subs:
             s._deliver(frame)
-
-    def _update_stats(self, now: float, *, force: bool = False) -> None:
-        span = now - self._win_start
-        if span < 0.5 and not force:
-            return
-        if span < 0.2:  # too short for rates: refresh only the totals
-            self.stats = dataclasses.replace(
-                self.stats,
-                missed_deadlines=self._missed,
-                missed_fraction=self._missed / max(1, self._steps),
-                skipped_steps=self._skipped,
-                stalls=self._stalls,
-                steps=self._steps,
-            )
-            return
-        sim = self.simulator
-        topo = self._topology
-        steps = self._win_step_ms
-        with self._subs_lock:
-            n_subs = len(self._subs)
-        self.stats = LoopStats(
-            particles=topo.particle_count if topo else 0,
-            springs=topo.spring_count if topo else 0,
-            vertices=topo.vertex_count if topo else 0,
-            step_ms=float(np.median(steps)) if steps else 0.0,
-            step_ms_max=float(np.max(steps)) if steps else 0.0,
-            physics_hz=self._win_steps / span,
-            target_hz=self.rate,
-            missed_deadlines=self._missed,
-            missed_fraction=self._missed / max(1, self._steps),
-            missed_recent=(self._missed - self._win_missed0) / max(1, self._win_steps),
-            skipped_steps=self._skipped,
-            stalls=self._stalls,
-            steps=self._steps,
-            stream_fps=self._win_published / span,
-            frame_ms=float(np.median(self._win_frame_ms)) if self._win_frame_ms else 0.0,
-            real_time_factor=self._win_sim_time / span,
-            watchdog_events=len(sim.events),
-            events=tuple(str(e) for e in sim.events),  # a few, twice a second
-            sim_time=float(sim.time),
-            at_rest=self.at_rest,
-            paused=bool(sim.paused),
-            subscribers=n_subs,
-        )
-        self._win_start = now
-        self._win_missed0 = self._missed
-        self._win_steps = self._win_published = 0
-        self._win_sim_time = 0.0
-        self._win_step_ms = []
-        self._win_frame_ms = []
-        if self.log_every > 0 and now - self._last_log >= self.log_every:
-            self._last_log = now
-            log.info("%s", self.stats.summary())
