@@ -12,7 +12,10 @@ the frames the viewer applied per second, and the load of the machine.
     python scripts/bench_pile_browsers.py --json out.json
 
 Exit status 0 when physics holds 100 Hz (within 2 Hz) with < 1 % missed deadlines, 1 when not.
-Chromium runs on the same machine: on a 2-core machine its rendering competes with the server.
+Chromium runs on the same machine: on a 2-core machine its rendering competes with the server,
+so it also reports the slot budget (:mod:`softbody_server.runtime.budget`): the misses the
+simulation thread's CPU wait explains, the others (``missed_unexplained``: the server's own),
+each phase's run / CPU wait / blocked time per slot and each server thread's CPU per frame.
 """
 
 from __future__ import annotations
@@ -42,6 +45,7 @@ def measure(
 ) -> dict:
     """Run the server with ``browsers`` chromium pages; returns the figures (a dict)."""
     from softbody_server.runtime import commands
+    from softbody_server.runtime.budget import SERVER_ROLES, window_figures, window_start
     from softbody_server.runtime.builder import default_builder, warm_up
     from softbody_server.runtime.loop import SimulationLoop
     from softbody_server.server.viewer import ViewerApp
@@ -82,10 +86,15 @@ def measure(
                 samples.update(t0=now, steps0=loop._steps, missed0=loop._missed,
                                published0=loop._published, load0=os.getloadavg()[0])  # fmt: skip
                 frames_at[0] = app.stream.frames
+                budget0 = window_start(loop.budget)
             if "t0" in samples and now - samples["t0"] >= seconds:
                 samples.update(t1=now, steps1=loop._steps, missed1=loop._missed,
                                published1=loop._published)  # fmt: skip
                 frames_at[1] = app.stream.frames
+                viser = app.server._websock_server._server_thread.name  # viser's event loop
+                roles = {**SERVER_ROLES, viser: "viser_loop"}
+                frames = samples["published1"] - samples["published0"]
+                budget = window_figures(loop.budget, budget0, frames, roles)
                 break
             time.sleep(0.05)
         clients = len(app.server.get_clients())
@@ -119,6 +128,7 @@ def measure(
         "watchdog_events": len(events),
         "cpu_count": os.cpu_count(),
         "load_average_1min": samples["load0"],
+        **budget,
     }
     fig["targets_met"] = bool(
         abs(fig["physics_hz"] - 100.0) < 2.0 and fig["missed_fraction"] < 0.01
