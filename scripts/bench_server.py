@@ -187,6 +187,56 @@ def compare_mesh_nodes(sim, *, frames: int = 20) -> dict:
     return out
 
 
+class StackSampler:
+    """Samples where the server's threads are every ``interval`` s (``sys._current_frames``):
+    the innermost frames of this repository or viser, counted per thread role."""
+
+    def __init__(self, roles: dict[str, str], interval: float = 0.005):
+        import threading
+
+        self.roles, self.interval = roles, interval
+        self.counts: dict[str, dict[str, int]] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="sampler", daemon=True)
+
+    def start(self):
+        self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        import threading
+
+        me = threading.get_ident()
+        while not self._stop.wait(self.interval):
+            names = {t.ident: t.name for t in threading.enumerate()}
+            for ident, frame in sys._current_frames().items():
+                name = names.get(ident, "?")
+                role = next((r for p, r in self.roles.items() if name.startswith(p)), None)
+                if ident == me or role is None:
+                    continue
+                top, ours = frame.f_code, None
+                f = frame
+                while f is not None and ours is None:  # the innermost frame of ours or viser's
+                    if "softbody_server" in f.f_code.co_filename or "viser" in f.f_code.co_filename:
+                        ours = f.f_code
+                    f = f.f_back
+                where = f"{Path(top.co_filename).name}:{top.co_name}"
+                if ours is not None and ours is not top:
+                    where = f"{Path(ours.co_filename).name}:{ours.co_name} > {where}"
+                per = self.counts.setdefault(role, {})
+                per[where] = per.get(where, 0) + 1
+
+    def stop(self) -> dict:
+        self._stop.set()
+        self._thread.join()
+        out = {}
+        for role, per in self.counts.items():
+            total = sum(per.values())
+            out[role] = [(k, round(v / total, 3)) for k, v in sorted(per.items(),
+                         key=lambda kv: -kv[1])[:8]]  # fmt: skip
+        return out
+
+
 def _mean(values) -> float:
     values = list(values)
     return float(np.mean(values)) if values else 0.0
@@ -198,6 +248,8 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--vertices", type=int, default=30000)
     ap.add_argument("--mesh", default=None, help="use this mesh instead of the generated torus")
+    ap.add_argument("--scene", default=None, help="a bundled scene (or .toml) instead of a mesh")
+    ap.add_argument("--profile", action="store_true", help="sample the server threads' stacks")
     ap.add_argument("--resolution", type=int, default=16, help="cells along the longest side")
     ap.add_argument("--render-mode", default="mesh")
     ap.add_argument("--stream-hz", type=float, default=50.0)
@@ -224,9 +276,15 @@ def main() -> int:
     from softbody_server.server.viewer import ViewerApp
 
     tmp = Path(tempfile.mkdtemp(prefix="softbody-bench-"))
-    mesh = Path(args.mesh) if args.mesh else make_torus(tmp / "torus.ply", args.vertices)
     t0 = time.perf_counter()
-    sim = Simulator.from_mesh(str(mesh), resolution=args.resolution)
+    if args.scene:
+        from softbody_server.runtime.builder import default_builder
+
+        mesh = Path(args.scene)
+        sim = default_builder(args.scene)
+    else:
+        mesh = Path(args.mesh) if args.mesh else make_torus(tmp / "torus.ply", args.vertices)
+        sim = Simulator.from_mesh(str(mesh), resolution=args.resolution)
     warm_up(sim)  # compile every kernel variant first, then start from rest
     build_s = time.perf_counter() - t0
     comparison = compare_mesh_nodes(sim) if args.compare_mesh_nodes else {}
@@ -264,6 +322,8 @@ def main() -> int:
             samples["frames0"] = app.stream.frames
             samples["published0"] = loop._published
             samples["budget0"] = window_start(loop.budget)
+            roles = {**SERVER_ROLES, app.server._websock_server._server_thread.name: "viser_loop"}
+            sampler = StackSampler(roles).start() if args.profile else None
         time.sleep(0.1)
         if sampled and "t1" not in samples and t > 3.0 + args.seconds:
             samples["t1"] = time.perf_counter()
@@ -276,8 +336,10 @@ def main() -> int:
                 loop.budget,
                 samples["budget0"],
                 samples["published1"] - samples["published0"],
-                {**SERVER_ROLES, app.server._websock_server._server_thread.name: "viser_loop"},
+                roles,
             )
+            if sampler is not None:
+                samples["profile"] = sampler.stop()
             step_ms = loop.stats.step_ms
             stream_cpu_ms = app.stream.cpu_ms
             grid_max = int(app.gui_grid.max)  # fitted from the measured step (issue 15)
@@ -332,6 +394,10 @@ def main() -> int:
         elif isinstance(v, list):
             v = [round(x, 1) for x in v]
         print(f"{k:32s} {v}")
+    for role, top in samples.get("profile", {}).items():
+        print(f"where {role} is (sampled):")
+        for where, share in top:
+            print(f"    {share:6.3f}  {where}")
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=2))
     return 0 if ok else 1

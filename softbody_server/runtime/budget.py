@@ -22,13 +22,15 @@ step at a time; a carried lateness is attributed to CPU wait first). The others
 (``unexplained``) are the server's own: work longer than the slot, GIL held by other threads,
 and the catch-up steps after such a slot (``unexplained_late_s`` sums only the new lateness).
 
-Reading a clock costs about 1 us (``os.pread`` on an open file); where ``schedstat`` is missing
-every wait reads 0, so every miss counts as unexplained (the strict figure).
+Reading a clock costs about 3 us (``pread`` on an open file, with the GIL held); where
+``schedstat`` is missing every wait reads 0, so every miss counts as unexplained (the strict
+figure).
 """
 
 from __future__ import annotations
 
 import collections
+import ctypes
 import os
 import threading
 import time
@@ -46,6 +48,23 @@ def _open(tid: int) -> int | None:
         return None
 
 
+def _gil_pread():
+    """libc's ``pread`` called *with the GIL held* (``ctypes.PyDLL``): ``os.pread`` releases
+    the GIL around the system call, and getting it back from a busy viewer thread can take a
+    switch interval (0.5 ms), which would make the measurement cost what it measures."""
+    try:
+        fn = ctypes.PyDLL(None).pread
+    except (OSError, AttributeError):
+        return None
+    fn.argtypes = [ctypes.c_int, ctypes.c_void_p, ctypes.c_size_t, ctypes.c_long]
+    fn.restype = ctypes.c_ssize_t
+    return fn
+
+
+_PREAD = _gil_pread()
+_BUF = threading.local()
+
+
 def _read(fd: int | None) -> tuple[int, int]:
     """``(run ns, wait ns)`` of the thread behind ``fd`` (0, 0 when unreadable). The run time
     of a thread reading its own is stale by up to a scheduler tick (the kernel adds the running
@@ -53,7 +72,14 @@ def _read(fd: int | None) -> tuple[int, int]:
     if fd is None:
         return 0, 0
     try:
-        fields = os.pread(fd, 64, 0).split()
+        if _PREAD is not None:
+            buf = getattr(_BUF, "buf", None) or _BUF.__dict__.setdefault(
+                "buf", ctypes.create_string_buffer(64)
+            )
+            n = _PREAD(fd, buf, 64, 0)
+            fields = buf.raw[: max(n, 0)].split()
+        else:
+            fields = os.pread(fd, 64, 0).split()
         return int(fields[0]), int(fields[1])
     except (OSError, IndexError, ValueError):
         return 0, 0
