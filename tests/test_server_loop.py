@@ -241,10 +241,53 @@ def test_stream_rate_is_a_fraction_of_the_physics_rate():
         sub.close()
         steps = sim.steps - steps0
     # Every second step (100 Hz / 50 Hz) is published, however many steps a loaded machine let
-    # it take (the rate itself is the rate test's).
+    # it take (the rate itself is the rate test's), except that a step behind schedule defers
+    # its frame to the next (each missed deadline at most one frame).
     assert steps > 20
-    assert len(frames) == pytest.approx(steps / 2, abs=2)
+    missed = loop.stats.missed_deadlines
+    assert steps / 2 - missed - 2 <= len(frames) <= steps / 2 + 2, (len(frames), steps, missed)
     assert all(b.index > a.index for a, b in zip(frames, frames[1:], strict=False))
+
+
+def test_behind_schedule_frames_wait_for_a_step_on_time_up_to_one_stream_period():
+    """Steps longer than the slot (always behind): each frame waits one stream period more, so
+    the catch-up steps do not also pay for frames (every 4th step at 100 / 50 Hz, not every
+    2nd); the viewers still get frames."""
+    sim = StandInSimulator(step_s=0.012)
+    loop = SimulationLoop(sim, rate=100, stream_hz=50, log_every=0, max_lag=1000)
+    frames = []
+    with loop:
+        sub = loop.subscribe({"positions"}, callback=frames.append)
+        time.sleep(0.1)
+        steps0, frames0 = sim.steps, len(frames)
+        time.sleep(1.0)
+        sub.close()
+        steps, published = sim.steps - steps0, len(frames) - frames0
+    assert steps > 20
+    assert published == pytest.approx(steps / 4, abs=2), (published, steps)
+
+
+def test_a_version_bump_that_keeps_the_model_keeps_the_topology():
+    """A Reset without cuts bumps the simulator's topology version but restores the same model:
+    the loop keeps its Topology (viewers keep their scene); a new model (a cut) makes a new one."""
+    sim = StandInSimulator()
+    loop = SimulationLoop(sim, log_every=0)
+    with loop:
+        first = loop.topology
+        loop.submit(lambda s: setattr(s, "topology_version", s.topology_version + 1)).result(5)
+        loop.submit(lambda s: None).result(5)  # one more turn of the loop
+        assert loop.topology is first
+        cut = types.SimpleNamespace(**vars(sim.model))
+        cut.springs = sim.model.springs[:1]
+
+        def replace(s):
+            s.model = cut
+            s.topology_version += 1
+
+        loop.submit(replace).result(5)
+        wait_for(lambda: loop.topology is not first, 5, "a new topology")
+        assert loop.topology.spring_count == 1
+        assert loop.topology.version == first.version + 2
 
 
 def test_rest_stops_frames_and_a_command_resumes_them():

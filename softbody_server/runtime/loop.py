@@ -16,10 +16,14 @@ client endpoint) never touch the simulator: they
 
 Timing: step ``k`` is due at ``t0 + k / rate`` (wall clock, ``time.perf_counter``). The loop sleeps
 until the deadline (``time.sleep`` to just before it, then a short spin), counts a *missed
-deadline* when a step finishes after its due time, catches up late steps one at a time, and skips
-ahead (drops the lost steps, counted in ``skipped_steps``) when it is more than ``max_lag`` periods
-behind, instead of bursting. Commands that take long (a model reload) reset the schedule and are
-counted as ``stalls``, not as missed deadlines.
+deadline* when a step finishes after its due time, catches up late steps one at a time (a frame
+due on a late step waits for a step on time, at most one stream period more, so catch-up steps
+cost only their step), and skips ahead (drops the lost steps, counted in ``skipped_steps``) when
+it is more than ``max_lag`` periods behind, instead of bursting. Frames are handed to the viewers
+at the end of a slot, just before the sleep (a woken viewer thread takes the GIL while this one
+sleeps). :mod:`~softbody_server.runtime.budget` splits every slot by where its time went.
+Commands that take long (a model reload) reset the schedule and are counted as ``stalls``, not as
+missed deadlines.
 
 The loop talks to the simulator only through :class:`~softbody_server.runtime.contract.Simulated`.
 This module must not import viser or websockets: it is shared by every endpoint.
@@ -141,6 +145,12 @@ class SimulationLoop(StatsWindow):
         # Taken here, on the constructing thread, before the loop owns the simulator: a viewer
         # built before start() reads these instead of the simulator.
         self._topology: Topology | None = topology_of(simulator, self._version())
+        # The simulator's topology version last seen, and the model the topology was taken from:
+        # a version change that leaves the model as it was (a Reset without cuts) keeps the
+        # topology, so viewers do not rebuild their scene for it.
+        self._topology_seen = self._version()
+        self._topology_model = simulator.model
+        self._pending: tuple | None = None  # (frame, subscriptions) to deliver before the sleep
         self._params = MappingProxyType(params_of(simulator))
         self._dirty = True  # publish a frame at the next opportunity even if at rest
         self._rest_since: float | None = None
@@ -300,14 +310,13 @@ class SimulationLoop(StatsWindow):
             sim = self.simulator
             if had_commands:
                 self._end_rest()
-            if self._topology is None or self._topology.version != self._version():
-                self._topology = topology_of(sim, self._version())
-                self._dirty = True
+            self._check_topology(sim)
 
             if sim.paused:
                 # Nothing to step: publish what changed, then wait for a command.
                 if self._dirty:
                     self._publish(sim)
+                self._deliver()
                 self._update_stats(time.perf_counter())
                 self._wake_event.wait(0.1)
                 self._wake_event.clear()
@@ -320,7 +329,10 @@ class SimulationLoop(StatsWindow):
             self._step(sim)
             budget.mark("step", time.perf_counter(), workers)
             since_publish += 1
-            if since_publish >= self.publish_every:
+            # Behind schedule, a frame waits (up to one more stream period) for a step that
+            # is on time: catch-up steps then cost only their step.
+            behind = time.perf_counter() > deadline and since_publish < 2 * self.publish_every
+            if since_publish >= self.publish_every and not behind:
                 since_publish = 0
                 self._check_rest(sim)
                 if not self.at_rest or self._dirty:
@@ -336,11 +348,24 @@ class SimulationLoop(StatsWindow):
                     self._skipped += lost
                     deadline += lost * self.period
             self._update_stats(now)
+            self._deliver()  # last: a woken viewer thread takes the GIL while this one sleeps
             budget.mark("other", time.perf_counter())
             asleep = self._sleep_until(deadline)
             budget.mark("sleep", time.perf_counter(), asleep=asleep)
             deadline += self.period
         self._update_stats(time.perf_counter(), force=True)
+
+    def _check_topology(self, sim) -> None:
+        """A new :class:`Topology` when the simulator's changed (a cut, a neighbourhood change, a
+        reload); a version bump that kept the model (a Reset without cuts) keeps it."""
+        version = self._version()
+        if self._topology is not None and self._topology_seen == version:
+            return
+        self._topology_seen = version
+        if self._topology is None or self._topology_model is not sim.model:
+            self._topology = topology_of(sim, version)
+            self._topology_model = sim.model
+            self._dirty = True
 
     def _version(self) -> int:
         return self._version_base + int(self.simulator.topology_version)
@@ -459,5 +484,12 @@ class SimulationLoop(StatsWindow):
         )
         self._published += 1
         self._win_published += 1
-        for s in subs:
-            s._deliver(frame)
+        self._pending = (frame, subs)
+
+    def _deliver(self) -> None:
+        """Hand the frame :meth:`_publish` made to its subscribers (at the end of the slot)."""
+        if self._pending is not None:
+            frame, subs = self._pending
+            self._pending = None
+            for s in subs:
+                s._deliver(frame)
