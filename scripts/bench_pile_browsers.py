@@ -42,6 +42,7 @@ def measure(
     width: int = 800,
     height: int = 600,
     quiet: bool = False,
+    nice: int | None = None,
 ) -> dict:
     """Run the server with ``browsers`` chromium pages; returns the figures (a dict)."""
     from softbody_server.runtime import commands
@@ -52,7 +53,7 @@ def measure(
 
     sim = default_builder(scene)
     warm_up(sim)
-    loop = SimulationLoop(sim, log_every=0)
+    loop = SimulationLoop(sim, log_every=0, **({"nice": nice} if nice is not None else {}))
     app = ViewerApp(loop, port=0, source=f"{scene}.toml", resolution=8, texture="marble")
     loop.start()
     pw = browser = None
@@ -128,6 +129,8 @@ def measure(
         "watchdog_events": len(events),
         "cpu_count": os.cpu_count(),
         "load_average_1min": samples["load0"],
+        "physics_nice": nice,
+        "physics_nice_refused": getattr(loop, "nice_refused", None),
         **budget,
     }
     fig["targets_met"] = bool(
@@ -147,13 +150,14 @@ def main() -> int:
     ap.add_argument("--warmup", type=float, default=5.0)
     ap.add_argument("--size", default="800x600", help="each page's viewport, WxH")
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--nice", type=int, default=None, help="the physics thread's nice value")
     args = ap.parse_args()
     if args.browsers and not Path(CHROMIUM).exists():
         print(f"{CHROMIUM} is not installed", file=sys.stderr)
         return 2
     width, height = (int(v) for v in args.size.split("x"))
     fig = measure(args.seconds, browsers=args.browsers, scene=args.scene, warmup=args.warmup,
-                  width=width, height=height)  # fmt: skip
+                  width=width, height=height, nice=args.nice)  # fmt: skip
     if args.json:
         args.json.write_text(json.dumps(fig, indent=2))
     return 0 if fig["targets_met"] else 1

@@ -250,6 +250,7 @@ def main() -> int:
     ap.add_argument("--mesh", default=None, help="use this mesh instead of the generated torus")
     ap.add_argument("--scene", default=None, help="a bundled scene (or .toml) instead of a mesh")
     ap.add_argument("--profile", action="store_true", help="sample the server threads' stacks")
+    ap.add_argument("--nice", type=int, default=None, help="the physics thread's nice value")
     ap.add_argument("--resolution", type=int, default=16, help="cells along the longest side")
     ap.add_argument("--render-mode", default="mesh")
     ap.add_argument("--stream-hz", type=float, default=50.0)
@@ -288,7 +289,8 @@ def main() -> int:
     warm_up(sim)  # compile every kernel variant first, then start from rest
     build_s = time.perf_counter() - t0
     comparison = compare_mesh_nodes(sim) if args.compare_mesh_nodes else {}
-    loop = SimulationLoop(sim, stream_hz=args.stream_hz, log_every=0, gil_switch_s=args.gil_switch)
+    loop = SimulationLoop(sim, stream_hz=args.stream_hz, log_every=0, gil_switch_s=args.gil_switch,
+                          **({"nice": args.nice} if args.nice is not None else {}))  # fmt: skip
     app = ViewerApp(
         loop, port=0, source=str(mesh), render_mode=args.render_mode, resolution=args.resolution
     )
@@ -379,6 +381,8 @@ def main() -> int:
         "raw_vertex_bytes": 12 * topo.vertex_count,
         "cpu_count": os.cpu_count(),
         "load_average_1min": os.getloadavg()[0],
+        "physics_nice": args.nice,
+        "physics_nice_refused": getattr(loop, "nice_refused", None),
         **{f"mesh_node_{k}": v for k, v in comparison.items()},
         **samples["budget"],
     }

@@ -454,3 +454,17 @@ def test_budget_explains_misses_from_a_cpu_shared_with_busy_processes():
     assert missed >= 20, (missed, b1)
     assert explained >= 0.8 * missed, (explained, missed)
     assert b1["step_wait_s"] - b0["step_wait_s"] > b1["step_run_s"] - b0["step_run_s"]
+
+
+def test_nice_sets_the_simulation_threads_priority_only():
+    import os
+
+    if not hasattr(os, "setpriority"):
+        pytest.skip("no per-thread nice value on this system")
+    base = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+    loop = SimulationLoop(StandInSimulator(), log_every=0, nice=base + 3)  # raising: always allowed
+    with loop:
+        wait_for(lambda: loop.stats.steps > 0, 10, "steps")
+        assert os.getpriority(os.PRIO_PROCESS, loop._thread.native_id) == base + 3
+        assert loop.nice_refused is None
+    assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == base

@@ -61,6 +61,9 @@ def register(sub) -> None:
     p.add_argument("--max-substeps", type=int, default=None, metavar="N",
                    help="largest fixed substep count a viewer may set (default "
                    f"{DEFAULT_LIMITS.max_substeps})")  # fmt: skip
+    p.add_argument("--physics-nice", type=int, default=None, metavar="N",
+                   help="nice value of the physics thread (Linux; e.g. -10: physics before the "
+                   "machine's other work; below 0 needs CAP_SYS_NICE)")  # fmt: skip
     p.add_argument("--quiet", action="store_true", help="log warnings only")
     p.add_argument("--native-port", type=int, default=8765, metavar="PORT",
                    help="WebSocket port for 'softbody client' (default 8765; 0: off)")  # fmt: skip
@@ -307,7 +310,7 @@ def run(args) -> int:
     limits = _limits(args, simulator, say)
     loop = SimulationLoop(
         simulator, rate=args.rate, stream_hz=args.stream_hz, log_every=args.log_every,
-        limits=limits,
+        limits=limits, nice=args.physics_nice,
     )  # fmt: skip
     try:
         app = ViewerApp(

@@ -95,6 +95,19 @@ def native_threads() -> list[int]:
     return sorted(tids - python)
 
 
+def set_nice(tids: list[int], nice: int) -> str | None:
+    """Give the threads ``tids`` the nice value ``nice`` (Linux: per thread); returns why not
+    (None: done). Below 0 needs ``CAP_SYS_NICE`` (or ``RLIMIT_NICE``)."""
+    if not hasattr(os, "setpriority"):
+        return "this system has no per-thread nice value"
+    for tid in tids:
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, int(nice))
+        except OSError as exc:
+            return f"nice {nice}: {exc.strerror or exc}"
+    return None
+
+
 def thread_times() -> dict[str, tuple[float, float]]:
     """``{thread name: (run s, CPU wait s)}`` of every thread of this process (threads of one
     name summed; threads Python did not start are ``native``): a benchmark diffs two readings
@@ -151,15 +164,21 @@ class SlotBudget:
         wait from ``schedstat``."""
         return time.thread_time_ns(), _read(self._fd)[1]
 
-    def refresh_workers(self) -> None:
-        """Find the kernels' worker threads again (they start with the first parallel kernel)."""
+    def refresh_workers(self) -> bool:
+        """Find the kernels' worker threads again (they start with the first parallel kernel);
+        returns whether they changed."""
         tids = native_threads()
         if tids == self._worker_tids:
-            return
+            return False
         for fd in self._workers:
             os.close(fd)
         self._worker_tids = tids
         self._workers = [fd for fd in map(_open, tids) if fd is not None]
+        return True
+
+    @property
+    def worker_tids(self) -> list[int]:
+        return list(self._worker_tids)
 
     def _worker_wait(self) -> list[int]:
         return [_read(fd)[1] for fd in self._workers]

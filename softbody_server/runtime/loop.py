@@ -46,7 +46,7 @@ import numpy as np
 
 from softbody_server.errors import UserError
 from softbody_server.runtime import commands
-from softbody_server.runtime.budget import SlotBudget
+from softbody_server.runtime.budget import SlotBudget, set_nice
 from softbody_server.runtime.contract import Simulated, params_of
 from softbody_server.runtime.frames import (  # noqa: F401 - re-exported: the loop's outputs
     OUTPUTS,
@@ -64,17 +64,6 @@ from softbody_server.runtime.stats import StatsWindow
 from softbody_server.runtime.subscriptions import Subscription
 
 log = logging.getLogger("softbody.server")
-
-
-def _max_speed(sim: Simulated) -> float:
-    """The fastest particle's speed [m/s], in plain numpy: a reduction over a few thousand
-    particles is microseconds serially, while a parallel kernel launch can wait milliseconds for
-    busy worker threads."""
-    v = np.asarray(sim.velocities)
-    if v.size == 0:
-        return 0.0
-    axis = 1 if v.shape[-1] == 3 else 0  # (P, 3) or the kernels' (3, P)
-    return float(np.sqrt(np.einsum("ij,ij->" + "ij"[1 - axis], v, v).max()))
 
 
 def _failed(exc: BaseException) -> Future:
@@ -100,6 +89,10 @@ class SimulationLoop(StatsWindow):
             (``None``: leave it). The default 5 ms lets a busy viewer thread hold the GIL for
             5 ms each time the physics thread comes back from a ``nogil`` kernel, which can eat
             half of a 10 ms period; 0.5 ms keeps that wait short.
+        nice: the simulation thread's and its kernel workers' nice value (Linux; ``None``:
+            leave it). Negative puts physics before the machine's other work (``-10``: about 9
+            times the CPU share of a default thread when they compete); it needs
+            ``CAP_SYS_NICE``: refused, the loop logs why once and runs as it is.
     """
 
     def __init__(
@@ -115,6 +108,7 @@ class SimulationLoop(StatsWindow):
         log_every: float = 10.0,
         gil_switch_s: float | None = 0.0005,
         limits: ClientLimits | None = None,
+        nice: int | None = None,
     ):
         if not (rate > 0 and np.isfinite(rate)):
             raise UserError(f"physics rate must be a positive number of Hz, got {rate}")
@@ -132,6 +126,8 @@ class SimulationLoop(StatsWindow):
         self.gil_switch_s = gil_switch_s
         #: what a viewer's request may ask of this server (None: anything the schema allows)
         self.limits = limits
+        self.nice = nice
+        self.nice_refused: str | None = None  # why the nice value could not be set
         self.last_substeps = 1  # integrator steps of the last frame (the step-cost prediction)
 
         self._commands: queue.SimpleQueue = queue.SimpleQueue()
@@ -296,6 +292,7 @@ class SimulationLoop(StatsWindow):
         self._win_start = self._last_log = now
         budget = self.budget
         budget.start(now)
+        self._renice([threading.get_native_id(), *budget.worker_tids])
         deadline = now + self.period
         since_publish = 0
         while not self._stop.is_set():
@@ -354,6 +351,13 @@ class SimulationLoop(StatsWindow):
             budget.mark("sleep", time.perf_counter(), asleep=asleep)
             deadline += self.period
         self._update_stats(time.perf_counter(), force=True)
+
+    def _renice(self, tids: list[int]) -> None:
+        if self.nice is None or self.nice_refused is not None:
+            return
+        self.nice_refused = set_nice(tids, self.nice)
+        if self.nice_refused is not None:
+            log.warning("physics priority not raised: %s", self.nice_refused)
 
     def _check_topology(self, sim) -> None:
         """A new :class:`Topology` when the simulator's changed (a cut, a neighbourhood change, a
@@ -422,24 +426,6 @@ class SimulationLoop(StatsWindow):
         self._steps += 1
         self._win_steps += 1
         self._win_sim_time += float(sim.params.dt)
-
-    def _check_rest(self, sim) -> None:
-        now = time.perf_counter()
-        if _max_speed(sim) < self.rest_speed:
-            if self._rest_since is None:
-                self._rest_since = now
-            elif not self.at_rest and now - self._rest_since >= self.rest_seconds:
-                self.at_rest = True
-                self._dirty = True  # one last frame with the final state
-                log.info("body at rest: frames paused until the next command")
-        else:
-            self._end_rest()
-
-    def _end_rest(self) -> None:
-        self._rest_since = None
-        if self.at_rest:
-            self.at_rest = False
-            log.info("body moving again: frames resume")
 
     def _publish(self, sim) -> None:
         with self._subs_lock:

@@ -1,21 +1,53 @@
-"""The loop's stats window (:class:`StatsWindow`, mixed into the simulation loop): the
-:class:`~softbody_server.runtime.frames.LoopStats` snapshot refreshed about twice a second."""
+"""The loop's stats window and rest detection (:class:`StatsWindow`, mixed into the simulation
+loop): the :class:`~softbody_server.runtime.frames.LoopStats` snapshot refreshed about twice a
+second, and whether the body has come to rest (frames pause until the next command)."""
 
 from __future__ import annotations
 
 import dataclasses
 import logging
+import time
 
 import numpy as np
 
+from softbody_server.runtime.contract import Simulated
 from softbody_server.runtime.frames import LoopStats
 
 log = logging.getLogger("softbody.server")
 
 
+def _max_speed(sim: Simulated) -> float:
+    """The fastest particle's speed [m/s], in plain numpy: a reduction over a few thousand
+    particles is microseconds serially, while a parallel kernel launch can wait milliseconds for
+    busy worker threads."""
+    v = np.asarray(sim.velocities)
+    if v.size == 0:
+        return 0.0
+    axis = 1 if v.shape[-1] == 3 else 0  # (P, 3) or the kernels' (3, P)
+    return float(np.sqrt(np.einsum("ij,ij->" + "ij"[1 - axis], v, v).max()))
+
+
 class StatsWindow:
     """Mixed into :class:`~softbody_server.runtime.loop.SimulationLoop` (its counters and
     window accumulators); runs on the simulation thread."""
+
+    def _check_rest(self, sim) -> None:
+        now = time.perf_counter()
+        if _max_speed(sim) < self.rest_speed:
+            if self._rest_since is None:
+                self._rest_since = now
+            elif not self.at_rest and now - self._rest_since >= self.rest_seconds:
+                self.at_rest = True
+                self._dirty = True  # one last frame with the final state
+                log.info("body at rest: frames paused until the next command")
+        else:
+            self._end_rest()
+
+    def _end_rest(self) -> None:
+        self._rest_since = None
+        if self.at_rest:
+            self.at_rest = False
+            log.info("body moving again: frames resume")
 
     def _update_stats(self, now: float, *, force: bool = False) -> None:
         span = now - self._win_start
@@ -61,7 +93,8 @@ class StatsWindow:
             paused=bool(sim.paused),
             subscribers=n_subs,
         )
-        self.budget.refresh_workers()  # a parallel kernel's pool starts with its first use
+        if self.budget.refresh_workers():  # a parallel kernel's pool starts with its first use
+            self._renice(self.budget.worker_tids)
         self._win_start = now
         self._win_missed0 = self._missed
         self._win_steps = self._win_published = 0
