@@ -32,6 +32,30 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 from conftest import CHROMIUM_ARGS  # noqa: E402 - the tests' chromium flags, one list
 
 
+class Rebuilds:
+    """Counts the viewer's scene rebuilds (every node made again: a new topology, a browser
+    connecting or leaving) and the browsers' connects, by wrapping ``BodyNodes.rebuild``."""
+
+    def __init__(self, app) -> None:
+        from softbody_server.server.viewer import nodes
+
+        self.count = self.connects = self.disconnects = 0
+        self._cls, self._orig = nodes.BodyNodes, nodes.BodyNodes.rebuild
+
+        def rebuild(this, *a, **k):
+            self.count += 1
+            return self._orig(this, *a, **k)
+
+        nodes.BodyNodes.rebuild = rebuild
+        app.server.on_client_connect(lambda _c: setattr(self, "connects", self.connects + 1))
+        app.server.on_client_disconnect(
+            lambda _c: setattr(self, "disconnects", self.disconnects + 1)
+        )
+
+    def close(self) -> None:
+        self._cls.rebuild = self._orig
+
+
 def measure(
     seconds: float = 20.0,
     *,
@@ -56,6 +80,7 @@ def measure(
     loop = SimulationLoop(sim, log_every=0, **({"nice": nice} if nice is not None else {}))
     app = ViewerApp(loop, port=0, source=f"{scene}.toml", resolution=8, texture="marble")
     loop.start()
+    rebuilds = Rebuilds(app)
     pw = browser = None
     try:
         pages = []
@@ -87,11 +112,13 @@ def measure(
                 samples.update(t0=now, steps0=loop._steps, missed0=loop._missed,
                                published0=loop._published, load0=os.getloadavg()[0])  # fmt: skip
                 frames_at[0] = app.stream.frames
+                counts0 = (rebuilds.count, rebuilds.connects, rebuilds.disconnects)
                 budget0 = window_start(loop.budget)
             if "t0" in samples and now - samples["t0"] >= seconds:
                 samples.update(t1=now, steps1=loop._steps, missed1=loop._missed,
                                published1=loop._published)  # fmt: skip
                 frames_at[1] = app.stream.frames
+                counts1 = (rebuilds.count, rebuilds.connects, rebuilds.disconnects)
                 viser = app.server._websock_server._server_thread.name  # viser's event loop
                 roles = {**SERVER_ROLES, viser: "viser_loop"}
                 frames = samples["published1"] - samples["published0"]
@@ -106,6 +133,7 @@ def measure(
             browser.close()
         if pw is not None:
             pw.stop()
+        rebuilds.close()
         app.stop()
         loop.stop()
     wall = samples["t1"] - samples["t0"]
@@ -126,6 +154,10 @@ def measure(
         "step_ms_median": stats.step_ms,
         "frames_published_per_s": (samples["published1"] - samples["published0"]) / wall,
         "viewer_frames_applied_per_s": (frames_at[1] - frames_at[0]) / wall,
+        # in the window: scenes rebuilt (every node made again), browsers (re)connecting, leaving
+        "viewer_rebuilds": counts1[0] - counts0[0],
+        "browser_connects": counts1[1] - counts0[1],
+        "browser_disconnects": counts1[2] - counts0[2],
         "watchdog_events": len(events),
         "cpu_count": os.cpu_count(),
         "load_average_1min": samples["load0"],

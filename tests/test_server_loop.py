@@ -434,9 +434,11 @@ def test_budget_explains_misses_from_a_cpu_shared_with_busy_processes():
                 pass
             super().step()
 
-    spin = f"import os\nos.sched_setaffinity(0, {{{cpu}}})\nwhile True: pass"
-    busy = [subprocess.Popen([sys.executable, "-c", spin]) for _ in range(2)]
+    spin = f"import os\nos.sched_setaffinity(0, {{{cpu}}})\nprint(flush=True)\nwhile True: pass"
+    busy = [subprocess.Popen([sys.executable, "-c", spin], stdout=subprocess.PIPE) for _ in "ab"]
     try:
+        for p in busy:
+            p.stdout.readline()  # spinning on that CPU (a loaded machine starts Python slowly)
         sim = Busy()
         loop = SimulationLoop(sim, rate=100.0, log_every=0, max_lag=1000)
         with loop:

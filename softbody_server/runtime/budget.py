@@ -180,20 +180,23 @@ class SlotBudget:
     def worker_tids(self) -> list[int]:
         return list(self._worker_tids)
 
-    def _worker_wait(self) -> list[int]:
-        return [_read(fd)[1] for fd in self._workers]
+    def _worker_clocks(self) -> list[tuple[int, int]]:
+        return [_read(fd) for fd in self._workers]
 
-    def mark(self, phase: str, now: float, worker_wait0: list[int] | None = None,
+    def mark(self, phase: str, worker_wait0: list[tuple[int, int]] | None = None,
              asleep: float = 0.0) -> None:  # fmt: skip
-        """The phase ``phase`` ended at ``now`` (``time.perf_counter``); ``worker_wait0``: the
-        worker threads' wait at its start (:meth:`worker_mark`), to add theirs to it;
-        ``asleep``: the time it meant to sleep [s] (not counted as blocked)."""
-        run, wait = self._own()
+        """The phase ``phase`` ended now; ``worker_wait0``: the worker threads' wait at its
+        start (:meth:`worker_mark`), to add theirs to it; ``asleep``: the time it meant to sleep
+        [s] (not counted as blocked). The wall clock and the thread's clocks are read together
+        (a forced GIL switch between them would move a wait to the wrong phase)."""
+        now, (run, wait) = time.perf_counter(), self._own()
         wall = now - self._t
         d_run = 1e-9 * (run - self._clock[0])
         d_wait = 1e-9 * (wait - self._clock[1])
         if worker_wait0:  # the kernel waits for its slowest worker: the largest wait counts
-            late = max(b - a for a, b in zip(worker_wait0, self._worker_wait(), strict=True))
+            pairs = zip(worker_wait0, self._worker_clocks(), strict=True)
+            # only a worker that ran in the phase (a serial kernel leaves the pool alone)
+            late = max((b[1] - a[1] for a, b in pairs if b != a), default=0)
             d_wait = min(d_wait + 1e-9 * max(0, late), max(d_wait, wall - d_run))
         t = self.totals[phase]
         t[0] += wall
@@ -205,10 +208,10 @@ class SlotBudget:
         self._slot_wait += d_wait
         self._t, self._clock = now, (run, wait)
 
-    def worker_mark(self) -> list[int] | None:
-        """Each worker thread's CPU wait now [ns] (None without workers): pass it to the
+    def worker_mark(self) -> list[tuple[int, int]] | None:
+        """Each worker thread's ``(run, wait)`` now [ns] (None without workers): pass it to the
         :meth:`mark` that ends a phase which may run a parallel kernel."""
-        return self._worker_wait() if self._workers else None
+        return self._worker_clocks() if self._workers else None
 
     def end_slot(self, late: float) -> bool:
         """A slot ended ``late`` seconds after its deadline (<= 0: on time); returns whether a

@@ -298,7 +298,7 @@ class SimulationLoop(StatsWindow):
         while not self._stop.is_set():
             t0 = time.perf_counter()
             had_commands = self._drain_commands()
-            budget.mark("commands", time.perf_counter())
+            budget.mark("commands")
             if time.perf_counter() - t0 > 2 * self.period:
                 # A long command (a reload, a neighbourhood rebuild): restart the schedule.
                 self._stalls += 1
@@ -318,13 +318,13 @@ class SimulationLoop(StatsWindow):
                 self._wake_event.wait(0.1)
                 self._wake_event.clear()
                 deadline = time.perf_counter() + self.period
-                budget.mark("sleep", time.perf_counter())
+                budget.mark("sleep")
                 budget.rebase()
                 continue
 
             workers = budget.worker_mark()
             self._step(sim)
-            budget.mark("step", time.perf_counter(), workers)
+            budget.mark("step", workers)
             since_publish += 1
             # Behind schedule, a frame waits (up to one more stream period) for a step that
             # is on time: catch-up steps then cost only their step.
@@ -334,7 +334,7 @@ class SimulationLoop(StatsWindow):
                 self._check_rest(sim)
                 if not self.at_rest or self._dirty:
                     self._publish(sim)
-                budget.mark("publish", time.perf_counter())
+                budget.mark("publish")
 
             now = time.perf_counter()
             budget.end_slot(now - deadline)
@@ -346,9 +346,9 @@ class SimulationLoop(StatsWindow):
                     deadline += lost * self.period
             self._update_stats(now)
             self._deliver()  # last: a woken viewer thread takes the GIL while this one sleeps
-            budget.mark("other", time.perf_counter())
+            budget.mark("other")
             asleep = self._sleep_until(deadline)
-            budget.mark("sleep", time.perf_counter(), asleep=asleep)
+            budget.mark("sleep", asleep=asleep)
             deadline += self.period
         self._update_stats(time.perf_counter(), force=True)
 
