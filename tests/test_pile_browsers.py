@@ -8,7 +8,8 @@ The margin here: the four pages render with swiftshader on the same 2 cores as t
 machine shared with other jobs; measured there, the loop got 28-36 Hz at load averages of 11-17
 (88.6 Hz with no browser at load 11). So this asserts what must hold under any load: every page
 is connected and receives frames, physics runs at >= 20 Hz (it never stalls behind the viewers:
-the streamer only reads published frames), and the contacts stay sane (no watchdog event).
+the streamer only reads published frames), the contacts stay sane (no watchdog event), and a
+Reset does not rebuild the browsers' scenes.
 """
 
 from __future__ import annotations
@@ -41,3 +42,9 @@ def test_pile_with_four_browsers_keeps_stepping_and_streaming():
     assert fig["viewer_frames_applied_per_s"] >= 2.0, fig
     assert fig["physics_hz"] >= 20.0, fig
     assert fig["watchdog_events"] == 0, fig
+    # The pile is re-dropped every 3 s: a Reset keeps the topology, so no browser's scene is
+    # rebuilt for it (before, each Reset rebuilt every node: seconds of the streamer's time);
+    # only a browser (re)connecting or leaving rebuilds.
+    assert fig["viewer_rebuilds"] <= fig["browser_connects"] + fig["browser_disconnects"], fig
+    # Every missed deadline is either explained by the physics thread's CPU wait or not.
+    assert fig["missed_explained_by_cpu_wait"] + fig["missed_unexplained"] == fig["missed"], fig
