@@ -143,6 +143,7 @@ class SlotBudget:
         self.missed = 0
         self.explained = 0
         self.late_s = 0.0  # summed lateness of the missed steps
+        self.wait_excess_s = 0.0  # CPU wait read beyond a phase's wall time (read late)
         self.unexplained_late_s = 0.0
         self._carried = 0.0  # lateness carried into this slot: explained by CPU wait ...
         self._carried_own = 0.0  # ... and not
@@ -197,7 +198,12 @@ class SlotBudget:
             pairs = zip(worker_wait0, self._worker_clocks(), strict=True)
             # only a worker that ran in the phase (a serial kernel leaves the pool alone)
             late = max((b[1] - a[1] for a, b in pairs if b != a), default=0)
-            d_wait = min(d_wait + 1e-9 * max(0, late), max(d_wait, wall - d_run))
+            d_wait += 1e-9 * max(0, late)
+        # The kernel's wait can show up a read late (measured here: a sleep of 27 ms read 60 ms
+        # of wait after a preempted chunk; its clock is the run queue's, not perf_counter's):
+        # a phase may read more wait than it lasted. It is kept (the slot's sum is what
+        # explains a miss) and the excess counted (``wait_excess_s``).
+        self.wait_excess_s += max(0.0, d_wait - max(0.0, wall - d_run))
         t = self.totals[phase]
         t[0] += wall
         t[1] += d_run
@@ -251,6 +257,7 @@ class SlotBudget:
             "missed_unexplained": self.missed - self.explained,
             "late_s": self.late_s,
             "unexplained_late_s": self.unexplained_late_s,
+            "wait_excess_s": self.wait_excess_s,
             **{
                 f"{p}_{k}_s": v
                 for p, t in self.totals.items()
@@ -270,8 +277,9 @@ def budget_delta(before: dict, after: dict) -> dict:
     out["missed_unexplained_fraction"] = d["missed_unexplained"] / slots
     out["late_ms_per_miss"] = 1e3 * d["late_s"] / max(1, d["missed"])
     out["unexplained_late_ms_total"] = 1e3 * d["unexplained_late_s"]
+    out["cpu_wait_read_late_ms_total"] = 1e3 * d["wait_excess_s"]
     for k, v in d.items():
-        if k.endswith("_s") and k not in ("late_s", "unexplained_late_s"):
+        if k.endswith("_s") and k not in ("late_s", "unexplained_late_s", "wait_excess_s"):
             out[k[:-2] + "_ms_per_slot"] = 1e3 * v / slots
     return out
 
