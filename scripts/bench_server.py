@@ -86,6 +86,8 @@ async def _client(url: str, seconds: float, prefix: str, out: dict) -> None:
                 continue
             if first is None:
                 first = now + 3.0  # skip the first 3 s (scene backlog, warm-up)
+                # a loaded server's first frame may come late: count a full window after it
+                deadline = max(deadline, min(first + seconds + 0.5, deadline + 30.0))
                 continue
             if now < first:
                 continue
