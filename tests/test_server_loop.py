@@ -401,6 +401,21 @@ def test_budget_carries_an_explained_lateness_into_the_catch_up_steps():
     assert b.unexplained_late_s == pytest.approx(0.003)
 
 
+def test_budget_tells_a_gil_holder_waiting_for_the_cpu_from_the_servers_own_lateness():
+    from softbody_server.runtime.budget import SlotBudget
+
+    b = SlotBudget()
+    b._other_wait = lambda: 0.010  # another thread (holding the GIL) waited 10 ms for a CPU
+    b._slot_wait, b._slot_blocked = 0.001, 0.006  # this one waited 1 ms, was blocked 6 ms
+    assert not b.end_slot(0.005)  # 4 ms late beyond its own wait ...
+    assert b.gil_explained == 1  # ... within the blocked time while the holder waited
+    assert b.end_slot(-0.001)
+    b._other_wait = lambda: 0.0  # nobody waited: the server's own
+    b._slot_wait, b._slot_blocked = 0.001, 0.006
+    assert not b.end_slot(0.005)
+    assert b.gil_explained == 1 and b.snapshot()["missed_unexplained_gil_holder_waited"] == 1
+
+
 def test_budget_counts_a_slow_step_as_the_servers_own_miss():
     """A step that sleeps 15 ms (longer than the slot, using no CPU) misses every deadline, and
     the budget says it was not CPU wait: blocked or waiting, not running."""

@@ -21,6 +21,10 @@ that was itself explained (a late slot makes the next one start late; the loop c
 step at a time; a carried lateness is attributed to CPU wait first). The others
 (``unexplained``) are the server's own: work longer than the slot, GIL held by other threads,
 and the catch-up steps after such a slot (``unexplained_late_s`` sums only the new lateness).
+Of those, ``gil_explained`` counts the misses whose remaining lateness fits in the slot's
+``blocked`` time while another Python thread of the server waited for a CPU (the largest such
+wait in the slot): the GIL holder was descheduled by the machine's load, which this thread
+could only wait out. The rest are late with neither waiting for a CPU.
 
 Reading a clock costs about 3 us (``pread`` on an open file, with the GIL held); where
 ``schedstat`` is missing every wait reads 0, so every miss counts as unexplained (the strict
@@ -138,6 +142,10 @@ class SlotBudget:
         self._fd: int | None = None
         self._workers: list[int] = []  # fds of the kernels' worker threads
         self._worker_tids: list[int] = []
+        self._others: dict[int, int] = {}  # the process's other Python threads: tid -> fd
+        self._others_wait: list[int] = []  # their CPU wait at the slot's start [ns]
+        self._slot_blocked = 0.0
+        self.gil_explained = 0  # unexplained misses that a waiting GIL holder explains
         self.totals = {p: [0.0, 0.0, 0.0, 0.0] for p in PHASES}  # wall, run, wait, blocked [s]
         self.slots = 0
         self.missed = 0
@@ -168,6 +176,7 @@ class SlotBudget:
     def refresh_workers(self) -> bool:
         """Find the kernels' worker threads again (they start with the first parallel kernel);
         returns whether they changed."""
+        self._refresh_others()
         tids = native_threads()
         if tids == self._worker_tids:
             return False
@@ -176,6 +185,23 @@ class SlotBudget:
         self._worker_tids = tids
         self._workers = [fd for fd in map(_open, tids) if fd is not None]
         return True
+
+    def _refresh_others(self) -> None:
+        own = threading.get_native_id()
+        tids = {t.native_id for t in threading.enumerate()} - {own, None}
+        if set(self._others) == tids:
+            return
+        for fd in self._others.values():
+            os.close(fd)
+        self._others = {t: fd for t in sorted(tids) if (fd := _open(t)) is not None}
+        self._others_wait = [_read(fd)[1] for fd in self._others.values()]
+
+    def _other_wait(self) -> float:
+        """The largest CPU wait of another Python thread since the last call [s]."""
+        now = [_read(fd)[1] for fd in self._others.values()]
+        d = max((b - a for a, b in zip(self._others_wait, now, strict=False)), default=0)
+        self._others_wait = now
+        return 1e-9 * max(d, 0)
 
     @property
     def worker_tids(self) -> list[int]:
@@ -208,7 +234,9 @@ class SlotBudget:
         t[0] += wall
         t[1] += d_run
         t[2] += d_wait
-        t[3] += max(0.0, wall - d_run - d_wait - asleep)
+        blocked = max(0.0, wall - d_run - d_wait - asleep)
+        t[3] += blocked
+        self._slot_blocked += blocked
         w, r, q = self._slot[phase]
         self._slot[phase] = (w + wall, r + d_run, q + d_wait)
         self._slot_wait += d_wait
@@ -224,6 +252,7 @@ class SlotBudget:
         miss is explained by CPU wait."""
         self.slots += 1
         explained = True
+        gil_wait = min(self._slot_blocked, self._other_wait())
         if late > 0:
             self.missed += 1
             self.late_s += late
@@ -234,11 +263,13 @@ class SlotBudget:
                 self.explained += 1
             else:
                 self.recent_unexplained.append((late, dict(self._slot)))
+                if u <= gil_wait + SLACK:
+                    self.gil_explained += 1
             self.unexplained_late_s += max(0.0, u - self._carried_own)  # new lateness only
             self._carried, self._carried_own = e, u
         else:
             self._carried = self._carried_own = 0.0
-        self._slot_wait = 0.0
+        self._slot_wait = self._slot_blocked = 0.0
         self._slot = dict.fromkeys(PHASES, (0.0, 0.0, 0.0))
         return explained
 
@@ -255,6 +286,7 @@ class SlotBudget:
             "missed": self.missed,
             "missed_explained_by_cpu_wait": self.explained,
             "missed_unexplained": self.missed - self.explained,
+            "missed_unexplained_gil_holder_waited": self.gil_explained,
             "late_s": self.late_s,
             "unexplained_late_s": self.unexplained_late_s,
             "wait_excess_s": self.wait_excess_s,
@@ -271,8 +303,9 @@ def budget_delta(before: dict, after: dict) -> dict:
     ``{slots, missed, missed_explained_by_cpu_wait, missed_unexplained, ..., step_run_ms, ...}``."""
     d = {k: after[k] - before[k] for k in after}
     slots = max(1, d["slots"])
-    out = {k: d[k] for k in ("slots", "missed", "missed_explained_by_cpu_wait",
-                             "missed_unexplained")}  # fmt: skip
+    counts = ("slots", "missed", "missed_explained_by_cpu_wait", "missed_unexplained",
+              "missed_unexplained_gil_holder_waited")  # fmt: skip
+    out = {k: d[k] for k in counts}
     out["slot_missed_fraction"] = d["missed"] / slots
     out["missed_unexplained_fraction"] = d["missed_unexplained"] / slots
     out["late_ms_per_miss"] = 1e3 * d["late_s"] / max(1, d["missed"])
