@@ -15,6 +15,9 @@ from softbody_server.runtime.frames import LoopStats
 
 log = logging.getLogger("softbody.server")
 
+#: [s] how often the loop looks for new threads (kernel workers, viewers'), for the slot budget
+REFRESH_THREADS_S = 5.0
+
 
 def _max_speed(sim: Simulated) -> float:
     """The fastest particle's speed [m/s], in plain numpy: a reduction over a few thousand
@@ -93,8 +96,13 @@ class StatsWindow:
             paused=bool(sim.paused),
             subscribers=n_subs,
         )
-        if self.budget.refresh_workers():  # a parallel kernel's pool starts with its first use
-            self._renice(self.budget.worker_tids)
+        # A parallel kernel's pool starts with its first use, a viewer's threads when it
+        # connects: looked for every few seconds (listing the threads releases the GIL, and
+        # taking it back from a busy viewer thread can cost this thread a switch interval).
+        if now - getattr(self, "_threads_seen", -REFRESH_THREADS_S) >= REFRESH_THREADS_S:
+            self._threads_seen = now
+            if self.budget.refresh_workers():
+                self._renice(self.budget.worker_tids)
         self._win_start = now
         self._win_missed0 = self._missed
         self._win_steps = self._win_published = 0
