@@ -27,7 +27,11 @@ The kernel runs in two race-free passes: each live cell's gradient matrix ``G_c`
 its products ``w_j = G_c s_j`` with the corner signs ``j = 0 .. 3`` (12 numbers; ``s_{7-j} =
 -s_j``), then each particle gathers ``-G_c s_k`` from the (at most 8) cells of which it is
 corner ``k`` (24 loads, against 72 for the 9 matrix entries: measured 1.36x -> 1.27x the spring
-substep at 13^3), adding the external forces on the way. The cells are filed under their
+substep at 13^3), adding the external forces on the way. The cell pass needs no ``D_m^-1``:
+``G_c = kappa V0 (J - 1) cof(D_s) / det D_m`` (:func:`_cell_row`), two numbers a cell. At
+47^3 (float32, one thread, this Zen 5) the pass is bound by its arithmetic, not by memory:
+keeping the ``w_j`` in a per-slab ring in L2 instead of a (12, P) table that goes through L3
+measured slower (1.40x against 1.38x the spring substep). The cells are filed under their
 corner-0 particle and walked in runs whose corners sit at constant index offsets, so the cell
 pass reads positions along the particle order with no index table; the gather reads each
 particle's cells at column offsets that are constant along segments of particles, so its loads
