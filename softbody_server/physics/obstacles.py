@@ -26,6 +26,12 @@ import math
 import numpy as np
 from numba import njit
 
+from softbody_server.physics.obstacle_mesh import (  # noqa: F401  (re-exported)
+    MESH_BAND,
+    mesh_distance_grid,
+    nearest_triangle_distance,
+)
+
 PLANE, SPHERE, BOX, CAPSULE, MESH = range(5)
 SHAPES = {"plane": PLANE, "sphere": SPHERE, "box": BOX, "capsule": CAPSULE, "mesh": MESH}
 # row layout of the obstacle table (float64)
@@ -36,7 +42,6 @@ R_ROT = 7  # box rotation matrix, row-major world-from-local (9)
 R_VEL = 16  # velocity (3)
 R_START, R_STOP, R_MU, R_MESH0 = 19, 20, 21, 22  # moving window [s], friction, mesh data offset
 R_COUNT = 23
-MESH_BAND = 2  # cells on each side of a mesh surface with exact distances (3: 2.7x the build)
 
 
 def quaternion_matrix(q) -> np.ndarray:
@@ -177,54 +182,134 @@ def _distance(kind, row, data, x, y, z, t):
     return val, dx / g, dy / g, dz / g, ux, uy, uz
 
 
-@njit(cache=True, nogil=True)
-def project(X, V, Xp, frozen, kinds, table, data, t, h, verlet):
-    """Every obstacle's contact rule on the positions/velocities at the end of a substep of ``h``
-    ending at time ``t`` (see the module docstring). Returns the number of contacts."""
-    n_contacts = 0
-    for p in range(X.shape[1]):
-        if frozen[p]:
-            continue
-        touched = False
-        for o in range(kinds.shape[0]):
-            row = table[o]
-            phi, nx, ny, nz, ux, uy, uz = _distance(
-                kinds[o], row, data, X[0, p], X[1, p], X[2, p], t
-            )
-            if phi >= 0.0:
+@njit(inline="always")
+def _respond(X, V, Xp, p, phi, nx, ny, nz, ux, uy, uz, mu, h, verlet):
+    """Particle p, inside by ``phi < 0`` along the outward normal n of an obstacle moving at u:
+    the contact rule of the module docstring (``Xp``, with ``verlet``, follows)."""
+    X[0, p] -= phi * nx
+    X[1, p] -= phi * ny
+    X[2, p] -= phi * nz
+    # velocity relative to the obstacle
+    wx = V[0, p] - ux
+    wy = V[1, p] - uy
+    wz = V[2, p] - uz
+    wn = wx * nx + wy * ny + wz * nz
+    if wn < 0.0:
+        tx = wx - wn * nx
+        ty = wy - wn * ny
+        tz = wz - wn * nz
+        wt = math.sqrt(tx * tx + ty * ty + tz * tz)
+        dwt = mu * (-wn)
+        sc = (wt - dwt) / wt if wt > dwt else 0.0
+        # removed normal part, reduced tangential part; the position follows the
+        # tangential change over the substep (stick: no creep)
+        cx = (sc - 1.0) * tx
+        cy = (sc - 1.0) * ty
+        cz = (sc - 1.0) * tz
+        V[0, p] = ux + sc * tx
+        V[1, p] = uy + sc * ty
+        V[2, p] = uz + sc * tz
+        X[0, p] += h * cx
+        X[1, p] += h * cy
+        X[2, p] += h * cz
+    if verlet:  # (a later obstacle that touches p writes it again: the last one's stays)
+        for a in range(3):
+            Xp[a, p] = X[a, p] - h * V[a, p]
+
+
+def _kind_loop(kind: int):
+    """The projection loop over the particles for one obstacle of shape ``kind`` (a constant
+    here: the compiled loop holds only that shape's distance; with every shape's branches in
+    one loop a sphere cost 35 ns a particle, 5x this loop).
+
+    A mesh first skips a particle outside its grid, or in a cell whose 8 corner values are all
+    >= 0 (``cells[c0 + cell]`` = 0): the trilinear value there is >= 0 too (each lerp of two
+    values >= 0 by a weight in [0, 1] rounds to >= 0), so it is not inside. The cell is the one
+    :func:`_distance` interpolates in (the same arithmetic). One byte a particle instead of the
+    8 corners and the gradient: a 10^3 block on a 98^3 grid, 3.2 instead of 37 us (written out
+    in the loop: the same test in an inlined helper with two returns cost 12 us)."""
+
+    @njit(inline="always")
+    def loop(row, data, cells, c0, X, V, Xp, frozen, t, h, verlet):
+        n = 0
+        mu = row[R_MU]
+        # the mesh grid's constants in locals (the loop's stores to X could alias ``row``)
+        sx, sy, sz = _shift(row, t)[:3]
+        ox, oy, oz, hg = row[R_C], row[R_C + 1], row[R_C + 2], row[R_RAD]
+        gnx, gny, gnz = int(row[R_U]), int(row[R_U + 1]), int(row[R_U + 2])
+        for p in range(X.shape[1]):
+            if frozen[p]:
                 continue
-            touched = True
-            n_contacts += 1
-            X[0, p] -= phi * nx
-            X[1, p] -= phi * ny
-            X[2, p] -= phi * nz
-            # velocity relative to the obstacle
-            wx = V[0, p] - ux
-            wy = V[1, p] - uy
-            wz = V[2, p] - uz
-            wn = wx * nx + wy * ny + wz * nz
-            if wn < 0.0:
-                tx = wx - wn * nx
-                ty = wy - wn * ny
-                tz = wz - wn * nz
-                wt = math.sqrt(tx * tx + ty * ty + tz * tz)
-                dwt = row[R_MU] * (-wn)
-                sc = (wt - dwt) / wt if wt > dwt else 0.0
-                # removed normal part, reduced tangential part; the position follows the
-                # tangential change over the substep (stick: no creep)
-                cx = (sc - 1.0) * tx
-                cy = (sc - 1.0) * ty
-                cz = (sc - 1.0) * tz
-                V[0, p] = ux + sc * tx
-                V[1, p] = uy + sc * ty
-                V[2, p] = uz + sc * tz
-                X[0, p] += h * cx
-                X[1, p] += h * cy
-                X[2, p] += h * cz
-        if touched and verlet:
-            for a in range(3):
-                Xp[a, p] = X[a, p] - h * V[a, p]
+            if kind == MESH:
+                gx = (X[0, p] - ox - sx) / hg
+                gy = (X[1, p] - oy - sy) / hg
+                gz = (X[2, p] - oz - sz) / hg
+                if not (0 <= gx <= gnx - 1 and 0 <= gy <= gny - 1 and 0 <= gz <= gnz - 1):
+                    continue
+                i = min(max(int(math.floor(gx)), 0), gnx - 2)
+                j = min(max(int(math.floor(gy)), 0), gny - 2)
+                k = min(max(int(math.floor(gz)), 0), gnz - 2)
+                if cells[c0 + (i * (gny - 1) + j) * (gnz - 1) + k] == 0:
+                    continue
+            phi, nx, ny, nz, ux, uy, uz = _distance(kind, row, data, X[0, p], X[1, p], X[2, p], t)
+            if phi < 0.0:
+                n += 1
+                _respond(X, V, Xp, p, phi, nx, ny, nz, ux, uy, uz, mu, h, verlet)
+        return n
+
+    return loop
+
+
+_PLANE_LOOP, _SPHERE_LOOP, _BOX_LOOP, _CAPSULE_LOOP, _MESH_LOOP = (
+    _kind_loop(k) for k in (PLANE, SPHERE, BOX, CAPSULE, MESH)
+)
+
+
+@njit(cache=True, nogil=True)
+def project(X, V, Xp, frozen, kinds, table, data, cells, cell0, t, h, verlet):
+    """Every obstacle's contact rule on the positions/velocities at the end of a substep of ``h``
+    ending at time ``t`` (see the module docstring), obstacle by obstacle in table order (each
+    particle meets them in that order, as a loop over particles would). ``cells``, ``cell0``:
+    the mesh obstacles' cell flags (:func:`mesh_cell_flags`) and each obstacle's offset in them.
+    Returns the number of contacts."""
+    n_contacts = 0
+    for o in range(kinds.shape[0]):
+        kind = kinds[o]
+        row = table[o]
+        c0 = cell0[o]
+        if kind == PLANE:
+            n_contacts += _PLANE_LOOP(row, data, cells, c0, X, V, Xp, frozen, t, h, verlet)
+        elif kind == SPHERE:
+            n_contacts += _SPHERE_LOOP(row, data, cells, c0, X, V, Xp, frozen, t, h, verlet)
+        elif kind == BOX:
+            n_contacts += _BOX_LOOP(row, data, cells, c0, X, V, Xp, frozen, t, h, verlet)
+        elif kind == CAPSULE:
+            n_contacts += _CAPSULE_LOOP(row, data, cells, c0, X, V, Xp, frozen, t, h, verlet)
+        else:
+            n_contacts += _MESH_LOOP(row, data, cells, c0, X, V, Xp, frozen, t, h, verlet)
     return n_contacts
+
+
+def mesh_cell_flags(kinds, table, data) -> tuple[np.ndarray, np.ndarray]:
+    """``(cells uint8, cell0 int64)``: for each mesh obstacle o, ``cells[cell0[o] + cell]`` = 1
+    when some corner of the grid cell has a value < 0 (cells numbered as the nodes, z fastest),
+    else 0; the other obstacles' ``cell0`` is 0."""
+    flags, cell0, n = [np.zeros(1, np.uint8)], np.zeros(len(kinds), np.int64), 1
+    for o, (kind, row) in enumerate(zip(kinds, table, strict=True)):
+        if kind != MESH:
+            continue
+        shape = tuple(int(v) for v in row[R_U : R_U + 3])
+        o0 = int(row[R_MESH0])
+        v = data[o0 : o0 + shape[0] * shape[1] * shape[2]].reshape(shape) < 0.0
+        neg = np.zeros(tuple(s - 1 for s in shape), bool)
+        for di in (0, 1):
+            for dj in (0, 1):
+                for dk in (0, 1):
+                    neg |= v[di : shape[0] - 1 + di, dj : shape[1] - 1 + dj, dk : shape[2] - 1 + dk]
+        cell0[o] = n
+        flags.append(neg.astype(np.uint8).ravel())
+        n += neg.size
+    return np.concatenate(flags), cell0
 
 
 @njit(cache=True, nogil=True)
@@ -247,6 +332,7 @@ class ObstacleSet:
         self.data = np.ascontiguousarray(data, np.float64) if len(data) else np.zeros(1)
         self.thickness = float(thickness)  # [m] smallest half-thickness (tunnelling bound)
         self.specs = list(specs)
+        self.cells, self.cell0 = mesh_cell_flags(self.kinds, self.table, self.data)
         # {obstacle index: (vertices (N, 3), faces (M, 3))} of the mesh obstacles (drawing)
         self.meshes = dict(meshes or {})
         self.time = 0.0  # [s] simulated time of the state the next substep starts from
@@ -257,7 +343,7 @@ class ObstacleSet:
         self.time += h
         t = X.dtype.type
         self.last_contacts = project(X, V, Xp, frozen, self.kinds, self.table, self.data,
-                                     self.time, t(h), verlet)  # fmt: skip
+                                     self.cells, self.cell0, self.time, t(h), verlet)  # fmt: skip
 
     def signed_distance(self, points, t: float | None = None) -> np.ndarray:
         """``(N,)`` smallest signed distance [m] of ``points (N, 3)`` at time t (default: now)."""
@@ -377,120 +463,3 @@ def tessellate(kind: int, row) -> tuple[np.ndarray, np.ndarray]:
         ])  # fmt: skip
         return c + (local * u) @ R.T, faces
     raise ValueError(f"no tessellation for obstacle kind {kind}")
-
-
-# -- the mesh signed distance grid -----------------------------------------------------------
-
-
-@njit(inline="always")
-def _offset(px, py, pz, q, ex, ey, ez, fx, fy, fz):
-    """``o = p - q`` and its dot products with ``e`` and ``f``: ``(ox, oy, oz, o.e, o.f)``."""
-    ox, oy, oz = px - q[0], py - q[1], pz - q[2]
-    return ox, oy, oz, ex * ox + ey * oy + ez * oz, fx * ox + fy * oy + fz * oz
-
-
-@njit(inline="always")
-def _sq_minus(ox, oy, oz, t, ex, ey, ez):
-    """``|o - t e|^2``."""
-    qx, qy, qz = ox - t * ex, oy - t * ey, oz - t * ez
-    return qx * qx + qy * qy + qz * qz
-
-
-@njit(inline="always")
-def _point_triangle(px, py, pz, a, b, c):
-    """Squared distance from a point to a triangle (Ericson, Real-Time Collision Detection)."""
-    abx, aby, abz = b[0] - a[0], b[1] - a[1], b[2] - a[2]
-    acx, acy, acz = c[0] - a[0], c[1] - a[1], c[2] - a[2]
-    apx, apy, apz, d1, d2 = _offset(px, py, pz, a, abx, aby, abz, acx, acy, acz)
-    if d1 <= 0 and d2 <= 0:
-        return apx * apx + apy * apy + apz * apz
-    bpx, bpy, bpz, d3, d4 = _offset(px, py, pz, b, abx, aby, abz, acx, acy, acz)
-    if d3 >= 0 and d4 <= d3:
-        return bpx * bpx + bpy * bpy + bpz * bpz
-    vc = d1 * d4 - d3 * d2
-    if vc <= 0 and d1 >= 0 and d3 <= 0:
-        return _sq_minus(apx, apy, apz, d1 / (d1 - d3), abx, aby, abz)
-    cpx, cpy, cpz, d5, d6 = _offset(px, py, pz, c, abx, aby, abz, acx, acy, acz)
-    if d6 >= 0 and d5 <= d6:
-        return cpx * cpx + cpy * cpy + cpz * cpz
-    vb = d5 * d2 - d1 * d6
-    if vb <= 0 and d2 >= 0 and d6 <= 0:
-        return _sq_minus(apx, apy, apz, d2 / (d2 - d6), acx, acy, acz)
-    va = d3 * d6 - d5 * d4
-    if va <= 0 and (d4 - d3) >= 0 and (d5 - d6) >= 0:
-        w = (d4 - d3) / ((d4 - d3) + (d5 - d6))
-        return _sq_minus(bpx, bpy, bpz, w, c[0] - b[0], c[1] - b[1], c[2] - b[2])
-    denom = 1.0 / (va + vb + vc)
-    v = vb * denom
-    w = vc * denom
-    qx = apx - abx * v - acx * w
-    qy = apy - aby * v - acy * w
-    qz = apz - abz * v - acz * w
-    return qx * qx + qy * qy + qz * qz
-
-
-@njit(cache=True, nogil=True)
-def _band_distances(verts, faces, origin, hg, band, D2):
-    """``D2`` (nodes) = min squared distance to the triangles whose box (grown by ``band``
-    cells) holds the node; untouched nodes keep their initial value."""
-    nx, ny, nz = D2.shape
-    for f in range(faces.shape[0]):
-        a = verts[faces[f, 0]]
-        b = verts[faces[f, 1]]
-        c = verts[faces[f, 2]]
-        lo = np.empty(3, np.int64)
-        hi = np.empty(3, np.int64)
-        dims = (nx, ny, nz)
-        for ax in range(3):
-            m0 = min(a[ax], min(b[ax], c[ax]))
-            m1 = max(a[ax], max(b[ax], c[ax]))
-            lo[ax] = max(int(math.floor((m0 - origin[ax]) / hg)) - band, 0)
-            hi[ax] = min(int(math.ceil((m1 - origin[ax]) / hg)) + band, dims[ax] - 1)
-        for i in range(lo[0], hi[0] + 1):
-            px = origin[0] + i * hg
-            for j in range(lo[1], hi[1] + 1):
-                py = origin[1] + j * hg
-                for k in range(lo[2], hi[2] + 1):
-                    pz = origin[2] + k * hg
-                    d2 = _point_triangle(px, py, pz, a, b, c)
-                    if d2 < D2[i, j, k]:
-                        D2[i, j, k] = d2
-
-
-@njit(cache=True, nogil=True)
-def nearest_triangle_distance(verts, faces, P, out):
-    """``out (N,)``: exact distance of each point ``P (N, 3)`` to the nearest triangle (every
-    triangle tested: the reference for the grid, and the cost of the exact query without an
-    acceleration structure)."""
-    for i in range(P.shape[0]):
-        best = np.inf
-        for f in range(faces.shape[0]):
-            d2 = _point_triangle(P[i, 0], P[i, 1], P[i, 2], verts[faces[f, 0]], verts[faces[f, 1]],
-                                 verts[faces[f, 2]])  # fmt: skip
-            best = min(best, d2)
-        out[i] = math.sqrt(best)
-
-
-def mesh_distance_grid(vertices, faces, spacing: float):
-    """Signed distance grid of a closed mesh: ``(origin (3,), spacing, values (nx, ny, nz))``.
-
-    Nodes within ``MESH_BAND`` cells of the surface hold the exact distance to the nearest
-    triangle; farther nodes are clamped to the band (``±MESH_BAND spacing``), which particles
-    never reach under the substep bound. The sign: a node is inside when the voxeliser's
-    ``raycast`` inside test (winding number, 3-ray majority) puts the cell of edge ``spacing``
-    centred on it inside.
-    """
-    from softbody_server.geometry.voxelize import voxelize
-
-    v = np.ascontiguousarray(vertices, np.float64)
-    f = np.ascontiguousarray(faces, np.int32)
-    # the voxeliser's grid has cell centres at origin + (i + 1/2) spacing: our nodes
-    vox = voxelize(v, f, spacing, method="raycast")
-    origin = vox.origin + 0.5 * spacing
-    inside = vox.state == 3  # voxelize.INSIDE
-    band = MESH_BAND * spacing
-    D2 = np.full(vox.shape, band * band)
-    _band_distances(v, f, origin, float(spacing), MESH_BAND, D2)
-    values = np.sqrt(D2)
-    values[inside] *= -1.0
-    return origin, float(spacing), values
