@@ -1,6 +1,7 @@
 """Cost of collisions (issue 10): contacts between bodies, and a 100k-face mesh obstacle.
 
     python scripts/bench_collisions.py [--repeats 40] [--csv out.csv] [--only two,bodies,drop,mesh]
+    python scripts/bench_collisions.py --old /path/to/old/checkout --rounds 2 [the same options]
 
 1. Two 22^3 blocks (10,648 particles each, spacing 0.05 m), the upper resting on the lower:
    the wall time of one substep (forces + update) and of one frame (dt = 10 ms, "auto"
@@ -15,6 +16,10 @@
    signed distance grid's build time at load, and the per-substep cost of the projection with
    a 10^3 block on it.
 
+``--old``: this script runs on the old checkout's package and on this one, alternately (old
+first in each of ``--rounds`` rounds), each in its own process; it prints each case's ratio
+(with / without collisions) for both, medians over the rounds, and old / new of the time with.
+
 semi-implicit Euler, float32, damping + gravity + floor, ``--threads`` fixed. The variants of
 each case are measured alternately in one run; medians of per-call times (``--clock``), the
 ``drop`` case a mean over its run. The contact term's pair list (a skin, rebuilt only when a
@@ -26,6 +31,10 @@ from __future__ import annotations
 
 import argparse
 import csv
+import os
+import statistics
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -124,7 +133,13 @@ def main() -> None:
     ap.add_argument("--clock", choices=("wall", "cpu"), default="wall",
                     help="wall: perf_counter; cpu: this thread's CPU time (on a loaded machine "
                     "it leaves out the time waited descheduled; needs --threads 1)")  # fmt: skip
+    ap.add_argument("--old", type=Path, default=None,
+                    help="a checkout of the old code: run old and new alternately")  # fmt: skip
+    ap.add_argument("--rounds", type=int, default=2, help="rounds of old and new (--old)")
     args = ap.parse_args()
+    if args.old is not None:
+        compare(args)
+        return
     only = set(args.only.split(","))
     global CLOCK
     if args.clock == "cpu":
@@ -234,6 +249,7 @@ def main() -> None:
             exact = (time.perf_counter() - t0) / len(pts)
             obs = sim_mesh._arrays.obstacles
             many = np.asarray(sim_mesh.positions, np.float64)
+            obs.signed_distance(many[:1])  # compile
             t0 = time.perf_counter()
             for _ in range(20):
                 obs.signed_distance(many)
@@ -246,6 +262,38 @@ def main() -> None:
             w.writerow(["case", "particles", "without_s", "with_s", "frame_without_s_or_build",
                         "frame_with_s"])  # fmt: skip
             w.writerows(rows)
+
+
+def compare(args) -> None:
+    """Old and new alternately, each a run of this script in its own process (``--old``)."""
+    here = Path(__file__).resolve()
+    trees = {"old": args.old.resolve(), "new": here.parent.parent}
+    base = [sys.executable, str(here), "--repeats", str(args.repeats), "--threads",
+            str(args.threads), "--only", args.only, "--clock", args.clock]  # fmt: skip
+    res = {k: [] for k in trees}
+    with tempfile.TemporaryDirectory() as tmp:
+        for r in range(args.rounds):
+            for k, tree in trees.items():
+                out = Path(tmp) / f"{k}{r}.csv"
+                load = os.getloadavg()[0]
+                env = dict(os.environ, PYTHONPATH=str(tree))
+                run = subprocess.run([*base, "--csv", str(out)], env=env, cwd=tree,
+                                     capture_output=True, text=True)  # fmt: skip
+                if run.returncode:
+                    raise SystemExit(f"the {k} run failed:\n{run.stderr[-3000:]}")
+                print(f"round {r + 1} {k} (load {load:.1f}):")
+                print("  " + run.stdout.strip().replace("\n", "\n  "))
+                with out.open() as f:
+                    res[k].append({row[0]: row for row in csv.reader(f)})
+    print("case: with/without old -> new (medians over rounds); old/new of the time with")
+    for case in res["new"][0]:
+        if case == "case":
+            continue
+        ratio = {k: statistics.median(float(v[case][3]) / float(v[case][2]) for v in res[k])
+                 for k in trees}  # fmt: skip
+        w = {k: statistics.median(float(v[case][3]) for v in res[k]) for k in trees}
+        print(f"  {case:12s} {ratio['old']:.2f} -> {ratio['new']:.2f}   old/new "
+              f"{w['old'] / w['new']:.2f}")  # fmt: skip
 
 
 if __name__ == "__main__":
