@@ -227,7 +227,8 @@ def _kind_loop(kind: int):
     values >= 0 by a weight in [0, 1] rounds to >= 0), so it is not inside. The cell is the one
     :func:`_distance` interpolates in (the same arithmetic). One byte a particle instead of the
     8 corners and the gradient: a 10^3 block on a 98^3 grid, 3.2 instead of 37 us (written out
-    in the loop: the same test in an inlined helper with two returns cost 12 us)."""
+    in the loop: the same test in an inlined helper with two returns cost 12 us). A sphere
+    skips a particle outside its ball grown by 1e-9 of the radius (no sqrt)."""
 
     @njit(inline="always")
     def loop(row, data, cells, c0, X, V, Xp, frozen, t, h, verlet):
@@ -237,6 +238,7 @@ def _kind_loop(kind: int):
         sx, sy, sz = _shift(row, t)[:3]
         ox, oy, oz, hg = row[R_C], row[R_C + 1], row[R_C + 2], row[R_RAD]
         gnx, gny, gnz = int(row[R_U]), int(row[R_U + 1]), int(row[R_U + 2])
+        reach2 = (row[R_RAD] * (1.0 + 1e-9)) ** 2  # (a sphere's)
         for p in range(X.shape[1]):
             if frozen[p]:
                 continue
@@ -250,6 +252,12 @@ def _kind_loop(kind: int):
                 j = min(max(int(math.floor(gy)), 0), gny - 2)
                 k = min(max(int(math.floor(gz)), 0), gnz - 2)
                 if cells[c0 + (i * (gny - 1) + j) * (gnz - 1) + k] == 0:
+                    continue
+            if kind == SPHERE:  # outside its ball grown by a rounding margin: phi > 0
+                qx = X[0, p] - ox - sx
+                qy = X[1, p] - oy - sy
+                qz = X[2, p] - oz - sz
+                if qx * qx + qy * qy + qz * qz > reach2:
                     continue
             phi, nx, ny, nz, ux, uy, uz = _distance(kind, row, data, X[0, p], X[1, p], X[2, p], t)
             if phi < 0.0:
