@@ -1,14 +1,14 @@
 """What one constant-offset run costs: a full block's step with its loops cut into runs of W.
 
-A mesh body's spring loops are constant-offset runs (``physics/layout.py``), 12-38 particles
-long; a full block's are whole blocks of 256. This script takes a full block (same springs,
-same arithmetic), moves every (block, slot) pair onto the run path and cuts the runs into pieces
-of ``W`` particles, then times the fused explicit step (one thread, the kernel alone, no Python
-around it). The work per spring is the same for every ``W``; what changes is the number of
-loops, so the slope of time against the number of runs is the fixed cost of one run (loop
-set-up; before the kernel declared its arrays non-aliasing, LLVM's run-time overlap test).
+A mesh body's spring loops are constant-offset runs of slot groups (``physics/layout.py``),
+16-64 particles long; a full block's are whole blocks of 256. This script takes a full block
+(same springs, same arithmetic), cuts its runs into pieces of ``W`` particles, then times the
+fused explicit step (one thread, the kernel alone, no Python around it). The work per spring is
+the same for every ``W``; what changes is the number of loops, so the slope of time against the
+number of runs is the fixed cost of one run (loop set-up, the mispredicted loop exit; before the
+kernel declared its arrays non-aliasing, also LLVM's run-time overlap test).
 
-    python scripts/bench_runs.py [--resolution 24] [--widths 8 16 24 32 64 128] [--repeat 200]
+    python scripts/bench_runs.py [--resolution 24] [--widths 16 32 48 64 128] [--repeat 200]
 """
 
 from __future__ import annotations
@@ -22,20 +22,9 @@ import numpy as np
 from softbody_server.physics.benchmark import block_scene
 from softbody_server.physics.kernels import springs as kn
 from softbody_server.physics.kernels import threads
-from softbody_server.physics.layout import build_runs
+from softbody_server.physics.layout import cut_group_runs
 from softbody_server.physics.simulator import Simulator
 from softbody_server.physics.solvers.explicit.kernel import explicit_step_kernel
-
-
-def cut_runs(run_ptr: np.ndarray, runs: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray]:
-    """The same runs cut into loops of at most ``width`` particles (same springs, same masks)."""
-    ptr, rows = [0], []
-    for pair in range(len(run_ptr) - 1):
-        for r in range(run_ptr[pair], run_ptr[pair + 1]):
-            c0, n, o, lo, hi = (int(v) for v in runs[r])
-            rows += [(a, min(width, c0 + n - a), o, lo, hi) for a in range(c0, c0 + n, width)]
-        ptr.append(len(rows))
-    return np.array(ptr, np.int32), np.array(rows, np.int32).reshape(-1, 5)
 
 
 def time_step(sim: Simulator, topology: tuple, repeat: int) -> float:
@@ -59,7 +48,7 @@ def time_step(sim: Simulator, topology: tuple, repeat: int) -> float:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--resolution", type=int, default=24)
-    ap.add_argument("--widths", type=int, nargs="+", default=[8, 16, 24, 32, 64, 128])
+    ap.add_argument("--widths", type=int, nargs="+", default=[16, 32, 48, 64, 128])
     ap.add_argument("--repeat", type=int, default=200)
     args = ap.parse_args()
     numba.set_num_threads(1)
@@ -69,12 +58,10 @@ def main() -> int:
     base = time_step(sim, m.topology, args.repeat)
     print(f"block {args.resolution}^3, {m.spring_count} springs: {base:.3f} ms per substep "
           f"(whole-block loops)")  # fmt: skip
-    mode = np.zeros_like(m.block_mode)
-    ptr0, runs0 = build_runs(m.slot_neighbour, mode, kn.BLOCK)
     points = []
     for w in args.widths:
-        ptr, runs = cut_runs(ptr0, runs0, w)
-        top = (ptr, runs, m.slot_offset, mode, *m.topology[4:])
+        ptr, runs = cut_group_runs(m.run_ptr, m.runs, w)
+        top = (ptr, runs, *m.topology[2:])
         ms = time_step(sim, top, args.repeat)
         points.append((len(runs), ms))
         print(f"runs of {w:4d}: {len(runs):6d} runs, {ms:.3f} ms per substep")

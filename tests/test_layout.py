@@ -12,7 +12,14 @@ import pytest
 from numba import njit
 
 from softbody_server.physics.kernels import springs as kn
-from softbody_server.physics.layout import LANES, build_runs, padded_fill
+from softbody_server.physics.layout import (
+    GLANES,
+    GROUP,
+    build_group_runs,
+    build_runs,
+    cut_group_runs,
+    padded_fill,
+)
 from softbody_server.physics.simulator import Simulator
 from softbody_server.scene import default_scene
 
@@ -23,43 +30,72 @@ def _mesh(name: str, resolution: int, neighbours: int) -> Simulator:
 
 @pytest.mark.parametrize("neighbours", [6, 18, 26])
 @pytest.mark.parametrize("mesh", ["bunny", "torus", "sphere"])
-def test_runs_cover_every_spring_once(mesh, neighbours):
+def test_group_runs_cover_every_spring_once(mesh, neighbours):
     m = _mesh(mesh, 12, neighbours).model
-    nbr, mode, off = m.slot_neighbour, m.block_mode, m.slot_offset
+    nbr, groups = m.slot_neighbour, m.slot_groups
     K, P = nbr.shape
+    G = len(groups)
+    members = groups[groups >= 0]
+    assert sorted(members.tolist()) == list(range(K))  # every slot in exactly one group
+    assert G == -(-K // GROUP)  # no group needed beyond the fewest
     BL = kn.BLOCK
     covered = np.zeros((K, P), np.int32)
-    for blk in range(mode.shape[0]):
+    for blk in range(-(-P // BL)):
         s, n = blk * BL, min(BL, P - blk * BL)
-        for k in range(K):
-            if mode[blk, k]:
-                pieces = [(0, n, int(off[k]), 0, n)]
-            else:
-                lo, hi = m.run_ptr[blk * K + k], m.run_ptr[blk * K + k + 1]
-                pieces = [tuple(int(v) for v in r) for r in m.runs[lo:hi]]
-            for c0, length, o, first, end in pieces:
+        for g in range(G):
+            for row in m.runs[m.run_ptr[blk * G + g] : m.run_ptr[blk * G + g + 1]]:
+                c0, length, first, end, *offs = (int(v) for v in row)
                 assert 0 <= c0 <= first < end <= c0 + length <= n  # the loop covers the run
-                if not mode[blk, k] and length != end - first:
-                    assert length % LANES == 0  # widened to whole vectors
+                if length != end - first:
+                    assert length % GLANES == 0  # widened to whole vectors
                 read = np.arange(s + c0, s + c0 + length)
-                assert read[0] + o >= 0 and read[-1] + o < P  # every neighbour read is a particle
                 p = np.arange(s + first, s + end)
-                has = nbr[k, p] != p
-                if not mode[blk, k]:
-                    assert has[0] and has[-1]  # a run starts and ends on a spring
-                assert (nbr[k, p[has]] == p[has] + o).all()  # the one offset is right
-                covered[k, p[has]] += 1
+                starts_or_ends = np.zeros(2, bool)
+                for k, o in zip(groups[g], offs, strict=True):
+                    assert read[0] + o >= 0 and read[-1] + o < P  # every read is a particle
+                    if k < 0:
+                        continue
+                    has = nbr[k, p] != p
+                    starts_or_ends |= has[[0, -1]]
+                    assert (nbr[k, p[has]] == p[has] + o).all()  # the member's one offset
+                    covered[k, p[has]] += 1
+                assert starts_or_ends.all()  # a run starts and ends on a spring
     springs = nbr != np.arange(P)
     assert (covered[springs] == 1).all() and (covered[~springs] == 0).all()
-    assert m.runs.shape[1] == 5 and m.run_ptr[-1] <= len(m.runs)
     R = m.run_ptr[-1]
-    assert (m.runs[:R, 1] % LANES == 0).mean() > 0.95  # almost no run has a scalar rest
+    assert m.runs.shape[1] == 4 + GROUP and R <= len(m.runs)
+    assert (m.runs[:R, 1] % GLANES == 0).mean() > 0.95  # almost no run has a scalar rest
 
 
-def test_runs_of_a_full_block_are_not_needed():
+def test_slot_groups_read_one_neighbouring_row():
+    """26 neighbours, rows along z: the eight (dx, dy) triples, then the pair along the row."""
+    m = Simulator(default_scene("cube", resolution=8)).model
+    dirs, groups = m.slot_directions, m.slot_groups
+    assert groups.shape == (9, GROUP) and (groups[8] == [4, 5, -1]).all()
+    for g in groups[:8]:
+        d = dirs[g]
+        assert (d[:, :2] == d[0, :2]).all() and sorted(d[:, 2]) == [-1, 0, 1]
+
+
+def test_group_runs_of_a_full_block_are_whole_blocks():
     m = Simulator(default_scene("cube", resolution=12)).model
-    assert m.contiguous_fraction > 0.75
-    assert m.run_ptr[-1] < m.block_mode.size  # few runs: the blocks are contiguous
+    G = len(m.slot_groups)
+    per_pair = np.diff(m.run_ptr).reshape(-1, G)
+    assert np.median(per_pair) == 1  # most (block, group) pairs are one run
+    assert m.run_ptr[-1] < 2 * per_pair.size
+
+
+def test_group_runs_of_a_hand_made_table():
+    # two slots in one group, blocks of 8: slot 0 offsets +2 +2 . +2 -1 -1 . +3 | . . .; slot 1
+    # has a spring at +1 on particle 1 and 5 only
+    nbr = np.array([[2, 3, 2, 5, 3, 4, 6, 10, 8, 9, 10], [0, 2, 2, 3, 4, 6, 6, 7, 8, 9, 10]],
+                   np.int32)  # fmt: skip
+    groups = np.array([[0, 1, -1]], np.int32)
+    ptr, runs = build_group_runs(nbr, groups, 8, lanes=8)
+    assert ptr.tolist() == [0, 3, 3]
+    # (loop start, loop length, first, end, offsets): particle 4 breaks slot 0's offset; the
+    # second run cannot widen (it would leave the block or read before particle 0)
+    assert runs.tolist() == [[0, 8, 0, 4, 2, 1, 0], [4, 2, 4, 6, -1, 1, 0], [0, 8, 7, 8, 3, 0, 0]]
 
 
 def test_runs_of_a_hand_made_table():
@@ -152,37 +188,39 @@ def test_run_forces_equal_a_gather_to_rounding(mesh, neighbours, parallel):
     assert np.all(np.abs(A.astype(np.float64) - F) <= 4 * eps * S)
 
 
-def test_runs_equal_the_contiguous_block_path_to_rounding():
-    """A full block stepped once on its contiguous path and once with every (block, slot) pair
-    forced onto runs: the same positions after 30 frames with damping, gravity, floor, pins."""
-    from softbody_server.physics.benchmark import block_scene
+@pytest.mark.parametrize("body", ["bunny", "block"])
+def test_forces_do_not_depend_on_how_runs_are_cut(body):
+    """The same runs cut into loops of 16 and of 32 lanes: the same positions after 30 frames
+    with damping, gravity, floor, pins and a local force, bit for bit. Every run is widened to
+    whole vectors, so each lane takes the same vectorised arithmetic wherever its loop starts:
+    the result depends on the springs, not on the layout."""
+    from softbody_server.physics.benchmark import block_scene, mesh_scene
     from softbody_server.scene import Effects, Floor, Selector
 
     out = []
-    for force_runs in (False, True):
-        eff = Effects(gravity=(0, -9.81, 0), floor=Floor(height=0.55), pins=[Selector(above=1.3)])
-        # 10 substeps: the explicit step is stable (one substep of 10 ms at k = 500 N/m, 10 g
-        # blows the block up, and a diverging run cannot be compared but bit for bit)
-        sim = Simulator(dataclasses.replace(block_scene(10, effects=eff), substeps=10))
-        if force_runs:
-            m = sim.model
-            m.block_mode[...] = 0
-            m.run_ptr, m.runs = build_runs(m.slot_neighbour, m.block_mode, kn.BLOCK)
-            assert m.run_ptr[-1] >= m.block_mode.size
-        sim.set_local_force(np.arange(0, sim.model.particle_count, 9), [0.2, 0.0, 0.1])
+    for width in (None, 16, 32):
+        if body == "block":
+            eff = Effects(gravity=(0, -9.81, 0), floor=Floor(height=0.55),
+                          pins=[Selector(above=1.3)])  # fmt: skip
+            # 10 substeps: the explicit step is stable (one substep of 10 ms at k = 500 N/m,
+            # 10 g blows the block up, and a diverging run cannot be compared)
+            scene = dataclasses.replace(block_scene(12, effects=eff), substeps=10)
+        else:
+            scene = mesh_scene("bunny", 14, volume=False)
+        sim = Simulator(scene)
+        m = sim.model
+        if width:
+            m.run_ptr, m.runs = cut_group_runs(m.run_ptr, m.runs, width)
+            assert m.run_ptr[-1] > len(m.slot_groups) * -(-m.particle_count // kn.BLOCK)
+        sim.set_local_force(np.arange(0, m.particle_count, 9), [0.2, 0.0, 0.1])
         sim.step(30)
         out.append(np.asarray(sim.positions).copy())
-    # bit for bit on the Rocket Lake; in general (see above) the two loops may round differently:
-    # after 300 substeps the Zen 5 EPYC measured 6.0e-7 m (4 ulps of the 1.4 m coordinate); the
-    # bound is 32 ulps, while a wrong offset moves particles by centimetres
-    scale = float(np.abs(out[0]).max())
-    assert np.abs(out[0] - out[1]).max() <= 32 * np.finfo(np.float32).eps * scale
-    rest = Simulator(block_scene(10)).positions
-    assert np.abs(out[0] - rest).max() > 0.01  # it moved
+    assert np.array_equal(out[0], out[1]) and np.array_equal(out[0], out[2])
+    assert np.abs(out[0] - Simulator(scene).positions).max() > 0.01  # it moved
 
 
 _TABLES = ("slot_neighbour", "slot_spring", "slot_rest", "slot_rest_table", "slot_stiffness_table",
-           "slot_offset", "block_mode", "slot_bits", "run_ptr", "runs", "frozen")  # fmt: skip
+           "slot_offset", "slot_groups", "slot_bits", "run_ptr", "runs", "frozen")  # fmt: skip
 
 
 @pytest.mark.parametrize("case", ["bunny", "block", "non-uniform"])

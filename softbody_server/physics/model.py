@@ -85,10 +85,12 @@ class Model:
         floor: :class:`Floor` or None (no ground contact).
         slot_directions: ``(K, 3) int32`` lattice direction of each neighbour-table slot.
         slot_neighbour: ``(K, P) int32`` the kernel's neighbour table (self = no spring).
-        slot_offset: ``(K,) int64`` dominant ``j - p`` per slot; block_mode ``(nblocks, K) uint8``
-            1 where a block's springs all follow it; slot_bits ``(P,) uint32`` bit k = has slot k.
-        run_ptr, runs: the other (block, slot) pairs as runs of one offset each
-            (``physics.layout.build_runs``): ``(nblocks * K + 1,) int32`` and ``(R, 5) int32``.
+        slot_offset: ``(K,) int64`` dominant ``j - p`` per slot; slot_bits ``(P,) uint32`` bit k =
+            has slot k.
+        slot_groups: ``(G, 3) int32`` the slots that share one spring loop
+            (``physics.layout.slot_groups``; -1 = no member).
+        run_ptr, runs: each (block, group) pair as runs of one offset per member
+            (``physics.layout.build_group_runs``): ``(nblocks * G + 1,) int32``, ``(R, 7) int32``.
         slot_spring: ``(K, P) int32`` spring index of each slot (-1 = none).
         slot_rest: ``(K,)`` [m] rest length of each slot (uniform path), state dtype.
         slot_rest_table, slot_stiffness_table: ``(K, P)`` (non-uniform path) or ``(1, 1)`` dummies.
@@ -121,10 +123,10 @@ class Model:
     collisions: Any = None  # collision_scene.Collisions ([effects.collisions]) or None
     obstacles: Any = None  # physics.obstacles.ObstacleSet ([[obstacles]]) or None
     slot_offset: np.ndarray = None
-    block_mode: np.ndarray = None
     slot_bits: np.ndarray = None
     run_ptr: np.ndarray = None
     runs: np.ndarray = None
+    slot_groups: np.ndarray = None
 
     @property
     def particle_count(self) -> int:
@@ -193,7 +195,7 @@ class Model:
             slot_rest[kk] = r.mean()
             if np.ptp(r) > 1e-9 * max(r.mean(), 1e-12) or np.any(scale != 1.0):
                 uniform = False
-        self._contiguity(nbr)
+        self._contiguity(dirs, nbr)
         self.slot_directions = dirs
         self.slot_neighbour = nbr
         self.slot_spring = spr
@@ -204,11 +206,11 @@ class Model:
             self.slot_stiffness_table = np.zeros((1, 1), self.dtype)
         return uniform
 
-    def _contiguity(self, nbr: np.ndarray) -> None:
-        """Per slot the dominant index offset ``j - p``, per (block, slot) whether every spring
-        of the block follows it (contiguous SIMD loads), and per particle its slot bits."""
+    def _contiguity(self, dirs: np.ndarray, nbr: np.ndarray) -> None:
+        """Per slot the dominant index offset ``j - p``, per particle its slot bits, and the
+        slot groups' constant-offset runs (``physics.layout``)."""
         from softbody_server.physics.kernels.springs import BLOCK
-        from softbody_server.physics.layout import build_runs
+        from softbody_server.physics.layout import build_group_runs, slot_groups
 
         K, P = nbr.shape
         ids = np.arange(P, dtype=np.int64)
@@ -219,41 +221,27 @@ class Model:
             if d.size:
                 vals, counts = np.unique(d, return_counts=True)
                 off[kk] = vals[np.argmax(counts)]
-        nblk = (P + BLOCK - 1) // BLOCK
-        pad = nblk * BLOCK - P
-        follows = ~has | (nbr == ids + off[:, None])
-        target = ids[None, :] + off[:, None]
-        inside = (target >= 0) & (target < P)
-        ok = np.pad(follows & inside, ((0, 0), (0, pad)), constant_values=True)
-        mode = ok.reshape(K, nblk, BLOCK).all(axis=2).T.astype(np.uint8)  # (nblk, K)
-        mode[:, off == 0] = 0
         bits = np.zeros(P, np.uint32)
         for kk in range(K):
             bits |= has[kk].astype(np.uint32) << np.uint32(kk)
         self.slot_offset = off
-        self.block_mode = np.ascontiguousarray(mode)
         self.slot_bits = bits
-        self.run_ptr, self.runs = build_runs(nbr, self.block_mode, BLOCK)
+        self.slot_groups = slot_groups(dirs, off)
+        self.run_ptr, self.runs = build_group_runs(nbr, self.slot_groups, BLOCK)
 
     @property
     def topology(self) -> tuple:
-        """The explicit kernels' topology arguments: ``(run_ptr, runs, slot_offset, block_mode,
-        slot_bits, slot_rest, slot_rest_table, slot_stiffness_table)``."""
+        """The explicit kernels' topology arguments: ``(run_ptr, runs, slot_groups, slot_bits,
+        slot_rest, slot_rest_table, slot_stiffness_table)``."""
         return (
             self.run_ptr,
             self.runs,
-            self.slot_offset,
-            self.block_mode,
+            self.slot_groups,
             self.slot_bits,
             self.slot_rest,
             self.slot_rest_table,
             self.slot_stiffness_table,
         )
-
-    @property
-    def contiguous_fraction(self) -> float:
-        """Share of (block, slot) pairs on the contiguous-load path."""
-        return float(self.block_mode.mean()) if self.block_mode.size else 0.0
 
     def refresh_frozen(self) -> None:
         self.frozen = (self.pinned | ~self.alive).astype(np.uint8)

@@ -3,7 +3,8 @@
 Layout (struct of arrays, chosen for SIMD): positions ``X (3, P)``, velocities ``V (3, P)``;
 the neighbour of ``p`` along lattice direction (slot) ``k`` is read at a constant index offset
 over a whole block or a run of particles (``_SPRING_LOOP_DOC``, ``physics.layout``), so every
-body, carved mesh lattice or full block, is stepped with contiguous SIMD loads.
+body, carved mesh lattice or full block, is stepped with contiguous SIMD loads, three slots per
+loop.
 
 Race freedom: every parallel loop runs over blocks of particles and writes only the particles
 of its own block; each spring is evaluated from both of its ends (gather), so no two iterations
@@ -59,101 +60,124 @@ def _consts(dtype):
 
 _SPRING_LOOP_DOC = """The spring (+ damping) force on every particle of one block ``s .. s + n``.
 
-Per slot ``k``, a block whose springs all join ``p`` to ``p + off[k]`` (``mode[blk, k] == 1``;
-typical of full blocks in grid order) is one contiguous loop over the block; any other block is
-cut into *runs* (``physics.layout``: rows ``run_ptr[blk * K + k] ..`` of ``runs``, each
-``(loop start, loop length, offset, first, end)``), stretches ``first .. end`` of particles whose
-springs in slot ``k`` share one offset, each again a contiguous loop (a carved lattice's offsets
-are constant along a grid row), widened to whole SIMD vectors where that stays in bounds. Either
-way the neighbour is read with contiguous SIMD loads at ``p + offset``; lanes without the spring
-(bit ``k`` of ``bits[p]``) or outside ``first .. end`` are masked, and particles with no spring
-in slot ``k`` outside any run are skipped (their term is exactly zero). Each particle's sum runs
-over the slots in order, one term per slot, whichever loop computes it. Indices are unsigned so
-numba emits no negative-index wraparound (which blocks SIMD). The loop is
-:func:`_block_springs`, inlined into each kernel at numba IR level. It is a module global, not a
-closure variable, so that a kernel's closure holds only constants: numba's cache key includes
-the closure, and a function object in it would make every process recompile. Its flags are the
-kernel's compile-time constants, so the disabled branches fold away.
+The slots are taken in groups of three (``Model.slot_groups``, ``physics.layout``); each
+(block, group) pair is cut into *runs* (rows ``run_ptr[blk * G + g] ..`` of ``runs``, each
+``(loop start, loop length, first, end, offset of member 0, 1, 2)``): stretches ``first .. end``
+of particles whose springs in each member slot share one offset (a full block in grid order is
+one run per group; a carved lattice's offsets are constant along a grid row), each a contiguous
+loop widened to whole SIMD vectors where that stays in bounds. Each lane computes one spring of
+each member, the neighbours read with contiguous SIMD loads at ``p + offset``; a member without
+the spring (bit ``k`` of ``bits[p]``) or a lane outside ``first .. end`` is masked (its term is
+exactly zero), and the three terms are added to the particle's force together. Each particle's
+sum runs over the groups in order, whichever run computes it, so it does not depend on how a
+body's rows fall into blocks. Indices are unsigned so numba emits no negative-index wraparound
+(which blocks SIMD). The loop is :func:`_block_springs`, inlined into each kernel at numba IR
+level. It is a module global, not a closure variable, so that a kernel's closure holds only
+constants: numba's cache key includes the closure, and a function object in it would make every
+process recompile. Its flags are the kernel's compile-time constants, so the disabled branches
+fold away.
 """
 
 
 @njit(inline="always")
-def _block_springs(X, V, run_ptr, runs, off, mode, bits, slot_rest, rest_tab, kscale_tab, k, b,
+def _block_springs(X, V, run_ptr, runs, groups, bits, slot_rest, rest_tab, kscale_tab, k, b,
                    blk, s, n, f, TABLE, DAMP, FT, ZERO, ONE, TINY):  # fmt: skip
     """The spring (+ damping) forces of block ``blk`` (particles ``s .. s + n``) into ``f``, a
     C-contiguous ``(3, BLOCK)`` block of the kernels' scratch (its rows are read at fixed
     distances from row 0, see below).
 
-    The lane arithmetic is written out twice, in the block loop and in the run loop: an inlined
-    helper function for it stops LLVM vectorising either loop."""
+    The lane arithmetic is written out once per group member: with an inlined helper function
+    for it (returning the term and its vector) the serial kernels (``parallel=False``, small
+    bodies) were no longer vectorised: a 13^3 block took 0.178 against 0.024 ms per substep, while
+    the parallel ones kept their speed."""
     for i in range(n):
         f[0, i] = ZERO
         f[1, i] = ZERO
         f[2, i] = ZERO
-    # In the spring loops the three force rows are addressed from row 0, as f[0, q + a BLOCK] (f is
+    # In the spring loop the three force rows are addressed from row 0, as f[0, q + a BLOCK] (f is
     # a C-contiguous (3, BLOCK) block of the scratch): their distances are then compile-time
     # constants and LLVM proves that the three store streams never overlap, instead of testing
     # it at run time before every run (f[a, q]'s row stride is a run-time value).
     B1 = np.uintp(BLOCK)
     B2 = np.uintp(2 * BLOCK)
-    K = slot_rest.shape[0]
-    for kk in range(K):
-        L0 = slot_rest[kk]
-        if mode[blk, kk] != 0:
-            # the whole block: one loop at the slot's offset
-            o = off[kk]
-            for i in range(n):
-                p = np.uintp(s + i)
-                j = np.uintp(s + i + o)
-                dx = X[0, j] - X[0, p]
-                dy = X[1, j] - X[1, p]
-                dz = X[2, j] - X[2, p]
-                inv_l = ONE / np.sqrt(max(dx * dx + dy * dy + dz * dz, TINY))
-                if TABLE:
-                    fs = k * kscale_tab[kk, p] * (ONE - rest_tab[kk, p] * inv_l)
-                else:
-                    fs = k * (ONE - L0 * inv_l)
-                if DAMP:
-                    dvx = V[0, j] - V[0, p]
-                    dvy = V[1, j] - V[1, p]
-                    dvz = V[2, j] - V[2, p]
-                    fs += b * (dvx * dx + dvy * dy + dvz * dz) * inv_l * inv_l
-                fs *= FT((bits[p] >> kk) & 1)
-                q = np.uintp(i)
-                f[0, q] += fs * dx
-                f[0, q + B1] += fs * dy
-                f[0, q + B2] += fs * dz
-            continue
-        for r in range(run_ptr[blk * K + kk], run_ptr[blk * K + kk + 1]):
+    G = groups.shape[0]
+    for g in range(G):
+        # the group's slots; a missing member (-1) reads slot 0's tables and bit 31 (never set)
+        k0, k1, k2 = max(groups[g, 0], 0), max(groups[g, 1], 0), max(groups[g, 2], 0)
+        b0, b1, b2 = groups[g, 0] & 31, groups[g, 1] & 31, groups[g, 2] & 31
+        L0, L1, L2 = slot_rest[k0], slot_rest[k1], slot_rest[k2]
+        for r in range(run_ptr[blk * G + g], run_ptr[blk * G + g + 1]):
             i0 = np.int64(runs[r, 0])
             i1 = i0 + np.int64(runs[r, 1])
-            o = np.int64(runs[r, 2])
-            lo = np.int64(runs[r, 3])  # the run's springs; i0 .. i1 is widened to vectors
-            hi = np.int64(runs[r, 4])
+            lo = np.int64(runs[r, 2])  # the run's springs; i0 .. i1 is widened to vectors
+            hi = np.int64(runs[r, 3])
+            o0, o1, o2 = np.int64(runs[r, 4]), np.int64(runs[r, 5]), np.int64(runs[r, 6])
             for i in range(i0, i1):
                 q = np.uintp(i)
                 p = np.uintp(s + i)
-                j = np.uintp(s + i + o)
-                dx = X[0, j] - X[0, p]
-                dy = X[1, j] - X[1, p]
-                dz = X[2, j] - X[2, p]
+                inr = FT((i >= lo) & (i < hi))
+                bp = bits[p]
+                x0 = X[0, p]
+                y0 = X[1, p]
+                z0 = X[2, p]
+                if DAMP:
+                    u0 = V[0, p]
+                    v0 = V[1, p]
+                    w0 = V[2, p]
+                # member 0
+                j = np.uintp(s + i + o0)
+                dx = X[0, j] - x0
+                dy = X[1, j] - y0
+                dz = X[2, j] - z0
                 inv_l = ONE / np.sqrt(max(dx * dx + dy * dy + dz * dz, TINY))
                 if TABLE:
-                    fs = k * kscale_tab[kk, p] * (ONE - rest_tab[kk, p] * inv_l)
+                    fs = k * kscale_tab[k0, p] * (ONE - rest_tab[k0, p] * inv_l)
                 else:
                     fs = k * (ONE - L0 * inv_l)
                 if DAMP:
-                    dvx = V[0, j] - V[0, p]
-                    dvy = V[1, j] - V[1, p]
-                    dvz = V[2, j] - V[2, p]
-                    fs += b * (dvx * dx + dvy * dy + dvz * dz) * inv_l * inv_l
-                has = (bits[p] >> kk) & 1
-                if i < lo or i >= hi:
-                    has = 0
-                fs *= FT(has)
-                f[0, q] += fs * dx
-                f[0, q + B1] += fs * dy
-                f[0, q + B2] += fs * dz
+                    fs += (b * ((V[0, j] - u0) * dx + (V[1, j] - v0) * dy + (V[2, j] - w0) * dz)
+                           * inv_l * inv_l)  # fmt: skip
+                fs *= inr * FT((bp >> b0) & 1)
+                fx = fs * dx
+                fy = fs * dy
+                fz = fs * dz
+                # member 1
+                j = np.uintp(s + i + o1)
+                dx = X[0, j] - x0
+                dy = X[1, j] - y0
+                dz = X[2, j] - z0
+                inv_l = ONE / np.sqrt(max(dx * dx + dy * dy + dz * dz, TINY))
+                if TABLE:
+                    fs = k * kscale_tab[k1, p] * (ONE - rest_tab[k1, p] * inv_l)
+                else:
+                    fs = k * (ONE - L1 * inv_l)
+                if DAMP:
+                    fs += (b * ((V[0, j] - u0) * dx + (V[1, j] - v0) * dy + (V[2, j] - w0) * dz)
+                           * inv_l * inv_l)  # fmt: skip
+                fs *= inr * FT((bp >> b1) & 1)
+                fx += fs * dx
+                fy += fs * dy
+                fz += fs * dz
+                # member 2
+                j = np.uintp(s + i + o2)
+                dx = X[0, j] - x0
+                dy = X[1, j] - y0
+                dz = X[2, j] - z0
+                inv_l = ONE / np.sqrt(max(dx * dx + dy * dy + dz * dz, TINY))
+                if TABLE:
+                    fs = k * kscale_tab[k2, p] * (ONE - rest_tab[k2, p] * inv_l)
+                else:
+                    fs = k * (ONE - L2 * inv_l)
+                if DAMP:
+                    fs += (b * ((V[0, j] - u0) * dx + (V[1, j] - v0) * dy + (V[2, j] - w0) * dz)
+                           * inv_l * inv_l)  # fmt: skip
+                fs *= inr * FT((bp >> b2) & 1)
+                fx += fs * dx
+                fy += fs * dy
+                fz += fs * dz
+                f[0, q] += fx
+                f[0, q + B1] += fy
+                f[0, q + B2] += fz
 
 
 @functools.cache
@@ -184,7 +208,7 @@ def acceleration_kernel(effects: Effects, dtype_name: str, parallel: bool):
 
     @njit(parallel=PAR, fastmath=True, cache=True, nogil=True, error_model="numpy", **NOALIAS)
     def kernel(
-        X, V, run_ptr, runs, off, mode, bits, slot_rest, rest_tab, kscale_tab, frozen, fext, c,
+        X, V, run_ptr, runs, groups, bits, slot_rest, rest_tab, kscale_tab, frozen, fext, c,
         scratch, A,
     ):  # fmt: skip
         _par = PAR  # referenced so that the closure (numba's cache key) differs per variant
@@ -198,7 +222,7 @@ def acceleration_kernel(effects: Effects, dtype_name: str, parallel: bool):
             n = min(BL, P - s)
             f = scratch[blk]
             # spring (+ damping) forces of this block, see _SPRING_LOOP_DOC
-            _block_springs(X, V, run_ptr, runs, off, mode, bits, slot_rest, rest_tab, kscale_tab,
+            _block_springs(X, V, run_ptr, runs, groups, bits, slot_rest, rest_tab, kscale_tab,
                            k, b, blk, s, n, f, TABLE, DAMP, FT, ZERO, ONE, TINY)  # fmt: skip
             for i in range(n):
                 A[0, s + i] = f[0, i]

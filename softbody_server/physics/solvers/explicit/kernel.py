@@ -69,7 +69,7 @@ def explicit_step_kernel(scheme: str, effects: Effects, dtype_name: str, paralle
 
     Signature of the returned kernel::
 
-        kernel(X, V, Xp, run_ptr, runs, off, mode, bits, slot_rest, rest_tab, kscale_tab, frozen,
+        kernel(X, V, Xp, run_ptr, runs, groups, bits, slot_rest, rest_tab, kscale_tab, frozen,
                fext, c, scratch, Xo, Vo, Xpo, nsub, vrows, voffs, vMT, vcoef, vS, vG, vgptr, vgseg,
                vscr)
 
@@ -104,7 +104,7 @@ def explicit_step_kernel(scheme: str, effects: Effects, dtype_name: str, paralle
 
     @njit(parallel=PAR, fastmath=True, cache=True, nogil=True, error_model="numpy", **NOALIAS)
     def kernel(
-        XA, VA, XpA, run_ptr, runs, off, mode, bits, slot_rest, rest_tab, kscale_tab, frozen, fext,
+        XA, VA, XpA, run_ptr, runs, groups, bits, slot_rest, rest_tab, kscale_tab, frozen, fext,
         c, scratch, XB, VB, XpB, nsub, vrows, voffs, vMT, vcoef, vS, vG, vgptr, vgseg, vscr,
     ):  # fmt: skip
         _par = PAR  # referenced so that the closure (numba's cache key) differs per variant
@@ -131,7 +131,7 @@ def explicit_step_kernel(scheme: str, effects: Effects, dtype_name: str, paralle
                 n = min(BL, P - s)
                 f = scratch[blk]
                 # spring (+ damping) forces of this block, see _SPRING_LOOP_DOC
-                _block_springs(X, V, run_ptr, runs, off, mode, bits, slot_rest, rest_tab,
+                _block_springs(X, V, run_ptr, runs, groups, bits, slot_rest, rest_tab,
                                kscale_tab, k, b, blk, s, n, f, TABLE, DAMP, FT, ZERO, ONE,
                                TINY)  # fmt: skip
                 if VOL:
