@@ -26,7 +26,23 @@ Pairs enter and leave the matrix by the sign of their backward-Euler force at th
 step (:func:`contact_active_set`, after each solve, with the floor's new contacts): a pair the
 step separates does not pull, and a new contact the step presses pushes within the step.
 
-Only contacts stiffer than the material go into the solve (:func:`in_solve`).
+Contacts stiffer than the material are treated so (backward Euler). Contacts as stiff as the
+material or softer (the default k_c = k) are LAGGED (:func:`lag`, theta = :data:`LAG`): the
+pair's force is the kernel's at the step's start plus ``theta`` times backward Euler's
+correction for the step's change of velocity,
+
+    f+ = f(x, v) - theta (h k_c + c_n) (w+ - w),   matrix  theta (h c_n + h^2 k_c) n n^T,
+
+no ``K v`` term on the right-hand side (and a sticking anchor likewise with k_t). On one pair
+(``a = h^2 k_c / mu``) this is symplectic Euler with the stiffness ``k_c / (1 + theta a)``: no
+numerical dissipation (backward Euler's amplitude factor per step is ``1 / sqrt(1 + a)``),
+stable at any step for theta >= 1/4, and the same equilibrium. Backward Euler at k_c = k made a
+block's impacts on a particle plate's bumps too inelastic (tests/test_collisions.py::
+test_body_on_an_inclined_body_slides_with_coulomb_acceleration, 7 substeps: the frictionless
+slide 6.02 instead of explicit forces' 6.19 m/s^2, so friction seemed to take 3.44 instead of
+3.76); lagged it slides at 6.20. Only the pairs the kernel pushed are in the matrix; one the
+step would make pull (``f+ < 0``) leaves it and keeps its kernel force (what an explicit
+force would do), and a new contact enters at the next force evaluation.
 """
 
 from __future__ import annotations
@@ -41,16 +57,21 @@ from softbody_server.physics.collide.slots import P_C, P_D, P_K, P_KT, P_M, P_MU
 STICK = 2  # the force kernel's anchor flag of a sticking pair
 
 
+LAG = 0.5  # theta of the lagged treatment (module docstring); >= 1/4: stable at any step
+
+
+def lag(kc: float, k: float) -> float:
+    """The treatment of contacts of stiffness ``kc`` on a material of stiffness ``k``: 0 =
+    backward Euler (stiffer than the material), else the lagged treatment's theta."""
+    return 0.0 if kc > k else LAG
+
+
 def in_solve(kc: float, k: float) -> bool:
-    """Whether contacts of stiffness ``kc`` [N/m] go into the solve, on a material of spring
-    stiffness ``k``: only when stiffer (``timestep.contact_substeps`` keeps the substep bound
-    of ``min(kc, k)``). Contacts as stiff as the material or softer stay explicit forces: within
-    that bound they are stable, and more accurate than backward Euler's for a block sliding
-    down a bumpy particle plate (tests/test_collisions.py::
-    test_body_on_an_inclined_body_slides_with_coulomb_acceleration: 7 substeps of 10/7 ms,
-    k_c = k: in the solve the friction took 3.44 instead of 3.76 m/s^2 off the frictionless
-    slide, its bump impacts too inelastic; explicit 3.79)."""
-    return kc > k
+    """Whether contacts of stiffness ``kc`` [N/m] go into the solve on a material of spring
+    stiffness ``k``: always (backward Euler or lagged, :func:`lag`); tests replace it to
+    compare with explicit contact forces (``timestep.contact_substeps`` keeps the substep bound
+    of ``min(kc, k)``)."""
+    return True
 
 
 # columns of the per-slot table CC: the matrix's current coefficients (0-3), the pair's forces
@@ -62,7 +83,7 @@ WIDTH = 16
 
 
 @njit(cache=True, nogil=True, fastmath=True, parallel=True)
-def contact_table(surf, X, V, par, rs, cnt, nbr, act, ar, h, NC, CC):
+def contact_table(surf, X, V, par, rs, cnt, nbr, act, ar, h, lag, NC, CC):
     """Per list slot k of row i (particle ``surf[i]``, partner ``nbr[k]``): the unit normal
     ``NC[k] (3,)`` and the coefficients ``CC[k] (WIDTH,)`` (the ``C_*`` columns), from (X, V),
     the force kernel's parameters ``par``, its anchor flags ``act`` and anchors ``ar``. Every
@@ -76,6 +97,8 @@ def contact_table(surf, X, V, par, rs, cnt, nbr, act, ar, h, NC, CC):
     mu = par[P_MU]
     fric = mu > 0.0
     ca = h * cn + h * h * kc
+    if lag > 0.0:
+        ca = lag * (h * cn + h * h * kc)
     for i in prange(surf.shape[0]):
         p = surf[i]
         for k in range(rs[i], rs[i] + cnt[i]):
@@ -100,6 +123,17 @@ def contact_table(surf, X, V, par, rs, cnt, nbr, act, ar, h, NC, CC):
             wz = V[2, p] - V[2, q]
             wn = wx * nx + wy * ny + wz * nz
             fn = kc * (d - r) - cn * wn
+            if lag > 0.0:
+                # lagged: the kernel's force less (CA / h) times the step's change of the
+                # normal velocity; only pairs the kernel pushed (see contact_active_set)
+                if r >= d or fn <= 0.0:
+                    continue
+                CC[k, C_E] = fn + (ca / h) * wn  # f+ = C_E - (CA / h) w+
+                CC[k, C_CA0] = CC[k, C_CA] = ca
+                CC[k, C_COUNTED] = CC[k, C_ON] = 1.0
+                if fric and act[k] == STICK:
+                    CC[k, C_CT] = CC[k, C_CT0] = lag * (h * cn + h * h * kt)
+                continue
             CC[k, C_E] = kc * (d - r)
             CC[k, C_CA0] = ca
             CC[k, C_C0] = kc * (d - r) - (ca / h) * wn
@@ -198,7 +232,7 @@ def _contact_product(Y, surf, rs, cnt, nbr, NC, CC, free, AP):
 
 
 @njit(cache=True, nogil=True, fastmath=True, parallel=True)
-def contact_active_set(surf, rs, cnt, nbr, NC, CC, V, DV, h, mass, F):
+def contact_active_set(surf, rs, cnt, nbr, NC, CC, V, DV, h, mass, lag, F):
     """After a solve: the pairs in the matrix are those whose backward-Euler normal force at
     the end of the step, linearised at x,
 
@@ -238,6 +272,10 @@ def contact_active_set(surf, rs, cnt, nbr, NC, CC, V, DV, h, mass, F):
             sign = 1.0 if on else -1.0
             CC[k, C_ON] = 1.0 if on else 0.0
             CC[k, C_CA] = ca if on else 0.0
+            if lag > 0.0:
+                # lagged: a pair the step would make pull is left its kernel force (explicit)
+                CC[k, C_CT] = CC[k, C_CT0] if on else 0.0
+                continue
             if CC[k, C_COUNTED] != 0.0:
                 # a pair the kernel pushed keeps the push that returns its stored energy
                 fe = CC[k, C_E]
@@ -273,14 +311,15 @@ class ContactTables:
         self.NC = np.zeros((0, 3))
         self.CC = np.zeros((0, WIDTH))
 
-    def update(self, term, X, V, h: float) -> None:
+    def update(self, term, X, V, h: float, lag: float = 0.0) -> None:
         rs, cnt, nbr, act, ar = term._lists[0]
         S = nbr.shape[0]
         if self.NC.shape[0] != S:
             self.NC = np.zeros((S, 3))
             self.CC = np.zeros((S, WIDTH))
         contact_table(term.surface_index, X, V, term.par, rs, cnt, nbr, act, ar, float(h),
-                      self.NC, self.CC)  # fmt: skip
+                      float(lag), self.NC, self.CC)  # fmt: skip
+        self.lag = float(lag)
         self.args = (term.surface_index, rs, cnt, nbr, self.NC, self.CC)
         self.h = float(h)
         self.mass = float(term.par[P_M])
@@ -289,4 +328,4 @@ class ContactTables:
         """:func:`contact_active_set` on the current tables (0 without contacts)."""
         if self.args[0].shape[0] == 0:
             return 0
-        return contact_active_set(*self.args, V, DV, self.h, self.mass, F)
+        return contact_active_set(*self.args, V, DV, self.h, self.mass, self.lag, F)

@@ -5,10 +5,11 @@ The volume term (``[effects.volume]``) is inside the solve: its Gauss-Newton Hes
 ``kappa V0 g g^T`` per cell (``g = dJ/dx``) is part of the matrix, its force of the right-hand
 side, so its stiffness is treated implicitly like the springs' (the serial per-spring PCG
 carries it; with the term on, that PCG is used whatever the thread count). So are the
-body-body contacts (``[effects.collisions]``) stiffer than the material: their penalty's
-Gauss-Newton block ``k_c n n^T`` (and a sticking anchor's ``k_t (I - n n^T)``) per pair in
-contact, gathered per particle from the pair list, with an active set on the end-of-step
-force (:mod:`.pairs`), so their stiffness costs no substeps.
+body-body contacts (``[effects.collisions]``): their penalty's Gauss-Newton block
+``k_c n n^T`` (and a sticking anchor's ``k_t (I - n n^T)``) per pair in contact, gathered per
+particle from the pair list, with an active set on the end-of-step force (:mod:`.pairs`):
+backward Euler for contacts stiffer than the material, so their stiffness costs no substeps,
+lagged (no numerical dissipation) for the others.
 
 Per step: constraints (pins, floor contacts) filter the system (:mod:`.kernels`), the PCG solves
 ``(M + h B + h² K) dv = h (f + h K v)`` from a warm start (the previous step's dv), particles the
@@ -26,7 +27,7 @@ from softbody_server.physics.kernels import springs as kn
 from softbody_server.physics.kernels.threads import CHUNK
 from softbody_server.physics.solvers.base import Solver, StepArrays, acceleration, post
 from softbody_server.physics.solvers.implicit_euler import kernels as be
-from softbody_server.physics.solvers.implicit_euler.pairs import ContactTables, in_solve
+from softbody_server.physics.solvers.implicit_euler.pairs import ContactTables, in_solve, lag
 from softbody_server.physics.state import State
 from softbody_server.physics.volume import volume_jacobians
 
@@ -141,8 +142,9 @@ class ImplicitEuler(Solver):
         """The contacts' matrix coefficients at the (x, v) the forces were just evaluated at,
         for contacts stiffer than the material (:func:`.pairs.in_solve`)."""
         term = next((t for t in a.terms if t.kind == "contacts"), None)
-        if term is not None and in_solve(term.stiffness, float(a.c[kn.C_K])):
-            self.contacts.update(term, x, v, h)
+        k = float(a.c[kn.C_K])
+        if term is not None and in_solve(term.stiffness, k):
+            self.contacts.update(term, x, v, h, lag(term.stiffness, k))
         elif self.contacts.args[0].shape[0]:
             self.contacts = ContactTables()
 
