@@ -1,4 +1,5 @@
-"""implicit-euler frames with body-body contacts, old code against new, alternately.
+"""implicit-euler (or ``--integrator vbd``) frames with body-body contacts, old code against
+new, alternately.
 
 Cases: the bundled ``pile`` and ``fold`` scenes under implicit-euler (pile: k_c = k, explicit
 contacts in both; fold: k_c = 2 k, in the solve in the new code), and the two-block stack of
@@ -9,6 +10,7 @@ each timed (CPU or wall clock); prints the median frame [ms], the substeps of th
 and the ratio old / new of the medians of the per-round medians (> 1: the new code is faster).
 
     python scripts/bench_implicit_contacts.py --old /work/wt/old-x --rounds 3 --clock cpu
+    python scripts/bench_implicit_contacts.py --old /work/wt/old-x --integrator vbd
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from softbody_server.physics.simulator import Simulator
 from softbody_server.scene import load_scene, parse_scene
 case, frames, warm, clock = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
 here = Path(sys.argv[5])
+integrator = sys.argv[6]
 if case == "stack":
     import importlib.util  # the test's scene text, from this checkout (the code: PYTHONPATH's)
     spec = importlib.util.spec_from_file_location("tc", here / "tests" / "test_collisions.py")
@@ -36,12 +39,12 @@ if case == "stack":
     spec.loader.exec_module(tc)
     COLLIDE, FLOOR, HEAD, block = tc.COLLIDE, tc.FLOOR, tc.HEAD, tc.block
     A = 0.1
-    text = (HEAD.format(integrator="implicit-euler") + FLOOR + COLLIDE + "stiffness = 25000.0\n"
+    text = (HEAD.format(integrator=integrator) + FLOOR + COLLIDE + "stiffness = 25000.0\n"
             + block(5, 0.4, (0, 0, 0)) + block(5, 0.4, (A / 2, 0.6, A / 2)))
     sim = Simulator(parse_scene(tomllib.loads(text)))
 else:
     scene = load_scene(here / "softbody_server" / "scenes" / (case + ".toml"))
-    sim = Simulator(scene.with_changes(integrator="implicit-euler"))
+    sim = Simulator(scene.with_changes(integrator=integrator))
 tick = time.process_time if clock == "cpu" else time.perf_counter
 sim.step(warm)
 ts = []
@@ -58,8 +61,8 @@ print(json.dumps({"ms": 1e3 * ts[len(ts) // 2], "substeps": sim.substep_count(),
 def run(root: Path, case: str, a) -> dict:
     env = dict(os.environ, PYTHONPATH=str(root), NUMBA_NUM_THREADS="1")
     out = subprocess.run([sys.executable, "-c", WORKER, case, str(a.frames), str(a.warm),
-                          a.clock, str(HERE)], env=env, capture_output=True, text=True,
-                         check=True, cwd=root)  # fmt: skip
+                          a.clock, str(HERE), a.integrator], env=env, capture_output=True,
+                         text=True, check=True, cwd=root)  # fmt: skip
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
@@ -71,6 +74,7 @@ def main() -> None:
     ap.add_argument("--warm", type=int, default=30)
     ap.add_argument("--clock", choices=("wall", "cpu"), default="cpu")
     ap.add_argument("--cases", default="pile,fold,stack")
+    ap.add_argument("--integrator", choices=("implicit-euler", "vbd"), default="implicit-euler")
     a = ap.parse_args()
     cases = a.cases.split(",")
     res = {c: {"old": [], "new": []} for c in cases}

@@ -52,11 +52,11 @@ def drop(sim, frames=60, per=5):
 
 def test_stiff_contacts_need_no_extra_substeps():
     """The explicit half-limit of k_c = 50 k asked 45 substeps a frame under implicit-euler;
-    in the solve the bound is that of k_c capped at k (7), and vbd (explicit contacts) keeps
-    its 45."""
+    in the solve the bound is that of k_c capped at k (7), as under vbd (contacts in its local
+    steps: tests/test_solver_contacts.py)."""
     sim = stiff_stack()
     assert sim.substep_count() == 7
-    assert stiff_stack("vbd").substep_count() == 45
+    assert stiff_stack("vbd").substep_count() == 7
     assert timestep.contact_bounds(sim.model, sim.params)[0] == 8 * STIFF
 
 
@@ -69,10 +69,17 @@ def test_stiff_stack_is_stable_stacks_and_creates_no_energy(substeps):
     sim = stiff_stack()
     if substeps is not None:
         sim.substep_count = lambda: substeps
+    assert_drops_onto_the_stack(sim, "implicit-euler")
+
+
+def assert_drops_onto_the_stack(sim, integrator):
+    """:func:`drop`; then the upper block is stacked (top within 5 % of the two heights, no
+    pair of the bodies closer than d / 2, above the lower one), at rest, and the total energy
+    never rose above its start (tolerance 1e-6 of it)."""
     out = drop(sim)
     assert out is not None
     worst, closest, top = out
-    e0 = abs(make("implicit-euler", STACK, FLOOR + COLLIDE).energy()["total"])
+    e0 = abs(make(integrator, STACK, FLOOR + COLLIDE).energy()["total"])
     assert worst <= 1e-6 * e0
     assert closest >= D / 2
     assert abs(top - 0.8) <= 0.05 * 0.8

@@ -70,8 +70,9 @@ def contact_bounds(model, params, material: bool = False) -> tuple[float, float]
 # offset block tip off the one below: tests/test_collisions.py::test_two_blocks_stack_at_rest)
 IMPLICIT_CONTACT = 0.5
 #: the implicit solvers that put the contact term's stiffness into their solve
-#: (solvers/implicit_euler/pairs.py): omega_contact from k_c at most the material's stiffness
-CONTACTS_IN_SOLVE = ("implicit-euler",)
+#: (solvers/implicit_euler/pairs.py, solvers/vbd/contacts.py): omega_contact from k_c at most
+#: the material's stiffness
+CONTACTS_IN_SOLVE = ("implicit-euler", "vbd")
 CFL = 0.5  # a particle moves at most this fraction of the contact length per substep
 
 
@@ -90,8 +91,8 @@ def contact_substeps(model, params, arrays, *, max_speed, pushing: bool,
     is the current largest speed [m/s] (``max_speed()``, asked only when there are contacts)
     plus what gravity and the push strength add over a frame,
     plus the obstacles' speed; a substep moves at most ``CFL`` of the contact length.
-    vbd treats the contacts explicitly, so it also keeps the contact term's explicit stability
-    limit (``IMPLICIT_CONTACT`` of it). implicit-euler has their stiffness in its solve
+    The backward-Euler solvers keep the contact term's explicit stability limit
+    (``IMPLICIT_CONTACT`` of it), but implicit-euler and vbd have their stiffness in the solve
     (:data:`CONTACTS_IN_SOLVE`): stable at any substep (a stack at one substep of 10 ms with
     k_c = 50 k: tests/test_implicit_contacts.py), so a contact stiffer than the material costs
     no substeps; the same bound with k_c capped at the material's stiffness k is kept as the

@@ -82,6 +82,29 @@ C_CA, C_CT, C_KN, C_KT, C_E, C_FN, C_G, C_CA0, C_CT0, C_KT0, C_COUNTED, C_ON, C_
 WIDTH = 16
 
 
+@njit(inline="always")
+def anchor_friction(k, ar, rx, ry, rz, nx, ny, nz, wx, wy, wz, wn, kt, c, limit):
+    """List slot k's anchor force ``g = -k_t P_t (r - a) - c P_t w`` (``r`` the pair's
+    relative position, ``n`` its normal, ``w`` a relative velocity or displacement with normal
+    part ``wn``), scaled into the cone ``|g| <= limit``: ``(gx, gy, gz, scale)`` (scale 1
+    within it)."""
+    sx = rx - ar[k, 0]
+    sy = ry - ar[k, 1]
+    sz = rz - ar[k, 2]
+    sn = sx * nx + sy * ny + sz * nz
+    gx = -kt * (sx - sn * nx) - c * (wx - wn * nx)
+    gy = -kt * (sy - sn * ny) - c * (wy - wn * ny)
+    gz = -kt * (sz - sn * nz) - c * (wz - wn * nz)
+    gm = math.sqrt(gx * gx + gy * gy + gz * gz)
+    sc = 1.0
+    if gm > limit:
+        sc = limit / gm
+        gx *= sc
+        gy *= sc
+        gz *= sc
+    return gx, gy, gz, sc
+
+
 @njit(cache=True, nogil=True, fastmath=True, parallel=True)
 def contact_table(surf, X, V, par, rs, cnt, nbr, act, ar, h, lag, NC, CC):
     """Per list slot k of row i (particle ``surf[i]``, partner ``nbr[k]``): the unit normal
@@ -150,19 +173,8 @@ def contact_table(surf, X, V, par, rs, cnt, nbr, act, ar, h, lag, NC, CC):
                 CC[k, C_CT] = CC[k, C_CT0] = h * cn + h * h * kt
                 CC[k, C_KT] = CC[k, C_KT0] = kt
             # the kernel's friction force: -k_t s - c_n w_t within the cone, s = P_t (r - a)
-            sx = rx - ar[k, 0]
-            sy = ry - ar[k, 1]
-            sz = rz - ar[k, 2]
-            sn = sx * nx + sy * ny + sz * nz
-            gx = -kt * (sx - sn * nx) - cn * (wx - wn * nx)
-            gy = -kt * (sy - sn * ny) - cn * (wy - wn * ny)
-            gz = -kt * (sz - sn * nz) - cn * (wz - wn * nz)
-            gm = math.sqrt(gx * gx + gy * gy + gz * gz)
-            if gm > mu * fn:
-                sc = mu * fn / gm
-                gx *= sc
-                gy *= sc
-                gz *= sc
+            gx, gy, gz, _ = anchor_friction(k, ar, rx, ry, rz, nx, ny, nz, wx, wy, wz, wn, kt, cn,
+                                            mu * fn)  # fmt: skip
             CC[k, C_G] = gx
             CC[k, C_G + 1] = gy
             CC[k, C_G + 2] = gz

@@ -33,8 +33,14 @@ class VBD(Solver):
         c = a.c
         e = a.effects
         vol = a.volume  # inside the solve (its energy in the minimised potential)
-        others = tuple(t for t in a.terms if t is not vol)
-        if others:  # the other force terms (contacts) at the step's start, as external forces
+        # the contacts likewise: their pass at the step's start only keeps the pair list and
+        # the friction anchors (its forces are not used)
+        con = next((t for t in a.terms if t.kind == "contacts"), None)
+        if con is not None:
+            con.h = h
+            con.with_external(s.x, s.v, s.f_ext, a.parallel)
+        others = tuple(t for t in a.terms if t is not vol and t is not con)
+        if others:  # any other force term at the step's start, as external forces
             s = copy.copy(s)
             f = s.f_ext
             for t in others:
@@ -54,6 +60,7 @@ class VBD(Solver):
             vmax=float(a.vmax) if e.clamp else 0.0,
             floor=(a.floor[0], a.floor[1]) if a.floor is not None else None,
             volume=vol,
+            contacts=con,
         )  # fmt: skip
         self.last_iterations = solver.iterations
         project_obstacles(a, o, h, False)

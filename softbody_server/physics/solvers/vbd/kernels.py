@@ -30,6 +30,7 @@ import functools
 import numpy as np
 from numba import njit, prange
 
+from softbody_server.physics.solvers.vbd.contacts import block_contacts, snapshot, touching
 from softbody_server.physics.volume import cell_cofactor
 
 
@@ -69,14 +70,16 @@ def _volume_local(p, X, vpc, vcells, vMinv, vcoef, vS):
 
 
 @njit(inline="always")
-def _translate(X, Xt, Y, order, group, ngroups, lam, mh2, ch, floor_on, floor_y, mu, eps, T, C):
+def _translate(X, Xt, Y, order, group, ngroups, lam, mh2, ch, floor_on, floor_y, mu, eps, T, C,
+               hold):  # fmt: skip
     """The coarse correction: each group's (body's) active particles moved by the translation
     that minimises G over translations (exactly: springs and damping do not change, the
     inertia, drag and friction terms are convex in it; particles stay above the floor).
 
     Gauss-Seidel alone removes a stiff body's translation error at a rate of about
     ``m / (h^2 k)`` per sweep (a pushed or sliding body would lag its force by many steps);
-    this step removes it at once. ``T (ngroups, 8)``, ``C (A,) int64`` scratch.
+    this step removes it at once. ``T (ngroups, 8)``, ``C (A,) int64`` scratch; groups with
+    ``hold[g]`` (touching another body: the step ignores contacts) are not moved.
     """
     A = order.shape[0]
     for g in range(ngroups):
@@ -157,6 +160,8 @@ def _translate(X, Xt, Y, order, group, ngroups, lam, mh2, ch, floor_on, floor_y,
     for q in range(A):
         p = order[q]
         g = group[q]
+        if hold[g]:
+            continue
         X[0, p] += T[g, 5]
         X[1, p] += T[g, 6]
         X[2, p] += T[g, 7]
@@ -317,12 +322,44 @@ def _block_volume(X, active, s, n, f, vpc, vcells, vMinv, vcoef, vS):
         f[8, i] += vyz
 
 
+@njit(inline="always")
+def _chebyshev(it, rho, omega, X, X1, X2, order, floor_on, floor_y):
+    """Chebyshev semi-iterative acceleration (Wang 2015) after sweep ``it``: ``X`` moved to
+    ``omega (X - X2) + X2`` (particles kept above the floor), ``X1, X2`` the two previous
+    iterates shifted; returns the new ``omega``."""
+    A = order.shape[0]
+    if it == 1:
+        omega = 2.0 / (2.0 - rho * rho)
+    elif it > 1:
+        omega = 4.0 / (4.0 - rho * rho * omega)
+    if it >= 1:
+        for q in prange(A):
+            p = order[q]
+            for a in range(3):
+                x = omega * (X[a, p] - X2[a, p]) + X2[a, p]
+                X2[a, p] = X1[a, p]
+                X1[a, p] = x
+                X[a, p] = x
+            if floor_on and X[1, p] < floor_y:
+                X[1, p] = floor_y
+                X1[1, p] = floor_y
+    else:
+        for q in prange(A):
+            p = order[q]
+            for a in range(3):
+                X2[a, p] = X1[a, p]
+                X1[a, p] = X[a, p]
+    return omega
+
+
 @functools.cache
-def grid_sweep_kernel(parallel: bool, uniform: bool, damp: bool, volume: bool = False):
+def grid_sweep_kernel(parallel: bool, uniform: bool, damp: bool, volume: bool = False,
+                      contacts: bool = False):  # fmt: skip
     """The sweeps on the colour-major layout (``grid.SweepGrid``), SIMD over a colour's particles:
     ``sweeps(X, Xt, Y, blk_ptr, run_ptr, runs, bits, slot_rest, rest_tab, kscale_tab, active, k, bh,
     mh2, ch, floor_on, floor_y, mu, eps, iterations, rho, X1, X2, lam, order, group, ngroups, T, C,
-    scratch, vpc, vcells, vMinv, vcoef, vS)``, all positions ``(3, Q)`` in the grid's order;
+    scratch, vpc, vcells, vMinv, vcoef, vS, hold, con)``, all positions ``(3, Q)`` in the grid's
+    order;
     ``scratch (nblocks, 9, VB)``. ``k`` [N/m]; ``bh = b / h`` [N/m]; ``mh2 = m/h^2``, ``ch = c/h``
     (drag) [N/m]; ``floor_y`` [m], ``mu``, ``eps`` [m] the friction's sticking displacement. ``rho``
     in [0, 1): Chebyshev semi-iterative acceleration (Wang 2015) with that spectral radius estimate,
@@ -339,6 +376,10 @@ def grid_sweep_kernel(parallel: bool, uniform: bool, damp: bool, volume: bool = 
     ``vS (8, 3)`` float64 (``physics.volume.VolumeTerm``; placeholders when off). A cell's 8
     corners are of 8 different colours, so within a colour only the particle itself moves.
 
+    ``contacts``: the body-body contacts are in G (compile-time), ``con`` their arguments
+    (:meth:`.contacts.SweepContacts.args`); the count returned includes the particles with a
+    pair in contact. ``hold (ngroups,)``: the bodies the translation step leaves.
+
     Within a colour the particles are independent (Jacobi inside a colour, Gauss-Seidel across
     colours), so the order of the slots inside a colour does not change the iteration; each
     particle's spring sum runs in the order of its neighbours' indices, as a CSR row would.
@@ -347,18 +388,22 @@ def grid_sweep_kernel(parallel: bool, uniform: bool, damp: bool, volume: bool = 
     UNIFORM = uniform
     DAMP = damp
     VOL = volume
+    CONT = contacts
 
     @njit(parallel=PAR, fastmath=True, cache=True, nogil=True, error_model="numpy")
     def sweeps(X, Xt, Y, blk_ptr, run_ptr, runs, bits, slot_rest, rest_tab, kscale_tab, active,
                k, bh, mh2, ch, floor_on, floor_y, mu, eps, iterations, rho, X1, X2, lam, order,
-               group, ngroups, T, C, scratch, vpc, vcells, vMinv, vcoef, vS):  # fmt: skip
-        _par = (PAR, UNIFORM, DAMP, VOL)  # the closure (numba's cache key) differs per variant
+               group, ngroups, T, C, scratch, vpc, vcells, vMinv, vcoef, vS, hold,
+               con):  # fmt: skip
+        _par = (PAR, UNIFORM, DAMP, VOL, CONT)  # the closure (numba's cache key) per variant
         A = order.shape[0]
         VBL = scratch.shape[2]
         inert = mh2 + ch
         omega = 1.0
         for it in range(iterations):
             for c in range(8):
+                if CONT:
+                    snapshot(X, con)
                 for blk in prange(blk_ptr[c], blk_ptr[c + 1]):
                     s = blk * VBL
                     f = scratch[blk]
@@ -367,6 +412,8 @@ def grid_sweep_kernel(parallel: bool, uniform: bool, damp: bool, volume: bool = 
                                   DAMP)  # fmt: skip
                     if VOL:
                         _block_volume(X, active, s, VBL, f, vpc, vcells, vMinv, vcoef, vS)
+                    if CONT:
+                        block_contacts(X, Xt, active, s, VBL, f, con)
                     if floor_on:
                         for i in range(VBL):
                             p = s + i
@@ -378,35 +425,19 @@ def grid_sweep_kernel(parallel: bool, uniform: bool, damp: bool, volume: bool = 
                             if active[p]:
                                 _solve_move(p, X, Xt, f, i, False, floor_y, mu, eps)
             if ngroups > 0:
+                if CONT:
+                    touching(X, con, hold)
                 _translate(X, Xt, Y, order, group, ngroups, lam, mh2, ch, floor_on, floor_y, mu,
-                           eps, T, C)  # fmt: skip
+                           eps, T, C, hold)  # fmt: skip
             if rho > 0.0:
-                if it == 1:
-                    omega = 2.0 / (2.0 - rho * rho)
-                elif it > 1:
-                    omega = 4.0 / (4.0 - rho * rho * omega)
-                if it >= 1:
-                    for q in prange(A):
-                        p = order[q]
-                        for a in range(3):
-                            x = omega * (X[a, p] - X2[a, p]) + X2[a, p]
-                            X2[a, p] = X1[a, p]
-                            X1[a, p] = x
-                            X[a, p] = x
-                        if floor_on and X[1, p] < floor_y:
-                            X[1, p] = floor_y
-                            X1[1, p] = floor_y
-                else:
-                    for q in prange(A):
-                        p = order[q]
-                        for a in range(3):
-                            X2[a, p] = X1[a, p]
-                            X1[a, p] = X[a, p]
+                omega = _chebyshev(it, rho, omega, X, X1, X2, order, floor_on, floor_y)
         n = 0
         if floor_on:
             for q in range(A):
                 if lam[order[q]] > 0.0:
                     n += 1
+        if CONT:
+            n += touching(X, con, hold)
         return n
 
     return sweeps

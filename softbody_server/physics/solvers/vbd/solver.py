@@ -26,6 +26,7 @@ import numba
 import numpy as np
 
 from softbody_server.physics.solvers.momentum import rigid_fit
+from softbody_server.physics.solvers.vbd.contacts import SweepContacts
 from softbody_server.physics.solvers.vbd.grid import build_grid, refresh_grid
 from softbody_server.physics.solvers.vbd.kernels import energy_change, grid_sweep_kernel
 
@@ -165,6 +166,7 @@ class VBDSolver:
         self.rebuild_ms = 0.0
         self._key = None
         self._threads = ThreadChoice()
+        self._contacts = SweepContacts()
         self.update(model)
 
     # -- topology ---------------------------------------------------------------------------
@@ -190,6 +192,7 @@ class VBDSolver:
             part_of[part.particle_start : part.particle_start + part.particle_count] = gi
         self.ngroups = max(len(model.parts), 1)
         self.T = np.zeros((self.ngroups, 8))
+        self.hold = np.zeros(self.ngroups, np.uint8)  # bodies the translation step leaves
         grid = getattr(self, "grid", None)
         if grid is None or not refresh_grid(grid, model, active, part_of):
             self.grid = build_grid(model, active, part_of)
@@ -248,6 +251,8 @@ class VBDSolver:
         vol = getattr(self, "_vol_now", None)
         if vol is not None:
             spring += vol.energy(X) - vol.energy(Xt)
+        if self._cterm is not None:
+            spring += self._contacts.energy(self._cterm, X) - self._ec0
         return ke - ke0 + spring - float((e_ext[:, act] * d).sum()), ke
 
     def _sweep(self, sweeps, args) -> None:
@@ -275,7 +280,7 @@ class VBDSolver:
 
     def step(self, state_in, state_out, h: float, *, k: float, b: float, mass: float,
              gravity, global_force, drag: float, vmax: float, floor,
-             volume=None) -> None:  # fmt: skip
+             volume=None, contacts=None) -> None:  # fmt: skip
         """One backward-Euler step of ``h`` [s] from ``state_in`` into ``state_out``.
 
         ``k`` [N/m], ``b`` [N s/m] spring damping, ``mass`` [kg] per particle, ``gravity`` (3,)
@@ -299,13 +304,16 @@ class VBDSolver:
         if self.rho > 0.0:
             np.take(X, gr.gather, axis=1, out=self.X1q)
         vargs = self._volume_args(volume)
-        sweeps = grid_sweep_kernel(True, gr.uniform, float(b) > 0.0, vargs[0])
+        con = self._contacts.args(contacts, gr, h)
+        self._cterm = contacts
+        self._ec0 = self._contacts.energy(contacts, Xt)
+        sweeps = grid_sweep_kernel(True, gr.uniform, float(b) > 0.0, vargs[0], contacts is not None)
         args = (self.Xq, self.Xtq, self.Yq, gr.blk_ptr, gr.run_ptr, gr.runs, gr.bits,
                 gr.slot_rest, gr.rest, gr.kscale, gr.active, float(k), float(b) / h,
                 mass / (h * h), drag / h, floor_on, fy, mu, FRICTION_EPS_V * h, self.iterations,
                 self.rho, self.X1q, self.X2q, self.lamq, gr.order, gr.group,
                 0 if self.pinned_alive else self.ngroups, self.T, self.C, self.scratch,
-                *vargs[1:])  # fmt: skip
+                *vargs[1:], self.hold, con)  # fmt: skip
         self._vol_now = volume
         # the energy guard: an unconverged step can create energy (an edge impact of a spinning
         # stiff block, 10 sweeps: 9.8 J from 2.1 J); backward Euler converged cannot, so while
