@@ -6,6 +6,7 @@ import numpy as np
 
 from softbody_server import protocol as p
 from softbody_server.runtime.frames import Frame, Topology
+from softbody_server.runtime.push import push_strength, strength_slider
 
 
 def topology_message(topology: Topology) -> p.Topology:
@@ -55,10 +56,8 @@ def frame_message(frame: Frame, outputs) -> p.Frame:
 
 def body_push_strength(topology: Topology | None, params) -> float:
     """The push/pull strength [N per particle] the browser viewer sets from the body
-    (:func:`~softbody_server.server.viewer.picking.push_strength` of its particles, mass,
-    stiffness and cell size; 0 without a body)."""
-    from softbody_server.server.viewer.picking import push_strength
-
+    (:func:`~softbody_server.runtime.push.push_strength` of its particles, mass, stiffness
+    and cell size; 0 without a body)."""
     rest = np.asarray(topology.rest_positions, np.float64) if topology is not None else ()
     if not len(rest):
         return 0.0
@@ -76,8 +75,6 @@ def params_message(topology: Topology | None, params) -> p.Params:
     """The protocol's :class:`~protocol.Params` for the loop's live ``params``, with the push
     strength set from the body (:func:`body_push_strength`) and the top of the browser's
     strength slider."""
-    from softbody_server.server.viewer.panel import strength_slider
-
     strength = body_push_strength(topology, params)
     top = strength_slider(strength)["max"] if strength > 0 else 0.0
     return p.Params(params=dict(params), push_strength=float(strength), push_max=float(top))

@@ -23,6 +23,7 @@ import numpy as np
 
 from softbody_server.errors import UserError
 from softbody_server.params import LIVE, SCHEMA, gui_slider
+from softbody_server.runtime.push import pick_radius, strength_slider  # noqa: F401  (re-exported)
 
 #: the live parameters the Physics folder lists by hand (own labels, ranges, conversions); every
 #: other live parameter gets a control from the schema (:meth:`Panel.build_more`)
@@ -34,12 +35,6 @@ log = logging.getLogger("softbody.server")
 
 TOOLS = ("push", "pull", "cut")
 NEIGHBOURHOODS = ("6", "18", "26")
-
-
-def pick_radius(cell_size: float) -> float:
-    """The default pick radius [m]: at least 1.5 lattice cells (a click always catches a few
-    particles), and never below 0.08 m."""
-    return round(max(0.08, 1.5 * float(cell_size or 0.0)), 2)
 
 
 def check_value(handle, value: Any) -> Any:
@@ -322,17 +317,6 @@ class Panel:
 
             self.gui_record = gui.add_button(RECORD_LABEL)  # a .viser file of what all see
             attach_record_button(self, self._server, self.gui_record)
-
-
-def strength_slider(strength: float) -> dict:
-    """Slider kwargs for the push strength [N per particle]: 0 to ten times the body's default
-    ``strength`` (so the range follows the body), in steps of a fiftieth of it."""
-    from softbody_server.server.viewer.picking import nice
-
-    s = max(float(strength), 1e-6)
-    hi = nice(10 * s)
-    step = nice(hi / 500)
-    return {"min": 0.0, "max": hi, "step": step, "initial_value": min(s, hi)}
 
 
 def stats_markdown(s, st) -> str:
