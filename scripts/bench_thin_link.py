@@ -14,9 +14,10 @@ which the mesh the page holds shows the dent: the bench rebuilds the skinned mes
 websocket messages as three.js skins them; the body is still (no vertex moved 0.1 % of its size
 for 0.5 s) before each click, and the push shows when a vertex moved 0.1 % of the body's size
 (``click_to_frame_ms``: the push reached the page) and is visible at 0.5 %
-(``click_to_visible_ms``: about 1.5 pixels; physics-bound for a weak push). Medians over
-several clicks. ``--loopback`` runs the same without the namespace,
-shaping or delay.
+(``click_to_visible_ms``: about 1.5 pixels; physics-bound for a weak push), counting only
+messages the server sent after the press (viser stamps each with the server's
+``perf_counter``, the bench's clock). Medians over several clicks. ``--loopback`` runs the
+same without the namespace, shaping or delay. ``trace_click.py`` splits the time into stages.
 
     sudo python scripts/bench_thin_link.py                 # 20 Mbit/s, 20 ms each way
     sudo python scripts/bench_thin_link.py --loopback
@@ -159,14 +160,25 @@ class DelayProxy:
 
 
 @contextlib.contextmanager
-def server_process(namespace: str | None, host: str, *, http_port=8080, native_port=8765):
-    """``softbody serve`` (default bunny) in ``namespace`` (``None``: here); stopped on exit."""
-    command = [sys.executable, "-m", "softbody_server", "serve", "--host", host,
+def server_process(
+    namespace: str | None,
+    host: str,
+    *,
+    http_port=8080,
+    native_port=8765,
+    entry: tuple[str, ...] = ("-m", "softbody_server"),
+    env: dict | None = None,
+):
+    """``softbody serve`` (default bunny) in ``namespace`` (``None``: here); stopped on exit.
+    ``entry``: what ``python`` runs (``trace_click.py``: a wrapper that time-stamps a click);
+    ``env``: more environment variables."""
+    command = [sys.executable, *entry, "serve", "--host", host,
                "--port", str(http_port), "--native-port", str(native_port), "--token", TOKEN,
                "--quiet"]  # fmt: skip
     if namespace is not None:
         command = ["ip", "netns", "exec", namespace, *command]
-    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""),
+               **(env or {}))  # fmt: skip
     proc = subprocess.Popen(command, cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True)  # fmt: skip
     try:
@@ -252,6 +264,11 @@ class BrowserFrames:
         #: frames arriving after this time [s] (``None``: none) go to ``shown_log``
         self.record_from: float | None = None
         self.shown_log: list[tuple[float, np.ndarray]] = []
+        #: every websocket message decoded so far: (arrival time, the server's send stamp,
+        #: messages in it, bone messages among them, bytes)
+        self.messages: list[tuple[float, float, int, int, int]] = []
+        #: the index in :attr:`messages` of each ``shown_log`` entry
+        self.shown_index: list[int] = []
         self._raw: list[tuple[float, bytes]] = []
 
     def attach(self, page) -> None:
@@ -276,6 +293,10 @@ class BrowserFrames:
                 )
             except Exception:  # noqa: BLE001 - not a viser frame
                 continue
+            inner = batch["messages"]
+            bones = sum(m.get("type") == "SetBonePositionMessage" for m in inner)
+            sent = float(batch.get("timestampSec", math.nan))
+            self.messages.append((now, sent, len(inner), bones, len(payload)))
             buffers = _buffers(payload, c, batch.get("binaryBufferLengths", ()))
             body = [
                 m for m in batch["messages"] if str(m.get("name", "")).startswith("/body/mesh/")
@@ -287,6 +308,7 @@ class BrowserFrames:
                 self.latency.append((now, now - float(batch.get("timestampSec", now))))
                 if self.record_from is not None and now >= self.record_from:
                     self.shown_log.append((now, self.shown(process=False)))
+                    self.shown_index.append(len(self.messages) - 1)
 
     def _apply(self, m: dict, buffers) -> None:
         kind, name = m.get("type"), m["name"]
@@ -388,12 +410,16 @@ def measure(page, frames: BrowserFrames, source, *, seconds: float, clicks: int)
         settle(page, frames, size)
         ref = frames.shown()
         t_click = time.perf_counter()
-        frames.shown_log, frames.record_from = [], t_click
+        frames.shown_log, frames.shown_index, frames.record_from = [], [], t_click
         page.mouse.click(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
         page.wait_for_timeout(CLICK_WINDOW * 1e3)
         frames.process()
         frames.record_from = None
-        log = [(t, moved(m, ref) / size) for t, m in frames.shown_log if len(m) == len(ref)]
+        # a message the server sent before the press cannot show the push (a body still
+        # settling): the server stamps it with the bench's clock (CLOCK_MONOTONIC)
+        log = [(t, moved(m, ref) / size)
+               for (t, m), i in zip(frames.shown_log, frames.shown_index, strict=True)
+               if len(m) == len(ref) and frames.messages[i][1] >= t_click]  # fmt: skip
         first = next((t for t, d in log if d >= PUSH_SHOWN), None)
         if first is None:
             raise AssertionError(f"no frame showed the push within {CLICK_WINDOW:g} s of a click")

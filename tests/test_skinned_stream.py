@@ -105,6 +105,50 @@ def test_the_browser_shows_the_full_mesh_within_the_tolerance(bunny):
     nodes.remove()
 
 
+def test_a_clicks_first_frame_goes_as_bones_not_as_a_key_frame(bunny):
+    """The default click (the body-set strength on the top of the settled bunny) moves more
+    bones in its first frame than ``BONE_BUDGET`` (normally a key frame: every part's vertices,
+    354 KB); after ``boost_after(t)`` the first frame later than ``t`` goes as bone messages,
+    within the tolerance, and only that one."""
+    from softbody_server.runtime.push import pick_radius, push_strength
+    from softbody_server.server.viewer import skinned
+
+    sim, topo, parts, server = bunny
+    sim.reset()
+    for _ in range(600):  # settle on the floor
+        sim.step()
+        if sim.max_speed() < 0.02:
+            break
+    nodes = skinned.SkinnedMeshNodes(server.scene, lambda e: None, lambda t: parts, opacity=None)
+    nodes.create(_frame(sim, topo, 0))
+    size = float(np.ptp(topo.rest_vertices, axis=0).max())
+    x = np.asarray(sim.positions, np.float64)
+    a = sim.model.cell_size
+    p = sim.params
+    strength = push_strength(particle_count=len(x), particle_mass=p.particle_mass,
+                             gravity=p.gravity, stiffness=p.stiffness, cell_size=a,
+                             size=float(np.ptp(x, axis=0).max()))  # fmt: skip
+    top = x[np.argmax(x[:, 1])]
+    picked = np.flatnonzero(np.linalg.norm(x - top, axis=1) <= pick_radius(a))
+    sim.set_local_force(picked, np.array([0.0, -strength, 0.0]))
+    nodes.boost_after(float(sim.time))
+    nodes.update(_frame(sim, topo, 1))  # not later than the push: the boost waits
+    keys, bones = nodes.key_frames, nodes.bone_messages
+    sim.step()
+    frame = _frame(sim, topo, 2)
+    nodes.update(frame)
+    assert nodes.key_frames == keys, nodes.key_causes
+    assert nodes.bone_messages - bones > skinned.BONE_BUDGET  # the boost was needed
+    off = np.linalg.norm(_shown(nodes, parts) - np.asarray(frame.mesh_vertices), axis=1)
+    assert off.max() <= skinned.KEY_TOLERANCE * size + 1e-5
+    for i in range(3, 8):  # the boost is spent: the wobble has key frames again
+        sim.step()
+        nodes.update(_frame(sim, topo, i))
+    assert nodes.key_frames > keys
+    sim.clear_local_force()
+    nodes.remove()
+
+
 def test_quantum_is_a_power_of_two_below_the_tolerance():
     from softbody_server.server.viewer import skinned
 

@@ -16,6 +16,7 @@ uploads: :mod:`.uploads`.
 
 from __future__ import annotations
 
+import collections
 import logging
 import threading
 import time
@@ -101,6 +102,7 @@ class ViewerApp(ForcePanel, ClickTools, SceneStreamer, uploads.UploadActions):
         self.status = ""  # the status line (set_status)
         self.last_pick: tuple | None = None  # (tool, indices, hit, ray direction)
         self.drag_phases: list[str] = []
+        self.pushes = collections.deque(maxlen=1)  # ClickTools: pushes applied, newest
         self.param_touched: dict[str, float] = {}  # parameter -> when this GUI last changed it
 
         self.server = viser.ViserServer(host=host, port=port, label="softbody", verbose=verbose)

@@ -6,6 +6,7 @@ The selection rules are pure functions (:func:`pick_particles`, :func:`nearest_s
 
 from __future__ import annotations
 
+import collections
 import math
 import threading
 
@@ -107,6 +108,8 @@ class ClickTools:
     ``loop``, ``subscription``, ``_frame``, ``_report`` and the ``gui_*`` controls."""
 
     _click_token = 0
+    #: simulated times of pushes applied and not yet handed to the skinned meshes (newest)
+    pushes: collections.deque
     last_pick: tuple | None = None  # (tool, indices, hit, ray direction)
 
     def body_strength(self) -> float:
@@ -209,12 +212,22 @@ class ClickTools:
             indices, sign * np.asarray(direction, np.float64), self._force_strength()
         )
         self._report(self.loop.send(push), client, tool)
+        # run right after the push (commands run in order): its simulated time marks the first
+        # frame with the push, which the skinned mesh sends as bones, not as a key frame
+        self.loop.submit(lambda sim: float(sim.time)).add_done_callback(self._pushed_at)
         duration = CLICK_FORCE_SECONDS if hold is None else hold
         if math.isfinite(duration):
             timer = threading.Timer(duration, self._release_if, args=(token,))
             timer.daemon = True
             timer.start()
         return indices
+
+    def _pushed_at(self, future) -> None:
+        """A push was applied at simulated time ``future.result()`` (on the simulation thread:
+        no lock taken here); the streamer hands it to the skinned meshes
+        (:meth:`~.stream.SceneStreamer.take_push`)."""
+        if future.exception() is None:
+            self.pushes.append(float(future.result()))
 
     def _release_if(self, token: int) -> None:
         if token == self._click_token:

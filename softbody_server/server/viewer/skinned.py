@@ -55,6 +55,11 @@ NORMAL_TOLERANCE_DEG = 20.0
 #: Bone messages one frame may take (each costs the server ~3 us to queue and ~5 us per browser
 #: to send); a frame that needs more is a key frame (binary arrays: bytes, not CPU).
 BONE_BUDGET = 600
+#: ... except in the first frame stepped with a new click's push: its bones go as bone messages
+#: (every point of the default bunny: ~3,400 messages, ~10 ms of server CPU once) rather than
+#: as a key frame (354 KB: 140 ms on a 20 Mbit/s link, and a geometry rebuild in the browser),
+#: so the push shows as soon as possible (issue 14's click-to-frame)
+CLICK_BONE_BUDGET = 6000
 #: Bone positions are rounded to 2^-k of the body's size with this k (or finer).
 QUANTUM_BITS = 12
 
@@ -96,6 +101,13 @@ class SkinnedMeshNodes(RenderNodes):
         #: [m] the worst distance of a vertex shown through its bones from the full mesh
         self.max_error = 0.0
         self._queue = getattr(scene, "_queue_scene_message", None)
+        #: [s] simulated time of a click's push (:meth:`boost_after`); None: no pending click
+        self._boost_after: float | None = None
+
+    def boost_after(self, sim_time: float) -> None:
+        """The first frame later than ``sim_time`` [s] (the push applied) may take
+        :data:`CLICK_BONE_BUDGET` bone messages instead of becoming a key frame."""
+        self._boost_after = float(sim_time)
 
     # ------------------------------------------------------------------------------ create
     def create(self, frame: Frame) -> None:
@@ -178,7 +190,11 @@ class SkinnedMeshNodes(RenderNodes):
         """``(bones, true, pose)``: the node pose, the points where they are in the node's
         frame (``true``), and the bone positions to send; ``bones`` is ``None`` when the frame
         must be a key frame (the bones cannot show it within the tolerances, or only in more
-        than :data:`BONE_BUDGET` messages)."""
+        than :data:`BONE_BUDGET` messages; :data:`CLICK_BONE_BUDGET` for a click's first
+        frame, :meth:`boost_after`)."""
+        budget = BONE_BUDGET
+        if self._boost_after is not None and frame.sim_time > self._boost_after:
+            budget, self._boost_after = CLICK_BONE_BUDGET, None
         p = np.asarray(frame.positions, np.float64)
         r, t = rigid_fit(self.reference, p[self.alive])
         points = point_positions(self.groups, p)
@@ -193,7 +209,7 @@ class SkinnedMeshNodes(RenderNodes):
         if error > self.tolerance:
             self.key_causes["positions"] += 1
             return None, true, (r, t)
-        if int(self.multiplicity[(bones != self.sent).any(axis=1)].sum()) > BONE_BUDGET:
+        if int(self.multiplicity[(bones != self.sent).any(axis=1)].sum()) > budget:
             self.key_causes["budget"] += 1
             return None, true, (r, t)
         normals = np.asarray(frame.mesh_normals, np.float64)

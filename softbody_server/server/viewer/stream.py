@@ -199,6 +199,7 @@ class SceneStreamer:
         the array bytes handed over for one browser (the largest)."""
         with self._lock:
             views = list(self.views.values())
+            self.take_push([self.shared_view, *views])
             shared = len({v.key for v in views}) <= 1
             targets = [self.shared_view] if shared else views
             for view in views if shared else [self.shared_view]:
@@ -219,7 +220,24 @@ class SceneStreamer:
                 with self.server.atomic():
                     nbytes += self.obstacle_nodes.apply(frame)
             self._applied_time = frame.sim_time
-            return nbytes
+        # out now, not at viser's next 1/60 s window (the click-to-frame time)
+        self.server.flush()
+        for view in targets:
+            if view.client is not None:
+                view.client.flush()
+        return nbytes
+
+    def take_push(self, views) -> None:
+        """Hand a push just applied (``ClickTools.pushes``) to the views' skinned meshes: the
+        first frame with it goes as bones (``SkinnedMeshNodes.boost_after``)."""
+        try:
+            pushed = self.pushes.popleft()
+        except IndexError:
+            return
+        for view in views:
+            for nodes in view.nodes.shown:
+                if hasattr(nodes, "boost_after"):
+                    nodes.boost_after(pushed)
 
     def node_names(self, client=None) -> list[str]:
         """Names of the body's scene nodes a browser is shown (default: the first browser)."""
