@@ -168,18 +168,19 @@ def server_process(
     native_port=8765,
     entry: tuple[str, ...] = ("-m", "softbody_server"),
     env: dict | None = None,
+    root: Path = ROOT,
 ):
     """``softbody serve`` (default bunny) in ``namespace`` (``None``: here); stopped on exit.
     ``entry``: what ``python`` runs (``trace_click.py``: a wrapper that time-stamps a click);
-    ``env``: more environment variables."""
+    ``env``: more environment variables; ``root``: the checkout whose server runs."""
     command = [sys.executable, *entry, "serve", "--host", host,
                "--port", str(http_port), "--native-port", str(native_port), "--token", TOKEN,
                "--quiet"]  # fmt: skip
     if namespace is not None:
         command = ["ip", "netns", "exec", namespace, *command]
-    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""),
+    env = dict(os.environ, PYTHONPATH=str(root) + os.pathsep + os.environ.get("PYTHONPATH", ""),
                **(env or {}))  # fmt: skip
-    proc = subprocess.Popen(command, cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
+    proc = subprocess.Popen(command, cwd=root, env=env, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True)  # fmt: skip
     try:
         yield proc
@@ -454,14 +455,17 @@ def measure(page, frames: BrowserFrames, source, *, seconds: float, clicks: int)
     return out
 
 
-def run(*, loopback: bool, rate: str, delay_ms: float, seconds: float, clicks: int) -> dict:
+def run(
+    *, loopback: bool, rate: str, delay_ms: float, seconds: float, clicks: int, root: Path = ROOT
+) -> dict:
     from playwright.sync_api import sync_playwright
 
     link = contextlib.nullcontext((None, "127.0.0.1")) if loopback else thin_link(rate)
     with link as (namespace, host):
         base = 20000 + 2 * (os.getpid() % 5000)
         http_port, native_port = (base, base + 1) if loopback else (8080, 8765)
-        with server_process(namespace, host, http_port=http_port, native_port=native_port) as proc:
+        with server_process(namespace, host, http_port=http_port, native_port=native_port,
+                            root=root) as proc:  # fmt: skip
             delay = 0.0 if loopback else delay_ms / 1e3
             proxies = [DelayProxy((host, http_port), delay), DelayProxy((host, native_port), delay)]
             try:
@@ -490,6 +494,7 @@ def run(*, loopback: bool, rate: str, delay_ms: float, seconds: float, clicks: i
                 for proxy in proxies:
                     proxy.close()
     out.update(link="loopback" if loopback else f"{rate}, {delay_ms:g} ms each way",
+               server_root=str(root), load=os.getloadavg(),
                mesh_stream=os.environ.get("SOFTBODY_MESH_STREAM", "skinned"))  # fmt: skip
     return out
 
@@ -502,10 +507,16 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=8.0)
     ap.add_argument("--clicks", type=int, default=7, help="0 with --mesh-stream plain")
     ap.add_argument("--mesh-stream", choices=("skinned", "plain"), default="skinned")
+    ap.add_argument(
+        "--server-root",
+        type=Path,
+        default=ROOT,
+        help="the checkout whose server runs (an old one: before/after figures)",
+    )
     args = ap.parse_args()
     os.environ["SOFTBODY_MESH_STREAM"] = args.mesh_stream  # the server process reads it
     out = run(loopback=args.loopback, rate=args.rate, delay_ms=args.delay_ms,
-              seconds=args.seconds, clicks=args.clicks)  # fmt: skip
+              seconds=args.seconds, clicks=args.clicks, root=args.server_root)  # fmt: skip
     print(json.dumps(out, indent=1))
     return 0
 

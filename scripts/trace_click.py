@@ -196,8 +196,8 @@ def run(
         base = 21000 + 2 * (os.getpid() % 4000)
         http_port, native_port = (base, base + 1) if loopback else (8080, 8765)
         with bench.server_process(namespace, host, http_port=http_port, native_port=native_port,
-                                  entry=entry, env={"SOFTBODY_CLICK_TRACE": str(trace_path)}
-                                  ) as proc:  # fmt: skip
+                                  entry=entry, env={"SOFTBODY_CLICK_TRACE": str(trace_path)},
+                                  root=root) as proc:  # fmt: skip
             delay = 0.0 if loopback else delay_ms / 1e3
             proxy = bench.DelayProxy((host, http_port), delay)
             try:
