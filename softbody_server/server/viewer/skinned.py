@@ -60,6 +60,10 @@ BONE_BUDGET = 600
 #: as a key frame (354 KB: 140 ms on a 20 Mbit/s link, and a geometry rebuild in the browser),
 #: so the push shows as soon as possible (issue 14's click-to-frame)
 CLICK_BONE_BUDGET = 6000
+#: A frame over the budget tries sending only the bones that moved more than these fractions of
+#: the tolerance (the default a quarter of it, :attr:`SkinnedMeshNodes.delta`) while what the
+#: browser shows stays within the tolerance, before it becomes a key frame.
+COARSER_STEPS = (0.5, 0.75)
 #: Bone positions are rounded to 2^-k of the body's size with this k (or finer).
 QUANTUM_BITS = 12
 
@@ -209,7 +213,15 @@ class SkinnedMeshNodes(RenderNodes):
         if error > self.tolerance:
             self.key_causes["positions"] += 1
             return None, true, (r, t)
-        if int(self.multiplicity[(bones != self.sent).any(axis=1)].sum()) > budget:
+        moves = np.einsum("pd,pd->p", target - self.sent, target - self.sent)
+        for step in COARSER_STEPS:  # over the budget: send only the bones that moved most
+            if self._count(bones) <= budget:
+                break
+            coarse = np.where((moves > (step * self.tolerance) ** 2)[:, None], target, self.sent)
+            coarse_error = self._error(frame, coarse, (r, t))
+            if coarse_error <= self.tolerance:
+                bones, error = coarse, coarse_error
+        if self._count(bones) > budget:
             self.key_causes["budget"] += 1
             return None, true, (r, t)
         normals = np.asarray(frame.mesh_normals, np.float64)
@@ -218,6 +230,10 @@ class SkinnedMeshNodes(RenderNodes):
             return None, true, (r, t)
         self.max_error = max(self.max_error, error)
         return bones, true, (r, t)
+
+    def _count(self, bones: np.ndarray) -> int:
+        """Bone messages that sending ``bones`` takes (a point is a bone of every part using it)."""
+        return int(self.multiplicity[(bones != self.sent).any(axis=1)].sum())
 
     def prepare(self, frame: Frame) -> None:
         """The numpy part of :meth:`update` (the bones to send, a key frame or not), done
