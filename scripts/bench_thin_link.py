@@ -14,9 +14,10 @@ which the mesh the page holds shows the dent: the bench rebuilds the skinned mes
 websocket messages as three.js skins them; the body is still (no vertex moved 0.1 % of its size
 for 0.5 s) before each click, and the push shows when a vertex moved 0.1 % of the body's size
 (``click_to_frame_ms``: the push reached the page) and is visible at 0.5 %
-(``click_to_visible_ms``: about 1.5 pixels; physics-bound for a weak push). Medians over
-several clicks. ``--loopback`` runs the same without the namespace,
-shaping or delay.
+(``click_to_visible_ms``: about 1.5 pixels; physics-bound for a weak push), counting only
+messages the server sent after the press (viser stamps each with the server's
+``perf_counter``, the bench's clock). Medians over several clicks. ``--loopback`` runs the
+same without the namespace, shaping or delay. ``trace_click.py`` splits the time into stages.
 
     sudo python scripts/bench_thin_link.py                 # 20 Mbit/s, 20 ms each way
     sudo python scripts/bench_thin_link.py --loopback
@@ -159,15 +160,27 @@ class DelayProxy:
 
 
 @contextlib.contextmanager
-def server_process(namespace: str | None, host: str, *, http_port=8080, native_port=8765):
-    """``softbody serve`` (default bunny) in ``namespace`` (``None``: here); stopped on exit."""
-    command = [sys.executable, "-m", "softbody_server", "serve", "--host", host,
+def server_process(
+    namespace: str | None,
+    host: str,
+    *,
+    http_port=8080,
+    native_port=8765,
+    entry: tuple[str, ...] = ("-m", "softbody_server"),
+    env: dict | None = None,
+    root: Path = ROOT,
+):
+    """``softbody serve`` (default bunny) in ``namespace`` (``None``: here); stopped on exit.
+    ``entry``: what ``python`` runs (``trace_click.py``: a wrapper that time-stamps a click);
+    ``env``: more environment variables; ``root``: the checkout whose server runs."""
+    command = [sys.executable, *entry, "serve", "--host", host,
                "--port", str(http_port), "--native-port", str(native_port), "--token", TOKEN,
                "--quiet"]  # fmt: skip
     if namespace is not None:
         command = ["ip", "netns", "exec", namespace, *command]
-    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    proc = subprocess.Popen(command, cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
+    env = dict(os.environ, PYTHONPATH=str(root) + os.pathsep + os.environ.get("PYTHONPATH", ""),
+               **(env or {}))  # fmt: skip
+    proc = subprocess.Popen(command, cwd=root, env=env, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True)  # fmt: skip
     try:
         yield proc
@@ -252,6 +265,11 @@ class BrowserFrames:
         #: frames arriving after this time [s] (``None``: none) go to ``shown_log``
         self.record_from: float | None = None
         self.shown_log: list[tuple[float, np.ndarray]] = []
+        #: every websocket message decoded so far: (arrival time, the server's send stamp,
+        #: messages in it, bone messages among them, bytes)
+        self.messages: list[tuple[float, float, int, int, int]] = []
+        #: the index in :attr:`messages` of each ``shown_log`` entry
+        self.shown_index: list[int] = []
         self._raw: list[tuple[float, bytes]] = []
 
     def attach(self, page) -> None:
@@ -276,6 +294,10 @@ class BrowserFrames:
                 )
             except Exception:  # noqa: BLE001 - not a viser frame
                 continue
+            inner = batch["messages"]
+            bones = sum(m.get("type") == "SetBonePositionMessage" for m in inner)
+            sent = float(batch.get("timestampSec", math.nan))
+            self.messages.append((now, sent, len(inner), bones, len(payload)))
             buffers = _buffers(payload, c, batch.get("binaryBufferLengths", ()))
             body = [
                 m for m in batch["messages"] if str(m.get("name", "")).startswith("/body/mesh/")
@@ -287,6 +309,7 @@ class BrowserFrames:
                 self.latency.append((now, now - float(batch.get("timestampSec", now))))
                 if self.record_from is not None and now >= self.record_from:
                     self.shown_log.append((now, self.shown(process=False)))
+                    self.shown_index.append(len(self.messages) - 1)
 
     def _apply(self, m: dict, buffers) -> None:
         kind, name = m.get("type"), m["name"]
@@ -388,12 +411,16 @@ def measure(page, frames: BrowserFrames, source, *, seconds: float, clicks: int)
         settle(page, frames, size)
         ref = frames.shown()
         t_click = time.perf_counter()
-        frames.shown_log, frames.record_from = [], t_click
+        frames.shown_log, frames.shown_index, frames.record_from = [], [], t_click
         page.mouse.click(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
         page.wait_for_timeout(CLICK_WINDOW * 1e3)
         frames.process()
         frames.record_from = None
-        log = [(t, moved(m, ref) / size) for t, m in frames.shown_log if len(m) == len(ref)]
+        # a message the server sent before the press cannot show the push (a body still
+        # settling): the server stamps it with the bench's clock (CLOCK_MONOTONIC)
+        log = [(t, moved(m, ref) / size)
+               for (t, m), i in zip(frames.shown_log, frames.shown_index, strict=True)
+               if len(m) == len(ref) and frames.messages[i][1] >= t_click]  # fmt: skip
         first = next((t for t, d in log if d >= PUSH_SHOWN), None)
         if first is None:
             raise AssertionError(f"no frame showed the push within {CLICK_WINDOW:g} s of a click")
@@ -428,14 +455,17 @@ def measure(page, frames: BrowserFrames, source, *, seconds: float, clicks: int)
     return out
 
 
-def run(*, loopback: bool, rate: str, delay_ms: float, seconds: float, clicks: int) -> dict:
+def run(
+    *, loopback: bool, rate: str, delay_ms: float, seconds: float, clicks: int, root: Path = ROOT
+) -> dict:
     from playwright.sync_api import sync_playwright
 
     link = contextlib.nullcontext((None, "127.0.0.1")) if loopback else thin_link(rate)
     with link as (namespace, host):
         base = 20000 + 2 * (os.getpid() % 5000)
         http_port, native_port = (base, base + 1) if loopback else (8080, 8765)
-        with server_process(namespace, host, http_port=http_port, native_port=native_port) as proc:
+        with server_process(namespace, host, http_port=http_port, native_port=native_port,
+                            root=root) as proc:  # fmt: skip
             delay = 0.0 if loopback else delay_ms / 1e3
             proxies = [DelayProxy((host, http_port), delay), DelayProxy((host, native_port), delay)]
             try:
@@ -464,6 +494,7 @@ def run(*, loopback: bool, rate: str, delay_ms: float, seconds: float, clicks: i
                 for proxy in proxies:
                     proxy.close()
     out.update(link="loopback" if loopback else f"{rate}, {delay_ms:g} ms each way",
+               server_root=str(root), load=os.getloadavg(),
                mesh_stream=os.environ.get("SOFTBODY_MESH_STREAM", "skinned"))  # fmt: skip
     return out
 
@@ -476,10 +507,16 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=8.0)
     ap.add_argument("--clicks", type=int, default=7, help="0 with --mesh-stream plain")
     ap.add_argument("--mesh-stream", choices=("skinned", "plain"), default="skinned")
+    ap.add_argument(
+        "--server-root",
+        type=Path,
+        default=ROOT,
+        help="the checkout whose server runs (an old one: before/after figures)",
+    )
     args = ap.parse_args()
     os.environ["SOFTBODY_MESH_STREAM"] = args.mesh_stream  # the server process reads it
     out = run(loopback=args.loopback, rate=args.rate, delay_ms=args.delay_ms,
-              seconds=args.seconds, clicks=args.clicks)  # fmt: skip
+              seconds=args.seconds, clicks=args.clicks, root=args.server_root)  # fmt: skip
     print(json.dumps(out, indent=1))
     return 0
 
