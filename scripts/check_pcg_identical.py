@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import inspect
 import sys
 from pathlib import Path
 
@@ -35,6 +36,21 @@ def _old_module(root: Path):
 KERNELS = ("be_solver serial", "be_solver parallel", "be_solve_springs")
 
 
+def _empty_terms(fn) -> list:
+    """The empty tables of the terms a kernel's signature has (none in the oldest kernels): the
+    volume term's ``vcells, Gv, W`` and the contacts' ``csurf, crs, ccnt, cnbr, NC, CC``, so one
+    script compares checkouts from before and after each was added."""
+    params = inspect.signature(getattr(fn, "py_func", fn)).parameters
+    extra = []
+    if "vcells" in params:
+        extra += [np.zeros((0, 8), np.int32), np.zeros((0, 8, 3)), np.zeros(0)]
+    if "csurf" in params:
+        from softbody_server.physics.solvers.implicit_euler.pairs import empty_table
+
+        extra += list(empty_table())
+    return extra
+
+
 def _solve(mod, name: str, system) -> tuple:
     """``(iterations, outputs)`` of kernel ``name`` of module ``mod`` on ``system``."""
     x64, V, F, topo, free, k, b, mass, h, drag, m = system
@@ -43,10 +59,12 @@ def _solve(mod, name: str, system) -> tuple:
     if name == "be_solve_springs":
         w += [np.zeros((S, 3)), np.zeros(S), np.zeros(S)]
         it = mod.be_solve_springs(x64, V, F, m.springs, m.rest_length, m.stiffness_scale, free,
-                                  k, b, mass, h, drag, 1e-6, 500, *w)  # fmt: skip
+                                  k, b, mass, h, drag, 1e-6, 500, *w,
+                                  *_empty_terms(mod.be_solve_springs))  # fmt: skip
     else:
         solve = mod.be_solver(name.endswith("parallel"))
-        it = solve(x64, V, F, *topo, free, k, b, mass, h, drag, 1e-6, 500, *w)
+        it = solve(x64, V, F, *topo, free, k, b, mass, h, drag, 1e-6, 500, *w,
+                   *_empty_terms(solve))  # fmt: skip
     return it, w
 
 
