@@ -9,7 +9,9 @@ them; ``--against FILE`` recomputes them with the code on ``sys.path`` and compa
     PYTHONPATH=/path/to/old python scripts/check_identical.py --save old.npz
     PYTHONPATH=$PWD python scripts/check_identical.py --against old.npz
 
-Only the public simulator API is used, so any version of the package can produce the file.
+The mesh cases take ``default_scene``, which has ``[effects.volume]`` on; the ``no-volume``
+cases check the paths without it. Only the public simulator API is used, so any version of the
+package can produce the file.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ def cases(quick: bool):
                 yield f"{mesh}{res}-n{nb}-default", dict(mesh=mesh, res=res, nb=nb)
         yield f"{mesh}24-n26-springs-only", dict(mesh=mesh, res=24, nb=26, damping=False,
                                                  gravity=None, floor=None)  # fmt: skip
+        yield f"{mesh}24-n26-no-volume", dict(mesh=mesh, res=24, nb=26, volume=None)
         yield f"{mesh}24-n26-pins-local-force", dict(mesh=mesh, res=24, nb=26, pins=True,
                                                      local=True)  # fmt: skip
         yield f"{mesh}16-n18-cut", dict(mesh=mesh, res=16, nb=18, cut=True, local=True)
@@ -62,6 +65,8 @@ def build(c: dict) -> Simulator:
         eff.gravity = (0.0, 0.0, 0.0)
     if "floor" in c and c["floor"] is None:
         eff.floor = None
+    if "volume" in c and c["volume"] is None:  # default_scene has [effects.volume] on
+        eff.volume = None
     if c.get("pins"):
         eff.pins = [Selector(indices=(0, 1, 2, 5, 8))]
     eff.drag = c.get("drag", 0.0)
