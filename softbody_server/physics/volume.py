@@ -15,8 +15,12 @@ flattened one. The forces are the energy's exact gradient,
 
 so the hard cases' energy rule (E <= E0 + W) still holds; ``J`` is invariant under translations
 and rotations, so the term exerts no net force or torque. An inverted cell is pushed through
-``J = 0`` back to ``J = 1``, its rest orientation. Hourglass (checkerboard) modes leave ``J``
-unchanged: the springs resist those.
+``J = 0`` back to ``J = 1``, its rest orientation. ``F`` is taken at the centre only (one-point
+quadrature), so hourglass (checkerboard) modes leave ``J`` unchanged: only the springs resist
+them, and not always enough. A mirrored block can settle in a tangle in which every centre
+``J`` is 0.87 .. 1.01 while 12-14 of its 64 cells are inverted at a corner (the determinant of
+a corner's three edge vectors is negative), a stable state (``scripts/probe_recovery.py``
+counts such endings over perturbed starts).
 
 ``kappa`` [Pa] is the scene's ``stiffness``; 0 chooses ``kappa = VOLUME_ALPHA k / a`` from the
 spring stiffness ``k`` and the cell edge ``a``. Its largest eigenvalue contribution near rest is
