@@ -116,6 +116,23 @@ def test_a_crushed_or_mirrored_block_springs_back(tmp_path, integrator, how):
     assert shape_error(sim) <= 0.02
 
 
+@pytest.mark.parametrize("integrator", INTEGRATORS)
+def test_a_mirrored_block_comes_back_from_nearby_starts_too(tmp_path, integrator):
+    """One start can recover by round-off luck (a different spring order flips the stiff
+    one-step case below: ``scripts/probe_recovery.py``), so at the default kappa and substeps
+    the mirrored block must come back from perturbed starts as well (measured: 0 of 19-25
+    starts tangled per integrator, noise 1e-7 .. 1e-3 m)."""
+    for seed, noise in ((1, 1e-7), (2, 1e-4), (3, 1e-3)):
+        sim = block(tmp_path, integrator)
+        x = np.asarray(sim.model.rest_positions, np.float64).copy()
+        x[:, 1] = 2 * x[:, 1].mean() - x[:, 1]  # every cell inverted
+        x += np.random.default_rng(seed).normal(0.0, noise, x.shape)
+        sim.set_state(positions=x, velocities=np.zeros_like(x))
+        sim.step(300)
+        assert not sim.paused
+        assert shape_error(sim) <= 0.02, (seed, noise)
+
+
 @pytest.mark.parametrize("integrator", ["semi-implicit-euler", "rk4"])
 def test_a_cut_body_and_a_sheet_come_back(tmp_path, integrator):
     sim = block(tmp_path, integrator)
@@ -282,7 +299,10 @@ def test_a_stiff_volume_term_is_treated_implicitly(tmp_path, integrator):
     substep. With the term as an explicit force (before it entered the solves) implicit-euler
     tripped the watchdog on the first frame and vbd on the third (energy 4.7e23 J from 1.3e4 J;
     at the default kappa vbd's energy rose 20 % above its start). With its force and
-    Gauss-Newton Hessian in the solve both recover, and the energy never exceeds its start."""
+    Gauss-Newton Hessian in the solve both recover, and the energy never exceeds its start.
+    Known weakness (issue 12): for implicit-euler this exact start's recovery is decided by
+    round-off; perturbed starts end tangled in 3 of 13 (``scripts/probe_recovery.py``), in an
+    hourglass tangle that the cells' centre J does not see. vbd recovers from all of them."""
     sim = block(tmp_path, integrator)
     sim.set_params(substeps=1, volume_stiffness=1e5)
     x = np.asarray(sim.model.rest_positions, np.float64).copy()
