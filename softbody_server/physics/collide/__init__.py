@@ -46,8 +46,8 @@ list)
 falling pile). The grid covers the bounding box of the particles that can collide, with cells
 of edge ``reach`` (coarser only when the box would need more than ``8 P`` cells), numbered x
 fastest, so the three cells of a row around a particle are one contiguous range of the sorted
-particles (9 ranges instead of 27 hashed cells, no hash collisions to filter); rows out of
-reach are skipped. Which particles enter the grid: surface particles only, and without self
+particles (no hash collisions to filter); a build finds each pair once, from a half stencil
+of 5 such ranges (:mod:`.build`), and writes it into both rows; rows out of reach are skipped. Which particles enter the grid: surface particles only, and without self
 contacts only those inside another body's bounding box grown by the reach (for two stacked
 bodies: the contact layer). The forces are GATHERED: each particle sums its own list slots
 (every pair is evaluated from both sides, with exactly negated differences), so the parallel

@@ -6,9 +6,10 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from softbody_server.physics.collide.build import fill_rows, list_pairs
 from softbody_server.physics.collide.contact import contact_forces_parallel, contact_pairs
 from softbody_server.physics.collide.grid import build_grid
-from softbody_server.physics.collide.pairlist import allowance, build_list, moved_beyond
+from softbody_server.physics.collide.pairlist import allowance, moved_beyond
 from softbody_server.physics.collide.slots import (
     CONTACTS,
     G_COUNT,
@@ -91,7 +92,15 @@ class ContactTerm:
         self.Xb = np.zeros((3, R), self.model.dtype)  # the positions at the list's build
         # two pair lists: the current one, and the one a rebuild writes (carrying the anchors)
         self._lists = [self._new_list(R, SLOTS * R) for _ in range(2)]
+        self._owners = [self._new_owners(R, SLOTS * R) for _ in range(2)]
+        self.cown = np.zeros(R, np.int32)  # scratch of a build: the pairs each row owns
+        self.PA = np.zeros((2, SLOTS * R // 2), np.int32)  # scratch of a build: the pairs
         self.stale = True
+
+    @staticmethod
+    def _new_owners(rows: int, slots: int) -> tuple:
+        """A list's owner slots: each one's twin (``tw``), each row's first (``own0``)."""
+        return np.zeros(slots, np.int32), np.zeros(rows, np.int32)
 
     def _new_list(self, rows: int, slots: int) -> tuple:
         """An empty pair list: row starts, partners, anchor flags and anchors (float32 models
@@ -157,17 +166,27 @@ class ContactTerm:
         more than ever before (the only allocation, amortised)."""
         reach = self.reach
         n_in = self._build(X, reach)
-        cur, new = self._lists
         while True:
-            args = (n_in, X, self.surface_index, self.anchor_row, self.body_of, self.grid,
-                    self.geo, self.cid, self.start, self.order, self.sX, self.sB, reach,
-                    self.par[P_BODIES] != 0, self.par[P_SELF] != 0, *new, *cur,
-                    self.Xb)  # fmt: skip
-            total = self._run(build_list, args, parallel, 0)
-            if total >= 0:
+            pairs = list_pairs(n_in, X, self.body_of, self.grid, self.geo, self.cid, self.start,
+                               self.order, self.sX, self.sB, self.anchor_row, reach,
+                               self.par[P_BODIES] != 0, self.par[P_SELF] != 0, self.PA,
+                               self._lists[1][1], self.cown)  # fmt: skip
+            if pairs < self.PA.shape[1]:
                 break
-            new = self._new_list(len(self.Xb[0]), 2 * -total)
+            self.PA = np.zeros((2, 2 * pairs + 1), np.int32)
+        if 2 * pairs > self._lists[1][2].shape[0]:
+            R = len(self.Xb[0])
+            cnt = self._lists[1][1]
+            self._lists[1] = self._new_list(R, 4 * pairs)
+            self._lists[1][1][:] = cnt
+            self._owners[1] = self._new_owners(R, 4 * pairs)
+        cur, new = self._lists
+        args = (pairs, self.PA, self.order, self.anchor_row, X, self.surface_index, new[0],
+                new[1], self.cown, new[2], new[3], new[4], *self._owners[1], *cur,
+                self.Xb)  # fmt: skip
+        self._run(fill_rows, args, parallel, 0)
         self._lists = [new, cur]
+        self._owners = self._owners[::-1]
         allowance(X, self.surface_index, self.body_of, self.dbox, self.near, self.distance,
                   self.reach - self.distance, self.allow)  # fmt: skip
         self.builds += 1

@@ -1,0 +1,178 @@
+"""The pair list's build: each pair found once, from one side of a half stencil over the grid's
+sorted particles (the model: :mod:`softbody_server.physics.collide`; the list:
+:mod:`.pairlist`).
+
+The grid (:func:`.grid.build_grid`) sorts the colliding particles by cell, numbered x fastest,
+so the cells of one x row are one contiguous range of the sorted order. Sorted particle s meets
+every sorted particle t > s within reach in five ranges: the rest of its own row's range (its
+cell and the next along x) and the full three-cell ranges of the rows (dy, dz) = (1, 0),
+(-1, 1), (0, 1), (1, 1); the other four rows hold only t < s, which meet s from their side. The
+rows and the cells along x out of reach of s are skipped, as in a full stencil. A pass over s
+lists the pairs (s, t) in that order (about half the candidates of a full stencil, each found
+once); a second pass writes each pair into both rows. A row then lists its partners in the
+order of their sorted positions: those before s (where the pair was listed from the partner's
+side), then those after (listed from this side, the pair's *owner*): the same list, slot for
+slot, as a full stencil in the grid's traversal order gives. The owner slot of a pair knows its
+twin, the partner's slot of the same pair (``tw``), and each row where its owner slots begin
+(``own0``): the force kernel evaluates a pair once, at its owner slot
+(:func:`.contact.contact_forces_parallel`).
+"""
+
+from __future__ import annotations
+
+from numba import njit, prange
+
+from softbody_server.physics.collide.slots import G_E, G_LO, G_N
+
+
+@njit(cache=True, nogil=True)
+def list_pairs(n_in, X, body, grid, geo, cid, start, order, sX, sB, arow, reach, bodies, selfc,
+               PA, cnt, cown):  # fmt: skip
+    """Pass 1: every pair within ``reach`` of the ``n_in`` particles in the (built) grid, once,
+    as sorted positions ``(PA[0, m], PA[1, m])``, s < t, in the order of s; ``cnt[i]`` the
+    pairs row i owns, ``cnt`` cleared for :func:`fill_rows` to count. Returns the number of
+    pairs (at least as many as ``PA`` has columns: it was too short).
+
+    One loop nest, no inline helper taking arrays: numba increments and decrements the
+    reference count of each array passed to an inlined helper at every call (an atomic
+    operation each: about 125 ns per particle with a helper)."""
+    reach2 = reach * reach
+    cnt[:] = 0
+    cown[:] = 0
+    cap = PA.shape[1] - 1  # the last column: where candidates past the end are written
+    e = geo[G_E]
+    nx = int(geo[G_N])
+    ny = int(geo[G_N + 1])
+    nz = int(geo[G_N + 2])
+    m = 0
+    for s in range(n_in):
+        p = order[s]
+        i = arow[p]
+        m0 = m
+        c = cid[p]
+        bp = sB[s]
+        xp = sX[0, s]
+        yp = sX[1, s]
+        zp = sX[2, s]
+        ix = c % nx
+        iy = (c // nx) % ny
+        iz = c // (nx * ny)
+        lx = xp - (geo[G_LO] + ix * e)
+        ly = yp - (geo[G_LO + 1] + iy * e)
+        lz = zp - (geo[G_LO + 2] + iz * e)
+        ex = e - lx
+        xm = max(ix - 1, 0)
+        xp1 = min(ix + 1, nx - 1)
+        # the own row (the rest of s's cell, and the next cell when within reach), then the
+        # rows (dy, dz) = (1, 0), (-1, 1), (0, 1), (1, 1)
+        for r in range(5):
+            if r == 0:
+                a = s + 1
+                b = start[nx * (iy + ny * iz) + (xp1 if ex * ex < reach2 else ix) + 1]
+            else:
+                dy = 1 if r == 1 else r - 3
+                dz = 0 if r == 1 else 1
+                jy = iy + dy
+                jz = iz + dz
+                if jy < 0 or jy >= ny or jz >= nz:
+                    continue
+                ey = ly if dy < 0 else (e - ly if dy > 0 else 0.0)
+                ez = e - lz if dz > 0 else 0.0
+                w2 = reach2 - ey * ey - ez * ez
+                if w2 <= 0.0:
+                    continue  # the whole row is out of reach
+                row = nx * (jy + ny * jz)
+                a = start[row + (xm if lx * lx < w2 else ix)]
+                b = start[row + (xp1 if ex * ex < w2 else ix) + 1]
+            if not selfc:
+                # other bodies only: branch-free (a mispredicted branch per candidate costs
+                # more than the test), each candidate written and kept when it is a pair
+                for t in range(a, b):
+                    rx = xp - sX[0, t]
+                    ry = yp - sX[1, t]
+                    rz = zp - sX[2, t]
+                    ok = (rx * rx + ry * ry + rz * rz < reach2) & (sB[t] != bp) & bodies
+                    k = min(m, cap)
+                    PA[0, k] = s
+                    PA[1, k] = t
+                    m += ok
+                continue
+            for t in range(a, b):
+                rx = xp - sX[0, t]
+                ry = yp - sX[1, t]
+                rz = zp - sX[2, t]
+                if not (rx * rx + ry * ry + rz * rz < reach2):
+                    continue
+                q = order[t]
+                if sB[t] == bp:
+                    # lattice neighbours never collide (contact._skip, written out)
+                    if (abs(grid[p, 0] - grid[q, 0]) <= 1 and abs(grid[p, 1] - grid[q, 1]) <= 1
+                            and abs(grid[p, 2] - grid[q, 2]) <= 1):  # fmt: skip
+                        continue
+                elif not bodies:
+                    continue
+                k = min(m, cap)
+                PA[0, k] = s
+                PA[1, k] = t
+                m += 1
+        cown[i] = m - m0
+    return m
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def fill_rows(pairs, PA, order, arow, X, surf, rs, cnt, cown, nbr, act, ar, tw, own0, ors, ocnt,
+              onbr, oact, oar, Xb):  # fmt: skip
+    """Pass 2: the ``pairs`` of :func:`list_pairs` into both rows (``rs`` the row starts from
+    ``cnt``; ``nbr`` the partners, ``tw`` each owner slot's twin, ``own0[i]`` row i's first
+    owner slot), the anchors ``act, ar`` carried over from the previous list ``ors, ocnt, onbr,
+    oact, oar`` (same rows), and ``Xb`` the build positions. Returns the slots used."""
+    R = surf.shape[0]
+    rs[0] = 0
+    for m in range(pairs):
+        cnt[arow[order[PA[0, m]]]] += 1
+        cnt[arow[order[PA[1, m]]]] += 1
+    for i in range(R):
+        rs[i + 1] = rs[i] + cnt[i]
+        own0[i] = rs[i + 1] - cown[i]
+        cnt[i] = 0
+    for m in range(pairs):  # in the order of s: each row's partners by sorted position
+        p = order[PA[0, m]]
+        q = order[PA[1, m]]
+        i = arow[p]
+        j = arow[q]
+        kp = rs[i] + cnt[i]
+        kq = rs[j] + cnt[j]
+        cnt[i] += 1
+        cnt[j] += 1
+        nbr[kp] = q
+        nbr[kq] = p
+        tw[kp] = kq
+    for i in prange(R):
+        _carry(i, rs, cnt, nbr, act, ar, ors, ocnt, onbr, oact, oar)
+        p = surf[i]
+        Xb[0, i] = X[0, p]
+        Xb[1, i] = X[1, p]
+        Xb[2, i] = X[2, p]
+    return rs[R]
+
+
+@njit(inline="always")
+def _carry(i, rs, cnt, nbr, act, ar, ors, ocnt, onbr, oact, oar):
+    """Row i's anchors from the previous list: both list the partners in about the same
+    (sorted) order, so the search resumes after the last match."""
+    j0 = ors[i]
+    m = ocnt[i]
+    j = 0
+    for k in range(rs[i], rs[i] + cnt[i]):
+        q = nbr[k]
+        act[k] = 0
+        for _ in range(m):
+            jj = j0 + j
+            j = j + 1 if j + 1 < m else 0
+            if onbr[jj] == q:
+                if oact[jj]:
+                    act[k] = 1
+                    ar[k, 0] = oar[jj, 0]
+                    ar[k, 1] = oar[jj, 1]
+                    ar[k, 2] = oar[jj, 2]
+                break
