@@ -17,14 +17,14 @@ with ``P_t`` the projection onto the contact plane and ``k_t = k_c`` (the pair's
 matrix stays k_c I, so the explicit stability bound is unchanged). A new contact starts with
 s = 0. Below the cone the spring holds the pair still (no creep: a block on a 20 deg incline of
 another body moves under 0.1 mm/s); on it the friction is exactly mu f_n (sliding at
-g (sin - mu cos)). Each pair's anchor lives in its slot of the pair list (below), one per side,
-written only by that side's particle: race-free, every contact has one (no per-particle limit;
-until the pair list an anchor table of 16 slots per particle gave contacts beyond the 16th
-damping-only friction), and both sides compute exactly negated s, so the third law still holds
-to rounding. Anchors are cleared on a reset, a change of the contact coefficients and a cut.
-Friction and damping only dissipate, the anchor's slide and the loss of an anchor only lose its
-spring energy; the
-elastic parts ``1/2 k_c (d - r)^2`` and ``1/2 k_t |s|^2`` per pair are counted in
+g (sin - mu cos)). Each pair's anchor lives in its slots of the pair list (below), one per
+side, both written by the pair's one evaluation (the partner's side mirrored: exactly the
+negated anchor that side's formula gives): race-free, every contact has one (no per-particle
+limit; until the pair list an anchor table of 16 slots per particle gave contacts beyond the
+16th damping-only friction), and the implicit solves read either side. Anchors are cleared on
+a reset, a change of the contact coefficients and a cut. Friction and damping only dissipate,
+the anchor's slide and the loss of an anchor only lose its spring energy; the elastic parts
+``1/2 k_c (d - r)^2`` and ``1/2 k_t |s|^2`` per pair are counted in
 :meth:`ContactTerm.energy`, so contacts create no energy (the hard-case rule).
 
 Which pairs: surface particles (:func:`surface_particles`) of different bodies when ``bodies``,
@@ -47,13 +47,16 @@ falling pile). The grid covers the bounding box of the particles that can collid
 of edge ``reach`` (coarser only when the box would need more than ``8 P`` cells), numbered x
 fastest, so the three cells of a row around a particle are one contiguous range of the sorted
 particles (no hash collisions to filter); a build finds each pair once, from a half stencil
-of 5 such ranges (:mod:`.build`), and writes it into both rows; rows out of reach are skipped. Which particles enter the grid: surface particles only, and without self
-contacts only those inside another body's bounding box grown by the reach (for two stacked
-bodies: the contact layer). The forces are GATHERED: each particle sums its own list slots
-(every pair is evaluated from both sides, with exactly negated differences), so the parallel
-loop has no races and Newton's third law holds to rounding. The list's slots are allocated when
-the term is built and grown only when a build needs more than any before (amortised; every
-other array is allocated once).
+of 5 such ranges (:mod:`.build`), and writes it into both rows; rows out of reach are skipped.
+Which particles enter the grid: surface particles only, and without self contacts only those
+inside another body's bounding box grown by the reach (for two stacked bodies: the contact
+layer). Each pair is evaluated ONCE, at its owner slot (the side that listed it), which adds
+the force to its particle and leaves the negated force and the mirrored anchor in the twin
+slot, the partner's slot of the pair; a second pass adds each row's twin slots in slot order.
+Each parallel pass writes only its rows' columns and slots (a twin has one owner), so there are
+no races, the sums are the same on any thread count, and Newton's third law holds to rounding.
+The list's slots are allocated when the term is built and grown only when a build needs more
+than any before (amortised; every other array is allocated once).
 
 Defaults: ``radius = 0`` -> ``RADIUS_FRACTION`` a (a = the smallest lattice spacing). The issue
 proposed a / 4 (d = a / 2); but a particle centred over another lattice's square cell face is

@@ -48,11 +48,11 @@ def _friction(k, act, ar, rx, ry, rz, nxv, nyv, nzv, wx, wy, wz, wn, fn, mu, kt,
         sx -= sn * nxv
         sy -= sn * nyv
         sz -= sn * nzv
-        sm = math.sqrt(sx * sx + sy * sy + sz * sz)
+        s2 = sx * sx + sy * sy + sz * sz
         smax = mu * fn / kt
-        if sm > smax:  # slide: the anchor follows to the cone
+        if s2 > smax * smax:  # slide: the anchor follows to the cone
             stick = 1
-            sc = smax / sm
+            sc = smax / math.sqrt(s2)
             sx *= sc
             sy *= sc
             sz *= sc
@@ -65,10 +65,11 @@ def _friction(k, act, ar, rx, ry, rz, nxv, nyv, nzv, wx, wy, wz, wn, fn, mu, kt,
     gx = -kt * sx - cn * tx
     gy = -kt * sy - cn * ty
     gz = -kt * sz - cn * tz
-    gm = math.sqrt(gx * gx + gy * gy + gz * gz)
-    if gm > mu * fn:
+    g2 = gx * gx + gy * gy + gz * gz
+    lim = mu * fn
+    if g2 > lim * lim:  # (the square roots only where a limit clamps)
         stick = 1
-        sc = mu * fn / gm
+        sc = lim / math.sqrt(g2)
         gx *= sc
         gy *= sc
         gz *= sc
@@ -77,11 +78,14 @@ def _friction(k, act, ar, rx, ry, rz, nxv, nyv, nzv, wx, wy, wz, wn, fn, mu, kt,
 
 
 @njit(inline="always")
-def _gather(i, p, X, V, par, rs, cnt, nbr, act, ar, F_ext, F):
-    """Row ``i`` (particle p): ``F[:, p] = F_ext[:, p] +`` p's contacts over its list slots."""
-    fx = F_ext[0, p]
-    fy = F_ext[1, p]
-    fz = F_ext[2, p]
+def _owned(i, p, X, V, par, rs, cnt, nbr, act, ar, tw, own0, pf, F):
+    """Row ``i`` (particle p): its owned pairs (slots ``own0[i]:``), each evaluated once:
+    ``F[:, p] +=`` their forces; each twin slot (the partner's slot of the pair) gets the
+    negated force in ``pf`` (0: no contact) and the mirrored anchor (flag, ``-ar``: what the
+    partner's side of the same formula gives, exactly negated)."""
+    fx = F[0, p]
+    fy = F[1, p]
+    fz = F[2, p]
     d = par[P_D]
     d2 = d * d
     kc = par[P_K]
@@ -91,53 +95,80 @@ def _gather(i, p, X, V, par, rs, cnt, nbr, act, ar, F_ext, F):
     xp = X[0, p]
     yp = X[1, p]
     zp = X[2, p]
-    for k in range(rs[i], rs[i] + cnt[i]):
+    for k in range(own0[i], rs[i] + cnt[i]):
         q = nbr[k]
+        j = tw[k]
         rx = xp - X[0, q]
         ry = yp - X[1, q]
         rz = zp - X[2, q]
         r2 = rx * rx + ry * ry + rz * rz
+        pf[j, 0] = pf[j, 1] = pf[j, 2] = 0.0
         if r2 >= d2 or r2 == 0.0:
-            act[k] = 0  # not in contact: its anchor is gone
+            act[k] = act[j] = 0  # not in contact: its anchor is gone
             continue
         r = math.sqrt(r2)
-        nxv = rx / r
-        nyv = ry / r
-        nzv = rz / r
+        ir = 1.0 / r
+        nxv = rx * ir
+        nyv = ry * ir
+        nzv = rz * ir
         wx = V[0, p] - V[0, q]
         wy = V[1, p] - V[1, q]
         wz = V[2, p] - V[2, q]
         wn = wx * nxv + wy * nyv + wz * nzv
         fn = kc * (d - r) - cn * wn
         if fn <= 0.0:
-            act[k] = 0
+            act[k] = act[j] = 0
             continue
-        fx += fn * nxv
-        fy += fn * nyv
-        fz += fn * nzv
+        gx = gy = gz = 0.0
         if mu > 0.0:
             gx, gy, gz = _friction(k, act, ar, rx, ry, rz, nxv, nyv, nzv, wx, wy, wz, wn, fn,
                                    mu, kt, cn)  # fmt: skip
-            fx += gx
-            fy += gy
-            fz += gz
+            act[j] = act[k]
+            ar[j, 0] = -ar[k, 0]
+            ar[j, 1] = -ar[k, 1]
+            ar[j, 2] = -ar[k, 2]
         else:
-            act[k] = 0
+            act[k] = act[j] = 0
+        ux = fn * nxv + gx
+        uy = fn * nyv + gy
+        uz = fn * nzv + gz
+        fx += ux
+        fy += uy
+        fz += uz
+        pf[j, 0] = -ux
+        pf[j, 1] = -uy
+        pf[j, 2] = -uz
     F[0, p] = fx
     F[1, p] = fy
     F[2, p] = fz
 
 
 @njit(cache=True, nogil=True, fastmath=True, parallel=True)
-def contact_forces_parallel(surf, X, V, par, rs, cnt, nbr, act, ar, F_ext, F):
-    """``F = F_ext + contact forces at (X, V)`` for the particles with list slots (``F`` holds
-    ``F_ext`` already; the pair list is valid for X): a parallel gather, race-free (each
-    particle writes its own column and list row). Also the one-thread path: numba compiles a
-    gather loop body 6x faster with ``parallel`` than without (2 x 22^3 bodies, the grid
-    gather: 1.3 vs 7.9 ms on one thread)."""
+def contact_forces_parallel(surf, X, V, par, rs, cnt, nbr, act, ar, tw, own0, pf, F):
+    """``F += contact forces at (X, V)`` for the particles with list slots (``F`` holds the
+    external forces; the pair list is valid for X), each pair evaluated once, at its owner slot
+    (:mod:`.build`): a parallel pass over the rows' owned pairs (each writes its own column,
+    its owned slots and their twins, each twin written by its one owner), then a parallel pass
+    adding each row's twin slots' forces ``pf`` in slot order: race-free, the same sums on any
+    thread count, and Newton's third law to rounding. Also the one-thread path: numba
+    compiles a loop body 6x faster with ``parallel`` than without (2 x 22^3 bodies, the
+    grid gather: 1.3 vs 7.9 ms on one thread)."""
     for i in prange(surf.shape[0]):
         if cnt[i] > 0:
-            _gather(i, surf[i], X, V, par, rs, cnt, nbr, act, ar, F_ext, F)
+            _owned(i, surf[i], X, V, par, rs, cnt, nbr, act, ar, tw, own0, pf, F)
+    for i in prange(surf.shape[0]):
+        if own0[i] > rs[i]:
+            p = surf[i]
+            fx = F[0, p]
+            fy = F[1, p]
+            fz = F[2, p]
+            for k in range(rs[i], own0[i]):
+                fx += pf[k, 0]
+                fy += pf[k, 1]
+                fz += pf[k, 2]
+            F[0, p] = fx
+            F[1, p] = fy
+            F[2, p] = fz
 
 
 @njit(cache=True, nogil=True)

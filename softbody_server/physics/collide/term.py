@@ -97,10 +97,11 @@ class ContactTerm:
         self.PA = np.zeros((2, SLOTS * R // 2), np.int32)  # scratch of a build: the pairs
         self.stale = True
 
-    @staticmethod
-    def _new_owners(rows: int, slots: int) -> tuple:
-        """A list's owner slots: each one's twin (``tw``), each row's first (``own0``)."""
-        return np.zeros(slots, np.int32), np.zeros(rows, np.int32)
+    def _new_owners(self, rows: int, slots: int) -> tuple:
+        """A list's owner slots: each one's twin (``tw``), each row's first (``own0``); and the
+        force kernel's scratch (``pf``: the force of each slot's pair from its owner)."""
+        return (np.zeros(slots, np.int32), np.zeros(rows, np.int32),
+                np.zeros((slots, 3), self.model.dtype))  # fmt: skip
 
     def _new_list(self, rows: int, slots: int) -> tuple:
         """An empty pair list: row starts, partners, anchor flags and anchors (float32 models
@@ -182,7 +183,7 @@ class ContactTerm:
             self._owners[1] = self._new_owners(R, 4 * pairs)
         cur, new = self._lists
         args = (pairs, self.PA, self.order, self.anchor_row, X, self.surface_index, new[0],
-                new[1], self.cown, new[2], new[3], new[4], *self._owners[1], *cur,
+                new[1], self.cown, new[2], new[3], new[4], *self._owners[1][:2], *cur,
                 self.Xb)  # fmt: skip
         self._run(fill_rows, args, parallel, 0)
         self._lists = [new, cur]
@@ -204,7 +205,7 @@ class ContactTerm:
                                       self.allow, self.par[P_SELF] != 0, half * half):  # fmt: skip
             self._rebuild(X, parallel)
         np.copyto(self.total, f_ext)
-        args = (self.surface_index, X, V, self.par, *self._lists[0], f_ext, self.total)
+        args = (self.surface_index, X, V, self.par, *self._lists[0], *self._owners[0], self.total)
         self._run(contact_forces_parallel, args, parallel)
         return self.total
 
