@@ -2,6 +2,7 @@
 
     python scripts/bench_collisions.py [--repeats 40] [--csv out.csv] [--only two,bodies,drop,mesh]
     python scripts/bench_collisions.py --old /path/to/old/checkout --rounds 2 [the same options]
+    python scripts/bench_collisions.py --only drop --parts --clock cpu   (where drop's time goes)
 
 1. Two 22^3 blocks (10,648 particles each, spacing 0.05 m), the upper resting on the lower:
    the wall time of one substep (forces + update) and of one frame (dt = 10 ms, "auto"
@@ -120,6 +121,48 @@ def drop_bodies(count: int, n: int, a: float) -> str:
     return "".join(out)
 
 
+def drop_parts(sim) -> None:
+    """``--parts``: where the contact term's time goes in the ``drop`` run (a second run, its
+    kernels timed one by one with ``CLOCK``; the timing adds a little to each)."""
+    import softbody_server.physics.collide.term as term_module
+
+    term = sim._arrays.terms[0]
+    spent = {}
+
+    def timed(name, fn):
+        def call(*a, **k):
+            t0 = CLOCK()
+            out = fn(*a, **k)
+            spent[name] = spent.get(name, 0.0) + CLOCK() - t0
+            return out
+
+        return call
+
+    names = {"moved_beyond": "skin check", "build_grid": "rebuild: grid",
+             "list_pairs": "rebuild: pairs", "allowance": "rebuild: allowance"}  # fmt: skip
+    saved = {n: getattr(term_module, n) for n in names if hasattr(term_module, n)}
+    run = term._run
+    for n, fn in saved.items():  # (an older checkout may lack some)
+        setattr(term_module, n, timed(names[n], fn))
+    term._run = lambda kernel, *a: timed(
+        {"fill_rows": "rebuild: rows"}.get(kernel.__name__, "forces"), run
+    )(kernel, *a)
+    count = 0
+    try:
+        for _ in range(150):
+            n = sim.substep_count()
+            h = sim.params.dt / n
+            for _ in range(n):
+                sim.substep(h)
+            count += n
+    finally:
+        for n, fn in saved.items():
+            setattr(term_module, n, fn)
+        del term._run
+    print(f"  drop parts (ms per substep, {term.builds} builds): " + ", ".join(
+        f"{k} {v / count * 1e3:.4f}" for k, v in spent.items()))  # fmt: skip
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=40)
@@ -136,6 +179,8 @@ def main() -> None:
     ap.add_argument("--old", type=Path, default=None,
                     help="a checkout of the old code: run old and new alternately")  # fmt: skip
     ap.add_argument("--rounds", type=int, default=2, help="rounds of old and new (--old)")
+    ap.add_argument("--parts", action="store_true",
+                    help="drop: also time the contact term's kernels one by one")  # fmt: skip
     args = ap.parse_args()
     if args.old is not None:
         compare(args)
@@ -211,6 +256,8 @@ def main() -> None:
                   f"  ratio {total[True] / total[False]:.2f}")  # fmt: skip
             rows.append(["drop_16", sims[True].model.particle_count, total[False] / count,
                          total[True] / count, builds, ""])  # fmt: skip
+            if args.parts:
+                drop_parts(make(folder, "dropparts", HEAD + bodies + col))
         # 4. a 100k-face mesh obstacle
         if "mesh" in only:
             import trimesh
