@@ -18,6 +18,8 @@ from softbody_server.physics.collide.slots import (
     P_SELF,
 )
 
+TINY = 1e-300  # (a normal float64, below the rounding of any squared length the kernels meet)
+
 
 @njit(inline="always")
 def _skip(p, q, body, grid, bodies, selfc):
@@ -50,12 +52,13 @@ def _friction(k, act, ar, rx, ry, rz, nxv, nyv, nzv, wx, wy, wz, wn, fn, mu, kt,
         sz -= sn * nzv
         s2 = sx * sx + sy * sy + sz * sz
         smax = mu * fn / kt
-        if s2 > smax * smax:  # slide: the anchor follows to the cone
-            stick = 1
-            sc = smax / math.sqrt(s2)
-            sx *= sc
-            sy *= sc
-            sz *= sc
+        # slide: the anchor follows to the cone (branch-free: which one is unpredictable;
+        # + TINY: s = 0 gives a finite quotient under fastmath, and leaves any other s2 as is)
+        stick = 1 if s2 > smax * smax else 2
+        sc = min(1.0, smax / math.sqrt(s2 + TINY))
+        sx *= sc
+        sy *= sc
+        sz *= sc
     ar[k, 0] = rx - sx
     ar[k, 1] = ry - sy
     ar[k, 2] = rz - sz
@@ -67,12 +70,11 @@ def _friction(k, act, ar, rx, ry, rz, nxv, nyv, nzv, wx, wy, wz, wn, fn, mu, kt,
     gz = -kt * sz - cn * tz
     g2 = gx * gx + gy * gy + gz * gz
     lim = mu * fn
-    if g2 > lim * lim:  # (the square roots only where a limit clamps)
-        stick = 1
-        sc = lim / math.sqrt(g2)
-        gx *= sc
-        gy *= sc
-        gz *= sc
+    stick = 1 if g2 > lim * lim else stick
+    sc = min(1.0, lim / math.sqrt(g2 + TINY))
+    gx *= sc
+    gy *= sc
+    gz *= sc
     act[k] = stick
     return gx, gy, gz
 
