@@ -29,8 +29,8 @@ from softbody_server.physics.collide.slots import G_E, G_LO, G_N
 def list_pairs(n_in, X, body, grid, geo, cid, start, order, sX, sB, arow, reach, bodies, selfc,
                PA, cnt, cown):  # fmt: skip
     """Pass 1: every pair within ``reach`` of the ``n_in`` particles in the (built) grid, once,
-    as sorted positions ``(PA[0, m], PA[1, m])``, s < t, in the order of s; ``cnt[i]`` the
-    pairs row i owns, ``cnt`` cleared for :func:`fill_rows` to count. Returns the number of
+    as sorted positions ``(PA[0, m], PA[1, m])``, s < t, in the order of s; ``cown[i]`` the
+    pairs row i owns; ``cnt`` cleared for :func:`fill_rows` to count. Returns the number of
     pairs (at least as many as ``PA`` has columns: it was too short).
 
     One loop nest, no inline helper taking arrays: numba increments and decrements the
