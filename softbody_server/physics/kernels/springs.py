@@ -27,6 +27,8 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit, prange
 
+from softbody_server.physics.layout import GLANES
+
 BLOCK = 256  # particles per parallel work item (fits L1 with its 3 force accumulators)
 
 # indices into the coefficient array c
@@ -80,104 +82,129 @@ fold away.
 
 
 @njit(inline="always")
-def _block_springs(X, V, run_ptr, runs, groups, bits, slot_rest, rest_tab, kscale_tab, k, b,
-                   blk, s, n, f, TABLE, DAMP, FT, ZERO, ONE, TINY):  # fmt: skip
-    """The spring (+ damping) forces of block ``blk`` (particles ``s .. s + n``) into ``f``, a
-    C-contiguous ``(3, BLOCK)`` block of the kernels' scratch (its rows are read at fixed
-    distances from row 0, see below).
+def _run_springs(X, V, bits, rest_tab, kscale_tab, k, b, s, i0, nch, W, lo, hi, offs, slots, f,
+                 TABLE, DAMP, FT, ONE, TINY):  # fmt: skip
+    """The springs of one run (``_SPRING_LOOP_DOC``) into ``f``: ``nch`` loops of ``W`` lanes
+    from block-local particle ``i0``, lanes outside ``lo .. hi`` masked.
 
     The lane arithmetic is written out once per group member: with an inlined helper function
     for it (returning the term and its vector) the serial kernels (``parallel=False``, small
     bodies) were no longer vectorised: a 13^3 block took 0.178 against 0.024 ms per substep, while
     the parallel ones kept their speed."""
+    # The three force rows are addressed from row 0, as f[0, q + a BLOCK] (f is a C-contiguous
+    # (3, BLOCK) block of the scratch): their distances are then compile-time constants and LLVM
+    # proves that the three store streams never overlap, instead of testing it at run time
+    # before every run (f[a, q]'s row stride is a run-time value).
+    B1 = np.uintp(BLOCK)
+    B2 = np.uintp(2 * BLOCK)
+    o0, o1, o2 = offs
+    k0, k1, k2, b0, b1, b2, L0, L1, L2 = slots
+    for c in range(nch):
+        for ll in range(W):
+            i = i0 + c * W + ll
+            q = np.uintp(i)
+            p = np.uintp(s + i)
+            inr = FT((i >= lo) & (i < hi))
+            bp = bits[p]
+            x0 = X[0, p]
+            y0 = X[1, p]
+            z0 = X[2, p]
+            if DAMP:
+                u0 = V[0, p]
+                v0 = V[1, p]
+                w0 = V[2, p]
+            # member 0
+            j = np.uintp(s + i + o0)
+            dx = X[0, j] - x0
+            dy = X[1, j] - y0
+            dz = X[2, j] - z0
+            inv_l = ONE / np.sqrt(max(dx * dx + dy * dy + dz * dz, TINY))
+            if TABLE:
+                fs = k * kscale_tab[k0, p] * (ONE - rest_tab[k0, p] * inv_l)
+            else:
+                fs = k * (ONE - L0 * inv_l)
+            if DAMP:
+                fs += (b * ((V[0, j] - u0) * dx + (V[1, j] - v0) * dy + (V[2, j] - w0) * dz)
+                       * inv_l * inv_l)  # fmt: skip
+            fs *= inr * FT((bp >> b0) & 1)
+            fx = fs * dx
+            fy = fs * dy
+            fz = fs * dz
+            # member 1
+            j = np.uintp(s + i + o1)
+            dx = X[0, j] - x0
+            dy = X[1, j] - y0
+            dz = X[2, j] - z0
+            inv_l = ONE / np.sqrt(max(dx * dx + dy * dy + dz * dz, TINY))
+            if TABLE:
+                fs = k * kscale_tab[k1, p] * (ONE - rest_tab[k1, p] * inv_l)
+            else:
+                fs = k * (ONE - L1 * inv_l)
+            if DAMP:
+                fs += (b * ((V[0, j] - u0) * dx + (V[1, j] - v0) * dy + (V[2, j] - w0) * dz)
+                       * inv_l * inv_l)  # fmt: skip
+            fs *= inr * FT((bp >> b1) & 1)
+            fx += fs * dx
+            fy += fs * dy
+            fz += fs * dz
+            # member 2
+            j = np.uintp(s + i + o2)
+            dx = X[0, j] - x0
+            dy = X[1, j] - y0
+            dz = X[2, j] - z0
+            inv_l = ONE / np.sqrt(max(dx * dx + dy * dy + dz * dz, TINY))
+            if TABLE:
+                fs = k * kscale_tab[k2, p] * (ONE - rest_tab[k2, p] * inv_l)
+            else:
+                fs = k * (ONE - L2 * inv_l)
+            if DAMP:
+                fs += (b * ((V[0, j] - u0) * dx + (V[1, j] - v0) * dy + (V[2, j] - w0) * dz)
+                       * inv_l * inv_l)  # fmt: skip
+            fs *= inr * FT((bp >> b2) & 1)
+            fx += fs * dx
+            fy += fs * dy
+            fz += fs * dz
+            f[0, q] += fx
+            f[0, q + B1] += fy
+            f[0, q + B2] += fz
+
+
+@njit(inline="always")
+def _block_springs(X, V, run_ptr, runs, groups, bits, slot_rest, rest_tab, kscale_tab, k, b,
+                   blk, s, n, f, TABLE, DAMP, FT, ZERO, ONE, TINY):  # fmt: skip
+    """The spring (+ damping) forces of block ``blk`` (particles ``s .. s + n``) into ``f``, a
+    C-contiguous ``(3, BLOCK)`` block of the kernels' scratch (its rows are read at fixed
+    distances from row 0, see :func:`_run_springs`).
+
+    A run whose loop is a multiple of ``GLANES`` (nearly all: ``physics.layout`` widens them)
+    is stepped as ``length / GLANES`` loops of exactly ``GLANES`` lanes: a constant trip count,
+    which LLVM compiles to one 16-wide iteration with no remainder code, no trip-count checks
+    and no epilogue dispatch (about 3 ns less per run: bunny at 40, one thread, fused kernel
+    0.161 -> 0.147 ms per substep; a full block unchanged). The few runs that cannot be
+    widened (at the ends of the particle array, or bodies of under 16 particles) take one loop
+    of their own length. Both are the same lanes in the same 16-wide arithmetic."""
     for i in range(n):
         f[0, i] = ZERO
         f[1, i] = ZERO
         f[2, i] = ZERO
-    # In the spring loop the three force rows are addressed from row 0, as f[0, q + a BLOCK] (f is
-    # a C-contiguous (3, BLOCK) block of the scratch): their distances are then compile-time
-    # constants and LLVM proves that the three store streams never overlap, instead of testing
-    # it at run time before every run (f[a, q]'s row stride is a run-time value).
-    B1 = np.uintp(BLOCK)
-    B2 = np.uintp(2 * BLOCK)
     G = groups.shape[0]
     for g in range(G):
         # the group's slots; a missing member (-1) reads slot 0's tables and bit 31 (never set)
         k0, k1, k2 = max(groups[g, 0], 0), max(groups[g, 1], 0), max(groups[g, 2], 0)
         b0, b1, b2 = groups[g, 0] & 31, groups[g, 1] & 31, groups[g, 2] & 31
-        L0, L1, L2 = slot_rest[k0], slot_rest[k1], slot_rest[k2]
+        slots = (k0, k1, k2, b0, b1, b2, slot_rest[k0], slot_rest[k1], slot_rest[k2])
         for r in range(run_ptr[blk * G + g], run_ptr[blk * G + g + 1]):
             i0 = np.int64(runs[r, 0])
-            i1 = i0 + np.int64(runs[r, 1])
-            lo = np.int64(runs[r, 2])  # the run's springs; i0 .. i1 is widened to vectors
+            w = np.int64(runs[r, 1])
+            lo = np.int64(runs[r, 2])  # the run's springs; i0 .. i0 + w is widened to vectors
             hi = np.int64(runs[r, 3])
-            o0, o1, o2 = np.int64(runs[r, 4]), np.int64(runs[r, 5]), np.int64(runs[r, 6])
-            for i in range(i0, i1):
-                q = np.uintp(i)
-                p = np.uintp(s + i)
-                inr = FT((i >= lo) & (i < hi))
-                bp = bits[p]
-                x0 = X[0, p]
-                y0 = X[1, p]
-                z0 = X[2, p]
-                if DAMP:
-                    u0 = V[0, p]
-                    v0 = V[1, p]
-                    w0 = V[2, p]
-                # member 0
-                j = np.uintp(s + i + o0)
-                dx = X[0, j] - x0
-                dy = X[1, j] - y0
-                dz = X[2, j] - z0
-                inv_l = ONE / np.sqrt(max(dx * dx + dy * dy + dz * dz, TINY))
-                if TABLE:
-                    fs = k * kscale_tab[k0, p] * (ONE - rest_tab[k0, p] * inv_l)
-                else:
-                    fs = k * (ONE - L0 * inv_l)
-                if DAMP:
-                    fs += (b * ((V[0, j] - u0) * dx + (V[1, j] - v0) * dy + (V[2, j] - w0) * dz)
-                           * inv_l * inv_l)  # fmt: skip
-                fs *= inr * FT((bp >> b0) & 1)
-                fx = fs * dx
-                fy = fs * dy
-                fz = fs * dz
-                # member 1
-                j = np.uintp(s + i + o1)
-                dx = X[0, j] - x0
-                dy = X[1, j] - y0
-                dz = X[2, j] - z0
-                inv_l = ONE / np.sqrt(max(dx * dx + dy * dy + dz * dz, TINY))
-                if TABLE:
-                    fs = k * kscale_tab[k1, p] * (ONE - rest_tab[k1, p] * inv_l)
-                else:
-                    fs = k * (ONE - L1 * inv_l)
-                if DAMP:
-                    fs += (b * ((V[0, j] - u0) * dx + (V[1, j] - v0) * dy + (V[2, j] - w0) * dz)
-                           * inv_l * inv_l)  # fmt: skip
-                fs *= inr * FT((bp >> b1) & 1)
-                fx += fs * dx
-                fy += fs * dy
-                fz += fs * dz
-                # member 2
-                j = np.uintp(s + i + o2)
-                dx = X[0, j] - x0
-                dy = X[1, j] - y0
-                dz = X[2, j] - z0
-                inv_l = ONE / np.sqrt(max(dx * dx + dy * dy + dz * dz, TINY))
-                if TABLE:
-                    fs = k * kscale_tab[k2, p] * (ONE - rest_tab[k2, p] * inv_l)
-                else:
-                    fs = k * (ONE - L2 * inv_l)
-                if DAMP:
-                    fs += (b * ((V[0, j] - u0) * dx + (V[1, j] - v0) * dy + (V[2, j] - w0) * dz)
-                           * inv_l * inv_l)  # fmt: skip
-                fs *= inr * FT((bp >> b2) & 1)
-                fx += fs * dx
-                fy += fs * dy
-                fz += fs * dz
-                f[0, q] += fx
-                f[0, q + B1] += fy
-                f[0, q + B2] += fz
+            offs = (np.int64(runs[r, 4]), np.int64(runs[r, 5]), np.int64(runs[r, 6]))
+            if w % GLANES == 0:
+                _run_springs(X, V, bits, rest_tab, kscale_tab, k, b, s, i0, w // GLANES, GLANES,
+                             lo, hi, offs, slots, f, TABLE, DAMP, FT, ONE, TINY)  # fmt: skip
+            else:
+                _run_springs(X, V, bits, rest_tab, kscale_tab, k, b, s, i0, 1, w, lo, hi, offs,
+                             slots, f, TABLE, DAMP, FT, ONE, TINY)  # fmt: skip
 
 
 @functools.cache
