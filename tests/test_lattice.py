@@ -11,6 +11,7 @@ from softbody_server.geometry.lattice import (
     block_lattice,
     build_lattice,
     build_springs,
+    row_order,
     sorted_springs,
 )
 
@@ -61,22 +62,38 @@ def test_rest_lengths_and_stiffness():
     assert lattice.springs.dtype == np.int32 and lattice.springs.shape[1] == 2
 
 
-def test_particles_are_lexicographic_and_cells_reference_their_corners():
+@pytest.mark.parametrize("shape", [(6, 5, 7), (9, 3, 3), (3, 9, 3), (4, 4, 4)])
+def test_particles_are_in_row_order_and_cells_reference_their_corners(shape):
     rng = np.random.default_rng(3)
-    kept = rng.random((6, 5, 7)) < 0.4
+    kept = rng.random(shape) < 0.4
     origin = np.array([0.1, -0.2, 0.3])
     h = 0.05
     lattice = build_lattice(kept, origin, h, neighbours=18)
     g = lattice.particle_grid.astype(np.int64)
-    keys = (g[:, 0] * 1000 + g[:, 1]) * 1000 + g[:, 2]
+    nodes = np.zeros(np.array(shape) + 1, bool)
+    nodes[tuple(g.T)] = True
+    a0, a1, a2 = row_order(nodes)
+    keys = (g[:, a0] * 1000 + g[:, a1]) * 1000 + g[:, a2]
     assert (np.diff(keys) > 0).all()
-    np.testing.assert_array_equal(lattice.cell_grid, np.argwhere(kept))
+    cg = lattice.cell_grid.astype(np.int64)
+    assert (np.diff((cg[:, a0] * 1000 + cg[:, a1]) * 1000 + cg[:, a2]) > 0).all()
+    np.testing.assert_array_equal(cg[np.lexsort(cg.T[::-1])], np.argwhere(kept))
+    assert (lattice.springs[:, 0] < lattice.springs[:, 1]).all()
     for c, offset in enumerate(CORNER_OFFSETS):
         np.testing.assert_array_equal(g[lattice.cells[:, c]], lattice.cell_grid + offset)
     np.testing.assert_allclose(lattice.particle_pos, origin + g * h)
     np.testing.assert_allclose(lattice.cell_centres, origin + (lattice.cell_grid + 0.5) * h)
     # particles only at corners of kept cells, and every one of them is used
     assert len(np.unique(lattice.cells)) == lattice.particle_count
+
+
+def test_rows_run_along_the_axis_of_the_longest_rows():
+    # a slab long in x: rows along x (x fastest); a cube (a tie) keeps grid order, z fastest
+    assert row_order(np.ones((20, 4, 6), bool)) == (1, 2, 0)
+    assert row_order(np.ones((4, 20, 6), bool)) == (0, 2, 1)
+    assert row_order(np.ones((5, 5, 5), bool)) == (0, 1, 2)
+    g = build_lattice(np.ones((19, 3, 5), bool), np.zeros(3), 1.0).particle_grid
+    np.testing.assert_array_equal(np.diff(g[:20, 0]), 1)  # the first row: x = 0 .. 19
 
 
 def test_springs_only_among_kept_particles():

@@ -35,8 +35,8 @@ def directions(neighbours: int) -> np.ndarray:
 
 
 def _half(neighbours: int) -> np.ndarray:
-    """The "positive" half of a neighbourhood (first non-zero component > 0): each spring once,
-    from its lower-index particle (particles are in lexicographic grid order)."""
+    """The "positive" half of a neighbourhood (first non-zero component > 0): each spring once
+    (from its lower-index particle when the particles are in x, y, z grid order)."""
     d = DIRECTIONS[:neighbours].astype(np.int64)
     first = np.where(d[:, 0] != 0, d[:, 0], np.where(d[:, 1] != 0, d[:, 1], d[:, 2]))
     return d[first > 0]
@@ -145,14 +145,35 @@ def _springs(grid, index, pos, neighbours) -> tuple[np.ndarray, np.ndarray]:
     return out[:used].copy(), out_length[:used].copy()
 
 
+def row_order(nodes: np.ndarray) -> tuple[int, int, int]:
+    """The axes of a lattice's particle order, slowest first: the last (fastest) is the one
+    along which the particles form the longest rows (fewest maximal runs of consecutive
+    particles), so that the explicit spring loops (``physics.layout``: one constant-offset
+    run per row and slot group, widened to 16 lanes) have the fewest runs and masked lanes;
+    the other two keep their order. Ties keep z fastest (a full block: x, y, z)."""
+    nodes = np.asarray(nodes, bool)
+    rows = []
+    for a in range(3):
+        prev = np.zeros_like(nodes)
+        sl = [slice(None)] * 3
+        sl[a] = slice(1, None)
+        src = [slice(None)] * 3
+        src[a] = slice(None, -1)
+        prev[tuple(sl)] = nodes[tuple(src)]
+        rows.append(int((nodes & ~prev).sum()))
+    fast = min((2, 1, 0), key=lambda a: rows[a])  # fewest rows; z, then y, on a tie
+    return (*(a for a in range(3) if a != fast), fast)
+
+
 def build_lattice(
     kept: np.ndarray, origin: np.ndarray, cell_size: float, neighbours: int = 26
 ) -> Lattice:
     """Particles at the corners of the ``kept (nx, ny, nz) bool`` cells, and their springs.
 
     Cell ``(i, j, k)`` spans ``origin + cell_size * [i, i+1) x ...``; particle lattice
-    coordinate ``g`` sits at ``origin + cell_size * g``. Particles and cells are in
-    lexicographic grid order.
+    coordinate ``g`` sits at ``origin + cell_size * g``. Particles and cells are in grid order
+    along the axes of :func:`row_order` (lexicographic, slowest axis first, the fastest the one
+    with the longest rows: x, y, z for a box), springs sorted by ``(i, j)`` with ``i < j``.
     """
     neighbours = check_neighbours(neighbours)
     kept = np.asarray(kept, dtype=bool)
@@ -161,18 +182,21 @@ def build_lattice(
     if not kept.any():
         raise UserError("no cell is kept: the mesh is too small to fill one cell")
     origin = np.asarray(origin, dtype=np.float64)
-    cell_grid = np.argwhere(kept).astype(np.int64)  # C order = lexicographic
     # a node is a particle when any of the (up to) 8 cells around it is kept
     nodes = np.zeros(tuple(np.array(kept.shape) + 1), dtype=bool)
     for dx, dy, dz in CORNER_OFFSETS:
         nodes[dx : dx + kept.shape[0], dy : dy + kept.shape[1], dz : dz + kept.shape[2]] |= kept
-    particle_grid = np.argwhere(nodes)
+    axes = row_order(nodes)
+    particle_grid = np.argwhere(nodes.transpose(axes))[:, np.argsort(axes)]
+    cell_grid = np.argwhere(kept.transpose(axes))[:, np.argsort(axes)].astype(np.int64)
     index = np.full(nodes.shape, -1, dtype=np.int32)
     index[tuple(particle_grid.T)] = np.arange(len(particle_grid), dtype=np.int32)
     corners = cell_grid[:, None, :] + CORNER_OFFSETS[None, :, :]  # (C, 8, 3)
     cells = index[corners[..., 0], corners[..., 1], corners[..., 2]]
     particle_pos = origin + particle_grid * float(cell_size)
     springs = _springs(particle_grid, index, particle_pos, neighbours)
+    if axes != (0, 1, 2):
+        springs = sorted_springs(*springs)  # i < j, as in grid order
     return _lattice(particle_grid, particle_pos, cells, cell_grid, springs, neighbours, origin,
                     cell_size)  # fmt: skip
 
