@@ -170,23 +170,11 @@ def _run_springs(X, V, bits, rest_tab, kscale_tab, k, b, s, i0, nch, W, lo, hi, 
 
 
 @njit(inline="always")
-def _block_springs(X, V, run_ptr, runs, groups, bits, slot_rest, rest_tab, kscale_tab, k, b,
-                   blk, s, n, f, TABLE, DAMP, FT, ZERO, ONE, TINY):  # fmt: skip
-    """The spring (+ damping) forces of block ``blk`` (particles ``s .. s + n``) into ``f``, a
-    C-contiguous ``(3, BLOCK)`` block of the kernels' scratch (its rows are read at fixed
-    distances from row 0, see :func:`_run_springs`).
-
-    A run whose loop is a multiple of ``GLANES`` (nearly all: ``physics.layout`` widens them)
-    is stepped as ``length / GLANES`` loops of exactly ``GLANES`` lanes: a constant trip count,
-    which LLVM compiles to one 16-wide iteration with no remainder code, no trip-count checks
-    and no epilogue dispatch (about 3 ns less per run: bunny at 40, one thread, fused kernel
-    0.161 -> 0.147 ms per substep; a full block unchanged). The few runs that cannot be
-    widened (at the ends of the particle array, or bodies of under 16 particles) take one loop
-    of their own length. Both are the same lanes in the same 16-wide arithmetic."""
-    for i in range(n):
-        f[0, i] = ZERO
-        f[1, i] = ZERO
-        f[2, i] = ZERO
+def _group_runs(X, V, run_ptr, runs, groups, bits, slot_rest, rest_tab, kscale_tab, k, b, blk, s,
+                f, WHOLE, TABLE, DAMP, FT, ONE, TINY):  # fmt: skip
+    """Every run of block ``blk`` into ``f``, group by group: as ``length / GLANES`` loops of
+    exactly ``GLANES`` lanes (``WHOLE``: every run's loop is a multiple of ``GLANES``), else
+    each as one loop of its own length."""
     G = groups.shape[0]
     for g in range(G):
         # the group's slots; a missing member (-1) reads slot 0's tables and bit 31 (never set)
@@ -199,12 +187,46 @@ def _block_springs(X, V, run_ptr, runs, groups, bits, slot_rest, rest_tab, kscal
             lo = np.int64(runs[r, 2])  # the run's springs; i0 .. i0 + w is widened to vectors
             hi = np.int64(runs[r, 3])
             offs = (np.int64(runs[r, 4]), np.int64(runs[r, 5]), np.int64(runs[r, 6]))
-            if w % GLANES == 0:
-                _run_springs(X, V, bits, rest_tab, kscale_tab, k, b, s, i0, w // GLANES, GLANES,
-                             lo, hi, offs, slots, f, TABLE, DAMP, FT, ONE, TINY)  # fmt: skip
+            if WHOLE:
+                nch, W = w // GLANES, GLANES
             else:
-                _run_springs(X, V, bits, rest_tab, kscale_tab, k, b, s, i0, 1, w, lo, hi, offs,
-                             slots, f, TABLE, DAMP, FT, ONE, TINY)  # fmt: skip
+                nch, W = 1, w
+            _run_springs(X, V, bits, rest_tab, kscale_tab, k, b, s, i0, nch, W, lo, hi, offs,
+                         slots, f, TABLE, DAMP, FT, ONE, TINY)  # fmt: skip
+
+
+@njit(inline="always")
+def _block_springs(X, V, run_ptr, runs, groups, bits, slot_rest, rest_tab, kscale_tab, k, b,
+                   blk, s, n, f, TABLE, DAMP, FT, ZERO, ONE, TINY):  # fmt: skip
+    """The spring (+ damping) forces of block ``blk`` (particles ``s .. s + n``) into ``f``, a
+    C-contiguous ``(3, BLOCK)`` block of the kernels' scratch (its rows are read at fixed
+    distances from row 0, see :func:`_run_springs`).
+
+    In a block whose runs' loops are all multiples of ``GLANES`` (nearly every block:
+    ``physics.layout`` widens them) each run is stepped as ``length / GLANES`` loops of exactly
+    ``GLANES`` lanes: a constant trip count, which LLVM compiles to one 16-wide iteration with
+    no remainder code, no trip-count checks and no epilogue dispatch (bunny at 40, one thread,
+    fused kernel: about 3 ns less per run, 0.161 -> 0.147 ms per substep). A block with a run
+    that cannot be widened (at the ends of the particle array, bodies of under 16 particles)
+    takes each run as one loop of its own length, the loop it had before. The choice is per
+    block, not per run: with both loops inside the run loop, the code of the second slowed the
+    first (13^3 block 0.0150 -> 0.0175 ms per substep), and a run's lanes round alike in both
+    (both are the same 16-wide arithmetic; only a remainder below 16 differs), so a particle's
+    sum does not depend on which of them computed it."""
+    for i in range(n):
+        f[0, i] = ZERO
+        f[1, i] = ZERO
+        f[2, i] = ZERO
+    G = groups.shape[0]
+    odd = 0
+    for r in range(run_ptr[blk * G], run_ptr[blk * G + G]):
+        odd |= runs[r, 1] % GLANES
+    if odd == 0:
+        _group_runs(X, V, run_ptr, runs, groups, bits, slot_rest, rest_tab, kscale_tab, k, b,
+                    blk, s, f, True, TABLE, DAMP, FT, ONE, TINY)  # fmt: skip
+    else:
+        _group_runs(X, V, run_ptr, runs, groups, bits, slot_rest, rest_tab, kscale_tab, k, b,
+                    blk, s, f, False, TABLE, DAMP, FT, ONE, TINY)  # fmt: skip
 
 
 @functools.cache
