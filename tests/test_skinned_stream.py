@@ -109,7 +109,10 @@ def test_a_clicks_first_frame_goes_as_bones_not_as_a_key_frame(bunny):
     """The default click (the body-set strength on the top of the settled bunny) moves more
     bones in its first frame than ``BONE_BUDGET`` (normally a key frame: every part's vertices,
     354 KB); after ``boost_after(t)`` the first frame later than ``t`` goes as bone messages,
-    within the tolerance, and only that one."""
+    within the tolerance, and only that one. It sends only the bones that moved most (the
+    coarsest of ``CLICK_STEPS`` within the tolerance): a few times fewer messages than every
+    bone that moved more than a quarter of the tolerance."""
+    from softbody_server.runtime.attachment import point_positions
     from softbody_server.runtime.push import pick_radius, push_strength
     from softbody_server.server.viewer import skinned
 
@@ -138,9 +141,21 @@ def test_a_clicks_first_frame_goes_as_bones_not_as_a_key_frame(bunny):
     frame = _frame(sim, topo, 2)
     nodes.update(frame)
     assert nodes.key_frames == keys, nodes.key_causes
-    assert nodes.bone_messages - bones > skinned.BONE_BUDGET  # the boost was needed
     off = np.linalg.norm(_shown(nodes, parts) - np.asarray(frame.mesh_vertices), axis=1)
     assert off.max() <= skinned.KEY_TOLERANCE * size + 1e-5
+    # the bones that moved more than a quarter of the tolerance, which an ordinary frame sends
+    # (over BONE_BUDGET: without the boost this frame would have been a key frame)
+    shown = np.concatenate([[b.position for b in h.bones] for h in nodes.handles])
+    bind = np.concatenate([np.asarray(h.bone_positions, np.float64) for h in nodes.handles])
+    sent = int(np.count_nonzero((shown != bind).any(axis=1)))
+    assert sent == nodes.bone_messages - bones
+    points = np.asarray(frame.positions, np.float64)
+    r, t = skinned.rigid_fit(nodes.reference, points[nodes.alive])
+    true = nodes._quantised((point_positions(nodes.groups, points) - t) @ r)
+    moves = np.linalg.norm(true + nodes.offset - nodes.key_bones, axis=1)
+    quarter = int(nodes.multiplicity[moves > nodes.delta].sum())
+    assert quarter > skinned.BONE_BUDGET
+    assert 3 * sent <= quarter, (sent, quarter)
     for i in range(3, 8):  # the boost is spent: the wobble has key frames again
         sim.step()
         nodes.update(_frame(sim, topo, i))

@@ -56,14 +56,18 @@ NORMAL_TOLERANCE_DEG = 20.0
 #: to send); a frame that needs more is a key frame (binary arrays: bytes, not CPU).
 BONE_BUDGET = 600
 #: ... except in the first frame stepped with a new click's push: its bones go as bone messages
-#: (every point of the default bunny: ~3,400 messages, ~10 ms of server CPU once) rather than
-#: as a key frame (354 KB: 140 ms on a 20 Mbit/s link, and a geometry rebuild in the browser),
-#: so the push shows as soon as possible (issue 14's click-to-frame)
+#: rather than as a key frame (354 KB: 140 ms on a 20 Mbit/s link, and a geometry rebuild in
+#: the browser), so the push shows as soon as possible (issue 14's click-to-frame)
 CLICK_BONE_BUDGET = 6000
 #: A frame over the budget tries sending only the bones that moved more than these fractions of
 #: the tolerance (the default a quarter of it, :attr:`SkinnedMeshNodes.delta`) while what the
 #: browser shows stays within the tolerance, before it becomes a key frame.
 COARSER_STEPS = (0.5, 0.75)
+#: A click's first frame sends only the bones that moved more than the first of these fractions
+#: of the tolerance that keeps the shown mesh within it (coarsest first): ~580 messages for the
+#: default click on the default bunny instead of ~5,200 at a quarter (each ~8 us of server CPU
+#: to queue, more under load), the frame that the click's latency waits for.
+CLICK_STEPS = (1.0, 0.875, 0.75, 0.5)
 #: Bone positions are rounded to 2^-k of the body's size with this k (or finer).
 QUANTUM_BITS = 12
 
@@ -196,9 +200,9 @@ class SkinnedMeshNodes(RenderNodes):
         must be a key frame (the bones cannot show it within the tolerances, or only in more
         than :data:`BONE_BUDGET` messages; :data:`CLICK_BONE_BUDGET` for a click's first
         frame, :meth:`boost_after`)."""
-        budget = BONE_BUDGET
+        budget, click = BONE_BUDGET, False
         if self._boost_after is not None and frame.sim_time > self._boost_after:
-            budget, self._boost_after = CLICK_BONE_BUDGET, None
+            budget, click, self._boost_after = CLICK_BONE_BUDGET, True, None
         p = np.asarray(frame.positions, np.float64)
         r, t = rigid_fit(self.reference, p[self.alive])
         points = point_positions(self.groups, p)
@@ -214,13 +218,16 @@ class SkinnedMeshNodes(RenderNodes):
             self.key_causes["positions"] += 1
             return None, true, (r, t)
         moves = np.einsum("pd,pd->p", target - self.sent, target - self.sent)
-        for step in COARSER_STEPS:  # over the budget: send only the bones that moved most
-            if self._count(bones) <= budget:
+        for step in CLICK_STEPS if click else COARSER_STEPS:
+            # over the budget (a click's frame: always): send only the bones that moved most
+            if not click and self._count(bones) <= budget:
                 break
             coarse = np.where((moves > (step * self.tolerance) ** 2)[:, None], target, self.sent)
             coarse_error = self._error(frame, coarse, (r, t))
             if coarse_error <= self.tolerance:
                 bones, error = coarse, coarse_error
+                if click:  # the coarsest within the tolerance
+                    break
         if self._count(bones) > budget:
             self.key_causes["budget"] += 1
             return None, true, (r, t)
