@@ -280,18 +280,20 @@ class DefaultClick:
         self.click_frames = round(CLICK_FORCE_SECONDS / p.dt)
         self.k_patch = PATCH_STIFFNESS * p.stiffness * pick_radius(a) / a
 
-    def run(self, force: float) -> np.ndarray:
+    def run(self, force: float, frames: int | None = None) -> np.ndarray:
         """The positions after each frame (``click_frames + AFTER`` of them) from the settled
-        state, pushed with ``force`` [N per picked particle] for the click (0: the twin). The
+        state, pushed with ``force`` [N per picked particle] for the click (0: the twin), or
+        for ``frames`` frames (then ``max(frames, click_frames) + AFTER`` of them). The
         watchdog is re-armed first; ``sim.paused`` afterwards says whether it tripped."""
         sim = self.sim
         sim.set_state(positions=self.rest, velocities=self.velocities)
         sim.paused = False
         if force:
             sim.set_local_force(self.picked, force * self.direction)
+        on = self.click_frames if frames is None else int(frames)
         out = []
-        for frame in range(self.click_frames + self.AFTER):
-            if frame == self.click_frames:
+        for frame in range(max(on, self.click_frames) + self.AFTER):
+            if frame == on:
                 sim.clear_local_force()
             sim.step()
             out.append(np.asarray(sim.positions, np.float64).copy())
@@ -309,6 +311,17 @@ class DefaultClick:
             res, rot = rigid_residual(pushed[f], twin[f])
             dents.append(float(res[self.picked].mean(axis=0) @ (rot @ self.direction)))
         return max(dents)
+
+    def deformation(self, positions: np.ndarray) -> np.ndarray:
+        """Per frame of ``positions (F, P, 3)``: the deformation of the picked patch, over the
+        body's size: the mean displacement of the picked particles from the rigid motion of the
+        settled body that best fits the whole body in that frame (Kabsch), so the body's
+        sliding or tipping does not count."""
+        out = []
+        for x in positions:
+            res, _ = rigid_residual(x, self.rest)
+            out.append(float(np.linalg.norm(res[self.picked].mean(axis=0))))
+        return np.array(out) / self.size
 
     def predicted_dent(self, force: float) -> float:
         """The static closed form ``F / k_patch`` for ``force`` per picked particle [m]."""

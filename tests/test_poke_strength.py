@@ -49,8 +49,12 @@ def test_strength_follows_the_body():
     assert limits["min"] <= limits["initial_value"] <= limits["max"]
 
 
-def test_a_default_click_visibly_moves_the_default_bunny_and_it_springs_back():
-    click = DefaultClick()  # the bunny `softbody serve` starts with, settled on the floor
+@pytest.fixture(scope="module")
+def click():
+    return DefaultClick()  # the bunny `softbody serve` starts with, settled on the floor
+
+
+def test_a_default_click_visibly_moves_the_default_bunny_and_it_springs_back(click):
     idx, strength = click.picked, click.strength
     assert click.hit is not None and len(idx) >= 8
     twin = click.run(0.0)
@@ -68,3 +72,37 @@ def test_a_default_click_visibly_moves_the_default_bunny_and_it_springs_back():
     dent, predicted = click.dent(pushed, twin), click.predicted_dent(strength)
     print(f"deformation {dent:.5f} m, predicted {predicted:.5f} m")
     assert 0.5 * predicted <= dent <= 2.0 * predicted, (dent, predicted)
+
+
+def _deformation(click):
+    """The default click's deformation per frame (``DefaultClick.deformation``: the picked
+    patch against the best rigid fit of the whole body, over the body's size), pushed, and its
+    unpushed twin's (the settled body's own sag and creep)."""
+    pushed = click.run(click.strength)
+    assert not click.sim.paused, "the watchdog tripped"
+    twin = click.run(0.0)
+    return click.deformation(pushed), click.deformation(twin)
+
+
+def test_a_default_clicks_deformation_is_the_static_dent_and_springs_back(click):
+    """Deformation, not motion: while the force is on the patch is dented by the static closed
+    form ``F / k_patch`` (its local response is faster than a frame), and the dent springs back
+    after the release."""
+    pushed, twin = _deformation(click)
+    on = slice(0, click.click_frames)
+    peak = float((pushed - twin)[on].max())
+    predicted = click.predicted_dent(click.strength) / click.size
+    print(f"peak deformation {100 * peak:.2f} % of the size, closed form {100 * predicted:.2f} %")
+    assert 0.5 * predicted <= peak <= 2.0 * predicted, (peak, predicted)
+    assert abs(pushed[-1] - twin[-1]) <= 0.1 * peak, (pushed[-1], twin[-1], peak)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="issue 14's 5 % dent is unmet: the default bunny's patch "
+    "needs ~30 N per particle (9x the body's weight on 14 particles) for it, and "
+    "any push that long shoves the body away (the strength is weight-capped)",
+)
+def test_a_default_click_dents_the_default_bunny_by_5_percent(click):  # fmt: skip
+    pushed, twin = _deformation(click)
+    assert float((pushed - twin).max()) >= 0.05
