@@ -110,7 +110,7 @@ def test_a_clicks_first_frame_goes_as_bones_not_as_a_key_frame(bunny):
     bones in its first frame than ``BONE_BUDGET`` (normally a key frame: every part's vertices,
     354 KB); after ``boost_after(t)`` the first frame later than ``t`` goes as bone messages,
     within the tolerance, and only that one. It sends only the bones that moved most (the
-    coarsest of ``CLICK_STEPS`` within the tolerance): a few times fewer messages than every
+    coarsest of ``SEND_STEPS`` within the tolerance): a few times fewer messages than every
     bone that moved more than a quarter of the tolerance."""
     from softbody_server.runtime.attachment import point_positions
     from softbody_server.runtime.push import pick_radius, push_strength

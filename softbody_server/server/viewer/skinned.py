@@ -16,8 +16,9 @@ particles, :func:`rigid_fit`), so three.js shows, for every vertex,
 
 where ``b`` are the bone positions sent (in the node's frame) and ``v_key``, ``b_key`` the bind
 pose of the last *key frame*. A frame sends the node poses (2 messages per part) and one
-``SetBonePositionMessage`` per bone that moved more than a quarter of the tolerance since it was
-last sent (every moved bone when that is not enough): a body that swings or rotates sends few
+``SetBonePositionMessage`` per bone that moved most since it was last sent: more than the
+coarsest of :data:`SEND_STEPS` (fractions of the tolerance) that keeps the shown mesh within
+the tolerance (every moved bone when none does): a body that swings or rotates sends few
 bones. Positions are rounded to a power of two (:func:`quantum`, 1/4096 of the body's size or
 finer), so the messages' float64 numbers carry few mantissa bits and compress well in viser's
 zstd framing.
@@ -59,15 +60,12 @@ BONE_BUDGET = 600
 #: rather than as a key frame (354 KB: 140 ms on a 20 Mbit/s link, and a geometry rebuild in
 #: the browser), so the push shows as soon as possible (issue 14's click-to-frame)
 CLICK_BONE_BUDGET = 6000
-#: A frame over the budget tries sending only the bones that moved more than these fractions of
-#: the tolerance (the default a quarter of it, :attr:`SkinnedMeshNodes.delta`) while what the
-#: browser shows stays within the tolerance, before it becomes a key frame.
-COARSER_STEPS = (0.5, 0.75)
-#: A click's first frame sends only the bones that moved more than the first of these fractions
-#: of the tolerance that keeps the shown mesh within it (coarsest first): ~580 messages for the
-#: default click on the default bunny instead of ~5,200 at a quarter (each ~8 us of server CPU
-#: to queue, more under load), the frame that the click's latency waits for.
-CLICK_STEPS = (1.0, 0.875, 0.75, 0.5)
+#: A frame sends only the bones that moved (since they were last sent) more than the first of
+#: these fractions of the tolerance that keeps the shown mesh within it, coarsest first (every
+#: moved bone when none does): e.g. ~580 messages instead of ~5,200 at a quarter of it for the
+#: default click's first frame (each ~3-8 us of server CPU to queue, and its send), and about
+#: 20 % fewer key frames for a wobbling body (``scripts/bench_stream.py --poke``).
+SEND_STEPS = (1.0, 0.875, 0.75, 0.5, 0.25)
 #: Bone positions are rounded to 2^-k of the body's size with this k (or finer).
 QUANTUM_BITS = 12
 
@@ -130,7 +128,7 @@ class SkinnedMeshNodes(RenderNodes):
         self.groups, self.particles, w = refined_weights(topo.attachment)
         self.w = w.astype(np.float64)
         self.alive = np.asarray(topo.alive, bool)
-        self.delta = 0.25 * self.tolerance
+        self.delta = SEND_STEPS[-1] * self.tolerance  # the finest step
         parts = self._parts_of(topo)
         self.sent = self._quantised(point_positions(self.groups, frame.positions))
         self.pose = (np.eye(3), np.zeros(3))
@@ -200,34 +198,26 @@ class SkinnedMeshNodes(RenderNodes):
         must be a key frame (the bones cannot show it within the tolerances, or only in more
         than :data:`BONE_BUDGET` messages; :data:`CLICK_BONE_BUDGET` for a click's first
         frame, :meth:`boost_after`)."""
-        budget, click = BONE_BUDGET, False
+        budget = BONE_BUDGET
         if self._boost_after is not None and frame.sim_time > self._boost_after:
-            budget, click, self._boost_after = CLICK_BONE_BUDGET, True, None
+            budget, self._boost_after = CLICK_BONE_BUDGET, None
         p = np.asarray(frame.positions, np.float64)
         r, t = rigid_fit(self.reference, p[self.alive])
         points = point_positions(self.groups, p)
         true = self._quantised((points - t) @ r)  # R^T (x - t), in the node's frame
         target = true + self.offset
-        far = np.einsum("pd,pd->p", target - self.sent, target - self.sent) > self.delta**2
-        bones = np.where(far[:, None], target, self.sent)
-        error = self._error(frame, bones, (r, t))
-        if error > self.tolerance:  # the small moves add up somewhere: send every moved bone
+        moves = np.einsum("pd,pd->p", target - self.sent, target - self.sent)
+        for step in SEND_STEPS:  # the bones that moved most, as few as the tolerance allows
+            bones = np.where((moves > (step * self.tolerance) ** 2)[:, None], target, self.sent)
+            error = self._error(frame, bones, (r, t))
+            if error <= self.tolerance:
+                break
+        else:  # the small moves add up somewhere: send every moved bone
             bones = target
             error = self._error(frame, bones, (r, t))
         if error > self.tolerance:
             self.key_causes["positions"] += 1
             return None, true, (r, t)
-        moves = np.einsum("pd,pd->p", target - self.sent, target - self.sent)
-        for step in CLICK_STEPS if click else COARSER_STEPS:
-            # over the budget (a click's frame: always): send only the bones that moved most
-            if not click and self._count(bones) <= budget:
-                break
-            coarse = np.where((moves > (step * self.tolerance) ** 2)[:, None], target, self.sent)
-            coarse_error = self._error(frame, coarse, (r, t))
-            if coarse_error <= self.tolerance:
-                bones, error = coarse, coarse_error
-                if click:  # the coarsest within the tolerance
-                    break
         if self._count(bones) > budget:
             self.key_causes["budget"] += 1
             return None, true, (r, t)
