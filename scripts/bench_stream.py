@@ -4,7 +4,7 @@ The default scene of ``softbody serve`` (the bundled bunny at resolution 10: 488
 17,076 vertices) is kept moving by a global force swinging around (as ``bench_server.py``) and,
 with ``--poke``, a strong local push every second. For each browser option a real viewer
 (``ViewerApp``) streams to raw viser websocket clients in another process (the bytes a browser
-receives: viser's zstd-compressed msgpack + raw arrays); the figures are medians over the run:
+receives: viser's zstd-compressed msgpack + raw arrays); the figures are over the run:
 
 - ``plain``: every vertex of every palette part in every frame (the stream before issue 14);
 - ``skinned``: one skinned mesh per palette part, bones = particles, quantised bone positions and
@@ -15,7 +15,8 @@ receives: viser's zstd-compressed msgpack + raw arrays); the figures are medians
 - native protocol 1 and 2: the encoded ``Frame`` of a mesh client, and the client's numpy
   embedding time.
 
-Per option: ``wire_kb`` the median websocket bytes per frame a client received, ``fps`` the
+Per option: ``wire_kb`` the websocket bytes a client received over the frames it received
+(a mean: key frames and bone frames together), ``fps`` the
 frames a client received per second, ``server_cpu_ms`` the server process's CPU per published
 frame (physics, snapshot, streamer, viser's serialisation and sends), ``streamer_ms`` the
 streamer thread's median CPU per frame, and for the skinned options the key-frame fraction and
