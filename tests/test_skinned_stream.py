@@ -107,11 +107,12 @@ def test_the_browser_shows_the_full_mesh_within_the_tolerance(bunny):
 
 def test_a_clicks_first_frame_goes_as_bones_not_as_a_key_frame(bunny):
     """The default click (the body-set strength on the top of the settled bunny) moves more
-    bones in its first frame than ``BONE_BUDGET`` (normally a key frame: every part's vertices,
-    354 KB); after ``boost_after(t)`` the first frame later than ``t`` goes as bone messages,
-    within the tolerance, and only that one. It sends only the bones that moved most (the
-    coarsest of ``SEND_STEPS`` within the tolerance): a few times fewer messages than every
-    bone that moved more than a quarter of the tolerance."""
+    bones in its first frame by a quarter of the tolerance than ``BONE_BUDGET`` (sent that way,
+    a key frame: every part's vertices, 354 KB); after ``boost_after(t)`` the first frame later
+    than ``t`` goes as bone messages (up to ``CLICK_BONE_BUDGET``), within the tolerance, and
+    only that one. Like every frame it sends only the bones that moved most (the coarsest of
+    ``SEND_STEPS`` within the tolerance): a few times fewer messages than every bone that moved
+    more than a quarter of the tolerance."""
     from softbody_server.runtime.attachment import point_positions
     from softbody_server.runtime.push import pick_radius, push_strength
     from softbody_server.server.viewer import skinned
@@ -143,8 +144,8 @@ def test_a_clicks_first_frame_goes_as_bones_not_as_a_key_frame(bunny):
     assert nodes.key_frames == keys, nodes.key_causes
     off = np.linalg.norm(_shown(nodes, parts) - np.asarray(frame.mesh_vertices), axis=1)
     assert off.max() <= skinned.KEY_TOLERANCE * size + 1e-5
-    # the bones that moved more than a quarter of the tolerance, which an ordinary frame sends
-    # (over BONE_BUDGET: without the boost this frame would have been a key frame)
+    # the bones that moved more than a quarter of the tolerance (over BONE_BUDGET): the frame
+    # sends a third of them or fewer
     shown = np.concatenate([[b.position for b in h.bones] for h in nodes.handles])
     bind = np.concatenate([np.asarray(h.bone_positions, np.float64) for h in nodes.handles])
     sent = int(np.count_nonzero((shown != bind).any(axis=1)))
