@@ -63,8 +63,9 @@ CLICK_BONE_BUDGET = 6000
 #: A frame sends only the bones that moved (since they were last sent) more than the first of
 #: these fractions of the tolerance that keeps the shown mesh within it, coarsest first (every
 #: moved bone when none does): e.g. ~580 messages instead of ~5,200 at a quarter of it for the
-#: default click's first frame (each ~3-8 us of server CPU to queue, and its send), and about
-#: 20 % fewer key frames for a wobbling body (``scripts/bench_stream.py --poke``).
+#: default click's first frame (each ~3-8 us of server CPU to queue, and its send); a wobbling
+#: body's frames cost ~20 % less server CPU, its bytes about the same (key frames dominate:
+#: ``scripts/bench_stream.py --poke``, 6 runs alternated with the quarter-tolerance rule).
 SEND_STEPS = (1.0, 0.875, 0.75, 0.5, 0.25)
 #: Bone positions are rounded to 2^-k of the body's size with this k (or finer).
 QUANTUM_BITS = 12
