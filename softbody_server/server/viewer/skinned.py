@@ -16,8 +16,9 @@ particles, :func:`rigid_fit`), so three.js shows, for every vertex,
 
 where ``b`` are the bone positions sent (in the node's frame) and ``v_key``, ``b_key`` the bind
 pose of the last *key frame*. A frame sends the node poses (2 messages per part) and one
-``SetBonePositionMessage`` per bone that moved more than a quarter of the tolerance since it was
-last sent (every moved bone when that is not enough): a body that swings or rotates sends few
+``SetBonePositionMessage`` per bone that moved most since it was last sent: more than the
+coarsest of :data:`SEND_STEPS` (fractions of the tolerance) that keeps the shown mesh within
+the tolerance (every moved bone when none does): a body that swings or rotates sends few
 bones. Positions are rounded to a power of two (:func:`quantum`, 1/4096 of the body's size or
 finer), so the messages' float64 numbers carry few mantissa bits and compress well in viser's
 zstd framing.
@@ -56,14 +57,16 @@ NORMAL_TOLERANCE_DEG = 20.0
 #: to send); a frame that needs more is a key frame (binary arrays: bytes, not CPU).
 BONE_BUDGET = 600
 #: ... except in the first frame stepped with a new click's push: its bones go as bone messages
-#: (every point of the default bunny: ~3,400 messages, ~10 ms of server CPU once) rather than
-#: as a key frame (354 KB: 140 ms on a 20 Mbit/s link, and a geometry rebuild in the browser),
-#: so the push shows as soon as possible (issue 14's click-to-frame)
+#: rather than as a key frame (354 KB: 140 ms on a 20 Mbit/s link, and a geometry rebuild in
+#: the browser), so the push shows as soon as possible (issue 14's click-to-frame)
 CLICK_BONE_BUDGET = 6000
-#: A frame over the budget tries sending only the bones that moved more than these fractions of
-#: the tolerance (the default a quarter of it, :attr:`SkinnedMeshNodes.delta`) while what the
-#: browser shows stays within the tolerance, before it becomes a key frame.
-COARSER_STEPS = (0.5, 0.75)
+#: A frame sends only the bones that moved (since they were last sent) more than the first of
+#: these fractions of the tolerance that keeps the shown mesh within it, coarsest first (every
+#: moved bone when none does): e.g. ~580 messages instead of ~5,200 at a quarter of it for the
+#: default click's first frame (each ~3-8 us of server CPU to queue, and its send); a wobbling
+#: body's frames cost ~20 % less server CPU, its bytes about the same (key frames dominate:
+#: ``scripts/bench_stream.py --poke``, 6 runs alternated with the quarter-tolerance rule).
+SEND_STEPS = (1.0, 0.875, 0.75, 0.5, 0.25)
 #: Bone positions are rounded to 2^-k of the body's size with this k (or finer).
 QUANTUM_BITS = 12
 
@@ -126,7 +129,7 @@ class SkinnedMeshNodes(RenderNodes):
         self.groups, self.particles, w = refined_weights(topo.attachment)
         self.w = w.astype(np.float64)
         self.alive = np.asarray(topo.alive, bool)
-        self.delta = 0.25 * self.tolerance
+        self.delta = SEND_STEPS[-1] * self.tolerance  # the finest step
         parts = self._parts_of(topo)
         self.sent = self._quantised(point_positions(self.groups, frame.positions))
         self.pose = (np.eye(3), np.zeros(3))
@@ -204,23 +207,18 @@ class SkinnedMeshNodes(RenderNodes):
         points = point_positions(self.groups, p)
         true = self._quantised((points - t) @ r)  # R^T (x - t), in the node's frame
         target = true + self.offset
-        far = np.einsum("pd,pd->p", target - self.sent, target - self.sent) > self.delta**2
-        bones = np.where(far[:, None], target, self.sent)
-        error = self._error(frame, bones, (r, t))
-        if error > self.tolerance:  # the small moves add up somewhere: send every moved bone
+        moves = np.einsum("pd,pd->p", target - self.sent, target - self.sent)
+        for step in SEND_STEPS:  # the bones that moved most, as few as the tolerance allows
+            bones = np.where((moves > (step * self.tolerance) ** 2)[:, None], target, self.sent)
+            error = self._error(frame, bones, (r, t))
+            if error <= self.tolerance:
+                break
+        else:  # the small moves add up somewhere: send every moved bone
             bones = target
             error = self._error(frame, bones, (r, t))
         if error > self.tolerance:
             self.key_causes["positions"] += 1
             return None, true, (r, t)
-        moves = np.einsum("pd,pd->p", target - self.sent, target - self.sent)
-        for step in COARSER_STEPS:  # over the budget: send only the bones that moved most
-            if self._count(bones) <= budget:
-                break
-            coarse = np.where((moves > (step * self.tolerance) ** 2)[:, None], target, self.sent)
-            coarse_error = self._error(frame, coarse, (r, t))
-            if coarse_error <= self.tolerance:
-                bones, error = coarse, coarse_error
         if self._count(bones) > budget:
             self.key_causes["budget"] += 1
             return None, true, (r, t)
