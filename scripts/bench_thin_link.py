@@ -35,6 +35,7 @@ import os
 import statistics
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 import urllib.request
@@ -180,8 +181,12 @@ def server_process(
         command = ["ip", "netns", "exec", namespace, *command]
     env = dict(os.environ, PYTHONPATH=str(root) + os.pathsep + os.environ.get("PYTHONPATH", ""),
                **(env or {}))  # fmt: skip
-    proc = subprocess.Popen(command, cwd=root, env=env, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True)  # fmt: skip
+    # the server's log goes to a file, not a pipe: a pipe that nothing reads fills at 64 KB and
+    # then blocks the server's next write (a stalled streamer: "the page showed no body")
+    log = tempfile.TemporaryFile("w+")
+    proc = subprocess.Popen(command, cwd=root, env=env, stdout=subprocess.DEVNULL, stderr=log,
+                            text=True)  # fmt: skip
+    proc.log = log
     try:
         yield proc
     finally:
@@ -191,13 +196,21 @@ def server_process(
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait(5)
+        log.close()
+
+
+def server_log(proc, chars: int = 2000) -> str:
+    """The last ``chars`` of the server's log (its stderr)."""
+    proc.log.flush()
+    proc.log.seek(0)
+    return proc.log.read()[-chars:]
 
 
 def wait_http(url: str, proc, timeout: float = 120.0) -> None:
     end = time.monotonic() + timeout
     while time.monotonic() < end:
         if proc.poll() is not None:
-            raise RuntimeError(f"the server exited: {proc.stderr.read()[-2000:]}")
+            raise RuntimeError(f"the server exited: {server_log(proc)}")
         try:
             with urllib.request.urlopen(url, timeout=2) as r:
                 if r.status == 200:
