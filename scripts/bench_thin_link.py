@@ -284,6 +284,10 @@ class BrowserFrames:
         #: the index in :attr:`messages` of each ``shown_log`` entry
         self.shown_index: list[int] = []
         self._raw: list[tuple[float, bytes]] = []
+        #: websocket messages that did not decode as viser frames: (bytes, the error), and the
+        #: count of each message type decoded (what "the page showed no body" saw instead)
+        self.undecoded: list[tuple[int, str]] = []
+        self.types: dict[str, int] = {}
 
     def attach(self, page) -> None:
         page.on("websocket", lambda ws: ws.on("framereceived", self._received))
@@ -305,9 +309,12 @@ class BrowserFrames:
                 batch = msgspec.msgpack.decode(
                     self._dctx.decompress(payload[16 : 16 + c], max_output_size=n)
                 )
-            except Exception:  # noqa: BLE001 - not a viser frame
+            except Exception as e:  # noqa: BLE001 - not a viser frame
+                self.undecoded.append((len(payload), repr(e)[:120]))
                 continue
             inner = batch["messages"]
+            for m in inner:
+                self.types[m.get("type", "?")] = self.types.get(m.get("type", "?"), 0) + 1
             bones = sum(m.get("type") == "SetBonePositionMessage" for m in inner)
             sent = float(batch.get("timestampSec", math.nan))
             self.messages.append((now, sent, len(inner), bones, len(payload)))
@@ -402,7 +409,11 @@ def settle(page, frames: BrowserFrames, size: float, timeout: float = 60.0) -> N
         elif t - since > 0.5:
             return
     if not frames.parts:
-        raise AssertionError(f"the page showed no body for {timeout:g} s")
+        raise AssertionError(
+            f"the page showed no body for {timeout:g} s ({len(frames.messages)} websocket "
+            f"messages decoded, {len(frames.undecoded)} not: {frames.undecoded[:3]}; message "
+            f"types {sorted(frames.types.items())})"
+        )
     raise AssertionError(
         f"the body kept moving for {timeout:g} s ({len(frames.frames)} frames, "
         f"{len(frames.parts)} parts, largest move {1e3 * largest:.2f} mm in 0.1 s)"
