@@ -38,12 +38,15 @@ KERNELS = ("be_solver serial", "be_solver parallel", "be_solve_springs")
 
 def _empty_terms(fn) -> list:
     """The empty tables of the terms a kernel's signature has (none in the oldest kernels): the
-    volume term's ``vcells, Gv, W`` and the contacts' ``csurf, crs, ccnt, cnbr, NC, CC``, so one
-    script compares checkouts from before and after each was added."""
+    volume term's ``vcells, Gv, W`` (and ``vpc, vT`` of the slot-table PCG) and the contacts'
+    ``csurf, crs, ccnt, cnbr, NC, CC``, so one script compares checkouts from before and after
+    each was added."""
     params = inspect.signature(getattr(fn, "py_func", fn)).parameters
     extra = []
     if "vcells" in params:
         extra += [np.zeros((0, 8), np.int32), np.zeros((0, 8, 3)), np.zeros(0)]
+    if "vpc" in params:  # the slot-table PCG's per-corner map and cell scalars
+        extra += [np.zeros((0, 0), np.int32), np.zeros(0)]
     if "csurf" in params:
         from softbody_server.physics.solvers.implicit_euler.pairs import empty_table
 

@@ -316,3 +316,112 @@ def test_a_stiff_volume_term_is_treated_implicitly(tmp_path, integrator):
         assert not sim.paused
         assert sim.energy()["total"] <= e0 * (1 + 1e-9)
     assert shape_error(sim) <= 0.02
+
+
+def _mirrored(tmp_path, kappa):
+    """The mirrored block (every cell inverted) at rest, implicit-euler, ``kappa`` (0: default)."""
+    sim = block(tmp_path, "implicit-euler")
+    if kappa:
+        sim.set_params(substeps=1, volume_stiffness=kappa)
+    x = np.asarray(sim.model.rest_positions, np.float64).copy()
+    x[:, 1] = 2 * x[:, 1].mean() - x[:, 1]
+    sim.set_state(positions=x, velocities=np.zeros_like(x))
+    return sim
+
+
+@pytest.mark.parametrize("kappa", [0.0, 1e5])
+def test_the_slot_table_pcg_solves_the_same_system_with_the_term(tmp_path, kappa):
+    """Both variants of the slot-table PCG (``be_solver``: the spring axes from both ends, the
+    term in two gathered passes) and the serial per-spring PCG solve one system: a step of the
+    mirrored block two frames into its recovery, random velocities and forces, solved to
+    rtol = 1e-12, give the same velocity change to 1e-9 of its size."""
+    from softbody_server.physics.solvers.implicit_euler import kernels as be
+    from softbody_server.physics.volume import volume_jacobians
+
+    sim = _mirrored(tmp_path, kappa)
+    sim.step(2)
+    ie, a, m = sim.solver, sim._arrays, sim.model
+    x64, v64, f64, *_, free = ie.work
+    rng = np.random.default_rng(3)
+    V = v64 + 0.1 * rng.standard_normal(v64.shape)
+    F = f64 + 0.1 * rng.standard_normal(f64.shape)
+    vol = a.volume
+    vt, jac = ie._volume_tables(vol)
+    assert vt[0].shape[0] == 64 and vt[3] is not None
+    k, b, mass, h, drag = float(a.c[0]), 0.5, 0.01, 0.01, 0.0
+    volume_jacobians(x64, vol.cells, vol.live, *jac[:3], h * h, vt[1], vt[2], jac[3])
+    assert np.abs(vt[1]).max() > 0 and vt[2].min() > 0
+    topo = (m.slot_neighbour, m.slot_rest.astype(np.float64),
+            m.slot_rest_table.astype(np.float64), m.slot_stiffness_table.astype(np.float64),
+            not m.uniform)  # fmt: skip
+    common = (free, k, b, mass, h, drag, 1e-12, 5000)
+    out = []
+    for parallel in (False, True):
+        w = [np.zeros_like(x64) for _ in range(6)]
+        be.be_solver(parallel)(x64, V, F, *topo, *common, *w, *vt, *ie.contacts.args)
+        out.append(w[0])
+    S = m.spring_count
+    w = [np.zeros_like(x64) for _ in range(6)] + [np.zeros((S, 3)), np.zeros(S), np.zeros(S)]
+    be.be_solve_springs(x64, V, F, m.springs, m.rest_length, m.stiffness_scale, *common, *w,
+                        *vt[:3], *ie.contacts.args)  # fmt: skip
+    scale = np.abs(w[0]).max()
+    assert scale > 0
+    for dv in out:
+        assert np.abs(dv - w[0]).max() <= 1e-9 * scale
+    # without the term's passes the slot-table solve is a different system
+    w = [np.zeros_like(x64) for _ in range(6)]
+    be.be_solver(False)(x64, V, F, *topo, *common, *w, *ie._volume_tables(None)[0],
+                        *ie.contacts.args)  # fmt: skip
+    assert np.abs(w[0] - out[0]).max() > 1e-3 * scale
+
+
+def _free_strained(tmp_path, kappa):
+    """The free, undamped, strained block with random velocities, implicit-euler."""
+    sim = block(tmp_path, "implicit-euler", damping=0.0)
+    sim.set_params(volume_stiffness=kappa)
+    rng = np.random.default_rng(7)
+    x = np.asarray(sim.model.rest_positions, np.float64)
+    x = x + 0.01 * rng.standard_normal(x.shape)
+    v = 0.3 * rng.standard_normal(x.shape)
+    sim.set_state(positions=x, velocities=v - v.mean(axis=0))
+    return sim
+
+
+@pytest.mark.parametrize("kappa", [0.0, 1e5])
+def test_the_parallel_pcg_with_the_term_follows_the_serial_one(tmp_path, monkeypatch, kappa):
+    """With ``[effects.volume]`` the dispatch takes the parallel slot-table PCG on many threads
+    (forced here): on the free strained block its trajectory over 50 frames stays within
+    ``rtol`` of the path's length of the serial PCG's (each solve is within ``rtol`` of the
+    exact one; measured 2e-13 .. 1e-10 m), and the energy never rises above its start. Then
+    the stiff mirrored block (kappa = 1e5, one substep) keeps the energy rule on that path."""
+    from softbody_server.physics.solvers.implicit_euler import kernels as be
+    from softbody_server.physics.solvers.implicit_euler import solver
+
+    ref = _free_strained(tmp_path, kappa)
+    monkeypatch.setattr(solver, "IMPLICIT_PARALLEL_THREADS", 1)
+    sim = _free_strained(tmp_path, kappa)
+    sim._arrays.parallel = True
+    calls = []
+    par = be.be_solver(True)
+    monkeypatch.setattr(be, "be_solver", lambda p: calls.append(p) or par)
+    rtol = sim._arrays.implicit_rtol
+    e0 = sim.energy()["total"]
+    path = 0.0
+    for _ in range(50):
+        monkeypatch.setattr(solver, "IMPLICIT_PARALLEL_THREADS", 8)
+        ref.step()
+        monkeypatch.setattr(solver, "IMPLICIT_PARALLEL_THREADS", 1)
+        x0 = np.asarray(sim.positions, np.float64).copy()
+        sim.step()
+        x = np.asarray(sim.positions, np.float64)
+        path += np.abs(x - x0).max()
+        assert sim.energy()["total"] <= e0 * (1 + 1e-9)
+        assert np.abs(x - np.asarray(ref.positions, np.float64)).max() <= rtol * path
+    assert calls and all(calls) and sim._arrays.volume is not None
+    stiff = _mirrored(tmp_path, 1e5)
+    stiff._arrays.parallel = True
+    e0 = stiff.energy()["total"]
+    for _ in range(100):
+        stiff.step()
+        assert not stiff.paused
+        assert stiff.energy()["total"] <= e0 * (1 + 1e-9)

@@ -16,6 +16,11 @@ from softbody_server.physics.solvers.implicit_euler.contact import (  # noqa: F4
     be_stick_reversed,
 )
 from softbody_server.physics.solvers.implicit_euler.pairs import _contact_product, _contact_system
+from softbody_server.physics.solvers.implicit_euler.volume_slots import (
+    cell_dot,
+    volume_product,
+    volume_system,
+)
 
 # ---------------------------------------------------------------------------------------------
 # Backward Euler (Baraff & Witkin 1998), matrix-free preconditioned conjugate gradients.
@@ -190,26 +195,34 @@ def be_solver(parallel: bool):
     """The backward-Euler PCG solve, one compiled function (serial or parallel loops inline).
 
     ``solve(X, V, F, nbr, slot_rest, rest_tab, kscale_tab, use_table, free, k, b, m, h, drag,
-    rtol, max_iter, DV, D, R, Z, Pd, AP, csurf, crs, ccnt, cnbr, NC, CC) -> iterations``, all
-    float64:
+    rtol, max_iter, DV, D, R, Z, Pd, AP, vcells, Gv, W, vpc, vT, csurf, crs, ccnt, cnbr, NC, CC)
+    -> iterations``, all float64:
     ``X, V (3, P)`` [m, m/s]; ``F (3, P)`` forces at (x, v) [N]; ``free (3, P)`` the filter
     (1 free, 0 constrained: that entry of ``DV`` keeps its initial value); ``DV (3, P)`` initial
     guess in, velocity change [m/s] out; ``D, R, Z, Pd, AP (3, P)`` work. The matrix is never
     stored: each product (:func:`_slot_product`) re-evaluates the spring axes from ``X`` (no
     (K, P) tables). Converged when ``r.z <= rtol^2 b.D^-1.b`` (preconditioned residual relative
     to the right-hand side, so a good initial guess converges in fewer iterations, possibly none).
-    ``csurf .. CC``: the body-body contacts' tables (:mod:`.pairs`; empty without them).
+    ``vcells, Gv, W``: the volume term's tables as in :func:`be_solve_springs`, ``vpc (8, P)
+    int32`` each particle's row of them per corner (-1: none) and ``vT (L,)`` work: the term is
+    added in two race-free passes per product (:mod:`.volume_slots`); no rows (and a ``(0, 0)``
+    ``vpc``) without the term. ``csurf .. CC``: the body-body contacts' tables (:mod:`.pairs`;
+    empty without them).
     """
     PAR = parallel
 
     @njit(parallel=PAR, fastmath=True, cache=True, nogil=True, error_model="numpy")
     def solve(X, V, F, nbr, slot_rest, rest_tab, kscale_tab, use_table, free, k, b, m, h, drag,
-              rtol, max_iter, DV, D, R, Z, Pd, AP, csurf, crs, ccnt, cnbr, NC, CC):  # fmt: skip
+              rtol, max_iter, DV, D, R, Z, Pd, AP, vcells, Gv, W, vpc, vT, csurf, crs, ccnt,
+              cnbr, NC, CC):  # fmt: skip
         _par = PAR  # referenced so that the closure (numba's cache key) differs per variant
         P = X.shape[1]
         md = m + h * drag
+        vol = vcells.shape[0] > 0
         # 1. the Jacobi diagonal D and the right-hand side R = h (f - h K v)
         _slot_system(X, V, F, nbr, slot_rest, rest_tab, kscale_tab, use_table, k, b, h, md, D, R)
+        if vol:
+            volume_system(V, vcells, Gv, W, vpc, vT, D, R)
         _contact_system(V, csurf, crs, ccnt, cnbr, NC, CC, -h * h, D, R)
         rb = 0.0
         for p in prange(P):
@@ -224,6 +237,8 @@ def be_solver(parallel: bool):
             Y = DV if first else Pd
             _slot_product(X, Y, nbr, slot_rest, rest_tab, kscale_tab, use_table, free, k, b, h,
                           md, AP)  # fmt: skip
+            if vol:
+                volume_product(Y, vcells, Gv, W, vpc, vT, free, AP)
             _contact_product(Y, csurf, crs, ccnt, cnbr, NC, CC, free, AP)
             if first:
                 first = False
@@ -336,11 +351,7 @@ def _volume_system(V, vcells, Gv, W, h, D, KV):
 def _volume_product(Y, vcells, Gv, W, AP):
     """``AP += sum_q W[q] g_q (g_q . Y)``: the volume term's part of ``A Y``."""
     for q in range(vcells.shape[0]):
-        gy = 0.0
-        for kk in range(8):
-            p = vcells[q, kk]
-            gy += Gv[q, kk, 0] * Y[0, p] + Gv[q, kk, 1] * Y[1, p] + Gv[q, kk, 2] * Y[2, p]
-        t = W[q] * gy
+        t = W[q] * cell_dot(Y, vcells, Gv, q)
         for kk in range(8):
             p = vcells[q, kk]
             for a in range(3):

@@ -3,8 +3,8 @@ conjugate gradients (Baraff & Witkin 1998); stable at dt = 10 ms with k = 1e5 N/
 
 The volume term (``[effects.volume]``) is inside the solve: its Gauss-Newton Hessian
 ``kappa V0 g g^T`` per cell (``g = dJ/dx``) is part of the matrix, its force of the right-hand
-side, so its stiffness is treated implicitly like the springs' (the serial per-spring PCG
-carries it; with the term on, that PCG is used whatever the thread count). So are the
+side, so its stiffness is treated implicitly like the springs' (in both PCGs: the parallel
+slot-table one gathers it per particle from each cell's scalar, :mod:`.volume_slots`). So are the
 body-body contacts (``[effects.collisions]``): their penalty's Gauss-Newton block
 ``k_c n n^T`` (and a sticking anchor's ``k_t (I - n n^T)``) per pair in contact, gathered per
 particle from the pair list, with an active set on the end-of-step force (:mod:`.pairs`):
@@ -28,6 +28,7 @@ from softbody_server.physics.kernels.threads import CHUNK
 from softbody_server.physics.solvers.base import Solver, StepArrays, acceleration, post
 from softbody_server.physics.solvers.implicit_euler import kernels as be
 from softbody_server.physics.solvers.implicit_euler.pairs import ContactTables, in_solve, lag
+from softbody_server.physics.solvers.implicit_euler.volume_slots import corner_table
 from softbody_server.physics.state import State
 from softbody_server.physics.volume import volume_jacobians
 
@@ -178,35 +179,40 @@ class ImplicitEuler(Solver):
 
     def _solve_fn(self, a: StepArrays):
         """``solve(X, V, F, free, mass, h, b, drag, DV, D, R, Z, Pd, AP) -> iterations``: the
-        parallel slot-table PCG for big bodies on many threads, else the serial per-spring one."""
+        parallel slot-table PCG for big bodies on many threads, else the serial per-spring one;
+        both carry the volume term (its Gauss-Newton Hessian at the solve's ``X``)."""
         m = a.model
         k = float(a.c[kn.C_K])
         rtol = float(a.implicit_rtol)
         max_iter = int(a.implicit_max_iterations)
         vol = a.volume
-        if vol is None and a.parallel and numba.get_num_threads() >= IMPLICIT_PARALLEL_THREADS:
+        vt, jac = self._volume_tables(vol)
+
+        def jacobians(X, h):
+            if vol is not None:
+                volume_jacobians(X, vol.cells, vol.live, *jac[:3], h * h, vt[1], vt[2], jac[3])
+
+        parallel = a.parallel and numba.get_num_threads() >= IMPLICIT_PARALLEL_THREADS
+        if parallel and vt[3] is not None:
             par = be.be_solver(True)
             topo = (m.slot_neighbour, m.slot_rest.astype(np.float64),
                     m.slot_rest_table.astype(np.float64),
                     m.slot_stiffness_table.astype(np.float64), not m.uniform)  # fmt: skip
 
             def solve(X, V, F, free, mass, h, b, drag, DV, D, R, Z, Pd, AP):
+                jacobians(X, h)
                 with numba.parallel_chunksize(CHUNK):
                     return par(X, V, F, *topo, free, k, b, mass, h, drag, rtol, max_iter,
-                               DV, D, R, Z, Pd, AP, *self.contacts.args)  # fmt: skip
+                               DV, D, R, Z, Pd, AP, *vt, *self.contacts.args)  # fmt: skip
 
             return solve
         S = m.spring_count
         if self.spring_tables is None or self.spring_tables[0].shape[0] != S:
             self.spring_tables = (np.zeros((S, 3)), np.zeros(S), np.zeros(S))
         U, CA, CI = self.spring_tables
-        vt = self._volume_tables(vol)
 
         def solve(X, V, F, free, mass, h, b, drag, DV, D, R, Z, Pd, AP):
-            if vol is not None:
-                # the volume term's Gauss-Newton Hessian at X (the solve's linearisation point)
-                volume_jacobians(X, vol.cells, vol.live, vt[3], vt[4], vt[5], h * h, vt[1],
-                                 vt[2], vt[6])  # fmt: skip
+            jacobians(X, h)
             return be.be_solve_springs(X, V, F, m.springs, m.rest_length, m.stiffness_scale,
                                        free, k, b, mass, h, drag, rtol, max_iter, DV, D, R, Z,
                                        Pd, AP, U, CA, CI, vt[0], vt[1], vt[2],
@@ -215,19 +221,23 @@ class ImplicitEuler(Solver):
         return solve
 
     def _volume_tables(self, vol) -> tuple:
-        """``(cells (L, 8), Gv (L, 8, 3), W (L,), Minv, coef, signs, JM1)`` float64 tables of the
-        volume term's live cells for :func:`be_solve_springs` (empty without the term)."""
+        """``(cells (L, 8), Gv (L, 8, 3), W (L,), vpc (8, P), T (L,))`` float64 tables of the
+        volume term's live cells for the PCGs (empty without the term; ``vpc`` is None when the
+        cells cannot be gathered per corner, :func:`.volume_slots.corner_table`) and ``(Minv,
+        coef, signs, JM1)`` for :func:`~softbody_server.physics.volume.volume_jacobians`."""
         key = id(vol)
         if getattr(self, "_vol_key", None) != key:
             self._vol_key = key
             if vol is None:
-                self._vol = (np.zeros((0, 8), np.int32), np.zeros((0, 8, 3)), np.zeros(0))
+                self._vol = ((np.zeros((0, 8), np.int32), np.zeros((0, 8, 3)), np.zeros(0),
+                              np.zeros((0, 0), np.int32), np.zeros(0)), ())  # fmt: skip
             else:
                 L = vol.live.shape[0]
-                self._vol = (np.ascontiguousarray(vol.cells[vol.live]), np.zeros((L, 8, 3)),
-                             np.zeros(L), vol.Minv.astype(np.float64),
-                             vol.coef.astype(np.float64), vol.signs.astype(np.float64),
-                             np.zeros(L))  # fmt: skip
+                cells = np.ascontiguousarray(vol.cells[vol.live])
+                vpc = corner_table(cells, vol.particle_cells.shape[0])
+                self._vol = ((cells, np.zeros((L, 8, 3)), np.zeros(L), vpc, np.zeros(L)),
+                             (vol.Minv.astype(np.float64), vol.coef.astype(np.float64),
+                              vol.signs.astype(np.float64), np.zeros(L)))  # fmt: skip
         return self._vol
 
     def _newton(self, a, s, x0, v, free, mass, h, b, drag, solve) -> None:
