@@ -84,3 +84,29 @@ def test_one_browsers_render_mode_and_texture_do_not_change_anothers():
         finally:
             a.close()
             b.close()
+
+
+def test_a_frame_taken_before_a_views_outputs_does_not_leave_it_without_a_body():
+    """A browser connects (or switches mode) while a frame made for the old outputs is on its way:
+    the view's nodes are not built from a frame that lacks what they show (the mesh), and the body
+    comes once a frame has it. Before, the view counted as built with no mesh node, and a body at
+    rest never appeared on that page (bench_thin_link's "the page showed no body")."""
+    import dataclasses
+
+    with viewer_server() as (app, loop):
+        a = Browser(app.port)
+        try:
+            wait_for(lambda: len(app.views) == 1, what="the view")
+            wait_for(lambda: "/body/mesh/0" in app.node_names(), what="mesh nodes")
+            wait_for(lambda: app._frame is not None and app._frame.mesh is not None,
+                     what="a frame with the mesh")  # fmt: skip
+            stale = dataclasses.replace(app._frame, mesh=None)  # the outputs before the browser
+            with app._lock:
+                app.shared_view.needs_rebuild = True  # as a connect or a mode switch leaves it
+            app._apply_frame(stale)
+            # the view waits for a frame with the mesh (the stale frame asked the loop for one)
+            wait_for(lambda: not app.shared_view.needs_rebuild, what="the view rebuilt")
+            assert "/body/mesh/0" in app.node_names()
+            assert len(app.body_nodes()[0].vertices) > 0
+        finally:
+            a.close()

@@ -211,10 +211,14 @@ class SceneStreamer:
             for view in targets:
                 atomic = view.client.atomic if view.client is not None else self.server.atomic
                 try:
-                    nbytes = max(nbytes, view.apply(frame, atomic))
-                except Exception:  # e.g. a frame taken before a new mode's outputs: retry
+                    sent = view.apply(frame, atomic)
+                except Exception:  # a frame the nodes could not take: retry with another
                     log.warning("could not apply a frame to a view", exc_info=True)
-                    self._refresh()  # another frame, even at rest
+                    sent = None
+                if sent is None:  # a frame made before this view's outputs: another, even at rest
+                    self._refresh()
+                    continue
+                nbytes = max(nbytes, sent)
             # obstacles look the same in every view: one broadcast set of nodes
             if len(frame.topology.obstacle_owner) or self.obstacle_nodes.handles:
                 with self.server.atomic():

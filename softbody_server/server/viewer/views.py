@@ -21,7 +21,7 @@ from collections.abc import Callable
 import numpy as np
 
 from softbody_server.runtime.frames import Frame, Topology
-from softbody_server.server.viewer.nodes import BodyNodes
+from softbody_server.server.viewer.nodes import BodyNodes, outputs_for
 from softbody_server.server.viewer.palette import PaletteMesh, make_palette, split_by_palette
 
 CACHE_SIZE = 8
@@ -118,11 +118,21 @@ class View:
     def mesh_parts(self, topo: Topology) -> PaletteMesh:
         return self.cache.parts(topo, self.texture_name, self.volume, self.repeat)
 
-    def apply(self, frame: Frame, atomic) -> int:
+    def ready(self, frame: Frame) -> bool:
+        """Whether ``frame`` carries every output this view's nodes are made from. A frame
+        published for the outputs wanted before a browser connected or switched its mode lacks
+        some (the mesh): nodes built from it would show nothing until the next topology."""
+        wanted = outputs_for(self.mode, frame.topology, mesh_with_lattice=self.mesh_with_lattice)
+        return all(getattr(frame, name) is not None for name in wanted - {"energy"})
+
+    def apply(self, frame: Frame, atomic) -> int | None:
         """Write ``frame`` into this view's nodes inside ``atomic()``; returns the array bytes
-        handed to viser."""
+        handed to viser, or ``None`` when the nodes need rebuilding and ``frame`` lacks what
+        they are made from (:meth:`ready`): they wait for a later frame."""
         topo = frame.topology
         if self.needs_rebuild or self.nodes.version != topo.version:
+            if not self.ready(frame):
+                return None
             self.nodes.remove()
             self.needs_rebuild = True
             with atomic():
