@@ -223,7 +223,7 @@ def cpu_wait(pid: int | None = None, thread: int | None = None) -> float:
 
 def positions(loop) -> np.ndarray:
     """The simulation's particle positions, read on the simulation thread."""
-    return loop.submit(lambda sim: np.array(sim.positions, np.float64)).result(10)
+    return loop.submit(lambda sim: np.array(sim.positions, np.float64)).result(60)
 
 
 def rigid_residual(x: np.ndarray, ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

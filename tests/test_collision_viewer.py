@@ -15,6 +15,10 @@ from live import CAMERA, ViserClient, native_client, positions, viewer_server, w
 
 from softbody_server.runtime import commands
 
+#: [s] a command waits for the step in progress, which on a cold numba cache may be the
+#: compile of the scene's kernel variant (over 10 s with the machine's other jobs running)
+COMMAND_S = 60
+
 
 class Recorder(ViserClient):
     """A viser client (:class:`live.ViserClient`) that keeps every scene message naming an
@@ -94,7 +98,7 @@ def _body_ranges(loop) -> list[tuple[int, int]]:
         lambda sim: [
             (p.particle_start, p.particle_start + p.particle_count) for p in sim.model.parts
         ]
-    ).result(10)
+    ).result(COMMAND_S)
 
 
 @pytest.mark.parametrize("tool", ["push", "pull", "cut"])
@@ -103,8 +107,8 @@ def test_every_body_of_the_pile_is_picked_pushed_pulled_and_cut(tool):
     pull move that body (gravity off, bodies still apart), a cut removes particles from it
     alone (the others not touched yet stay still); the stats table shows the particles per body."""
     with scene_viewer("pile") as (app, loop, client):
-        loop.send(commands.SetParams({"gravity": np.zeros(3)})).result(10)
-        loop.send(commands.Reset()).result(10)  # at rest where the scene put the bodies
+        loop.send(commands.SetParams({"gravity": np.zeros(3)})).result(COMMAND_S)
+        loop.send(commands.Reset()).result(COMMAND_S)  # at rest where the scene put the bodies
         wait_for(lambda: app._frame is not None and app._frame.positions is not None)
         ranges = _body_ranges(loop)
         assert len(ranges) == 4
@@ -152,8 +156,8 @@ def test_a_click_through_an_obstacle_does_not_pick_the_body_behind_it():
     from softbody_server.server.viewer.picking import ray_obstacles
 
     with scene_viewer("drape") as (app, loop, client):
-        loop.send(commands.SetParams({"gravity": np.zeros(3)})).result(10)
-        loop.send(commands.Reset()).result(10)
+        loop.send(commands.SetParams({"gravity": np.zeros(3)})).result(COMMAND_S)
+        loop.send(commands.Reset()).result(COMMAND_S)
         wait_for(lambda: app._frame is not None and app._frame.positions is not None)
         topo = app._frame.topology
         t = ray_obstacles(topo.obstacle_vertices, topo.obstacle_faces, [0, -1, 0], [0, 2, 0])
@@ -233,8 +237,8 @@ def test_native_pick_through_the_sphere_selects_nothing_behind_it(display):  # n
     import math
 
     with scene_native_client("drape") as (app, loop):
-        loop.send(commands.SetParams({"gravity": np.zeros(3)})).result(10)
-        loop.send(commands.Reset()).result(10)
+        loop.send(commands.SetParams({"gravity": np.zeros(3)})).result(COMMAND_S)
+        loop.send(commands.Reset()).result(COMMAND_S)
         for _ in range(3000):
             if app.step() and len(app.source.topology.obstacle_faces):
                 break
