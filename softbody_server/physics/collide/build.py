@@ -20,6 +20,7 @@ twin, the partner's slot of the same pair (``tw``), and each row where its owner
 
 from __future__ import annotations
 
+import numpy as np
 from numba import njit, prange
 
 from softbody_server.physics.collide.slots import G_E, G_LO, G_N
@@ -63,78 +64,102 @@ def list_pairs(n_in, X, body, grid, geo, cid, start, order, sX, sB, arow, reach,
         ex = e - lx
         xm = max(ix - 1, 0)
         xp1 = min(ix + 1, nx - 1)
-        # the own row (the rest of s's cell, and the next cell when within reach), then the
-        # rows (dy, dz) = (1, 0), (-1, 1), (0, 1), (1, 1)
-        for r in range(5):
-            if r == 0:
-                a = s + 1
-                b = start[nx * (iy + ny * iz) + (xp1 if ex * ex < reach2 else ix) + 1]
+        # the five ranges, branch-free (an empty one where a row is out of the grid or of
+        # reach): the own row (the rest of s's cell, and the next cell when within reach),
+        # then the rows (dy, dz) = (1, 0), (-1, 1), (0, 1), (1, 1)
+        ey2 = (e - ly) * (e - ly)  # to the row above (dy = 1); below (dy = -1): ly^2
+        ez2 = (e - lz) * (e - lz)
+        up = iy + 1 < ny
+        fw = iz + 1 < nz
+        jyu = min(iy + 1, ny - 1)
+        jzf = min(iz + 1, nz - 1)
+        a0 = s + 1
+        b0 = start[nx * (iy + ny * iz) + (xp1 if ex * ex < reach2 else ix) + 1]
+        lo, hi = _row(nx, ny, jyu, iz, ix, xm, xp1, lx, ex, reach2 - ey2, up)
+        a1 = start[lo]
+        b1 = start[hi]
+        lo, hi = _row(nx, ny, max(iy - 1, 0), jzf, ix, xm, xp1, lx, ex,
+                      reach2 - ly * ly - ez2, iy >= 1 and fw)  # fmt: skip
+        a2 = start[lo]
+        b2 = start[hi]
+        lo, hi = _row(nx, ny, iy, jzf, ix, xm, xp1, lx, ex, reach2 - ez2, fw)
+        a3 = start[lo]
+        b3 = start[hi]
+        lo, hi = _row(nx, ny, jyu, jzf, ix, xm, xp1, lx, ex, reach2 - ey2 - ez2, up and fw)
+        a4 = start[lo]
+        b4 = start[hi]
+        # the five ranges as one loop (one exit to mispredict, not five: 35 % of a build),
+        # branch-free (a mispredicted branch per candidate costs more than the test): each
+        # candidate is written and kept when it is a pair; unsigned indices (no wraparound
+        # test per access)
+        c1 = b0 - a0
+        c2 = c1 + b1 - a1
+        c3 = c2 + b2 - a2
+        c4 = c3 + b3 - a3
+        for n in range(c4 + b4 - a4):
+            off = a0
+            off = a1 - c1 if n >= c1 else off
+            off = a2 - c2 if n >= c2 else off
+            off = a3 - c3 if n >= c3 else off
+            off = a4 - c4 if n >= c4 else off
+            t = np.uint64(n + off)
+            rx = xp - sX[0, t]
+            ry = yp - sX[1, t]
+            rz = zp - sX[2, t]
+            ok = rx * rx + ry * ry + rz * rz < reach2
+            if selfc:  # (the same every candidate: predicted)
+                # same body: not lattice neighbours (contact._skip, written out)
+                q = np.uint64(order[t])
+                far = ((abs(grid[p, 0] - grid[q, 0]) > 1) | (abs(grid[p, 1] - grid[q, 1]) > 1)
+                       | (abs(grid[p, 2] - grid[q, 2]) > 1))  # fmt: skip
+                ok &= far if sB[t] == bp else bodies
             else:
-                dy = 1 if r == 1 else r - 3
-                dz = 0 if r == 1 else 1
-                jy = iy + dy
-                jz = iz + dz
-                if jy < 0 or jy >= ny or jz >= nz:
-                    continue
-                ey = ly if dy < 0 else (e - ly if dy > 0 else 0.0)
-                ez = e - lz if dz > 0 else 0.0
-                w2 = reach2 - ey * ey - ez * ez
-                if w2 <= 0.0:
-                    continue  # the whole row is out of reach
-                row = nx * (jy + ny * jz)
-                a = start[row + (xm if lx * lx < w2 else ix)]
-                b = start[row + (xp1 if ex * ex < w2 else ix) + 1]
-            if not selfc:
-                # other bodies only: branch-free (a mispredicted branch per candidate costs
-                # more than the test), each candidate written and kept when it is a pair
-                for t in range(a, b):
-                    rx = xp - sX[0, t]
-                    ry = yp - sX[1, t]
-                    rz = zp - sX[2, t]
-                    ok = (rx * rx + ry * ry + rz * rz < reach2) & (sB[t] != bp) & bodies
-                    k = min(m, cap)
-                    PA[0, k] = s
-                    PA[1, k] = t
-                    m += ok
-                continue
-            for t in range(a, b):
-                rx = xp - sX[0, t]
-                ry = yp - sX[1, t]
-                rz = zp - sX[2, t]
-                if not (rx * rx + ry * ry + rz * rz < reach2):
-                    continue
-                q = order[t]
-                if sB[t] == bp:
-                    # lattice neighbours never collide (contact._skip, written out)
-                    if (abs(grid[p, 0] - grid[q, 0]) <= 1 and abs(grid[p, 1] - grid[q, 1]) <= 1
-                            and abs(grid[p, 2] - grid[q, 2]) <= 1):  # fmt: skip
-                        continue
-                elif not bodies:
-                    continue
-                k = min(m, cap)
-                PA[0, k] = s
-                PA[1, k] = t
-                m += 1
+                ok &= (sB[t] != bp) & bodies
+            k = np.uint64(min(m, cap))
+            PA[0, k] = s
+            PA[1, k] = n + off
+            m += ok
         cown[i] = m - m0
     return m
 
 
+@njit(inline="always")
+def _row(nx, ny, jy, jz, ix, xm, xp1, lx, ex, w2, valid):
+    """The cells of grid row (jy, jz) within reach of a particle in cell column ix (``lx``,
+    ``ex``: its distances to the cell's lower and upper x faces; ``w2``: reach^2 less the
+    squared distance to the row), as indices (lo, hi) of ``start``: the range
+    ``start[lo]:start[hi]``; lo = hi (empty) when the row is not ``valid`` or out of reach.
+    Scalars only (no array: see :func:`list_pairs`)."""
+    row = nx * (jy + ny * jz)
+    lo = row + (xm if lx * lx < w2 else ix)
+    hi = row + (xp1 if ex * ex < w2 else ix) + 1
+    return lo, (hi if valid and w2 > 0.0 else lo)
+
+
 @njit(cache=True, nogil=True, parallel=True)
-def fill_rows(pairs, PA, order, arow, X, surf, rs, cnt, cown, nbr, act, ar, tw, own0, ors, ocnt,
-              onbr, oact, oar, Xb):  # fmt: skip
+def fill_rows(pairs, PA, order, arow, X, surf, rs, cnt, cown, nbr, act, ar, tw, own0, orow, trow,
+              nrows, ors, ocnt, onbr, oact, oar, Xb):  # fmt: skip
     """Pass 2: the ``pairs`` of :func:`list_pairs` into both rows (``rs`` the row starts from
     ``cnt``; ``nbr`` the partners, ``tw`` each owner slot's twin, ``own0[i]`` row i's first
-    owner slot), the anchors ``act, ar`` carried over from the previous list ``ors, ocnt, onbr,
-    oact, oar`` (same rows), and ``Xb`` the build positions. Returns the slots used."""
+    owner slot; ``orow[:nrows[0]]`` the rows that own pairs, ``trow[:nrows[1]]`` those with
+    twin slots, in order: the force kernel's passes skip the others), the anchors ``act, ar``
+    carried over from the previous list ``ors, ocnt, onbr, oact, oar`` (same rows), and ``Xb``
+    the build positions. Returns the slots used."""
     R = surf.shape[0]
     rs[0] = 0
     for m in range(pairs):
         cnt[arow[order[PA[0, m]]]] += 1
         cnt[arow[order[PA[1, m]]]] += 1
+    no = nt = 0
     for i in range(R):
         rs[i + 1] = rs[i] + cnt[i]
         own0[i] = rs[i + 1] - cown[i]
+        orow[no] = trow[nt] = i
+        no += cown[i] > 0
+        nt += own0[i] > rs[i]
         cnt[i] = 0
+    nrows[0] = no
+    nrows[1] = nt
     for m in range(pairs):  # in the order of s: each row's partners by sorted position
         p = order[PA[0, m]]
         q = order[PA[1, m]]

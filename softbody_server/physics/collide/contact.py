@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 from numba import njit, prange
 
 from softbody_server.physics.collide.slots import (
@@ -85,6 +86,7 @@ def _owned(i, p, X, V, par, rs, cnt, nbr, act, ar, tw, own0, pf, F):
     ``F[:, p] +=`` their forces; each twin slot (the partner's slot of the pair) gets the
     negated force in ``pf`` (0: no contact) and the mirrored anchor (flag, ``-ar``: what the
     partner's side of the same formula gives, exactly negated)."""
+    p = np.uint64(p)  # (unsigned indices: no wraparound test per access, ~10 % of the loop)
     fx = F[0, p]
     fy = F[1, p]
     fz = F[2, p]
@@ -97,9 +99,10 @@ def _owned(i, p, X, V, par, rs, cnt, nbr, act, ar, tw, own0, pf, F):
     xp = X[0, p]
     yp = X[1, p]
     zp = X[2, p]
-    for k in range(own0[i], rs[i] + cnt[i]):
-        q = nbr[k]
-        j = tw[k]
+    for kk in range(own0[i], rs[i] + cnt[i]):
+        k = np.uint64(kk)
+        q = np.uint64(nbr[k])
+        j = np.uint64(tw[k])
         rx = xp - X[0, q]
         ry = yp - X[1, q]
         rz = zp - X[2, q]
@@ -146,31 +149,34 @@ def _owned(i, p, X, V, par, rs, cnt, nbr, act, ar, tw, own0, pf, F):
 
 
 @njit(cache=True, nogil=True, fastmath=True, parallel=True)
-def contact_forces_parallel(surf, X, V, par, rs, cnt, nbr, act, ar, tw, own0, pf, F):
+def contact_forces_parallel(surf, X, V, par, rs, cnt, nbr, act, ar, tw, own0, orow, trow, nrows,
+                            pf, F):  # fmt: skip
     """``F += contact forces at (X, V)`` for the particles with list slots (``F`` holds the
     external forces; the pair list is valid for X), each pair evaluated once, at its owner slot
-    (:mod:`.build`): a parallel pass over the rows' owned pairs (each writes its own column,
-    its owned slots and their twins, each twin written by its one owner), then a parallel pass
-    adding each row's twin slots' forces ``pf`` in slot order: race-free, the same sums on any
-    thread count, and Newton's third law to rounding. Also the one-thread path: numba
-    compiles a loop body 6x faster with ``parallel`` than without (2 x 22^3 bodies, the
-    grid gather: 1.3 vs 7.9 ms on one thread)."""
-    for i in prange(surf.shape[0]):
-        if cnt[i] > 0:
-            _owned(i, surf[i], X, V, par, rs, cnt, nbr, act, ar, tw, own0, pf, F)
-    for i in prange(surf.shape[0]):
-        if own0[i] > rs[i]:
-            p = surf[i]
-            fx = F[0, p]
-            fy = F[1, p]
-            fz = F[2, p]
-            for k in range(rs[i], own0[i]):
-                fx += pf[k, 0]
-                fy += pf[k, 1]
-                fz += pf[k, 2]
-            F[0, p] = fx
-            F[1, p] = fy
-            F[2, p] = fz
+    (:mod:`.build`): a parallel pass over the rows that own pairs (``orow[:nrows[0]]``; each
+    writes its own column, its owned slots and their twins, each twin written by its one
+    owner), then a parallel pass adding the twin slots' forces ``pf`` of each row that has
+    some (``trow[:nrows[1]]``) in slot order: race-free, the same sums on any thread count,
+    and Newton's third law to rounding. Also the one-thread path: numba compiles a loop body
+    6x faster with ``parallel`` than without (2 x 22^3 bodies, the grid gather: 1.3 vs 7.9 ms
+    on one thread)."""
+    for ii in prange(nrows[0]):
+        i = orow[ii]
+        _owned(i, surf[i], X, V, par, rs, cnt, nbr, act, ar, tw, own0, pf, F)
+    for ii in prange(nrows[1]):
+        i = trow[ii]
+        p = np.uint64(surf[i])
+        fx = F[0, p]
+        fy = F[1, p]
+        fz = F[2, p]
+        for kk in range(rs[i], own0[i]):
+            k = np.uint64(kk)
+            fx += pf[k, 0]
+            fy += pf[k, 1]
+            fz += pf[k, 2]
+        F[0, p] = fx
+        F[1, p] = fy
+        F[2, p] = fz
 
 
 @njit(cache=True, nogil=True)

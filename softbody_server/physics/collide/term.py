@@ -98,9 +98,11 @@ class ContactTerm:
         self.stale = True
 
     def _new_owners(self, rows: int, slots: int) -> tuple:
-        """A list's owner slots: each one's twin (``tw``), each row's first (``own0``); and the
-        force kernel's scratch (``pf``: the force of each slot's pair from its owner)."""
-        return (np.zeros(slots, np.int32), np.zeros(rows, np.int32),
+        """A list's owner slots: each one's twin (``tw``), each row's first (``own0``), the rows
+        that own pairs and those with twin slots (``orow``, ``trow``, their counts ``nrows``);
+        and the force kernel's scratch (``pf``: the force of each slot's pair from its owner)."""
+        return (np.zeros(slots, np.int32), np.zeros(rows, np.int32), np.zeros(rows, np.int32),
+                np.zeros(rows, np.int32), np.zeros(2, np.int32),
                 np.zeros((slots, 3), self.model.dtype))  # fmt: skip
 
     def _new_list(self, rows: int, slots: int) -> tuple:
@@ -183,7 +185,7 @@ class ContactTerm:
             self._owners[1] = self._new_owners(R, 4 * pairs)
         cur, new = self._lists
         args = (pairs, self.PA, self.order, self.anchor_row, X, self.surface_index, new[0],
-                new[1], self.cown, new[2], new[3], new[4], *self._owners[1][:2], *cur,
+                new[1], self.cown, new[2], new[3], new[4], *self._owners[1][:5], *cur,
                 self.Xb)  # fmt: skip
         self._run(fill_rows, args, parallel, 0)
         self._lists = [new, cur]
