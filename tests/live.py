@@ -280,7 +280,7 @@ class DefaultClick:
         self.click_frames = round(CLICK_FORCE_SECONDS / p.dt)
         self.k_patch = PATCH_STIFFNESS * p.stiffness * pick_radius(a) / a
 
-    def run(self, force: float, frames: int | None = None) -> np.ndarray:
+    def run(self, force: float, frames: int | None = None, *, balanced: bool = True) -> np.ndarray:
         """The positions after each frame (``click_frames + AFTER`` of them) from the settled
         state, pushed with ``force`` [N per picked particle] for the click (0: the twin), or
         for ``frames`` frames (then ``max(frames, click_frames) + AFTER`` of them). The
@@ -289,7 +289,7 @@ class DefaultClick:
         sim.set_state(positions=self.rest, velocities=self.velocities)
         sim.paused = False
         if force:
-            sim.set_local_force(self.picked, force * self.direction)
+            sim.set_local_force(self.picked, force * self.direction, balanced=balanced)
         on = self.click_frames if frames is None else int(frames)
         out = []
         for frame in range(max(on, self.click_frames) + self.AFTER):

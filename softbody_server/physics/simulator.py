@@ -197,6 +197,8 @@ class Simulator(Outputs):
             stats.frames += 1
             stats.sim_time += dt
             self._good.copy_from(self.state)
+            if self.control.balanced:  # the next frame's table, at these positions
+                self._apply_forces()
 
     def _trip(self, cause: str, substeps: int, stats: StepStats) -> None:
         p = self.params
@@ -260,9 +262,12 @@ class Simulator(Outputs):
         self._good.copy_from(self.state)
 
     # -- forces from the viewers ----------------------------------------------------------
-    def set_local_force(self, indices, force) -> None:
-        """Force [N] on each listed particle (replaces the previous local force)."""
-        self.control.set_local(indices, force)
+    def set_local_force(self, indices, force, *, balanced: bool = False) -> None:
+        """Force [N] on each listed particle (replaces the previous local force).
+        ``balanced``: a viewer's click, which dents without moving the body as a whole: the
+        force's rigid-body part is taken out over the body it acts on, at the positions of
+        each frame's start (:meth:`~softbody_server.physics.control.Control.balanced_table`)."""
+        self.control.set_local(indices, force, balanced_on=self if balanced else None)
         self._apply_forces()
 
     def clear_local_force(self) -> None:

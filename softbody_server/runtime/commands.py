@@ -40,10 +40,13 @@ class SetParams:
 
 @dataclasses.dataclass(frozen=True)
 class SetLocalForce:
-    """Force ``force (3,)`` [N per particle] on ``indices``, replacing the previous one."""
+    """Force ``force (3,)`` [N per particle] on ``indices``, replacing the previous one;
+    ``balanced``: a click's push, which dents the body without moving it as a whole
+    (``Simulator.set_local_force``)."""
 
     indices: np.ndarray
     force: np.ndarray
+    balanced: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "indices", _indices(self.indices))
@@ -191,7 +194,9 @@ def apply(command: Command, sim: Simulated) -> Any:
     match command:
         case SetParams(changes):
             return sim.set_params(**changes)
-        case SetLocalForce(indices, force):
+        case SetLocalForce(indices, force, balanced):
+            if balanced:
+                return sim.set_local_force(indices, force, balanced=True)
             return sim.set_local_force(indices, force)
         case Grab(indices, target):
             alive = np.asarray(sim.alive)
@@ -231,8 +236,9 @@ def apply(command: Command, sim: Simulated) -> Any:
 
 
 def local_force(indices, direction, strength: float) -> SetLocalForce | ClearLocalForce:
-    """A push along ``direction`` (any length) of ``strength`` [N per particle] on ``indices``;
-    no indices: the local force ends. Raises ``UserError`` for a zero or non-finite direction."""
+    """A click's push along ``direction`` (any length) of ``strength`` [N per particle] on
+    ``indices``, balanced (it dents the body, it does not move it as a whole); no indices: the
+    local force ends. Raises ``UserError`` for a zero or non-finite direction."""
     indices = _indices(indices)
     if len(indices) == 0:
         return ClearLocalForce()
@@ -240,7 +246,7 @@ def local_force(indices, direction, strength: float) -> SetLocalForce | ClearLoc
     norm = float(np.linalg.norm(d))
     if not (np.isfinite(norm) and norm > 0.0):
         raise UserError("local force: direction is the zero vector")
-    return SetLocalForce(indices, d / norm * float(strength))
+    return SetLocalForce(indices, d / norm * float(strength), balanced=True)
 
 
 def from_message(message: protocol.Message) -> Command | None:

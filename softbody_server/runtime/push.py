@@ -22,15 +22,18 @@ mean deflection of a uniformly loaded disc is ``16 (1 - nu^2) F / (3 pi^2 E R)``
 the default bunny (26 neighbours, volume term on: 14 N over 14 particles dent it by 1.6 mm once
 its rigid motion is fitted out, ``k_patch`` = 17.5 k at R = 1.5 a)."""
 
-DENT_TARGET = 0.08
-"""The static dent [fraction of the body's size] the default strength aims at..."""
+DENT_TARGET = 0.055
+"""The static dent ``F / k_patch`` [fraction of the body's size] of a default click. A click is
+a *balanced* push (``Simulator.set_local_force(..., balanced=True)``: no net force or torque
+on the body), so its strength is not capped by the body's weight: it neither slides nor tips
+the body over. Measured peaks on the default bunny (``scripts/bench_poke.py``): 7.2 % of the
+size under the explicit integrators (a step load overshoots its static dent), 5.3-5.4 % under
+implicit-euler and vbd (they damp the overshoot); the 5 % of issue 14 under every integrator."""
 
-SHOVE_FRACTION = 0.6
-"""...but a push totals at most this fraction of the body's weight: a body resting on the floor
-and pushed harder slides or tips over (the default bunny tips at about 0.85 of its weight)."""
-
-FLOAT_SHIFT = 0.05
-"""Without gravity, a click moves the free body by at most this fraction of its size."""
+SLIDER_RANGE = 3.0
+"""The strength slider runs from 0 to this many times the body's default: 3x dents the default
+bunny by about a third of its size and it still springs back (it walks off 4-20 % of its size);
+at 4x the patch folds in and the body tumbles away."""
 
 
 def pick_radius(cell_size: float) -> float:
@@ -53,31 +56,26 @@ def patch_count(radius: float, cell_size: float) -> int:
 
 def push_strength(
     *,
-    particle_count: int,
-    particle_mass: float,
-    gravity,
     stiffness: float,
     cell_size: float,
     size: float,
     radius: float | None = None,
+    particle_count: int | None = None,
+    particle_mass: float | None = None,
+    gravity=None,
 ) -> float:
-    """The default push/pull strength [N per particle] for a body: enough for a visible dent
-    (:data:`DENT_TARGET` of ``size`` against :data:`PATCH_STIFFNESS`), but a click's total
-    force no more than :data:`SHOVE_FRACTION` of the body's weight (or, without gravity, one
-    that moves the free body :data:`FLOAT_SHIFT` of its size during the click).
+    """The default push/pull strength [N per particle] of a click on a body: the force whose
+    static dent ``F / k_patch`` (:data:`PATCH_STIFFNESS`) is :data:`DENT_TARGET` of ``size``,
+    over the particles a click catches (:func:`patch_count`).
 
-    ``radius``: the pick radius [m] (default :func:`pick_radius`)."""
+    ``radius``: the pick radius [m] (default :func:`pick_radius`). ``particle_count``,
+    ``particle_mass``, ``gravity``: the body's weight, which capped the strength while a click
+    was a plain force (it slid or tipped the body over); a balanced click does not depend on
+    it, and they are accepted so that a caller can describe the body whole."""
     a = float(cell_size) if cell_size and cell_size > 0 else 0.05
     r = pick_radius(a) if radius is None else float(radius)
-    n = patch_count(r, a)
-    mass = max(int(particle_count), 1) * float(particle_mass)
-    g = float(np.linalg.norm(np.asarray(gravity, np.float64)))
     dent = PATCH_STIFFNESS * float(stiffness) * (r / a) * DENT_TARGET * float(size)
-    if g > 0:
-        shove = SHOVE_FRACTION * mass * g
-    else:
-        shove = 2.0 * mass * FLOAT_SHIFT * float(size) / CLICK_FORCE_SECONDS**2
-    return nice(min(dent, shove) / n)
+    return nice(dent / patch_count(r, a))
 
 
 def nice(value: float) -> float:
@@ -88,9 +86,9 @@ def nice(value: float) -> float:
 
 
 def strength_slider(strength: float) -> dict:
-    """Slider kwargs for the push strength [N per particle]: 0 to ten times the body's default
-    ``strength`` (so the range follows the body), in steps of a fiftieth of it."""
+    """Slider kwargs for the push strength [N per particle]: 0 to :data:`SLIDER_RANGE` times
+    the body's default ``strength`` (so the range follows the body), in 500 steps."""
     s = max(float(strength), 1e-6)
-    hi = nice(10 * s)
+    hi = nice(SLIDER_RANGE * s)
     step = nice(hi / 500)
     return {"min": 0.0, "max": hi, "step": step, "initial_value": min(s, hi)}

@@ -17,9 +17,8 @@ from softbody_server.runtime import commands
 from softbody_server.runtime.push import (  # noqa: F401  (re-exported: the viewer's names)
     CLICK_FORCE_SECONDS,
     DENT_TARGET,
-    FLOAT_SHIFT,
     PATCH_STIFFNESS,
-    SHOVE_FRACTION,
+    SLIDER_RANGE,
     nice,
     patch_count,
     push_strength,
