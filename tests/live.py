@@ -283,12 +283,15 @@ class DefaultClick:
     def run(self, force: float, frames: int | None = None, *, balanced: bool = True) -> np.ndarray:
         """The positions after each frame (``click_frames + AFTER`` of them) from the settled
         state, pushed with ``force`` [N per picked particle] for the click (0: the twin), or
-        for ``frames`` frames (then ``max(frames, click_frames) + AFTER`` of them). The
-        watchdog is re-armed first; ``sim.paused`` afterwards says whether it tripped."""
+        for ``frames`` frames (then ``max(frames, click_frames) + AFTER`` of them); balanced
+        as the viewer's click is (``balanced=False``: the plain force, a click before issue
+        14's dent). The watchdog is re-armed first; ``sim.paused`` afterwards says whether it
+        tripped."""
         sim = self.sim
         sim.set_state(positions=self.rest, velocities=self.velocities)
         sim.paused = False
-        if force:
+        if force:  # the viewer's slider sets force_strength too (the contact substeps)
+            sim.set_params(force_strength=float(force))
             sim.set_local_force(self.picked, force * self.direction, balanced=balanced)
         on = self.click_frames if frames is None else int(frames)
         out = []

@@ -283,7 +283,8 @@ class Panel:
         self._remember("strength")
         default = f"; the body's default {source.push_strength:.3g}" if source.push_max else ""
         imgui.set_item_tooltip(
-            "per picked particle, along the view direction (keys F / G); shared with every "
+            "[N] per picked particle, along the view direction (keys F / G), balanced by the "
+            "body around the click (it dents, it does not move the body); shared with every "
             f"viewer (force_strength){default}"
         )
         if changed:

@@ -235,9 +235,11 @@ class Panel:
             )
             self.gui_strength = gui.add_slider(
                 "Force strength [N/particle]", **strength_slider(s),
-                hint="a click's push or pull on each picked particle, along the view direction; "
-                     "the default and the range are set from the body (its weight, stiffness "
-                     "and cell size)",
+                hint="a click's push or pull [N] on each picked particle, along the view "
+                     "direction, balanced by the body around the click (no net force or "
+                     "torque: it dents the body, it does not move it); the default (a 5.5 % "
+                     "static dent) and the range are set from the body (its stiffness, cell "
+                     "size and size); the global force uses it per particle too",
             )  # fmt: skip
             self.gui_integrator = gui.add_dropdown(
                 "Integrator", tuple(integrators), initial_value=str(params["integrator"])
