@@ -82,8 +82,10 @@ def test_browser_connects_pushes_changes_params_and_switches_mode(server):
             )
             assert app.gui_strength.value == pytest.approx(f_max)
             app.gui_radius.value = 0.3  # a few particles around the hit
-            app.gui_strength.value = 2.0  # gentle: the early motion follows the force
-            wait_for(lambda: loop.simulator.params.force_strength == 2.0, what="2 N")
+            # a click is balanced (it dents, it does not move the body): 10 N on each of the
+            # ~57 particles a 0.3 m pick catches dents the bunny ~3 cm along the ray
+            app.gui_strength.value = 10.0
+            wait_for(lambda: loop.simulator.params.force_strength == 10.0, what="10 N")
 
             # Click the middle of the view (the camera looks at the body's centre).
             wait_for(lambda: loop.at_rest, timeout=60, what="the body to settle")

@@ -100,8 +100,9 @@ def _body_ranges(loop) -> list[tuple[int, int]]:
 @pytest.mark.parametrize("tool", ["push", "pull", "cut"])
 def test_every_body_of_the_pile_is_picked_pushed_pulled_and_cut(tool):
     """A horizontal ray at each body's height selects only that body's particles; push and
-    pull move that body (gravity off, bodies still apart), a cut removes particles from it
-    alone (the others not touched yet stay still); the stats table shows the particles per body."""
+    pull dent that body where clicked (gravity off, bodies still apart), a cut removes particles
+    from it alone (the others not touched yet stay still); the stats table shows the particles
+    per body."""
     with scene_viewer("pile") as (app, loop, client):
         loop.send(commands.SetParams({"gravity": np.zeros(3)})).result(10)
         loop.send(commands.Reset()).result(10)  # at rest where the scene put the bodies
@@ -132,10 +133,10 @@ def test_every_body_of_the_pile_is_picked_pushed_pulled_and_cut(tool):
                 counts = now
                 continue
             sign = -1.0 if tool == "push" else 1.0  # push: along the ray (-z)
-            z0 = before[p0:p1, 2]
+            z0 = before[indices, 2]
 
-            def moved_along(s=sign, p0=p0, p1=p1, z0=z0):
-                return s * (positions(loop)[p0:p1, 2] - z0).mean() > 0.005
+            def moved_along(s=sign, idx=indices, z0=z0):  # a click dents (it is balanced)
+                return s * (positions(loop)[idx, 2] - z0).mean() > 0.005
 
             wait_for(moved_along, what=f"body {b} {tool}ed")
             app.release()

@@ -207,21 +207,21 @@ def test_a_client_that_stops_reading_slows_neither_physics_nor_others(served):
 def test_push_moves_the_picked_particles_along_the_ray_and_cut_removes_them(served):
     app, loop, _ = served
     loop.send(commands.Reset()).result(5)
-    app.gui_strength.value = 5.0
+    strength = app.body_strength()  # a click is balanced: it dents (2.5 cm here), not moves
+    app.gui_strength.value = strength
     app.gui_radius.value = 0.3
-    wait_for(lambda: loop.simulator.params.force_strength == 5.0, what="force strength")
+    wait_for(lambda: loop.simulator.params.force_strength == strength, what="force strength")
     wait_for(lambda: loop.at_rest, timeout=30, what="the body to settle")
     before = positions(loop)
     origin, direction = np.array([0.5, 0.5, 3.0]), np.array([0.0, 0.0, -1.0])
     idx = app.apply_ray(origin, direction, tool="push", hold=1.0)
     assert 1 < len(idx) < len(before) / 2
-    # The pushed particles move along the ray (-z), and further than the body as a whole.
+    # The pushed particles move along the ray (-z), against the body as a whole: a dent.
     wait_for(lambda: (positions(loop) - before)[idx, 2].mean() < -0.01, what="the push")
     after = positions(loop)
     moved = (after - before)[idx].mean(axis=0)
     dent = moved - (after - before).mean(axis=0)
-    assert abs(moved[2]) > 3 * max(abs(moved[0]), abs(moved[1]))
-    assert dent[2] < -1e-3 and abs(dent[2]) > 3 * abs(dent[0])
+    assert dent[2] < -1e-3 and abs(dent[2]) > 3 * max(abs(dent[0]), abs(dent[1]))
     app.release()
     wait_for(lambda: loop.at_rest, timeout=30, what="the body to settle again")
     alive_before = loop.topology.particle_count
