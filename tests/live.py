@@ -241,7 +241,8 @@ class DefaultClick:
 
     The bunny (at ``resolution``; None: the default) is settled on the floor first. The click is
     the viewer's pick rule at the default pick radius along the default camera's centre ray
-    (``server.viewer.nodes.frame_body``), held for ``CLICK_FORCE_SECONDS``. Used by
+    (``server.viewer.nodes.frame_body``), held for ``CLICK_FORCE_SECONDS``, balanced as the
+    viewer's click is (``commands.local_force``). Used by
     ``test_poke_strength`` and ``scripts/bench_poke.py``."""
 
     AFTER = 150  # frames run after the force is released
