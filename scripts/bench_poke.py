@@ -36,7 +36,7 @@ def main() -> None:
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--strengths", type=float, nargs="+", default=None,
-                    help="[N per particle] (default: 2.1, the old default, and the new one)")  # fmt: skip
+                    help="[N per particle] (default: 2.1, old; the new default)")  # fmt: skip
     ap.add_argument("--modes", nargs="+", default=["balanced", "plain"],
                     choices=["balanced", "plain"])  # fmt: skip
     ap.add_argument("--resolution", type=int, default=10)
