@@ -188,6 +188,9 @@ SCHEMA: dict[str, Param] = {p.name: p for p in (
           gui=(-20.0, 0.0, 0.1)),
     Param("force_strength", "float", 1.0, "N", 0.0, 1.0e4, live=True,
           help="the viewers' local push/pull per particle"),
+    Param("global_strength", "float", 0.15, "N", 0.0, 1.0e4, live=True,
+          help="the viewers' global force (G / X / Y, toggle) per particle; the viewers set "
+               "it to 1.5 times the particle weight"),
     Param("integrator", "choice", "auto", choices=INTEGRATOR_CHOICES, live=True,
           scene="simulation.integrator", help='time integrator; "auto": explicit while it needs '
           "few substeps, else vbd"),

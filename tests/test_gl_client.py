@@ -171,7 +171,8 @@ def test_keys_become_commands(display):  # noqa: ARG001 - needs the display
         name, idx = key(glfw.KEY_H)
         assert name == "cut" and 100 in idx
 
-        s = app.controls.strength
+        s = app.controls.global_strength  # the global force's own strength, not the push's
+        assert s != app.controls.strength
         name, force = key(glfw.KEY_X)
         np.testing.assert_allclose(force, [0.0, -s, 0.0])
         name, force = key(glfw.KEY_X, glfw.RELEASE)
@@ -184,6 +185,11 @@ def test_keys_become_commands(display):  # noqa: ARG001 - needs the display
         assert force[2] > 0 and force[1] < 0 and force[0] == 0
         name, force = key(glfw.KEY_LEFT)  # turn in the XZ plane
         assert force[0] != 0
+        np.testing.assert_allclose(np.linalg.norm(force), s)
+        name, force = key(glfw.KEY_PERIOD)  # global strength x1.25, for every viewer
+        np.testing.assert_allclose(np.linalg.norm(force), 1.25 * s)
+        assert source.params["global_strength"] == pytest.approx(1.25 * s)
+        name, force = key(glfw.KEY_COMMA)
         np.testing.assert_allclose(np.linalg.norm(force), s)
 
         assert key(glfw.KEY_L) == ("set_params", {"stiffness": 500.0})

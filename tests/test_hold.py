@@ -110,3 +110,10 @@ def test_a_tapped_key_gives_one_pulse(served):
     on = s[s[:, 1] < 0, 0] - t0
     assert len(on) and on.max() - on.min() == pytest.approx(KEY_FIRST_SECONDS, abs=0.08)
     assert s[-1, 1] == 0
+    # it presses with the global strength set from the particle weight, not the push's
+    from softbody_server.runtime.wire import body_global_strength
+
+    strength = float(loop.params["global_strength"])
+    assert strength == pytest.approx(body_global_strength(loop.params))
+    assert strength < 0.1 * float(loop.params["force_strength"])
+    assert np.allclose(s[s[:, 1] < 0, 1], -strength)

@@ -10,6 +10,8 @@ browser's slider range, and push with the shared strength.
 
 from __future__ import annotations
 
+import contextlib
+
 import numpy as np
 import pytest
 from live import viewer_server, wait_for
@@ -34,6 +36,29 @@ def _native(endpoint):
     from softbody_server.client.sources import RemoteSource
 
     return RemoteSource(f"127.0.0.1:{endpoint.port}", token=TOKEN, outputs=("positions",))
+
+
+@contextlib.contextmanager
+def _client_window(endpoint):
+    """``(client, stepped)``: a native client window on ``endpoint`` once the server's Params
+    came; ``stepped(predicate)`` steps the client before each check."""
+    from conftest import require_xvfb
+
+    from softbody_server.client.app import ClientApp
+    from softbody_server.client.xvfb import virtual_display
+
+    require_xvfb()
+    with virtual_display():
+        client = ClientApp(_native(endpoint), mode="mesh", width=320, height=240)
+        try:
+
+            def stepped(predicate):
+                return lambda: (client.step(), predicate())[1]
+
+            wait_for(stepped(lambda: client.source.params_received >= 1), what="Params")
+            yield client, stepped
+        finally:
+            client.close()
 
 
 def test_every_viewer_sees_a_parameter_changed_by_any_other(served):
@@ -81,30 +106,48 @@ def test_a_native_client_pushes_with_the_shared_body_set_strength(served):
     """The client's push strength is the server's ``force_strength`` (set from the body by the
     viewer), not a fixed 2 N; a change on the client reaches the server, and a change made
     elsewhere (the browser's slider) reaches the client."""
-    from conftest import require_xvfb
-
-    from softbody_server.client.app import ClientApp
-    from softbody_server.client.xvfb import virtual_display
     from softbody_server.runtime import commands
 
-    require_xvfb()
     app, loop, endpoint = served
-    with virtual_display():
-        client = ClientApp(_native(endpoint), mode="mesh", width=320, height=240)
+    with _client_window(endpoint) as (client, stepped):
+        body = float(loop.params["force_strength"])
+        assert body == pytest.approx(app.body_strength()) and body != 2.0
+        assert client.controls.strength == pytest.approx(body)
+        client.set_strength(0.25 * body)  # the panel's slider and the + / - keys
+        wait_for(lambda: loop.params["force_strength"] == pytest.approx(0.25 * body),
+                 what="the server's force_strength")  # fmt: skip
+        loop.send(commands.SetParams({"force_strength": 0.5 * body}))  # another viewer
+        wait_for(stepped(lambda: client.controls.strength == pytest.approx(0.5 * body)),
+                 what="the client's strength to follow")  # fmt: skip
+
+
+def test_a_native_client_lifts_with_the_shared_global_strength(served):
+    """The client's global force (X / Y, E) is the server's ``global_strength`` (set from the
+    particle weight by the viewer), not the push strength; the keys , / . change it for every
+    viewer (the browser's slider follows), and Y lifts with it."""
+    import glfw
+
+    from softbody_server.runtime.wire import body_global_strength
+
+    app, loop, endpoint = served
+
+    def lift() -> float:
+        return loop.submit(lambda sim: float(sim.control.global_force[1])).result(5)
+
+    with _client_window(endpoint) as (client, stepped):
+        shared = float(loop.params["global_strength"])
+        assert shared == pytest.approx(body_global_strength(loop.params))
+        assert shared < 0.1 * float(loop.params["force_strength"])
+        wait_for(stepped(lambda: client.controls.global_strength == pytest.approx(shared)),
+                 what="the client's global strength")  # fmt: skip
+        client.on_key(client.window, glfw.KEY_PERIOD, 0, glfw.PRESS, 0)  # x1.25
+        wait_for(lambda: loop.params["global_strength"] == pytest.approx(1.25 * shared),
+                 what="the server's global_strength")  # fmt: skip
+        wait_for(lambda: app.gui_global_strength.value == pytest.approx(1.25 * shared),
+                 what="the browser's global force slider")  # fmt: skip
+        client.on_key(client.window, glfw.KEY_Y, 0, glfw.PRESS, 0)
         try:
-
-            def stepped(predicate):
-                return lambda: (client.step(), predicate())[1]
-
-            wait_for(stepped(lambda: client.source.params_received >= 1), what="Params")
-            body = float(loop.params["force_strength"])
-            assert body == pytest.approx(app.body_strength()) and body != 2.0
-            assert client.controls.strength == pytest.approx(body)
-            client.set_strength(0.25 * body)  # the panel's slider and the + / - keys
-            wait_for(lambda: loop.params["force_strength"] == pytest.approx(0.25 * body),
-                     what="the server's force_strength")  # fmt: skip
-            loop.send(commands.SetParams({"force_strength": 0.5 * body}))  # another viewer
-            wait_for(stepped(lambda: client.controls.strength == pytest.approx(0.5 * body)),
-                     what="the client's strength to follow")  # fmt: skip
+            wait_for(lambda: lift() == pytest.approx(1.25 * shared), what="the lift")
         finally:
-            client.close()
+            client.on_key(client.window, glfw.KEY_Y, 0, glfw.RELEASE, 0)
+        wait_for(lambda: lift() == 0, what="the lift's end")

@@ -294,7 +294,9 @@ def test_external_force_panel_toggle_and_pulses(served):
     from softbody_server.server.viewer import forces as app_module
 
     app, loop, _ = served
-    s = float(app.gui_strength.value)
+    s = float(app.gui_global_strength.value)  # the global force's own strength, not the push's
+    assert s == pytest.approx(float(loop.params["global_strength"]))
+    assert s < 0.1 * float(app.gui_strength.value)
     app.gui_xz.value, app.gui_yz.value = 90.0, 0.0
     app.gui_global.value = True  # toggled on: strength along +z
     wait_for(lambda: np.allclose(app._total_global_force(), [0, 0, s], atol=1e-9), what="on")

@@ -8,7 +8,8 @@ H                       cut the particles under the cursor out of the body
 X / Y (held)            press vertically: global force down / up
 arrows                  turn the global force direction (left/right: in the XZ plane,
                         up/down: in the YZ plane); E switches that global force on/off
-+ / -                   force strength ×1.25 / ÷1.25 [N]
++ / -                   push strength ×1.25 / ÷1.25 [N per particle]
+, / .                   global force strength (X / Y, E) ÷1.25 / ×1.25 [N per particle]
 W / S, A / D            camera forwards / backwards, left / right; mouse drag orbits, scroll zooms
 right-drag              grab the particles under the cursor and drag them (a damped spring to
                         the point under the cursor, at the grabbed depth); released on mouse-up
@@ -52,11 +53,13 @@ def _glfw():
 
 @dataclass
 class Controls:
-    """What the user has set with keys: force strength [N per particle: the server's shared
-    ``force_strength`` once known, see :meth:`ClientApp.set_strength`], global force direction
-    (unit), whether it is on, the picking rectangle [pixels]."""
+    """What the user has set with keys: push strength [N per particle: the server's shared
+    ``force_strength`` once known, see :meth:`ClientApp.set_strength`], global force strength
+    [N per particle: the shared ``global_strength``], global force direction (unit), whether it
+    is on, the picking rectangle [pixels]."""
 
     strength: float = 2.0
+    global_strength: float = 0.15
     global_direction: np.ndarray = field(default_factory=lambda: np.array([0.0, -1.0, 0.0]))
     global_on: bool = False
     pick_size: float = 16.0
@@ -125,7 +128,7 @@ class ClientApp(MouseTools):
         self._framed = False
         self._last_title = 0.0
         self._textures: dict[str, np.ndarray | None] = {"none": None}
-        self._shared_strength = None
+        self._shared_strength: dict[str, float] = {}
         self._follow_strength()
         self.set_texture(texture)
         glfw.set_key_callback(self.window, self.on_key)
@@ -180,25 +183,39 @@ class ClientApp(MouseTools):
         c = self.controls
         if "x" in self.held or "y" in self.held:
             d = np.array([0.0, -1.0 if "x" in self.held else 1.0, 0.0])
-            self.source.global_force(d * c.strength)
+            self.source.global_force(d * c.global_strength)
         elif c.global_on:
-            self.source.global_force(c.global_direction * c.strength)
+            self.source.global_force(c.global_direction * c.global_strength)
         else:
             self.source.global_force(np.zeros(3))
 
     def _follow_strength(self) -> None:
         """The push strength is the shared ``force_strength`` (the browser's strength slider
-        too; the server sets it from the body): take a change made by any viewer."""
-        shared = self.source.params.get("force_strength")
-        if shared is not None and shared != self._shared_strength:
-            self._shared_strength = shared
-            self.controls.strength = float(shared)
+        too; the server sets it from the body), the global force's the shared
+        ``global_strength``: take a change made by any viewer."""
+        for name, attr in (("force_strength", "strength"), ("global_strength", "global_strength")):
+            shared = self.source.params.get(name)
+            if shared is not None and shared != self._shared_strength.get(name):
+                self._shared_strength[name] = shared
+                setattr(self.controls, attr, float(shared))
+                if name == "global_strength" and self._global_on():
+                    self.update_global_force()
 
     def set_strength(self, value: float) -> None:
         """Push/pull strength [N per particle], for every viewer (``SetParams``)."""
-        self.controls.strength = self._shared_strength = float(value)
+        self.controls.strength = self._shared_strength["force_strength"] = float(value)
         self.source.set_params(force_strength=float(value))
-        self.update_global_force()
+
+    def set_global_strength(self, value: float) -> None:
+        """Global force strength [N per particle], for every viewer (``SetParams``)."""
+        self.controls.global_strength = self._shared_strength["global_strength"] = float(value)
+        self.source.set_params(global_strength=float(value))
+        if self._global_on():
+            self.update_global_force()
+
+    def _global_on(self) -> bool:
+        """Whether this client applies a global force now (X / Y held, or E's on)."""
+        return "x" in self.held or "y" in self.held or self.controls.global_on
 
     def _turn_global(self, d_xz: float, d_yz: float) -> None:
         c = self.controls
@@ -245,6 +262,8 @@ class ClientApp(MouseTools):
             self._turn_global(0.0, 0.1 if name == "up" else -0.1)
         elif name in ("+", "-"):
             self.set_strength(c.strength * (1.25 if name == "+" else 1 / 1.25))
+        elif name in (",", "."):
+            self.set_global_strength(c.global_strength * (1.25 if name == "." else 1 / 1.25))
         elif name in ("[", "]"):
             c.pick_size = float(np.clip(c.pick_size * (1.25 if name == "]" else 0.8), 2, 400))
         elif name in MODE_KEYS and first:
@@ -441,6 +460,8 @@ def _key_name(key: int) -> str | None:
         glfw.KEY_KP_SUBTRACT: "-",
         glfw.KEY_LEFT_BRACKET: "[",
         glfw.KEY_RIGHT_BRACKET: "]",
+        glfw.KEY_COMMA: ",",
+        glfw.KEY_PERIOD: ".",
     }
     if key in special:
         return special[key]

@@ -7,8 +7,9 @@ own glfw window and OpenGL context. It holds:
   time, latency of the last frame, the last notice from the server;
 - **View** (this client only): render mode, volume texture, texture repeat, per-pixel Phong;
 - **Forces**: the push/pull strength the keys F/G send [N], the picking rectangle, the global
-  force (on/off, its direction in the XZ and YZ planes) and the press-down / press-up buttons
-  (held, like the keys X/Y); Reload; Pause (``--local``);
+  force (its strength [N per particle], keys , / .; on/off, its direction in the XZ and YZ
+  planes) and the press-down / press-up buttons (held, like the keys X/Y); Reload; Pause
+  (``--local``);
 - **Parameters** (shared: every viewer of the server sees them): every live entry of
   :data:`softbody_server.params.SCHEMA`, the same schema that drives the browser viewer's
   sliders. A change is one ``SetParams`` protocol message; a refusal comes back as a notice.
@@ -270,6 +271,30 @@ class Panel:
         _, r.texture_repeat = imgui.slider_float("repeat [1/m]", r.texture_repeat, 0.25, 8.0)
         _, r.per_pixel = imgui.checkbox("per-pixel Phong (P)", r.per_pixel)
 
+    def _global_strength(self) -> None:
+        """The global force's strength slider (keys , / .): 0 to 10 times the body's default."""
+        from softbody_server.runtime.push import GLOBAL_SLIDER_RANGE, strength_slider
+        from softbody_server.runtime.wire import body_global_strength
+
+        imgui = _imgui()
+        app, source = self.app, self.app.source
+        c = app.controls
+        mass = source.params.get("particle_mass")
+        default = body_global_strength(source.params) if mass else 0.15
+        top = max(strength_slider(default, GLOBAL_SLIDER_RANGE)["max"], c.global_strength)
+        changed, value = imgui.slider_float(
+            "global [N/particle]", c.global_strength, 0.0, top, "%.3g"
+        )
+        self._remember("global_strength")
+        imgui.set_item_tooltip(
+            "[N] on every particle: the global force (E, the arrows) and press down / up "
+            f"(X / Y); shared with every viewer (global_strength); the body's default "
+            f"{default:.3g} (1.5 times the particle weight)"
+        )
+        if changed:
+            self._before["global_strength"] = source.params.get("global_strength")
+            app.set_global_strength(value)
+
     def _forces(self) -> None:
         imgui = _imgui()
         app = self.app
@@ -292,6 +317,7 @@ class Panel:
             app.set_strength(value)
         _, c.pick_size = imgui.slider_float("pick [px]", c.pick_size, 2.0, 400.0, "%.0f")
         imgui.set_item_tooltip("the picking rectangle around the cursor (keys [ / ])")
+        self._global_strength()
         changed, c.global_on = imgui.checkbox("global force (E)", c.global_on)
         self._remember("global_on")
         xz, yz = math.degrees(c.angle_xz), math.degrees(c.angle_yz)
@@ -348,7 +374,7 @@ class Panel:
         imgui.separator_text("Parameters (shared)")
         imgui.text_wrapped("Every viewer of this server sees these.")
         for name in schema.LIVE:
-            if name not in source.params or name == "force_strength":  # under Forces
+            if name not in source.params or name in ("force_strength", "global_strength"):
                 continue
             value = source.params[name]
             p = schema.SCHEMA[name]

@@ -331,11 +331,12 @@ class LocalSource(Source):
         self._sub = self.loop.subscribe(self._loop_outputs())
         self.params = dict(self.loop.params)
         self._loop_frame = None
-        from softbody_server.runtime.wire import params_message
+        from softbody_server.runtime.wire import body_global_strength, params_message
 
         strength = params_message(self.loop.topology, self.loop.params).push_strength
-        if strength > 0:  # the push the browser viewer gives this body by default
+        if strength > 0:  # the push and global force the browser viewer gives this body
             self.set_params(force_strength=strength)
+        self.set_params(global_strength=body_global_strength(self.loop.params))
 
     def _loop_outputs(self) -> set[str]:
         return (set(self.outputs) - {"mesh"}) | {"positions"}  # the mesh is embedded here

@@ -1,5 +1,5 @@
 """A click's push: the default pick radius, the push/pull strength set from the body, and the
-strength slider's range.
+strength slider's range; the global force's default strength (set from the particle weight).
 
 Runtime-level (no viewer dependency): the browser viewer sets its controls from these, and
 :mod:`~softbody_server.runtime.wire` sends the same values to native clients (``Params``).
@@ -34,6 +34,30 @@ SLIDER_RANGE = 3.0
 """The strength slider runs from 0 to this many times the body's default: 3x dents the default
 bunny by about a third of its size and it still springs back (it walks off 4-20 % of its size);
 at 4x the patch folds in and the body tumbles away."""
+
+
+GLOBAL_ACCELERATION = 1.5
+"""The default global force (G / X / Y, the global force toggle) per particle, in units of a
+particle's standard weight ``m g0``: 1.5 g0. Under gravity a lift pulse then accelerates the
+body up at ``0.5 g0``; the 0.35 s pulse of a button click raises it by ``0.5 g0 t^2 / 2`` =
+0.30 m while it lasts and coasts ``(0.5 g0 t)^2 / (2 g0)`` = 0.15 m higher (0.45 m in all, about
+half a body), and press down (X) loads it against the floor with 2.5 times its weight. The
+push strength (tens of N per particle, set for a dent) would throw the body at hundreds of
+m/s: the global force acts on every particle, so it is set from the weight, not the dent."""
+
+GLOBAL_SLIDER_RANGE = 10.0
+"""The global force slider runs from 0 to this many times its default (to 15 g0): pressed down
+at the top, the default bunny stands about 9 % lower (0.4 % per weight on the floor); lifted,
+it flies off."""
+
+STANDARD_GRAVITY = 9.81
+"""``g0`` [m/s^2]: the global force is set from it also in a scene without gravity."""
+
+
+def global_strength(particle_mass: float) -> float:
+    """The default global force [N per particle] for particles of ``particle_mass`` [kg]:
+    :data:`GLOBAL_ACCELERATION` times their standard weight."""
+    return nice(GLOBAL_ACCELERATION * STANDARD_GRAVITY * float(particle_mass))
 
 
 def pick_radius(cell_size: float) -> float:
@@ -85,10 +109,11 @@ def nice(value: float) -> float:
     return float(f"{value:.2g}")
 
 
-def strength_slider(strength: float) -> dict:
-    """Slider kwargs for the push strength [N per particle]: 0 to :data:`SLIDER_RANGE` times
-    the body's default ``strength`` (so the range follows the body), in 500 steps."""
+def strength_slider(strength: float, span: float = SLIDER_RANGE) -> dict:
+    """Slider kwargs for the push strength [N per particle]: 0 to ``span``
+    (:data:`SLIDER_RANGE`; the global force's: :data:`GLOBAL_SLIDER_RANGE`) times the body's
+    default ``strength`` (so the range follows the body), in 500 steps."""
     s = max(float(strength), 1e-6)
-    hi = nice(SLIDER_RANGE * s)
+    hi = nice(span * s)
     step = nice(hi / 500)
     return {"min": 0.0, "max": hi, "step": step, "initial_value": min(s, hi)}

@@ -6,7 +6,7 @@ import numpy as np
 
 from softbody_server import protocol as p
 from softbody_server.runtime.frames import Frame, Topology
-from softbody_server.runtime.push import push_strength, strength_slider
+from softbody_server.runtime.push import global_strength, push_strength, strength_slider
 
 
 def topology_message(topology: Topology) -> p.Topology:
@@ -69,6 +69,12 @@ def body_push_strength(topology: Topology | None, params) -> float:
         cell_size=float(topology.cell_size),
         size=float(np.ptp(rest, axis=0).max()),
     )
+
+
+def body_global_strength(params) -> float:
+    """The global force [N per particle] the viewers set from the body
+    (:func:`~softbody_server.runtime.push.global_strength` of its particle mass)."""
+    return global_strength(float(params["particle_mass"]))
 
 
 def params_message(topology: Topology | None, params) -> p.Params:

@@ -290,6 +290,7 @@ class ViewerApp(ForcePanel, ClickTools, SceneStreamer, uploads.UploadActions):
         panel = self.panel
         params = self.loop.params
         from softbody_server.params import INTEGRATOR_CHOICES
+        from softbody_server.runtime.wire import body_global_strength
 
         integrators = list(INTEGRATOR_CHOICES)
         if str(params["integrator"]) not in integrators:
@@ -297,7 +298,8 @@ class ViewerApp(ForcePanel, ClickTools, SceneStreamer, uploads.UploadActions):
         panel.build_status()
         panel.build_model(self.source, sources, resolution)
         panel.build_physics(params, integrators, self.loop.stats.paused, self.body_strength())
-        panel.build_interaction(float(getattr(self.loop.topology, "cell_size", 0.0) or 0.0))
+        cell = float(getattr(self.loop.topology, "cell_size", 0.0) or 0.0)
+        panel.build_interaction(cell, body_global_strength(params))
         panel.build_stats()
         for name, handle in vars(panel).items():  # the controls, as app.gui_* (tests, scripts)
             if name.startswith("gui_"):
@@ -331,6 +333,7 @@ class ViewerApp(ForcePanel, ClickTools, SceneStreamer, uploads.UploadActions):
             (panel.gui_b, "damping", float),
             (panel.gui_mass, "particle_mass", float),
             (panel.gui_strength, "force_strength", float),
+            (panel.gui_global_strength, "global_strength", float),
             (panel.gui_neighbours, "neighbours", int),
             (panel.gui_integrator, "integrator", str),
             (panel.gui_volume, "volume", bool),
@@ -456,5 +459,6 @@ class ViewerApp(ForcePanel, ClickTools, SceneStreamer, uploads.UploadActions):
             "particle_mass": float(value(self.gui_mass)),
             "gravity": np.array([0.0, float(value(self.gui_gravity)), 0.0]),
             "force_strength": float(value(self.gui_strength)),
+            "global_strength": float(value(self.gui_global_strength)),
             "integrator": str(value(self.gui_integrator)),
         }

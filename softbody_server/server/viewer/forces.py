@@ -66,6 +66,13 @@ class ForcePanel:
             self.loop.params.get("force_strength", self.panel.value(self.panel.gui_strength))
         )
 
+    def _global_strength(self) -> float:
+        """The shared ``global_strength`` [N per particle] of the global force and the pulses:
+        the global force slider's, or what a native client set (not the push strength: that is
+        set for a dent of the picked particles and would throw the whole body away)."""
+        slider = self.panel.value(self.panel.gui_global_strength)
+        return float(self.loop.params.get("global_strength", slider))
+
     def _direction(self) -> np.ndarray:
         value = self.panel.value
         return direction_from_angles(value(self.panel.gui_xz), value(self.panel.gui_yz))
@@ -74,7 +81,7 @@ class ForcePanel:
         now = time.monotonic()
         total = np.zeros(3)
         if self.panel.value(self.panel.gui_global):
-            total += self._force_strength() * self._direction()
+            total += self._global_strength() * self._direction()
         for vec, until in self._pulses.values():
             if until > now:
                 total += vec
@@ -87,7 +94,7 @@ class ForcePanel:
     def _pulse(self, kind: str, *, first: float = PULSE_SECONDS) -> None:
         """A force that lasts :data:`PULSE_SECONDS` after its latest trigger (``first`` [s]
         when no pulse of this kind is on: a key's first press)."""
-        s = self._force_strength()
+        s = self._global_strength()
         if kind == "global":
             vec = s * self._direction()
         elif kind == "press":

@@ -23,13 +23,17 @@ import numpy as np
 
 from softbody_server.errors import UserError
 from softbody_server.params import LIVE, SCHEMA, gui_slider
-from softbody_server.runtime.push import pick_radius, strength_slider  # noqa: F401  (re-exported)
+from softbody_server.runtime.push import (  # noqa: F401  (re-exported)
+    GLOBAL_SLIDER_RANGE,
+    pick_radius,
+    strength_slider,
+)
 
 #: the live parameters the Physics folder lists by hand (own labels, ranges, conversions); every
 #: other live parameter gets a control from the schema (:meth:`Panel.build_more`)
 HAND_LISTED = frozenset(
-    ("stiffness", "damping", "particle_mass", "gravity", "force_strength", "integrator",
-     "neighbours", "volume")
+    ("stiffness", "damping", "particle_mass", "gravity", "force_strength", "global_strength",
+     "integrator", "neighbours", "volume")
 )  # fmt: skip
 log = logging.getLogger("softbody.server")
 
@@ -239,7 +243,7 @@ class Panel:
                      "direction, balanced by the body around the click (no net force or "
                      "torque: it dents the body, it does not move it); the default (a 5.5 % "
                      "static dent) and the range are set from the body (its stiffness, cell "
-                     "size and size); the global force uses it per particle too",
+                     "size and size); the global force has its own strength (External force)",
             )  # fmt: skip
             self.gui_integrator = gui.add_dropdown(
                 "Integrator", tuple(integrators), initial_value=str(params["integrator"])
@@ -278,7 +282,9 @@ class Panel:
                     handle = gui.add_slider(label, **gui_slider(name, current), hint=p.help)
                 self.gui_more[name] = handle
 
-    def build_interaction(self, cell_size: float = 0.0) -> None:
+    def build_interaction(self, cell_size: float = 0.0, global_strength: float = 0.15) -> None:
+        """``global_strength``: the global force [N per particle] set from the body
+        (:func:`~softbody_server.runtime.push.global_strength`)."""
         gui = self.gui
         radius = pick_radius(cell_size)
         with gui.add_folder("Interaction"):
@@ -293,6 +299,14 @@ class Panel:
                                          initial_value=0)  # fmt: skip
             self.gui_yz = gui.add_slider("Direction in YZ [°]", min=-90, max=90, step=5,
                                          initial_value=0)  # fmt: skip
+            self.gui_global_strength = gui.add_slider(
+                "Global force [N/particle]",
+                **strength_slider(global_strength, GLOBAL_SLIDER_RANGE),
+                hint="the global force (toggle, G, X, Y) on every particle; the default is 1.5 "
+                     "times the particle weight (a lift pulse raises the body at 0.5 g, about "
+                     "half a metre; press down loads it with 2.5 times its weight), the range "
+                     "0 to 10 times it",
+            )  # fmt: skip
             self.gui_global = gui.add_checkbox("Apply global force (toggle)", initial_value=False)
             self.gui_pulse = gui.add_button("Apply global force (hold: G)")
             self.gui_press = gui.add_button("Press down (hold: X)")

@@ -123,18 +123,22 @@ class ClickTools:
         return body_push_strength(topo, params)
 
     def _set_body_strength(self, client=None) -> None:
-        """Strength slider and the simulation's ``force_strength`` from the current body: its
-        default and its range (a new body gets its own)."""
-        s = self.body_strength()
-        limits = strength_slider(s)
-        handle = self.gui_strength
-        handle.min, handle.max, handle.step = limits["min"], limits["max"], limits["step"]
-        self.panel.set_quietly(handle, limits["initial_value"])
-        self._report(
-            self.loop.send(commands.SetParams({"force_strength": float(handle.value)})),
-            client,
-            "force strength",
-        )
+        """Strength sliders and the simulation's ``force_strength`` and ``global_strength``
+        from the current body: their defaults and ranges (a new body gets its own)."""
+        from softbody_server.runtime.push import GLOBAL_SLIDER_RANGE
+        from softbody_server.runtime.wire import body_global_strength
+
+        values = {}
+        for name, handle, s, span in (
+            ("force_strength", self.gui_strength, self.body_strength(), SLIDER_RANGE),
+            ("global_strength", self.gui_global_strength, body_global_strength(self.loop.params),
+             GLOBAL_SLIDER_RANGE),
+        ):  # fmt: skip
+            limits = strength_slider(s, span)
+            handle.min, handle.max, handle.step = limits["min"], limits["max"], limits["step"]
+            self.panel.set_quietly(handle, limits["initial_value"])
+            values[name] = float(handle.value)
+        self._report(self.loop.send(commands.SetParams(values)), client, "force strength")
 
     def _latest_positions(self) -> tuple[np.ndarray, np.ndarray] | None:
         frame = self._frame or self.subscription.latest()

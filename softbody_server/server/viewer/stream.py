@@ -149,6 +149,7 @@ class SceneStreamer:
             ("damping", self.gui_b, float),
             ("particle_mass", self.gui_mass, float),
             ("force_strength", self.gui_strength, float),
+            ("global_strength", self.gui_global_strength, float),
             ("gravity", self.gui_gravity, lambda g: float(np.asarray(g)[1])),
             ("neighbours", self.gui_neighbours, lambda n: str(int(n))),
             ("integrator", self.gui_integrator, str),
