@@ -47,7 +47,7 @@ m/s: the global force acts on every particle, so it is set from the weight, not 
 
 GLOBAL_SLIDER_RANGE = 10.0
 """The global force slider runs from 0 to this many times its default (to 15 g0): pressed down
-at the top, the default bunny stands about 9 % lower (0.4 % per weight on the floor); lifted,
+at the top, the default bunny stands 8 % lower (about 0.5 % per weight on the floor); lifted,
 it flies off."""
 
 STANDARD_GRAVITY = 9.81
