@@ -241,7 +241,8 @@ class DefaultClick:
 
     The bunny (at ``resolution``; None: the default) is settled on the floor first. The click is
     the viewer's pick rule at the default pick radius along the default camera's centre ray
-    (``server.viewer.nodes.frame_body``), held for ``CLICK_FORCE_SECONDS``. Used by
+    (``server.viewer.nodes.frame_body``), held for ``CLICK_FORCE_SECONDS``, balanced as the
+    viewer's click is (``commands.local_force``). Used by
     ``test_poke_strength`` and ``scripts/bench_poke.py``."""
 
     AFTER = 150  # frames run after the force is released
@@ -280,16 +281,19 @@ class DefaultClick:
         self.click_frames = round(CLICK_FORCE_SECONDS / p.dt)
         self.k_patch = PATCH_STIFFNESS * p.stiffness * pick_radius(a) / a
 
-    def run(self, force: float, frames: int | None = None) -> np.ndarray:
+    def run(self, force: float, frames: int | None = None, *, balanced: bool = True) -> np.ndarray:
         """The positions after each frame (``click_frames + AFTER`` of them) from the settled
         state, pushed with ``force`` [N per picked particle] for the click (0: the twin), or
-        for ``frames`` frames (then ``max(frames, click_frames) + AFTER`` of them). The
-        watchdog is re-armed first; ``sim.paused`` afterwards says whether it tripped."""
+        for ``frames`` frames (then ``max(frames, click_frames) + AFTER`` of them); balanced
+        as the viewer's click is (``balanced=False``: the plain force, a click before issue
+        14's dent). The watchdog is re-armed first; ``sim.paused`` afterwards says whether it
+        tripped."""
         sim = self.sim
         sim.set_state(positions=self.rest, velocities=self.velocities)
         sim.paused = False
-        if force:
-            sim.set_local_force(self.picked, force * self.direction)
+        if force:  # the viewer's slider sets force_strength too (the contact substeps)
+            sim.set_params(force_strength=float(force))
+            sim.set_local_force(self.picked, force * self.direction, balanced=balanced)
         on = self.click_frames if frames is None else int(frames)
         out = []
         for frame in range(max(on, self.click_frames) + self.AFTER):
