@@ -340,7 +340,8 @@ class Params(Message):
     client, this one), so every viewer's panel shows the shared values. ``push_strength``
     [N per particle]: the push/pull strength the server sets from the current body (its
     mass, stiffness and cell size; the browser's default), ``push_max`` the top of the
-    strength slider's range (ten times it, as the browser's); 0 when the server has none."""
+    strength slider's range (``runtime.push.SLIDER_RANGE`` times it, as the browser's); 0 when
+    the server has none."""
 
     type: ClassVar[str] = "params"
     sender: ClassVar[str] = "server"
