@@ -130,7 +130,11 @@ class SceneStreamer:
         for event in events[self._watchdog_seen :]:
             self._notify(None, "Watchdog", f"{event} (simulation paused; press Reset)")
         self._watchdog_seen = len(events)
-        self.panel.set_quietly(self.gui_pause, s.paused)
+        # Show a pause the loop changed (the watchdog, a native client), and only then: copying
+        # it every window put back a click on Pause that the loop had not acted on yet.
+        if bool(s.paused) != self.__dict__.get("_seen_paused"):
+            self._seen_paused = bool(s.paused)
+            self.panel.set_quietly(self.gui_pause, s.paused)
         self._follow_params()
         self._fit_grid_slider(s)
         self.gui_stats.content = stats_markdown(s, self.stream) + body_rows(self.loop.topology)
