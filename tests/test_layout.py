@@ -188,6 +188,29 @@ def test_run_forces_equal_a_gather_to_rounding(mesh, neighbours, parallel):
     assert np.all(np.abs(A.astype(np.float64) - F) <= 4 * eps * S)
 
 
+def test_the_general_loop_alone_gives_the_same_forces_as_both_loops():
+    """The serial kernels take only the general spring loop (``_block_springs_general``, less to
+    compile); on a bunny with a block of whole 16-lane runs (and two without) its forces equal
+    those of the kernel with both loops, bit for bit."""
+    sim = _mesh("bunny", 12, 26)
+    m, s = sim.model, sim.state
+    G = len(m.slot_groups)
+    whole = [not np.any(m.runs[m.run_ptr[b * G] : m.run_ptr[b * G + G], 1] % GLANES)
+             for b in range(-(-m.particle_count // kn.BLOCK))]  # fmt: skip
+    assert any(whole) and not all(whole)
+    assert not sim._arrays.parallel and kn.general_loop(False, None)
+    rng = np.random.default_rng(5)
+    X = (s.x + rng.normal(0, 0.002, s.x.shape)).astype(m.dtype)
+    V = rng.normal(0, 0.05, s.x.shape).astype(m.dtype)
+    out = []
+    for general in (False, True):
+        ker = kn.acceleration_kernel(kn.Effects(damping=True), m.dtype.name, False, general)
+        A = np.empty_like(X)
+        ker(X, V, *m.topology, m.frozen, s.f_ext, sim._arrays.c, sim._arrays.scratch, A)
+        out.append(A)
+    assert np.array_equal(out[0], out[1]) and np.abs(out[0]).max() > 0
+
+
 @pytest.mark.parametrize("body", ["bunny", "block"])
 def test_forces_do_not_depend_on_how_runs_are_cut(body):
     """The same runs cut into loops of 16 and of 32 lanes: the same positions after 30 frames

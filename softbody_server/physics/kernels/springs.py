@@ -229,12 +229,44 @@ def _block_springs(X, V, run_ptr, runs, groups, bits, slot_rest, rest_tab, kscal
                     blk, s, f, False, TABLE, DAMP, FT, ONE, TINY)  # fmt: skip
 
 
+@njit(inline="always")
+def _block_springs_general(X, V, run_ptr, runs, groups, bits, slot_rest, rest_tab, kscale_tab, k,
+                           b, blk, s, n, f, TABLE, DAMP, FT, ZERO, ONE, TINY):  # fmt: skip
+    """:func:`_block_springs` with the general loop only: each run of block ``blk`` as one loop of
+    its own length. The serial kernels (``parallel=False``, bodies under ``SERIAL_BELOW``
+    particles) take it (:func:`general_loop`).
+
+    The same bits as :func:`_block_springs`: a run whose loop is a multiple of ``GLANES`` goes
+    through the same 16-wide vector arithmetic in both loops (only a remainder below 16 differs,
+    and :func:`_block_springs` gives such a block this loop too): ``scripts/check_identical.py``,
+    the goldens and ``tests/test_layout.py`` agree bit for bit. It is about 3 ns slower per
+    run (:func:`_block_springs`), nothing on a body this small, and the kernel is compiled
+    without the 16-lane loop's copy of :func:`_run_springs` (neither inlined, typed nor lowered;
+    the choice is a compile-time branch in the kernel's own body, pruned before numba inlines):
+    a cold compile of the serial fused step takes 5.3 instead of 9.1 s CPU (bunny 8,
+    ``/tmp`` A/B of both kernels), and most of the test suite's bodies are serial."""
+    for i in range(n):
+        f[0, i] = ZERO
+        f[1, i] = ZERO
+        f[2, i] = ZERO
+    _group_runs(X, V, run_ptr, runs, groups, bits, slot_rest, rest_tab, kscale_tab, k, b, blk, s,
+                f, False, TABLE, DAMP, FT, ONE, TINY)  # fmt: skip
+
+
+def general_loop(parallel: bool, general: bool | None) -> bool:
+    """Whether a kernel takes :func:`_block_springs_general` (only the general spring loop):
+    ``general`` where given, else the serial kernels do."""
+    return (not parallel) if general is None else bool(general)
+
+
 @functools.cache
-def acceleration_kernel(effects: Effects, dtype_name: str, parallel: bool):
+def acceleration_kernel(effects: Effects, dtype_name: str, parallel: bool,
+                        general: bool | None = None):  # fmt: skip
     """A compiled ``a(x, v)`` [m/s²] (springs, damping, gravity, forces, drag; no floor).
 
     ``kernel(X, V, *topology, frozen, fext, c, scratch, A)`` writes
-    ``A (3, P)``; frozen particles get zero acceleration.
+    ``A (3, P)``; frozen particles get zero acceleration. ``general``: only the general spring
+    loop (:func:`_block_springs_general`, the same bits); default: in the serial kernels.
 
     Its sum of the external forces and gravity is written out again in the explicit solvers'
     fused kernel (``solvers/explicit/kernel.py``) on purpose: an inline helper for it there
@@ -252,6 +284,7 @@ def acceleration_kernel(effects: Effects, dtype_name: str, parallel: bool):
     ZERO, ONE, TWO, TINY = _consts(dtype_name)
     BL = BLOCK
     PAR = parallel
+    GEN = general_loop(parallel, general)
 
     FT = np.dtype(dtype_name).type
 
@@ -271,8 +304,14 @@ def acceleration_kernel(effects: Effects, dtype_name: str, parallel: bool):
             n = min(BL, P - s)
             f = scratch[blk]
             # spring (+ damping) forces of this block, see _SPRING_LOOP_DOC
-            _block_springs(X, V, run_ptr, runs, groups, bits, slot_rest, rest_tab, kscale_tab,
-                           k, b, blk, s, n, f, TABLE, DAMP, FT, ZERO, ONE, TINY)  # fmt: skip
+            if GEN:
+                _block_springs_general(X, V, run_ptr, runs, groups, bits, slot_rest, rest_tab,
+                                       kscale_tab, k, b, blk, s, n, f, TABLE, DAMP, FT, ZERO,
+                                       ONE, TINY)  # fmt: skip
+            else:
+                _block_springs(X, V, run_ptr, runs, groups, bits, slot_rest, rest_tab,
+                               kscale_tab, k, b, blk, s, n, f, TABLE, DAMP, FT, ZERO, ONE,
+                               TINY)  # fmt: skip
             for i in range(n):
                 A[0, s + i] = f[0, i]
                 A[1, s + i] = f[1, i]

@@ -28,7 +28,9 @@ from softbody_server.physics.kernels.springs import (
     C_VMAX,
     Effects,
     _block_springs,
+    _block_springs_general,
     _consts,
+    general_loop,
 )
 from softbody_server.physics.volume import _cell_row, _gather_block
 
@@ -64,7 +66,7 @@ NOALIAS = _noalias()
 
 @functools.cache
 def explicit_step_kernel(scheme: str, effects: Effects, dtype_name: str, parallel: bool,
-                         volume: bool = False):  # fmt: skip
+                         volume: bool = False, general: bool | None = None):  # fmt: skip
     """A compiled fused step (forces + update) for ``scheme`` in ``{"euler", "verlet"}``.
 
     Signature of the returned kernel::
@@ -85,6 +87,9 @@ def explicit_step_kernel(scheme: str, effects: Effects, dtype_name: str, paralle
     ``vscr (nblocks, 3, BLOCK)`` where the update adds the external force; ``vrows .. vgseg``
     are :attr:`VolumeTerm.step_arrays`. Without it those arguments are unused (any arrays).
 
+    ``general``: only the general spring loop (``kernels.springs._block_springs_general``: the
+    same bits, about 40 % less compile time); default: in the serial kernels.
+
     Why the per-particle update below is one 110-line loop and not helpers: moving any part of
     it into an ``inline="always"`` helper (the acceleration, the scheme's update and clamp, or
     only the floor rule) changes the compiled arithmetic (fastmath contraction and vectorisation
@@ -99,6 +104,7 @@ def explicit_step_kernel(scheme: str, effects: Effects, dtype_name: str, paralle
     BL = BLOCK
     PAR = parallel
     VOL = volume
+    GEN = general_loop(parallel, general)
 
     FT = np.dtype(dtype_name).type
 
@@ -130,10 +136,16 @@ def explicit_step_kernel(scheme: str, effects: Effects, dtype_name: str, paralle
                 s = blk * BL
                 n = min(BL, P - s)
                 f = scratch[blk]
-                # spring (+ damping) forces of this block, see _SPRING_LOOP_DOC
-                _block_springs(X, V, run_ptr, runs, groups, bits, slot_rest, rest_tab,
-                               kscale_tab, k, b, blk, s, n, f, TABLE, DAMP, FT, ZERO, ONE,
-                               TINY)  # fmt: skip
+                # spring (+ damping) forces of this block, see _SPRING_LOOP_DOC (GEN: only
+                # the general loop, the serial kernels)
+                if GEN:
+                    _block_springs_general(X, V, run_ptr, runs, groups, bits, slot_rest,
+                                           rest_tab, kscale_tab, k, b, blk, s, n, f, TABLE,
+                                           DAMP, FT, ZERO, ONE, TINY)  # fmt: skip
+                else:
+                    _block_springs(X, V, run_ptr, runs, groups, bits, slot_rest, rest_tab,
+                                   kscale_tab, k, b, blk, s, n, f, TABLE, DAMP, FT, ZERO, ONE,
+                                   TINY)  # fmt: skip
                 if VOL:
                     vf = vscr[blk]
                     # external + volume forces of the block's particles (a gather, no scatter)
