@@ -11,6 +11,11 @@ checkout and once with this checkout, alternately, and prints the medians and th
 
     python scripts/bench_compile.py [--old /path/to/old ...] [--rounds 3] [--mesh bunny]
         [--resolution 16] [--integrators semi-implicit-euler verlet rk4 implicit-euler]
+
+``--loops``: in one process, the serial fused step (euler, verlet) and acceleration kernels
+compiled fresh (the disk cache bypassed) with both spring loops and with the general loop only
+(``kernels.springs._block_springs_general``), alternated, a new effect set each round; CPU
+seconds and medians (``--resolution`` 8 by default there).
 """
 
 from __future__ import annotations
@@ -46,6 +51,46 @@ print(json.dumps(dict(import_cpu=c1 - c0, build_cpu=c2 - c1, first_cpu=c3 - c2,
 """
 
 
+_LOOPS = """
+import statistics, sys, time
+import numpy as np
+from numba.core.caching import NullCache
+from softbody_server.physics.kernels import springs as kn
+from softbody_server.physics.simulator import Simulator
+from softbody_server.physics.solvers.explicit.kernel import explicit_step_kernel
+from softbody_server.scene import default_scene
+sim = Simulator(default_scene(sys.argv[1], resolution=int(sys.argv[2])))
+sim.step()
+a, m, s, o = sim._arrays, sim.model, sim.state, sim._spare
+assert not a.parallel, "--loops times the serial kernels: take a smaller --resolution"
+va = sim.solver._volume_args(a)
+got = {}
+for r in range(int(sys.argv[3])):
+    eff = a.effects._replace(drag=bool(r & 1), clamp=bool(r & 2), gravity=not r & 4)
+    for which in ("euler", "verlet", "accel"):
+        for general in (False, True) if r % 2 == 0 else (True, False):
+            if which == "accel":
+                ker = kn.acceleration_kernel(eff, m.dtype.name, False, general)
+                args = (s.x, s.v, *m.topology, m.frozen, s.f_ext, a.c, a.scratch,
+                        np.zeros_like(s.x))
+            else:
+                ker = explicit_step_kernel(which, eff, m.dtype.name, False, a.volume is not None,
+                                           general)
+                args = (s.x, s.v, s.x_prev, *m.topology, m.frozen, s.f_ext, a.c, a.scratch, o.x,
+                        o.v, o.x_prev, 0, *va)
+            ker._cache = NullCache()
+            c0 = time.process_time()
+            ker(*args)
+            got.setdefault((which, general), []).append(time.process_time() - c0)
+            print(f"round {r + 1} {which:6} {'general only' if general else 'both loops'} "
+                  f"{got[which, general][-1]:6.2f} s CPU", flush=True)
+print("median compile CPU seconds (serial, cold):")
+for which in ("euler", "verlet", "accel"):
+    b, g = (statistics.median(got[which, x]) for x in (False, True))
+    print(f"  {which:6} both loops {b:6.2f}  general only {g:6.2f}  ratio {b / g:.2f}x")
+"""
+
+
 def measure(tree: Path, mesh: str, res: int, integrator: str) -> dict:
     with tempfile.TemporaryDirectory(prefix="numba-bench-compile-") as cache:
         env = dict(os.environ, PYTHONPATH=str(tree), NUMBA_CACHE_DIR=cache)
@@ -69,11 +114,19 @@ def main() -> int:
                     help="checkout of old code (alternated with this one; repeatable)")  # fmt: skip
     ap.add_argument("--rounds", type=int, default=1)
     ap.add_argument("--mesh", default="bunny")
-    ap.add_argument("--resolution", type=int, default=16)
+    ap.add_argument("--resolution", type=int, help="default 16 (8 with --loops)")
     ap.add_argument("--integrators", nargs="+", default=list(INTEGRATORS))
+    ap.add_argument("--loops", action="store_true",
+                    help="both spring loops against the general one, serial kernels")  # fmt: skip
     args = ap.parse_args()
+    if args.resolution is None:
+        args.resolution = 8 if args.loops else 16
     if args.rounds < 1 or args.resolution < 2:
         ap.error("--rounds must be >= 1 and --resolution >= 2")
+    if args.loops:
+        cmd = [sys.executable, "-c", _LOOPS, args.mesh, str(args.resolution),
+               str(max(args.rounds, 2))]  # fmt: skip
+        return subprocess.run(cmd, env=dict(os.environ, PYTHONPATH=str(HERE))).returncode
     trees = {p.resolve().name: p.resolve() for p in args.old}
     if len(trees) != len(args.old) or "new" in trees:
         ap.error("--old checkouts need distinct folder names other than 'new'")

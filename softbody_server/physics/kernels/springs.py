@@ -244,7 +244,7 @@ def _block_springs_general(X, V, run_ptr, runs, groups, bits, slot_rest, rest_ta
     without the 16-lane loop's copy of :func:`_run_springs` (neither inlined, typed nor lowered;
     the choice is a compile-time branch in the kernel's own body, pruned before numba inlines):
     a cold compile of the serial fused step takes 5.3 instead of 9.1 s CPU (bunny 8,
-    ``/tmp`` A/B of both kernels), and most of the test suite's bodies are serial."""
+    ``scripts/bench_compile.py --loops``), and most of the test suite's bodies are serial."""
     for i in range(n):
         f[0, i] = ZERO
         f[1, i] = ZERO
