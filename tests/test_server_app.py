@@ -309,6 +309,26 @@ def test_external_force_panel_toggle_and_pulses(served):
     loop.send(commands.SetGlobalForce(np.zeros(3))).result(5)
 
 
+def test_moving_the_global_strength_slider_changes_a_force_that_is_on(served):
+    """The toggle (and a pulse) follow the strength slider at once, not at the next toggle."""
+    app, loop, _ = served
+
+    def applied():  # the force the simulation has, read on its thread
+        return loop.submit(lambda sim: sim.control.global_force.copy()).result(60)
+
+    s = float(app.gui_global_strength.value)
+    app.gui_xz.value, app.gui_yz.value = 90.0, 0.0
+    app.gui_global.value = True
+    wait_for(lambda: np.allclose(applied(), [0, 0, s], atol=1e-9), what="on", timeout=60)
+    app.gui_global_strength.value = 2 * s
+    wait_for(lambda: np.allclose(applied(), [0, 0, 2 * s], atol=1e-9), what="stronger", timeout=60)
+    app._pulse("lift")
+    wait_for(lambda: np.allclose(applied(), [0, 2 * s, 2 * s], atol=1e-9), what="lift", timeout=60)
+    app.gui_global.value = False
+    app.gui_global_strength.value = s
+    wait_for(lambda: not np.any(applied()), what="off", timeout=60)
+
+
 def test_good_upload_replaces_the_body(served):
     app, loop, _ = served
     path = bundled_meshes()["sphere"]

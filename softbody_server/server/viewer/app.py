@@ -324,7 +324,10 @@ class ViewerApp(ForcePanel, ClickTools, SceneStreamer, uploads.UploadActions):
         def send(make, what):
             def action(client, value):
                 self.param_touched[what] = time.monotonic()  # _follow_params leaves it be
-                self._report(self.loop.send(make(value)), client, what)
+                future = self.loop.send(make(value))
+                if what == "global_strength":  # a force that is on takes the new strength
+                    future.add_done_callback(lambda f: self._follow_global_strength())
+                self._report(future, client, what)
 
             return action
 

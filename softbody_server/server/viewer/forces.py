@@ -29,7 +29,8 @@ class ForcePanel:
     """Mixed into :class:`~softbody_server.server.viewer.app.ViewerApp`: needs its ``panel``,
     ``loop``, ``_lock`` and ``_report``."""
 
-    _pulses: dict
+    _pulses: dict  # kind -> when its pulse ends (time.monotonic)
+    _applied_force: np.ndarray = np.zeros(3)  # the global force last sent
     _pulse_timer: threading.Timer | None = None
 
     def _wire_forces(self) -> None:
@@ -77,42 +78,48 @@ class ForcePanel:
         value = self.panel.value
         return direction_from_angles(value(self.panel.gui_xz), value(self.panel.gui_yz))
 
+    def _pulse_vector(self, kind: str) -> np.ndarray:
+        """A pulse's force at the current global strength (so moving the slider while a pulse
+        or the toggle is on changes the force at once)."""
+        s = self._global_strength()
+        if kind == "global":
+            return s * self._direction()
+        return np.array([0.0, -s if kind == "press" else s, 0.0])
+
     def _total_global_force(self) -> np.ndarray:
         now = time.monotonic()
         total = np.zeros(3)
         if self.panel.value(self.panel.gui_global):
-            total += self._global_strength() * self._direction()
-        for vec, until in self._pulses.values():
+            total += self._pulse_vector("global")
+        for kind, until in self._pulses.items():
             if until > now:
-                total += vec
+                total += self._pulse_vector(kind)
         return total
 
     def _apply_global_force(self, client=None) -> None:
-        force = commands.SetGlobalForce(self._total_global_force())
-        self._report(self.loop.send(force), client, "force")
+        total = self._total_global_force()
+        self._applied_force = total
+        self._report(self.loop.send(commands.SetGlobalForce(total)), client, "force")
+
+    def _follow_global_strength(self) -> None:
+        """Re-send the global force when its strength changed (this GUI's slider, a native
+        client's panel or keys) while the toggle or a pulse is on."""
+        if not np.array_equal(self._total_global_force(), self._applied_force):
+            self._apply_global_force()
 
     def _pulse(self, kind: str, *, first: float = PULSE_SECONDS) -> None:
         """A force that lasts :data:`PULSE_SECONDS` after its latest trigger (``first`` [s]
         when no pulse of this kind is on: a key's first press)."""
-        s = self._global_strength()
-        if kind == "global":
-            vec = s * self._direction()
-        elif kind == "press":
-            vec = np.array([0.0, -s, 0.0])
-        else:
-            vec = np.array([0.0, s, 0.0])
         now = time.monotonic()
         with self._lock:
             current = self._pulses.get(kind)
-            running = current is not None and current[1] > now
+            running = current is not None and current > now
             until = now + (PULSE_SECONDS if running else max(first, PULSE_SECONDS))
             if running:
-                until = max(until, current[1])
-            unchanged = running and np.array_equal(current[0], vec)
-            self._pulses[kind] = (vec, until)
+                until = max(until, current)
+            self._pulses[kind] = until
             self._arm_expiry()
-        if not unchanged:  # a re-armed pulse: its force is on already
-            self._apply_global_force()
+        self._follow_global_strength()  # a re-armed pulse: its force is on already
 
     def _arm_expiry(self) -> None:
         """(Under the lock) a timer for the earliest pulse end."""
@@ -120,7 +127,7 @@ class ForcePanel:
             self._pulse_timer.cancel()
             self._pulse_timer = None
         if self._pulses:
-            wait = min(until for _, until in self._pulses.values()) - time.monotonic()
+            wait = min(self._pulses.values()) - time.monotonic()
             self._pulse_timer = threading.Timer(max(wait, 0.0) + 0.005, self._expire_pulses)
             self._pulse_timer.daemon = True
             self._pulse_timer.start()
@@ -128,6 +135,6 @@ class ForcePanel:
     def _expire_pulses(self) -> None:
         now = time.monotonic()
         with self._lock:
-            self._pulses = {k: v for k, v in self._pulses.items() if v[1] > now}
+            self._pulses = {k: u for k, u in self._pulses.items() if u > now}
             self._arm_expiry()
         self._apply_global_force()

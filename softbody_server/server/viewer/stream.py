@@ -171,6 +171,8 @@ class SceneStreamer:
         is not pulled back to a value it sent a moment ago)."""
         params = dict(self.loop.params)
         seen, self._seen_params = self._seen_params, params
+        if params.get("global_strength") != seen.get("global_strength"):
+            self._follow_global_strength()  # set elsewhere while the global force is on
         now = time.monotonic()
         for name, handle, shown in self._shared_controls():
             if name not in params or params[name] == seen.get(name):
