@@ -127,6 +127,7 @@ def drop_parts(sim) -> None:
     import softbody_server.physics.collide.term as term_module
 
     term = sim._arrays.terms[0]
+    term.fused = False  # (the skin check as its own call, to time it)
     spent = {}
 
     def timed(name, fn):

@@ -39,9 +39,10 @@ at a build every pair closer than the reach ``d (1 + SKIN)`` is listed, and the 
 while no two bodies have moved relative to each other by more than the skin since (bounded per
 pair of bodies from each body's displacements: the distance of their centres plus each one's
 spread; bodies whose boxes were farther apart than the reach may move by their gap less d;
-checked at every force evaluation, two passes over the surface particles): until then every
-pair closer than d is in it, so no contact is missed (bodies falling side by side keep their
-list)
+checked at every force evaluation: one pass over the surface particles while none moved
+half the skin, else two, three when each body's box of displacements does not settle it):
+until then every pair closer than d is in it, so no contact is missed (bodies falling side
+by side keep their list)
 (tests/test_collision_pairlist.py: the forces equal the brute force's at every evaluation of a
 falling pile). The grid covers the bounding box of the particles that can collide, with cells
 of edge ``reach`` (coarser only when the box would need more than ``8 P`` cells), numbered x

@@ -8,6 +8,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
+from softbody_server.physics.collide.pairlist import moved_beyond
 from softbody_server.physics.collide.slots import (
     G_N,
     P_BODIES,
@@ -177,6 +178,25 @@ def contact_forces_parallel(surf, X, V, par, rs, cnt, nbr, act, ar, tw, own0, or
         F[0, p] = fx
         F[1, p] = fy
         F[2, p] = fz
+
+
+@njit(cache=True, nogil=True)
+def contact_step(check, body_rows, Xb, dbox, allow, selfc, half2, f_ext, surf, X, V, par, rs, cnt,
+                 nbr, act, ar, tw, own0, orow, trow, nrows, pf, F):  # fmt: skip
+    """One substep's contact term in one call: when ``check`` and the list may miss a contact
+    at X (:func:`.pairlist.moved_beyond`, its arguments first), returns True and leaves ``F``
+    as it was (the caller rebuilds the list and calls again without ``check``); else ``F =
+    f_ext`` plus the contact forces (:func:`contact_forces_parallel`) and returns False. The
+    same arithmetic as the separate calls (bit-identical), less two dispatches and a NumPy copy
+    (about 5 us of a 16,000-particle substep's 0.2 ms contact term)."""
+    if check and moved_beyond(X, surf, body_rows, Xb, dbox, allow, selfc, half2):
+        return True
+    for a in range(3):
+        for p in range(F.shape[1]):
+            F[a, p] = f_ext[a, p]
+    contact_forces_parallel(surf, X, V, par, rs, cnt, nbr, act, ar, tw, own0, orow, trow, nrows,
+                            pf, F)  # fmt: skip
+    return False
 
 
 @njit(cache=True, nogil=True)

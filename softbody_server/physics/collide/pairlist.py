@@ -70,6 +70,8 @@ def moved_beyond(X, surf, body_rows, Xb, dbox, allow, selfc, half2):
         dbox[b, 3] = hi0
         dbox[b, 4] = hi1
         dbox[b, 5] = hi2
+    if _boxes_hold(body_rows, dbox, allow, selfc):
+        return False  # (the box bound holds: so does the tighter one below; one pass less)
     for b in range(B):  # in place: the centre (0:3); its largest distance (3; -1: no rows)
         for a in range(3):
             dbox[b, a] = 0.5 * (dbox[b, a] + dbox[b, 3 + a])
@@ -94,15 +96,44 @@ def moved_beyond(X, surf, body_rows, Xb, dbox, allow, selfc, half2):
     return False
 
 
+@njit(inline="always")
+def _boxes_hold(body_rows, dbox, allow, selfc):
+    """True when the bound of :func:`moved_beyond` holds with each body's displacements taken in
+    the ball around its box's centre of radius the box's half diagonal (at least the largest
+    distance from the centre, which the tighter bound takes: a third pass over the particles),
+    with a margin of 1e-9 for rounding: then the tighter bound holds too, and the list is kept
+    on the same substeps (bodies falling without deforming). ``dbox``: each body's box of
+    displacements (lower, upper), left as it is."""
+    B = dbox.shape[0]
+    for b in range(B):
+        if body_rows[b + 1] == body_rows[b]:
+            continue
+        hb = 0.5 * math.sqrt((dbox[b, 3] - dbox[b, 0]) ** 2 + (dbox[b, 4] - dbox[b, 1]) ** 2
+                             + (dbox[b, 5] - dbox[b, 2]) ** 2)  # fmt: skip
+        for c in range(b if selfc else b + 1, B):
+            if body_rows[c + 1] == body_rows[c]:
+                continue
+            hc = 0.5 * math.sqrt((dbox[c, 3] - dbox[c, 0]) ** 2 + (dbox[c, 4] - dbox[c, 1]) ** 2
+                                 + (dbox[c, 5] - dbox[c, 2]) ** 2)  # fmt: skip
+            dc2 = 0.0
+            for a in range(3):
+                dc2 += (0.5 * (dbox[b, a] + dbox[b, 3 + a] - dbox[c, a] - dbox[c, 3 + a])) ** 2
+            if not (hb + hc + math.sqrt(dc2) <= allow[b, c] * (1.0 - 1e-9)):
+                return False
+    return True
+
+
 @njit(cache=True, nogil=True)
-def allowance(X, surf, body, dbox, near, distance, skin, allow):
+def allowance(X, surf, body, dbox, near, distance, skin, allow, known):
     """``allow[A, B]``, the relative displacement of bodies A and B that keeps a list built at X
     exact: the skin (a pair now closer than d was closer than d + skin, so it is listed), or,
     for bodies whose colliding particles' boxes are g > d + skin apart, g - d (no pair of them
-    can have come within d). Both times ``HALF_SKIN_MARGIN`` (rounding). ``dbox (B, 6)``,
+    can have come within d). Both times ``HALF_SKIN_MARGIN`` (rounding). ``dbox (B, 6)``: the
+    bodies' boxes at X when ``known`` (the grid's build made them), else scratch for them;
     ``near (B, B)``: scratch."""
     B = dbox.shape[0]
-    _body_boxes(X, surf, body, dbox, near, 0.0)
+    if not known:
+        _body_boxes(X, surf, body, dbox, near, 0.0)
     for b in range(B):
         for c in range(B):
             g2 = 0.0

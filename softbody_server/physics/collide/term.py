@@ -7,7 +7,7 @@ import numba
 import numpy as np
 
 from softbody_server.physics.collide.build import fill_rows, list_pairs
-from softbody_server.physics.collide.contact import contact_forces_parallel, contact_pairs
+from softbody_server.physics.collide.contact import contact_pairs, contact_step
 from softbody_server.physics.collide.grid import build_grid
 from softbody_server.physics.collide.pairlist import allowance, moved_beyond
 from softbody_server.physics.collide.slots import (
@@ -67,6 +67,9 @@ class ContactTerm:
         self.h = 0.0
         self.skin = SKIN  # the pair list's skin, a fraction of the contact distance
         self.builds = 0  # pair list builds so far (diagnostics)
+        # one thread: the skin check and the forces in one call (False: two, as with threads;
+        # the same arithmetic: bench_collisions --parts times the check on its own)
+        self.fused = True
         self.tuner = threads.ThreadTuner(numba.get_num_threads())
         self.set_coefficients(radius=radius, stiffness=stiffness, damping=damping,
                               friction=friction, mass=mass, bodies=bodies,
@@ -190,31 +193,41 @@ class ContactTerm:
         self._run(fill_rows, args, parallel, 0)
         self._lists = [new, cur]
         self._owners = self._owners[::-1]
+        known = self.par[P_SELF] == 0  # (then the grid's build made the bodies' boxes at X)
+        if known:
+            self.dbox[:] = self.boxes
         allowance(X, self.surface_index, self.body_of, self.dbox, self.near, self.distance,
-                  self.reach - self.distance, self.allow)  # fmt: skip
+                  self.reach - self.distance, self.allow, known)  # fmt: skip
         self.builds += 1
         self.stale = False
 
     def with_external(self, X, V, f_ext, parallel: bool) -> np.ndarray:
         """``f_ext + contact forces at (X, V)`` in :attr:`total` (returned). The pair list is
         rebuilt first when two bodies may have moved relative to each other by more than the
-        skin since its build (:func:`moved_beyond`).
+        skin since its build (:func:`moved_beyond`; on one thread inside the force kernel's
+        call, :func:`.contact.contact_step`, which also copies ``f_ext``).
         ``parallel``: on the thread count a :class:`ThreadTuner` picks from measured times,
         else one thread."""
         self.par[P_H] = self.h
         half = 0.5 * (self.reach - self.distance) * HALF_SKIN_MARGIN
-        if self.stale or moved_beyond(X, self.surface_index, self.body_rows, self.Xb, self.dbox,
-                                      self.allow, self.par[P_SELF] != 0, half * half):  # fmt: skip
+        selfc = self.par[P_SELF] != 0
+        check = (self.surface_index, self.body_rows, self.Xb, self.dbox, self.allow, selfc,
+                 half * half)  # fmt: skip
+        one = self.fused and numba.config.NUMBA_NUM_THREADS == 1  # (no tuner: one call)
+        if not one and not self.stale and moved_beyond(X, *check):
+            self.stale = True
+        args = (*check[1:], f_ext, self.surface_index, X, V, self.par, *self._lists[0],
+                *self._owners[0], self.total)  # fmt: skip
+        if self.stale or self._run(contact_step, (one, *args), parallel):
             self._rebuild(X, parallel)
-        np.copyto(self.total, f_ext)
-        args = (self.surface_index, X, V, self.par, *self._lists[0], *self._owners[0], self.total)
-        self._run(contact_forces_parallel, args, parallel)
+            args = (*args[:11], *self._lists[0], *self._owners[0], self.total)
+            self._run(contact_step, (False, *args), parallel)
         return self.total
 
     def _run(self, kernel, args, parallel: bool, steps: int = 1):
         """A parallel kernel through the tuner; on a one-thread process straight (the tuner's
         thread and chunk settings cost ~10 us a call, 5 % of a 16,000-particle substep)."""
-        if numba.get_num_threads() == 1:
+        if numba.config.NUMBA_NUM_THREADS == 1:  # (numba.get_num_threads() costs ~1.3 us)
             return kernel(*args)
         return threads.run_tuned(self.tuner, parallel, kernel, args, PARTICLE_CHUNK, steps)
 
