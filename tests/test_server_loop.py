@@ -34,7 +34,8 @@ class StandInSimulator:
         self.stall_next = 0.0
         self.steps = 0
         self.started: list[float] = []  # each step's start [s, perf_counter]
-        self.calls = {name: 0 for name in ("mesh", "particle_stress", "spring_stress", "energy")}
+        outputs = ("mesh", "particle_stress", "spring_stress", "energy", "snapshot")
+        self.calls = dict.fromkeys(outputs, 0)
         self.in_step = False
         p = 8
         self.model = types.SimpleNamespace(
@@ -87,6 +88,11 @@ class StandInSimulator:
     def energy(self):
         self.calls["energy"] += 1
         return {"kinetic": 0.0, "spring": 0.0, "gravity": 0.0, "total": 0.0}
+
+    def output_snapshot(self, energy=True):
+        # the outputs are constants: the snapshot's are this simulator's own (counted when read)
+        self.calls["snapshot"] += 1
+        return self
 
     def set_params(self, **changes):
         for k, v in changes.items():
@@ -214,6 +220,7 @@ def test_frames_carry_only_requested_outputs_and_are_read_only():
         assert frame.positions.dtype == np.float32 and frame.positions.shape == (8, 3)
         assert frame.mesh_vertices is None and frame.energy is None
         assert sim.calls["mesh"] == 0 and sim.calls["spring_stress"] == 0
+        assert sim.calls["snapshot"] == 0
         with pytest.raises(ValueError):
             frame.positions[0, 0] = 1.0
         assert frame.topology.springs.shape == (2, 2)
@@ -228,6 +235,56 @@ def test_frames_carry_only_requested_outputs_and_are_read_only():
         time.sleep(0.2)
         assert sim.calls == calls  # nobody subscribed: nothing computed
     assert OUTPUTS >= {"positions", "mesh"}
+
+
+def test_energy_and_stresses_are_evaluated_once_by_the_thread_that_reads_them():
+    sim = StandInSimulator()
+    loop = SimulationLoop(sim, stream_hz=50, log_every=0)
+    with loop:
+        sub = loop.subscribe({"positions", "energy", "particle_stress"})
+        frame = sub.wait(timeout=2)
+        assert frame is not None
+        assert sim.calls["snapshot"] >= 1
+        assert sim.calls["energy"] == 0 and sim.calls["particle_stress"] == 0  # nobody read
+        readers = [threading.Thread(target=lambda: (frame.energy, frame.particle_stress))
+                   for _ in range(4)]  # fmt: skip
+        for t in readers:
+            t.start()
+        for t in readers:
+            t.join()
+        assert sim.calls["energy"] == 1 and sim.calls["particle_stress"] == 1
+        assert frame.energy["total"] == 0.0 and frame.particle_stress.dtype == np.float32
+        with pytest.raises(ValueError):
+            frame.particle_stress[0] = 1.0
+        sub.close()
+    history = loop.history()  # evaluates what no viewer read
+    assert history and all(e == 0.0 for _, _, e in history[-10:])
+
+
+def test_a_snapshot_gives_the_outputs_of_its_moment_after_steps_cuts_and_changes():
+    """The snapshot a frame's outputs come from equals the simulator's outputs when it was
+    taken, bit for bit, whatever the simulator did since (the volume term is evaluated late)."""
+    from softbody_server.physics.simulator import Simulator
+
+    sim = Simulator.from_mesh("cube", resolution=4)
+    sim.set_params(volume=True)
+    sim.set_global_force((0.0, 0.0, 0.05))
+    for _ in range(3):
+        sim.step()
+    snap = sim.output_snapshot()
+    stresses = sim.output_snapshot(energy=False)
+    energy, ps, ss = sim.energy(), sim.particle_stress(), sim.spring_stress()
+    assert energy["volume"] != 0.0 and ss.any()
+    sim.step()
+    sim.set_params(stiffness=2 * sim.params.stiffness, particle_mass=0.02,
+                   gravity=(0.0, -5.0, 0.0))  # fmt: skip
+    sim.cut([0, 1, 2])
+    sim.step()
+    assert sim.energy() != energy
+    assert snap.energy() == energy
+    for later in (snap, stresses):
+        assert np.array_equal(later.particle_stress(), ps)
+        assert np.array_equal(later.spring_stress(), ss)
 
 
 def test_stream_rate_is_a_fraction_of_the_physics_rate():

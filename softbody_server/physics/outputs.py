@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 
 from softbody_server.physics.kernels import checks as kn
+from softbody_server.physics.state import aligned_like
 
 STRAIN_RED = 0.1  # |strain| shown as stress 1 ("very red")
 
@@ -38,29 +39,21 @@ class Outputs:
 
     def spring_lengths(self) -> np.ndarray:
         """``(S,) float64`` [m] current length of each live spring."""
-        out = np.empty(self.model.spring_count, np.float64)
-        kn.spring_lengths(self.state.x, self.model.springs, out)
-        return out
+        return spring_lengths_at(self.model, self.state.x)
 
     def spring_stress(self) -> np.ndarray:
         """``(S,) float32``: |strain| / 0.1 per live spring (0 at rest, 1 = 10 % strain)."""
-        m = self.model
-        if m.spring_count == 0:
-            return np.zeros(0, np.float32)
-        strain = np.abs(self.spring_lengths() / m.rest_length - 1.0)
-        return (strain / STRAIN_RED).astype(np.float32)
+        return spring_stress_at(self.model, self.state.x)
 
     def particle_stress(self) -> np.ndarray:
         """``(P,) float32``: mean stress of a particle's springs (0 for none)."""
-        m = self.model
-        ss = self.spring_stress()
-        tab = m.slot_spring
-        has = tab >= 0
-        if ss.size == 0:
-            return np.zeros(m.particle_count, np.float32)
-        vals = np.where(has, ss[np.maximum(tab, 0)], 0).sum(axis=0)
-        cnt = has.sum(axis=0)
-        return (vals / np.maximum(cnt, 1)).astype(np.float32)
+        return particle_stress_at(self.model, self.state.x)
+
+    def output_snapshot(self, energy: bool = True) -> OutputSnapshot:
+        """What :meth:`energy` (``energy``: else the stresses only), :meth:`particle_stress` and
+        :meth:`spring_stress` return now, to be evaluated later on any thread
+        (:class:`OutputSnapshot`)."""
+        return OutputSnapshot(self, energy)
 
     def mesh_vertices(self) -> tuple[np.ndarray, np.ndarray]:
         """Deformed mesh ``(vertices (V, 3) float32, normals (V, 3) float32)``."""
@@ -76,31 +69,10 @@ class Outputs:
 
     def energy(self) -> dict[str, float]:
         """``kinetic``, ``spring``, ``gravity`` (relative to y = 0) and ``total`` [J]."""
-        m = self.model
         p = self.params
-        alive = m.alive
-        v = self.state.v[:, alive].astype(np.float64)
-        x = self.state.x[:, alive].astype(np.float64)
-        kinetic = 0.5 * p.particle_mass * float((v * v).sum())
-        if m.spring_count:
-            ext = self.spring_lengths() - m.rest_length
-            spring = 0.5 * p.stiffness * float((m.stiffness_scale * ext * ext).sum())
-        else:
-            spring = 0.0
-        g = np.asarray(p.gravity, np.float64)
-        movable = ~m.pinned[alive]
-        gravity = -p.particle_mass * float((g[:, None] * x[:, movable]).sum())
-        terms = {t.kind: t.energy(self.state.x) for t in self._arrays.terms}
-        volume = terms.get("volume", 0.0)
-        contact = terms.get("contacts", 0.0)
-        return {
-            "kinetic": kinetic,
-            "spring": spring,
-            "gravity": gravity,
-            "volume": volume,
-            "contact": contact,
-            "total": kinetic + spring + gravity + volume + contact,
-        }
+        terms = {t.kind: (lambda t=t: t.energy(self.state.x)) for t in self._arrays.terms}
+        return energy_at(self.model, self.state.x, self.state.v, p.particle_mass, p.stiffness,
+                         p.gravity, terms)  # fmt: skip
 
     def obstacle_distance(self) -> np.ndarray:
         """``(P_live,)`` smallest signed distance [m] of each live particle to the obstacles
@@ -140,3 +112,100 @@ class Outputs:
             "substeps": self.substep_count(),
             "effects": self._effect_names(),
         }
+
+
+def spring_lengths_at(model, X) -> np.ndarray:
+    """``(S,) float64`` [m] the length of each of ``model``'s springs at ``X (3, P)``."""
+    out = np.empty(model.spring_count, np.float64)
+    kn.spring_lengths(X, model.springs, out)
+    return out
+
+
+def spring_stress_at(model, X) -> np.ndarray:
+    """:meth:`Outputs.spring_stress` of ``model`` at ``X``."""
+    if model.spring_count == 0:
+        return np.zeros(0, np.float32)
+    strain = np.abs(spring_lengths_at(model, X) / model.rest_length - 1.0)
+    return (strain / STRAIN_RED).astype(np.float32)
+
+
+def particle_stress_at(model, X) -> np.ndarray:
+    """:meth:`Outputs.particle_stress` of ``model`` at ``X``."""
+    ss = spring_stress_at(model, X)
+    tab = model.slot_spring
+    has = tab >= 0
+    if ss.size == 0:
+        return np.zeros(model.particle_count, np.float32)
+    vals = np.where(has, ss[np.maximum(tab, 0)], 0).sum(axis=0)
+    cnt = has.sum(axis=0)
+    return (vals / np.maximum(cnt, 1)).astype(np.float32)
+
+
+def energy_at(model, X, V, mass, stiffness, gravity, terms) -> dict[str, float]:
+    """:meth:`Outputs.energy` of ``model`` at ``X``, ``V (3, P)`` with these parameters;
+    ``terms``: each force term's kind -> a function returning its energy [J]."""
+    alive = model.alive
+    v = V[:, alive].astype(np.float64)
+    x = X[:, alive].astype(np.float64)
+    kinetic = 0.5 * mass * float((v * v).sum())
+    if model.spring_count:
+        ext = spring_lengths_at(model, X) - model.rest_length
+        spring = 0.5 * stiffness * float((model.stiffness_scale * ext * ext).sum())
+    else:
+        spring = 0.0
+    g = np.asarray(gravity, np.float64)
+    movable = ~model.pinned[alive]
+    gravity = -mass * float((g[:, None] * x[:, movable]).sum())
+    energies = {kind: term() for kind, term in terms.items()}
+    volume = energies.get("volume", 0.0)
+    contact = energies.get("contacts", 0.0)
+    return {
+        "kinetic": kinetic,
+        "spring": spring,
+        "gravity": gravity,
+        "volume": volume,
+        "contact": contact,
+        "total": kinetic + spring + gravity + volume + contact,
+    }
+
+
+class OutputSnapshot:
+    """A simulator's energy and stresses as they are when this is made, evaluated later, on
+    any thread (the viewers' frames: :class:`~softbody_server.runtime.frames.Lazy`).
+
+    It holds private copies of the positions and velocities, the model (never changed: a cut or
+    a neighbourhood change replaces it), the parameters the energy reads (by value:
+    ``set_params`` changes them in place) and the volume term (rebuilt, not changed, on a cut
+    or a change of stiffness). The other terms' energies are taken now: the contact term's
+    rebuilds its grid in arrays the step uses. The kernels it runs are serial (no numba
+    parallel kernel), so a viewer thread may run them while the simulation thread steps; the
+    copies stay writeable, so they meet the kernels' compiled types."""
+
+    def __init__(self, sim, energy: bool = True):
+        self.model = sim.model
+        self.x = aligned_like(sim.state.x)
+        self.x[...] = sim.state.x
+        self.energy_args = None
+        if energy:
+            p = sim.params
+            v = aligned_like(sim.state.v)
+            v[...] = sim.state.v
+            terms = {}
+            for t in sim._arrays.terms:
+                if t.kind == "volume":
+                    terms[t.kind] = lambda t=t: t.energy(self.x)
+                else:
+                    value = t.energy(sim.state.x)
+                    terms[t.kind] = lambda value=value: value
+            gravity = np.array(p.gravity, np.float64)
+            self.energy_args = (v, p.particle_mass, p.stiffness, gravity, terms)
+
+    def energy(self) -> dict[str, float]:
+        """:meth:`Outputs.energy` when this was made (made with ``energy=True``)."""
+        return energy_at(self.model, self.x, *self.energy_args)
+
+    def spring_stress(self) -> np.ndarray:
+        return spring_stress_at(self.model, self.x)
+
+    def particle_stress(self) -> np.ndarray:
+        return particle_stress_at(self.model, self.x)

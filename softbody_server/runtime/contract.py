@@ -89,6 +89,10 @@ class Simulated(Protocol):
 
     def energy(self) -> dict[str, float]: ...  # [J]
 
+    # what the three above return now, as methods of the same names that any thread may call
+    # later (``energy=False``: the stresses only)
+    def output_snapshot(self, energy: bool = True) -> Any: ...
+
 
 def params_of(simulator: Simulated) -> dict:
     """The live parameters as JSON-able values (the schema's rule, :func:`params.live_values`)."""

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import threading
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
@@ -144,6 +144,44 @@ class LoopStats:
         )
 
 
+class Lazy:
+    """A value computed on first access (:meth:`get`) by whichever thread asks first, once
+    (thread-safe); the simulation thread only makes it (a frame's energy and stresses:
+    :meth:`~softbody_server.physics.outputs.Outputs.output_snapshot`)."""
+
+    def __init__(self, compute: Callable[[], Any]):
+        self._lock = threading.Lock()
+        self._compute: Callable[[], Any] | None = compute
+        self._value: Any = None
+
+    @property
+    def done(self) -> bool:
+        return self._compute is None
+
+    def get(self) -> Any:
+        with self._lock:
+            if self._compute is not None:
+                self._value = self._compute()
+                self._compute = None  # frees the snapshot it read
+            return self._value
+
+
+class _Resolved:
+    """A :class:`Frame` field that may be given a :class:`Lazy`: reading it gives the value."""
+
+    def __set_name__(self, owner, name: str) -> None:
+        self._name = "_" + name
+
+    def __get__(self, frame, owner=None):
+        if frame is None:
+            return None  # the field's default
+        value = frame.__dict__[self._name]
+        return value.get() if isinstance(value, Lazy) else value
+
+    def __set__(self, frame, value) -> None:
+        frame.__dict__[self._name] = value
+
+
 @dataclasses.dataclass(frozen=True)
 class Frame:
     """One immutable snapshot for viewers; outputs nobody asked for are ``None``.
@@ -159,6 +197,8 @@ class Frame:
         mesh_vertices / mesh_normals: ``(V, 3) float32`` (properties: embedded on first access,
             see :class:`LazyMesh`).
         energy: ``dict(kinetic, spring, gravity, total)`` [J].
+            ``particle_stress``, ``spring_stress`` and ``energy`` may be given as a
+            :class:`Lazy`: computed on first access, by the thread that reads them.
         obstacle_offsets: ``(K, 3) float32`` [m] each obstacle's displacement from its pose in
             the topology (None without obstacles).
         stats: the loop's latest :class:`LoopStats`.
@@ -173,9 +213,9 @@ class Frame:
     stats: LoopStats
     params: Mapping[str, Any] = dataclasses.field(default_factory=dict)
     positions: np.ndarray | None = None
-    particle_stress: np.ndarray | None = None
-    spring_stress: np.ndarray | None = None
-    energy: dict | None = None
+    particle_stress: np.ndarray | None = _Resolved()
+    spring_stress: np.ndarray | None = _Resolved()
+    energy: dict | None = _Resolved()
     obstacle_offsets: np.ndarray | None = None
     mesh: LazyMesh | None = None
     """Where ``mesh_vertices`` / ``mesh_normals`` come from (computed on first access)."""

@@ -51,6 +51,7 @@ from softbody_server.runtime.contract import Simulated, params_of
 from softbody_server.runtime.frames import (  # noqa: F401 - re-exported: the loop's outputs
     OUTPUTS,
     Frame,
+    Lazy,
     LazyMesh,
     LoopStats,
     Topology,
@@ -64,6 +65,16 @@ from softbody_server.runtime.stats import StatsWindow
 from softbody_server.runtime.subscriptions import Subscription
 
 log = logging.getLogger("softbody.server")
+
+#: outputs a frame carries as a :class:`Lazy` of :meth:`Simulated.output_snapshot`
+_LATER = frozenset({"particle_stress", "spring_stress", "energy"})
+#: history samples whose energy no viewer read for this many frames lose it (nan), so the
+#: snapshots they hold stay few
+HISTORY_PENDING = 100
+
+
+def _lazy_float32(compute: Callable[[], np.ndarray]) -> Lazy:
+    return Lazy(lambda: _frozen(compute(), np.float32))
 
 
 def _failed(exc: BaseException) -> Future:
@@ -245,8 +256,10 @@ class SimulationLoop(StatsWindow):
         return self._params
 
     def history(self) -> list[tuple[float, float, float]]:
-        """Recent ``(sim_time [s], step_ms, energy_total [J] or nan)`` samples, oldest first."""
-        return list(self._history)
+        """Recent ``(sim_time [s], step_ms, energy_total [J] or nan)`` samples, oldest first
+        (the energies are evaluated here, by the caller's thread, when no viewer read them)."""
+        nan = float("nan")
+        return [(t, ms, nan if e is None else e.get()["total"]) for t, ms, e in list(self._history)]
 
     @property
     def topology(self) -> Topology | None:
@@ -434,28 +447,31 @@ class SimulationLoop(StatsWindow):
         wanted: set[str] = set()
         for s in subs:
             wanted |= s.outputs
-        energy = None
+        energy: Lazy | None = None
         t0 = time.perf_counter()
         fields: dict[str, Any] = {}
         if "positions" in wanted:
             fields["positions"] = _frozen(sim.positions, np.float32)
-        if "particle_stress" in wanted:
-            fields["particle_stress"] = _frozen(sim.particle_stress(), np.float32)
-        if "spring_stress" in wanted:
-            fields["spring_stress"] = _frozen(sim.spring_stress(), np.float32)
+        if wanted & _LATER:  # taken now, evaluated by the first viewer thread that reads it
+            snap = sim.output_snapshot(energy="energy" in wanted)
+            for name in ("particle_stress", "spring_stress"):
+                if name in wanted:
+                    fields[name] = _lazy_float32(getattr(snap, name))
+            if "energy" in wanted:
+                energy = Lazy(lambda: {k: float(v) for k, v in snap.energy().items()})
+                fields["energy"] = energy
         if "mesh" in wanted:
             fields["mesh"] = LazyMesh.of(sim)
-        if "energy" in wanted:
-            energy = {k: float(v) for k, v in sim.energy().items()}
-            fields["energy"] = energy
         if self._topology is not None and len(self._topology.obstacle_owner):
             fields["obstacle_offsets"] = obstacle_offsets(sim)
         if wanted:
             self._win_frame_ms.append(1e3 * (time.perf_counter() - t0))
         step_ms = self._win_step_ms[-1] if self._win_step_ms else float("nan")
-        self._history.append(
-            (float(sim.time), step_ms, energy["total"] if energy else float("nan"))
-        )
+        self._history.append((float(sim.time), step_ms, energy))
+        if len(self._history) >= HISTORY_PENDING:  # nobody reads it: let its snapshot go
+            old = self._history[-HISTORY_PENDING]
+            if old[2] is not None and not old[2].done:
+                self._history[-HISTORY_PENDING] = (*old[:2], None)
         if not wanted and not any(s._callback for s in subs):
             return  # nobody needs anything: no frame (and no stream rate)
         self._frame_index += 1
