@@ -370,3 +370,39 @@ def test_warm_up_leaves_the_simulation_untouched():
         xa, va = run(a, 10)
         xb, vb = run(b, 10)
         assert np.array_equal(xa, xb) and np.array_equal(va, vb) and b.time == a.time
+
+
+def _numpy_energy(sim) -> tuple[float, float, float]:
+    """The kinetic, spring and gravity energy as numpy computed them before the compiled pass
+    (the reference the pass must equal, bit for bit)."""
+    m, p = sim.model, sim.params
+    alive = m.alive
+    v = sim.state.v[:, alive].astype(np.float64)
+    x = sim.state.x[:, alive].astype(np.float64)
+    kinetic = 0.5 * p.particle_mass * float((v * v).sum())
+    ext = sim.spring_lengths() - m.rest_length
+    spring = 0.5 * p.stiffness * float((m.stiffness_scale * ext * ext).sum())
+    g = np.asarray(p.gravity, np.float64)
+    gravity = -p.particle_mass * float((g[:, None] * x[:, ~m.pinned[alive]]).sum())
+    return kinetic, spring, gravity
+
+
+@pytest.mark.parametrize("precision", ["float32", "float64"])
+def test_the_compiled_energy_equals_the_numpy_expression_bit_for_bit(precision):
+    """Pins, cuts (dead particles, fewer springs), per-spring stiffness scales, a moving body:
+    the energy's compiled pass gives the floats numpy's expression gave (the viewers' values
+    and the golden files do not move)."""
+    effects = Effects(gravity=(0.3, -9.81, 0.1), pins=[Selector(above=0.79)])
+    sim = perturbed(Simulator(block_scene(n=6, precision=precision, effects=effects)))
+    sim.model.stiffness_scale[::3] = 1.7
+    for cut in (None, list(range(40, 60))):
+        if cut is not None:
+            sim.cut(cut)
+        run(sim, 5)
+        e = sim.energy()
+        assert (e["kinetic"], e["spring"], e["gravity"]) == _numpy_energy(sim)
+        assert e["kinetic"] > 0 and e["spring"] > 0 and e["gravity"] != 0
+    mesh = perturbed(Simulator.from_mesh("bunny", resolution=12))  # a carved lattice
+    run(mesh, 3)
+    e = mesh.energy()
+    assert (e["kinetic"], e["spring"], e["gravity"]) == _numpy_energy(mesh)

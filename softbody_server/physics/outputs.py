@@ -6,11 +6,13 @@
 
 from __future__ import annotations
 
+import threading
 from typing import Any
 
 import numpy as np
 
 from softbody_server.physics.kernels import checks as kn
+from softbody_server.physics.kernels import energy as ke
 from softbody_server.physics.state import aligned_like
 
 STRAIN_RED = 0.1  # |strain| shown as stress 1 ("very red")
@@ -141,21 +143,34 @@ def particle_stress_at(model, X) -> np.ndarray:
     return (vals / np.maximum(cnt, 1)).astype(np.float32)
 
 
+_BUFFERS = threading.local()
+
+
+def _energy_buffers(n: int, s: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """This thread's scratch for :func:`energy_at` (at least ``n``, ``n`` and ``s`` float64):
+    kept, so that an energy does not fault in fresh pages for megabytes of temporaries."""
+    bufs = getattr(_BUFFERS, "arrays", None)
+    if bufs is None or len(bufs[0]) < n or len(bufs[2]) < s:
+        n0, s0 = (len(bufs[0]), len(bufs[2])) if bufs is not None else (0, 0)
+        n, s = max(n, n0), max(s, s0)
+        bufs = _BUFFERS.arrays = (np.empty(n), np.empty(n), np.empty(s))
+    return bufs
+
+
 def energy_at(model, X, V, mass, stiffness, gravity, terms) -> dict[str, float]:
     """:meth:`Outputs.energy` of ``model`` at ``X``, ``V (3, P)`` with these parameters;
-    ``terms``: each force term's kind -> a function returning its energy [J]."""
-    alive = model.alive
-    v = V[:, alive].astype(np.float64)
-    x = X[:, alive].astype(np.float64)
-    kinetic = 0.5 * mass * float((v * v).sum())
-    if model.spring_count:
-        ext = spring_lengths_at(model, X) - model.rest_length
-        spring = 0.5 * stiffness * float((model.stiffness_scale * ext * ext).sum())
-    else:
-        spring = 0.0
+    ``terms``: each force term's kind -> a function returning its energy [J]. One compiled
+    pass (:func:`~softbody_server.physics.kernels.energy.energy_terms`) writes the terms; numpy
+    sums them, so the values are those of the numpy expression it replaced, bit for bit."""
+    P, S = X.shape[1], model.spring_count
+    kin, grav, spr = _energy_buffers(3 * P, S)
     g = np.asarray(gravity, np.float64)
-    movable = ~model.pinned[alive]
-    gravity = -mass * float((g[:, None] * x[:, movable]).sum())
+    na, nm = ke.energy_terms(X, V, model.alive, model.pinned, g, model.springs,
+                             model.rest_length, model.stiffness_scale, kin, grav, spr)  # fmt: skip
+    # numpy sums the terms exactly as it summed the old expression's (3, n) and (S,) arrays
+    kinetic = 0.5 * mass * float(kin[: 3 * na].sum())
+    spring = 0.5 * stiffness * float(spr[:S].sum()) if S else 0.0
+    gravity = -mass * float(grav[: 3 * nm].sum())
     energies = {kind: term() for kind, term in terms.items()}
     volume = energies.get("volume", 0.0)
     contact = energies.get("contacts", 0.0)
