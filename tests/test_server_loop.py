@@ -6,6 +6,7 @@ a step takes, which a real simulator cannot); the app tests drive the real Simul
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 import types
@@ -256,9 +257,15 @@ def test_energy_and_stresses_are_evaluated_once_by_the_thread_that_reads_them():
         assert frame.energy["total"] == 0.0 and frame.particle_stress.dtype == np.float32
         with pytest.raises(ValueError):
             frame.particle_stress[0] = 1.0
+        deadline = time.monotonic() + 60
+        while len(loop.history()) < 60 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        # evaluates what no viewer read, one frame in plot_every (the plot's rate)
+        recent = [e for _, _, e in loop.history()[-50:]]
         sub.close()
-    history = loop.history()  # evaluates what no viewer read
-    assert history and all(e == 0.0 for _, _, e in history[-10:])
+    sampled = [i for i, e in enumerate(recent) if not math.isnan(e)]
+    assert loop.plot_every == 5 and len(sampled) == 10
+    assert set(np.diff(sampled)) == {5} and all(recent[i] == 0.0 for i in sampled)
 
 
 def test_a_snapshot_gives_the_outputs_of_its_moment_after_steps_cuts_and_changes():

@@ -71,6 +71,10 @@ _LATER = frozenset({"particle_stress", "spring_stress", "energy"})
 #: history samples whose energy no viewer read for this many frames lose it (nan), so the
 #: snapshots they hold stay few
 HISTORY_PENDING = 100
+#: [Hz] energies per wall second that :meth:`SimulationLoop.history` keeps for the viewers'
+#: plot (issue 15: an energy costs ~0.9 ms at bunny resolution 40; a frame's own energy, read
+#: from the frame, is there for every frame)
+ENERGY_PLOT_HZ = 10.0
 
 
 def _lazy_float32(compute: Callable[[], np.ndarray]) -> Lazy:
@@ -129,6 +133,9 @@ class SimulationLoop(StatsWindow):
         self.rate = float(rate)
         self.period = 1.0 / self.rate
         self.publish_every = max(1, round(self.rate / min(stream_hz, self.rate)))
+        #: every this many published frames a history sample keeps its frame's energy
+        self.plot_every = max(1, round(self.rate / self.publish_every / ENERGY_PLOT_HZ))
+        self._history_n = 0
         self.rest_speed = float(rest_speed)
         self.rest_seconds = float(rest_seconds)
         self.max_lag = int(max_lag)
@@ -256,8 +263,10 @@ class SimulationLoop(StatsWindow):
         return self._params
 
     def history(self) -> list[tuple[float, float, float]]:
-        """Recent ``(sim_time [s], step_ms, energy_total [J] or nan)`` samples, oldest first
-        (the energies are evaluated here, by the caller's thread, when no viewer read them)."""
+        """Recent ``(sim_time [s], step_ms, energy_total [J] or nan)`` samples, one per
+        published frame, oldest first. One in :attr:`plot_every` has its frame's energy (about
+        :data:`ENERGY_PLOT_HZ` a second: the plot's rate), evaluated here, by the caller's
+        thread, when no viewer read it; the others' is nan."""
         nan = float("nan")
         return [(t, ms, nan if e is None else e.get()["total"]) for t, ms, e in list(self._history)]
 
@@ -467,7 +476,9 @@ class SimulationLoop(StatsWindow):
         if wanted:
             self._win_frame_ms.append(1e3 * (time.perf_counter() - t0))
         step_ms = self._win_step_ms[-1] if self._win_step_ms else float("nan")
-        self._history.append((float(sim.time), step_ms, energy))
+        plotted = energy if self._history_n % self.plot_every == 0 else None
+        self._history_n += 1
+        self._history.append((float(sim.time), step_ms, plotted))
         if len(self._history) >= HISTORY_PENDING:  # nobody reads it: let its snapshot go
             old = self._history[-HISTORY_PENDING]
             if old[2] is not None and not old[2].done:
