@@ -387,11 +387,31 @@ def _numpy_energy(sim) -> tuple[float, float, float]:
     return kinetic, spring, gravity
 
 
+def _numpy_stresses(sim) -> tuple[np.ndarray, np.ndarray]:
+    """The spring and particle stress as numpy computed them before the compiled passes."""
+    m = sim.model
+    strain = np.abs(sim.spring_lengths() / m.rest_length - 1.0)
+    ss = (strain / 0.1).astype(np.float32)
+    has = m.slot_spring >= 0
+    vals = np.where(has, ss[np.maximum(m.slot_spring, 0)], 0).sum(axis=0)
+    ps = (vals / np.maximum(has.sum(axis=0), 1)).astype(np.float32)
+    return ss, ps
+
+
+def _assert_outputs_as_numpy(sim) -> None:
+    e = sim.energy()
+    assert (e["kinetic"], e["spring"], e["gravity"]) == _numpy_energy(sim)
+    ss, ps = _numpy_stresses(sim)
+    assert sim.spring_stress().dtype == np.float32 == sim.particle_stress().dtype
+    assert np.array_equal(sim.spring_stress(), ss) and np.array_equal(sim.particle_stress(), ps)
+    assert ss.any() and ps.any()
+
+
 @pytest.mark.parametrize("precision", ["float32", "float64"])
-def test_the_compiled_energy_equals_the_numpy_expression_bit_for_bit(precision):
+def test_the_compiled_outputs_equal_the_numpy_expressions_bit_for_bit(precision):
     """Pins, cuts (dead particles, fewer springs), per-spring stiffness scales, a moving body:
-    the energy's compiled pass gives the floats numpy's expression gave (the viewers' values
-    and the golden files do not move)."""
+    the compiled passes of the energy and the stresses give the floats numpy's expressions gave
+    (the viewers' values and the golden files do not move)."""
     effects = Effects(gravity=(0.3, -9.81, 0.1), pins=[Selector(above=0.79)])
     sim = perturbed(Simulator(block_scene(n=6, precision=precision, effects=effects)))
     sim.model.stiffness_scale[::3] = 1.7
@@ -399,10 +419,9 @@ def test_the_compiled_energy_equals_the_numpy_expression_bit_for_bit(precision):
         if cut is not None:
             sim.cut(cut)
         run(sim, 5)
+        _assert_outputs_as_numpy(sim)
         e = sim.energy()
-        assert (e["kinetic"], e["spring"], e["gravity"]) == _numpy_energy(sim)
         assert e["kinetic"] > 0 and e["spring"] > 0 and e["gravity"] != 0
     mesh = perturbed(Simulator.from_mesh("bunny", resolution=12))  # a carved lattice
     run(mesh, 3)
-    e = mesh.energy()
-    assert (e["kinetic"], e["spring"], e["gravity"]) == _numpy_energy(mesh)
+    _assert_outputs_as_numpy(mesh)

@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from softbody_server.physics.kernels import checks as kn
-from softbody_server.physics.kernels import energy as ke
+from softbody_server.physics.kernels import outputs as ko
 from softbody_server.physics.state import aligned_like
 
 STRAIN_RED = 0.1  # |strain| shown as stress 1 ("very red")
@@ -124,23 +124,18 @@ def spring_lengths_at(model, X) -> np.ndarray:
 
 
 def spring_stress_at(model, X) -> np.ndarray:
-    """:meth:`Outputs.spring_stress` of ``model`` at ``X``."""
-    if model.spring_count == 0:
-        return np.zeros(0, np.float32)
-    strain = np.abs(spring_lengths_at(model, X) / model.rest_length - 1.0)
-    return (strain / STRAIN_RED).astype(np.float32)
+    """:meth:`Outputs.spring_stress` of ``model`` at ``X`` (one compiled pass)."""
+    out = np.empty(model.spring_count, np.float32)
+    ko.spring_stress(X, model.springs, model.rest_length, STRAIN_RED, out)
+    return out
 
 
 def particle_stress_at(model, X) -> np.ndarray:
-    """:meth:`Outputs.particle_stress` of ``model`` at ``X``."""
-    ss = spring_stress_at(model, X)
-    tab = model.slot_spring
-    has = tab >= 0
-    if ss.size == 0:
-        return np.zeros(model.particle_count, np.float32)
-    vals = np.where(has, ss[np.maximum(tab, 0)], 0).sum(axis=0)
-    cnt = has.sum(axis=0)
-    return (vals / np.maximum(cnt, 1)).astype(np.float32)
+    """:meth:`Outputs.particle_stress` of ``model`` at ``X`` (two compiled passes)."""
+    out = np.zeros(model.particle_count, np.float32)
+    if model.spring_count:
+        ko.particle_stress(spring_stress_at(model, X), model.slot_spring, out)
+    return out
 
 
 _BUFFERS = threading.local()
@@ -160,12 +155,12 @@ def _energy_buffers(n: int, s: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]
 def energy_at(model, X, V, mass, stiffness, gravity, terms) -> dict[str, float]:
     """:meth:`Outputs.energy` of ``model`` at ``X``, ``V (3, P)`` with these parameters;
     ``terms``: each force term's kind -> a function returning its energy [J]. One compiled
-    pass (:func:`~softbody_server.physics.kernels.energy.energy_terms`) writes the terms; numpy
+    pass (:func:`~softbody_server.physics.kernels.outputs.energy_terms`) writes the terms; numpy
     sums them, so the values are those of the numpy expression it replaced, bit for bit."""
     P, S = X.shape[1], model.spring_count
     kin, grav, spr = _energy_buffers(3 * P, S)
     g = np.asarray(gravity, np.float64)
-    na, nm = ke.energy_terms(X, V, model.alive, model.pinned, g, model.springs,
+    na, nm = ko.energy_terms(X, V, model.alive, model.pinned, g, model.springs,
                              model.rest_length, model.stiffness_scale, kin, grav, spr)  # fmt: skip
     # numpy sums the terms exactly as it summed the old expression's (3, n) and (S,) arrays
     kinetic = 0.5 * mass * float(kin[: 3 * na].sum())

@@ -4,7 +4,7 @@
   compile-time :class:`~.springs.Effects`, and the acceleration kernel ``a(x, v)``;
 - :mod:`.contact`: the floor rule and the speed clamp as passes over a state;
 - :mod:`.checks`: the watchdog's state check, the largest speed, spring lengths;
-- :mod:`.energy`: the energy's terms in one pass (what ``Outputs.energy`` sums);
+- :mod:`.outputs`: the energy's terms, the springs' and particles' stress (``Outputs``);
 - :mod:`.threads`: one or all threads for a parallel launch, from measured times.
 
 A solver's own kernels live in its package (``physics/solvers/<integrator>/``).
