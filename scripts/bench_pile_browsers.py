@@ -10,6 +10,12 @@ the frames the viewer applied per second, and the load of the machine.
     python scripts/bench_pile_browsers.py                    # 4 browsers, 20 s
     python scripts/bench_pile_browsers.py --browsers 0       # nobody watching
     python scripts/bench_pile_browsers.py --json out.json
+    python scripts/bench_pile_browsers.py --scene bunny --resolution 22 --browsers 1
+
+A mesh (``--scene bunny``, a bundled name or a path) is served at ``--resolution`` like
+``softbody serve MESH --resolution N``; a Reset every ``--reset`` seconds drops it again. It also
+prints the grid slider's maximum the viewer fitted from the measured cost
+(``grid_slider_max``, issue 15: rerun with ``--resolution`` at it).
 
 Exit status 0 when physics holds 100 Hz (within 2 Hz) with < 1 % missed deadlines, 1 when not.
 Chromium runs on the same machine: on a 2-core machine its rendering competes with the server,
@@ -67,18 +73,21 @@ def measure(
     height: int = 600,
     quiet: bool = False,
     nice: int | None = None,
+    resolution: int | None = None,
 ) -> dict:
     """Run the server with ``browsers`` chromium pages; returns the figures (a dict)."""
     from softbody_server.runtime import commands
     from softbody_server.runtime.budget import SERVER_ROLES, window_figures, window_start
-    from softbody_server.runtime.builder import default_builder, warm_up
+    from softbody_server.runtime.builder import default_builder, resolve_source, warm_up
     from softbody_server.runtime.loop import SimulationLoop
     from softbody_server.server.viewer import ViewerApp
 
-    sim = default_builder(scene)
+    is_scene = resolve_source(scene)[0] == "scene"
+    sim = default_builder(scene, resolution=resolution)
     warm_up(sim)
     loop = SimulationLoop(sim, log_every=0, **({"nice": nice} if nice is not None else {}))
-    app = ViewerApp(loop, port=0, source=f"{scene}.toml", resolution=8, texture="marble")
+    source = f"{scene}.toml" if is_scene and not scene.endswith(".toml") else scene
+    app = ViewerApp(loop, port=0, source=source, resolution=resolution or 8, texture="marble")
     loop.start()
     rebuilds = Rebuilds(app)
     pw = browser = None
@@ -127,6 +136,7 @@ def measure(
             time.sleep(0.05)
         clients = len(app.server.get_clients())
         stats = loop.stats
+        grid_max = int(app.gui_grid.max)  # fitted from the measured cost (issue 15)
         events = list(loop.stats.events)
     finally:
         if browser is not None:
@@ -145,7 +155,10 @@ def measure(
         "viewport": f"{width}x{height}",
         "clients_connected": clients,
         "seconds": round(wall, 2),
+        "resolution": resolution,
+        "grid_slider_max": grid_max,
         "particles": int(sim.model.particle_count),
+        "springs": int(sim.model.spring_count),
         "bodies": len(sim.model.parts),
         "physics_hz": steps / wall,
         "steps": steps,
@@ -178,7 +191,9 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--browsers", type=int, default=4)
-    ap.add_argument("--scene", default="pile")
+    ap.add_argument("--scene", default="pile", help="a bundled scene, or a mesh")
+    ap.add_argument("--resolution", type=int, default=None, help="a mesh's grid [cells]")
+    ap.add_argument("--reset", type=float, default=3.0, help="seconds between Resets")
     ap.add_argument("--warmup", type=float, default=5.0)
     ap.add_argument("--size", default="800x600", help="each page's viewport, WxH")
     ap.add_argument("--json", type=Path, default=None)
@@ -189,7 +204,8 @@ def main() -> int:
         return 2
     width, height = (int(v) for v in args.size.split("x"))
     fig = measure(args.seconds, browsers=args.browsers, scene=args.scene, warmup=args.warmup,
-                  width=width, height=height, nice=args.nice)  # fmt: skip
+                  width=width, height=height, nice=args.nice,
+                  resolution=args.resolution, reset=args.reset)  # fmt: skip
     if args.json:
         args.json.write_text(json.dumps(fig, indent=2))
     return 0 if fig["targets_met"] else 1

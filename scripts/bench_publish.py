@@ -1,13 +1,19 @@
-"""The simulation thread's CPU per published frame, old code against new, alternately.
+"""The simulation thread's and the process's CPU per published frame, old code against new.
 
 A real :class:`~softbody_server.runtime.loop.SimulationLoop` (not started: this thread is its
 simulation thread) on a mesh body, subscribed for what a browser in each render mode asks for
 (``mesh``: positions, mesh, energy; ``particles`` / ``cubes``: positions, particle stress,
-energy; ``springs``: positions, spring stress, energy). Each sample is one ``Simulator.step``
-then one ``_publish``, timed with ``time.thread_time`` (CPU of this thread): the step, the
-publish, and (new code) what reading the frame's outputs later costs the reader thread.
-Every round runs the old checkout (``--old``, first on ``PYTHONPATH``) and this one in separate
-processes, so both see the same load; it prints medians of the per-round medians, old / new.
+energy; ``springs``: positions, spring stress, energy). Each sample is one frame at the server's
+rates: ``publish_every`` steps (2: 100 Hz physics, 50 Hz frames) then one ``_publish``, timed
+with ``time.thread_time``; then what the browser's streamer reads from the frame (the mesh or
+the stresses, :data:`READS`) and, every :data:`WINDOW` frames, the stats plot's
+``history()[-300:]``, which (new code) evaluates the plot's energies. Printed per frame, medians
+of the per-round figures: ``step_ms``, ``publish_ms``, ``sim_ms`` (the two, the simulation
+thread's CPU), ``read_ms`` (the reader's, a mean: the plot's energies come in bursts) and
+``process_ms`` (the whole process's CPU over the frames, ``time.process_time``: with
+``NUMBA_NUM_THREADS=1`` everything a server does with the frame except sending it). Every round
+runs the old checkout (``--old``, first on ``PYTHONPATH``) and this one in separate processes,
+alternately, so both see the same load.
 
     NUMBA_NUM_THREADS=1 python scripts/bench_publish.py --old /path/to/old --mesh bunny \\
         --resolution 40 --modes mesh particles --rounds 3
@@ -33,6 +39,18 @@ MODES = {
 }
 
 
+#: what a browser's view reads from each frame (its nodes; ``views.py``): not the energy,
+#: which only its stats plot shows, through ``loop.history()``
+READS = {
+    "mesh": ("mesh_vertices",),
+    "particles": ("particle_stress",),
+    "cubes": ("particle_stress",),
+    "springs": ("spring_stress",),
+}
+#: frames per stats window: the panel reads ``history()[-300:]`` about twice a second (50 Hz)
+WINDOW = 25
+
+
 def worker(mesh: str, resolution: int, mode: str, frames: int) -> dict:
     import numpy as np
 
@@ -41,27 +59,41 @@ def worker(mesh: str, resolution: int, mode: str, frames: int) -> dict:
 
     sim = default_builder(mesh, resolution=resolution)
     sim.warm_up()
-    loop = SimulationLoop(sim, log_every=0)
+    loop = SimulationLoop(sim, log_every=0)  # the server's rates: 100 Hz physics, 50 Hz frames
     sub = loop.subscribe(MODES[mode])
     step, publish, read = [], [], []
-    for i in range(frames + 10):
+    warm = 2 * WINDOW
+    p0 = 0.0
+    for i in range(frames + warm):
+        if i == warm:
+            p0 = time.process_time()
         c0 = time.thread_time()
-        sim.step()
+        for _ in range(loop.publish_every):
+            sim.step()
         c1 = time.thread_time()
         loop._publish(sim)
         c2 = time.thread_time()
         frame, _ = loop._pending
         loop._deliver()
         sub.wait(timeout=1)
-        for name in ("energy", "particle_stress", "spring_stress", "mesh_vertices"):
-            getattr(frame, name)  # what a viewer reads (new code: computed here)
+        for name in READS[mode]:
+            getattr(frame, name)  # what the view reads (new code: computed here)
+        if i % WINDOW == WINDOW - 1:
+            loop.history()[-300:]  # the stats plot (new code: the plot's energies)
         c3 = time.thread_time()
-        if i >= 10:  # warm
+        if i >= warm:
             step.append(c1 - c0)
             publish.append(c2 - c1)
             read.append(c3 - c2)
+    process = time.process_time() - p0
     med = lambda a: 1e3 * float(np.median(a))  # noqa: E731
-    return {"step_ms": med(step), "publish_ms": med(publish), "read_ms": med(read)}
+    return {
+        "step_ms": med(step),
+        "publish_ms": med(publish),
+        "read_ms": 1e3 * float(np.mean(read)),  # mean: the plot's energies come in bursts
+        "sim_ms": med(np.add(step, publish)),
+        "process_ms": 1e3 * process / frames,
+    }
 
 
 def main() -> int:
@@ -91,10 +123,8 @@ def main() -> int:
         o, n = med["old"], med["new"]
         print(f"{a.mesh} resolution {a.resolution}, {mode} mode ({a.rounds} rounds, "
               f"{a.frames} frames, CPU ms, medians):")  # fmt: skip
-        for k in ("step_ms", "publish_ms", "read_ms"):
+        for k in ("step_ms", "publish_ms", "read_ms", "sim_ms", "process_ms"):
             print(f"  {k:11s} old {o[k]:7.3f}  new {n[k]:7.3f}  old/new {o[k] / n[k]:6.2f}")
-        so, sn = o["step_ms"] + o["publish_ms"], n["step_ms"] + n["publish_ms"]
-        print(f"  sim thread  old {so:7.3f}  new {sn:7.3f}  old/new {so / sn:6.2f}")
     return 0
 
 
