@@ -9,7 +9,8 @@ with ``time.thread_time``; then what the browser's streamer reads from the frame
 the stresses, :data:`READS`) and, every :data:`WINDOW` frames, the stats plot's
 ``history()[-300:]``, which (new code) evaluates the plot's energies. Printed per frame, medians
 of the per-round figures: ``step_ms``, ``publish_ms``, ``sim_ms`` (the two, the simulation
-thread's CPU), ``read_ms`` (the reader's, a mean: the plot's energies come in bursts) and
+thread's CPU), ``read_ms`` (the reader's, a mean: the plot's energies come in bursts),
+``outputs_ms`` (publish + read, a mean: the outputs' whole cost, without the step's noise) and
 ``process_ms`` (the whole process's CPU over the frames, ``time.process_time``: with
 ``NUMBA_NUM_THREADS=1`` everything a server does with the frame except sending it). Every round
 runs the old checkout (``--old``, first on ``PYTHONPATH``) and this one in separate processes,
@@ -92,6 +93,9 @@ def worker(mesh: str, resolution: int, mode: str, frames: int) -> dict:
         "publish_ms": med(publish),
         "read_ms": 1e3 * float(np.mean(read)),  # mean: the plot's energies come in bursts
         "sim_ms": med(np.add(step, publish)),
+        # what the frame's outputs cost, wherever computed (the step's noise left out: both
+        # checkouts run the same step)
+        "outputs_ms": 1e3 * float(np.mean(np.add(publish, read))),
         "process_ms": 1e3 * process / frames,
     }
 
@@ -123,7 +127,7 @@ def main() -> int:
         o, n = med["old"], med["new"]
         print(f"{a.mesh} resolution {a.resolution}, {mode} mode ({a.rounds} rounds, "
               f"{a.frames} frames, CPU ms, medians):")  # fmt: skip
-        for k in ("step_ms", "publish_ms", "read_ms", "sim_ms", "process_ms"):
+        for k in ("step_ms", "publish_ms", "read_ms", "sim_ms", "outputs_ms", "process_ms"):
             print(f"  {k:11s} old {o[k]:7.3f}  new {n[k]:7.3f}  old/new {o[k] / n[k]:6.2f}")
     return 0
 
