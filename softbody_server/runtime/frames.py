@@ -8,6 +8,7 @@ frames and command results.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import threading
 from collections.abc import Callable, Mapping
@@ -180,6 +181,43 @@ class _Resolved:
 
     def __set__(self, frame, value) -> None:
         frame.__dict__[self._name] = value
+
+
+#: [Hz] energies per wall second that :class:`History` keeps for the viewers' plot (issue 15:
+#: an energy costs ~0.9 ms at bunny resolution 40; a frame's own energy, read from the frame,
+#: is there for every frame)
+ENERGY_PLOT_HZ = 10.0
+
+
+class History:
+    """The loop's recent ``(sim_time [s], step_ms, energy)`` samples, one per published frame
+    (the stats plot: :meth:`~softbody_server.runtime.loop.SimulationLoop.history`).
+
+    One sample in ``plot_every`` keeps its frame's energy (a :class:`Lazy`: about
+    :data:`ENERGY_PLOT_HZ` a second, the plot's rate); the others' is nan. :meth:`samples`
+    evaluates, on the caller's thread, the kept energies no viewer read; one still unread
+    ``pending`` samples later is dropped (nan), so the snapshots held stay few. Only the
+    simulation thread calls :meth:`add`."""
+
+    def __init__(self, plot_every: int, size: int = 600, pending: int = 100):
+        self.plot_every = int(plot_every)
+        self.pending = int(pending)
+        self._rows: collections.deque = collections.deque(maxlen=size)
+        self._n = 0
+
+    def add(self, sim_time: float, step_ms: float, energy: Lazy | None) -> None:
+        kept = energy if self._n % self.plot_every == 0 else None
+        self._n += 1
+        rows = self._rows
+        rows.append((sim_time, step_ms, kept))
+        if len(rows) >= self.pending:  # nobody reads it: let its snapshot go
+            old = rows[-self.pending]
+            if old[2] is not None and not old[2].done:
+                rows[-self.pending] = (*old[:2], None)
+
+    def samples(self) -> list[tuple[float, float, float]]:
+        nan = float("nan")
+        return [(t, ms, nan if e is None else e.get()["total"]) for t, ms, e in list(self._rows)]
 
 
 @dataclasses.dataclass(frozen=True)

@@ -31,7 +31,6 @@ This module must not import viser or websockets: it is shared by every endpoint.
 
 from __future__ import annotations
 
-import collections
 import logging
 import queue
 import sys
@@ -49,8 +48,10 @@ from softbody_server.runtime import commands
 from softbody_server.runtime.budget import SlotBudget, set_nice
 from softbody_server.runtime.contract import Simulated, params_of
 from softbody_server.runtime.frames import (  # noqa: F401 - re-exported: the loop's outputs
+    ENERGY_PLOT_HZ,
     OUTPUTS,
     Frame,
+    History,
     Lazy,
     LazyMesh,
     LoopStats,
@@ -68,13 +69,6 @@ log = logging.getLogger("softbody.server")
 
 #: outputs a frame carries as a :class:`Lazy` of :meth:`Simulated.output_snapshot`
 _LATER = frozenset({"particle_stress", "spring_stress", "energy"})
-#: history samples whose energy no viewer read for this many frames lose it (nan), so the
-#: snapshots they hold stay few
-HISTORY_PENDING = 100
-#: [Hz] energies per wall second that :meth:`SimulationLoop.history` keeps for the viewers'
-#: plot (issue 15: an energy costs ~0.9 ms at bunny resolution 40; a frame's own energy, read
-#: from the frame, is there for every frame)
-ENERGY_PLOT_HZ = 10.0
 
 
 def _lazy_float32(compute: Callable[[], np.ndarray]) -> Lazy:
@@ -135,7 +129,6 @@ class SimulationLoop(StatsWindow):
         self.publish_every = max(1, round(self.rate / min(stream_hz, self.rate)))
         #: every this many published frames a history sample keeps its frame's energy
         self.plot_every = max(1, round(self.rate / self.publish_every / ENERGY_PLOT_HZ))
-        self._history_n = 0
         self.rest_speed = float(rest_speed)
         self.rest_seconds = float(rest_seconds)
         self.max_lag = int(max_lag)
@@ -186,7 +179,7 @@ class SimulationLoop(StatsWindow):
         self._win_step_ms: list[float] = []
         self._win_frame_ms: list[float] = []
         self._last_log = 0.0
-        self._history: collections.deque = collections.deque(maxlen=600)
+        self._history = History(self.plot_every)
         #: each slot's phases split into run / CPU wait / blocked, misses by cause
         self.budget = SlotBudget()
 
@@ -264,11 +257,8 @@ class SimulationLoop(StatsWindow):
 
     def history(self) -> list[tuple[float, float, float]]:
         """Recent ``(sim_time [s], step_ms, energy_total [J] or nan)`` samples, one per
-        published frame, oldest first. One in :attr:`plot_every` has its frame's energy (about
-        :data:`ENERGY_PLOT_HZ` a second: the plot's rate), evaluated here, by the caller's
-        thread, when no viewer read it; the others' is nan."""
-        nan = float("nan")
-        return [(t, ms, nan if e is None else e.get()["total"]) for t, ms, e in list(self._history)]
+        published frame, oldest first (:class:`~softbody_server.runtime.frames.History`)."""
+        return self._history.samples()
 
     @property
     def topology(self) -> Topology | None:
@@ -476,13 +466,7 @@ class SimulationLoop(StatsWindow):
         if wanted:
             self._win_frame_ms.append(1e3 * (time.perf_counter() - t0))
         step_ms = self._win_step_ms[-1] if self._win_step_ms else float("nan")
-        plotted = energy if self._history_n % self.plot_every == 0 else None
-        self._history_n += 1
-        self._history.append((float(sim.time), step_ms, plotted))
-        if len(self._history) >= HISTORY_PENDING:  # nobody reads it: let its snapshot go
-            old = self._history[-HISTORY_PENDING]
-            if old[2] is not None and not old[2].done:
-                self._history[-HISTORY_PENDING] = (*old[:2], None)
+        self._history.add(float(sim.time), step_ms, energy)
         if not wanted and not any(s._callback for s in subs):
             return  # nobody needs anything: no frame (and no stream rate)
         self._frame_index += 1
