@@ -8,9 +8,10 @@ frames and command results.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import threading
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
@@ -144,6 +145,81 @@ class LoopStats:
         )
 
 
+class Lazy:
+    """A value computed on first access (:meth:`get`) by whichever thread asks first, once
+    (thread-safe); the simulation thread only makes it (a frame's energy and stresses:
+    :meth:`~softbody_server.physics.outputs.Outputs.output_snapshot`)."""
+
+    def __init__(self, compute: Callable[[], Any]):
+        self._lock = threading.Lock()
+        self._compute: Callable[[], Any] | None = compute
+        self._value: Any = None
+
+    @property
+    def done(self) -> bool:
+        return self._compute is None
+
+    def get(self) -> Any:
+        with self._lock:
+            if self._compute is not None:
+                self._value = self._compute()
+                self._compute = None  # frees the snapshot it read
+            return self._value
+
+
+class _Resolved:
+    """A :class:`Frame` field that may be given a :class:`Lazy`: reading it gives the value."""
+
+    def __set_name__(self, owner, name: str) -> None:
+        self._name = "_" + name
+
+    def __get__(self, frame, owner=None):
+        if frame is None:
+            return None  # the field's default
+        value = frame.__dict__[self._name]
+        return value.get() if isinstance(value, Lazy) else value
+
+    def __set__(self, frame, value) -> None:
+        frame.__dict__[self._name] = value
+
+
+#: [Hz] energies per wall second that :class:`History` keeps for the viewers' plot (issue 15:
+#: an energy costs ~0.9 ms at bunny resolution 40; a frame's own energy, read from the frame,
+#: is there for every frame)
+ENERGY_PLOT_HZ = 10.0
+
+
+class History:
+    """The loop's recent ``(sim_time [s], step_ms, energy)`` samples, one per published frame
+    (the stats plot: :meth:`~softbody_server.runtime.loop.SimulationLoop.history`).
+
+    One sample in ``plot_every`` keeps its frame's energy (a :class:`Lazy`: about
+    :data:`ENERGY_PLOT_HZ` a second, the plot's rate); the others' is nan. :meth:`samples`
+    evaluates, on the caller's thread, the kept energies no viewer read; one still unread
+    ``pending`` samples later is dropped (nan), so the snapshots held stay few. Only the
+    simulation thread calls :meth:`add`."""
+
+    def __init__(self, plot_every: int, size: int = 600, pending: int = 100):
+        self.plot_every = int(plot_every)
+        self.pending = int(pending)
+        self._rows: collections.deque = collections.deque(maxlen=size)
+        self._n = 0
+
+    def add(self, sim_time: float, step_ms: float, energy: Lazy | None) -> None:
+        kept = energy if self._n % self.plot_every == 0 else None
+        self._n += 1
+        rows = self._rows
+        rows.append((sim_time, step_ms, kept))
+        if len(rows) >= self.pending:  # nobody reads it: let its snapshot go
+            old = rows[-self.pending]
+            if old[2] is not None and not old[2].done:
+                rows[-self.pending] = (*old[:2], None)
+
+    def samples(self) -> list[tuple[float, float, float]]:
+        nan = float("nan")
+        return [(t, ms, nan if e is None else e.get()["total"]) for t, ms, e in list(self._rows)]
+
+
 @dataclasses.dataclass(frozen=True)
 class Frame:
     """One immutable snapshot for viewers; outputs nobody asked for are ``None``.
@@ -159,6 +235,8 @@ class Frame:
         mesh_vertices / mesh_normals: ``(V, 3) float32`` (properties: embedded on first access,
             see :class:`LazyMesh`).
         energy: ``dict(kinetic, spring, gravity, total)`` [J].
+            ``particle_stress``, ``spring_stress`` and ``energy`` may be given as a
+            :class:`Lazy`: computed on first access, by the thread that reads them.
         obstacle_offsets: ``(K, 3) float32`` [m] each obstacle's displacement from its pose in
             the topology (None without obstacles).
         stats: the loop's latest :class:`LoopStats`.
@@ -173,9 +251,9 @@ class Frame:
     stats: LoopStats
     params: Mapping[str, Any] = dataclasses.field(default_factory=dict)
     positions: np.ndarray | None = None
-    particle_stress: np.ndarray | None = None
-    spring_stress: np.ndarray | None = None
-    energy: dict | None = None
+    particle_stress: np.ndarray | None = _Resolved()
+    spring_stress: np.ndarray | None = _Resolved()
+    energy: dict | None = _Resolved()
     obstacle_offsets: np.ndarray | None = None
     mesh: LazyMesh | None = None
     """Where ``mesh_vertices`` / ``mesh_normals`` come from (computed on first access)."""

@@ -31,7 +31,6 @@ This module must not import viser or websockets: it is shared by every endpoint.
 
 from __future__ import annotations
 
-import collections
 import logging
 import queue
 import sys
@@ -49,8 +48,11 @@ from softbody_server.runtime import commands
 from softbody_server.runtime.budget import SlotBudget, set_nice
 from softbody_server.runtime.contract import Simulated, params_of
 from softbody_server.runtime.frames import (  # noqa: F401 - re-exported: the loop's outputs
+    ENERGY_PLOT_HZ,
     OUTPUTS,
     Frame,
+    History,
+    Lazy,
     LazyMesh,
     LoopStats,
     Topology,
@@ -64,6 +66,13 @@ from softbody_server.runtime.stats import StatsWindow
 from softbody_server.runtime.subscriptions import Subscription
 
 log = logging.getLogger("softbody.server")
+
+#: outputs a frame carries as a :class:`Lazy` of :meth:`Simulated.output_snapshot`
+_LATER = frozenset({"particle_stress", "spring_stress", "energy"})
+
+
+def _lazy_float32(compute: Callable[[], np.ndarray]) -> Lazy:
+    return Lazy(lambda: _frozen(compute(), np.float32))
 
 
 def _failed(exc: BaseException) -> Future:
@@ -118,6 +127,8 @@ class SimulationLoop(StatsWindow):
         self.rate = float(rate)
         self.period = 1.0 / self.rate
         self.publish_every = max(1, round(self.rate / min(stream_hz, self.rate)))
+        #: every this many published frames a history sample keeps its frame's energy
+        self.plot_every = max(1, round(self.rate / self.publish_every / ENERGY_PLOT_HZ))
         self.rest_speed = float(rest_speed)
         self.rest_seconds = float(rest_seconds)
         self.max_lag = int(max_lag)
@@ -168,7 +179,7 @@ class SimulationLoop(StatsWindow):
         self._win_step_ms: list[float] = []
         self._win_frame_ms: list[float] = []
         self._last_log = 0.0
-        self._history: collections.deque = collections.deque(maxlen=600)
+        self._history = History(self.plot_every)
         #: each slot's phases split into run / CPU wait / blocked, misses by cause
         self.budget = SlotBudget()
 
@@ -245,8 +256,9 @@ class SimulationLoop(StatsWindow):
         return self._params
 
     def history(self) -> list[tuple[float, float, float]]:
-        """Recent ``(sim_time [s], step_ms, energy_total [J] or nan)`` samples, oldest first."""
-        return list(self._history)
+        """Recent ``(sim_time [s], step_ms, energy_total [J] or nan)`` samples, one per
+        published frame, oldest first (:class:`~softbody_server.runtime.frames.History`)."""
+        return self._history.samples()
 
     @property
     def topology(self) -> Topology | None:
@@ -434,28 +446,27 @@ class SimulationLoop(StatsWindow):
         wanted: set[str] = set()
         for s in subs:
             wanted |= s.outputs
-        energy = None
+        energy: Lazy | None = None
         t0 = time.perf_counter()
         fields: dict[str, Any] = {}
         if "positions" in wanted:
             fields["positions"] = _frozen(sim.positions, np.float32)
-        if "particle_stress" in wanted:
-            fields["particle_stress"] = _frozen(sim.particle_stress(), np.float32)
-        if "spring_stress" in wanted:
-            fields["spring_stress"] = _frozen(sim.spring_stress(), np.float32)
+        if wanted & _LATER:  # taken now, evaluated by the first viewer thread that reads it
+            snap = sim.output_snapshot(energy="energy" in wanted)
+            for name in ("particle_stress", "spring_stress"):
+                if name in wanted:
+                    fields[name] = _lazy_float32(getattr(snap, name))
+            if "energy" in wanted:
+                energy = Lazy(lambda: {k: float(v) for k, v in snap.energy().items()})
+                fields["energy"] = energy
         if "mesh" in wanted:
             fields["mesh"] = LazyMesh.of(sim)
-        if "energy" in wanted:
-            energy = {k: float(v) for k, v in sim.energy().items()}
-            fields["energy"] = energy
         if self._topology is not None and len(self._topology.obstacle_owner):
             fields["obstacle_offsets"] = obstacle_offsets(sim)
         if wanted:
             self._win_frame_ms.append(1e3 * (time.perf_counter() - t0))
         step_ms = self._win_step_ms[-1] if self._win_step_ms else float("nan")
-        self._history.append(
-            (float(sim.time), step_ms, energy["total"] if energy else float("nan"))
-        )
+        self._history.add(float(sim.time), step_ms, energy)
         if not wanted and not any(s._callback for s in subs):
             return  # nobody needs anything: no frame (and no stream rate)
         self._frame_index += 1
