@@ -1,7 +1,7 @@
 """Cost of the inversion-recovery volume term: one substep with and without ``[effects.volume]``.
 
     python scripts/bench_volume.py [--sizes 13 47] [--repeats 200] [--frames 0] [--integrator I]
-                                   [--clock wall|cpu] [--old CHECKOUT --rounds 3]
+                                   [--clock wall|cpu] [--old CHECKOUT --rounds 3] [--passes]
 
 Full n^3 blocks, 26 neighbours, semi-implicit Euler (or ``--integrator``), damping + gravity +
 floor, float32; the two variants are measured alternately in one run (medians of per-substep
@@ -16,6 +16,12 @@ sum of their work), ``wall`` with ``time.perf_counter``.
 checkout's package and once on this one's (separate processes, alternately, so both see the same
 load) and prints, per size, each version's with/without ratios (median over the rounds) and the
 old/new ratio of the with-term times.
+
+``--passes`` profiles the term's two passes on their own (the standalone kernel that ``rk4`` and
+``implicit-euler`` call, and each pass alone): median times per particle and the bytes each
+moves through memory per particle (each array it streams, counted once; a written array
+counts twice, for the write-allocate read), against the fused spring step's (its state and
+topology arrays), so one sees whether a pass runs at memory speed or at arithmetic speed.
 """
 
 from __future__ import annotations
@@ -90,6 +96,62 @@ def measure(n: int, args) -> dict:
     return out
 
 
+def passes(n: int, args) -> None:
+    """``--passes``: the term's passes alone (see the module doc)."""
+    from numba import njit
+
+    from softbody_server.physics.kernels.springs import BLOCK
+    from softbody_server.physics.solvers.explicit.kernel import NOALIAS
+    from softbody_server.physics.volume import _cell_row, _gather_block, volume_forces_kernel
+
+    @njit(fastmath=True, error_model="numpy", **NOALIAS)
+    def cells(X, rows, offs, CF, CR, S, G):
+        for r in range(rows.shape[0]):
+            _cell_row(X, rows, offs, CF, CR, G, r, S[7, 0])
+
+    @njit(fastmath=True, error_model="numpy", **NOALIAS)
+    def gather(G, gptr, gseg, fext, F, S):
+        for b in range(gptr.shape[0] - 1):
+            _gather_block(gptr, gseg, G, fext, b, b * BLOCK, F, b * BLOCK, True, S[0, 0] * 0)
+
+    clock = time.process_time if args.clock == "cpu" else time.perf_counter
+    with tempfile.TemporaryDirectory() as tmp:
+        sims = {v: make(n, v, Path(tmp), args.integrator) for v in (False, True)}
+    term, P = sims[True]._arrays.volume, sims[True].model.particle_count
+    X = sims[True].state.x
+    rows, offs, CF, CR, S, G, gptr, gseg = term.step_arrays
+    fext, F = np.zeros_like(term.total), np.zeros_like(term.total)
+    both = volume_forces_kernel(False)
+    runs = {
+        "spring substep (no term)": (sims[False].substep, None),
+        "cell pass": (lambda: cells(X, rows, offs, CF, CR, S, G), X.nbytes + CF.nbytes
+                      + CR.nbytes + 2 * G.nbytes),
+        "gather": (lambda: gather(G, gptr, gseg, fext, F, S), G.nbytes + fext.nbytes
+                   + 2 * F.nbytes),
+        "both (standalone kernel)": (lambda: both(X, *term.step_arrays, fext, F), None),
+    }  # fmt: skip
+    st = sims[False].state
+    m = sims[False].model
+    topo = sum(a.nbytes for a in m.topology if hasattr(a, "nbytes"))
+    runs["spring substep (no term)"] = (runs["spring substep (no term)"][0],
+                                        st.x.nbytes + st.v.nbytes + 2 * (st.x.nbytes
+                                        + st.v.nbytes) + topo)  # fmt: skip
+    times = {k: [] for k in runs}
+    for fn, _ in runs.values():
+        fn()
+    for _ in range(args.repeats):
+        for k, (fn, _) in runs.items():
+            t0 = clock()
+            fn()
+            times[k].append(clock() - t0)
+    for k, (_, nbytes) in runs.items():
+        t = float(np.median(times[k]))
+        line = f"{n}^3 {k}: {1e3 * t:.4f} ms, {1e9 * t / P:.2f} ns per particle"
+        if nbytes:
+            line += f", {nbytes / P:.0f} B per particle streamed ({nbytes / t / 1e9:.1f} GB/s)"
+        print(line)
+
+
 def report(r: dict) -> None:
     n, (off, on), (s0, s1) = r["n"], r["substep"], r["subs"]
     print(f"{n}^3: substep {off:.4f} ms without, {on:.4f} ms with the volume term "
@@ -135,6 +197,7 @@ def main() -> None:
     ap.add_argument("--clock", choices=("wall", "cpu"), default="wall")
     ap.add_argument("--old", type=Path, help="a checkout of the old code: compare alternately")
     ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--passes", action="store_true", help="profile the term's passes alone")
     ap.add_argument("--json", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.old is not None:
@@ -144,6 +207,9 @@ def main() -> None:
         compare(args, rest)
         return
     for n in args.sizes:
+        if args.passes:
+            passes(n, args)
+            continue
         r = measure(n, args)
         print(json.dumps(r)) if args.json else report(r)
 

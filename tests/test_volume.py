@@ -212,6 +212,46 @@ def test_the_term_is_zero_at_rest_and_gives_the_cell_gradient(tmp_path):
     assert VOLUME_ALPHA > 0
 
 
+def direct_forces(term, x):
+    """``(P, 3)``: each particle's sum over its live cells of ``-kappa V0 (J - 1) cof(F) D_m^-T
+    s_k`` with ``F = D_s D_m^-1``, in float64 numpy (``x (P, 3)``)."""
+    cells, live = term.cells, term.live
+    S, Minv = term.signs.astype(np.float64), term.Minv.astype(np.float64)
+    F = np.einsum("cia,ib,cbd->cad", x[cells[live]], S, Minv[live])
+    cof = np.linalg.det(F)[:, None, None] * np.linalg.inv(F).transpose(0, 2, 1)
+    G = (
+        (term.coef[live] * (np.linalg.det(F) - 1))[:, None, None]
+        * cof
+        @ Minv[live].transpose(0, 2, 1)
+    )
+    want = np.zeros((x.shape[0], 3))
+    np.add.at(want, cells[live].reshape(-1), -np.einsum("cab,kb->cka", G, S).reshape(-1, 3))
+    return want
+
+
+def test_the_compiled_forces_hold_for_any_rest_shape(tmp_path):
+    """The compiled cell pass uses ``cof(D_s) / det D_m`` for ``cof(F) D_m^-T`` (``D_m^-1``
+    drops out): exact for any rest cell, not only axis-aligned cubes. A block whose rest shape
+    is rotated, sheared, stretched and mirrored (``det < 0``: its cells' corner order is
+    reversed) gets the forces of the ``D_m^-1`` formula."""
+    import dataclasses
+
+    sim = block(tmp_path, "semi-implicit-euler", n=4)
+    rng = np.random.default_rng(11)
+    A = np.linalg.qr(rng.standard_normal((3, 3)))[0] @ np.array(
+        [[1.3, 0.4, -0.2], [0.0, 0.7, 0.3], [0.0, 0.0, -1.1]]
+    )
+    rest = np.asarray(sim.model.rest_positions, np.float64) @ A.T + [0.5, 2.0, -1.0]
+    assert np.linalg.det(A) < 0
+    model = dataclasses.replace(sim.model, rest_positions=rest)
+    term = build_volume_term(model, 0.0, sim.params.stiffness)
+    x = rest + 0.03 * rng.standard_normal(rest.shape)
+    want = direct_forces(term, x)
+    got = term.forces(np.ascontiguousarray(x.T))
+    np.testing.assert_allclose(got.T, want, rtol=0, atol=1e-10 * np.abs(want).max())
+    assert np.abs(want).max() > 0
+
+
 @pytest.mark.parametrize("precision", ["float32", "float64"])
 def test_the_compiled_forces_match_a_direct_sum_on_a_cut_mesh(precision):
     """The compiled passes (cell runs, gather segments at constant column offsets) give each
@@ -230,17 +270,7 @@ def test_the_compiled_forces_match_a_direct_sum_on_a_cut_mesh(precision):
     term = build_volume_term(sim.model, 0.0, sim.params.stiffness)
     rest = np.asarray(sim.model.rest_positions, np.float64)
     x = rest + 0.01 * np.random.default_rng(5).standard_normal(rest.shape)
-    cells, live = term.cells, term.live
-    S, Minv = term.signs.astype(np.float64), term.Minv.astype(np.float64)
-    F = np.einsum("cia,ib,cbd->cad", x[cells[live]], S, Minv[live])
-    cof = np.linalg.det(F)[:, None, None] * np.linalg.inv(F).transpose(0, 2, 1)
-    G = (
-        (term.coef[live] * (np.linalg.det(F) - 1))[:, None, None]
-        * cof
-        @ Minv[live].transpose(0, 2, 1)
-    )
-    want = np.zeros((P, 3))
-    np.add.at(want, cells[live].reshape(-1), -np.einsum("cab,kb->cka", G, S).reshape(-1, 3))
+    want = direct_forces(term, x)
     xs = np.ascontiguousarray(x.T, term.total.dtype)
     zero = np.zeros_like(term.total)
     tol = dict(rtol=0, atol=(1e-4 if precision == "float32" else 1e-10) * np.abs(want).max())

@@ -31,7 +31,11 @@ The kernel runs in two race-free passes: each live cell's gradient matrix ``G_c`
 its products ``w_j = G_c s_j`` with the corner signs ``j = 0 .. 3`` (12 numbers; ``s_{7-j} =
 -s_j``), then each particle gathers ``-G_c s_k`` from the (at most 8) cells of which it is
 corner ``k`` (24 loads, against 72 for the 9 matrix entries: measured 1.36x -> 1.27x the spring
-substep at 13^3), adding the external forces on the way. The cells are filed under their
+substep at 13^3), adding the external forces on the way. The cell pass needs no ``D_m^-1``:
+``G_c = kappa V0 (J - 1) cof(D_s) / det D_m`` (:func:`_cell_row`), two numbers a cell. At
+47^3 (float32, one thread, this Zen 5) the pass is bound by its arithmetic, not by memory:
+keeping the ``w_j`` in a per-slab ring in L2 instead of a (12, P) table that goes through L3
+measured slower (1.40x against 1.38x the spring substep). The cells are filed under their
 corner-0 particle and walked in runs whose corners sit at constant index offsets, so the cell
 pass reads positions along the particle order with no index table; the gather reads each
 particle's cells at column offsets that are constant along segments of particles, so its loads
@@ -131,13 +135,36 @@ def _cell_gradient(c, X, cells, Minv, coef, S, G):
 
 
 @njit(inline="always")
-def _cell_row(X, rows, offs, MT, coefP, G, r, ONE):
+def _axis_sums(a0, a1, a2, a3, a4, a5, a6, a7):
+    """``sum_i a_i s_i`` for the 8 corners' values ``a_i`` of one coordinate: the cell's row
+    of ``D_s`` (``s_i = (±1, ±1, ±1)``, ``i = dx + 2 dy + 4 dz``) as a butterfly (17 adds, 21
+    written out)."""
+    e0 = a1 - a0
+    e1 = a3 - a2
+    e2 = a5 - a4
+    e3 = a7 - a6
+    s0 = a0 + a1
+    s1 = a2 + a3
+    s2 = a4 + a5
+    s3 = a6 + a7
+    return (e0 + e1) + (e2 + e3), (s1 - s0) + (s3 - s2), (s2 + s3) - (s0 + s1)
+
+
+@njit(inline="always")
+def _cell_row(X, rows, offs, RD, CR, G, r, ONE):
     """Row ``r`` of the cell table: the gradient matrices (as ``w_0 .. w_3``,
     :func:`_corner_products`) of cells whose corner 0 is particle
     ``base .. base + length`` (one run: all share the corner offsets ``offs[run]``; particles
-    without a cell inside it have ``coefP = 0`` and get ``G = 0``) into ``G[:, col + i]``
+    without a cell inside it have ``RD = CR = 0`` and get ``G = 0``) into ``G[:, col + i]``
     (``col = rows[r, 3]``, the column of ``base``: ``p0 + PAD``, see ``volume_layout``).
-    Corner loads are ``X[:, p0 + offset]``: contiguous along the run, no index table."""
+    Corner loads are ``X[:, p0 + offset]``: contiguous along the run, no index table.
+
+    ``D_m^-1`` drops out: with ``F = D_s D_m^-1``, ``J = det D_s / det D_m`` and ``cof F =
+    cof D_s cof D_m^-1 = cof D_s D_m^T / det D_m``, so ``G = kappa V0 (J - 1) cof(F) D_m^-T =
+    kappa V0 (J - 1) cof(D_s) / det D_m``. A cell needs two numbers, ``RD[c] = 1 / det D_m``
+    and ``CR[c] = kappa V0 / det D_m`` (8 bytes in float32 against 40 for ``D_m^-1`` and the
+    coefficient), and 101 operations against 167 (measured: the cell pass 0.23 -> 0.13 ms at
+    47^3)."""
     base = rows[r, 0]
     L = rows[r, 1]
     ro = rows[r, 2]
@@ -158,55 +185,28 @@ def _cell_row(X, rows, offs, MT, coefP, G, r, ONE):
         p5 = np.uintp(base + i + o5)
         p6 = np.uintp(base + i + o6)
         p7 = np.uintp(base + i + o7)
-        # D_s = sum_i x_i s_i^T with the corner signs written out (i = dx + 2 dy + 4 dz)
-        a0, a1, a2, a3 = X[0, c], X[0, p1], X[0, p2], X[0, p3]
-        a4, a5, a6, a7 = X[0, p4], X[0, p5], X[0, p6], X[0, p7]
-        d00 = (a1 - a0) + (a3 - a2) + (a5 - a4) + (a7 - a6)
-        d01 = (a2 - a0) + (a3 - a1) + (a6 - a4) + (a7 - a5)
-        d02 = (a4 - a0) + (a5 - a1) + (a6 - a2) + (a7 - a3)
-        a0, a1, a2, a3 = X[1, c], X[1, p1], X[1, p2], X[1, p3]
-        a4, a5, a6, a7 = X[1, p4], X[1, p5], X[1, p6], X[1, p7]
-        d10 = (a1 - a0) + (a3 - a2) + (a5 - a4) + (a7 - a6)
-        d11 = (a2 - a0) + (a3 - a1) + (a6 - a4) + (a7 - a5)
-        d12 = (a4 - a0) + (a5 - a1) + (a6 - a2) + (a7 - a3)
-        a0, a1, a2, a3 = X[2, c], X[2, p1], X[2, p2], X[2, p3]
-        a4, a5, a6, a7 = X[2, p4], X[2, p5], X[2, p6], X[2, p7]
-        d20 = (a1 - a0) + (a3 - a2) + (a5 - a4) + (a7 - a6)
-        d21 = (a2 - a0) + (a3 - a1) + (a6 - a4) + (a7 - a5)
-        d22 = (a4 - a0) + (a5 - a1) + (a6 - a2) + (a7 - a3)
-        m00, m01, m02 = MT[0, c], MT[1, c], MT[2, c]
-        m10, m11, m12 = MT[3, c], MT[4, c], MT[5, c]
-        m20, m21, m22 = MT[6, c], MT[7, c], MT[8, c]
-        f00 = d00 * m00 + d01 * m10 + d02 * m20
-        f01 = d00 * m01 + d01 * m11 + d02 * m21
-        f02 = d00 * m02 + d01 * m12 + d02 * m22
-        f10 = d10 * m00 + d11 * m10 + d12 * m20
-        f11 = d10 * m01 + d11 * m11 + d12 * m21
-        f12 = d10 * m02 + d11 * m12 + d12 * m22
-        f20 = d20 * m00 + d21 * m10 + d22 * m20
-        f21 = d20 * m01 + d21 * m11 + d22 * m21
-        f22 = d20 * m02 + d21 * m12 + d22 * m22
-        c00 = f11 * f22 - f12 * f21
-        c01 = f12 * f20 - f10 * f22
-        c02 = f10 * f21 - f11 * f20
-        c10 = f02 * f21 - f01 * f22
-        c11 = f00 * f22 - f02 * f20
-        c12 = f01 * f20 - f00 * f21
-        c20 = f01 * f12 - f02 * f11
-        c21 = f02 * f10 - f00 * f12
-        c22 = f00 * f11 - f01 * f10
-        g = coefP[c] * (f00 * c00 + f01 * c01 + f02 * c02 - ONE)
+        # D_s = sum_i x_i s_i^T, row by row
+        d00, d01, d02 = _axis_sums(X[0, c], X[0, p1], X[0, p2], X[0, p3], X[0, p4], X[0, p5],
+                                   X[0, p6], X[0, p7])  # fmt: skip
+        d10, d11, d12 = _axis_sums(X[1, c], X[1, p1], X[1, p2], X[1, p3], X[1, p4], X[1, p5],
+                                   X[1, p6], X[1, p7])  # fmt: skip
+        d20, d21, d22 = _axis_sums(X[2, c], X[2, p1], X[2, p2], X[2, p3], X[2, p4], X[2, p5],
+                                   X[2, p6], X[2, p7])  # fmt: skip
+        c00 = d11 * d22 - d12 * d21
+        c01 = d12 * d20 - d10 * d22
+        c02 = d10 * d21 - d11 * d20
+        c10 = d02 * d21 - d01 * d22
+        c11 = d00 * d22 - d02 * d20
+        c12 = d01 * d20 - d00 * d21
+        c20 = d01 * d12 - d02 * d11
+        c21 = d02 * d10 - d00 * d12
+        c22 = d00 * d11 - d01 * d10
+        # g = kappa V0 (J - 1) / det D_m, J = det D_s / det D_m
+        g = CR[c] * (RD[c] * (d00 * c00 + d01 * c01 + d02 * c02) - ONE)
         q = np.uintp(col + i)
-        # row a of g C M^T, then its products with the corner signs s_0 .. s_3
-        _corner_products(G, q, 0, g * (c00 * m00 + c01 * m01 + c02 * m02),
-                         g * (c00 * m10 + c01 * m11 + c02 * m12),
-                         g * (c00 * m20 + c01 * m21 + c02 * m22))  # fmt: skip
-        _corner_products(G, q, 1, g * (c10 * m00 + c11 * m01 + c12 * m02),
-                         g * (c10 * m10 + c11 * m11 + c12 * m12),
-                         g * (c10 * m20 + c11 * m21 + c12 * m22))  # fmt: skip
-        _corner_products(G, q, 2, g * (c20 * m00 + c21 * m01 + c22 * m02),
-                         g * (c20 * m10 + c21 * m11 + c22 * m12),
-                         g * (c20 * m20 + c21 * m21 + c22 * m22))  # fmt: skip
+        _corner_products(G, q, 0, g * c00, g * c01, g * c02)
+        _corner_products(G, q, 1, g * c10, g * c11, g * c12)
+        _corner_products(G, q, 2, g * c20, g * c21, g * c22)
 
 
 @njit(inline="always")
@@ -258,7 +258,7 @@ def _gather_block(gptr, gseg, G, fext, blk, s, out, so, LF, ZERO):
 
 @functools.cache
 def volume_forces_kernel(parallel: bool):
-    """The compiled ``kernel(X, rows, offs, MT, coefP, S, G, gptr, gseg, F_ext, F)``: ``F =
+    """The compiled ``kernel(X, rows, offs, RD, CR, S, G, gptr, gseg, F_ext, F)``: ``F =
     F_ext + volume forces at X``: the cell rows' gradients, then a per-particle gather over the
     particle's (at most 8) cells; no scatter, so no races. ``parallel``: both passes as
     parallel loops (rows; blocks of ``GATHER_BLOCK`` particles). ``S (8, 3)`` the corner signs
@@ -272,11 +272,11 @@ def volume_forces_kernel(parallel: bool):
     PAR = parallel
 
     @njit(cache=True, nogil=True, fastmath=True, error_model="numpy", parallel=PAR, **NOALIAS)
-    def kernel(X, rows, offs, MT, coefP, S, G, gptr, gseg, F_ext, F):
+    def kernel(X, rows, offs, RD, CR, S, G, gptr, gseg, F_ext, F):
         _par = PAR  # referenced so that the closure (numba's cache key) differs per variant
         ONE = S[7, 0]
         for r in prange(rows.shape[0]):
-            _cell_row(X, rows, offs, MT, coefP, G, r, ONE)
+            _cell_row(X, rows, offs, RD, CR, G, r, ONE)
         for b in prange(gptr.shape[0] - 1):
             s = b * GATHER_BLOCK
             _gather_block(gptr, gseg, G, F_ext, b, s, F, s, True, ONE - ONE)
@@ -312,8 +312,8 @@ class VolumeTerm:
     # the step's layout (see _cell_row / _gather_block): cells by corner-0 particle p0
     rows: np.ndarray = None  # (R, 4) int64 (first p0, count, run, its G column) of the cells
     offs: np.ndarray = None  # (runs, 8) int64 corner offsets of each run (offs[:, 0] = 0)
-    MT: np.ndarray = None  # (9, P) D_m^-1 of the cell with corner 0 at p (row-major; 0: none)
-    coefP: np.ndarray = None  # (P,) kappa V0 of that cell [J] (0: none)
+    RD: np.ndarray = None  # (P,) 1 / det D_m of the cell with corner 0 at p (0: none)
+    CR: np.ndarray = None  # (P,) kappa V0 / det D_m of that cell (0: none)
     G: np.ndarray = None  # (12, PAD + P + BLOCK) w_0..w_3 of cell p0 at column PAD + p0
     gptr: np.ndarray = None  # (nblocks + 1,) int64: each gather block's rows of gseg
     gseg: np.ndarray = None  # (S, 10) int64 gather segments (first i, count, column offsets)
@@ -321,9 +321,9 @@ class VolumeTerm:
 
     @property
     def step_arrays(self) -> tuple:
-        """``(rows, offs, MT, coefP, S, G, gptr, gseg)``: what the compiled passes read (the
+        """``(rows, offs, RD, CR, S, G, gptr, gseg)``: what the compiled passes read (the
         fused explicit step takes them as they are)."""
-        return (self.rows, self.offs, self.MT, self.coefP, self.signs, self.G, self.gptr,
+        return (self.rows, self.offs, self.RD, self.CR, self.signs, self.G, self.gptr,
                 self.gseg)  # fmt: skip
 
     @property
@@ -363,7 +363,7 @@ def placeholder_step_arrays(dtype) -> tuple:
     without the term (which never reads them)."""
     z = np.zeros((1, 1), dtype)
     zi = np.zeros((1, 4), np.int64)
-    return (zi, zi, z, z[0], z, z, np.zeros(1, np.int64), zi)
+    return (zi, zi, z[0], z[0], z, z, np.zeros(1, np.int64), zi)
 
 
 def build_volume_term(model, stiffness: float, spring_stiffness: float) -> VolumeTerm:
@@ -392,13 +392,13 @@ def build_volume_term(model, stiffness: float, spring_stiffness: float) -> Volum
     for k in range(8):
         particle_cells[cells[idx, k], k] = idx
     dtype = model.dtype
-    rows, offs, MT, coefP, pcT, pad = cell_layout(cells, idx, minv, coef, P)
+    rows, offs, RD, CR, pcT, pad = cell_layout(cells, idx, det, coef, P)
     gptr, gseg = gather_layout(pcT, pad, GATHER_BLOCK)
     return VolumeTerm(
         rows=rows,
         offs=offs,
-        MT=np.ascontiguousarray(MT, dtype),
-        coefP=np.ascontiguousarray(coefP, dtype),
+        RD=np.ascontiguousarray(RD, dtype),
+        CR=np.ascontiguousarray(CR, dtype),
         G=np.zeros((12, pad + P + GATHER_BLOCK), dtype),
         gptr=gptr,
         gseg=gseg,

@@ -18,7 +18,7 @@ ROW = 256  # cells per row of the cell table (a parallel work item)
 RUN_GAP = 256  # particles without a cell a run may cross (they cost a cell each)
 
 
-def cell_layout(cells, idx, minv, coef, P):
+def cell_layout(cells, idx, det, coef, P):
     """The cell pass's tables for the live cells ``idx``: each cell filed under its corner-0
     particle ``p0``; *runs* of consecutive ``p0`` whose corners share one offset vector
     (a grid row, a whole block lattice in grid order), crossing up to ``RUN_GAP`` particles
@@ -27,22 +27,24 @@ def cell_layout(cells, idx, minv, coef, P):
     (``PAD`` at least 1 and at least every offset, so that the gather's columns
     ``PAD + p - o_k`` are never negative).
 
-    Returns ``rows (R, 4)`` (first p0, count, run, its G column), ``offs (runs, 8)``, ``MT
-    (9, P)``, ``coefP (P,)``, ``pcT (8, P)`` (the G column of the cell of which p is corner
-    k, 0: none) and ``PAD``."""
-    MT = np.zeros((9, P))
-    coefP = np.zeros(P)
+    ``det (C,)``: each cell's ``det D_m``, ``coef (C,)`` its ``kappa V0``. Returns ``rows (R, 4)``
+    (first p0, count, run, its G column), ``offs (runs, 8)``, ``RD (P,)`` (``1 / det D_m``
+    of the cell with corner 0 at p; 0: none), ``CR (P,)`` (its ``kappa V0 / det D_m``; 0:
+    none), ``pcT (8, P)`` (the G column of the cell of which p is corner k, 0: none) and
+    ``PAD``."""
+    RD = np.zeros(P)
+    CR = np.zeros(P)
     pcT = np.zeros((8, P), np.int64)
     if idx.size == 0:
-        return np.zeros((0, 4), np.int64), np.zeros((1, 8), np.int64), MT, coefP, pcT, 1
+        return np.zeros((0, 4), np.int64), np.zeros((1, 8), np.int64), RD, CR, pcT, 1
     c = cells[idx].astype(np.int64)
     p0 = c[:, 0]
     order = np.argsort(p0, kind="stable")
     c, p0, idx = c[order], p0[order], idx[order]
     O = c - p0[:, None]
     pad = max(1, int(O.max()))
-    MT[:, p0] = minv[idx].reshape(-1, 9).T
-    coefP[p0] = coef[idx]
+    RD[p0] = 1.0 / det[idx]
+    CR[p0] = coef[idx] / det[idx]
     for k in range(8):
         pcT[k, c[:, k]] = p0 + pad
     # a run breaks where the offsets change or the gap exceeds RUN_GAP; the holes between two
@@ -55,7 +57,7 @@ def cell_layout(cells, idx, minv, coef, P):
     rows = [(s, min(ROW, int(p0[e]) + 1 - s), i, s + pad)
             for i, (f, e) in enumerate(zip(starts, ends, strict=True))
             for s in range(int(p0[f]), int(p0[e]) + 1, ROW)]  # fmt: skip
-    return np.array(rows, np.int64).reshape(-1, 4), offs, MT, coefP, pcT, pad
+    return np.array(rows, np.int64).reshape(-1, 4), offs, RD, CR, pcT, pad
 
 
 def gather_layout(pcT, pad, block):
