@@ -27,6 +27,7 @@ from softbody_server.physics.kernels import springs as kn
 from softbody_server.physics.kernels.threads import CHUNK
 from softbody_server.physics.solvers.base import Solver, StepArrays, acceleration, post
 from softbody_server.physics.solvers.implicit_euler import kernels as be
+from softbody_server.physics.solvers.implicit_euler.newton import Merit, line_search
 from softbody_server.physics.solvers.implicit_euler.pairs import ContactTables, in_solve, lag
 from softbody_server.physics.solvers.implicit_euler.volume_slots import corner_table
 from softbody_server.physics.state import State
@@ -245,7 +246,9 @@ class ImplicitEuler(Solver):
         velocity residual ``h |g| / (h m)`` exceeds ``NEWTON_TOL`` of the velocity change: the
         first (Baraff-Witkin) step linearises at x0, which under a huge force (1000 N on one
         10 g particle) overshoots and creates energy. Steps whose springs change length by less
-        than ``NEWTON_STRAIN`` of the rest length (almost all) skip this entirely."""
+        than ``NEWTON_STRAIN`` of the rest length (almost all) skip this entirely. Each step is
+        searched along until the step's incremental potential decreases (:mod:`.newton`; not
+        with body-body contacts), so the iterations never climb it."""
         m = a.model
         xt, vt, acc = self.newton
         xk, fres, delta, D, R, Z, Pd, AP = self.newton64
@@ -258,6 +261,17 @@ class ImplicitEuler(Solver):
         dvs = v[:, sp[:, 1]] - v[:, sp[:, 0]]
         if h * float(np.sqrt((dvs * dvs).sum(axis=0)).max() / m.rest_length.min()) < NEWTON_STRAIN:
             return
+        merit = Merit.make(a, s, x0, v0, mass, h, b, drag, self.friction)
+        if merit is not None:
+            # the first (linearised) step from v0, on the free entries: kept when it decreases
+            # Phi, else searched along (constrained entries keep their prescribed values)
+            phi = merit(v)
+            step = free * (v - v0)
+            base = v - step
+            phi0 = merit(base)
+            if not phi <= phi0:
+                _, phi = line_search(merit, base, phi0, step, 0.0, delta)
+                np.copyto(v, base)
         for _ in range(NEWTON_MAX):
             np.multiply(v, h, out=xk)
             xk += x0
@@ -276,4 +290,8 @@ class ImplicitEuler(Solver):
             delta.fill(0.0)
             self.last_iterations += solve(xk, zeros, fres, free, mass, h, b, drag, delta, D, R, Z,
                                           Pd, AP)  # fmt: skip
-            v += delta
+            if merit is None:
+                v += delta
+            else:
+                # grad Phi = -h fres, so the step's slope is -h fres . delta (< 0)
+                _, phi = line_search(merit, v, phi, delta, -h * float((fres * delta).sum()), xk)
