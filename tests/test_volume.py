@@ -331,8 +331,12 @@ def test_a_stiff_volume_term_is_treated_implicitly(tmp_path, integrator):
     at the default kappa vbd's energy rose 20 % above its start). With its force and
     Gauss-Newton Hessian in the solve both recover, and the energy never exceeds its start.
     Known weakness (issue 12): for implicit-euler this exact start's recovery is decided by
-    round-off; perturbed starts end tangled in 3 of 13 (``scripts/probe_recovery.py``), in an
-    hourglass tangle that the cells' centre J does not see. vbd recovers from all of them."""
+    round-off; perturbed starts (noise 1e-7 .. 1e-3 m) end tangled in 20 of 81
+    (``scripts/probe_recovery.py``), in an hourglass tangle (an edge row folded back) that the
+    cells' centre J does not see. It is a local minimum of this energy, not only of the one big
+    step: semi-implicit-euler at its own substeps also ends there from 2 of 11 starts at 1e-7.
+    The Newton line search leaves the count about as it was (22 of 81 without it); a hourglass
+    stiffness of 0.25 kappa a removed it in a numpy trial (0 of 81; 0.1 kappa a: 10 of 31)."""
     sim = block(tmp_path, integrator)
     sim.set_params(substeps=1, volume_stiffness=1e5)
     x = np.asarray(sim.model.rest_positions, np.float64).copy()

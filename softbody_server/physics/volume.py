@@ -20,7 +20,12 @@ quadrature), so hourglass (checkerboard) modes leave ``J`` unchanged: only the s
 them, and not always enough. A mirrored block can settle in a tangle in which every centre
 ``J`` is 0.87 .. 1.01 while 12-14 of its 64 cells are inverted at a corner (the determinant of
 a corner's three edge vectors is negative), a stable state (``scripts/probe_recovery.py``
-counts such endings over perturbed starts).
+counts such endings over perturbed starts). Measured remedy, not built: a hourglass stiffness
+``c/2 sum_a |gamma_a|^2`` over the cell's 4 hourglass vectors ``gamma_a = sum_i h_ai x_i``
+(``h = s_x s_y, s_y s_z, s_x s_z, s_x s_y s_z``: zero for any affine map, so no force at rest or
+under rotation) with ``8 c = 0.25 kappa a`` left 0 of 81 perturbed starts of the stiff one-step
+case tangled (``8 c = 0.1 kappa a``: 10 of 31). Its corner forces are not odd under ``i -> 7 - i``,
+so the table below would need 24 numbers a cell instead of 12 (48 gather loads instead of 24).
 
 ``kappa`` [Pa] is the scene's ``stiffness``; 0 chooses ``kappa = VOLUME_ALPHA k / a`` from the
 spring stiffness ``k`` and the cell edge ``a``. Its largest eigenvalue contribution near rest is
