@@ -27,8 +27,9 @@ from softbody_server.physics.simulator import Simulator
 from softbody_server.physics.solvers.explicit.kernel import explicit_step_kernel
 
 
-def time_step(sim: Simulator, topology: tuple, repeat: int) -> float:
-    """Minimum ms per substep of the fused kernel (two substeps a launch) on ``topology``."""
+def time_step(sim: Simulator, topology: tuple, repeat: int, outputs: list | None = None) -> float:
+    """Minimum ms per substep of the fused kernel (two substeps a launch) on ``topology``, from
+    the simulator's state; ``outputs``: the positions and velocities it wrote are appended."""
     a, m, s = sim._arrays, sim.model, sim.state
     a.c[kn.C_H] = 0.5 * sim.critical_step()
     ker = explicit_step_kernel("euler", a.effects, m.dtype.name, a.parallel)
@@ -42,6 +43,8 @@ def time_step(sim: Simulator, topology: tuple, repeat: int) -> float:
         t0 = time.perf_counter()
         ker(*args)
         best = min(best, time.perf_counter() - t0)
+    if outputs is not None:
+        outputs += [Xo, Vo]
     return 1e3 * best / 2
 
 

@@ -94,8 +94,9 @@ def test_group_runs_of_a_hand_made_table():
     ptr, runs = build_group_runs(nbr, groups, 8, lanes=8)
     assert ptr.tolist() == [0, 3, 3]
     # (loop start, loop length, first, end, offsets): particle 4 breaks slot 0's offset; the
-    # second run cannot widen (it would leave the block or read before particle 0)
-    assert runs.tolist() == [[0, 8, 0, 4, 2, 1, 0], [4, 2, 4, 6, -1, 1, 0], [0, 8, 7, 8, 3, 0, 0]]
+    # second run along the block cannot widen (it would leave the block or read before particle
+    # 0); the runs are stored in the order 0, 2, 1 (even runs along the block, then odd ones)
+    assert runs.tolist() == [[0, 8, 0, 4, 2, 1, 0], [0, 8, 7, 8, 3, 0, 0], [4, 2, 4, 6, -1, 1, 0]]
 
 
 def test_runs_of_a_hand_made_table():

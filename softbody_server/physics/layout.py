@@ -260,7 +260,8 @@ def build_group_runs(
     are those of particles ``first .. end - 1``, each member's at its one offset ``j - p`` (0
     where the run has none of that slot's springs); the loop covers ``start .. start + length -
     1``, widened to a multiple of ``lanes`` where that stays inside the block and every member's
-    ``p + offset`` is a particle. A full block is one run per group.
+    ``p + offset`` is a particle. A full block is one run per group. Within a pair the runs are
+    in the order 0, 2, 4, ..., 1, 3, ... along the block (see below).
     """
     nbr = np.ascontiguousarray(nbr, np.int32)
     groups = np.ascontiguousarray(groups, np.int32)
@@ -271,6 +272,15 @@ def build_group_runs(
     R = _gruns(nbr, groups, block, lanes, True, ptr, none)
     runs = np.zeros((max(R, 1), 4 + GROUP), np.int32)
     _gruns(nbr, groups, block, lanes, False, ptr, runs)
+    # each pair's runs in the order 0, 2, 4, ..., 1, 3, ...: consecutive runs overlap where they
+    # were widened, and a run's first force load then partly overlaps the last store of the run
+    # before it, which the store cannot forward (the load waits for the store to reach the
+    # cache); taken apart, they are far from each other. A particle's term of a group comes from
+    # its one run whatever the order (the overlapping lanes are masked: exactly zero), so the
+    # forces are the same; 1-2.5 % off the bunny at 40 (scripts/bench_mesh_kernel.py).
+    pair = np.repeat(np.arange(len(ptr) - 1), np.diff(ptr))
+    rank = np.arange(R) - ptr[pair]
+    runs[:R] = runs[np.lexsort((rank, rank % 2, pair))]
     return ptr, runs
 
 
