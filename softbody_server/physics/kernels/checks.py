@@ -34,17 +34,23 @@ def max_speed_kernel(V):
     return np.sqrt(m)
 
 
+@njit(cache=True, nogil=True, inline="always")
+def spring_length(X, i, j):
+    """``|x_j - x_i|`` [m] at ``X (3, P)``: the differences in ``X``'s precision, their squares
+    summed x, y, z in float64. Every pass that reports or measures a spring's length uses it, so
+    they all give the same floats."""
+    d2 = 0.0
+    for a in range(3):
+        d = X[a, j] - X[a, i]
+        d2 += d * d
+    return np.sqrt(d2)
+
+
 @njit(cache=True, nogil=True)
 def spring_lengths(X, springs, out):
     """Current length [m] of every spring ``springs (S, 2)`` into ``out (S,)``."""
     for s in range(springs.shape[0]):
-        i = springs[s, 0]
-        j = springs[s, 1]
-        d2 = 0.0
-        for a in range(3):
-            d = X[a, j] - X[a, i]
-            d2 += d * d
-        out[s] = np.sqrt(d2)
+        out[s] = spring_length(X, springs[s, 0], springs[s, 1])
 
 
 def numba_threads() -> int:

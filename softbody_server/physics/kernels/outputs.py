@@ -20,6 +20,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from softbody_server.physics.kernels.checks import spring_length
+
 
 @njit(cache=True, nogil=True)
 def energy_terms(X, V, alive, pinned, gravity, springs, rest_length, scale, kin, grav, spring):
@@ -43,13 +45,7 @@ def energy_terms(X, V, alive, pinned, gravity, springs, rest_length, scale, kin,
                 grav[3 * nm + a] = gravity[a] * np.float64(X[a, p])
             nm += 1
     for s in range(springs.shape[0]):
-        i = springs[s, 0]
-        j = springs[s, 1]
-        d2 = 0.0
-        for a in range(3):
-            d = X[a, j] - X[a, i]
-            d2 += d * d
-        ext = np.sqrt(d2) - rest_length[s]
+        ext = spring_length(X, springs[s, 0], springs[s, 1]) - rest_length[s]
         spring[s] = scale[s] * ext * ext
     return na, nm
 
@@ -59,13 +55,8 @@ def spring_stress(X, springs, rest_length, red, out):
     """``out[s] = float32(|L / rest - 1| / red)`` of each spring ``springs (S, 2)`` at
     ``X (3, P)`` (``L`` as :func:`~.checks.spring_lengths` computes it)."""
     for s in range(springs.shape[0]):
-        i = springs[s, 0]
-        j = springs[s, 1]
-        d2 = 0.0
-        for a in range(3):
-            d = X[a, j] - X[a, i]
-            d2 += d * d
-        out[s] = np.float32(np.abs(np.sqrt(d2) / rest_length[s] - 1.0) / red)
+        length = spring_length(X, springs[s, 0], springs[s, 1])
+        out[s] = np.float32(np.abs(length / rest_length[s] - 1.0) / red)
 
 
 @njit(cache=True, nogil=True)

@@ -23,6 +23,7 @@ import numpy as np
 from numba import njit
 
 from softbody_server.physics.kernels import springs as kn
+from softbody_server.physics.kernels.checks import spring_length
 from softbody_server.physics.volume import volume_energy
 
 ARMIJO = 1e-4  # sufficient decrease: Phi(v + t d) <= Phi(v) + ARMIJO t grad Phi . d
@@ -34,13 +35,7 @@ def spring_energy(X, springs, rest, kscale, k):
     """``k/2 sum_s kscale_s (|x_j - x_i| - L_s)^2`` [J] (float64)."""
     e = 0.0
     for s in range(springs.shape[0]):
-        i = springs[s, 0]
-        j = springs[s, 1]
-        a = 0.0
-        for c in range(3):
-            u = X[c, j] - X[c, i]
-            a += u * u
-        d = np.sqrt(a) - rest[s]
+        d = spring_length(X, springs[s, 0], springs[s, 1]) - rest[s]
         e += kscale[s] * d * d
     return 0.5 * k * e
 
