@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import sys
 import time
@@ -46,20 +47,68 @@ class Rebuilds:
         from softbody_server.server.viewer import nodes
 
         self.count = self.connects = self.disconnects = 0
+        self.events: list[str] = []  # why a connection ended: its close codes, the server's log
         self._cls, self._orig = nodes.BodyNodes, nodes.BodyNodes.rebuild
+        self._live = app.server._websock_server._live_connections  # viser's, by client id
+        self._connections: dict = {}
 
         def rebuild(this, *a, **k):
             self.count += 1
             return self._orig(this, *a, **k)
 
+        def connected(client) -> None:
+            self.connects += 1
+            self._connections[client.client_id] = self._live.get(client.client_id)
+
+        def disconnected(client) -> None:
+            self.disconnects += 1
+            ws = self._connections.pop(client.client_id, None)
+            rcvd = getattr(getattr(ws, "protocol", None), "close_rcvd", None)
+            sent = getattr(getattr(ws, "protocol", None), "close_sent", None)
+            self.events.append(
+                f"client {client.client_id} left at {time.monotonic():.2f}: close code "
+                f"{getattr(ws, 'close_code', None)} reason {getattr(ws, 'close_reason', None)!r}, "
+                f"received {rcvd}, sent {sent}"
+            )
+
         nodes.BodyNodes.rebuild = rebuild
-        app.server.on_client_connect(lambda _c: setattr(self, "connects", self.connects + 1))
-        app.server.on_client_disconnect(
-            lambda _c: setattr(self, "disconnects", self.disconnects + 1)
-        )
+        app.server.on_client_connect(connected)
+        app.server.on_client_disconnect(disconnected)
+        self._log = _Collect(self.events)
+        for name in ("websockets", "viser", "softbody_server"):
+            logging.getLogger(name).addHandler(self._log)
 
     def close(self) -> None:
         self._cls.rebuild = self._orig
+        for name in ("websockets", "viser", "softbody_server"):
+            logging.getLogger(name).removeHandler(self._log)
+
+
+class _Collect(logging.Handler):
+    """Keeps the warnings and errors the server logs (a connection handler that failed)."""
+
+    def __init__(self, into: list[str]) -> None:
+        super().__init__(logging.WARNING)
+        self.into = into
+
+    def emit(self, record: logging.LogRecord) -> None:
+        text = record.getMessage()
+        if record.exc_info and record.exc_info[1] is not None:
+            text += f": {record.exc_info[0].__name__}: {record.exc_info[1]}"
+        self.into.append(f"log {record.name} {record.levelname} at {time.monotonic():.2f}: {text}")
+
+
+def watch_page(page, index: int, into: list[str]) -> None:
+    """Keeps what a page says about its connection: a crash, an uncaught error, viser's
+    client's "Disconnected! ... code=..." line (delivered when playwright is next called)."""
+
+    def console(message) -> None:
+        if message.type == "error" or "Disconnected" in message.text or "Failed to" in message.text:
+            into.append(f"page {index} at {time.monotonic():.2f}: {message.text}")
+
+    page.on("crash", lambda _p: into.append(f"page {index} crashed at {time.monotonic():.2f}"))
+    page.on("pageerror", lambda e: into.append(f"page {index} error: {e}"))
+    page.on("console", console)
 
 
 def measure(
@@ -98,8 +147,9 @@ def measure(
 
             pw = sync_playwright().start()
             browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
-            for _ in range(browsers):
+            for index in range(browsers):
                 page = browser.new_page(viewport={"width": width, "height": height})
+                watch_page(page, index, rebuilds.events)
                 page.goto(f"http://127.0.0.1:{app.port}/", timeout=60_000)
                 pages.append(page)
             end = time.monotonic() + 60.0
@@ -135,6 +185,11 @@ def measure(
                 break
             time.sleep(0.05)
         clients = len(app.server.get_clients())
+        for page in pages:
+            try:
+                page.evaluate("1")  # delivers the events playwright holds for the page
+            except Exception as exc:  # a crashed page
+                rebuilds.events.append(f"page {pages.index(page)} cannot be read: {exc}")
         stats = loop.stats
         grid_max = int(app.gui_grid.max)  # fitted from the measured cost (issue 15)
         events = list(loop.stats.events)
@@ -172,6 +227,7 @@ def measure(
         "browser_connects": counts1[1] - counts0[1],
         "browser_disconnects": counts1[2] - counts0[2],
         "watchdog_events": len(events),
+        "connection_events": list(rebuilds.events),  # why a connection ended, if one did
         "cpu_count": os.cpu_count(),
         "load_average_1min": samples["load0"],
         "physics_nice": nice,

@@ -14,7 +14,10 @@ from __future__ import annotations
 import asyncio
 import logging
 import struct
+import sys
+import threading
 import time
+import traceback
 
 import pytest
 from websockets.asyncio.client import connect
@@ -170,6 +173,15 @@ def test_connections_per_address_are_bounded(streaming_loop):
         endpoint.stop()
 
 
+def _stacks() -> str:
+    """Every thread's stack, by name."""
+    names = {t.ident: t.name for t in threading.enumerate()}
+    return "\n".join(
+        f"--- thread {names.get(ident, ident)}\n" + "".join(traceback.format_stack(frame))
+        for ident, frame in sys._current_frames().items()
+    )
+
+
 def _raw(header: bytes) -> bytes:
     return struct.pack("<I", len(header)) + header + b"\0" * ((-len(header)) % 4)
 
@@ -196,16 +208,28 @@ def test_headers_that_escaped_the_decoder_close_with_4400(streaming_loop, caplog
     endpoint = _endpoint(streaming_loop)
     url = f"ws://127.0.0.1:{endpoint.port}"
 
+    sent_at = []
+
     async def scenario():
         async with connect(url, max_size=None, compression=None) as ws:
-            with pytest.raises(ConnectionClosed) as info:
+            try:
                 async with asyncio.timeout(10):
                     if first is not None:
                         await ws.send(first)
                     await ws.send(data)
+                    sent_at.append(time.time())
                     while True:
                         await ws.recv()
-        return info.value.rcvd
+            except ConnectionClosed as exc:
+                return exc.rcvd
+            except TimeoutError:
+                # seen once in CI: the rejection logged, no close within 10 s. Say where every
+                # thread was (the endpoint's event loop among them) and when the server rejected.
+                rejected = [r.created - sent_at[0] for r in caplog.records if sent_at]
+                print(f"rejection logged {rejected} s after the send; {endpoint.stats}")
+                print(_stacks())
+                raise
+        pytest.fail("the connection did not close")
 
     steps = streaming_loop.stats.steps
     with caplog.at_level(logging.INFO):

@@ -15,6 +15,7 @@ Reset does not rebuild the browsers' scenes.
 from __future__ import annotations
 
 import importlib.util
+import json
 from pathlib import Path
 
 import pytest
@@ -37,6 +38,8 @@ def load_bench():
 def test_pile_with_four_browsers_keeps_stepping_and_streaming():
     require_chromium()
     fig = load_bench().measure(10.0, browsers=4, warmup=3.0, width=320, height=240, quiet=True)
+    # All the figures, and why a connection ended if one did, in the captured output of a failure
+    print(json.dumps({k: v for k, v in fig.items() if not k.endswith("_slot")}, indent=1))
     assert fig["clients_connected"] == 4, fig
     assert fig["bodies"] == 4
     assert fig["viewer_frames_applied_per_s"] >= 2.0, fig
