@@ -66,7 +66,7 @@ class Rebuilds:
             rcvd = getattr(getattr(ws, "protocol", None), "close_rcvd", None)
             sent = getattr(getattr(ws, "protocol", None), "close_sent", None)
             self.events.append(
-                f"client {client.client_id} left at {time.monotonic():.2f}: close code "
+                f"client {client.client_id} left at {time.perf_counter():.2f}: close code "
                 f"{getattr(ws, 'close_code', None)} reason {getattr(ws, 'close_reason', None)!r}, "
                 f"received {rcvd}, sent {sent}"
             )
@@ -95,7 +95,8 @@ class _Collect(logging.Handler):
         text = record.getMessage()
         if record.exc_info and record.exc_info[1] is not None:
             text += f": {record.exc_info[0].__name__}: {record.exc_info[1]}"
-        self.into.append(f"log {record.name} {record.levelname} at {time.monotonic():.2f}: {text}")
+        at = time.perf_counter()
+        self.into.append(f"log {record.name} {record.levelname} at {at:.2f}: {text}")
 
 
 def watch_page(page, index: int, into: list[str]) -> None:
@@ -104,10 +105,15 @@ def watch_page(page, index: int, into: list[str]) -> None:
 
     def console(message) -> None:
         if message.type == "error" or "Disconnected" in message.text or "Failed to" in message.text:
-            into.append(f"page {index} at {time.monotonic():.2f}: {message.text}")
+            into.append(f"page {index} at {time.perf_counter():.2f}: {message.text}")
 
-    page.on("crash", lambda _p: into.append(f"page {index} crashed at {time.monotonic():.2f}"))
-    page.on("pageerror", lambda e: into.append(f"page {index} error: {e}"))
+    page.on("crash", lambda _p: into.append(f"page {index} crashed at {time.perf_counter():.2f}"))
+
+    def error(exc) -> None:
+        where = (getattr(exc, "stack", "") or "").splitlines()[1:3]  # the top of its JS stack
+        into.append(f"page {index} error at {time.perf_counter():.2f}: {exc} {' '.join(where)}")
+
+    page.on("pageerror", error)
     page.on("console", console)
 
 
@@ -152,9 +158,9 @@ def measure(
                 watch_page(page, index, rebuilds.events)
                 page.goto(f"http://127.0.0.1:{app.port}/", timeout=60_000)
                 pages.append(page)
-            end = time.monotonic() + 60.0
+            end = time.perf_counter() + 60.0
             while len(app.server.get_clients()) < browsers:
-                if time.monotonic() > end:
+                if time.perf_counter() > end:
                     raise RuntimeError("the browsers did not connect within 60 s")
                 time.sleep(0.1)
         loop.send(commands.Reset()).result(10)
@@ -228,6 +234,8 @@ def measure(
         "browser_disconnects": counts1[2] - counts0[2],
         "watchdog_events": len(events),
         "connection_events": list(rebuilds.events),  # why a connection ended, if one did
+        # the window on the clock of the events above
+        "window_perf_counter": [round(samples["t0"], 2), round(samples["t1"], 2)],
         "cpu_count": os.cpu_count(),
         "load_average_1min": samples["load0"],
         "physics_nice": nice,
