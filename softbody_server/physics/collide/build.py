@@ -9,13 +9,15 @@ cell and the next along x) and the full three-cell ranges of the rows (dy, dz) =
 (-1, 1), (0, 1), (1, 1); the other four rows hold only t < s, which meet s from their side. The
 rows and the cells along x out of reach of s are skipped, as in a full stencil. A pass over s
 lists the pairs (s, t) in that order (about half the candidates of a full stencil, each found
-once); a second pass writes each pair into both rows. A row then lists its partners in the
-order of their sorted positions: those before s (where the pair was listed from the partner's
-side), then those after (listed from this side, the pair's *owner*): the same list, slot for
-slot, as a full stencil in the grid's traversal order gives. The owner slot of a pair knows its
-twin, the partner's slot of the same pair (``tw``), and each row where its owner slots begin
-(``own0``): the force kernel evaluates a pair once, at its owner slot
-(:func:`.contact.contact_forces_parallel`).
+once); a second pass writes each pair into both rows. The pair's *owner* is the row of the
+lower row number (particle index); a row lists first the partners whose pairs it does not own
+(its *twin* slots), then those it owns, each group in the order the pairs were listed (by the
+sorted position of their first particle). The owner slot of a pair knows its twin, the
+partner's slot of the same pair (``tw``), and each row where its owner slots begin (``own0``):
+the force kernel evaluates a pair once, at its owner slot
+(:func:`.contact.contact_forces_parallel`); on one thread, in one pass over the rows in order
+(:func:`.contact.contact_forces_rows`), a row's twin slots are complete when it comes (their
+owners are lower rows), so it adds them at once.
 """
 
 from __future__ import annotations
@@ -27,19 +29,15 @@ from softbody_server.physics.collide.slots import G_E, G_LO, G_N
 
 
 @njit(cache=True, nogil=True)
-def list_pairs(n_in, X, body, grid, geo, cid, start, order, sX, sB, arow, reach, bodies, selfc,
-               PA, cnt, cown):  # fmt: skip
+def list_pairs(n_in, X, body, grid, geo, cid, start, order, sX, sB, reach, bodies, selfc, PA):
     """Pass 1: every pair within ``reach`` of the ``n_in`` particles in the (built) grid, once,
-    as sorted positions ``(PA[0, m], PA[1, m])``, s < t, in the order of s; ``cown[i]`` the
-    pairs row i owns; ``cnt`` cleared for :func:`fill_rows` to count. Returns the number of
-    pairs (at least as many as ``PA`` has columns: it was too short).
+    as sorted positions ``(PA[0, m], PA[1, m])``, s < t, in the order of s. Returns the number
+    of pairs (at least as many as ``PA`` has columns: it was too short).
 
     One loop nest, no inline helper taking arrays: numba increments and decrements the
     reference count of each array passed to an inlined helper at every call (an atomic
     operation each: about 125 ns per particle with a helper)."""
     reach2 = reach * reach
-    cnt[:] = 0
-    cown[:] = 0
     cap = PA.shape[1] - 1  # the last column: where candidates past the end are written
     e = geo[G_E]
     nx = int(geo[G_N])
@@ -48,8 +46,6 @@ def list_pairs(n_in, X, body, grid, geo, cid, start, order, sX, sB, arow, reach,
     m = 0
     for s in range(n_in):
         p = order[s]
-        i = arow[p]
-        m0 = m
         c = cid[p]
         bp = sB[s]
         xp = sX[0, s]
@@ -119,7 +115,6 @@ def list_pairs(n_in, X, body, grid, geo, cid, start, order, sX, sB, arow, reach,
             PA[0, k] = s
             PA[1, k] = n + off
             m += ok
-        cown[i] = m - m0
     return m
 
 
@@ -138,41 +133,54 @@ def _row(nx, ny, jy, jz, ix, xm, xp1, lx, ex, w2, valid):
 
 @njit(cache=True, nogil=True, parallel=True)
 def fill_rows(pairs, PA, order, arow, X, surf, rs, cnt, cown, nbr, act, ar, tw, own0, orow, trow,
-              nrows, ors, ocnt, onbr, oact, oar, Xb):  # fmt: skip
-    """Pass 2: the ``pairs`` of :func:`list_pairs` into both rows (``rs`` the row starts from
-    ``cnt``; ``nbr`` the partners, ``tw`` each owner slot's twin, ``own0[i]`` row i's first
-    owner slot; ``orow[:nrows[0]]`` the rows that own pairs, ``trow[:nrows[1]]`` those with
-    twin slots, in order: the force kernel's passes skip the others), the anchors ``act, ar``
-    carried over from the previous list ``ors, ocnt, onbr, oact, oar`` (same rows), and ``Xb``
-    the build positions. Returns the slots used."""
+              urow, nrows, ors, ocnt, onbr, oact, oar, Xb):  # fmt: skip
+    """Pass 2: the ``pairs`` of :func:`list_pairs` into both rows (``rs`` the row starts, ``cnt``
+    the counts, ``cown`` scratch; ``nbr`` the partners, ``tw`` each owner slot's twin,
+    ``own0[i]`` row i's first owner slot; ``orow[:nrows[0]]`` the rows that own pairs,
+    ``trow[:nrows[1]]`` those with twin slots, ``urow[:nrows[2]]`` those with any, in order:
+    the force kernels skip the others), the anchors ``act, ar`` carried over from the previous
+    list ``ors, ocnt, onbr, oact, oar`` (same rows), and ``Xb`` the build positions. Returns
+    the slots used."""
     R = surf.shape[0]
     rs[0] = 0
+    cnt[:] = 0
+    cown[:] = 0
     for m in range(pairs):
-        cnt[arow[order[PA[0, m]]]] += 1
-        cnt[arow[order[PA[1, m]]]] += 1
-    no = nt = 0
+        i = arow[order[PA[0, m]]]
+        j = arow[order[PA[1, m]]]
+        cnt[i] += 1
+        cnt[j] += 1
+        cown[min(i, j)] += 1
+    no = nt = nu = 0
     for i in range(R):
         rs[i + 1] = rs[i] + cnt[i]
         own0[i] = rs[i + 1] - cown[i]
-        orow[no] = trow[nt] = i
+        orow[no] = trow[nt] = urow[nu] = i
         no += cown[i] > 0
         nt += own0[i] > rs[i]
-        cnt[i] = 0
+        nu += cnt[i] > 0
+        cnt[i] = 0  # (now the twin slots written, and cown the owner slots)
+        cown[i] = 0
     nrows[0] = no
     nrows[1] = nt
-    for m in range(pairs):  # in the order of s: each row's partners by sorted position
+    nrows[2] = nu
+    for m in range(pairs):  # in the order of the pairs' first sorted particle
         p = order[PA[0, m]]
         q = order[PA[1, m]]
         i = arow[p]
         j = arow[q]
-        kp = rs[i] + cnt[i]
+        if j < i:  # the owner: the lower row
+            i, j = j, i
+            p, q = q, p
+        kp = own0[i] + cown[i]
         kq = rs[j] + cnt[j]
-        cnt[i] += 1
+        cown[i] += 1
         cnt[j] += 1
         nbr[kp] = q
         nbr[kq] = p
         tw[kp] = kq
     for i in prange(R):
+        cnt[i] = rs[i + 1] - rs[i]
         _carry(i, rs, cnt, nbr, act, ar, ors, ocnt, onbr, oact, oar)
         p = surf[i]
         Xb[0, i] = X[0, p]

@@ -10,6 +10,9 @@ from numba import njit, prange
 
 from softbody_server.physics.collide.pairlist import moved_beyond
 from softbody_server.physics.collide.slots import (
+    F_ONE,
+    F_TINY,
+    F_ZERO,
     G_N,
     P_BODIES,
     P_C,
@@ -21,6 +24,7 @@ from softbody_server.physics.collide.slots import (
 )
 
 TINY = 1e-300  # (a normal float64, below the rounding of any squared length the kernels meet)
+TINY32 = 1e-30  # (the same for float32 models: a normal float32)
 
 
 @njit(inline="always")
@@ -35,13 +39,15 @@ def _skip(p, q, body, grid, bodies, selfc):
 
 
 @njit(inline="always")
-def _friction(k, act, ar, rx, ry, rz, nxv, nyv, nzv, wx, wy, wz, wn, fn, mu, kt, cn):
+def _friction(k, act, ar, rx, ry, rz, nxv, nyv, nzv, wx, wy, wz, wn, fn, mu, kt, cn, zero, one,
+              tiny):  # fmt: skip
     """The pair's tangential force (gx, gy, gz) from its anchor in list slot ``k`` (``act[k]``:
     it has one, ``ar[k]``: the relative position r - s where its spring is relaxed); the
     anchor the pair keeps is written back to the slot, ``act[k]`` = 2 when the pair sticks
     (neither limit clamped the force: its tangential stiffness is ``k_t``, which the
-    implicit-euler solve puts into its matrix), 1 when it slides."""
-    sx = sy = sz = 0.0
+    implicit-euler solve puts into its matrix), 1 when it slides. ``zero, one, tiny``: 0, 1 and
+    ``TINY`` in the model's dtype."""
+    sx = sy = sz = zero
     stick = 1
     if act[k]:
         stick = 2
@@ -55,9 +61,9 @@ def _friction(k, act, ar, rx, ry, rz, nxv, nyv, nzv, wx, wy, wz, wn, fn, mu, kt,
         s2 = sx * sx + sy * sy + sz * sz
         smax = mu * fn / kt
         # slide: the anchor follows to the cone (branch-free: which one is unpredictable;
-        # + TINY: s = 0 gives a finite quotient under fastmath, and leaves any other s2 as is)
+        # + tiny: s = 0 gives a finite quotient under fastmath, and leaves any other s2 as is)
         stick = 1 if s2 > smax * smax else 2
-        sc = min(1.0, smax / math.sqrt(s2 + TINY))
+        sc = min(one, smax / math.sqrt(s2 + tiny))
         sx *= sc
         sy *= sc
         sz *= sc
@@ -73,7 +79,7 @@ def _friction(k, act, ar, rx, ry, rz, nxv, nyv, nzv, wx, wy, wz, wn, fn, mu, kt,
     g2 = gx * gx + gy * gy + gz * gz
     lim = mu * fn
     stick = 1 if g2 > lim * lim else stick
-    sc = min(1.0, lim / math.sqrt(g2 + TINY))
+    sc = min(one, lim / math.sqrt(g2 + tiny))
     gx *= sc
     gy *= sc
     gz *= sc
@@ -83,7 +89,8 @@ def _friction(k, act, ar, rx, ry, rz, nxv, nyv, nzv, wx, wy, wz, wn, fn, mu, kt,
 
 @njit(inline="always")
 def _owned(i, p, X, V, par, rs, cnt, nbr, act, ar, tw, own0, pf, F):
-    """Row ``i`` (particle p): its owned pairs (slots ``own0[i]:``), each evaluated once:
+    """Row ``i`` (particle p): its owned pairs (slots ``own0[i]:``), each evaluated once, in
+    the dtype of ``par`` (``ContactTerm.fpar``: the model's):
     ``F[:, p] +=`` their forces; each twin slot (the partner's slot of the pair) gets the
     negated force in ``pf`` (0: no contact) and the mirrored anchor (flag, ``-ar``: what the
     partner's side of the same formula gives, exactly negated)."""
@@ -97,6 +104,9 @@ def _owned(i, p, X, V, par, rs, cnt, nbr, act, ar, tw, own0, pf, F):
     cn = par[P_C]
     mu = par[P_MU]
     kt = par[P_KT]
+    zero = par[F_ZERO]
+    one = par[F_ONE]
+    tiny = par[F_TINY]
     xp = X[0, p]
     yp = X[1, p]
     zp = X[2, p]
@@ -113,7 +123,7 @@ def _owned(i, p, X, V, par, rs, cnt, nbr, act, ar, tw, own0, pf, F):
             act[k] = act[j] = 0  # not in contact: its anchor is gone
             continue
         r = math.sqrt(r2)
-        ir = 1.0 / r
+        ir = one / r
         nxv = rx * ir
         nyv = ry * ir
         nzv = rz * ir
@@ -125,10 +135,10 @@ def _owned(i, p, X, V, par, rs, cnt, nbr, act, ar, tw, own0, pf, F):
         if fn <= 0.0:
             act[k] = act[j] = 0
             continue
-        gx = gy = gz = 0.0
+        gx = gy = gz = zero
         if mu > 0.0:
             gx, gy, gz = _friction(k, act, ar, rx, ry, rz, nxv, nyv, nzv, wx, wy, wz, wn, fn,
-                                   mu, kt, cn)  # fmt: skip
+                                   mu, kt, cn, zero, one, tiny)  # fmt: skip
             act[j] = act[k]
             ar[j, 0] = -ar[k, 0]
             ar[j, 1] = -ar[k, 1]
@@ -150,52 +160,77 @@ def _owned(i, p, X, V, par, rs, cnt, nbr, act, ar, tw, own0, pf, F):
 
 
 @njit(cache=True, nogil=True, fastmath=True, parallel=True)
-def contact_forces_parallel(surf, X, V, par, rs, cnt, nbr, act, ar, tw, own0, orow, trow, nrows,
-                            pf, F):  # fmt: skip
+def contact_forces_parallel(surf, X, V, par, rs, cnt, nbr, act, ar, tw, own0, orow, trow, urow,
+                            nrows, pf, F):  # fmt: skip
     """``F += contact forces at (X, V)`` for the particles with list slots (``F`` holds the
     external forces; the pair list is valid for X), each pair evaluated once, at its owner slot
     (:mod:`.build`): a parallel pass over the rows that own pairs (``orow[:nrows[0]]``; each
     writes its own column, its owned slots and their twins, each twin written by its one
     owner), then a parallel pass adding the twin slots' forces ``pf`` of each row that has
-    some (``trow[:nrows[1]]``) in slot order: race-free, the same sums on any thread count,
-    and Newton's third law to rounding. Also the one-thread path: numba compiles a loop body
-    6x faster with ``parallel`` than without (2 x 22^3 bodies, the grid gather: 1.3 vs 7.9 ms
-    on one thread)."""
+    some (``trow[:nrows[1]]``) in slot order: race-free, the same sums on any thread count
+    (and as :func:`contact_forces_rows`), and Newton's third law to rounding."""
     for ii in prange(nrows[0]):
         i = orow[ii]
         _owned(i, surf[i], X, V, par, rs, cnt, nbr, act, ar, tw, own0, pf, F)
     for ii in prange(nrows[1]):
         i = trow[ii]
-        p = np.uint64(surf[i])
-        fx = F[0, p]
-        fy = F[1, p]
-        fz = F[2, p]
-        for kk in range(rs[i], own0[i]):
-            k = np.uint64(kk)
-            fx += pf[k, 0]
-            fy += pf[k, 1]
-            fz += pf[k, 2]
-        F[0, p] = fx
-        F[1, p] = fy
-        F[2, p] = fz
+        _twins(i, surf[i], rs, own0, pf, F)
+
+
+@njit(cache=True, nogil=True, fastmath=True, parallel=True)
+def contact_forces_rows(surf, X, V, par, rs, cnt, nbr, act, ar, tw, own0, orow, trow, urow,
+                        nrows, pf, F):  # fmt: skip
+    """:func:`contact_forces_parallel` in one pass over the rows with slots (``urow[:nrows[2]]``,
+    in order), ONE THREAD ONLY: each row's owned pairs, then its twin slots, which its partners'
+    rows wrote before (a pair's owner is the lower row); the same sums, without a second pass
+    over the rows (10-20 % of the force pass). ``prange``: numba compiles this loop body much
+    faster with ``parallel`` than without (1.5x on ``drop``)."""
+    for ii in prange(nrows[2]):
+        i = urow[ii]
+        p = surf[i]
+        _owned(i, p, X, V, par, rs, cnt, nbr, act, ar, tw, own0, pf, F)
+        _twins(i, p, rs, own0, pf, F)
+
+
+@njit(inline="always")
+def _twins(i, p, rs, own0, pf, F):
+    """``F[:, p] +=`` the forces of row i's twin slots ``pf[rs[i]:own0[i]]``, in slot order."""
+    if own0[i] == rs[i]:
+        return
+    p = np.uint64(p)
+    fx = F[0, p]
+    fy = F[1, p]
+    fz = F[2, p]
+    for kk in range(rs[i], own0[i]):
+        k = np.uint64(kk)
+        fx += pf[k, 0]
+        fy += pf[k, 1]
+        fz += pf[k, 2]
+    F[0, p] = fx
+    F[1, p] = fy
+    F[2, p] = fz
 
 
 @njit(cache=True, nogil=True)
-def contact_step(check, body_rows, Xb, dbox, allow, selfc, half2, f_ext, surf, X, V, par, rs, cnt,
-                 nbr, act, ar, tw, own0, orow, trow, nrows, pf, F):  # fmt: skip
+def contact_step(check, single, body_rows, Xb, dbox, allow, selfc, half2, f_ext, surf, X, V, par,
+                 rs, cnt, nbr, act, ar, tw, own0, orow, trow, urow, nrows, pf, F):  # fmt: skip
     """One substep's contact term in one call: when ``check`` and the list may miss a contact
     at X (:func:`.pairlist.moved_beyond`, its arguments first), returns True and leaves ``F``
     as it was (the caller rebuilds the list and calls again without ``check``); else ``F =
-    f_ext`` plus the contact forces (:func:`contact_forces_parallel`) and returns False. The
-    same arithmetic as the separate calls (bit-identical), less two dispatches and a NumPy copy
-    (about 5 us of a 16,000-particle substep's 0.2 ms contact term)."""
+    f_ext`` plus the contact forces (:func:`contact_forces_rows` when ``single``: a process of
+    one thread, else :func:`contact_forces_parallel`) and returns False. The same arithmetic
+    as the separate calls (bit-identical), less two dispatches and a NumPy copy (about 5 us of
+    a 16,000-particle substep's 0.2 ms contact term)."""
     if check and moved_beyond(X, surf, body_rows, Xb, dbox, allow, selfc, half2):
         return True
     for a in range(3):
         for p in range(F.shape[1]):
             F[a, p] = f_ext[a, p]
-    contact_forces_parallel(surf, X, V, par, rs, cnt, nbr, act, ar, tw, own0, orow, trow, nrows,
-                            pf, F)  # fmt: skip
+    args = (surf, X, V, par, rs, cnt, nbr, act, ar, tw, own0, orow, trow, urow, nrows, pf, F)
+    if single:
+        contact_forces_rows(*args)
+    else:
+        contact_forces_parallel(*args)
     return False
 
 

@@ -7,6 +7,11 @@ CONTACTS = 4  # contacts a particle has at most against an undeformed lattice wi
 # parameter vector slots
 P_D, P_K, P_C, P_MU, P_M, P_H, P_BODIES, P_SELF, P_KT = range(9)
 P_COUNT = 9
+# the force kernel's coefficients in the model's dtype (``ContactTerm.fpar``): the P_* slots,
+# then the constants its arithmetic needs in that dtype (a float64 literal would promote a
+# float32 model's contact arithmetic to float64: 8-12 % of the force pass)
+F_ZERO, F_ONE, F_TINY = P_COUNT, P_COUNT + 1, P_COUNT + 2
+F_COUNT = P_COUNT + 3
 # the pair list (a Verlet list): pairs within d (1 + SKIN) at a build; rebuilt when two bodies
 # may have moved relative to each other by HALF_SKIN_MARGIN x the skin (a margin for rounding)
 SKIN = 0.5

@@ -7,11 +7,14 @@ import numba
 import numpy as np
 
 from softbody_server.physics.collide.build import fill_rows, list_pairs
-from softbody_server.physics.collide.contact import contact_pairs, contact_step
+from softbody_server.physics.collide.contact import TINY, TINY32, contact_pairs, contact_step
 from softbody_server.physics.collide.grid import build_grid
 from softbody_server.physics.collide.pairlist import allowance, moved_beyond
 from softbody_server.physics.collide.slots import (
     CONTACTS,
+    F_COUNT,
+    F_ONE,
+    F_TINY,
     G_COUNT,
     HALF_SKIN_MARGIN,
     P_BODIES,
@@ -64,6 +67,7 @@ class ContactTerm:
         self.sB = np.zeros(max(P, 1), np.int32)  # the bodies in sorted order
         self.total = np.zeros((3, P), model.dtype)
         self.par = np.zeros(P_COUNT, np.float64)
+        self.fpar = np.zeros(F_COUNT, model.dtype)  # the force kernel's (set_coefficients)
         self.h = 0.0
         self.skin = SKIN  # the pair list's skin, a fraction of the contact distance
         self.builds = 0  # pair list builds so far (diagnostics)
@@ -102,10 +106,11 @@ class ContactTerm:
 
     def _new_owners(self, rows: int, slots: int) -> tuple:
         """A list's owner slots: each one's twin (``tw``), each row's first (``own0``), the rows
-        that own pairs and those with twin slots (``orow``, ``trow``, their counts ``nrows``);
-        and the force kernel's scratch (``pf``: the force of each slot's pair from its owner)."""
+        that own pairs, those with twin slots and those with any (``orow``, ``trow``, ``urow``,
+        their counts ``nrows``); and the force kernel's scratch (``pf``: the force of each slot's
+        pair from its owner)."""
         return (np.zeros(slots, np.int32), np.zeros(rows, np.int32), np.zeros(rows, np.int32),
-                np.zeros(rows, np.int32), np.zeros(2, np.int32),
+                np.zeros(rows, np.int32), np.zeros(rows, np.int32), np.zeros(3, np.int32),
                 np.zeros((slots, 3), self.model.dtype))  # fmt: skip
 
     def _new_list(self, rows: int, slots: int) -> tuple:
@@ -143,6 +148,9 @@ class ContactTerm:
         par[P_BODIES] = 1.0 if bodies else 0.0
         par[P_SELF] = 1.0 if self_contacts else 0.0
         par[P_KT] = self.stiffness  # tangential anchor springs: k_t = k_c (same bound)
+        self.fpar[:P_COUNT] = par  # (in the model's dtype: a float32 model's contact forces
+        self.fpar[F_ONE] = 1.0  # are float32 arithmetic, 8-12 % of the force pass)
+        self.fpar[F_TINY] = TINY32 if self.fpar.dtype == np.float32 else TINY
         if not np.array_equal(before, par):
             self.clear_anchors()
 
@@ -174,21 +182,18 @@ class ContactTerm:
         n_in = self._build(X, reach)
         while True:
             pairs = list_pairs(n_in, X, self.body_of, self.grid, self.geo, self.cid, self.start,
-                               self.order, self.sX, self.sB, self.anchor_row, reach,
-                               self.par[P_BODIES] != 0, self.par[P_SELF] != 0, self.PA,
-                               self._lists[1][1], self.cown)  # fmt: skip
+                               self.order, self.sX, self.sB, reach, self.par[P_BODIES] != 0,
+                               self.par[P_SELF] != 0, self.PA)  # fmt: skip
             if pairs < self.PA.shape[1]:
                 break
             self.PA = np.zeros((2, 2 * pairs + 1), np.int32)
         if 2 * pairs > self._lists[1][2].shape[0]:
             R = len(self.Xb[0])
-            cnt = self._lists[1][1]
             self._lists[1] = self._new_list(R, 4 * pairs)
-            self._lists[1][1][:] = cnt
             self._owners[1] = self._new_owners(R, 4 * pairs)
         cur, new = self._lists
         args = (pairs, self.PA, self.order, self.anchor_row, X, self.surface_index, new[0],
-                new[1], self.cown, new[2], new[3], new[4], *self._owners[1][:5], *cur,
+                new[1], self.cown, new[2], new[3], new[4], *self._owners[1][:6], *cur,
                 self.Xb)  # fmt: skip
         self._run(fill_rows, args, parallel, 0)
         self._lists = [new, cur]
@@ -200,6 +205,10 @@ class ContactTerm:
                   self.reach - self.distance, self.allow, known)  # fmt: skip
         self.builds += 1
         self.stale = False
+        half = 0.5 * (self.reach - self.distance) * HALF_SKIN_MARGIN
+        check = (self.body_rows, self.Xb, self.dbox, self.allow, self.par[P_SELF] != 0,
+                 half * half)  # fmt: skip
+        self._args = (check, (self.fpar, *self._lists[0], *self._owners[0], self.total))
 
     def with_external(self, X, V, f_ext, parallel: bool) -> np.ndarray:
         """``f_ext + contact forces at (X, V)`` in :attr:`total` (returned). The pair list is
@@ -209,19 +218,20 @@ class ContactTerm:
         ``parallel``: on the thread count a :class:`ThreadTuner` picks from measured times,
         else one thread."""
         self.par[P_H] = self.h
-        half = 0.5 * (self.reach - self.distance) * HALF_SKIN_MARGIN
-        selfc = self.par[P_SELF] != 0
-        check = (self.surface_index, self.body_rows, self.Xb, self.dbox, self.allow, selfc,
-                 half * half)  # fmt: skip
-        one = self.fused and numba.config.NUMBA_NUM_THREADS == 1  # (no tuner: one call)
-        if not one and not self.stale and moved_beyond(X, *check):
-            self.stale = True
-        args = (*check[1:], f_ext, self.surface_index, X, V, self.par, *self._lists[0],
-                *self._owners[0], self.total)  # fmt: skip
-        if self.stale or self._run(contact_step, (one, *args), parallel):
+        single = numba.config.NUMBA_NUM_THREADS == 1  # (no tuner: one pass over the rows)
+        one = self.fused and single  # (and one call)
+        if not self.stale:
+            check, tail = self._args  # (built with the list: ~2 us a call less)
+            if not one and moved_beyond(X, self.surface_index, *check):
+                self.stale = True
+            elif self._run(contact_step, (one, single, *check, f_ext, self.surface_index, X,
+                                          V, *tail), parallel):  # fmt: skip
+                self.stale = True
+        if self.stale:
             self._rebuild(X, parallel)
-            args = (*args[:11], *self._lists[0], *self._owners[0], self.total)
-            self._run(contact_step, (False, *args), parallel)
+            check, tail = self._args
+            self._run(contact_step, (False, single, *check, f_ext, self.surface_index, X, V,
+                                     *tail), parallel)  # fmt: skip
         return self.total
 
     def _run(self, kernel, args, parallel: bool, steps: int = 1):
