@@ -87,11 +87,12 @@ async def _client(url: str, seconds: float, out: dict) -> None:
                 break
             wire += len(raw)
             bones += sum(m["type"] == "SetBonePositionMessage" for m in body)
-            # a frame: part 0's node pose (skinned: every frame) or its vertices (plain)
-            part0 = [m for m in body if m["name"] == "/body/mesh/0"]
-            poses += sum(m["type"] == "SetPositionMessage" for m in part0)
-            updates = [m.get("updates", {}) for m in part0 if m["type"] == "SceneNodeUpdateMessage"]
-            vertex_updates += sum("vertices" in u for u in updates)
+            # a frame: the mesh's node pose (skinned: every frame; the chunks' parent, or part 0
+            # before chunks) or part 0's vertices (plain); a key: a frame re-sending vertices
+            framing = [m for m in body if m["name"] in ("/body/mesh", "/body/mesh/0")]
+            poses += sum(m["type"] == "SetPositionMessage" for m in framing)
+            updates = [m.get("updates", {}) for m in body if m["type"] == "SceneNodeUpdateMessage"]
+            vertex_updates += any("vertices" in u for u in updates)
     out.update(seconds=seconds, wire_bytes=wire, bone_messages=bones,
                part0_updates=poses or vertex_updates, key_updates=vertex_updates)  # fmt: skip
 

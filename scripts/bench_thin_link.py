@@ -236,6 +236,26 @@ def _array(value, buffers):
     return np.asarray(value)
 
 
+#: nodes whose pose goes out in every frame: the chunks' parent (this viewer), part 0 (before)
+FRAME_NODES = ("/body/mesh", "/body/mesh/0")
+
+
+def _is_mesh(name: str) -> bool:
+    return name == "/body/mesh" or name.startswith("/body/mesh/")
+
+
+class _Pose:
+    """A scene node's pose (``wxyz``, ``position``) applied to points."""
+
+    def __init__(self) -> None:
+        self.wxyz, self.position = np.array([1.0, 0, 0, 0]), np.zeros(3)
+
+    def pose(self, points: np.ndarray) -> np.ndarray:
+        from viser import transforms
+
+        return points @ transforms.SO3(self.wxyz).as_matrix().T + self.position
+
+
 class _Part:
     """What the browser holds for one skinned mesh part (three.js's skinning inputs)."""
 
@@ -288,6 +308,7 @@ class BrowserFrames:
         #: count of each message type decoded (what "the page showed no body" saw instead)
         self.undecoded: list[tuple[int, str]] = []
         self.types: dict[str, int] = {}
+        self.parent = _Pose()
 
     def attach(self, page) -> None:
         page.on("websocket", lambda ws: ws.on("framereceived", self._received))
@@ -319,12 +340,10 @@ class BrowserFrames:
             sent = float(batch.get("timestampSec", math.nan))
             self.messages.append((now, sent, len(inner), bones, len(payload)))
             buffers = _buffers(payload, c, batch.get("binaryBufferLengths", ()))
-            body = [
-                m for m in batch["messages"] if str(m.get("name", "")).startswith("/body/mesh/")
-            ]
+            body = [m for m in batch["messages"] if _is_mesh(str(m.get("name", "")))]
             for m in body:
                 self._apply(m, buffers)
-            if any(m["name"] == "/body/mesh/0" for m in body):
+            if any(m["name"] in FRAME_NODES for m in body):
                 self.frames.append((now, len(payload)))
                 self.latency.append((now, now - float(batch.get("timestampSec", now))))
                 if self.record_from is not None and now >= self.record_from:
@@ -333,6 +352,12 @@ class BrowserFrames:
 
     def _apply(self, m: dict, buffers) -> None:
         kind, name = m.get("type"), m["name"]
+        if name == "/body/mesh":  # the chunks' parent node: the body's rigid pose
+            if kind == "SetPositionMessage":
+                self.parent.position = np.asarray(m["position"], np.float64)
+            elif kind == "SetOrientationMessage":
+                self.parent.wxyz = np.asarray(m["wxyz"], np.float64)
+            return
         if kind == "SkinnedMeshMessage":
             self.parts[name] = _Part(m["props"], buffers)
             return
@@ -360,7 +385,9 @@ class BrowserFrames:
         if process:
             self.process()
         parts = [self.parts[k] for k in sorted(self.parts)]
-        return np.concatenate([p.shown() for p in parts]) if parts else np.zeros((0, 3))
+        if not parts:
+            return np.zeros((0, 3))
+        return self.parent.pose(np.concatenate([p.shown() for p in parts]))
 
     def since(self, t: float) -> list[tuple[float, int]]:
         self.process()

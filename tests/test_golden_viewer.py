@@ -72,7 +72,7 @@ def _node_arrays(app) -> dict[str, np.ndarray]:
     for handle in app.body_nodes():
         for prop in NODE_PROPS:
             if hasattr(handle, prop) and getattr(handle, prop) is not None:
-                out[f"{handle.name}:{prop}"] = np.asarray(getattr(handle, prop))
+                out[f"{handle.name}:{prop}"] = np.array(getattr(handle, prop))  # a copy
         if getattr(handle, "bones", None):
             out[f"{handle.name}:bones"] = np.array([b.position for b in handle.bones])
     return out

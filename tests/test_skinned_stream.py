@@ -49,12 +49,14 @@ def _frame(sim, topo, index):
     )
 
 
-def _shown(nodes, parts) -> np.ndarray:
-    """The vertices a browser shows, from the handles' state (three.js's skinning)."""
+def _shown(nodes) -> np.ndarray:
+    """``(R, 3)``: every chunk row (a copy of mesh vertex ``nodes.layout.row_vertex``) as a
+    browser shows it, from the handles' state (three.js's skinning, inside the chunks' parent
+    node)."""
     from viser import transforms
 
-    out = np.zeros((max(int(ids.max()) for ids in parts.vertex_ids) + 1, 3))
-    for handle, ids in zip(nodes.handles, parts.vertex_ids, strict=True):
+    rows = []
+    for handle in nodes.chunk_handles:
         bind_v = np.asarray(handle.vertices, np.float64)
         idx = np.asarray(handle.skin_indices, np.int64)
         w = np.asarray(handle.skin_weights, np.float64)
@@ -62,8 +64,16 @@ def _shown(nodes, parts) -> np.ndarray:
         poses = np.array([bone.position for bone in handle.bones], np.float64)
         local = bind_v + np.einsum("vk,vkd->vd", w, (poses - bind_b)[idx])
         r = transforms.SO3(np.asarray(handle.wxyz, np.float64)).as_matrix()
-        out[ids] = local @ r.T + np.asarray(handle.position, np.float64)
-    return out
+        rows.append(local @ r.T + np.asarray(handle.position, np.float64))
+    parent = nodes.frame_node
+    r = transforms.SO3(np.asarray(parent.wxyz, np.float64)).as_matrix()
+    return np.concatenate(rows) @ r.T + np.asarray(parent.position, np.float64)
+
+
+def _off(nodes, frame) -> np.ndarray:
+    """Each row's distance from the full-precision mesh."""
+    truth = np.asarray(frame.mesh_vertices, np.float64)[nodes.layout.row_vertex]
+    return np.linalg.norm(_shown(nodes) - truth, axis=1)
 
 
 def test_the_browser_shows_the_full_mesh_within_the_tolerance(bunny):
@@ -73,9 +83,15 @@ def test_the_browser_shows_the_full_mesh_within_the_tolerance(bunny):
     sim.reset()
     nodes = skinned.SkinnedMeshNodes(server.scene, lambda e: None, lambda t: parts, opacity=None)
     nodes.create(_frame(sim, topo, 0))
-    assert len(nodes.handles) == len(parts.vertex_ids)
-    for handle, colour in zip(nodes.handles, parts.palette, strict=True):
-        assert tuple(handle.color) == tuple(int(c) for c in colour)
+    lay = nodes.layout
+    assert len(nodes.chunk_handles) == len(lay) > len(parts.vertex_ids)  # parts split
+    for handle, part in zip(nodes.chunk_handles, lay.part, strict=True):
+        assert tuple(handle.color) == tuple(int(c) for c in parts.palette[part])
+    # every face of every part, once, in the chunks of that part
+    for i, (ids, faces) in enumerate(zip(parts.vertex_ids, parts.faces, strict=True)):
+        want = np.sort(np.sort(np.asarray(ids)[faces], axis=1), axis=0)
+        got = [lay.row_vertex[lay.rows(c)][lay.faces[c]] for c in np.flatnonzero(lay.part == i)]
+        assert np.array_equal(np.sort(np.sort(np.concatenate(got), axis=1), axis=0), want)
     size = float(np.ptp(topo.rest_vertices, axis=0).max())
     tolerance = skinned.KEY_TOLERANCE * size + 1e-5  # + float32 vertices and bones
     worst, bones = 0.0, []
@@ -93,77 +109,94 @@ def test_the_browser_shows_the_full_mesh_within_the_tolerance(bunny):
         nodes.update(frame)
         if i >= 190:
             bones.append(nodes.bone_messages - before)
-        off = np.linalg.norm(_shown(nodes, parts) - np.asarray(frame.mesh_vertices), axis=1)
-        worst = max(worst, float(off.max()))
+        worst = max(worst, float(_off(nodes, frame).max()))
     assert worst <= tolerance, f"{100 * worst / size:.4f} % of the body size"
     assert nodes.key_frames > 0  # the drop and the push needed key frames ...
     assert nodes.key_frames < 200
     moved = np.abs(np.asarray(frame.mesh_vertices) - topo.rest_vertices).max()
     assert moved > 0.05 * size  # ... and the body really moved
     # swinging: the node pose carries the motion, a few bones per frame at most
-    assert np.median(bones) < 0.05 * nodes.multiplicity.sum(), np.median(bones)
+    assert np.median(bones) < 0.05 * len(nodes.layout.slot_point), np.median(bones)
     nodes.remove()
 
 
-def test_a_clicks_first_frame_goes_as_bones_not_as_a_key_frame(bunny):
-    """A click (2.1 N per particle on the top of the settled bunny) moves more
-    bones in its first frame by a quarter of the tolerance than ``BONE_BUDGET`` (sent that way,
-    a key frame: every part's vertices, 354 KB); after ``boost_after(t)`` the first frame later
-    than ``t`` goes as bone messages (up to ``CLICK_BONE_BUDGET``), within the tolerance, and
-    only that one. Like every frame it sends only the bones that moved most (the coarsest of
-    ``SEND_STEPS`` within the tolerance): a few times fewer messages than every bone that moved
-    more than a quarter of the tolerance."""
-    from softbody_server.runtime.attachment import point_positions
-    from softbody_server.runtime.push import patch_count, pick_radius
+def _wire_bytes(messages) -> int:
+    """The bytes of one viser websocket message carrying ``messages``, serialised as viser's
+    sender does (zstd-compressed msgpack, raw binary arrays, 8-byte aligned)."""
+    import msgspec
+    import zstandard
+
+    buffers = []
+    serialised = tuple(m.as_serializable_dict(buffers) for m in messages)
+    inner = msgspec.msgpack.encode(
+        {"messages": serialised, "timestampSec": 0.0,
+         "binaryBufferLengths": tuple(b.nbytes for b in buffers)}
+    )  # fmt: skip
+    compressed = zstandard.ZstdCompressor(level=1).compress(inner)
+    return 16 + len(compressed) + sum(8 + b.nbytes for b in buffers)
+
+
+def test_a_clicks_first_frame_re_sends_only_the_chunks_under_it(bunny):
+    """The default click (the body-set balanced push, issue 14's visible dent) on the top of the
+    settled bunny: its first frame cannot be shown through the bones where the cells under the
+    click deform (the 4-weight skinning is off by ~0.45 % of the size there), so the whole mesh
+    used to be re-sent (a key frame, ~350 KB on the wire: 140 ms on a 20 Mbit/s link). After
+    ``boost_after(t)`` the first frame later than ``t`` re-sends only the chunks that need it
+    and moves the other chunks' bones: under a third of the bytes of re-sending every chunk,
+    every vertex within the tolerance, copies of a vertex within the seam tolerance. The
+    frames after it are planned whole again (a wobbling body: every chunk re-sent)."""
+    from softbody_server.runtime.push import pick_radius
+    from softbody_server.runtime.wire import body_push_strength
     from softbody_server.server.viewer import skinned
 
     sim, topo, parts, server = bunny
     sim.reset()
+    sim.set_global_force(np.zeros(3))  # an earlier test's swing
     for _ in range(600):  # settle on the floor
         sim.step()
         if sim.max_speed() < 0.02:
             break
     nodes = skinned.SkinnedMeshNodes(server.scene, lambda e: None, lambda t: parts, opacity=None)
     nodes.create(_frame(sim, topo, 0))
+    sent = []
+    queue = nodes._queue
+    nodes._queue = lambda m: (sent.append(m), queue(m))
+    nodes.hull.update = lambda *a, **k: None  # the hull's bones: not the mesh's bytes
     size = float(np.ptp(topo.rest_vertices, axis=0).max())
+    tolerance = skinned.KEY_TOLERANCE * size + 1e-5  # + float32 vertices and bones
     x = np.asarray(sim.positions, np.float64)
-    a = sim.model.cell_size
     p = sim.params
-    # The body-set strength before clicks were balanced (0.6 of the weight over the patch,
-    # 2.1 N): the balanced default (35 N, issue 14's visible dent) deforms the cells under the
-    # click past what the 4-weight skinning shows within the tolerance in its first frame,
-    # which is then a key frame (cause "positions") whatever the budget.
-    weight = len(x) * p.particle_mass * float(np.linalg.norm(p.gravity))
-    strength = round(0.6 * weight / patch_count(pick_radius(a), a), 1)
+    params = {"stiffness": p.stiffness, "particle_mass": p.particle_mass, "gravity": p.gravity}
+    strength = body_push_strength(topo, params)
     top = x[np.argmax(x[:, 1])]
-    picked = np.flatnonzero(np.linalg.norm(x - top, axis=1) <= pick_radius(a))
-    sim.set_local_force(picked, np.array([0.0, -strength, 0.0]))
+    picked = np.flatnonzero(np.linalg.norm(x - top, axis=1) <= pick_radius(sim.model.cell_size))
+    sim.set_local_force(picked, np.array([0.0, -strength, 0.0]), balanced=True)
     nodes.boost_after(float(sim.time))
     nodes.update(_frame(sim, topo, 1))  # not later than the push: the boost waits
-    keys, bones = nodes.key_frames, nodes.bone_messages
-    sim.step()
-    frame = _frame(sim, topo, 2)
-    nodes.update(frame)
-    assert nodes.key_frames == keys, nodes.key_causes
-    off = np.linalg.norm(_shown(nodes, parts) - np.asarray(frame.mesh_vertices), axis=1)
-    assert off.max() <= skinned.KEY_TOLERANCE * size + 1e-5
-    # the bones that moved more than a quarter of the tolerance (over BONE_BUDGET): the frame
-    # sends a third of them or fewer
-    shown = np.concatenate([[b.position for b in h.bones] for h in nodes.handles])
-    bind = np.concatenate([np.asarray(h.bone_positions, np.float64) for h in nodes.handles])
-    sent = int(np.count_nonzero((shown != bind).any(axis=1)))
-    assert sent == nodes.bone_messages - bones
-    points = np.asarray(frame.positions, np.float64)
-    r, t = skinned.rigid_fit(nodes.reference, points[nodes.alive])
-    true = nodes._quantised((point_positions(nodes.groups, points) - t) @ r)
-    moves = np.linalg.norm(true + nodes.offset - nodes.key_bones, axis=1)
-    quarter = int(nodes.multiplicity[moves > nodes.delta].sum())
-    assert quarter > skinned.BONE_BUDGET
-    assert 3 * sent <= quarter, (sent, quarter)
-    for i in range(3, 8):  # the boost is spent: the wobble has key frames again
+    keys, chunk_keys = nodes.key_frames, nodes.chunk_keys
+    for _ in range(2):  # a frame of the 50 Hz stream
         sim.step()
-        nodes.update(_frame(sim, topo, i))
-    assert nodes.key_frames > keys
+    frame = _frame(sim, topo, 2)
+    sent.clear()
+    nodes.update(frame)
+    click_bytes, keyed = _wire_bytes(sent), nodes.chunk_keys - chunk_keys
+    assert nodes.key_frames == keys + 1 and nodes.key_causes["positions"] > 0
+    assert 0 < keyed <= len(nodes.layout) / 3, keyed
+    off = _off(nodes, frame)
+    assert off.max() <= tolerance, f"{100 * off.max() / size:.4f} % of the size"
+    shown = _shown(nodes)
+    a, b = nodes.layout.twins.T
+    assert np.linalg.norm(shown[a] - shown[b], axis=1).max() <= nodes.seam + 1e-5
+    for i in range(3, 6):  # the boost is spent: the wobble re-sends every chunk again
+        for _ in range(2):
+            sim.step()
+        sent.clear()
+        frame = _frame(sim, topo, i)
+        nodes.update(frame)
+        assert _off(nodes, frame).max() <= tolerance
+    assert nodes.chunk_keys - chunk_keys - keyed == 3 * len(nodes.layout), nodes.key_causes
+    whole = _wire_bytes(sent)  # a frame re-sending every chunk (what a click's first was)
+    assert 3 * click_bytes < whole, (click_bytes, whole)
     sim.clear_local_force()
     nodes.remove()
 

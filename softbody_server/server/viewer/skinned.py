@@ -1,21 +1,23 @@
 """The browser mesh as skinned meshes: the browser embeds the mesh, each frame moves the bones.
 
 Sending every vertex of every frame costs 12 bytes per vertex per palette part (354 KB per frame
-for the default bunny). Here each palette part (:mod:`.palette`) is one viser skinned mesh whose
-bones are the points its vertices use, with 4 weights per vertex: each cell split into 24
+for the default bunny). Here the mesh is skinned meshes (a palette part's chunks, below) whose
+bones are the points their vertices use, with 4 weights per vertex: each cell split into 24
 tetrahedra (corners, face centres, cell centre: the points are those of the trilinear map,
 means of 1, 4 or 8 particles; :func:`~softbody_server.runtime.attachment.refined_weights`),
 the vertex's barycentric coordinates in its tetrahedron. That is exact for any affine
 deformation of a cell and about 4 times closer to the trilinear map than a split into 6
 tetrahedra on the corners alone (0.08 % against 0.32 % of the body size in a hard push).
-Bones only translate (identity rotations) inside the part's scene node, whose pose
-``(R, t)`` is the body's rigid motion since the nodes were made (a least-squares fit of the
-particles, :func:`rigid_fit`), so three.js shows, for every vertex,
+Each palette part is split on a coarse spatial grid into *chunks* (:mod:`.chunks`), one
+viser skinned mesh each, all under one parent node (``/body/mesh``). Bones only translate
+(identity rotations) inside it; its pose ``(R, t)`` is the body's rigid motion since the nodes
+were made (a least-squares fit of the particles, :func:`rigid_fit`), so three.js shows, for
+every vertex copy (a *row* of a chunk),
 
     v = R (v_key + sum_k w_k (b_k - b_k,key)) + t
 
-where ``b`` are the bone positions sent (in the node's frame) and ``v_key``, ``b_key`` the bind
-pose of the last *key frame*. A frame sends the node poses (2 messages per part) and one
+where ``b`` are the chunk's bone positions sent (in the node's frame) and ``v_key``, ``b_key``
+the chunk's bind pose of its last *key*. A frame sends the parent's pose (2 messages) and one
 ``SetBonePositionMessage`` per bone that moved most since it was last sent: more than the
 coarsest of :data:`SEND_STEPS` (fractions of the tolerance) that keeps the shown mesh within
 the tolerance (every moved bone when none does): a body that swings or rotates sends few
@@ -24,15 +26,20 @@ finer), so the messages' float64 numbers carry few mantissa bits and compress we
 zstd framing.
 
 The server computes exactly what the browser will show (the formula above, from the quantised
-bones) and compares it with the full-precision mesh (the physics's trilinear embedding): when a
+bones) and compares it with the full-precision mesh (the physics's trilinear embedding). When a
 vertex would be off by more than :data:`KEY_TOLERANCE` of the body's size, or a normal by more
-than :data:`NORMAL_TOLERANCE_DEG` (bones that only translate keep the key frame's normals), the
-frame is a key frame, and so is one whose bones would take more than :data:`BONE_BUDGET`
-messages: the parts' vertices are re-sent as the new bind pose with the bones' bind positions
-where the browser's bones already are (binary arrays only, no bone message: the bytes of a
-plain frame for little CPU), each bone keeping its offset from its point until the next key.
-So what the user sees stays within the tolerance of the full mesh,
-and a body that moves rigidly or deforms smoothly costs only its node poses and a few bones.
+than :data:`NORMAL_TOLERANCE_DEG` (bones that only translate keep the key's normals), or the
+bones would take more than :data:`BONE_BUDGET` messages, an ordinary frame keys every chunk:
+their vertices are re-sent as the new bind pose with the bones' bind positions where the
+browser's bones already are (binary arrays only, no bone message), each bone keeping its offset
+from its point until the next key. The first frame with a click's push (:meth:`~SkinnedMeshNodes.
+boost_after`) is planned per chunk instead: the cells under the click deform past what the
+4-weight skinning shows (~0.45 % of the size for the default click on the default bunny), so
+that frame used to re-send the whole mesh (353 KB on the wire, 140 ms on a 20 Mbit/s link);
+now it keys only the chunks that need it (and those whose vertex copies would be more than
+:data:`SEAM_TOLERANCE` from a keyed neighbour's) and moves the other chunks' bones (121 KB).
+So what the user sees stays within the tolerance of the full mesh, and a body that moves
+rigidly or deforms smoothly costs only its node pose and a few bones.
 """
 
 from __future__ import annotations
@@ -44,6 +51,13 @@ import numpy as np
 
 from softbody_server.runtime.attachment import point_positions, refined_weights
 from softbody_server.runtime.frames import Frame, Topology
+from softbody_server.server.viewer.chunks import (
+    choose_bones,
+    chunk_max,
+    seam_chunks,
+    split_chunks,
+)
+from softbody_server.server.viewer.chunks import norm2 as _norm2
 from softbody_server.server.viewer.grab_hull import GrabHull
 from softbody_server.server.viewer.palette import part_style
 from softbody_server.server.viewer.render_nodes import RenderNodes
@@ -51,6 +65,16 @@ from softbody_server.server.viewer.render_nodes import RenderNodes
 #: Largest distance between a vertex as shown and the full-precision mesh, as a fraction of the
 #: body's size (the longest side of its rest bounding box), before a key frame.
 KEY_TOLERANCE = 8e-4
+#: Largest distance between two copies of a vertex as shown (in two chunks keyed at different
+#: frames), as a fraction of the body's size, before the chunks are keyed: a crack between
+#: chunks at most this wide (0.25 px of a body 600 px tall).
+SEAM_TOLERANCE = KEY_TOLERANCE / 2
+#: [bytes] a bone message's estimated share of the wire (msgpack, zstd): a chunk whose bone
+#: messages would cost more than its key's arrays (12 bytes a row and a bone) is keyed instead.
+MESSAGE_BYTES = 24
+#: A frame whose keyed chunks hold more than this fraction of the key bytes of all chunks
+#: keys them all (a wobbling body's frame): its bones would cost messages for little.
+KEY_ALL = 0.6
 #: Largest angle [degrees] between a normal as shown (the key frame's) and the full mesh's.
 NORMAL_TOLERANCE_DEG = 20.0
 #: Bone messages one frame may take (each costs the server ~3 us to queue and ~5 us per browser
@@ -93,27 +117,31 @@ def quantum(size: float) -> float:
 
 
 class SkinnedMeshNodes(RenderNodes):
-    """The deformed mesh as one skinned mesh per palette colour (see the module docstring)."""
+    """The deformed mesh as skinned chunks of the palette parts (see the module docstring)."""
 
     outputs = frozenset({"positions", "mesh"})
 
-    def __init__(self, scene, on_drag, parts: Callable, *, opacity) -> None:
+    def __init__(self, scene, on_drag, parts: Callable, *, opacity, grid: int | None = None):
         super().__init__(scene, on_drag)
         self._parts_of = parts
         self.opacity = opacity
+        self.grid = grid
+        #: frames with a key (some chunk re-sent), and chunks re-sent over all frames
         self.key_frames = 0
-        #: key frames for positions (the bones alone off by more than the tolerance), normals
-        self.key_causes = {"positions": 0, "budget": 0, "normals": 0}
+        self.chunk_keys = 0
+        #: frames with chunks keyed because of each cause
+        self.key_causes = {"positions": 0, "budget": 0, "normals": 0, "bytes": 0, "seams": 0}
         self.bone_messages = 0
         #: [m] the worst distance of a vertex shown through its bones from the full mesh
         self.max_error = 0.0
+        self.chunk_handles: list = []
         self._queue = getattr(scene, "_queue_scene_message", None)
         #: [s] simulated time of a click's push (:meth:`boost_after`); None: no pending click
         self._boost_after: float | None = None
 
     def boost_after(self, sim_time: float) -> None:
         """The first frame later than ``sim_time`` [s] (the push applied) may take
-        :data:`CLICK_BONE_BUDGET` bone messages instead of becoming a key frame."""
+        :data:`CLICK_BONE_BUDGET` bone messages before chunks are keyed for the budget."""
         self._boost_after = float(sim_time)
 
     # ------------------------------------------------------------------------------ create
@@ -125,121 +153,217 @@ class SkinnedMeshNodes(RenderNodes):
         self.size = float(np.ptp(rest, axis=0).max()) if len(rest) else 1.0
         self.q = quantum(self.size)
         self.tolerance = KEY_TOLERANCE * self.size
+        self.seam = SEAM_TOLERANCE * self.size
         self.min_cos = math.cos(math.radians(NORMAL_TOLERANCE_DEG))
-        self.groups, self.particles, w = refined_weights(topo.attachment)
-        self.w = w.astype(np.float64)
+        self.groups, particles, w = refined_weights(topo.attachment)
         self.alive = np.asarray(topo.alive, bool)
-        self.delta = SEND_STEPS[-1] * self.tolerance  # the finest step
         parts = self._parts_of(topo)
-        self.sent = self._quantised(point_positions(self.groups, frame.positions))
+        self.layout = lay = split_chunks(
+            parts.vertex_ids, parts.faces, rest, particles, w, len(self.groups), self.grid
+        )
+        self.key_bytes = 12 * (np.diff(lay.row_start) + np.diff(lay.slot_start))  # per chunk
         self.pose = (np.eye(3), np.zeros(3))
         self.reference = np.asarray(frame.positions, np.float64)[self.alive]
-        self._key(frame, self.sent)  # offsets 0
-        bones_q = self.sent
-        self.bones, self.local = [], []
+        true = self._true(frame, self.pose)
+        self.sent, self.key_bones = true.copy(), true.copy()
+        self.offset = np.zeros_like(true)
+        local, normals = self._local_mesh(frame, self.pose)
+        self.key_normals = normals()
+        self.anchor = local - lay.skin @ self.key_bones  # shown = anchor + skin @ bones
+        self.shown = local.copy()  # (R, 3) the rows as the browser shows them (node frame)
+        #: every chunk keyed at the same frame since (copies of a vertex show alike)
+        self.synced = True
+        self.frame_node = self.scene.add_frame("/body/mesh", show_axes=False)
         identity = np.array([1.0, 0.0, 0.0, 0.0])
-        for i, (ids, faces) in enumerate(zip(parts.vertex_ids, parts.faces, strict=True)):
-            part_particles = self.particles[ids]
-            bones = np.unique(part_particles)
-            local = np.searchsorted(bones, part_particles)
+        for c, faces in enumerate(lay.faces):
+            rows, slots = lay.rows(c), lay.slots(c)
+            n = slots.stop - slots.start
             # viser takes the 4 largest of a dense (V, B) weight matrix: the others are -inf so
             # that a negative weight (a vertex outside its cell) is among the 4 it keeps
-            dense = np.full((len(ids), len(bones)), -np.inf, np.float32)
-            np.put_along_axis(dense, local, w[ids], axis=1)
+            dense = np.full((rows.stop - rows.start, n), -np.inf, np.float32)
+            np.put_along_axis(dense, lay.row_slots[rows] - slots.start, w[lay.row_vertex[rows]],
+                              axis=1)  # fmt: skip
             handle = self.scene.add_mesh_skinned(
-                f"/body/mesh/{i}",
-                self.key_vertices[ids].astype(np.float32),
+                f"/body/mesh/{c}",
+                local[rows].astype(np.float32),
                 faces,
-                bone_wxyzs=np.tile(identity, (len(bones), 1)),
-                bone_positions=bones_q[bones],
+                bone_wxyzs=np.tile(identity, (n, 1)),
+                bone_positions=self.key_bones[slots],
                 skin_weights=dense,
-                **part_style(parts.palette[i], self.opacity),
+                **part_style(parts.palette[lay.part[c]], self.opacity),
             )
-            self.handles.append(handle)  # not draggable: the hull is (:mod:`.grab_hull`)
-            self.bones.append(bones)
-            self.local.append(local)
-        self.part_ids = parts.vertex_ids
+            self.chunk_handles.append(handle)  # not draggable: the hull is (:mod:`.grab_hull`)
+        self.handles = [*self.chunk_handles, self.frame_node]  # children removed first
+        self._bones_of = [h.bones for h in self.chunk_handles]
+        self._row_slices = [lay.rows(c) for c in range(len(lay))]
+        self._slot_slices = [lay.slots(c) for c in range(len(lay))]
         self.hull = GrabHull(self.scene, self.on_drag, topo.cells, self.alive,
                              frame.positions, topo.cell_size)  # fmt: skip
-        self.multiplicity = np.zeros(len(self.groups), np.int64)  # parts using each point
-        for bones in self.bones:
-            self.multiplicity[bones] += 1
 
     def _quantised(self, positions: np.ndarray) -> np.ndarray:
         return np.rint(np.asarray(positions, np.float64) / self.q) * self.q
 
-    def _key(self, frame: Frame, true: np.ndarray) -> None:
-        """A new bind pose in the node's frame: the bones where the browser has them (no bone
-        message), the vertices that make the shown mesh the full-precision one
-        (``R^T (v - t)``), and each bone's offset from its point (``true``), which later
-        targets keep so that a stale bone's offset never shows."""
-        r, t = self.pose
-        self.key_vertices = (np.asarray(frame.mesh_vertices, np.float64) - t) @ r
-        self.key_normals = np.asarray(frame.mesh_normals, np.float64) @ r
-        self.key_bones = self.sent.copy()
-        self.offset = self.sent - true
+    def _true(self, frame: Frame, pose) -> np.ndarray:
+        """``(S, 3)``: each slot's point in the node's frame, ``R^T (x - t)``, quantised."""
+        r, t = pose
+        points = point_positions(self.groups, np.asarray(frame.positions, np.float64))
+        return self._quantised((points - t) @ r)[self.layout.slot_point]
+
+    def _local_mesh(self, frame: Frame, pose) -> tuple[np.ndarray, Callable[[], np.ndarray]]:
+        """``(R, 3)`` each row's full-precision vertex in the node's frame, and a function
+        giving its normal there (computed when asked)."""
+        r, t = pose
+        rows = self.layout.row_vertex
+        vertices = np.take((np.asarray(frame.mesh_vertices, np.float64) - t) @ r, rows, axis=0)
+        cache = []
+
+        def normals() -> np.ndarray:
+            if not cache:
+                cache.append(np.take(np.asarray(frame.mesh_normals, np.float64) @ r, rows, axis=0))
+            return cache[0]
+
+        return vertices, normals
 
     # ------------------------------------------------------------------------------ update
-    def shown_vertices(self, bones: np.ndarray | None = None, pose=None) -> np.ndarray:
-        """``(V, 3) float64``: the vertices the browser shows for bone positions ``bones`` and
-        node pose ``pose = (R, t)`` (default: those last sent)."""
-        b = self.sent if bones is None else bones
+    def shown_rows(self, bones: np.ndarray | None = None, pose=None) -> np.ndarray:
+        """``(R, 3) float64``: every chunk row (a vertex copy, the layout's ``row_vertex``) as
+        the browser shows it for slot bone positions ``bones`` and node pose ``pose = (R, t)``
+        (default: those last sent)."""
         r, t = self.pose if pose is None else pose
-        d = (b - self.key_bones)[self.particles]  # (V, 4, 3)
-        return (self.key_vertices + np.einsum("vk,vkd->vd", self.w, d)) @ r.T + t
+        if bones is None and self.shown is None:
+            self.shown = self.anchor + self.layout.skin @ self.sent
+        local = self.shown if bones is None else self.anchor + self.layout.skin @ bones
+        return local @ r.T + t
 
-    def _error(self, frame: Frame, bones: np.ndarray, pose) -> float:
-        """The worst distance [m] of a vertex as shown from the full-precision mesh."""
-        off = self.shown_vertices(bones, pose) - np.asarray(frame.mesh_vertices, np.float64)
-        return math.sqrt(np.einsum("vd,vd->v", off, off).max(initial=0.0))
+    def _plan(self, frame: Frame):
+        """``(keyed (C,) mask, bones (S, 3), true (S, 3), pose, local, normals, shown)``: the node
+        pose, the chunks to re-send (a key) and the bones to send to the others.
 
-    def _bones_for(self, frame: Frame) -> tuple[np.ndarray | None, np.ndarray, tuple]:
-        """``(bones, true, pose)``: the node pose, the points where they are in the node's
-        frame (``true``), and the bone positions to send; ``bones`` is ``None`` when the frame
-        must be a key frame (the bones cannot show it within the tolerances, or only in more
-        than :data:`BONE_BUDGET` messages; :data:`CLICK_BONE_BUDGET` for a click's first
-        frame, :meth:`boost_after`)."""
-        budget = BONE_BUDGET
-        if self._boost_after is not None and frame.sim_time > self._boost_after:
-            budget, self._boost_after = CLICK_BONE_BUDGET, None
+        An ordinary frame is planned as a whole (:meth:`_plan_all`): every chunk keyed, or
+        none. The first frame with a click's push (:meth:`boost_after`) keys only the chunks
+        that need it (:meth:`_plan_chunks`)."""
+        click = self._boost_after is not None and frame.sim_time > self._boost_after
+        if click:
+            self._boost_after = None
         p = np.asarray(frame.positions, np.float64)
-        r, t = rigid_fit(self.reference, p[self.alive])
-        points = point_positions(self.groups, p)
-        true = self._quantised((points - t) @ r)  # R^T (x - t), in the node's frame
+        pose = rigid_fit(self.reference, p[self.alive])
+        true = self._true(frame, pose)
+        local, normals = self._local_mesh(frame, pose)
         target = true + self.offset
-        moves = np.einsum("pd,pd->p", target - self.sent, target - self.sent)
-        for step in SEND_STEPS:  # the bones that moved most, as few as the tolerance allows
-            bones = np.where((moves > (step * self.tolerance) ** 2)[:, None], target, self.sent)
-            error = self._error(frame, bones, (r, t))
-            if error <= self.tolerance:
-                break
-        else:  # the small moves add up somewhere: send every moved bone
-            bones = target
-            error = self._error(frame, bones, (r, t))
-        if error > self.tolerance:
-            self.key_causes["positions"] += 1
-            return None, true, (r, t)
-        if self._count(bones) > budget:
-            self.key_causes["budget"] += 1
-            return None, true, (r, t)
-        normals = np.asarray(frame.mesh_normals, np.float64)
-        if np.einsum("vd,vd->v", self.key_normals @ r.T, normals).min(initial=1.0) < self.min_cos:
-            self.key_causes["normals"] += 1
-            return None, true, (r, t)
-        self.max_error = max(self.max_error, error)
-        return bones, true, (r, t)
+        plan = self._plan_chunks if click else self._plan_all
+        keyed, bones, shown, error = plan(target, local, normals)
+        if keyed.all():
+            bones, shown = self.sent.copy(), local
+        else:
+            self.max_error = max(self.max_error, error)
+        return keyed, bones, true, pose, local, normals, shown
 
-    def _count(self, bones: np.ndarray) -> int:
-        """Bone messages that sending ``bones`` takes (a point is a bone of every part using it)."""
-        return int(self.multiplicity[(bones != self.sent).any(axis=1)].sum())
+    def _plan_all(self, target, local, normals):
+        """An ordinary frame: the bones that moved most, as few as the tolerance allows (the
+        coarsest of :data:`SEND_STEPS` for the whole mesh, so copies of a point move alike), or
+        a key of every chunk when no step shows the mesh within the tolerances, when the bones
+        take more than :data:`BONE_BUDGET` messages, or when, after a click's frame keyed some
+        chunks only, two copies of a vertex would be more than :data:`SEAM_TOLERANCE` apart."""
+        lay = self.layout
+        every = np.ones(len(lay), bool)
+        tol2 = self.tolerance**2
+        if self.synced:  # the copies of a point / a vertex are alike: one of each will do
+            n = len(self.groups)
+            target_x, sent_x = np.zeros((n, 3)), np.zeros((n, 3))
+            target_x[lay.slot_point], sent_x[lay.slot_point] = target, self.sent
+            vertex = lay.vertex_row
+            anchor_x, local_x, skin = self.anchor[vertex], local[vertex], lay.vertex_skin
+        else:
+            target_x, sent_x, anchor_x, local_x, skin = (
+                target,
+                self.sent,
+                self.anchor,
+                local,
+                lay.skin,
+            )
+        moves = _norm2(target_x - sent_x)
+
+        def trial(step):  # the bones that moved more than step * tolerance, what they show
+            bones = np.where((moves > (step * self.tolerance) ** 2)[:, None], target_x, sent_x)
+            shown = anchor_x + skin @ bones
+            return bones, shown, _norm2(shown - local_x).max(initial=0.0)
+
+        bones, shown, error = trial(SEND_STEPS[0])  # the fewest bones (a body moving rigidly)
+        if error <= tol2:
+            pass
+        elif trial(0.0)[2] > tol2:  # every moved bone: else no step will do
+            self.key_causes["positions"] += 1
+            return every, target, local, 0.0
+        else:
+            for step in (*SEND_STEPS[1:], 0.0):
+                bones, shown, error = trial(step)
+                if error <= tol2:
+                    break
+        error = math.sqrt(error)
+        if self.synced:  # the rows as shown: computed when asked (:meth:`shown_rows`)
+            bones, shown = bones[lay.slot_point], None
+        if int((bones != self.sent).any(axis=1).sum()) > BONE_BUDGET:
+            self.key_causes["budget"] += 1
+            return every, bones, shown, error
+        if np.einsum("rd,rd->r", self.key_normals, normals()).min(initial=1.0) < self.min_cos:
+            self.key_causes["normals"] += 1
+            return every, bones, shown, error
+        if not self.synced and seam_chunks(lay, ~every, shown, local, self.seam).any():
+            self.key_causes["seams"] += 1
+            return every, bones, shown, error
+        return ~every, bones, shown, error
+
+    def _plan_chunks(self, target, local, normals):
+        """A click's first frame: per chunk, the bones that moved most (the coarsest of
+        :data:`SEND_STEPS` that shows it within the tolerance), and keys of the chunks whose
+        bones cannot show them within the tolerances, whose bone messages would cost more
+        bytes than their key (:data:`MESSAGE_BYTES`), beyond :data:`CLICK_BONE_BUDGET`
+        messages (the chunks with most messages per key byte first), or with a copy of a
+        vertex more than :data:`SEAM_TOLERANCE` from another copy; every chunk when those
+        hold more than :data:`KEY_ALL` of the key bytes."""
+        lay = self.layout
+        bones, shown, keyed = choose_bones(
+            lay, self.anchor, self.sent, target, local, [t * self.tolerance for t in SEND_STEPS]
+        )
+        self._cause("positions", keyed)
+        count = np.bincount(lay.slot_chunk[(bones != self.sent).any(axis=1)], minlength=len(lay))
+        costly = ~keyed & (MESSAGE_BYTES * count > self.key_bytes)
+        self._cause("bytes", costly)
+        keyed |= costly
+        dots = np.einsum("rd,rd->r", self.key_normals, normals())
+        bent = ~keyed & (chunk_max(-dots, lay.row_start) > -self.min_cos)
+        self._cause("normals", bent)
+        keyed |= bent
+        over = np.zeros(len(lay), bool)
+        left = int(count[~keyed].sum()) - CLICK_BONE_BUDGET
+        if left > 0:  # the chunks with most messages per byte of their key
+            order = np.argsort(-(count / np.maximum(self.key_bytes, 1)) - keyed)
+            take = np.cumsum(count[order]) - count[order] < left
+            over[order[take & ~keyed[order]]] = True
+        self._cause("budget", over)
+        keyed |= over
+        seams = seam_chunks(lay, keyed, shown, local, self.seam)
+        self._cause("seams", seams)
+        keyed |= seams
+        if self.key_bytes[keyed].sum() > KEY_ALL * self.key_bytes.sum():
+            keyed[:] = True  # most of the mesh: all of it, and no bone message
+        rows, slots = keyed[lay.row_chunk], keyed[lay.slot_chunk]
+        shown[rows], bones[slots] = local[rows], self.sent[slots]
+        free = ~rows
+        error = math.sqrt(_norm2(shown[free] - local[free]).max(initial=0.0))
+        return keyed, bones, shown, error
+
+    def _cause(self, name: str, chunks: np.ndarray) -> None:
+        if chunks.any():
+            self.key_causes[name] += 1
 
     def prepare(self, frame: Frame) -> None:
-        """The numpy part of :meth:`update` (the bones to send, a key frame or not), done
+        """The numpy part of :meth:`update` (the chunks to key, the bones to send), done
         outside viser's ``atomic()`` block: while that block is open viser sends nobody
         anything."""
         self._prepared = None
         if self.handles and frame.positions is not None and frame.mesh_vertices is not None:
-            self._prepared = (frame, *self._bones_for(frame))
+            self._prepared = (frame, *self._plan(frame))
 
     def update(self, frame: Frame) -> int:
         prepared = getattr(self, "_prepared", None)
@@ -249,33 +373,70 @@ class SkinnedMeshNodes(RenderNodes):
         self._prepared = None
         if prepared is None:
             return 0
-        _, bones, true, self.pose = prepared
+        _, keyed, bones, true, self.pose, local, normals, self.shown = prepared
         r, t = self.pose
         self.hull.update((np.asarray(frame.positions, np.float64) - t) @ r, self._queue)
-        if bones is None:  # binary arrays only: the bytes of a plain frame, little CPU
-            self._key(frame, true)
-            self.key_frames += 1
-            nbytes = 0
-            for handle, ids, part in zip(self.handles, self.part_ids, self.bones, strict=True):
-                vertices = self.key_vertices[ids].astype(np.float32)
-                handle.vertices = vertices
-                handle.bone_positions = self.key_bones[part].astype(np.float32)
-                nbytes += vertices.nbytes + 12 * len(part)
-            self._send_pose()
-            return nbytes
         changed = (bones != self.sent).any(axis=1)
         self.sent = bones
         self._send_pose()
-        return self._send_bones(bones, changed)
+        nbytes = self._send_bones(bones, changed)
+        if keyed.any():
+            nbytes += self._key(keyed, true, local, normals)
+        return nbytes
+
+    def _key(self, keyed: np.ndarray, true, local, normals) -> int:
+        """Re-send the ``keyed`` chunks as a new bind pose: their bones' bind positions where
+        the browser has them (no bone message), the vertices that make them show the
+        full-precision mesh (``local``), and each bone's offset from its point (``true``),
+        which later targets keep so that a stale bone's offset never shows. Returns the bytes
+        of the arrays."""
+        from viser._messages import SceneNodeUpdateMessage
+
+        lay = self.layout
+        moved = np.zeros(len(lay), bool)  # chunks whose bones' bind positions change
+        if keyed.all():  # a whole key (a wobbling body's frames): no masks
+            moved[lay.slot_chunk[(self.key_bones != self.sent).any(axis=1)]] = True
+            self.key_bones, self.offset = self.sent.copy(), self.sent - true
+            self.key_normals, self.anchor = normals(), local - lay.skin @ self.sent
+        else:
+            rows = np.flatnonzero(keyed[lay.row_chunk])
+            slots = np.flatnonzero(keyed[lay.slot_chunk])
+            moved[lay.slot_chunk[slots[(self.key_bones[slots] != self.sent[slots]).any(1)]]] = True
+            self.key_bones[slots] = self.sent[slots]
+            self.offset[slots] = self.sent[slots] - true[slots]
+            self.key_normals[rows] = normals()[rows]
+            self.anchor[rows] = local[rows] - (lay.skin @ self.key_bones)[rows]
+        self.synced = bool(keyed.all()) or (self.synced and not keyed.any())
+        self.key_frames += 1
+        vertices, binds = local.astype(np.float32), self.key_bones.astype(np.float32)
+        nbytes = 0
+        moved = moved.tolist()
+        for c in np.flatnonzero(keyed).tolist():  # fresh arrays, never written again
+            handle, v = self.chunk_handles[c], vertices[self._row_slices[c]]
+            updates = {"vertices": v}
+            nbytes += v.nbytes
+            if moved[c]:
+                updates["bone_positions"] = b = binds[self._slot_slices[c]]
+                nbytes += b.nbytes
+            self.chunk_keys += 1
+            if self._queue is None:
+                for name, value in updates.items():
+                    setattr(handle, name, value)
+                continue
+            props = handle._impl.props  # what the handle shows is what was sent
+            for name, value in updates.items():
+                setattr(props, name, value)
+            self._queue(SceneNodeUpdateMessage(handle.name, updates))
+        return nbytes
 
     def _send_pose(self) -> None:
-        """Every part's node pose, sent in every frame even when unchanged (the setters skip
-        unchanged values): a browser's frame clock, and 2 small messages per part."""
+        """The chunks' parent node pose (and the hull's), sent in every frame even when
+        unchanged (the setters skip unchanged values): a browser's frame clock."""
         from viser._messages import SetOrientationMessage, SetPositionMessage
 
         r, t = self.pose
         wxyz, position = _wxyz(r), tuple(float(x) for x in t)
-        for handle in self.handles + self.hull.all_handles()[:1]:
+        for handle in [self.frame_node, *self.hull.all_handles()[:1]]:
             if self._queue is None:
                 handle.wxyz, handle.position = wxyz, position
                 continue
@@ -294,26 +455,27 @@ class SkinnedMeshNodes(RenderNodes):
         if hull is not None:
             hull.remove()
         super().remove()
+        self.chunk_handles = []
 
-    def _send_bones(self, bones_q: np.ndarray, changed: np.ndarray) -> int:
-        """One ``SetBonePositionMessage`` per changed bone of every part; returns the bytes of
-        their numbers (3 float64 each, before viser's compression)."""
+    def _send_bones(self, bones: np.ndarray, changed: np.ndarray) -> int:
+        """One ``SetBonePositionMessage`` per changed slot (a bone of a chunk); returns the
+        bytes of their numbers (3 float64 each, before viser's compression)."""
         from viser._messages import SetBonePositionMessage
 
-        count = 0
-        for handle, bones in zip(self.handles, self.bones, strict=True):
-            moved = np.flatnonzero(changed[bones])
-            if not len(moved):
-                continue
-            values = bones_q[bones[moved]].tolist()
+        lay = self.layout
+        moved = np.flatnonzero(changed)
+        if not len(moved):
+            return 0
+        chunks = lay.slot_chunk[moved]
+        local = (moved - lay.slot_start[chunks]).tolist()
+        values = bones[moved].tolist()
+        names = [h.name for h in self.chunk_handles]
+        for c, k, value in zip(chunks.tolist(), local, values, strict=True):
+            bone = self._bones_of[c][k]
             if self._queue is not None:  # viser's own queue: 3 us a bone, its setter 25 us
-                name, handles = handle.name, handle.bones
-                for k, value in zip(moved.tolist(), values, strict=True):
-                    self._queue(SetBonePositionMessage(name, k, tuple(value)))
-                    handles[k]._impl.position[:] = value  # the handle shows what was sent
+                self._queue(SetBonePositionMessage(names[c], k, tuple(value)))
+                bone._impl.position[:] = value  # the handle shows what was sent
             else:
-                for k, value in zip(moved.tolist(), values, strict=True):
-                    handle.bones[k].position = value
-            count += len(moved)
-        self.bone_messages += count
-        return 24 * count
+                bone.position = value
+        self.bone_messages += len(moved)
+        return 24 * len(moved)
