@@ -17,6 +17,7 @@ sparse products over all chunks at once, not a Python loop over them.
 from __future__ import annotations
 
 import dataclasses
+import os
 
 import numpy as np
 import scipy.sparse
@@ -26,7 +27,7 @@ import scipy.sparse
 #: unsplit, 121 KB at 2 (96 chunks), 101 KB at 3 (243), 114 KB at 4 (430); a frame that
 #: re-sends every chunk (a wobbling body) costs the streamer a message per chunk: at 3 it took
 #: ~35 % more CPU than the unsplit parts, at 2 about the same.
-CHUNK_GRID = 2
+CHUNK_GRID = int(os.environ.get("SOFTBODY_CHUNK_GRID", "2"))  # the variable: benchmarks
 #: ... and a grid cell holds about this many mesh vertices at least (a small mesh is split
 #: less: its chunks would be a few faces each).
 CHUNK_VERTICES = 600

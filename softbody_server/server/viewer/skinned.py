@@ -80,10 +80,14 @@ NORMAL_TOLERANCE_DEG = 20.0
 #: Bone messages one frame may take (each costs the server ~3 us to queue and ~5 us per browser
 #: to send); a frame that needs more is a key frame (binary arrays: bytes, not CPU).
 BONE_BUDGET = 600
-#: ... except in the first frame stepped with a new click's push: its bones go as bone messages
-#: rather than as a key frame (354 KB: 140 ms on a 20 Mbit/s link, and a geometry rebuild in
-#: the browser), so the push shows as soon as possible (issue 14's click-to-frame)
+#: ... except in the first frame stepped with a new click's push, planned chunk by chunk (the
+#: module docstring): the chunks away from the dent go as bones, up to this many messages
+#: (~11 bytes each on the wire), so the push shows as soon as possible (issue 14's
+#: click-to-frame)
 CLICK_BONE_BUDGET = 6000
+#: ... and so are the frames after it, up to this many in all, until one keys a chunk (the dent
+#: shows): a push applied just before a frame moves little in it (one physics step of two)
+CLICK_FRAMES = 3
 #: A frame sends only the bones that moved (since they were last sent) more than the first of
 #: these fractions of the tolerance that keeps the shown mesh within it, coarsest first (every
 #: moved bone when none does): e.g. ~580 messages instead of ~5,200 at a quarter of it for the
@@ -143,6 +147,7 @@ class SkinnedMeshNodes(RenderNodes):
         """The first frame later than ``sim_time`` [s] (the push applied) may take
         :data:`CLICK_BONE_BUDGET` bone messages before chunks are keyed for the budget."""
         self._boost_after = float(sim_time)
+        self._boost_frames = 0
 
     # ------------------------------------------------------------------------------ create
     def create(self, frame: Frame) -> None:
@@ -244,7 +249,9 @@ class SkinnedMeshNodes(RenderNodes):
         that need it (:meth:`_plan_chunks`)."""
         click = self._boost_after is not None and frame.sim_time > self._boost_after
         if click:
-            self._boost_after = None
+            self._boost_frames += 1
+            if self._boost_frames >= CLICK_FRAMES:
+                self._boost_after = None
         p = np.asarray(frame.positions, np.float64)
         pose = rigid_fit(self.reference, p[self.alive])
         true = self._true(frame, pose)
@@ -252,6 +259,8 @@ class SkinnedMeshNodes(RenderNodes):
         target = true + self.offset
         plan = self._plan_chunks if click else self._plan_all
         keyed, bones, shown, error = plan(target, local, normals)
+        if click and keyed.any():  # the dent shows: the frames after it are ordinary
+            self._boost_after = None
         if keyed.all():
             bones, shown = self.sent.copy(), local
         else:
