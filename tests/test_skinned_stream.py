@@ -197,6 +197,18 @@ def test_a_clicks_first_frame_re_sends_only_the_chunks_under_it(bunny):
     assert nodes.chunk_keys - chunk_keys - keyed == 3 * len(nodes.layout), nodes.key_causes
     whole = _wire_bytes(sent)  # a frame re-sending every chunk (what a click's first was)
     assert 3 * click_bytes < whole, (click_bytes, whole)
+    # the chunks keyed together again: the same body moved rigidly goes as the node pose alone
+    # (the copies of a bone that the click's frame moved differently keep their offsets)
+    from softbody_server.runtime.frames import Frame, LazyMesh, LoopStats
+
+    shift = np.array([0.02, 0.0, -0.01], np.float32)
+    moved = Frame(index=6, sim_time=float(sim.time) + 0.02, wall_time=0.0, topology=topo,
+                  stats=LoopStats(), positions=frame.positions + shift,
+                  mesh=LazyMesh(frame.mesh_vertices + shift, frame.mesh_normals))  # fmt: skip
+    keys, messages = nodes.key_frames, nodes.bone_messages
+    nodes.update(moved)
+    assert nodes.key_frames == keys and nodes.bone_messages - messages < 50, nodes.key_causes
+    assert _off(nodes, moved).max() <= tolerance
     sim.clear_local_force()
     nodes.remove()
 

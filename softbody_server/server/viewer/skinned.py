@@ -175,6 +175,7 @@ class SkinnedMeshNodes(RenderNodes):
         local, normals = self._local_mesh(frame, self.pose)
         self.key_normals = normals()
         self.anchor = local - lay.skin @ self.key_bones  # shown = anchor + skin @ bones
+        self.key_local = local.copy()  # (R, 3) the rows at their last key (node frame)
         self.shown = local.copy()  # (R, 3) the rows as the browser shows them (node frame)
         #: every chunk keyed at the same frame since (copies of a vertex show alike)
         self.synced = True
@@ -276,12 +277,13 @@ class SkinnedMeshNodes(RenderNodes):
         lay = self.layout
         every = np.ones(len(lay), bool)
         tol2 = self.tolerance**2
-        if self.synced:  # the copies of a point / a vertex are alike: one of each will do
+        if self.synced:  # every copy of a point moved alike since the key: one of each will do
             n = len(self.groups)
-            target_x, sent_x = np.zeros((n, 3)), np.zeros((n, 3))
-            target_x[lay.slot_point], sent_x[lay.slot_point] = target, self.sent
+            target_x, sent_x = np.zeros((n, 3)), np.zeros((n, 3))  # moves since the key
+            target_x[lay.slot_point] = target - self.key_bones
+            sent_x[lay.slot_point] = self.sent - self.key_bones
             vertex = lay.vertex_row
-            anchor_x, local_x, skin = self.anchor[vertex], local[vertex], lay.vertex_skin
+            anchor_x, local_x, skin = self.key_local[vertex], local[vertex], lay.vertex_skin
         else:
             target_x, sent_x, anchor_x, local_x, skin = (
                 target,
@@ -310,7 +312,7 @@ class SkinnedMeshNodes(RenderNodes):
                     break
         error = math.sqrt(error)
         if self.synced:  # the rows as shown: computed when asked (:meth:`shown_rows`)
-            bones, shown = bones[lay.slot_point], None
+            bones, shown = self.key_bones + bones[lay.slot_point], None
         if int((bones != self.sent).any(axis=1).sum()) > BONE_BUDGET:
             self.key_causes["budget"] += 1
             return every, bones, shown, error
@@ -407,6 +409,7 @@ class SkinnedMeshNodes(RenderNodes):
             moved[lay.slot_chunk[(self.key_bones != self.sent).any(axis=1)]] = True
             self.key_bones, self.offset = self.sent.copy(), self.sent - true
             self.key_normals, self.anchor = normals(), local - lay.skin @ self.sent
+            self.key_local = local
         else:
             rows = np.flatnonzero(keyed[lay.row_chunk])
             slots = np.flatnonzero(keyed[lay.slot_chunk])
@@ -415,6 +418,7 @@ class SkinnedMeshNodes(RenderNodes):
             self.offset[slots] = self.sent[slots] - true[slots]
             self.key_normals[rows] = normals()[rows]
             self.anchor[rows] = local[rows] - (lay.skin @ self.key_bones)[rows]
+            self.key_local[rows] = local[rows]
         self.synced = bool(keyed.all()) or (self.synced and not keyed.any())
         self.key_frames += 1
         vertices, binds = local.astype(np.float32), self.key_bones.astype(np.float32)
