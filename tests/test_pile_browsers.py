@@ -46,8 +46,10 @@ def test_pile_with_four_browsers_keeps_stepping_and_streaming():
     assert fig["physics_hz"] >= 20.0, fig
     assert fig["watchdog_events"] == 0, fig
     # The pile is re-dropped every 3 s: a Reset keeps the topology, so no browser's scene is
-    # rebuilt for it (before, each Reset rebuilt every node: seconds of the streamer's time);
-    # only a browser (re)connecting or leaving rebuilds.
-    assert fig["viewer_rebuilds"] <= fig["browser_connects"] + fig["browser_disconnects"], fig
+    # rebuilt for it (before, each Reset rebuilt every node: seconds of the streamer's time),
+    # nor for a browser (re)connecting or leaving (test_views: the others' nodes stay).
+    assert fig["viewer_rebuilds"] == 0, fig
+    # and no page threw or lost its connection (a removed skinned mesh can unmount a page)
+    assert not [e for e in fig["connection_events"] if "error" in e or "crash" in e], fig
     # Every missed deadline is either explained by the physics thread's CPU wait or not.
     assert fig["missed_explained_by_cpu_wait"] + fig["missed_unexplained"] == fig["missed"], fig

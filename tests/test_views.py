@@ -7,6 +7,8 @@ from __future__ import annotations
 
 from live import ViserClient, viewer_server, wait_for
 
+from softbody_server.runtime import commands
+
 
 class Browser(ViserClient):
     """A viser client (:class:`live.ViserClient`) that records every message it is sent."""
@@ -110,3 +112,38 @@ def test_a_frame_taken_before_a_views_outputs_does_not_leave_it_without_a_body()
             assert len(app.body_nodes()[0].vertices) > 0
         finally:
             a.close()
+
+
+def test_a_browser_joining_or_leaving_leaves_the_others_nodes_alone():
+    """Another browser connecting or leaving does not remove and remake the shown nodes: the new
+    one is replayed their latest state by viser. (Remaking them removed every browser's skinned
+    meshes, and viser's client can throw in a removed skinned mesh's cleanup and unmount the
+    whole page: ``scripts/probe_skinned_remove.py``.)"""
+
+    def removals(browser) -> list:
+        return [m for m in list(browser.messages) if m.get("type") == "RemoveSceneNodeMessage"
+                and str(m.get("name", "")).startswith("/body/")]  # fmt: skip
+
+    with viewer_server() as (app, loop):
+        a = Browser(app.port)
+        b = c = None
+        try:
+            wait_for(lambda: "/body/mesh/0" in a.node_names(), what="A's mesh")
+            shown = [id(h) for h in app.body_nodes()]
+            b = Browser(app.port)
+            wait_for(lambda: len(app.views) == 2, what="the second view")
+            # B is shown the body (the broadcast nodes' state, replayed) and A loses nothing
+            wait_for(lambda: "/body/mesh/0" in b.node_names(), what="B's mesh")
+            c = Browser(app.port)
+            wait_for(lambda: len(app.views) == 3, what="the third view")
+            b.close()
+            wait_for(lambda: len(app.views) == 2, what="B gone")
+            wait_for(lambda: "/body/mesh/0" in c.node_names(), what="C's mesh")
+            loop.send(commands.Reset()).result(10)  # frames keep going to the same nodes
+            wait_for(lambda: app.stream.frames >= 3, what="frames")
+            assert [id(h) for h in app.body_nodes()] == shown
+            assert not removals(a) and not removals(c), removals(a)[:3]
+        finally:
+            for browser in (a, b, c):
+                if browser is not None:
+                    browser.close()

@@ -225,7 +225,11 @@ class ViewerApp(ForcePanel, ClickTools, SceneStreamer, uploads.UploadActions):
                             cache=self.texture_cache)  # fmt: skip
                 self._build_view_gui(view)
                 self.views[client.client_id] = view
-                self.shared_view.needs_rebuild = True  # as before views: rebuilt on a connect
+                # The broadcast nodes are not made again: viser replays their latest state (the
+                # mesh, each bone's last move) to the new browser. Rebuilding them removed every
+                # other browser's skinned meshes, and viser's client can throw in a removed
+                # skinned mesh's cleanup and unmount the whole page
+                # (scripts/probe_skinned_remove.py)
             self._update_outputs()
             self._refresh()
         except Exception:  # a browser that left while we built its view
@@ -233,8 +237,7 @@ class ViewerApp(ForcePanel, ClickTools, SceneStreamer, uploads.UploadActions):
 
     def _remove_view(self, client) -> None:
         with self._lock:
-            view = self.views.pop(client.client_id, None)
-            self.shared_view.needs_rebuild = True
+            view = self.views.pop(client.client_id, None)  # the others' nodes stay (above)
         if view is not None:
             for handle in view.controls:
                 self.panel.forget(handle)
