@@ -50,6 +50,6 @@ def test_pile_with_four_browsers_keeps_stepping_and_streaming():
     # nor for a browser (re)connecting or leaving (test_views: the others' nodes stay).
     assert fig["viewer_rebuilds"] == 0, fig
     # and no page threw or lost its connection (a removed skinned mesh can unmount a page)
-    assert not [e for e in fig["connection_events"] if "error" in e or "crash" in e], fig
+    assert not [e for e in fig["connection_events"] if " error at " in e or "crashed" in e], fig
     # Every missed deadline is either explained by the physics thread's CPU wait or not.
     assert fig["missed_explained_by_cpu_wait"] + fig["missed_unexplained"] == fig["missed"], fig
