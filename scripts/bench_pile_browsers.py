@@ -100,13 +100,10 @@ class _Collect(logging.Handler):
 
 
 def watch_page(page, index: int, into: list[str]) -> None:
-    """Keeps what a page says about its connection: a crash, an uncaught error, viser's
-    client's "Disconnected! ... code=..." line (delivered when playwright is next called)."""
-
-    def console(message) -> None:
-        if message.type == "error" or "Disconnected" in message.text or "Failed to" in message.text:
-            into.append(f"page {index} at {time.perf_counter():.2f}: {message.text}")
-
+    """Keeps what a page says went wrong: a crash or an uncaught error, with the top of its JS
+    stack (delivered when playwright is next called: at the latest, closing the browser; the
+    figures list them after that). Not its console: playwright fetching every
+    console line of four busy pages put tens of seconds of backlog behind the next call."""
     page.on("crash", lambda _p: into.append(f"page {index} crashed at {time.perf_counter():.2f}"))
 
     def error(exc) -> None:
@@ -114,7 +111,6 @@ def watch_page(page, index: int, into: list[str]) -> None:
         into.append(f"page {index} error at {time.perf_counter():.2f}: {exc} {' '.join(where)}")
 
     page.on("pageerror", error)
-    page.on("console", console)
 
 
 def measure(
@@ -191,11 +187,6 @@ def measure(
                 break
             time.sleep(0.05)
         clients = len(app.server.get_clients())
-        for page in pages:
-            try:
-                page.evaluate("1")  # delivers the events playwright holds for the page
-            except Exception as exc:  # a crashed page
-                rebuilds.events.append(f"page {pages.index(page)} cannot be read: {exc}")
         stats = loop.stats
         grid_max = int(app.gui_grid.max)  # fitted from the measured cost (issue 15)
         events = list(loop.stats.events)
