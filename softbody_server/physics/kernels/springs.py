@@ -179,11 +179,10 @@ def _group_runs(X1, V1, run_ptr, runs, groups, bits, slot_rest, rest_tab, kscale
     each as one loop of its own length.
 
     ``X1, V1``: the ``(3, P)`` positions and velocities flattened (``X.reshape(3 * P)``, a view),
-    coordinate ``a`` of particle ``p`` at ``p + a P``. Read so, the loop of a run needs one
-    pointer per member stream set up from the row's offset and one shared index; through the
-    2-D arrays LLVM derived each of the 24 stream pointers of a run from the row stride (a
-    multiply each, with spills) at every run's set-up: bunny 40 about 8 % less per substep, a
-    block 1-5 % (same loads, same arithmetic: bit-identical)."""
+    coordinate ``a`` of particle ``p`` at ``p + a P``. Read so, a run's stream pointers are its
+    row offset plus one shared index, not each derived from the 2-D row stride; the same loads
+    and arithmetic (bit-identical), 1.5-2 % off the springs of the bunny at 40, inside the noise
+    in the fused kernel (``docs/physics/mesh_speed.md``, sixth stop)."""
     G = groups.shape[0]
     P1 = np.uintp(X1.shape[0] // 3)
     P2 = P1 + P1
