@@ -36,23 +36,24 @@ OPTS = dict(fastmath=True, nogil=True, error_model="numpy", **NOALIAS)
 
 
 @njit(**OPTS)
-def ker_runs(X1, V1, run_ptr, runs, groups, bits, slot_rest, rest_tab, kscale_tab, k, b, scratch,
+def ker_runs(X, V, run_ptr, runs, groups, bits, slot_rest, rest_tab, kscale_tab, k, b, scratch,
              nine):  # fmt: skip
     """The package's spring loop over every block (``nine`` unused: same signature)."""
-    P = X1.shape[0] // 3
+    P = X.shape[1]
     for blk in range((P + BLOCK - 1) // BLOCK):
         s = blk * BLOCK
-        _block_springs(X1, V1, run_ptr, runs, groups, bits, slot_rest, rest_tab, kscale_tab, k,
+        _block_springs(X, V, run_ptr, runs, groups, bits, slot_rest, rest_tab, kscale_tab, k,
                        b, blk, s, min(BLOCK, P - s), scratch[blk], False, True, FT, ZERO, ONE,
                        TINY)  # fmt: skip
 
 
 def nine_kernel(G: int):
     """The segment loop for ``G`` groups of three, as source text compiled by numba."""
-    L = ["def ker_nine(X1, V1, run_ptr, runs, groups, bits, slot_rest, rest_tab, kscale_tab, k,",
+    L = ["def ker_nine(X, V, run_ptr, runs, groups, bits, slot_rest, rest_tab, kscale_tab, k,",
          "             b, scratch, nine):",
          "    seg_ptr, segs, ok = nine",
-         "    P = X1.shape[0] // 3",
+         "    P = X.shape[1]",
+         "    X1 = X.reshape(3 * P); V1 = V.reshape(3 * P)  # flat: one pointer per stream",
          "    P1 = np.uintp(P); P2 = P1 + P1",
          "    B1 = np.uintp(BLOCK); B2 = np.uintp(2 * BLOCK)"]  # fmt: skip
     for g in range(G):
@@ -62,7 +63,7 @@ def nine_kernel(G: int):
     L += ["    for blk in range((P + BLOCK - 1) // BLOCK):",
           "        s = blk * BLOCK; n = min(BLOCK, P - s); f = scratch[blk]",
           "        if not ok[blk]:",
-          "            _block_springs(X1, V1, run_ptr, runs, groups, bits, slot_rest, rest_tab,",
+          "            _block_springs(X, V, run_ptr, runs, groups, bits, slot_rest, rest_tab,",
           "                           kscale_tab, k, b, blk, s, n, f, False, True, FT, ZERO, ONE,",
           "                           TINY)",
           "            continue",
@@ -159,8 +160,7 @@ def main() -> int:
         outs = []
         for ker in (ker_runs, ker_nine):
             sc = np.zeros_like(a.scratch)
-            cases[name, ker] = (X.reshape(-1), V.reshape(-1), *top, a.c[kn.C_K], a.c[kn.C_B],
-                                sc, nine)  # fmt: skip
+            cases[name, ker] = (X, V, *top, a.c[kn.C_K], a.c[kn.C_B], sc, nine)
             ker(*cases[name, ker])
             outs.append(sc)
         print(f"{name}: {len(top[1])} runs, {len(nine[1])} segments, {int((~nine[2]).sum())} "

@@ -82,12 +82,10 @@ fold away.
 
 
 @njit(inline="always")
-def _run_springs(X1, V1, P1, P2, bits, rest_tab, kscale_tab, k, b, s, i0, nch, W, lo, hi, offs,
-                 slots, f, TABLE, DAMP, FT, ONE, TINY):  # fmt: skip
+def _run_springs(X, V, bits, rest_tab, kscale_tab, k, b, s, i0, nch, W, lo, hi, offs, slots, f,
+                 TABLE, DAMP, FT, ONE, TINY):  # fmt: skip
     """The springs of one run (``_SPRING_LOOP_DOC``) into ``f``: ``nch`` loops of ``W`` lanes
-    from block-local particle ``i0``, lanes outside ``lo .. hi`` masked. ``X1, V1`` are the
-    ``(3, P)`` positions and velocities flattened (``P1 = P``, ``P2 = 2 P``, see
-    :func:`_group_runs`).
+    from block-local particle ``i0``, lanes outside ``lo .. hi`` masked.
 
     The lane arithmetic is written out once per group member: with an inlined helper function
     for it (returning the term and its vector) the serial kernels (``parallel=False``, small
@@ -108,25 +106,25 @@ def _run_springs(X1, V1, P1, P2, bits, rest_tab, kscale_tab, k, b, s, i0, nch, W
             p = np.uintp(s + i)
             inr = FT((i >= lo) & (i < hi))
             bp = bits[p]
-            x0 = X1[p]
-            y0 = X1[p + P1]
-            z0 = X1[p + P2]
+            x0 = X[0, p]
+            y0 = X[1, p]
+            z0 = X[2, p]
             if DAMP:
-                u0 = V1[p]
-                v0 = V1[p + P1]
-                w0 = V1[p + P2]
+                u0 = V[0, p]
+                v0 = V[1, p]
+                w0 = V[2, p]
             # member 0
             j = np.uintp(s + i + o0)
-            dx = X1[j] - x0
-            dy = X1[j + P1] - y0
-            dz = X1[j + P2] - z0
+            dx = X[0, j] - x0
+            dy = X[1, j] - y0
+            dz = X[2, j] - z0
             inv_l = ONE / np.sqrt(max(dx * dx + dy * dy + dz * dz, TINY))
             if TABLE:
                 fs = k * kscale_tab[k0, p] * (ONE - rest_tab[k0, p] * inv_l)
             else:
                 fs = k * (ONE - L0 * inv_l)
             if DAMP:
-                fs += (b * ((V1[j] - u0) * dx + (V1[j + P1] - v0) * dy + (V1[j + P2] - w0) * dz)
+                fs += (b * ((V[0, j] - u0) * dx + (V[1, j] - v0) * dy + (V[2, j] - w0) * dz)
                        * inv_l * inv_l)  # fmt: skip
             fs *= inr * FT((bp >> b0) & 1)
             fx = fs * dx
@@ -134,16 +132,16 @@ def _run_springs(X1, V1, P1, P2, bits, rest_tab, kscale_tab, k, b, s, i0, nch, W
             fz = fs * dz
             # member 1
             j = np.uintp(s + i + o1)
-            dx = X1[j] - x0
-            dy = X1[j + P1] - y0
-            dz = X1[j + P2] - z0
+            dx = X[0, j] - x0
+            dy = X[1, j] - y0
+            dz = X[2, j] - z0
             inv_l = ONE / np.sqrt(max(dx * dx + dy * dy + dz * dz, TINY))
             if TABLE:
                 fs = k * kscale_tab[k1, p] * (ONE - rest_tab[k1, p] * inv_l)
             else:
                 fs = k * (ONE - L1 * inv_l)
             if DAMP:
-                fs += (b * ((V1[j] - u0) * dx + (V1[j + P1] - v0) * dy + (V1[j + P2] - w0) * dz)
+                fs += (b * ((V[0, j] - u0) * dx + (V[1, j] - v0) * dy + (V[2, j] - w0) * dz)
                        * inv_l * inv_l)  # fmt: skip
             fs *= inr * FT((bp >> b1) & 1)
             fx += fs * dx
@@ -151,16 +149,16 @@ def _run_springs(X1, V1, P1, P2, bits, rest_tab, kscale_tab, k, b, s, i0, nch, W
             fz += fs * dz
             # member 2
             j = np.uintp(s + i + o2)
-            dx = X1[j] - x0
-            dy = X1[j + P1] - y0
-            dz = X1[j + P2] - z0
+            dx = X[0, j] - x0
+            dy = X[1, j] - y0
+            dz = X[2, j] - z0
             inv_l = ONE / np.sqrt(max(dx * dx + dy * dy + dz * dz, TINY))
             if TABLE:
                 fs = k * kscale_tab[k2, p] * (ONE - rest_tab[k2, p] * inv_l)
             else:
                 fs = k * (ONE - L2 * inv_l)
             if DAMP:
-                fs += (b * ((V1[j] - u0) * dx + (V1[j + P1] - v0) * dy + (V1[j + P2] - w0) * dz)
+                fs += (b * ((V[0, j] - u0) * dx + (V[1, j] - v0) * dy + (V[2, j] - w0) * dz)
                        * inv_l * inv_l)  # fmt: skip
             fs *= inr * FT((bp >> b2) & 1)
             fx += fs * dx
@@ -172,20 +170,12 @@ def _run_springs(X1, V1, P1, P2, bits, rest_tab, kscale_tab, k, b, s, i0, nch, W
 
 
 @njit(inline="always")
-def _group_runs(X1, V1, run_ptr, runs, groups, bits, slot_rest, rest_tab, kscale_tab, k, b, blk,
-                s, f, WHOLE, TABLE, DAMP, FT, ONE, TINY):  # fmt: skip
+def _group_runs(X, V, run_ptr, runs, groups, bits, slot_rest, rest_tab, kscale_tab, k, b, blk, s,
+                f, WHOLE, TABLE, DAMP, FT, ONE, TINY):  # fmt: skip
     """Every run of block ``blk`` into ``f``, group by group: as ``length / GLANES`` loops of
     exactly ``GLANES`` lanes (``WHOLE``: every run's loop is a multiple of ``GLANES``), else
-    each as one loop of its own length.
-
-    ``X1, V1``: the ``(3, P)`` positions and velocities flattened (``X.reshape(3 * P)``, a view),
-    coordinate ``a`` of particle ``p`` at ``p + a P``. Read so, a run's stream pointers are its
-    row offset plus one shared index, not each derived from the 2-D row stride; the same loads
-    and arithmetic (bit-identical), 1.5-2 % off the springs of the bunny at 40, inside the noise
-    in the fused kernel (``docs/physics/mesh_speed.md``, sixth stop)."""
+    each as one loop of its own length."""
     G = groups.shape[0]
-    P1 = np.uintp(X1.shape[0] // 3)
-    P2 = P1 + P1
     for g in range(G):
         # the group's slots; a missing member (-1) reads slot 0's tables and bit 31 (never set)
         k0, k1, k2 = max(groups[g, 0], 0), max(groups[g, 1], 0), max(groups[g, 2], 0)
@@ -201,16 +191,15 @@ def _group_runs(X1, V1, run_ptr, runs, groups, bits, slot_rest, rest_tab, kscale
                 nch, W = w // GLANES, GLANES
             else:
                 nch, W = 1, w
-            _run_springs(X1, V1, P1, P2, bits, rest_tab, kscale_tab, k, b, s, i0, nch, W, lo, hi,
-                         offs, slots, f, TABLE, DAMP, FT, ONE, TINY)  # fmt: skip
+            _run_springs(X, V, bits, rest_tab, kscale_tab, k, b, s, i0, nch, W, lo, hi, offs,
+                         slots, f, TABLE, DAMP, FT, ONE, TINY)  # fmt: skip
 
 
 @njit(inline="always")
-def _block_springs(X1, V1, run_ptr, runs, groups, bits, slot_rest, rest_tab, kscale_tab, k, b,
+def _block_springs(X, V, run_ptr, runs, groups, bits, slot_rest, rest_tab, kscale_tab, k, b,
                    blk, s, n, f, TABLE, DAMP, FT, ZERO, ONE, TINY):  # fmt: skip
-    """The spring (+ damping) forces of block ``blk`` (particles ``s .. s + n``) into ``f``, from
-    the positions and velocities flattened (``X1 = X.reshape(3 * P)``, see :func:`_group_runs`);
-    ``f`` is a C-contiguous ``(3, BLOCK)`` block of the kernels' scratch (its rows are read at fixed
+    """The spring (+ damping) forces of block ``blk`` (particles ``s .. s + n``) into ``f``, a
+    C-contiguous ``(3, BLOCK)`` block of the kernels' scratch (its rows are read at fixed
     distances from row 0, see :func:`_run_springs`).
 
     In a block whose runs' loops are all multiples of ``GLANES`` (nearly every block:
@@ -233,16 +222,16 @@ def _block_springs(X1, V1, run_ptr, runs, groups, bits, slot_rest, rest_tab, ksc
     for r in range(run_ptr[blk * G], run_ptr[blk * G + G]):
         odd |= runs[r, 1] % GLANES
     if odd == 0:
-        _group_runs(X1, V1, run_ptr, runs, groups, bits, slot_rest, rest_tab, kscale_tab, k, b,
+        _group_runs(X, V, run_ptr, runs, groups, bits, slot_rest, rest_tab, kscale_tab, k, b,
                     blk, s, f, True, TABLE, DAMP, FT, ONE, TINY)  # fmt: skip
     else:
-        _group_runs(X1, V1, run_ptr, runs, groups, bits, slot_rest, rest_tab, kscale_tab, k, b,
+        _group_runs(X, V, run_ptr, runs, groups, bits, slot_rest, rest_tab, kscale_tab, k, b,
                     blk, s, f, False, TABLE, DAMP, FT, ONE, TINY)  # fmt: skip
 
 
 @njit(inline="always")
-def _block_springs_general(X1, V1, run_ptr, runs, groups, bits, slot_rest, rest_tab, kscale_tab,
-                           k, b, blk, s, n, f, TABLE, DAMP, FT, ZERO, ONE, TINY):  # fmt: skip
+def _block_springs_general(X, V, run_ptr, runs, groups, bits, slot_rest, rest_tab, kscale_tab, k,
+                           b, blk, s, n, f, TABLE, DAMP, FT, ZERO, ONE, TINY):  # fmt: skip
     """:func:`_block_springs` with the general loop only: each run of block ``blk`` as one loop of
     its own length. The serial kernels (``parallel=False``, bodies under ``SERIAL_BELOW``
     particles) take it (:func:`general_loop`).
@@ -260,8 +249,8 @@ def _block_springs_general(X1, V1, run_ptr, runs, groups, bits, slot_rest, rest_
         f[0, i] = ZERO
         f[1, i] = ZERO
         f[2, i] = ZERO
-    _group_runs(X1, V1, run_ptr, runs, groups, bits, slot_rest, rest_tab, kscale_tab, k, b, blk,
-                s, f, False, TABLE, DAMP, FT, ONE, TINY)  # fmt: skip
+    _group_runs(X, V, run_ptr, runs, groups, bits, slot_rest, rest_tab, kscale_tab, k, b, blk, s,
+                f, False, TABLE, DAMP, FT, ONE, TINY)  # fmt: skip
 
 
 def general_loop(parallel: bool, general: bool | None) -> bool:
@@ -310,19 +299,17 @@ def acceleration_kernel(effects: Effects, dtype_name: str, parallel: bool,
         b = c[C_B]
         inv_m = c[C_INV_M]
         nblk = (P + BL - 1) // BL
-        X1 = X.reshape(3 * P)  # views, see _group_runs
-        V1 = V.reshape(3 * P)
         for blk in prange(nblk):
             s = blk * BL
             n = min(BL, P - s)
             f = scratch[blk]
             # spring (+ damping) forces of this block, see _SPRING_LOOP_DOC
             if GEN:
-                _block_springs_general(X1, V1, run_ptr, runs, groups, bits, slot_rest, rest_tab,
+                _block_springs_general(X, V, run_ptr, runs, groups, bits, slot_rest, rest_tab,
                                        kscale_tab, k, b, blk, s, n, f, TABLE, DAMP, FT, ZERO,
                                        ONE, TINY)  # fmt: skip
             else:
-                _block_springs(X1, V1, run_ptr, runs, groups, bits, slot_rest, rest_tab,
+                _block_springs(X, V, run_ptr, runs, groups, bits, slot_rest, rest_tab,
                                kscale_tab, k, b, blk, s, n, f, TABLE, DAMP, FT, ZERO, ONE,
                                TINY)  # fmt: skip
             for i in range(n):

@@ -127,8 +127,6 @@ def explicit_step_kernel(scheme: str, effects: Effects, dtype_name: str, paralle
                 X, V, Xp, Xo, Vo, Xpo = XA, VA, XpA, XB, VB, XpB
             else:
                 X, V, Xp, Xo, Vo, Xpo = XB, VB, XpB, XA, VA, XpA
-            X1 = X.reshape(3 * P)  # views read by the spring loop (kernels.springs._group_runs)
-            V1 = V.reshape(3 * P)
             if VOL:
                 # the cells' gradient matrices at this substep's positions (race-free: each
                 # row writes its own cells' columns); the blocks below only read them
@@ -141,11 +139,11 @@ def explicit_step_kernel(scheme: str, effects: Effects, dtype_name: str, paralle
                 # spring (+ damping) forces of this block, see _SPRING_LOOP_DOC (GEN: only
                 # the general loop, the serial kernels)
                 if GEN:
-                    _block_springs_general(X1, V1, run_ptr, runs, groups, bits, slot_rest,
+                    _block_springs_general(X, V, run_ptr, runs, groups, bits, slot_rest,
                                            rest_tab, kscale_tab, k, b, blk, s, n, f, TABLE,
                                            DAMP, FT, ZERO, ONE, TINY)  # fmt: skip
                 else:
-                    _block_springs(X1, V1, run_ptr, runs, groups, bits, slot_rest, rest_tab,
+                    _block_springs(X, V, run_ptr, runs, groups, bits, slot_rest, rest_tab,
                                    kscale_tab, k, b, blk, s, n, f, TABLE, DAMP, FT, ZERO, ONE,
                                    TINY)  # fmt: skip
                 if VOL:
