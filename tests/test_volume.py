@@ -290,6 +290,40 @@ def test_the_compiled_forces_match_a_direct_sum_on_a_cut_mesh(precision):
     np.testing.assert_allclose(force, want, rtol=0, atol=10 * tol["atol"])
 
 
+@pytest.mark.parametrize("scheme", ["semi-implicit-euler", "verlet"])
+def test_the_in_order_step_gives_the_parallel_steps_bits(scheme):
+    """On one thread the fused step walks its blocks in order and each block computes its own
+    cells just before it gathers (``order``); on more threads every cell is computed first.
+    Both give the same bits (the same arithmetic, only a different schedule), on a carved
+    mesh with a cut (several runs, gather segments, pieces cut at block boundaries), so the
+    tuner's thread choice never changes a result."""
+    import numba
+
+    from softbody_server.scene import default_scene
+
+    scene = default_scene("bunny", resolution=24).with_changes(integrator=scheme)
+    sim = Simulator(scene)
+    P = sim.model.particle_count
+    sim.cut(np.arange(P // 3, P // 3 + 60))
+    rest = np.asarray(sim.model.rest_positions, np.float64)
+    sim.set_state(positions=rest + 0.01 * np.random.default_rng(3).standard_normal(rest.shape))
+    sim.step()
+    a, m, s = sim._arrays, sim.model, sim.state
+    assert a.parallel and a.volume.cptr is not None
+    ker, va, one = sim.solver._kernels(a, a.effects)
+    assert one is not None and not np.array_equal(va[0], one[1][0])  # rows against pieces
+    out = []
+    for k, v in ((ker, va), one):
+        X, V, Xp = s.x.copy(), s.v.copy(), s.x_prev.copy()
+        Xo, Vo, Xpo = np.zeros_like(X), np.zeros_like(V), np.zeros_like(Xp)
+        with numba.parallel_chunksize(4):
+            k(X, V, Xp, *m.topology, m.frozen, s.f_ext, a.c, a.scratch, Xo, Vo, Xpo, 3, *v)
+        out.append((Xo, Vo, Xpo))
+    for got, want in zip(out[1], out[0], strict=True):
+        assert np.array_equal(got, want)
+    assert np.abs(out[0][1]).max() > 0
+
+
 def test_without_the_section_there_is_no_term(tmp_path):
     sim = block(tmp_path, "semi-implicit-euler", volume=False)
     assert not sim.volume_enabled and sim.energy()["volume"] == 0.0

@@ -46,8 +46,9 @@ pass reads positions along the particle order with no index table; the gather re
 particle's cells at column offsets that are constant along segments of particles, so its loads
 are SIMD loads too (``physics.volume_layout``). Both passes are compiled with non-aliasing
 arrays: LLVM leaves them scalar otherwise. The explicit solvers run both passes
-inside their fused step (``solvers.explicit.kernel``): the cell pass as one parallel loop, the
-gather in the block loop where the step adds the external forces. ``rk4`` calls
+inside their fused step (``solvers.explicit.kernel``): the cell pass as one parallel loop, or
+on one thread block by block just before each block's gather (47^3: 1.38x -> 1.28x the spring
+substep), and the gather in the block loop, into the spring forces. ``rk4`` calls
 :meth:`VolumeTerm.with_external` in every stage. The implicit solvers treat the term inside
 their solve, with the Gauss-Newton Hessian ``kappa V0 g g^T`` of each cell (``g = dJ/dx``,
 :func:`volume_jacobians`; the dropped ``kappa V0 (J - 1) d^2J/dx^2`` is indefinite): in the
@@ -65,7 +66,7 @@ from numba import njit, prange
 
 from softbody_server.geometry.mat3 import cofactor_columns
 from softbody_server.physics.kernels.springs import BLOCK as GATHER_BLOCK
-from softbody_server.physics.volume_layout import cell_layout, gather_layout
+from softbody_server.physics.volume_layout import block_pieces, cell_layout, gather_layout
 
 VOLUME_ALPHA = 2.0  # kappa a / k when the scene's stiffness is 0 (chosen by measurement)
 EIGEN_BOUND = 8.0  # the term's largest eigenvalue: 4 kappa a at rest (exact), x2 margin for stretch
@@ -229,9 +230,9 @@ def _corner_products(G, q, a, A, B, C):
 
 
 @njit(inline="always")
-def _gather_block(gptr, gseg, G, fext, blk, s, out, so, LF, ZERO):
-    """``out[:, so + i] = fext[:, s + i] - sum_k G_{c_k} s_k`` (from ``w_0 .. w_3``, 24 loads)
-    for the particles of block
+def _gather_block(gptr, gseg, G, fext, blk, s, out, so, LF, ZERO, ACC=False):
+    """``out[:, so + i] = fext[:, s + i] - sum_k G_{c_k} s_k`` (from ``w_0 .. w_3``, 24 loads;
+    ``ACC``: added to ``out``) for the particles of block
     ``blk`` (from particle ``s``; ``fext`` only when ``LF``), segment by segment: rows
     ``gptr[blk] .. gptr[blk + 1]`` of ``gseg``, each (first ``i``, count, ``o_0 .. o_7``), where
     the ``G`` column of the cell of which ``p`` is corner ``k`` is ``p + o_k`` (a zero column
@@ -258,7 +259,10 @@ def _gather_block(gptr, gseg, G, fext, blk, s, out, so, LF, ZERO):
                     G[6 + a, q2] - G[6 + a, q5]) + (G[9 + a, q3] - G[9 + a, q4])  # fmt: skip
                 base = fext[a, p] if LF else ZERO
                 # an unsigned index: a signed one gets numba's wraparound, which blocks SIMD
-                out[a, np.uintp(so + i)] = base - w
+                if ACC:
+                    out[a, np.uintp(so + i)] += base - w
+                else:
+                    out[a, np.uintp(so + i)] = base - w
 
 
 @functools.cache
@@ -323,6 +327,8 @@ class VolumeTerm:
     gptr: np.ndarray = None  # (nblocks + 1,) int64: each gather block's rows of gseg
     gseg: np.ndarray = None  # (S, 10) int64 gather segments (first i, count, column offsets)
     tuner: object = None  # kernels.threads.ThreadTuner of the parallel kernel (made on first use)
+    pieces: np.ndarray = None  # (Q, 4) the rows cut at block boundaries (block_pieces) ...
+    cptr: np.ndarray = None  # (nblocks + 1,) ... each block's; None: a corner before corner 0
 
     @property
     def step_arrays(self) -> tuple:
@@ -330,6 +336,12 @@ class VolumeTerm:
         fused explicit step takes them as they are)."""
         return (self.rows, self.offs, self.RD, self.CR, self.signs, self.G, self.gptr,
                 self.gseg)  # fmt: skip
+
+    def fused_arrays(self, order: bool) -> tuple:
+        """The fused explicit step's volume arguments: :attr:`step_arrays` and ``cptr``, with
+        the rows as :attr:`pieces` when ``order`` (one thread walks the blocks in order)."""
+        rows = self.pieces if order else self.rows
+        return (rows, *self.step_arrays[1:], self.cptr if order else self.gptr)
 
     @property
     def eigen_bound(self) -> float:
@@ -364,11 +376,11 @@ class VolumeTerm:
 
 
 def placeholder_step_arrays(dtype) -> tuple:
-    """Small arrays of the types of :attr:`VolumeTerm.step_arrays`, for a compiled step
+    """Small arrays of the types of :meth:`VolumeTerm.fused_arrays`, for a compiled step
     without the term (which never reads them)."""
     z = np.zeros((1, 1), dtype)
-    zi = np.zeros((1, 4), np.int64)
-    return (zi, zi, z[0], z[0], z, z, np.zeros(1, np.int64), zi)
+    zi, z1 = np.zeros((1, 4), np.int64), np.zeros(1, np.int64)
+    return (zi, zi, z[0], z[0], z, z, z1, zi, z1)
 
 
 def build_volume_term(model, stiffness: float, spring_stiffness: float) -> VolumeTerm:
@@ -399,7 +411,10 @@ def build_volume_term(model, stiffness: float, spring_stiffness: float) -> Volum
     dtype = model.dtype
     rows, offs, RD, CR, pcT, pad = cell_layout(cells, idx, det, coef, P)
     gptr, gseg = gather_layout(pcT, pad, GATHER_BLOCK)
+    pieces, cptr = block_pieces(rows, P, GATHER_BLOCK)
     return VolumeTerm(
+        pieces=pieces,
+        cptr=cptr if offs.min() >= 0 else None,
         rows=rows,
         offs=offs,
         RD=np.ascontiguousarray(RD, dtype),

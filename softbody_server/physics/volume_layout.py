@@ -132,3 +132,24 @@ def _segments(pcT, written, zbase, block):  # pragma: no cover - compiled
             st = p
             v[:] = -1
     return out[:ns]
+
+
+def block_pieces(rows, P, block):
+    """The cell rows cut at block boundaries and listed by block, for a step that walks the
+    blocks in order on one thread (``solvers.explicit.kernel``'s ``ORDER``): block ``b`` computes
+    the cells filed under its own particles (``pieces[cptr[b] .. cptr[b + 1]]``) just before it
+    gathers. A cell ``p0`` is read by the particles ``p0 + o`` (``0 <= o <= PAD``), so every cell
+    a block reads was written by it or by one of the ``PAD / block`` blocks before it, a moment
+    ago: in L2, where a whole-body pass first leaves the table in L3. Returns ``pieces (Q, 4)``
+    (rows' format) and ``cptr (nblocks + 1,)``."""
+    nblk = max(1, (P + block - 1) // block)
+    pieces = []
+    for b, L, ro, col in rows.tolist():
+        a = b
+        while a < b + L:
+            z = min(b + L, (a // block + 1) * block)
+            pieces.append((a, z - a, ro, col + a - b))
+            a = z
+    pieces = np.array(pieces, np.int64).reshape(-1, 4)
+    cptr = np.searchsorted(pieces[:, 0] // block, np.arange(nblk + 1)).astype(np.int64)
+    return np.ascontiguousarray(pieces), cptr

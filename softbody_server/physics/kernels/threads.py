@@ -66,10 +66,13 @@ class ThreadTuner:
 ADAPTIVE_THREADS = True  # False: always numba.get_num_threads() (``softbody bench --threads``)
 
 
-def run_tuned(tuner: ThreadTuner, parallel: bool, kernel, args, chunk: int, steps: int = 1):
+def run_tuned(tuner: ThreadTuner, parallel: bool, kernel, args, chunk: int, steps: int = 1,
+              single: tuple | None = None):  # fmt: skip
     """``kernel(*args)`` (a parallel kernel) on one thread, or on the thread count ``tuner``
     picks from measured times, with dynamic chunks of ``chunk``; the time per step (the call
-    ran ``steps`` of them; 0: not recorded) goes back to the tuner. Returns the kernel's value."""
+    ran ``steps`` of them; 0: not recorded) goes back to the tuner. Returns the kernel's value.
+    ``single = (kernel1, args1)``: what runs instead when the choice is one thread (a serial
+    kernel that relies on walking its blocks in order, with the same results)."""
     before = numba.get_num_threads()
     if not parallel:
         threads = 1
@@ -80,8 +83,11 @@ def run_tuned(tuner: ThreadTuner, parallel: bool, kernel, args, chunk: int, step
     numba.set_num_threads(min(threads, before))
     try:
         t0 = time.perf_counter()
-        with numba.parallel_chunksize(chunk):
-            out = kernel(*args)
+        if single is not None and min(threads, before) == 1:
+            out = single[0](*single[1])
+        else:
+            with numba.parallel_chunksize(chunk):
+                out = kernel(*args)
         if parallel and ADAPTIVE_THREADS and steps > 0:
             tuner.record(threads, (time.perf_counter() - t0) / steps)
         return out

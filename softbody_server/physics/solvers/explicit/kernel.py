@@ -66,14 +66,15 @@ NOALIAS = _noalias()
 
 @functools.cache
 def explicit_step_kernel(scheme: str, effects: Effects, dtype_name: str, parallel: bool,
-                         volume: bool = False, general: bool | None = None):  # fmt: skip
+                         volume: bool = False, general: bool | None = None,
+                         order: bool = False):  # fmt: skip
     """A compiled fused step (forces + update) for ``scheme`` in ``{"euler", "verlet"}``.
 
     Signature of the returned kernel::
 
         kernel(X, V, Xp, run_ptr, runs, groups, bits, slot_rest, rest_tab, kscale_tab, frozen,
                fext, c, scratch, Xo, Vo, Xpo, nsub, vrows, voffs, vMT, vcoef, vS, vG, vgptr, vgseg,
-               vscr)
+               vcptr)
 
     ``X, V, Xp (3, P)`` [m, m/s, m] in; ``Xo, Vo, Xpo (3, P)`` out (must not alias the inputs);
     the topology ``run_ptr .. kscale_tab`` is :attr:`Model.topology` (see ``_SPRING_LOOP_DOC``):
@@ -83,9 +84,15 @@ def explicit_step_kernel(scheme: str, effects: Effects, dtype_name: str, paralle
 
     ``volume``: the inversion-recovery term (``physics.volume``) is part of the step: every
     substep first computes the cells' gradient matrices (one parallel loop over the cell rows),
-    then each block gathers its particles' volume forces, together with ``fext``, into
-    ``vscr (nblocks, 3, BLOCK)`` where the update adds the external force; ``vrows .. vgseg``
-    are :attr:`VolumeTerm.step_arrays`. Without it those arguments are unused (any arrays).
+    then each block gathers its particles' volume forces, together with ``fext``, into its
+    spring forces (a separate block array cost a (3, P) write and read-back); ``vrows ..
+    vgseg, vcptr`` are :meth:`VolumeTerm.fused_arrays`. Without it they are unused (any arrays).
+
+    ``order`` (with ``volume``, serial kernels only): the blocks, walked in order, compute the
+    cells filed under their own particles just before they gather (``vrows`` then holds
+    :attr:`VolumeTerm.pieces`, ``vcptr`` each block's, ``volume_layout.block_pieces``), so the
+    gradients are read back from L2, not from L3 after a whole-body pass. The arithmetic of
+    each cell and each gather is the same, so are the results.
 
     ``general``: only the general spring loop (``kernels.springs._block_springs_general``: the
     same bits, about 40 % less compile time); default: in the serial kernels.
@@ -104,6 +111,7 @@ def explicit_step_kernel(scheme: str, effects: Effects, dtype_name: str, paralle
     BL = BLOCK
     PAR = parallel
     VOL = volume
+    ORDER = volume and order and not parallel
     GEN = general_loop(parallel, general)
 
     FT = np.dtype(dtype_name).type
@@ -111,10 +119,12 @@ def explicit_step_kernel(scheme: str, effects: Effects, dtype_name: str, paralle
     @njit(parallel=PAR, fastmath=True, cache=True, nogil=True, error_model="numpy", **NOALIAS)
     def kernel(
         XA, VA, XpA, run_ptr, runs, groups, bits, slot_rest, rest_tab, kscale_tab, frozen, fext,
-        c, scratch, XB, VB, XpB, nsub, vrows, voffs, vMT, vcoef, vS, vG, vgptr, vgseg, vscr,
+        c, scratch, XB, VB, XpB, nsub, vrows, voffs, vMT, vcoef, vS, vG, vgptr, vgseg,
+        vcptr,
     ):  # fmt: skip
         _par = PAR  # referenced so that the closure (numba's cache key) differs per variant
         _vol = VOL
+        _ord = ORDER
         P = XA.shape[1]
         k = c[C_K]
         b = c[C_B]
@@ -127,7 +137,7 @@ def explicit_step_kernel(scheme: str, effects: Effects, dtype_name: str, paralle
                 X, V, Xp, Xo, Vo, Xpo = XA, VA, XpA, XB, VB, XpB
             else:
                 X, V, Xp, Xo, Vo, Xpo = XB, VB, XpB, XA, VA, XpA
-            if VOL:
+            if VOL and not ORDER:
                 # the cells' gradient matrices at this substep's positions (race-free: each
                 # row writes its own cells' columns); the blocks below only read them
                 for r in prange(vrows.shape[0]):
@@ -146,10 +156,14 @@ def explicit_step_kernel(scheme: str, effects: Effects, dtype_name: str, paralle
                     _block_springs(X, V, run_ptr, runs, groups, bits, slot_rest, rest_tab,
                                    kscale_tab, k, b, blk, s, n, f, TABLE, DAMP, FT, ZERO, ONE,
                                    TINY)  # fmt: skip
+                if ORDER:
+                    # this block's cells (it and the blocks before it wrote those it reads)
+                    for r in range(vcptr[blk], vcptr[blk + 1]):
+                        _cell_row(X, vrows, voffs, vMT, vcoef, vG, r, ONE)
                 if VOL:
-                    vf = vscr[blk]
                     # external + volume forces of the block's particles (a gather, no scatter)
-                    _gather_block(vgptr, vgseg, vG, fext, blk, s, vf, 0, LF, ZERO)
+                    # added to its spring forces
+                    _gather_block(vgptr, vgseg, vG, fext, blk, s, f, 0, LF, ZERO, True)
                 for i in range(n):
                     p = np.uintp(s + i)
                     if FROZEN:
@@ -164,9 +178,7 @@ def explicit_step_kernel(scheme: str, effects: Effects, dtype_name: str, paralle
                     fy = f[1, i]
                     fz = f[2, i]
                     if VOL:
-                        fx += vf[0, i]
-                        fy += vf[1, i]
-                        fz += vf[2, i]
+                        pass  # in f already (the gather above)
                     elif LF:
                         fx += fext[0, p]
                         fy += fext[1, p]

@@ -11,7 +11,6 @@ each scheme's machine code has only its own update.
 from __future__ import annotations
 
 import numba
-import numpy as np
 
 from softbody_server.physics.kernels import springs as kn
 from softbody_server.physics.kernels.threads import CHUNK, ThreadTuner, run_tuned
@@ -30,34 +29,42 @@ class FusedSolver(Solver):
         super().__init__(model)
         self.tuner: ThreadTuner | None = None  # made on the first parallel launch
         self._no_volume: tuple | None = None  # placeholder volume arguments (no term)
-        self._vscratch = None  # (nblocks, 3, BLOCK) external + volume forces of each block
 
-    def _launch(self, ker, args, n: int) -> None:
-        """Call the step's parallel kernel (``n`` substeps) on the tuned thread count."""
+    def _launch(self, ker, args, n: int, single: tuple | None) -> None:
+        """Call the step's parallel kernel (``n`` substeps) on the tuned thread count (on one
+        thread: ``single``'s kernel and arguments where given, see :meth:`_kernels`)."""
         if self.tuner is None:
             self.tuner = ThreadTuner(numba.get_num_threads())
-        run_tuned(self.tuner, True, ker, args, CHUNK, steps=n)
+        run_tuned(self.tuner, True, ker, args, CHUNK, steps=n, single=single)
 
-    def _volume_args(self, a: StepArrays) -> tuple:
-        """The fused volume term's kernel arguments (:attr:`VolumeTerm.step_arrays` and the
-        block scratch), or small placeholders when the scene has none."""
-        vol = a.volume
+    def _kernels(self, a: StepArrays, effects) -> tuple:
+        """``(kernel, volume arguments, one-thread variant or None)`` for a step. With the
+        volume term, a serial step and a parallel one on one thread take the kernel whose
+        blocks compute their own cells in order (``order``: the gradients stay in L2), where
+        the layout allows it (:attr:`VolumeTerm.cptr`); the parallel kernel on more threads
+        computes every cell first. The results are the same (the same arithmetic)."""
+        vol, dt, PAR = a.volume, a.model.dtype.name, a.parallel
         if vol is None:
             if self._no_volume is None or self._no_volume[2].dtype != a.scratch.dtype:
-                self._no_volume = (*placeholder_step_arrays(a.scratch.dtype), a.scratch[:1])
-            return self._no_volume
-        vs = self._vscratch
-        if vs is None or vs.shape != a.scratch.shape or vs.dtype != a.scratch.dtype:
-            self._vscratch = np.zeros_like(a.scratch)
-        return (*vol.step_arrays, self._vscratch)
+                self._no_volume = placeholder_step_arrays(a.scratch.dtype)
+            return explicit_step_kernel(self.scheme, effects, dt, PAR), self._no_volume, None
+        order = vol.cptr is not None
+        one = None
+        if PAR and order:
+            k1 = explicit_step_kernel(self.scheme, effects, dt, False, True, False, True)
+            one = (k1, vol.fused_arrays(True))
+        ker = explicit_step_kernel(self.scheme, effects, dt, PAR, True, order=order)
+        return ker, vol.fused_arrays(order and not PAR), one
+
+    def _volume_args(self, a: StepArrays) -> tuple:
+        """The volume arguments of :meth:`_kernels`'s kernel (placeholders without the term)."""
+        return self._kernels(a, a.effects)[1]
 
     def step(self, s: State, o: State, a: StepArrays, h: float, n: int = 1) -> bool:
         a.c[kn.C_H] = h
         vol = a.volume
-        ker = explicit_step_kernel(self.scheme, a.effects, a.model.dtype.name, a.parallel,
-                                   vol is not None)  # fmt: skip
+        ker, va, one = self._kernels(a, a.effects)
         m = a.model
-        va = self._volume_args(a)
         others = tuple(t for t in a.terms if t is not vol)  # the volume term is in the kernel
         if others or a.obstacles is not None:
             # the other terms' forces change within the frame, obstacles act after every
@@ -68,29 +75,32 @@ class FusedSolver(Solver):
                 for t in others:
                     t.h = h
                     f = t.with_external(src.x, src.v, f, a.parallel)
-                args = (src.x, src.v, src.x_prev, *m.topology, m.frozen, f, a.c, a.scratch,
-                        dst.x, dst.v, dst.x_prev, 1, *va)  # fmt: skip
-                self._launch(ker, args, 1) if a.parallel else ker(*args)
+                head = (src.x, src.v, src.x_prev, *m.topology, m.frozen, f, a.c, a.scratch,
+                        dst.x, dst.v, dst.x_prev, 1)  # fmt: skip
+                self._run(ker, head, va, one, 1, a.parallel)
                 project_obstacles(a, dst, h, self.scheme == "verlet")
             return n % 2 == 1
-        args = (s.x, s.v, s.x_prev, *m.topology, m.frozen, s.f_ext, a.c, a.scratch, o.x, o.v,
-                o.x_prev, n, *va)  # fmt: skip
-        if a.parallel:
-            self._launch(ker, args, n)
-        else:
-            ker(*args)
+        head = (s.x, s.v, s.x_prev, *m.topology, m.frozen, s.f_ext, a.c, a.scratch, o.x, o.v,
+                o.x_prev, n)  # fmt: skip
+        self._run(ker, head, va, one, n, a.parallel)
         return n % 2 == 1
+
+    def _run(self, ker, head, va, one, n: int, parallel: bool) -> None:
+        if not parallel:
+            ker(*head, *va)
+            return
+        single = None if one is None else (one[0], (*head, *one[1]))
+        self._launch(ker, (*head, *va), n, single)
 
     def warm_up(self, s: State, o: State, a: StepArrays) -> None:
         """Compile the kernel with and without a local force (a push or a pick)."""
         m = a.model
-        va = self._volume_args(a)
         for lf in (False, True):
-            eff = a.effects._replace(local_force=lf)
-            ker = explicit_step_kernel(self.scheme, eff, m.dtype.name, a.parallel,
-                                       a.volume is not None)  # fmt: skip
-            ker(s.x, s.v, s.x_prev, *m.topology, m.frozen, s.f_ext, a.c, a.scratch, o.x, o.v,
-                o.x_prev, 0, *va)  # fmt: skip
+            ker, va, one = self._kernels(a, a.effects._replace(local_force=lf))
+            head = (s.x, s.v, s.x_prev, *m.topology, m.frozen, s.f_ext, a.c, a.scratch, o.x,
+                    o.v, o.x_prev, 0)  # fmt: skip
+            for k, v in ((ker, va),) if one is None else ((ker, va), one):
+                k(*head, *v)
 
 
 class SemiImplicitEuler(FusedSolver):
