@@ -47,9 +47,10 @@ particle's cells at column offsets that are constant along segments of particles
 are SIMD loads too (``physics.volume_layout``). Both passes are compiled with non-aliasing
 arrays: LLVM leaves them scalar otherwise. The explicit solvers run both passes
 inside their fused step (``solvers.explicit.kernel``): the cell pass as one parallel loop, or
-on one thread block by block just before each block's gather (47^3: 1.38x -> 1.28x the spring
-substep), and the gather in the block loop, into the spring forces. ``rk4`` calls
-:meth:`VolumeTerm.with_external` in every stage. The implicit solvers treat the term inside
+on one thread block by block just before each block's gather (the gradients are read back from
+L2, not L3), and the gather in the block loop where the step adds the external forces (adding
+into the spring forces there changed last bits). ``rk4`` calls :meth:`VolumeTerm.with_external`
+in every stage. The implicit solvers treat the term inside
 their solve, with the Gauss-Newton Hessian ``kappa V0 g g^T`` of each cell (``g = dJ/dx``,
 :func:`volume_jacobians`; the dropped ``kappa V0 (J - 1) d^2J/dx^2`` is indefinite): in the
 ``implicit-euler`` PCG matrix, and in each ``vbd`` particle's 3x3 Newton step.
@@ -230,9 +231,9 @@ def _corner_products(G, q, a, A, B, C):
 
 
 @njit(inline="always")
-def _gather_block(gptr, gseg, G, fext, blk, s, out, so, LF, ZERO, ACC=False):
-    """``out[:, so + i] = fext[:, s + i] - sum_k G_{c_k} s_k`` (from ``w_0 .. w_3``, 24 loads;
-    ``ACC``: added to ``out``) for the particles of block
+def _gather_block(gptr, gseg, G, fext, blk, s, out, so, LF, ZERO):
+    """``out[:, so + i] = fext[:, s + i] - sum_k G_{c_k} s_k`` (from ``w_0 .. w_3``, 24 loads)
+    for the particles of block
     ``blk`` (from particle ``s``; ``fext`` only when ``LF``), segment by segment: rows
     ``gptr[blk] .. gptr[blk + 1]`` of ``gseg``, each (first ``i``, count, ``o_0 .. o_7``), where
     the ``G`` column of the cell of which ``p`` is corner ``k`` is ``p + o_k`` (a zero column
@@ -259,10 +260,7 @@ def _gather_block(gptr, gseg, G, fext, blk, s, out, so, LF, ZERO, ACC=False):
                     G[6 + a, q2] - G[6 + a, q5]) + (G[9 + a, q3] - G[9 + a, q4])  # fmt: skip
                 base = fext[a, p] if LF else ZERO
                 # an unsigned index: a signed one gets numba's wraparound, which blocks SIMD
-                if ACC:
-                    out[a, np.uintp(so + i)] += base - w
-                else:
-                    out[a, np.uintp(so + i)] = base - w
+                out[a, np.uintp(so + i)] = base - w
 
 
 @functools.cache

@@ -74,7 +74,7 @@ def explicit_step_kernel(scheme: str, effects: Effects, dtype_name: str, paralle
 
         kernel(X, V, Xp, run_ptr, runs, groups, bits, slot_rest, rest_tab, kscale_tab, frozen,
                fext, c, scratch, Xo, Vo, Xpo, nsub, vrows, voffs, vMT, vcoef, vS, vG, vgptr, vgseg,
-               vcptr)
+               vcptr, vscr)
 
     ``X, V, Xp (3, P)`` [m, m/s, m] in; ``Xo, Vo, Xpo (3, P)`` out (must not alias the inputs);
     the topology ``run_ptr .. kscale_tab`` is :attr:`Model.topology` (see ``_SPRING_LOOP_DOC``):
@@ -84,9 +84,9 @@ def explicit_step_kernel(scheme: str, effects: Effects, dtype_name: str, paralle
 
     ``volume``: the inversion-recovery term (``physics.volume``) is part of the step: every
     substep first computes the cells' gradient matrices (one parallel loop over the cell rows),
-    then each block gathers its particles' volume forces, together with ``fext``, into its
-    spring forces (a separate block array cost a (3, P) write and read-back); ``vrows ..
-    vgseg, vcptr`` are :meth:`VolumeTerm.fused_arrays`. Without it they are unused (any arrays).
+    then each block gathers its particles' volume forces, together with ``fext``, into
+    ``vscr (nblocks, 3, BLOCK)`` where the update adds the external force; ``vrows .. vcptr``
+    are :meth:`VolumeTerm.fused_arrays`. Without it those arguments are unused (any arrays).
 
     ``order`` (with ``volume``, serial kernels only): the blocks, walked in order, compute the
     cells filed under their own particles just before they gather (``vrows`` then holds
@@ -120,7 +120,7 @@ def explicit_step_kernel(scheme: str, effects: Effects, dtype_name: str, paralle
     def kernel(
         XA, VA, XpA, run_ptr, runs, groups, bits, slot_rest, rest_tab, kscale_tab, frozen, fext,
         c, scratch, XB, VB, XpB, nsub, vrows, voffs, vMT, vcoef, vS, vG, vgptr, vgseg,
-        vcptr,
+        vcptr, vscr,
     ):  # fmt: skip
         _par = PAR  # referenced so that the closure (numba's cache key) differs per variant
         _vol = VOL
@@ -161,9 +161,9 @@ def explicit_step_kernel(scheme: str, effects: Effects, dtype_name: str, paralle
                     for r in range(vcptr[blk], vcptr[blk + 1]):
                         _cell_row(X, vrows, voffs, vMT, vcoef, vG, r, ONE)
                 if VOL:
+                    vf = vscr[blk]
                     # external + volume forces of the block's particles (a gather, no scatter)
-                    # added to its spring forces
-                    _gather_block(vgptr, vgseg, vG, fext, blk, s, f, 0, LF, ZERO, True)
+                    _gather_block(vgptr, vgseg, vG, fext, blk, s, vf, 0, LF, ZERO)
                 for i in range(n):
                     p = np.uintp(s + i)
                     if FROZEN:
@@ -178,7 +178,9 @@ def explicit_step_kernel(scheme: str, effects: Effects, dtype_name: str, paralle
                     fy = f[1, i]
                     fz = f[2, i]
                     if VOL:
-                        pass  # in f already (the gather above)
+                        fx += vf[0, i]
+                        fy += vf[1, i]
+                        fz += vf[2, i]
                     elif LF:
                         fx += fext[0, p]
                         fy += fext[1, p]

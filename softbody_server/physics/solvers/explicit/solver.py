@@ -11,6 +11,7 @@ each scheme's machine code has only its own update.
 from __future__ import annotations
 
 import numba
+import numpy as np
 
 from softbody_server.physics.kernels import springs as kn
 from softbody_server.physics.kernels.threads import CHUNK, ThreadTuner, run_tuned
@@ -29,6 +30,7 @@ class FusedSolver(Solver):
         super().__init__(model)
         self.tuner: ThreadTuner | None = None  # made on the first parallel launch
         self._no_volume: tuple | None = None  # placeholder volume arguments (no term)
+        self._vscratch = None  # (nblocks, 3, BLOCK) external + volume forces of each block
 
     def _launch(self, ker, args, n: int, single: tuple | None) -> None:
         """Call the step's parallel kernel (``n`` substeps) on the tuned thread count (on one
@@ -46,15 +48,18 @@ class FusedSolver(Solver):
         vol, dt, PAR = a.volume, a.model.dtype.name, a.parallel
         if vol is None:
             if self._no_volume is None or self._no_volume[2].dtype != a.scratch.dtype:
-                self._no_volume = placeholder_step_arrays(a.scratch.dtype)
+                self._no_volume = (*placeholder_step_arrays(a.scratch.dtype), a.scratch[:1])
             return explicit_step_kernel(self.scheme, effects, dt, PAR), self._no_volume, None
+        vs = self._vscratch
+        if vs is None or vs.shape != a.scratch.shape or vs.dtype != a.scratch.dtype:
+            self._vscratch = vs = np.zeros_like(a.scratch)
         order = vol.cptr is not None
         one = None
         if PAR and order:
             k1 = explicit_step_kernel(self.scheme, effects, dt, False, True, False, True)
-            one = (k1, vol.fused_arrays(True))
+            one = (k1, (*vol.fused_arrays(True), vs))
         ker = explicit_step_kernel(self.scheme, effects, dt, PAR, True, order=order)
-        return ker, vol.fused_arrays(order and not PAR), one
+        return ker, (*vol.fused_arrays(order and not PAR), vs), one
 
     def _volume_args(self, a: StepArrays) -> tuple:
         """The volume arguments of :meth:`_kernels`'s kernel (placeholders without the term)."""
