@@ -161,7 +161,8 @@ def explicit_step_kernel(scheme: str, effects: Effects, dtype_name: str, paralle
                     for r in range(vcptr[blk], vcptr[blk + 1]):
                         _cell_row(X, vrows, voffs, vMT, vcoef, vG, r, ONE)
                 if VOL:
-                    vf = vscr[blk]
+                    # one thread walking in order reuses one block's scratch (stays in L1)
+                    vf = vscr[0] if ORDER else vscr[blk]
                     # external + volume forces of the block's particles (a gather, no scatter)
                     _gather_block(vgptr, vgseg, vG, fext, blk, s, vf, 0, LF, ZERO)
                 for i in range(n):
